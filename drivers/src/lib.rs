@@ -1,0 +1,1 @@
+//! `drivers`: placeholder; filled by a later issue.

@@ -1,0 +1,1 @@
+//! `nn`: placeholder; filled by a later issue.

@@ -1,0 +1,216 @@
+//! im2col + GEMM convolution over tiles of output rows, so the column
+//! buffer stays small (and in cache) and tiles run in parallel.
+
+use rayon::prelude::*;
+
+use super::Geom;
+use crate::dtype::Float;
+use crate::ops::matmul::{gemm, mat_ref, par_for};
+
+/// Output columns per tile (whole output rows).
+const TILE_COLS: usize = 1024;
+
+fn tile_rows(geo: &Geom) -> usize {
+    (TILE_COLS / geo.wo.max(1)).clamp(1, geo.ho.max(1))
+}
+
+/// Valid output columns `[lo, hi)` for kernel column offset `off` (= kx*d - pad),
+/// i.e. those with `0 <= ox*s + off < w`.
+#[inline]
+pub(crate) fn valid_range(off: isize, s: usize, w: usize, wo: usize) -> (usize, usize) {
+    let s = s as isize;
+    let lo = if off < 0 { ((-off) + s - 1) / s } else { 0 };
+    let hi = if (w as isize) - off <= 0 { 0 } else { (((w as isize) - off + s - 1) / s).min(wo as isize) };
+    let lo = lo.min(wo as isize);
+    (lo as usize, hi.max(lo) as usize)
+}
+
+/// Column matrix (k x (oy1-oy0)*wo) of one image-group `x` (cg x h x w).
+fn im2col<T: Float>(x: &[T], geo: &Geom, oy0: usize, oy1: usize, col: &mut [T]) {
+    let (h, w, wo) = (geo.h, geo.w, geo.wo);
+    let (sh, sw) = geo.p.stride;
+    let (dh, dw) = geo.p.dilation;
+    let (ph, pw) = geo.p.padding;
+    let pt = (oy1 - oy0) * wo;
+    for ci in 0..geo.cg {
+        let plane = &x[ci * h * w..(ci + 1) * h * w];
+        for ky in 0..geo.kh {
+            for kx in 0..geo.kw {
+                let row = (ci * geo.kh + ky) * geo.kw + kx;
+                let dst = &mut col[row * pt..(row + 1) * pt];
+                let offx = (kx * dw) as isize - pw as isize;
+                let (lo, hi) = valid_range(offx, sw, w, wo);
+                for oy in oy0..oy1 {
+                    let d = &mut dst[(oy - oy0) * wo..(oy - oy0 + 1) * wo];
+                    let iy = (oy * sh + ky * dh) as isize - ph as isize;
+                    if iy < 0 || iy >= h as isize {
+                        d.fill(T::ZERO);
+                        continue;
+                    }
+                    let src = &plane[iy as usize * w..(iy as usize + 1) * w];
+                    d[..lo].fill(T::ZERO);
+                    d[hi..].fill(T::ZERO);
+                    let base = offx + (lo * sw) as isize;
+                    if sw == 1 {
+                        d[lo..hi].copy_from_slice(&src[base as usize..base as usize + (hi - lo)]);
+                    } else {
+                        for (j, v) in d[lo..hi].iter_mut().enumerate() {
+                            *v = src[base as usize + j * sw];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adjoint of `im2col`: adds the column matrix back into `x` (cg x h x w).
+fn col2im<T: Float>(col: &[T], geo: &Geom, oy0: usize, oy1: usize, x: &mut [T]) {
+    let (h, w, wo) = (geo.h, geo.w, geo.wo);
+    let (sh, sw) = geo.p.stride;
+    let (dh, dw) = geo.p.dilation;
+    let (ph, pw) = geo.p.padding;
+    let pt = (oy1 - oy0) * wo;
+    for ci in 0..geo.cg {
+        let plane = &mut x[ci * h * w..(ci + 1) * h * w];
+        for ky in 0..geo.kh {
+            for kx in 0..geo.kw {
+                let row = (ci * geo.kh + ky) * geo.kw + kx;
+                let srcrow = &col[row * pt..(row + 1) * pt];
+                let offx = (kx * dw) as isize - pw as isize;
+                let (lo, hi) = valid_range(offx, sw, w, wo);
+                for oy in oy0..oy1 {
+                    let iy = (oy * sh + ky * dh) as isize - ph as isize;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    let s = &srcrow[(oy - oy0) * wo..(oy - oy0 + 1) * wo];
+                    let d = &mut plane[iy as usize * w..(iy as usize + 1) * w];
+                    let base = (offx + (lo * sw) as isize) as usize;
+                    for (j, &v) in s[lo..hi].iter().enumerate() {
+                        d[base + j * sw] += v;
+                    }
+                }
+            }
+        }
+    }
+}
+
+pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
+    let tr = tile_rows(geo);
+    let tiles = geo.ho.div_ceil(tr);
+    let jobs = geo.n * geo.g * tiles;
+    let seq = jobs >= 2 * rayon::current_num_threads();
+    let tile_out: Vec<Vec<T>> = (0..jobs)
+        .into_par_iter()
+        .map_init(Vec::new, |col: &mut Vec<T>, j| {
+            let (ng, t) = (j / tiles, j % tiles);
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
+            let pt = (oy1 - oy0) * geo.wo;
+            let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
+            let wm = mat_ref(w, g * og * k, og, k, k, 1);
+            let par = if seq { faer::Par::Seq } else { par_for(og * k * pt) };
+            let mut out = vec![T::ZERO; og * pt];
+            if geo.is_pointwise() {
+                let xm = mat_ref(xg, oy0 * geo.wo, cg, pt, geo.h * geo.w, 1);
+                gemm(&mut out, og, pt, wm, xm, false, par);
+            } else {
+                col.resize(k * pt, T::ZERO);
+                im2col(xg, geo, oy0, oy1, col);
+                gemm(&mut out, og, pt, wm, mat_ref(col, 0, k, pt, pt, 1), false, par);
+            }
+            out
+        })
+        .collect();
+    let mut out = vec![T::ZERO; geo.n * geo.o * p];
+    out.par_chunks_mut(og * p).enumerate().for_each(|(ng, dst)| {
+        for t in 0..tiles {
+            let src = &tile_out[ng * tiles + t];
+            let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
+            let pt = (oy1 - oy0) * geo.wo;
+            for r in 0..og {
+                dst[r * p + oy0 * geo.wo..r * p + oy0 * geo.wo + pt].copy_from_slice(&src[r * pt..(r + 1) * pt]);
+            }
+        }
+    });
+    out
+}
+
+pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+    let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
+    let tr = tile_rows(geo);
+    let tiles = geo.ho.div_ceil(tr);
+    let threads = rayon::current_num_threads();
+    // (image, tile) pairs of one group, split into fixed ranges so the sum
+    // order, and so the result, depends only on the thread count
+    let items = geo.n * tiles;
+    let splits = if geo.g >= threads { 1 } else { threads.min(items).max(1) };
+    let per = items.div_ceil(splits);
+    let seq = geo.g * splits >= threads;
+    let partials: Vec<Vec<T>> = (0..geo.g * splits)
+        .into_par_iter()
+        .map(|j| {
+            let (g, s) = (j / splits, j % splits);
+            let mut acc = vec![T::ZERO; og * k];
+            let mut col = Vec::new();
+            for it in s * per..((s + 1) * per).min(items) {
+                let (n, t) = (it / tiles, it % tiles);
+                let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
+                let pt = (oy1 - oy0) * geo.wo;
+                let gm = mat_ref(gy, (n * geo.o + g * og) * p + oy0 * geo.wo, og, pt, p, 1);
+                let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
+                let par = if seq { faer::Par::Seq } else { par_for(og * k * pt) };
+                if geo.is_pointwise() {
+                    let xt = mat_ref(xg, oy0 * geo.wo, pt, cg, 1, geo.h * geo.w);
+                    gemm(&mut acc, og, k, gm, xt, true, par);
+                } else {
+                    col.resize(k * pt, T::ZERO);
+                    im2col(xg, geo, oy0, oy1, &mut col);
+                    gemm(&mut acc, og, k, gm, mat_ref(&col, 0, pt, k, 1, pt), true, par);
+                }
+            }
+            acc
+        })
+        .collect();
+    let mut gw = vec![T::ZERO; geo.o * k];
+    gw.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
+        for s in 0..splits {
+            for (d, &v) in dst.iter_mut().zip(&partials[g * splits + s]) {
+                *d += v;
+            }
+        }
+    });
+    gw
+}
+
+pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
+    let hw = geo.h * geo.w;
+    let tr = tile_rows(geo);
+    let tiles = geo.ho.div_ceil(tr);
+    let jobs = geo.n * geo.g;
+    let seq = jobs >= 2 * rayon::current_num_threads();
+    let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
+    gx.par_chunks_mut(cg * hw).enumerate().for_each(|(ng, dst)| {
+        let (n, g) = (ng / geo.g, ng % geo.g);
+        let wt = mat_ref(w, g * og * k, k, og, 1, k);
+        let gbase = (n * geo.o + g * og) * p;
+        if geo.is_pointwise() {
+            let par = if seq { faer::Par::Seq } else { par_for(og * k * p) };
+            gemm(dst, cg, p, wt, mat_ref(gy, gbase, og, p, p, 1), false, par);
+            return;
+        }
+        let mut col = Vec::new();
+        for t in 0..tiles {
+            let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
+            let pt = (oy1 - oy0) * geo.wo;
+            let par = if seq { faer::Par::Seq } else { par_for(og * k * pt) };
+            col.resize(k * pt, T::ZERO);
+            gemm(&mut col, k, pt, wt, mat_ref(gy, gbase + oy0 * geo.wo, og, pt, p, 1), false, par);
+            col2im(&col, geo, oy0, oy1, dst);
+        }
+    });
+    gx
+}

@@ -1,0 +1,157 @@
+//! 2-D convolution (NCHW input, OIHW weight) with stride, padding, dilation
+//! and groups; forward and backward to input, weight and bias.
+//!
+//! Two kernels: im2col + faer GEMM over tiles of output rows (dense and 1x1
+//! convolutions), and a direct kernel for grouped convolutions with few
+//! channels per group (ResNeXt's 3x3 g32), where a GEMM with M = 4 would
+//! waste the micro-kernel.
+
+mod direct;
+mod im2col;
+
+use crate::backprop::Op;
+use crate::dtype::Float;
+use crate::{with_dtype, Tensor};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dParams {
+    pub stride: (usize, usize),
+    pub padding: (usize, usize),
+    pub dilation: (usize, usize),
+    pub groups: usize,
+}
+
+impl Default for Conv2dParams {
+    fn default() -> Self {
+        Conv2dParams { stride: (1, 1), padding: (0, 0), dilation: (1, 1), groups: 1 }
+    }
+}
+
+impl Conv2dParams {
+    /// Square stride, padding and dilation.
+    pub fn new(stride: usize, padding: usize, dilation: usize, groups: usize) -> Self {
+        Conv2dParams { stride: (stride, stride), padding: (padding, padding), dilation: (dilation, dilation), groups }
+    }
+}
+
+/// Every size a convolution kernel needs.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Geom {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub o: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub ho: usize,
+    pub wo: usize,
+    pub g: usize,
+    /// input / output channels per group
+    pub cg: usize,
+    pub og: usize,
+    pub p: Conv2dParams,
+}
+
+impl Geom {
+    fn new(x: &[usize], w: &[usize], p: Conv2dParams) -> Geom {
+        assert_eq!(x.len(), 4, "conv2d: input must be NCHW, got {x:?}");
+        assert_eq!(w.len(), 4, "conv2d: weight must be OIHW, got {w:?}");
+        let (n, c, h, wd) = (x[0], x[1], x[2], x[3]);
+        let (o, cg, kh, kw) = (w[0], w[1], w[2], w[3]);
+        let g = p.groups;
+        assert!(g >= 1 && c % g == 0 && o % g == 0, "conv2d: groups {g} must divide in channels {c} and out channels {o}");
+        assert_eq!(cg, c / g, "conv2d: weight {w:?} expects {} input channels per group, input {x:?} has {} with groups {g}", cg, c / g);
+        assert!(p.stride.0 > 0 && p.stride.1 > 0 && p.dilation.0 > 0 && p.dilation.1 > 0, "conv2d: stride and dilation must be positive");
+        let span_h = p.dilation.0 * (kh - 1) + 1;
+        let span_w = p.dilation.1 * (kw - 1) + 1;
+        assert!(
+            h + 2 * p.padding.0 >= span_h && wd + 2 * p.padding.1 >= span_w,
+            "conv2d: kernel {kh}x{kw} (dilation {:?}) larger than padded input {h}x{wd} (padding {:?})",
+            p.dilation,
+            p.padding
+        );
+        let ho = (h + 2 * p.padding.0 - span_h) / p.stride.0 + 1;
+        let wo = (wd + 2 * p.padding.1 - span_w) / p.stride.1 + 1;
+        Geom { n, c, h, w: wd, o, kh, kw, ho, wo, g, cg, og: o / g, p }
+    }
+    pub fn k(&self) -> usize {
+        self.cg * self.kh * self.kw
+    }
+    pub fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.p.stride == (1, 1) && self.p.padding == (0, 0)
+    }
+    /// Multiply-adds of the forward pass.
+    pub fn macs(&self) -> usize {
+        self.n * self.o * self.ho * self.wo * self.k()
+    }
+    /// The direct kernel wins when a group has few output channels.
+    fn use_direct(&self) -> bool {
+        self.g > 1 && self.og <= 16
+    }
+}
+
+impl Tensor {
+    /// 2-D convolution, PyTorch's `F.conv2d(x, w, b, stride, padding, dilation, groups)`.
+    pub fn conv2d(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
+        assert_eq!(self.dtype(), w.dtype(), "conv2d: dtype mismatch");
+        let geo = Geom::new(self.shape(), w.shape(), p);
+        if let Some(b) = b {
+            assert_eq!(b.shape(), &[geo.o], "conv2d: bias shape {:?}, expected [{}]", b.shape(), geo.o);
+        }
+        let storage = with_dtype!(self.dtype(), T, {
+            let xs = self.to_vec::<T>();
+            let ws = w.to_vec::<T>();
+            let mut out = if geo.use_direct() { direct::forward(&xs, &ws, &geo) } else { im2col::forward(&xs, &ws, &geo) };
+            if let Some(b) = b {
+                add_bias(&mut out, &b.to_vec::<T>(), geo.ho * geo.wo);
+            }
+            T::wrap(out)
+        });
+        let mut inputs = vec![self, w];
+        inputs.extend(b);
+        Tensor::from_result(storage, &[geo.n, geo.o, geo.ho, geo.wo], &inputs, || Op::Conv2d {
+            x: self.clone(),
+            w: w.clone(),
+            b: b.cloned(),
+            p,
+        })
+    }
+}
+
+fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
+    use rayon::prelude::*;
+    let o = b.len();
+    out.par_chunks_mut(plane).enumerate().for_each(|(i, c)| {
+        let v = b[i % o];
+        c.iter_mut().for_each(|x| *x += v);
+    });
+}
+
+pub(crate) fn conv2d_backward(x: &Tensor, w: &Tensor, has_bias: bool, p: &Conv2dParams, g: &Tensor) -> (Tensor, Tensor, Option<Tensor>) {
+    let geo = Geom::new(x.shape(), w.shape(), *p);
+    let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
+        let xs = x.to_vec::<T>();
+        let ws = w.to_vec::<T>();
+        let gs = g.to_vec::<T>();
+        let (gx, gw) = if geo.use_direct() {
+            (direct::backward_input(&gs, &ws, &geo), direct::backward_weight(&gs, &xs, &geo))
+        } else {
+            (im2col::backward_input(&gs, &ws, &geo), im2col::backward_weight(&gs, &xs, &geo))
+        };
+        let gb = has_bias.then(|| {
+            let plane = geo.ho * geo.wo;
+            let mut acc = vec![0f64; geo.o];
+            for (i, c) in gs.chunks(plane).enumerate() {
+                acc[i % geo.o] += c.iter().map(|v| v.to_f64()).sum::<f64>();
+            }
+            T::wrap(acc.into_iter().map(T::from_f64).collect())
+        });
+        (T::wrap(gx), T::wrap(gw), gb)
+    });
+    (
+        Tensor::new_contig(gx, x.shape()),
+        Tensor::new_contig(gw, w.shape()),
+        gb.map(|s| Tensor::new_contig(s, &[geo.o])),
+    )
+}

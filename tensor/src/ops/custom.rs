@@ -1,0 +1,30 @@
+//! Gradient reversal and user-defined ops with their own gradient rule.
+
+use crate::backprop::{BackwardFn, Op};
+use crate::Tensor;
+
+impl Tensor {
+    /// Identity forward; the gradient is multiplied by `-lambda` (the
+    /// domain-adversarial gradient reversal layer).
+    pub fn grad_reverse(&self, lambda: f64) -> Tensor {
+        let l = self.layout().clone();
+        self.view(l, || Op::GradReverse(self.clone(), lambda))
+    }
+
+    /// Wraps an already computed `output` of `inputs` as a graph node whose
+    /// gradient is given by `backward(output, grad_output)`: one optional
+    /// gradient per input, shaped like it. For fused ops outside this crate.
+    pub fn custom_op(output: &Tensor, inputs: &[Tensor], backward: BackwardFn) -> Tensor {
+        let refs: Vec<&Tensor> = inputs.iter().collect();
+        let data = output.contiguous();
+        let storage = (*data.storage()).clone();
+        let storage = match data.layout().contiguous_range() {
+            Some(r) if r.len() != storage.len() => crate::with_dtype!(data.dtype(), T, {
+                use crate::dtype::Float;
+                T::wrap(T::slice(&storage)[r].to_vec())
+            }),
+            _ => storage,
+        };
+        Tensor::from_result(storage, output.shape(), &refs, || Op::Custom(inputs.to_vec(), backward))
+    }
+}

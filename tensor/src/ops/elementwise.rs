@@ -1,0 +1,322 @@
+//! Elementwise unary and broadcasting binary ops, with their gradients.
+
+use rayon::prelude::*;
+
+use crate::backprop::Op;
+use crate::dtype::Float;
+use crate::layout::{broadcast_shape, walk, Layout};
+use crate::{with_dtype, Tensor};
+
+/// Below this many elements, kernels stay on the calling thread.
+pub(crate) const PAR_MIN: usize = 1 << 15;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum UnaryOp {
+    Neg,
+    Exp,
+    Log,
+    Sqrt,
+    Abs,
+    Relu,
+    Sigmoid,
+    Tanh,
+    /// x * mul + add
+    Affine(f64, f64),
+    Powf(f64),
+    Clamp(f64, f64),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BinaryOp {
+    Add,
+    Sub,
+    Mul,
+    Div,
+}
+
+#[inline(always)]
+fn unary_f<T: Float>(op: UnaryOp) -> impl Fn(T) -> T + Sync {
+    move |x: T| match op {
+        UnaryOp::Neg => -x,
+        UnaryOp::Exp => x.exp(),
+        UnaryOp::Log => x.ln(),
+        UnaryOp::Sqrt => x.sqrt(),
+        UnaryOp::Abs => x.abs(),
+        UnaryOp::Relu => {
+            if x > T::ZERO {
+                x
+            } else {
+                T::ZERO
+            }
+        }
+        UnaryOp::Sigmoid => T::ONE / (T::ONE + (-x).exp()),
+        UnaryOp::Tanh => x.tanh(),
+        UnaryOp::Affine(m, a) => x.mul_add(T::from_f64(m), T::from_f64(a)),
+        UnaryOp::Powf(e) => x.powf(T::from_f64(e)),
+        UnaryOp::Clamp(lo, hi) => x.max(T::from_f64(lo)).min(T::from_f64(hi)),
+    }
+}
+
+/// Applies `f` to every element of a contiguous slice, in parallel when large.
+pub(crate) fn map_slice<T: Float>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
+    if x.len() < PAR_MIN {
+        return x.iter().map(|&v| f(v)).collect();
+    }
+    let mut out = vec![T::ZERO; x.len()];
+    out.par_chunks_mut(PAR_MIN).zip(x.par_chunks(PAR_MIN)).for_each(|(o, i)| {
+        for (o, &i) in o.iter_mut().zip(i) {
+            *o = f(i);
+        }
+    });
+    out
+}
+
+/// `f(a, b)` over two same-length slices.
+pub(crate) fn zip_slices<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+    debug_assert_eq!(a.len(), b.len());
+    let mut out = vec![T::ZERO; a.len()];
+    out.par_chunks_mut(PAR_MIN).zip(a.par_chunks(PAR_MIN).zip(b.par_chunks(PAR_MIN))).for_each(|(o, (a, b))| {
+        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+            *o = f(a, b);
+        }
+    });
+    out
+}
+
+/// `f(a, b)` over two views broadcast to `shape` (row-major output).
+fn broadcast_map<T: Float>(a: &[T], la: &Layout, b: &[T], lb: &Layout, shape: &[usize], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+    let n: usize = shape.iter().product();
+    let mut out = vec![T::ZERO; n];
+    if n == 0 {
+        return out;
+    }
+    // split the output along dim 0 so large broadcasts run in parallel
+    let rows = if shape.is_empty() { 1 } else { shape[0] };
+    let per = n / rows.max(1);
+    let fill = |r: usize, o: &mut [T]| {
+        let (sub_shape, oa, ob) = if shape.is_empty() {
+            (&shape[..], la.offset, lb.offset)
+        } else {
+            (&shape[1..], la.offset + r * la.strides[0], lb.offset + r * lb.strides[0])
+        };
+        let (sa, sb) = if shape.is_empty() { (&la.strides[..], &lb.strides[..]) } else { (&la.strides[1..], &lb.strides[1..]) };
+        let mut k = 0;
+        walk(sub_shape, &[sa, sb], &[oa, ob], |off, len, st| {
+            let (mut ia, mut ib) = (off[0], off[1]);
+            for o in &mut o[k..k + len] {
+                *o = f(a[ia], b[ib]);
+                ia += st[0];
+                ib += st[1];
+            }
+            k += len;
+        });
+    };
+    if n >= PAR_MIN && rows > 1 {
+        out.par_chunks_mut(per).enumerate().for_each(|(r, o)| fill(r, o));
+    } else {
+        for r in 0..rows {
+            fill(r, &mut out[r * per..(r + 1) * per]);
+        }
+    }
+    out
+}
+
+impl Tensor {
+    pub(crate) fn unary(&self, op: UnaryOp) -> Tensor {
+        let storage = with_dtype!(self.dtype(), T, {
+            let f = unary_f::<T>(op);
+            T::wrap(self.with_contig(|x: &[T]| map_slice(x, f)))
+        });
+        Tensor::from_result(storage, self.shape(), &[self], || Op::Unary(op, self.clone()))
+    }
+
+    fn binary(&self, rhs: &Tensor, op: BinaryOp) -> Tensor {
+        assert_eq!(self.dtype(), rhs.dtype(), "{op:?}: dtype mismatch {:?} vs {:?}", self.dtype(), rhs.dtype());
+        let shape = broadcast_shape(self.shape(), rhs.shape())
+            .unwrap_or_else(|| panic!("{op:?}: shapes {:?} and {:?} do not broadcast", self.shape(), rhs.shape()));
+        let storage = with_dtype!(self.dtype(), T, {
+            let f = move |a: T, b: T| match op {
+                BinaryOp::Add => a + b,
+                BinaryOp::Sub => a - b,
+                BinaryOp::Mul => a * b,
+                BinaryOp::Div => a / b,
+            };
+            let (sa, sb) = (self.storage(), rhs.storage());
+            let (da, db) = (T::slice(&sa), T::slice(&sb));
+            let (ra, rb) = (self.layout().contiguous_range(), rhs.layout().contiguous_range());
+            let v = match (ra, rb) {
+                (Some(ra), Some(rb)) if self.shape() == rhs.shape() => zip_slices(&da[ra], &db[rb], f),
+                _ => {
+                    let la = self.layout().broadcast_to(&shape).expect("broadcast checked");
+                    let lb = rhs.layout().broadcast_to(&shape).expect("broadcast checked");
+                    broadcast_map(da, &la, db, &lb, &shape, f)
+                }
+            };
+            T::wrap(v)
+        });
+        Tensor::from_result(storage, &shape, &[self, rhs], || Op::Binary(op, self.clone(), rhs.clone()))
+    }
+
+    pub fn add(&self, rhs: &Tensor) -> Tensor {
+        self.binary(rhs, BinaryOp::Add)
+    }
+    pub fn sub(&self, rhs: &Tensor) -> Tensor {
+        self.binary(rhs, BinaryOp::Sub)
+    }
+    pub fn mul(&self, rhs: &Tensor) -> Tensor {
+        self.binary(rhs, BinaryOp::Mul)
+    }
+    pub fn div(&self, rhs: &Tensor) -> Tensor {
+        self.binary(rhs, BinaryOp::Div)
+    }
+    pub fn neg(&self) -> Tensor {
+        self.unary(UnaryOp::Neg)
+    }
+    pub fn exp(&self) -> Tensor {
+        self.unary(UnaryOp::Exp)
+    }
+    /// Natural logarithm.
+    pub fn log(&self) -> Tensor {
+        self.unary(UnaryOp::Log)
+    }
+    pub fn sqrt(&self) -> Tensor {
+        self.unary(UnaryOp::Sqrt)
+    }
+    pub fn abs(&self) -> Tensor {
+        self.unary(UnaryOp::Abs)
+    }
+    pub fn relu(&self) -> Tensor {
+        self.unary(UnaryOp::Relu)
+    }
+    pub fn sigmoid(&self) -> Tensor {
+        self.unary(UnaryOp::Sigmoid)
+    }
+    pub fn tanh(&self) -> Tensor {
+        self.unary(UnaryOp::Tanh)
+    }
+    /// `x ^ e` for a scalar exponent.
+    pub fn powf(&self, e: f64) -> Tensor {
+        self.unary(UnaryOp::Powf(e))
+    }
+    pub fn sqr(&self) -> Tensor {
+        self.mul(self)
+    }
+    /// Clamps into `[lo, hi]` (use infinities for one-sided clamps).
+    pub fn clamp(&self, lo: f64, hi: f64) -> Tensor {
+        self.unary(UnaryOp::Clamp(lo, hi))
+    }
+    /// `x * mul + add`.
+    pub fn affine(&self, mul: f64, add: f64) -> Tensor {
+        self.unary(UnaryOp::Affine(mul, add))
+    }
+    pub fn add_scalar(&self, v: f64) -> Tensor {
+        self.affine(1.0, v)
+    }
+    pub fn mul_scalar(&self, v: f64) -> Tensor {
+        self.affine(v, 0.0)
+    }
+    pub fn sub_scalar(&self, v: f64) -> Tensor {
+        self.affine(1.0, -v)
+    }
+    pub fn div_scalar(&self, v: f64) -> Tensor {
+        self.affine(1.0 / v, 0.0)
+    }
+}
+
+/// d(op)/dx · g, elementwise, from the input `x` and the output `out`.
+pub(crate) fn unary_backward(op: UnaryOp, x: &Tensor, out: &Tensor, g: &Tensor) -> Tensor {
+    let storage = with_dtype!(x.dtype(), T, {
+        let (xs, os, gs) = (x.to_vec::<T>(), out.to_vec::<T>(), g.to_vec::<T>());
+        let n = gs.len();
+        let mut r = vec![T::ZERO; n];
+        let f = |i: usize| -> T {
+            let (x, y, g) = (xs[i], os[i], gs[i]);
+            match op {
+                UnaryOp::Neg => -g,
+                UnaryOp::Exp => g * y,
+                UnaryOp::Log => g / x,
+                UnaryOp::Sqrt => g / (y + y),
+                UnaryOp::Abs => {
+                    if x > T::ZERO {
+                        g
+                    } else if x < T::ZERO {
+                        -g
+                    } else {
+                        T::ZERO
+                    }
+                }
+                UnaryOp::Relu => {
+                    if x > T::ZERO {
+                        g
+                    } else {
+                        T::ZERO
+                    }
+                }
+                UnaryOp::Sigmoid => g * y * (T::ONE - y),
+                UnaryOp::Tanh => g * (T::ONE - y * y),
+                UnaryOp::Affine(m, _) => g * T::from_f64(m),
+                UnaryOp::Powf(e) => g * T::from_f64(e) * x.powf(T::from_f64(e - 1.0)),
+                UnaryOp::Clamp(lo, hi) => {
+                    if x >= T::from_f64(lo) && x <= T::from_f64(hi) {
+                        g
+                    } else {
+                        T::ZERO
+                    }
+                }
+            }
+        };
+        r.par_chunks_mut(PAR_MIN).enumerate().for_each(|(c, o)| {
+            for (j, o) in o.iter_mut().enumerate() {
+                *o = f(c * PAR_MIN + j);
+            }
+        });
+        T::wrap(r)
+    });
+    Tensor::new_contig(storage, x.shape())
+}
+
+/// Gradients of a broadcasting binary op at the broadcast shape (the caller
+/// sums them back to each input's shape).
+pub(crate) fn binary_backward(op: BinaryOp, a: &Tensor, b: &Tensor, g: &Tensor) -> (Option<Tensor>, Option<Tensor>) {
+    let (na, nb) = (a.requires_grad(), b.requires_grad());
+    match op {
+        BinaryOp::Add => (na.then(|| g.clone()), nb.then(|| g.clone())),
+        BinaryOp::Sub => (na.then(|| g.clone()), nb.then(|| g.neg())),
+        BinaryOp::Mul => (na.then(|| g.mul(b)), nb.then(|| g.mul(a))),
+        BinaryOp::Div => (na.then(|| g.div(b)), nb.then(|| g.mul(a).div(&b.mul(b)).neg())),
+    }
+}
+
+macro_rules! impl_std_op {
+    ($trait:ident, $method:ident) => {
+        impl std::ops::$trait<&Tensor> for &Tensor {
+            type Output = Tensor;
+            fn $method(self, rhs: &Tensor) -> Tensor {
+                Tensor::$method(self, rhs)
+            }
+        }
+        impl std::ops::$trait<Tensor> for Tensor {
+            type Output = Tensor;
+            fn $method(self, rhs: Tensor) -> Tensor {
+                Tensor::$method(&self, &rhs)
+            }
+        }
+        impl std::ops::$trait<&Tensor> for Tensor {
+            type Output = Tensor;
+            fn $method(self, rhs: &Tensor) -> Tensor {
+                Tensor::$method(&self, rhs)
+            }
+        }
+    };
+}
+impl_std_op!(Add, add);
+impl_std_op!(Sub, sub);
+impl_std_op!(Mul, mul);
+impl_std_op!(Div, div);
+
+impl std::ops::Neg for &Tensor {
+    type Output = Tensor;
+    fn neg(self) -> Tensor {
+        Tensor::neg(self)
+    }
+}

@@ -1,0 +1,14 @@
+//! Every op: forward kernels, their gradient kernels, and the `Tensor`
+//! methods that record them.
+
+pub mod conv;
+pub mod custom;
+pub mod dropout;
+pub mod elementwise;
+pub mod matmul;
+pub mod norm;
+pub mod pool;
+pub mod reduce;
+pub mod softmax;
+pub mod upsample;
+pub mod view;

@@ -1,0 +1,283 @@
+//! batch_norm (1d/2d, train and eval) and group_norm, fused, with
+//! closed-form backward. Statistics accumulate in f64.
+
+use rayon::prelude::*;
+
+use crate::backprop::Op;
+use crate::dtype::Float;
+use crate::{with_dtype, Tensor};
+
+/// (N, C, S) of an `[N, C, *]` tensor.
+fn ncs(x: &Tensor, what: &str) -> (usize, usize, usize) {
+    assert!(x.rank() >= 2, "{what}: input must be [N, C, *], got {:?}", x.shape());
+    let s = x.shape();
+    (s[0], s[1], s[2..].iter().product())
+}
+
+fn opt_vec<T: Float>(t: Option<&Tensor>, c: usize, what: &str, default: f64) -> Vec<T> {
+    match t {
+        Some(t) => {
+            assert_eq!(t.shape(), &[c], "{what}: parameter shape {:?}, expected [{c}]", t.shape());
+            t.to_vec::<T>()
+        }
+        None => vec![T::from_f64(default); c],
+    }
+}
+
+/// Parameters of [`Tensor::batch_norm`].
+#[derive(Clone, Copy, Debug)]
+pub struct BatchNormParams {
+    pub training: bool,
+    pub momentum: f64,
+    pub eps: f64,
+}
+
+impl Default for BatchNormParams {
+    fn default() -> Self {
+        BatchNormParams { training: false, momentum: 0.1, eps: 1e-5 }
+    }
+}
+
+impl Tensor {
+    /// `F.batch_norm(x, running_mean, running_var, weight, bias, training,
+    /// momentum, eps)`. In training mode, batch statistics (biased variance)
+    /// normalise and the running statistics, when given, are updated in
+    /// place with the unbiased variance.
+    pub fn batch_norm(
+        &self,
+        running_mean: Option<&Tensor>,
+        running_var: Option<&Tensor>,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        p: BatchNormParams,
+    ) -> Tensor {
+        let (n, c, s) = ncs(self, "batch_norm");
+        let m = n * s;
+        let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
+            let x = self.to_vec::<T>();
+            let (mean, invstd): (Vec<f64>, Vec<f64>) = if p.training {
+                assert!(m > 1, "batch_norm: expected more than 1 value per channel when training, got input {:?}", self.shape());
+                let stats: Vec<(f64, f64)> = (0..c)
+                    .into_par_iter()
+                    .map(|ci| {
+                        let mut sum = 0f64;
+                        for ni in 0..n {
+                            sum += x[(ni * c + ci) * s..(ni * c + ci + 1) * s].iter().map(|v| v.to_f64()).sum::<f64>();
+                        }
+                        let mean = sum / m as f64;
+                        let mut sq = 0f64;
+                        for ni in 0..n {
+                            sq += x[(ni * c + ci) * s..(ni * c + ci + 1) * s].iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>();
+                        }
+                        (mean, sq / m as f64)
+                    })
+                    .collect();
+                if let (Some(rm), Some(rv)) = (running_mean, running_var) {
+                    let (rmv, rvv) = (rm.to_vec_f64(), rv.to_vec_f64());
+                    let nm: Vec<f64> = rmv.iter().zip(&stats).map(|(r, st)| (1.0 - p.momentum) * r + p.momentum * st.0).collect();
+                    let nv: Vec<f64> = rvv
+                        .iter()
+                        .zip(&stats)
+                        .map(|(r, st)| (1.0 - p.momentum) * r + p.momentum * st.1 * m as f64 / (m - 1) as f64)
+                        .collect();
+                    rm.set_data(&Tensor::from_f64s(&nm, &[c], rm.dtype()));
+                    rv.set_data(&Tensor::from_f64s(&nv, &[c], rv.dtype()));
+                }
+                stats.iter().map(|&(mu, var)| (mu, 1.0 / (var + p.eps).sqrt())).unzip()
+            } else {
+                let rm = running_mean.expect("batch_norm: eval mode needs running_mean");
+                let rv = running_var.expect("batch_norm: eval mode needs running_var");
+                assert_eq!(rm.shape(), &[c], "batch_norm: running_mean shape {:?}, expected [{c}]", rm.shape());
+                assert_eq!(rv.shape(), &[c], "batch_norm: running_var shape {:?}, expected [{c}]", rv.shape());
+                (rm.to_vec_f64(), rv.to_vec_f64().iter().map(|v| 1.0 / (v + p.eps).sqrt()).collect())
+            };
+            let w = opt_vec::<T>(weight, c, "batch_norm", 1.0);
+            let b = opt_vec::<T>(bias, c, "batch_norm", 0.0);
+            // y = x * scale + shift per channel
+            let scale: Vec<T> = (0..c).map(|ci| T::from_f64(invstd[ci]) * w[ci]).collect();
+            let shift: Vec<T> = (0..c).map(|ci| b[ci] - T::from_f64(mean[ci]) * scale[ci]).collect();
+            let mut out = vec![T::ZERO; x.len()];
+            out.par_chunks_mut(s.max(1)).zip(x.par_chunks(s.max(1))).enumerate().for_each(|(i, (o, xi))| {
+                let ci = i % c;
+                for (o, &v) in o.iter_mut().zip(xi) {
+                    *o = v.mul_add(scale[ci], shift[ci]);
+                }
+            });
+            let dt = self.dtype();
+            (T::wrap(out), Tensor::from_f64s(&mean, &[c], dt), Tensor::from_f64s(&invstd, &[c], dt))
+        });
+        let mut inputs = vec![self];
+        inputs.extend(weight);
+        inputs.extend(bias);
+        Tensor::from_result(storage, self.shape(), &inputs, || Op::BatchNorm {
+            x: self.clone(),
+            w: weight.cloned(),
+            b: bias.cloned(),
+            mean: mean_t,
+            invstd: invstd_t,
+            training: p.training,
+        })
+    }
+
+    /// `F.group_norm(x, groups, weight, bias, eps)`.
+    pub fn group_norm(&self, groups: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Tensor {
+        let (n, c, s) = ncs(self, "group_norm");
+        assert!(groups > 0 && c % groups == 0, "group_norm: {groups} groups do not divide {c} channels");
+        let cg = c / groups;
+        let gsz = cg * s;
+        let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
+            let x = self.to_vec::<T>();
+            let w = opt_vec::<T>(weight, c, "group_norm", 1.0);
+            let b = opt_vec::<T>(bias, c, "group_norm", 0.0);
+            let stats: Vec<(f64, f64)> = x
+                .par_chunks(gsz.max(1))
+                .map(|xs| {
+                    let mean = xs.iter().map(|v| v.to_f64()).sum::<f64>() / gsz as f64;
+                    let var = xs.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / gsz as f64;
+                    (mean, 1.0 / (var + eps).sqrt())
+                })
+                .collect();
+            let mut out = vec![T::ZERO; x.len()];
+            out.par_chunks_mut(s.max(1)).zip(x.par_chunks(s.max(1))).enumerate().for_each(|(i, (o, xi))| {
+                let (ni, ci) = (i / c, i % c);
+                let (mean, invstd) = stats[ni * groups + ci / cg];
+                let scale = T::from_f64(invstd) * w[ci];
+                let shift = b[ci] - T::from_f64(mean) * scale;
+                for (o, &v) in o.iter_mut().zip(xi) {
+                    *o = v.mul_add(scale, shift);
+                }
+            });
+            let dt = self.dtype();
+            let (mean, invstd): (Vec<f64>, Vec<f64>) = stats.into_iter().unzip();
+            (T::wrap(out), Tensor::from_f64s(&mean, &[n * groups], dt), Tensor::from_f64s(&invstd, &[n * groups], dt))
+        });
+        let mut inputs = vec![self];
+        inputs.extend(weight);
+        inputs.extend(bias);
+        Tensor::from_result(storage, self.shape(), &inputs, || Op::GroupNorm {
+            x: self.clone(),
+            w: weight.cloned(),
+            b: bias.cloned(),
+            groups,
+            mean: mean_t,
+            invstd: invstd_t,
+        })
+    }
+}
+
+pub(crate) fn batch_norm_backward(
+    x: &Tensor,
+    w: Option<&Tensor>,
+    mean: &Tensor,
+    invstd: &Tensor,
+    training: bool,
+    g: &Tensor,
+) -> (Tensor, Tensor, Tensor) {
+    let (n, c, s) = ncs(x, "batch_norm");
+    let m = (n * s) as f64;
+    let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
+        let xs = x.to_vec::<T>();
+        let gs = g.to_vec::<T>();
+        let wv = opt_vec::<T>(w, c, "batch_norm", 1.0);
+        let (mu, is) = (mean.to_vec_f64(), invstd.to_vec_f64());
+        // per channel: sum(dy), sum(dy * xhat)
+        let sums: Vec<(f64, f64)> = (0..c)
+            .into_par_iter()
+            .map(|ci| {
+                let (mut sd, mut sdx) = (0f64, 0f64);
+                for ni in 0..n {
+                    let r = (ni * c + ci) * s..(ni * c + ci + 1) * s;
+                    for (&xv, &gv) in xs[r.clone()].iter().zip(&gs[r]) {
+                        let gv = gv.to_f64();
+                        sd += gv;
+                        sdx += gv * (xv.to_f64() - mu[ci]) * is[ci];
+                    }
+                }
+                (sd, sdx)
+            })
+            .collect();
+        let mut gx = vec![T::ZERO; xs.len()];
+        gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(i, o)| {
+            let ci = i % c;
+            let r = i * s..(i + 1) * s;
+            let k = wv[ci].to_f64() * is[ci];
+            if training {
+                let (md, mdx) = (sums[ci].0 / m, sums[ci].1 / m);
+                for ((o, &xv), &gv) in o.iter_mut().zip(&xs[r.clone()]).zip(&gs[r]) {
+                    let xhat = (xv.to_f64() - mu[ci]) * is[ci];
+                    *o = T::from_f64(k * (gv.to_f64() - md - xhat * mdx));
+                }
+            } else {
+                for (o, &gv) in o.iter_mut().zip(&gs[r]) {
+                    *o = T::from_f64(k * gv.to_f64());
+                }
+            }
+        });
+        let gw: Vec<T> = sums.iter().map(|s| T::from_f64(s.1)).collect();
+        let gb: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
+        (T::wrap(gx), T::wrap(gw), T::wrap(gb))
+    });
+    (Tensor::new_contig(gx, x.shape()), Tensor::new_contig(gw, &[c]), Tensor::new_contig(gb, &[c]))
+}
+
+pub(crate) fn group_norm_backward(
+    x: &Tensor,
+    w: Option<&Tensor>,
+    groups: usize,
+    mean: &Tensor,
+    invstd: &Tensor,
+    g: &Tensor,
+) -> (Tensor, Tensor, Tensor) {
+    let (_, c, s) = ncs(x, "group_norm");
+    let cg = c / groups;
+    let gsz = cg * s;
+    let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
+        let xs = x.to_vec::<T>();
+        let gs = g.to_vec::<T>();
+        let wv = opt_vec::<T>(w, c, "group_norm", 1.0);
+        let (mu, is) = (mean.to_vec_f64(), invstd.to_vec_f64());
+        let mut gx = vec![T::ZERO; xs.len()];
+        // per (n, c): sum(dy), sum(dy * xhat) for the parameter gradients
+        let per_nc: Vec<Vec<(f64, f64)>> = gx
+            .par_chunks_mut(gsz.max(1))
+            .enumerate()
+            .map(|(ng, o)| {
+                let gi = ng % groups;
+                let (m, k) = (mu[ng], is[ng]);
+                let base = ng * gsz;
+                let (mut a, mut bsum) = (0f64, 0f64); // mean(dxhat), mean(dxhat * xhat)
+                let mut pc = vec![(0f64, 0f64); cg];
+                for j in 0..gsz {
+                    let ci = gi * cg + j / s;
+                    let xhat = (xs[base + j].to_f64() - m) * k;
+                    let dy = gs[base + j].to_f64();
+                    let dxhat = dy * wv[ci].to_f64();
+                    a += dxhat;
+                    bsum += dxhat * xhat;
+                    pc[j / s].0 += dy;
+                    pc[j / s].1 += dy * xhat;
+                }
+                let (a, bsum) = (a / gsz as f64, bsum / gsz as f64);
+                for (j, o) in o.iter_mut().enumerate() {
+                    let ci = gi * cg + j / s;
+                    let xhat = (xs[base + j].to_f64() - m) * k;
+                    let dxhat = gs[base + j].to_f64() * wv[ci].to_f64();
+                    *o = T::from_f64(k * (dxhat - a - xhat * bsum));
+                }
+                pc
+            })
+            .collect();
+        let mut gw = vec![0f64; c];
+        let mut gb = vec![0f64; c];
+        for (ng, pc) in per_nc.iter().enumerate() {
+            let gi = ng % groups;
+            for (j, &(d, dx)) in pc.iter().enumerate() {
+                gb[gi * cg + j] += d;
+                gw[gi * cg + j] += dx;
+            }
+        }
+        let cv = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::from_f64).collect() };
+        (T::wrap(gx), T::wrap(cv(gw)), T::wrap(cv(gb)))
+    });
+    (Tensor::new_contig(gx, x.shape()), Tensor::new_contig(gw, &[c]), Tensor::new_contig(gb, &[c]))
+}

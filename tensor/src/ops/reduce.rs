@@ -1,0 +1,184 @@
+//! Reductions over any set of dimensions: sum, mean, var, max/argmax,
+//! logsumexp, and `sum_to` (the adjoint of broadcasting).
+
+use std::sync::Arc;
+
+use rayon::prelude::*;
+
+use crate::backprop::Op;
+use crate::dtype::Float;
+use crate::{with_dtype, Tensor};
+
+/// The reduced dims sorted and deduplicated, the kept dims, and the output shape.
+fn plan(shape: &[usize], dims: &[usize], keepdim: bool) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let mut red: Vec<usize> = dims.to_vec();
+    red.sort_unstable();
+    red.dedup();
+    for &d in &red {
+        assert!(d < shape.len().max(1), "reduce: dim {d} out of range for shape {shape:?}");
+    }
+    let kept: Vec<usize> = (0..shape.len()).filter(|d| !red.contains(d)).collect();
+    let out: Vec<usize> = if keepdim {
+        (0..shape.len()).map(|d| if red.contains(&d) { 1 } else { shape[d] }).collect()
+    } else {
+        kept.iter().map(|&d| shape[d]).collect()
+    };
+    (red, kept, out)
+}
+
+/// Rows of the tensor with the reduced dims last: `(rows, row_len, data)`.
+fn rows_of<T: Float>(x: &Tensor, red: &[usize], kept: &[usize]) -> (usize, usize, Vec<T>) {
+    let perm: Vec<usize> = kept.iter().chain(red).copied().collect();
+    let r: usize = red.iter().map(|&d| x.shape()[d]).product();
+    let rows: usize = kept.iter().map(|&d| x.shape()[d]).product();
+    let data = crate::no_grad(|| x.permute(&perm).to_vec::<T>());
+    (rows, r, data)
+}
+
+/// Applies `f(row) -> value` to every row in parallel.
+fn per_row<T: Float>(data: &[T], rows: usize, r: usize, f: impl Fn(&[T]) -> T + Sync + Send) -> Vec<T> {
+    if r == 0 {
+        return (0..rows).map(|_| f(&[])).collect();
+    }
+    data.par_chunks(r).with_min_len((1 << 14) / r.max(1) + 1).map(f).collect()
+}
+
+/// Sum in f64 (f32 inputs would lose digits over long rows).
+fn sum_row<T: Float>(row: &[T]) -> T {
+    T::from_f64(row.iter().map(|v| v.to_f64()).sum::<f64>())
+}
+
+impl Tensor {
+    pub fn sum(&self, dims: &[usize], keepdim: bool) -> Tensor {
+        let (red, kept, out_shape) = plan(self.shape(), dims, keepdim);
+        let storage = with_dtype!(self.dtype(), T, {
+            let (rows, r, data) = rows_of::<T>(self, &red, &kept);
+            T::wrap(per_row(&data, rows, r, sum_row))
+        });
+        Tensor::from_result(storage, &out_shape, &[self], || Op::Sum(self.clone(), red))
+    }
+    pub fn sum_all(&self) -> Tensor {
+        let dims: Vec<usize> = (0..self.rank()).collect();
+        self.sum(&dims, false)
+    }
+    pub fn mean(&self, dims: &[usize], keepdim: bool) -> Tensor {
+        let (red, _, _) = plan(self.shape(), dims, keepdim);
+        let n: usize = red.iter().map(|&d| self.shape()[d]).product();
+        self.sum(&red, keepdim).mul_scalar(1.0 / n as f64)
+    }
+    pub fn mean_all(&self) -> Tensor {
+        let dims: Vec<usize> = (0..self.rank()).collect();
+        self.mean(&dims, false)
+    }
+    /// Variance over `dims`: divides by n - 1 when `unbiased`, else by n.
+    pub fn var(&self, dims: &[usize], unbiased: bool, keepdim: bool) -> Tensor {
+        let (red, _, _) = plan(self.shape(), dims, keepdim);
+        let n: usize = red.iter().map(|&d| self.shape()[d]).product();
+        let centered = self.sub(&self.mean(&red, true));
+        let denom = if unbiased { n as f64 - 1.0 } else { n as f64 };
+        centered.sqr().sum(&red, keepdim).mul_scalar(1.0 / denom)
+    }
+    /// Maximum over `dims`; the gradient flows to the first maximal element.
+    pub fn max(&self, dims: &[usize], keepdim: bool) -> Tensor {
+        self.max_with_indices(dims, keepdim).0
+    }
+    /// Maximum over `dims` and, per output element, the flat row-major index
+    /// of the maximum within the input.
+    pub fn max_with_indices(&self, dims: &[usize], keepdim: bool) -> (Tensor, Vec<usize>) {
+        let (red, kept, out_shape) = plan(self.shape(), dims, keepdim);
+        let shape = self.shape().to_vec();
+        let (storage, flat) = with_dtype!(self.dtype(), T, {
+            let (rows, r, data) = rows_of::<T>(self, &red, &kept);
+            assert!(r > 0, "max over an empty dimension");
+            let args: Vec<usize> = data
+                .par_chunks(r)
+                .map(|row| {
+                    let mut best = 0;
+                    for (i, &v) in row.iter().enumerate() {
+                        if v > row[best] || (v.is_nan() && !row[best].is_nan()) {
+                            best = i;
+                        }
+                    }
+                    best
+                })
+                .collect();
+            let vals: Vec<T> = args.iter().enumerate().map(|(row, &a)| data[row * r + a]).collect();
+            // flat input index of (row over kept dims, arg over reduced dims)
+            let strides = crate::layout::contiguous_strides(&shape);
+            let flat: Vec<usize> = (0..rows)
+                .map(|row| {
+                    let (mut rem, mut f) = (row, 0);
+                    for &d in kept.iter().rev() {
+                        f += (rem % shape[d]) * strides[d];
+                        rem /= shape[d];
+                    }
+                    let mut rem = args[row];
+                    for &d in red.iter().rev() {
+                        f += (rem % shape[d]) * strides[d];
+                        rem /= shape[d];
+                    }
+                    f
+                })
+                .collect();
+            (T::wrap(vals), flat)
+        });
+        let idx = Arc::new(flat.clone());
+        (Tensor::from_result(storage, &out_shape, &[self], || Op::Max(self.clone(), idx)), flat)
+    }
+    /// Index of the maximum along `dim` for every other position (row-major
+    /// over the output shape).
+    pub fn argmax(&self, dim: usize) -> Vec<usize> {
+        let (red, kept, _) = plan(self.shape(), &[dim], false);
+        with_dtype!(self.dtype(), T, {
+            let (_, r, data) = rows_of::<T>(self, &red, &kept);
+            data.chunks(r)
+                .map(|row| {
+                    let mut best = 0;
+                    for (i, &v) in row.iter().enumerate() {
+                        if v > row[best] {
+                            best = i;
+                        }
+                    }
+                    best
+                })
+                .collect()
+        })
+    }
+    /// `log(sum(exp(x)))` over `dims`, computed stably.
+    pub fn logsumexp(&self, dims: &[usize], keepdim: bool) -> Tensor {
+        let m = self.max(dims, true).detach();
+        let s = self.sub(&m).exp().sum(dims, true).log().add(&m);
+        if keepdim {
+            s
+        } else {
+            let (_, _, out_shape) = plan(self.shape(), dims, false);
+            s.reshape(&out_shape)
+        }
+    }
+    /// Sums a broadcast result back down to `shape` (the adjoint of `expand`).
+    pub fn sum_to(&self, shape: &[usize]) -> Tensor {
+        if self.shape() == shape {
+            return self.clone();
+        }
+        let lead = self.rank() - shape.len();
+        let mut dims: Vec<usize> = (0..lead).collect();
+        for (i, &d) in shape.iter().enumerate() {
+            if d == 1 && self.shape()[lead + i] != 1 {
+                dims.push(lead + i);
+            }
+        }
+        self.sum(&dims, true).reshape(shape)
+    }
+}
+
+pub(crate) fn max_backward(g: &Tensor, x: &Tensor, idx: &[usize]) -> Tensor {
+    let storage = with_dtype!(g.dtype(), T, {
+        let gs = g.to_vec::<T>();
+        let mut out = vec![T::ZERO; x.numel()];
+        for (&i, &v) in idx.iter().zip(&gs) {
+            out[i] += v;
+        }
+        T::wrap(out)
+    });
+    Tensor::new_contig(storage, x.shape())
+}

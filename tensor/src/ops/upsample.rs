@@ -1,0 +1,102 @@
+//! Nearest and bilinear resizing of NCHW planes to any output size, with
+//! PyTorch's source-index rules (`align_corners` true and false).
+
+use rayon::prelude::*;
+
+use crate::backprop::Op;
+use crate::dtype::Float;
+use crate::{with_dtype, Tensor};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum UpsampleMode {
+    Nearest,
+    Bilinear { align_corners: bool },
+}
+
+/// Per output index: (i0, i1, weight of i0, weight of i1).
+fn taps(inp: usize, out: usize, mode: UpsampleMode) -> Vec<(usize, usize, f64, f64)> {
+    (0..out)
+        .map(|o| match mode {
+            UpsampleMode::Nearest => {
+                let i = ((o as f64 * inp as f64 / out as f64).floor() as usize).min(inp - 1);
+                (i, i, 1.0, 0.0)
+            }
+            UpsampleMode::Bilinear { align_corners } => {
+                let src = if align_corners {
+                    if out > 1 { o as f64 * (inp - 1) as f64 / (out - 1) as f64 } else { 0.0 }
+                } else {
+                    ((o as f64 + 0.5) * inp as f64 / out as f64 - 0.5).max(0.0)
+                };
+                let i0 = (src.floor() as usize).min(inp - 1);
+                let i1 = (i0 + 1).min(inp - 1);
+                let l1 = src - i0 as f64;
+                (i0, i1, 1.0 - l1, l1)
+            }
+        })
+        .collect()
+}
+
+impl Tensor {
+    /// Resizes the last two dims of an NCHW tensor to `size`.
+    pub fn upsample(&self, size: (usize, usize), mode: UpsampleMode) -> Tensor {
+        assert_eq!(self.rank(), 4, "upsample: input must be NCHW, got {:?}", self.shape());
+        let s = self.shape();
+        let (planes, h, w) = (s[0] * s[1], s[2], s[3]);
+        let (ho, wo) = size;
+        assert!(h > 0 && w > 0 && ho > 0 && wo > 0, "upsample: empty input or output ({h}x{w} -> {ho}x{wo})");
+        let (ty, tx) = (taps(h, ho, mode), taps(w, wo, mode));
+        let storage = with_dtype!(self.dtype(), T, {
+            let x = self.to_vec::<T>();
+            let mut out = vec![T::ZERO; planes * ho * wo];
+            out.par_chunks_mut(ho * wo).enumerate().for_each(|(pl, o)| {
+                let xp = &x[pl * h * w..(pl + 1) * h * w];
+                for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+                    let (wy0, wy1) = (T::from_f64(wy0), T::from_f64(wy1));
+                    for (ox, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
+                        let (wx0, wx1) = (T::from_f64(wx0), T::from_f64(wx1));
+                        let top = xp[y0 * w + x0] * wx0 + xp[y0 * w + x1] * wx1;
+                        let bot = xp[y1 * w + x0] * wx0 + xp[y1 * w + x1] * wx1;
+                        o[oy * wo + ox] = top * wy0 + bot * wy1;
+                    }
+                }
+            });
+            T::wrap(out)
+        });
+        Tensor::from_result(storage, &[s[0], s[1], ho, wo], &[self], || Op::Upsample(self.clone(), mode))
+    }
+    /// Nearest-neighbour upsampling by an integer factor.
+    pub fn upsample_nearest(&self, scale: usize) -> Tensor {
+        self.upsample((self.dim(2) * scale, self.dim(3) * scale), UpsampleMode::Nearest)
+    }
+    /// Bilinear resize to `size`.
+    pub fn upsample_bilinear(&self, size: (usize, usize), align_corners: bool) -> Tensor {
+        self.upsample(size, UpsampleMode::Bilinear { align_corners })
+    }
+}
+
+pub(crate) fn upsample_backward(x: &Tensor, mode: UpsampleMode, g: &Tensor) -> Tensor {
+    let s = x.shape();
+    let (planes, h, w) = (s[0] * s[1], s[2], s[3]);
+    let (ho, wo) = (g.dim(2), g.dim(3));
+    let (ty, tx) = (taps(h, ho, mode), taps(w, wo, mode));
+    let storage = with_dtype!(x.dtype(), T, {
+        let gs = g.to_vec::<T>();
+        let mut gx = vec![T::ZERO; planes * h * w];
+        gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
+            let gp = &gs[pl * ho * wo..(pl + 1) * ho * wo];
+            for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+                let (wy0, wy1) = (T::from_f64(wy0), T::from_f64(wy1));
+                for (ox, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
+                    let (wx0, wx1) = (T::from_f64(wx0), T::from_f64(wx1));
+                    let v = gp[oy * wo + ox];
+                    d[y0 * w + x0] += v * wy0 * wx0;
+                    d[y0 * w + x1] += v * wy0 * wx1;
+                    d[y1 * w + x0] += v * wy1 * wx0;
+                    d[y1 * w + x1] += v * wy1 * wx1;
+                }
+            }
+        });
+        T::wrap(gx)
+    });
+    Tensor::new_contig(storage, x.shape())
+}

@@ -1,0 +1,294 @@
+//! The `Tensor` handle: a shared node holding storage, a layout, and (when
+//! recorded) the op that produced it.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
+
+use crate::backprop::{grad_enabled, Op};
+use crate::dtype::{DType, Float, Storage};
+use crate::layout::{walk, Layout};
+use crate::rng::Rng;
+use crate::with_dtype;
+
+static NEXT_ID: AtomicUsize = AtomicUsize::new(1);
+
+/// An n-dimensional array of f32 or f64 with reverse-mode autograd.
+/// Cloning is cheap (an `Arc`); views share storage.
+#[derive(Clone)]
+pub struct Tensor(pub(crate) Arc<Node>);
+
+pub(crate) struct Node {
+    pub(crate) id: usize,
+    pub(crate) storage: RwLock<Arc<Storage>>,
+    pub(crate) layout: Layout,
+    pub(crate) dtype: DType,
+    pub(crate) requires_grad: bool,
+    pub(crate) is_leaf: bool,
+    /// The op that made this tensor; taken (and so freed) by `backward`.
+    pub(crate) op: Mutex<Option<Op>>,
+    /// Accumulated gradient of a leaf that requires grad.
+    pub(crate) grad: Mutex<Option<Tensor>>,
+}
+
+impl Drop for Node {
+    // Dropping a long chain of nodes recursively could overflow the stack:
+    // unlink the graph iteratively instead.
+    fn drop(&mut self) {
+        let mut stack: Vec<Tensor> = match self.op.get_mut().ok().and_then(|o| o.take()) {
+            Some(op) => op.into_inputs(),
+            None => return,
+        };
+        while let Some(t) = stack.pop() {
+            if let Ok(node) = Arc::try_unwrap(t.0) {
+                if let Some(op) = node.op.lock().ok().and_then(|mut o| o.take()) {
+                    stack.extend(op.into_inputs());
+                }
+            }
+        }
+    }
+}
+
+impl std::fmt::Debug for Tensor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Tensor[{:?}, {:?}", self.shape(), self.dtype())?;
+        if self.requires_grad() {
+            write!(f, ", grad")?;
+        }
+        if self.numel() <= 16 {
+            write!(f, ", {:?}", self.to_vec_f64())?;
+        }
+        write!(f, "]")
+    }
+}
+
+impl Tensor {
+    pub(crate) fn make(storage: Arc<Storage>, layout: Layout, op: Option<Op>) -> Tensor {
+        let requires_grad = op.is_some();
+        Tensor::make_node(storage, layout, op, requires_grad)
+    }
+
+    fn make_node(storage: Arc<Storage>, layout: Layout, op: Option<Op>, requires_grad: bool) -> Tensor {
+        let dtype = storage.dtype();
+        Tensor(Arc::new(Node {
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            storage: RwLock::new(storage),
+            layout,
+            dtype,
+            requires_grad,
+            is_leaf: op.is_none(),
+            op: Mutex::new(op),
+            grad: Mutex::new(None),
+        }))
+    }
+
+    /// A new result tensor from freshly computed contiguous data; records
+    /// `op` only when grad mode is on and an input requires grad.
+    pub(crate) fn from_result(storage: Storage, shape: &[usize], inputs: &[&Tensor], op: impl FnOnce() -> Op) -> Tensor {
+        assert_eq!(storage.len(), shape.iter().product::<usize>(), "internal: result size mismatch");
+        let op = track(inputs).then(op);
+        Tensor::make(Arc::new(storage), Layout::contiguous(shape), op)
+    }
+
+    /// A contiguous result that records nothing (gradient kernels, constants).
+    pub(crate) fn new_contig(storage: Storage, shape: &[usize]) -> Tensor {
+        assert_eq!(storage.len(), shape.iter().product::<usize>(), "internal: result size mismatch");
+        Tensor::make(Arc::new(storage), Layout::contiguous(shape), None)
+    }
+
+    /// A view of this tensor's storage with another layout.
+    pub(crate) fn view(&self, layout: Layout, op: impl FnOnce() -> Op) -> Tensor {
+        let op = track(&[self]).then(op);
+        Tensor::make(self.storage(), layout, op)
+    }
+
+    // ---- construction ----
+
+    pub fn from_vec<T: Float>(data: Vec<T>, shape: &[usize]) -> Tensor {
+        let n: usize = shape.iter().product();
+        assert_eq!(data.len(), n, "from_vec: {} values do not fill shape {:?} ({} elements)", data.len(), shape, n);
+        Tensor::make(Arc::new(T::wrap(data)), Layout::contiguous(shape), None)
+    }
+    pub fn from_slice<T: Float>(data: &[T], shape: &[usize]) -> Tensor {
+        Tensor::from_vec(data.to_vec(), shape)
+    }
+    /// From f64 values, stored in `dtype`.
+    pub fn from_f64s(data: &[f64], shape: &[usize], dtype: DType) -> Tensor {
+        with_dtype!(dtype, T, Tensor::from_vec(data.iter().map(|&v| T::from_f64(v)).collect::<Vec<T>>(), shape))
+    }
+    pub fn full(shape: &[usize], value: f64, dtype: DType) -> Tensor {
+        let n = shape.iter().product();
+        with_dtype!(dtype, T, Tensor::from_vec(vec![T::from_f64(value); n], shape))
+    }
+    pub fn zeros(shape: &[usize], dtype: DType) -> Tensor {
+        Tensor::full(shape, 0.0, dtype)
+    }
+    pub fn ones(shape: &[usize], dtype: DType) -> Tensor {
+        Tensor::full(shape, 1.0, dtype)
+    }
+    pub fn scalar(value: f64, dtype: DType) -> Tensor {
+        Tensor::full(&[], value, dtype)
+    }
+    pub fn zeros_like(&self) -> Tensor {
+        Tensor::zeros(self.shape(), self.dtype())
+    }
+    pub fn ones_like(&self) -> Tensor {
+        Tensor::ones(self.shape(), self.dtype())
+    }
+    /// 0, 1, .., n-1.
+    pub fn arange(n: usize, dtype: DType) -> Tensor {
+        let v: Vec<f64> = (0..n).map(|i| i as f64).collect();
+        Tensor::from_f64s(&v, &[n], dtype)
+    }
+    /// Standard normal values from a seeded generator.
+    pub fn randn(shape: &[usize], dtype: DType, seed: u64) -> Tensor {
+        let mut rng = Rng::new(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+        Tensor::from_f64s(&v, shape, dtype)
+    }
+    /// Uniform values in `[lo, hi)` from a seeded generator.
+    pub fn rand_uniform(shape: &[usize], lo: f64, hi: f64, dtype: DType, seed: u64) -> Tensor {
+        let mut rng = Rng::new(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| lo + (hi - lo) * rng.uniform()).collect();
+        Tensor::from_f64s(&v, shape, dtype)
+    }
+
+    // ---- accessors ----
+
+    pub fn id(&self) -> usize {
+        self.0.id
+    }
+    pub fn shape(&self) -> &[usize] {
+        &self.0.layout.shape
+    }
+    pub fn dims(&self) -> &[usize] {
+        self.shape()
+    }
+    pub fn dim(&self, d: usize) -> usize {
+        self.shape()[d]
+    }
+    pub fn rank(&self) -> usize {
+        self.shape().len()
+    }
+    pub fn numel(&self) -> usize {
+        self.0.layout.numel()
+    }
+    pub fn dtype(&self) -> DType {
+        self.0.dtype
+    }
+    pub fn layout(&self) -> &Layout {
+        &self.0.layout
+    }
+    pub fn strides(&self) -> &[usize] {
+        &self.0.layout.strides
+    }
+    pub fn is_contiguous(&self) -> bool {
+        self.0.layout.is_contiguous()
+    }
+    pub fn requires_grad(&self) -> bool {
+        self.0.requires_grad
+    }
+    pub fn is_leaf(&self) -> bool {
+        self.0.is_leaf
+    }
+    /// The shared storage (all of it, not only this view's part).
+    pub fn storage(&self) -> Arc<Storage> {
+        self.0.storage.read().expect("storage lock poisoned").clone()
+    }
+    /// True when both tensors read the same storage buffer.
+    pub fn shares_storage(&self, other: &Tensor) -> bool {
+        Arc::ptr_eq(&self.storage(), &other.storage())
+    }
+
+    /// Runs `f` on this view's elements in row-major order as one slice,
+    /// copying only when the view is not contiguous.
+    pub fn with_contig<T: Float, R>(&self, f: impl FnOnce(&[T]) -> R) -> R {
+        self.check_dtype::<T>();
+        let s = self.storage();
+        let data = T::slice(&s);
+        match self.0.layout.contiguous_range() {
+            Some(r) => f(&data[r]),
+            None => f(&gather(data, &self.0.layout)),
+        }
+    }
+    /// The elements in row-major order (a copy).
+    pub fn to_vec<T: Float>(&self) -> Vec<T> {
+        self.with_contig(|s: &[T]| s.to_vec())
+    }
+    /// The elements converted to f64, whatever the dtype.
+    pub fn to_vec_f64(&self) -> Vec<f64> {
+        with_dtype!(self.dtype(), T, self.with_contig(|s: &[T]| s.iter().map(|v| v.to_f64()).collect()))
+    }
+    /// The value of a one-element tensor.
+    pub fn item(&self) -> f64 {
+        assert_eq!(self.numel(), 1, "item() needs exactly one element, tensor has shape {:?}", self.shape());
+        self.to_vec_f64()[0]
+    }
+    pub(crate) fn check_dtype<T: Float>(&self) {
+        assert_eq!(self.dtype(), T::DTYPE, "tensor is {:?}, accessed as {:?}", self.dtype(), T::DTYPE);
+    }
+
+    // ---- autograd handles ----
+
+    /// A leaf sharing this storage that does (or does not) require grad.
+    pub fn requires_grad_(&self, on: bool) -> Tensor {
+        Tensor::make_node(self.storage(), self.0.layout.clone(), None, on)
+    }
+    /// A leaf sharing storage, cut from the graph.
+    pub fn detach(&self) -> Tensor {
+        Tensor::make(self.storage(), self.0.layout.clone(), None)
+    }
+    /// The gradient accumulated by `backward` (leaves only).
+    pub fn grad(&self) -> Option<Tensor> {
+        self.0.grad.lock().expect("grad lock poisoned").clone()
+    }
+    pub fn set_grad(&self, g: Option<Tensor>) {
+        *self.0.grad.lock().expect("grad lock poisoned") = g;
+    }
+    pub fn zero_grad(&self) {
+        self.set_grad(None);
+    }
+    /// Replaces the values of a leaf in place (optimizer steps, running
+    /// statistics). `src` must have this tensor's shape and dtype.
+    pub fn set_data(&self, src: &Tensor) {
+        assert!(self.is_leaf(), "set_data on a non-leaf tensor");
+        assert_eq!(self.shape(), src.shape(), "set_data: shape mismatch");
+        assert_eq!(self.dtype(), src.dtype(), "set_data: dtype mismatch");
+        let l = &self.0.layout;
+        let fresh = if l.offset == 0 && l.is_contiguous() && self.storage().len() == l.numel() {
+            with_dtype!(self.dtype(), T, T::wrap(src.to_vec::<T>()))
+        } else {
+            // a strided leaf (a view made leaf by detach): write through its layout
+            with_dtype!(self.dtype(), T, {
+                let mut buf = T::slice(&self.storage()).to_vec();
+                let vals = src.to_vec::<T>();
+                let mut i = 0;
+                l.for_each_offset(|o| {
+                    buf[o] = vals[i];
+                    i += 1;
+                });
+                T::wrap(buf)
+            })
+        };
+        *self.0.storage.write().expect("storage lock poisoned") = Arc::new(fresh);
+    }
+}
+
+/// True when an op on `inputs` must be recorded.
+pub(crate) fn track(inputs: &[&Tensor]) -> bool {
+    grad_enabled() && inputs.iter().any(|t| t.requires_grad())
+}
+
+/// Copies a strided view into a new contiguous buffer.
+pub(crate) fn gather<T: Copy>(data: &[T], layout: &Layout) -> Vec<T> {
+    let mut out = Vec::with_capacity(layout.numel());
+    walk(&layout.shape, &[&layout.strides], &[layout.offset], |o, n, s| {
+        if s[0] == 1 {
+            out.extend_from_slice(&data[o[0]..o[0] + n]);
+        } else {
+            out.extend((0..n).map(|i| data[o[0] + i * s[0]]));
+        }
+    });
+    out
+}

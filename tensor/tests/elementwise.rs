@@ -1,0 +1,100 @@
+//! Unary and broadcasting binary ops: forward against scalar f64 formulas,
+//! backward against finite differences, on strided inputs too.
+
+use proptest::prelude::*;
+use tensor::gradcheck::{assert_close, check_gradients, random, Tolerance};
+use tensor::{DType, Tensor};
+
+fn shape_strategy() -> impl Strategy<Value = Vec<usize>> {
+    prop::collection::vec(1usize..4, 1..4)
+}
+
+/// Optionally view the input transposed (non-contiguous) before the op.
+fn maybe_strided(x: &Tensor, strided: bool) -> Tensor {
+    if strided && x.rank() >= 2 { x.t() } else { x.clone() }
+}
+
+type Unary = (&'static str, fn(&Tensor) -> Tensor, fn(f64) -> f64, bool);
+
+fn unaries() -> Vec<Unary> {
+    vec![
+        ("neg", |t| t.neg(), |x| -x, false),
+        ("exp", |t| t.exp(), f64::exp, false),
+        ("log", |t| t.abs().add_scalar(0.5).log(), |x| (x.abs() + 0.5).ln(), false),
+        ("sqrt", |t| t.abs().add_scalar(0.5).sqrt(), |x| (x.abs() + 0.5).sqrt(), false),
+        ("abs", |t| t.abs(), f64::abs, false),
+        ("relu", |t| t.relu(), |x| x.max(0.0), false),
+        ("sigmoid", |t| t.sigmoid(), |x| 1.0 / (1.0 + (-x).exp()), false),
+        ("tanh", |t| t.tanh(), f64::tanh, false),
+        ("affine", |t| t.affine(-1.5, 0.25), |x| x * -1.5 + 0.25, false),
+        ("add_scalar", |t| t.add_scalar(2.0), |x| x + 2.0, false),
+        ("mul_scalar", |t| t.mul_scalar(3.0), |x| x * 3.0, false),
+        ("sub_scalar", |t| t.sub_scalar(1.0), |x| x - 1.0, false),
+        ("div_scalar", |t| t.div_scalar(4.0), |x| x / 4.0, false),
+        ("powf", |t| t.abs().add_scalar(0.5).powf(2.5), |x| (x.abs() + 0.5).powf(2.5), false),
+        ("sqr", |t| t.sqr(), |x| x * x, false),
+        ("clamp", |t| t.clamp(-0.4, 0.3), |x| x.clamp(-0.4, 0.3), true),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    #[test]
+    fn unary_forward_and_grad(shape in shape_strategy(), seed in 0u64..1000, strided in any::<bool>()) {
+        let x = random(&shape, seed);
+        for (name, f, reference, _) in unaries() {
+            let y = f(&maybe_strided(&x, strided));
+            let xv = maybe_strided(&x, strided).to_vec_f64();
+            let want: Vec<f64> = xv.iter().map(|&v| reference(v)).collect();
+            assert_close(&y.to_vec_f64(), &want, 1e-12, 1e-12).map_err(|e| TestCaseError::fail(format!("{name}: {e}")))?;
+            check_gradients(|xs| f(&maybe_strided(&xs[0], strided)), std::slice::from_ref(&x), Tolerance::default())
+                .map_err(|e| TestCaseError::fail(format!("{name}: {e}")))?;
+        }
+    }
+
+    #[test]
+    fn unary_f32_matches_f64(shape in shape_strategy(), seed in 0u64..1000) {
+        let x = random(&shape, seed);
+        let x32 = x.to_dtype(DType::F32);
+        for (name, f, _, _) in unaries() {
+            let a = f(&x32).to_vec_f64();
+            let b = f(&x).to_vec_f64();
+            assert_close(&a, &b, 1e-5, 1e-5).map_err(|e| TestCaseError::fail(format!("{name}: {e}")))?;
+        }
+    }
+
+    /// Two shapes that broadcast: each dim of `b` is either the same, 1, or dropped.
+    #[test]
+    fn binary_broadcast(shape in shape_strategy(), mask in prop::collection::vec(0u8..3, 4), drop_lead in 0usize..2, seed in 0u64..1000, strided in any::<bool>()) {
+        let bshape: Vec<usize> = shape.iter().enumerate().map(|(i, &d)| if mask[i] == 1 { 1 } else { d }).collect();
+        let bshape = bshape[drop_lead.min(bshape.len() - 1)..].to_vec();
+        let a = random(&shape, seed);
+        let b = random(&bshape, seed + 7).abs().add_scalar(0.5); // keep away from 0 for div
+        type Bin = (&'static str, fn(&Tensor, &Tensor) -> Tensor, fn(f64, f64) -> f64);
+        let ops: Vec<Bin> = vec![
+            ("add", |a, b| a + b, |x, y| x + y),
+            ("sub", |a, b| a - b, |x, y| x - y),
+            ("mul", |a, b| a * b, |x, y| x * y),
+            ("div", |a, b| a / b, |x, y| x / y),
+        ];
+        for (name, f, reference) in ops {
+            // the broadcast pattern both ways round
+            let y = f(&a, &b);
+            prop_assert_eq!(y.shape(), a.shape());
+            let be = b.expand(a.shape()).to_vec_f64();
+            let want: Vec<f64> = a.to_vec_f64().iter().zip(&be).map(|(&x, &y)| reference(x, y)).collect();
+            assert_close(&y.to_vec_f64(), &want, 1e-12, 1e-12).map_err(|e| TestCaseError::fail(format!("{name}: {e}")))?;
+            check_gradients(|xs| f(&maybe_strided(&xs[0], strided), &maybe_strided(&xs[1].expand(xs[0].shape()), strided)), &[a.clone(), b.clone()], Tolerance::default())
+                .map_err(|e| TestCaseError::fail(format!("{name} (expanded): {e}")))?;
+            check_gradients(|xs| f(&xs[1], &xs[0]), &[a.clone(), b.clone()], Tolerance::default())
+                .map_err(|e| TestCaseError::fail(format!("{name} (b op a): {e}")))?;
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "do not broadcast")]
+fn incompatible_shapes_are_rejected() {
+    let _ = Tensor::zeros(&[2, 3], DType::F32).add(&Tensor::zeros(&[4], DType::F32));
+}

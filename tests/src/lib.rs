@@ -1,0 +1,1 @@
+//! `tests`: placeholder; filled by a later issue.

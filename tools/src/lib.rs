@@ -1,0 +1,1 @@
+//! `tools`: placeholder; filled by a later issue.

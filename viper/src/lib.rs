@@ -1,0 +1,1 @@
+//! `viper`: placeholder; filled by a later issue.
