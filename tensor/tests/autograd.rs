@@ -1,0 +1,136 @@
+//! Graph mechanics: accumulation, detach, no-grad, freeing after backward,
+//! gradient reversal, custom ops, and a checker that rejects wrong rules.
+
+use tensor::gradcheck::{check_gradients, random, Tolerance};
+use tensor::{no_grad, DType, Tensor};
+
+#[test]
+fn checker_rejects_a_wrong_backward() {
+    let x = random(&[3, 4], 1);
+    // y = x^2 with the gradient rule of 2x * 1.01 (1% off)
+    let wrong = |xs: &[Tensor]| {
+        let x = xs[0].clone();
+        let y = tensor::no_grad(|| x.sqr());
+        let xin = x.clone();
+        Tensor::custom_op(&y, &[x], Box::new(move |_out, g| vec![Some(g.mul(&xin.mul_scalar(2.02)))]))
+    };
+    let err = check_gradients(wrong, std::slice::from_ref(&x), Tolerance::default()).unwrap_err();
+    assert!(err.contains("12 of 12"), "{err}");
+    // the same op with the right rule passes
+    let right = |xs: &[Tensor]| {
+        let x = xs[0].clone();
+        let y = tensor::no_grad(|| x.sqr());
+        let xin = x.clone();
+        Tensor::custom_op(&y, &[x], Box::new(move |_out, g| vec![Some(g.mul(&xin.mul_scalar(2.0)))]))
+    };
+    check_gradients(right, std::slice::from_ref(&x), Tolerance::default()).unwrap();
+    // a rule that forgets an input is caught too
+    let y2 = random(&[3, 4], 2);
+    let forgets = |xs: &[Tensor]| {
+        let (a, b) = (xs[0].clone(), xs[1].clone());
+        let out = tensor::no_grad(|| a.mul(&b));
+        let bb = b.clone();
+        Tensor::custom_op(&out, &[a, b], Box::new(move |_o, g| vec![Some(g.mul(&bb)), None]))
+    };
+    assert!(check_gradients(forgets, &[x, y2], Tolerance::default()).is_err());
+}
+
+#[test]
+fn gradients_accumulate_across_backward_calls() {
+    let x = Tensor::from_f64s(&[1.0, 2.0, 3.0], &[3], DType::F64).requires_grad_(true);
+    x.sqr().sum_all().backward();
+    assert_eq!(x.grad().unwrap().to_vec_f64(), vec![2.0, 4.0, 6.0]);
+    x.mul_scalar(3.0).sum_all().backward();
+    assert_eq!(x.grad().unwrap().to_vec_f64(), vec![5.0, 7.0, 9.0]);
+    x.zero_grad();
+    assert!(x.grad().is_none());
+    // a leaf used twice in one graph gets both contributions
+    x.mul(&x).add(&x).sum_all().backward();
+    assert_eq!(x.grad().unwrap().to_vec_f64(), vec![3.0, 5.0, 7.0]);
+}
+
+#[test]
+fn backward_with_a_given_output_gradient() {
+    let x = Tensor::from_f64s(&[1.0, 2.0], &[2], DType::F64).requires_grad_(true);
+    let y = x.mul_scalar(3.0);
+    y.backward_with(&Tensor::from_f64s(&[10.0, -1.0], &[2], DType::F64));
+    assert_eq!(x.grad().unwrap().to_vec_f64(), vec![30.0, -3.0]);
+}
+
+#[test]
+fn detach_and_no_grad_record_nothing() {
+    let x = Tensor::ones(&[2], DType::F64).requires_grad_(true);
+    let d = x.detach();
+    assert!(!d.requires_grad() && d.shares_storage(&x));
+    let y = no_grad(|| x.mul_scalar(2.0));
+    assert!(!y.requires_grad());
+    let z = x.mul_scalar(2.0).detach().mul(&x).sum_all();
+    z.backward();
+    assert_eq!(x.grad().unwrap().to_vec_f64(), vec![2.0, 2.0]);
+    assert!(tensor::grad_enabled());
+}
+
+#[test]
+fn backward_frees_the_graph() {
+    let x = Tensor::ones(&[1000], DType::F32).requires_grad_(true);
+    let h = x.exp();
+    let weak = {
+        // a handle on an intermediate's storage, to see it released
+        let s = h.storage();
+        std::sync::Arc::downgrade(&s)
+    };
+    let loss = h.sqr().sum_all();
+    drop(h);
+    assert!(weak.upgrade().is_some(), "graph keeps the intermediate alive before backward");
+    loss.backward();
+    assert!(weak.upgrade().is_none(), "backward must free intermediates it no longer needs");
+    // the graph is gone: a second backward over it is refused
+    let again = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| loss.backward()));
+    assert!(again.is_err());
+}
+
+#[test]
+fn deep_graphs_drop_without_overflowing_the_stack() {
+    let x = Tensor::ones(&[4], DType::F32).requires_grad_(true);
+    let mut y = x.clone();
+    for _ in 0..200_000 {
+        y = y.add_scalar(1e-6);
+    }
+    drop(y);
+}
+
+#[test]
+fn gradient_reversal() {
+    let x = random(&[2, 3], 5);
+    let xl = x.requires_grad_(true);
+    let y = xl.grad_reverse(0.7);
+    assert_eq!(y.to_vec_f64(), x.to_vec_f64());
+    y.mul_scalar(2.0).sum_all().backward();
+    for g in xl.grad().unwrap().to_vec_f64() {
+        assert!((g + 1.4).abs() < 1e-12);
+    }
+    // it is, by design, not the derivative of its forward: the checker must say so
+    assert!(check_gradients(|t| t[0].grad_reverse(0.3), std::slice::from_ref(&x), Tolerance::default()).is_err());
+}
+
+#[test]
+fn dropout_is_seeded_and_scaled() {
+    let x = Tensor::ones(&[4, 8, 5, 5], DType::F64);
+    let a = x.dropout(0.3, true, &mut tensor::Rng::new(3)).to_vec_f64();
+    let b = x.dropout(0.3, true, &mut tensor::Rng::new(3)).to_vec_f64();
+    assert_eq!(a, b);
+    let zeros = a.iter().filter(|&&v| v == 0.0).count() as f64 / a.len() as f64;
+    assert!((zeros - 0.3).abs() < 0.05, "drop rate {zeros}");
+    assert!(a.iter().all(|&v| v == 0.0 || (v - 1.0 / 0.7).abs() < 1e-12));
+    assert_eq!(x.dropout(0.3, false, &mut tensor::Rng::new(3)).to_vec_f64(), x.to_vec_f64());
+    // dropout2d zeroes whole channels
+    let c = x.dropout2d(0.5, true, &mut tensor::Rng::new(4)).to_vec_f64();
+    for ch in c.chunks(25) {
+        assert!(ch.iter().all(|&v| v == ch[0]));
+    }
+    assert!(c.chunks(25).any(|ch| ch[0] == 0.0) && c.chunks(25).any(|ch| ch[0] == 2.0));
+    // its gradient is the mask
+    let xs = random(&[2, 3, 2, 2], 9);
+    check_gradients(|t| t[0].dropout2d(0.5, true, &mut tensor::Rng::new(11)), std::slice::from_ref(&xs), Tolerance::default()).unwrap();
+    check_gradients(|t| t[0].dropout(0.5, true, &mut tensor::Rng::new(12)), std::slice::from_ref(&xs), Tolerance::default()).unwrap();
+}
