@@ -74,7 +74,7 @@ pub fn assert_close(a: &[f64], b: &[f64], atol: f64, rtol: f64) -> Result<(), St
     let mut worst: Vec<(f64, usize)> = Vec::new();
     for (i, (&x, &y)) in a.iter().zip(b).enumerate() {
         let err = (x - y).abs();
-        if !(err <= atol + rtol * y.abs()) {
+        if x != y && !(err <= atol + rtol * y.abs()) {
             worst.push((if err.is_nan() { f64::INFINITY } else { err }, i));
         }
     }
