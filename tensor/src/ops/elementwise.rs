@@ -51,7 +51,7 @@ fn unary_f<T: Float>(op: UnaryOp) -> impl Fn(T) -> T + Sync {
         }
         UnaryOp::Sigmoid => T::ONE / (T::ONE + (-x).exp()),
         UnaryOp::Tanh => x.tanh(),
-        UnaryOp::Affine(m, a) => x.mul_add(T::from_f64(m), T::from_f64(a)),
+        UnaryOp::Affine(m, a) => x * T::from_f64(m) + T::from_f64(a),
         UnaryOp::Powf(e) => x.powf(T::from_f64(e)),
         UnaryOp::Clamp(lo, hi) => x.max(T::from_f64(lo)).min(T::from_f64(hi)),
     }

@@ -100,7 +100,7 @@ impl Tensor {
             out.par_chunks_mut(s.max(1)).zip(x.par_chunks(s.max(1))).enumerate().for_each(|(i, (o, xi))| {
                 let ci = i % c;
                 for (o, &v) in o.iter_mut().zip(xi) {
-                    *o = v.mul_add(scale[ci], shift[ci]);
+                    *o = v * scale[ci] + shift[ci];
                 }
             });
             let dt = self.dtype();
@@ -144,7 +144,7 @@ impl Tensor {
                 let scale = T::from_f64(invstd) * w[ci];
                 let shift = b[ci] - T::from_f64(mean) * scale;
                 for (o, &v) in o.iter_mut().zip(xi) {
-                    *o = v.mul_add(scale, shift);
+                    *o = v * scale + shift;
                 }
             });
             let dt = self.dtype();

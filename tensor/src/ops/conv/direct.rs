@@ -1,15 +1,321 @@
-//! Direct grouped convolution (placeholder: routes to im2col until the
-//! vectorised kernel lands).
+//! Direct grouped convolution for few channels per group (ResNeXt's 3x3
+//! g32: 4-16 channels per group), where im2col + GEMM would run a GEMM with
+//! M = 4. Each (image, group) is one job:
+//!
+//! * the group's input is copied once into a zero-padded, stride-phase-split
+//!   buffer (`Phased`): column `x*s + k*d` of a padded row lives in phase
+//!   `(k*d) % s` at `x + (k*d) / s`, so every kernel tap of every stride
+//!   reads (or, in the input gradient, writes) `LANES` consecutive values;
+//! * register tiles of 4 output channels x `LANES` output columns
+//!   accumulate over all taps (forward), the output gradient of a tile is
+//!   kept in registers while it is scattered to every tap (input gradient),
+//!   and per-(channel, tap) lane accumulators collect the weight gradient.
+//!
+//! The loops are plain Rust over fixed-size arrays; they are compiled a
+//! second time with AVX-512 (and AVX2+FMA) enabled and picked at run time,
+//! so a portable binary still gets the wide vectors.
 
-use super::{im2col, Geom};
+use rayon::prelude::*;
+
+use super::Geom;
 use crate::dtype::Float;
 
+/// Output columns per register tile (one zmm of f32).
+const LANES: usize = 16;
+/// Output channels per register tile.
+const OB: usize = 4;
+/// Largest channels-per-group the input-gradient tile holds in registers.
+pub(crate) const MAX_OG: usize = 16;
+
+/// A group's input, zero-padded and split by column stride phase.
+struct Phased<T> {
+    buf: Vec<T>,
+    rows: usize,  // padded rows
+    phases: usize, // = stride w
+    width: usize, // per phase, with LANES of slack
+}
+
+impl<T: Float> Phased<T> {
+    fn zeros(geo: &Geom) -> Self {
+        let rows = geo.h + 2 * geo.p.padding.0;
+        let wp = geo.w + 2 * geo.p.padding.1;
+        let phases = geo.p.stride.1;
+        let width = wp.div_ceil(phases) + LANES;
+        Phased { buf: vec![T::ZERO; geo.cg * rows * phases * width], rows, phases, width }
+    }
+    #[inline(always)]
+    fn at(&self, ci: usize, row: usize, q: usize) -> usize {
+        ((ci * self.rows + row) * self.phases + q) * self.width
+    }
+    /// Buffer offset of every tap (ci, ky, kx) for output row 0; output row
+    /// `oy` adds `oy * row_step()`. Precomputed so the hot loops do no division.
+    fn taps(&self, geo: &Geom) -> Vec<usize> {
+        let mut v = Vec::with_capacity(geo.k());
+        for ci in 0..geo.cg {
+            for ky in 0..geo.kh {
+                for kx in 0..geo.kw {
+                    let (q, off) = tap(kx, geo.p.dilation.1, geo.p.stride.1);
+                    v.push(self.at(ci, ky * geo.p.dilation.0, q) + off);
+                }
+            }
+        }
+        v
+    }
+    fn row_step(&self, geo: &Geom) -> usize {
+        geo.p.stride.0 * self.phases * self.width
+    }
+    /// Fills from `x` (cg x h x w).
+    fn load(&mut self, x: &[T], geo: &Geom) {
+        let (ph, pw, s) = (geo.p.padding.0, geo.p.padding.1, self.phases);
+        for ci in 0..geo.cg {
+            for iy in 0..geo.h {
+                let src = &x[(ci * geo.h + iy) * geo.w..(ci * geo.h + iy + 1) * geo.w];
+                let base = self.at(ci, iy + ph, 0);
+                if s == 1 {
+                    self.buf[base + pw..base + pw + geo.w].copy_from_slice(src);
+                    continue;
+                }
+                // phase q holds padded columns q, q+s, ..: input columns from
+                // the first ix with (ix + pw) % s == q, every s-th
+                for q in 0..s {
+                    let first = (q + s - pw % s) % s;
+                    let j0 = (first + pw) / s;
+                    let dst = &mut self.buf[base + q * self.width + j0..];
+                    for (d, &v) in dst.iter_mut().zip(src[first.min(src.len())..].iter().step_by(s)) {
+                        *d = v;
+                    }
+                }
+            }
+        }
+    }
+    /// Reads the interior back into `x` (cg x h x w): the adjoint of `load`.
+    fn store(&self, x: &mut [T], geo: &Geom) {
+        let (ph, pw, s) = (geo.p.padding.0, geo.p.padding.1, self.phases);
+        for ci in 0..geo.cg {
+            for iy in 0..geo.h {
+                let dst = &mut x[(ci * geo.h + iy) * geo.w..(ci * geo.h + iy + 1) * geo.w];
+                let base = self.at(ci, iy + ph, 0);
+                if s == 1 {
+                    dst.copy_from_slice(&self.buf[base + pw..base + pw + geo.w]);
+                    continue;
+                }
+                let (mut q, mut j) = (pw % s, pw / s);
+                for d in dst.iter_mut() {
+                    *d = self.buf[base + q * self.width + j];
+                    q += 1;
+                    if q == s {
+                        q = 0;
+                        j += 1;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Phase and offset of tap `k` in a stride-phase-split row.
+#[inline(always)]
+fn tap(k: usize, d: usize, s: usize) -> (usize, usize) {
+    ((k * d) % s, (k * d) / s)
+}
+
+#[inline(always)]
+fn lanes<T: Float>(s: &[T], at: usize) -> &[T; LANES] {
+    s[at..at + LANES].try_into().expect("slack covers a full tile")
+}
+
+/// Forward of one (image, group): `x` is cg x h x w, `out` og x ho x wo.
+#[inline(always)]
+fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T]) {
+    let mut ph = Phased::zeros(geo);
+    ph.load(x, geo);
+    let og = geo.og;
+    let ntap = geo.k();
+    let ogp = og.div_ceil(OB) * OB;
+    // weights as [oc-block][tap][OB], zero-padded to whole blocks
+    let mut wt = vec![T::ZERO; ogp * ntap];
+    for oc in 0..og {
+        for t in 0..ntap {
+            wt[((oc / OB) * ntap + t) * OB + oc % OB] = w[oc * ntap + t];
+        }
+    }
+    let plane = geo.ho * geo.wo;
+    let (taps, step) = (ph.taps(geo), ph.row_step(geo));
+    for oy in 0..geo.ho {
+        for ob in 0..ogp / OB {
+            let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
+            for x0 in (0..geo.wo).step_by(LANES) {
+                let mut acc = [[T::ZERO; LANES]; OB];
+                let base = oy * step + x0;
+                for (t, &tp) in taps.iter().enumerate() {
+                    let s = lanes(&ph.buf, base + tp);
+                    let wv: &[T; OB] = wb[t * OB..(t + 1) * OB].try_into().expect("block");
+                    for b in 0..OB {
+                        for l in 0..LANES {
+                            acc[b][l] = s[l].mul_add(wv[b], acc[b][l]);
+                        }
+                    }
+                }
+                let xb = LANES.min(geo.wo - x0);
+                for (b, a) in acc.iter().enumerate() {
+                    let oc = ob * OB + b;
+                    if oc < og {
+                        let o = oc * plane + oy * geo.wo + x0;
+                        out[o..o + xb].copy_from_slice(&a[..xb]);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w.
+#[inline(always)]
+fn backward_input_job<T: Float>(gy: &[T], w: &[T], geo: &Geom, gx: &mut [T]) {
+    let mut ph = Phased::zeros(geo);
+    let og = geo.og;
+    let ntap = geo.k();
+    // weights as [tap][oc]
+    let mut wt = vec![T::ZERO; ntap * MAX_OG];
+    for oc in 0..og {
+        for t in 0..ntap {
+            wt[t * MAX_OG + oc] = w[oc * ntap + t];
+        }
+    }
+    let plane = geo.ho * geo.wo;
+    let (taps, step) = (ph.taps(geo), ph.row_step(geo));
+    for oy in 0..geo.ho {
+        for x0 in (0..geo.wo).step_by(LANES) {
+            let xb = LANES.min(geo.wo - x0);
+            let mut g = [[T::ZERO; LANES]; MAX_OG];
+            for (oc, gr) in g.iter_mut().enumerate().take(og) {
+                let o = oc * plane + oy * geo.wo + x0;
+                gr[..xb].copy_from_slice(&gy[o..o + xb]);
+            }
+            let base = oy * step + x0;
+            for (t, &tp) in taps.iter().enumerate() {
+                let wv = &wt[t * MAX_OG..(t + 1) * MAX_OG];
+                let mut acc = [T::ZERO; LANES];
+                for oc in 0..og {
+                    for l in 0..LANES {
+                        acc[l] = g[oc][l].mul_add(wv[oc], acc[l]);
+                    }
+                }
+                let at = base + tp;
+                let d: &mut [T; LANES] = (&mut ph.buf[at..at + LANES]).try_into().expect("slack");
+                let mut v = *d;
+                for l in 0..LANES {
+                    v[l] += acc[l];
+                }
+                *d = v;
+            }
+        }
+    }
+    ph.store(gx, geo);
+}
+
+/// Weight gradient of one group summed over the batch: `gw` og x cg x kh x kw.
+#[inline(always)]
+fn backward_weight_job<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]) {
+    let (cg, og) = (geo.cg, geo.og);
+    let ntap = geo.k();
+    let plane = geo.ho * geo.wo;
+    let mut acc = vec![[T::ZERO; LANES]; og * ntap];
+    let mut ph = Phased::zeros(geo);
+    let (taps, step) = (ph.taps(geo), ph.row_step(geo));
+    for n in 0..geo.n {
+        let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
+        ph.load(xg, geo);
+        let gyg = &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane];
+        for oy in 0..geo.ho {
+            for x0 in (0..geo.wo).step_by(LANES) {
+                let xb = LANES.min(geo.wo - x0);
+                let mut gv = [[T::ZERO; LANES]; MAX_OG];
+                for (oc, gr) in gv.iter_mut().enumerate().take(og) {
+                    let o = oc * plane + oy * geo.wo + x0;
+                    gr[..xb].copy_from_slice(&gyg[o..o + xb]);
+                }
+                let base = oy * step + x0;
+                for (t, &tp) in taps.iter().enumerate() {
+                    let s = lanes(&ph.buf, base + tp);
+                    for oc in 0..og {
+                        // through locals: LLVM cannot see that `acc` and
+                        // `ph.buf` do not alias and would not vectorise
+                        let (x, gl) = (*s, gv[oc]);
+                        let mut a = acc[oc * ntap + t];
+                        for l in 0..LANES {
+                            a[l] = x[l].mul_add(gl[l], a[l]);
+                        }
+                        acc[oc * ntap + t] = a;
+                    }
+                }
+            }
+        }
+    }
+    for (d, a) in gw.iter_mut().zip(&acc) {
+        *d = T::from_f64(a.iter().map(|v| v.to_f64()).sum());
+    }
+}
+
+/// Compiles `$job` a second time with wide vectors enabled and picks the
+/// best version the CPU supports.
+macro_rules! dispatch {
+    ($name:ident, $job:ident, ($($arg:ident: $ty:ty),*)) => {
+        fn $name<T: Float>($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+                fn wide<T: Float>($($arg: $ty),*) {
+                    $job::<T>($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2<T: Float>($($arg: $ty),*) {
+                    $job::<T>($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+                    // SAFETY: the CPU was just checked to support every feature `wide` enables.
+                    return unsafe { wide::<T>($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: the CPU was just checked to support every feature `avx2` enables.
+                    return unsafe { avx2::<T>($($arg),*) };
+                }
+            }
+            $job::<T>($($arg),*)
+        }
+    };
+}
+dispatch!(forward_one, forward_job, (x: &[T], w: &[T], geo: &Geom, out: &mut [T]));
+dispatch!(backward_input_one, backward_input_job, (gy: &[T], w: &[T], geo: &Geom, gx: &mut [T]));
+dispatch!(backward_weight_one, backward_weight_job, (gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]));
+
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    im2col::forward(x, w, geo)
+    let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
+    let k = geo.k();
+    let mut out = vec![T::ZERO; geo.n * geo.o * plane];
+    out.par_chunks_mut(geo.og * plane).enumerate().for_each(|(ng, o)| {
+        let (n, g) = (ng / geo.g, ng % geo.g);
+        let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
+        forward_one(xg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, o);
+    });
+    out
 }
+
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    im2col::backward_input(gy, w, geo)
+    let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
+    let k = geo.k();
+    let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
+    gx.par_chunks_mut(geo.cg * hw).enumerate().for_each(|(ng, d)| {
+        let (n, g) = (ng / geo.g, ng % geo.g);
+        let gyg = &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
+        backward_input_one(gyg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, d);
+    });
+    gx
 }
+
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
-    im2col::backward_weight(gy, x, geo)
+    let k = geo.k();
+    let mut gw = vec![T::ZERO; geo.o * k];
+    gw.par_chunks_mut(geo.og * k).enumerate().for_each(|(g, d)| backward_weight_one(gy, x, geo, g, d));
+    gw
 }

@@ -82,12 +82,13 @@ impl Geom {
         self.kh == 1 && self.kw == 1 && self.p.stride == (1, 1) && self.p.padding == (0, 0)
     }
     /// Multiply-adds of the forward pass.
+    #[allow(dead_code)]
     pub fn macs(&self) -> usize {
         self.n * self.o * self.ho * self.wo * self.k()
     }
     /// The direct kernel wins when a group has few output channels.
     fn use_direct(&self) -> bool {
-        self.g > 1 && self.og <= 16
+        self.g > 1 && self.og <= direct::MAX_OG
     }
 }
 
@@ -100,9 +101,9 @@ impl Tensor {
             assert_eq!(b.shape(), &[geo.o], "conv2d: bias shape {:?}, expected [{}]", b.shape(), geo.o);
         }
         let storage = with_dtype!(self.dtype(), T, {
-            let xs = self.to_vec::<T>();
-            let ws = w.to_vec::<T>();
-            let mut out = if geo.use_direct() { direct::forward(&xs, &ws, &geo) } else { im2col::forward(&xs, &ws, &geo) };
+            let mut out = self.with_contig(|xs: &[T]| {
+                w.with_contig(|ws: &[T]| if geo.use_direct() { direct::forward(xs, ws, &geo) } else { im2col::forward(xs, ws, &geo) })
+            });
             if let Some(b) = b {
                 add_bias(&mut out, &b.to_vec::<T>(), geo.ho * geo.wo);
             }
@@ -128,17 +129,20 @@ fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
     });
 }
 
-pub(crate) fn conv2d_backward(x: &Tensor, w: &Tensor, has_bias: bool, p: &Conv2dParams, g: &Tensor) -> (Tensor, Tensor, Option<Tensor>) {
+/// Gradients of `conv2d` to input, weight and (when `has_bias`) bias for output gradient `g`.
+pub fn conv2d_backward(x: &Tensor, w: &Tensor, has_bias: bool, p: &Conv2dParams, g: &Tensor) -> (Tensor, Tensor, Option<Tensor>) {
     let geo = Geom::new(x.shape(), w.shape(), *p);
     let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
-        let xs = x.to_vec::<T>();
-        let ws = w.to_vec::<T>();
         let gs = g.to_vec::<T>();
-        let (gx, gw) = if geo.use_direct() {
-            (direct::backward_input(&gs, &ws, &geo), direct::backward_weight(&gs, &xs, &geo))
-        } else {
-            (im2col::backward_input(&gs, &ws, &geo), im2col::backward_weight(&gs, &xs, &geo))
-        };
+        let (gx, gw) = x.with_contig(|xs: &[T]| {
+            w.with_contig(|ws: &[T]| {
+                if geo.use_direct() {
+                    (direct::backward_input(&gs, ws, &geo), direct::backward_weight(&gs, xs, &geo))
+                } else {
+                    (im2col::backward_input(&gs, ws, &geo), im2col::backward_weight(&gs, xs, &geo))
+                }
+            })
+        });
         let gb = has_bias.then(|| {
             let plane = geo.ho * geo.wo;
             let mut acc = vec![0f64; geo.o];
