@@ -6,7 +6,10 @@
 use std::time::Instant;
 
 use tensor::ops::conv::conv2d_backward;
-use tensor::{no_grad, Conv2dParams, DType, Tensor};
+use tensor::{Conv2dParams, DType, Tensor, no_grad};
+
+/// (name, input NCHW, weight OIHW, stride, padding, groups)
+type ConvCase = (&'static str, [usize; 4], [usize; 4], usize, usize, usize);
 
 fn median_secs(reps: usize, mut f: impl FnMut()) -> f64 {
     f(); // warm-up
@@ -22,11 +25,16 @@ fn median_secs(reps: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
-    let peak: Option<f64> = std::env::var("FMA_PEAK_GFLOPS").ok().and_then(|v| v.parse().ok());
+    let peak: Option<f64> = std::env::var("FMA_PEAK_GFLOPS")
+        .ok()
+        .and_then(|v| v.parse().ok());
     let quick = std::env::args().any(|a| a == "--quick");
     let reps = if quick { 3 } else { 11 };
     println!("threads: {}", tensor::num_threads());
-    println!("{:<44} {:>10} {:>10} {:>8}", "op", "ms", "GFLOP/s", "% peak");
+    println!(
+        "{:<44} {:>10} {:>10} {:>8}",
+        "op", "ms", "GFLOP/s", "% peak"
+    );
     let row = |name: &str, secs: f64, gflop: f64| {
         let gfs = gflop / secs;
         let share = peak.map_or("-".to_string(), |p| format!("{:.1}", 100.0 * gfs / p));
@@ -39,14 +47,55 @@ fn main() {
     let gemm = median_secs(reps, || drop(a.matmul(&b)));
     row("gemm 1024^3", gemm, 2.0 * 1024f64.powi(3) / 1e9);
 
-    // (name, input NCHW, weight OIHW, stride, padding, groups)
-    let convs: [(&str, [usize; 4], [usize; 4], usize, usize, usize); 6] = [
-        ("stem 7x7/2 3->64 @448", [1, 3, 448, 448], [64, 3, 7, 7], 2, 3, 1),
-        ("1x1 256->128 @112", [1, 256, 112, 112], [128, 256, 1, 1], 1, 0, 1),
-        ("3x3 g32 128->128 @112", [1, 128, 112, 112], [128, 4, 3, 3], 1, 1, 32),
-        ("3x3 g32 s2 256->256 @112->56", [1, 256, 112, 112], [256, 8, 3, 3], 2, 1, 32),
-        ("3x3 dense 256->128 @112", [1, 256, 112, 112], [128, 256, 3, 3], 1, 1, 1),
-        ("1x1 2048->2048 @14", [1, 2048, 14, 14], [2048, 2048, 1, 1], 1, 0, 1),
+    let convs: [ConvCase; 6] = [
+        (
+            "stem 7x7/2 3->64 @448",
+            [1, 3, 448, 448],
+            [64, 3, 7, 7],
+            2,
+            3,
+            1,
+        ),
+        (
+            "1x1 256->128 @112",
+            [1, 256, 112, 112],
+            [128, 256, 1, 1],
+            1,
+            0,
+            1,
+        ),
+        (
+            "3x3 g32 128->128 @112",
+            [1, 128, 112, 112],
+            [128, 4, 3, 3],
+            1,
+            1,
+            32,
+        ),
+        (
+            "3x3 g32 s2 256->256 @112->56",
+            [1, 256, 112, 112],
+            [256, 8, 3, 3],
+            2,
+            1,
+            32,
+        ),
+        (
+            "3x3 dense 256->128 @112",
+            [1, 256, 112, 112],
+            [128, 256, 3, 3],
+            1,
+            1,
+            1,
+        ),
+        (
+            "1x1 2048->2048 @14",
+            [1, 2048, 14, 14],
+            [2048, 2048, 1, 1],
+            1,
+            0,
+            1,
+        ),
     ];
     let filter = std::env::var("BENCH_FILTER").unwrap_or_default();
     for (name, xs, ws, s, p, g) in convs {

@@ -6,11 +6,11 @@ use std::cell::Cell;
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use crate::Tensor;
 use crate::ops::conv::Conv2dParams;
 use crate::ops::elementwise::{BinaryOp, UnaryOp};
 use crate::ops::pool::Pool2dParams;
 use crate::ops::upsample::UpsampleMode;
-use crate::Tensor;
 
 thread_local! {
     static GRAD_ENABLED: Cell<bool> = const { Cell::new(true) };
@@ -57,14 +57,40 @@ pub(crate) enum Op {
     /// flat row-major indices into the input of each selected element
     Max(Tensor, Arc<Vec<usize>>),
     Matmul(Tensor, Tensor),
-    Conv2d { x: Tensor, w: Tensor, b: Option<Tensor>, p: Conv2dParams },
-    MaxPool2d { x: Tensor, idx: Arc<Vec<u32>> },
-    AvgPool2d { x: Tensor, p: Pool2dParams, count_include_pad: bool },
+    Conv2d {
+        x: Tensor,
+        w: Tensor,
+        b: Option<Tensor>,
+        p: Conv2dParams,
+    },
+    MaxPool2d {
+        x: Tensor,
+        idx: Arc<Vec<u32>>,
+    },
+    AvgPool2d {
+        x: Tensor,
+        p: Pool2dParams,
+        count_include_pad: bool,
+    },
     AdaptiveAvgPool2d(Tensor),
     Upsample(Tensor, UpsampleMode),
     /// x, weight, bias, per-channel mean and 1/std used, and whether they were batch statistics
-    BatchNorm { x: Tensor, w: Option<Tensor>, b: Option<Tensor>, mean: Tensor, invstd: Tensor, training: bool },
-    GroupNorm { x: Tensor, w: Option<Tensor>, b: Option<Tensor>, groups: usize, mean: Tensor, invstd: Tensor },
+    BatchNorm {
+        x: Tensor,
+        w: Option<Tensor>,
+        b: Option<Tensor>,
+        mean: Tensor,
+        invstd: Tensor,
+        training: bool,
+    },
+    GroupNorm {
+        x: Tensor,
+        w: Option<Tensor>,
+        b: Option<Tensor>,
+        groups: usize,
+        mean: Tensor,
+        invstd: Tensor,
+    },
     Softmax(Tensor, usize),
     LogSoftmax(Tensor, usize),
     GradReverse(Tensor, f64),
@@ -75,9 +101,23 @@ impl Op {
     pub(crate) fn inputs(&self) -> Vec<&Tensor> {
         use Op::*;
         match self {
-            Reshape(x) | Permute(x, _) | Narrow(x, ..) | Expand(x) | IndexSelect(x, ..) | Copy(x) | Cast(x)
-            | Unary(_, x) | Sum(x, _) | Max(x, _) | MaxPool2d { x, .. } | AvgPool2d { x, .. }
-            | AdaptiveAvgPool2d(x) | Upsample(x, _) | Softmax(x, _) | LogSoftmax(x, _) | GradReverse(x, _) => vec![x],
+            Reshape(x)
+            | Permute(x, _)
+            | Narrow(x, ..)
+            | Expand(x)
+            | IndexSelect(x, ..)
+            | Copy(x)
+            | Cast(x)
+            | Unary(_, x)
+            | Sum(x, _)
+            | Max(x, _)
+            | MaxPool2d { x, .. }
+            | AvgPool2d { x, .. }
+            | AdaptiveAvgPool2d(x)
+            | Upsample(x, _)
+            | Softmax(x, _)
+            | LogSoftmax(x, _)
+            | GradReverse(x, _) => vec![x],
             Binary(_, a, b) | Matmul(a, b) => vec![a, b],
             Cat(v, _) | Custom(v, _) => v.iter().collect(),
             Conv2d { x, w, b, .. } => {
@@ -115,7 +155,9 @@ impl Op {
             }
             Narrow(x, dim, start) => vec![Some(view::narrow_backward(g, x.shape(), *dim, *start))],
             Expand(x) => vec![Some(g.sum_to(x.shape()))],
-            IndexSelect(x, dim, idx) => vec![Some(view::index_select_backward(g, x.shape(), *dim, idx))],
+            IndexSelect(x, dim, idx) => {
+                vec![Some(view::index_select_backward(g, x.shape(), *dim, idx))]
+            }
             Cat(xs, dim) => {
                 let mut start = 0;
                 xs.iter()
@@ -130,7 +172,10 @@ impl Op {
             Unary(op, x) => vec![Some(elementwise::unary_backward(*op, x, out, g))],
             Binary(op, a, b) => {
                 let (ga, gb) = elementwise::binary_backward(*op, a, b, g);
-                vec![ga.map(|t| t.sum_to(a.shape())), gb.map(|t| t.sum_to(b.shape()))]
+                vec![
+                    ga.map(|t| t.sum_to(a.shape())),
+                    gb.map(|t| t.sum_to(b.shape())),
+                ]
             }
             Sum(x, dims) => {
                 let mut keep = x.shape().to_vec();
@@ -153,11 +198,23 @@ impl Op {
                 v
             }
             MaxPool2d { x, idx } => vec![Some(pool::max_pool2d_backward(x, idx, g))],
-            AvgPool2d { x, p, count_include_pad } => vec![Some(pool::avg_pool2d_backward(x, p, *count_include_pad, g))],
+            AvgPool2d {
+                x,
+                p,
+                count_include_pad,
+            } => vec![Some(pool::avg_pool2d_backward(x, p, *count_include_pad, g))],
             AdaptiveAvgPool2d(x) => vec![Some(pool::adaptive_avg_pool2d_backward(x, g))],
             Upsample(x, mode) => vec![Some(upsample::upsample_backward(x, *mode, g))],
-            BatchNorm { x, w, b, mean, invstd, training } => {
-                let (gx, gw, gb) = norm::batch_norm_backward(x, w.as_ref(), mean, invstd, *training, g);
+            BatchNorm {
+                x,
+                w,
+                b,
+                mean,
+                invstd,
+                training,
+            } => {
+                let (gx, gw, gb) =
+                    norm::batch_norm_backward(x, w.as_ref(), mean, invstd, *training, g);
                 let mut v = vec![Some(gx)];
                 if w.is_some() {
                     v.push(Some(gw));
@@ -167,8 +224,16 @@ impl Op {
                 }
                 v
             }
-            GroupNorm { x, w, b, groups, mean, invstd } => {
-                let (gx, gw, gb) = norm::group_norm_backward(x, w.as_ref(), *groups, mean, invstd, g);
+            GroupNorm {
+                x,
+                w,
+                b,
+                groups,
+                mean,
+                invstd,
+            } => {
+                let (gx, gw, gb) =
+                    norm::group_norm_backward(x, w.as_ref(), *groups, mean, invstd, g);
                 let mut v = vec![Some(gx)];
                 if w.is_some() {
                     v.push(Some(gw));
@@ -196,22 +261,38 @@ fn accumulate(map: &mut HashMap<usize, Tensor>, id: usize, g: Tensor) {
 impl Tensor {
     /// Backpropagates from a one-element tensor (seed 1).
     pub fn backward(&self) {
-        assert_eq!(self.numel(), 1, "backward() needs a scalar; use backward_with for shape {:?}", self.shape());
+        assert_eq!(
+            self.numel(),
+            1,
+            "backward() needs a scalar; use backward_with for shape {:?}",
+            self.shape()
+        );
         self.backward_with(&Tensor::ones(self.shape(), self.dtype()));
     }
 
     /// Backpropagates `grad` (the gradient of some scalar w.r.t. `self`) and
     /// adds the result to the `.grad()` of every leaf that requires grad.
     pub fn backward_with(&self, grad: &Tensor) {
-        assert!(self.requires_grad(), "backward on a tensor that does not require grad");
-        assert_eq!(grad.shape(), self.shape(), "backward_with: gradient shape {:?} != tensor shape {:?}", grad.shape(), self.shape());
+        assert!(
+            self.requires_grad(),
+            "backward on a tensor that does not require grad"
+        );
+        assert_eq!(
+            grad.shape(),
+            self.shape(),
+            "backward_with: gradient shape {:?} != tensor shape {:?}",
+            grad.shape(),
+            self.shape()
+        );
         let _ng = no_grad_guard();
         let mut order = topo_order(self);
         let mut grads: HashMap<usize, Tensor> = HashMap::new();
         grads.insert(self.id(), grad.to_dtype(self.dtype()));
         for slot in order.iter_mut().rev() {
             let node = slot.take().expect("visited once");
-            let Some(g) = grads.remove(&node.id()) else { continue };
+            let Some(g) = grads.remove(&node.id()) else {
+                continue;
+            };
             if node.is_leaf() {
                 let g = g.contiguous();
                 let new = match node.grad() {
@@ -223,18 +304,20 @@ impl Tensor {
             }
             let op = node.0.op.lock().expect("op lock poisoned").take();
             let Some(op) = op else {
-                panic!("backward through a graph that was already freed (a second backward over the same results?)");
+                panic!(
+                    "backward through a graph that was already freed (a second backward over the same results?)"
+                );
             };
             let out = node.detach();
             drop(node);
             let gin = op.backward(&out, &g);
             drop((g, out));
             for (inp, gi) in op.inputs().into_iter().zip(gin) {
-                if let Some(gi) = gi {
-                    if inp.requires_grad() {
-                        assert_eq!(gi.shape(), inp.shape(), "internal: gradient shape mismatch");
-                        accumulate(&mut grads, inp.id(), gi);
-                    }
+                if let Some(gi) = gi
+                    && inp.requires_grad()
+                {
+                    assert_eq!(gi.shape(), inp.shape(), "internal: gradient shape mismatch");
+                    accumulate(&mut grads, inp.id(), gi);
                 }
             }
         }
@@ -256,7 +339,12 @@ fn topo_order(root: &Tensor) -> Vec<Option<Tensor>> {
             continue;
         }
         let inputs: Vec<Tensor> = match &*t.0.op.lock().expect("op lock poisoned") {
-            Some(op) => op.inputs().into_iter().filter(|i| i.requires_grad()).cloned().collect(),
+            Some(op) => op
+                .inputs()
+                .into_iter()
+                .filter(|i| i.requires_grad())
+                .cloned()
+                .collect(),
             None => Vec::new(),
         };
         stack.push((t, true));

@@ -2,7 +2,7 @@
 //! central finite differences, in f64.
 
 use crate::rng::Rng;
-use crate::{no_grad, DType, Tensor};
+use crate::{DType, Tensor, no_grad};
 
 #[derive(Clone, Copy, Debug)]
 pub struct Tolerance {
@@ -14,7 +14,11 @@ pub struct Tolerance {
 
 impl Default for Tolerance {
     fn default() -> Self {
-        Tolerance { eps: 1e-6, atol: 1e-6, rtol: 1e-5 }
+        Tolerance {
+            eps: 1e-6,
+            atol: 1e-6,
+            rtol: 1e-5,
+        }
     }
 }
 
@@ -22,13 +26,23 @@ impl Default for Tolerance {
 /// gradient of `sum(f(x) * r)` for a random `r` against central
 /// differences of the same scalar, element by element. Returns a report of
 /// the worst mismatches on failure.
-pub fn check_gradients(f: impl Fn(&[Tensor]) -> Tensor, inputs: &[Tensor], tol: Tolerance) -> Result<(), String> {
+pub fn check_gradients(
+    f: impl Fn(&[Tensor]) -> Tensor,
+    inputs: &[Tensor],
+    tol: Tolerance,
+) -> Result<(), String> {
     for t in inputs {
         if t.dtype() != DType::F64 {
-            return Err(format!("gradient checks run in f64, got an input of {:?}", t.dtype()));
+            return Err(format!(
+                "gradient checks run in f64, got an input of {:?}",
+                t.dtype()
+            ));
         }
     }
-    let leaves: Vec<Tensor> = inputs.iter().map(|t| t.contiguous().detach().requires_grad_(true)).collect();
+    let leaves: Vec<Tensor> = inputs
+        .iter()
+        .map(|t| t.contiguous().detach().requires_grad_(true))
+        .collect();
     let y = f(&leaves);
     let r = Tensor::randn(y.shape(), DType::F64, 0x5eed ^ y.numel() as u64);
     let loss = |out: &Tensor| out.mul(&r).sum_all();
@@ -52,8 +66,12 @@ pub fn check_gradients(f: impl Fn(&[Tensor]) -> Tensor, inputs: &[Tensor], tol: 
             let numeric = (eval(tol.eps) - eval(-tol.eps)) / (2.0 * tol.eps);
             let a = analytic[j];
             checked += 1;
-            if !((a - numeric).abs() <= tol.atol + tol.rtol * numeric.abs()) {
-                failures.push(format!("input {i} element {j}: backward {a:.9e}, finite difference {numeric:.9e}"));
+            // written so that NaN counts as a failure
+            let ok = (a - numeric).abs() <= tol.atol + tol.rtol * numeric.abs();
+            if !ok {
+                failures.push(format!(
+                    "input {i} element {j}: backward {a:.9e}, finite difference {numeric:.9e}"
+                ));
             }
         }
     }
@@ -62,7 +80,10 @@ pub fn check_gradients(f: impl Fn(&[Tensor]) -> Tensor, inputs: &[Tensor], tol: 
     } else {
         let n = failures.len();
         failures.truncate(8);
-        Err(format!("{n} of {checked} gradient entries wrong:\n  {}", failures.join("\n  ")))
+        Err(format!(
+            "{n} of {checked} gradient entries wrong:\n  {}",
+            failures.join("\n  ")
+        ))
     }
 }
 
@@ -74,7 +95,8 @@ pub fn assert_close(a: &[f64], b: &[f64], atol: f64, rtol: f64) -> Result<(), St
     let mut worst: Vec<(f64, usize)> = Vec::new();
     for (i, (&x, &y)) in a.iter().zip(b).enumerate() {
         let err = (x - y).abs();
-        if x != y && !(err <= atol + rtol * y.abs()) {
+        let ok = x == y || err <= atol + rtol * y.abs();
+        if !ok {
             worst.push((if err.is_nan() { f64::INFINITY } else { err }, i));
         }
     }
@@ -83,8 +105,16 @@ pub fn assert_close(a: &[f64], b: &[f64], atol: f64, rtol: f64) -> Result<(), St
     }
     let n = worst.len();
     worst.sort_by(|p, q| q.0.total_cmp(&p.0));
-    let lines: Vec<String> = worst.iter().take(6).map(|&(_, i)| format!("[{i}] {} vs {}", a[i], b[i])).collect();
-    Err(format!("{n} of {} entries differ: {}", a.len(), lines.join(", ")))
+    let lines: Vec<String> = worst
+        .iter()
+        .take(6)
+        .map(|&(_, i)| format!("[{i}] {} vs {}", a[i], b[i]))
+        .collect();
+    Err(format!(
+        "{n} of {} entries differ: {}",
+        a.len(),
+        lines.join(", ")
+    ))
 }
 
 /// A random f64 tensor in [-1, 1) for tests.
@@ -101,6 +131,9 @@ pub fn random_distinct(shape: &[usize], seed: u64, gap: f64) -> Tensor {
     for i in (1..n).rev() {
         perm.swap(i, rng.below(i as u64 + 1) as usize);
     }
-    let v: Vec<f64> = perm.iter().map(|&p| (p as f64 - n as f64 / 2.0) * gap + 0.3 * gap * rng.uniform()).collect();
+    let v: Vec<f64> = perm
+        .iter()
+        .map(|&p| (p as f64 - n as f64 / 2.0) * gap + 0.3 * gap * rng.uniform())
+        .collect();
     Tensor::from_f64s(&v, shape, DType::F64)
 }

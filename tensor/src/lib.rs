@@ -14,7 +14,7 @@ pub mod ops;
 pub mod rng;
 mod tensor;
 
-pub use backprop::{grad_enabled, no_grad, no_grad_guard, BackwardFn, GradModeGuard};
+pub use backprop::{BackwardFn, GradModeGuard, grad_enabled, no_grad, no_grad_guard};
 pub use dtype::{DType, Float, Storage};
 pub use layout::Layout;
 pub use ops::conv::Conv2dParams;
@@ -32,7 +32,9 @@ pub fn set_num_threads(n: usize) -> Result<(), String> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .build_global()
-        .map_err(|e| format!("cannot set the thread count to {n}: {e} (the pool was already started)"))
+        .map_err(|e| {
+            format!("cannot set the thread count to {n}: {e} (the pool was already started)")
+        })
 }
 
 /// Worker threads the kernels use.

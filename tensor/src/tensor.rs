@@ -4,9 +4,9 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 
-use crate::backprop::{grad_enabled, Op};
+use crate::backprop::{Op, grad_enabled};
 use crate::dtype::{DType, Float, Storage};
-use crate::layout::{walk, Layout};
+use crate::layout::{Layout, walk};
 use crate::rng::Rng;
 use crate::with_dtype;
 
@@ -39,10 +39,10 @@ impl Drop for Node {
             None => return,
         };
         while let Some(t) = stack.pop() {
-            if let Ok(node) = Arc::try_unwrap(t.0) {
-                if let Some(op) = node.op.lock().ok().and_then(|mut o| o.take()) {
-                    stack.extend(op.into_inputs());
-                }
+            if let Ok(node) = Arc::try_unwrap(t.0)
+                && let Some(op) = node.op.lock().ok().and_then(|mut o| o.take())
+            {
+                stack.extend(op.into_inputs());
             }
         }
     }
@@ -67,7 +67,12 @@ impl Tensor {
         Tensor::make_node(storage, layout, op, requires_grad)
     }
 
-    fn make_node(storage: Arc<Storage>, layout: Layout, op: Option<Op>, requires_grad: bool) -> Tensor {
+    fn make_node(
+        storage: Arc<Storage>,
+        layout: Layout,
+        op: Option<Op>,
+        requires_grad: bool,
+    ) -> Tensor {
         let dtype = storage.dtype();
         Tensor(Arc::new(Node {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
@@ -83,15 +88,28 @@ impl Tensor {
 
     /// A new result tensor from freshly computed contiguous data; records
     /// `op` only when grad mode is on and an input requires grad.
-    pub(crate) fn from_result(storage: Storage, shape: &[usize], inputs: &[&Tensor], op: impl FnOnce() -> Op) -> Tensor {
-        assert_eq!(storage.len(), shape.iter().product::<usize>(), "internal: result size mismatch");
+    pub(crate) fn from_result(
+        storage: Storage,
+        shape: &[usize],
+        inputs: &[&Tensor],
+        op: impl FnOnce() -> Op,
+    ) -> Tensor {
+        assert_eq!(
+            storage.len(),
+            shape.iter().product::<usize>(),
+            "internal: result size mismatch"
+        );
         let op = track(inputs).then(op);
         Tensor::make(Arc::new(storage), Layout::contiguous(shape), op)
     }
 
     /// A contiguous result that records nothing (gradient kernels, constants).
     pub(crate) fn new_contig(storage: Storage, shape: &[usize]) -> Tensor {
-        assert_eq!(storage.len(), shape.iter().product::<usize>(), "internal: result size mismatch");
+        assert_eq!(
+            storage.len(),
+            shape.iter().product::<usize>(),
+            "internal: result size mismatch"
+        );
         Tensor::make(Arc::new(storage), Layout::contiguous(shape), None)
     }
 
@@ -105,7 +123,14 @@ impl Tensor {
 
     pub fn from_vec<T: Float>(data: Vec<T>, shape: &[usize]) -> Tensor {
         let n: usize = shape.iter().product();
-        assert_eq!(data.len(), n, "from_vec: {} values do not fill shape {:?} ({} elements)", data.len(), shape, n);
+        assert_eq!(
+            data.len(),
+            n,
+            "from_vec: {} values do not fill shape {:?} ({} elements)",
+            data.len(),
+            shape,
+            n
+        );
         Tensor::make(Arc::new(T::wrap(data)), Layout::contiguous(shape), None)
     }
     pub fn from_slice<T: Float>(data: &[T], shape: &[usize]) -> Tensor {
@@ -113,11 +138,22 @@ impl Tensor {
     }
     /// From f64 values, stored in `dtype`.
     pub fn from_f64s(data: &[f64], shape: &[usize], dtype: DType) -> Tensor {
-        with_dtype!(dtype, T, Tensor::from_vec(data.iter().map(|&v| T::from_f64(v)).collect::<Vec<T>>(), shape))
+        with_dtype!(
+            dtype,
+            T,
+            Tensor::from_vec(
+                data.iter().map(|&v| T::from_f64(v)).collect::<Vec<T>>(),
+                shape
+            )
+        )
     }
     pub fn full(shape: &[usize], value: f64, dtype: DType) -> Tensor {
         let n = shape.iter().product();
-        with_dtype!(dtype, T, Tensor::from_vec(vec![T::from_f64(value); n], shape))
+        with_dtype!(
+            dtype,
+            T,
+            Tensor::from_vec(vec![T::from_f64(value); n], shape)
+        )
     }
     pub fn zeros(shape: &[usize], dtype: DType) -> Tensor {
         Tensor::full(shape, 0.0, dtype)
@@ -194,7 +230,11 @@ impl Tensor {
     }
     /// The shared storage (all of it, not only this view's part).
     pub fn storage(&self) -> Arc<Storage> {
-        self.0.storage.read().expect("storage lock poisoned").clone()
+        self.0
+            .storage
+            .read()
+            .expect("storage lock poisoned")
+            .clone()
     }
     /// True when both tensors read the same storage buffer.
     pub fn shares_storage(&self, other: &Tensor) -> bool {
@@ -218,15 +258,30 @@ impl Tensor {
     }
     /// The elements converted to f64, whatever the dtype.
     pub fn to_vec_f64(&self) -> Vec<f64> {
-        with_dtype!(self.dtype(), T, self.with_contig(|s: &[T]| s.iter().map(|v| v.to_f64()).collect()))
+        with_dtype!(
+            self.dtype(),
+            T,
+            self.with_contig(|s: &[T]| s.iter().map(|v| v.to_f64()).collect())
+        )
     }
     /// The value of a one-element tensor.
     pub fn item(&self) -> f64 {
-        assert_eq!(self.numel(), 1, "item() needs exactly one element, tensor has shape {:?}", self.shape());
+        assert_eq!(
+            self.numel(),
+            1,
+            "item() needs exactly one element, tensor has shape {:?}",
+            self.shape()
+        );
         self.to_vec_f64()[0]
     }
     pub(crate) fn check_dtype<T: Float>(&self) {
-        assert_eq!(self.dtype(), T::DTYPE, "tensor is {:?}, accessed as {:?}", self.dtype(), T::DTYPE);
+        assert_eq!(
+            self.dtype(),
+            T::DTYPE,
+            "tensor is {:?}, accessed as {:?}",
+            self.dtype(),
+            T::DTYPE
+        );
     }
 
     // ---- autograd handles ----
@@ -283,12 +338,17 @@ pub(crate) fn track(inputs: &[&Tensor]) -> bool {
 /// Copies a strided view into a new contiguous buffer.
 pub(crate) fn gather<T: Copy>(data: &[T], layout: &Layout) -> Vec<T> {
     let mut out = Vec::with_capacity(layout.numel());
-    walk(&layout.shape, &[&layout.strides], &[layout.offset], |o, n, s| {
-        if s[0] == 1 {
-            out.extend_from_slice(&data[o[0]..o[0] + n]);
-        } else {
-            out.extend((0..n).map(|i| data[o[0] + i * s[0]]));
-        }
-    });
+    walk(
+        &layout.shape,
+        &[&layout.strides],
+        &[layout.offset],
+        |o, n, s| {
+            if s[0] == 1 {
+                out.extend_from_slice(&data[o[0]..o[0] + n]);
+            } else {
+                out.extend((0..n).map(|i| data[o[0] + i * s[0]]));
+            }
+        },
+    );
     out
 }

@@ -1,8 +1,8 @@
 //! Graph mechanics: accumulation, detach, no-grad, freeing after backward,
 //! gradient reversal, custom ops, and a checker that rejects wrong rules.
 
-use tensor::gradcheck::{check_gradients, random, Tolerance};
-use tensor::{no_grad, DType, Tensor};
+use tensor::gradcheck::{Tolerance, check_gradients, random};
+use tensor::{DType, Tensor, no_grad};
 
 #[test]
 fn checker_rejects_a_wrong_backward() {
@@ -12,7 +12,11 @@ fn checker_rejects_a_wrong_backward() {
         let x = xs[0].clone();
         let y = tensor::no_grad(|| x.sqr());
         let xin = x.clone();
-        Tensor::custom_op(&y, &[x], Box::new(move |_out, g| vec![Some(g.mul(&xin.mul_scalar(2.02)))]))
+        Tensor::custom_op(
+            &y,
+            &[x],
+            Box::new(move |_out, g| vec![Some(g.mul(&xin.mul_scalar(2.02)))]),
+        )
     };
     let err = check_gradients(wrong, std::slice::from_ref(&x), Tolerance::default()).unwrap_err();
     assert!(err.contains("12 of 12"), "{err}");
@@ -21,7 +25,11 @@ fn checker_rejects_a_wrong_backward() {
         let x = xs[0].clone();
         let y = tensor::no_grad(|| x.sqr());
         let xin = x.clone();
-        Tensor::custom_op(&y, &[x], Box::new(move |_out, g| vec![Some(g.mul(&xin.mul_scalar(2.0)))]))
+        Tensor::custom_op(
+            &y,
+            &[x],
+            Box::new(move |_out, g| vec![Some(g.mul(&xin.mul_scalar(2.0)))]),
+        )
     };
     check_gradients(right, std::slice::from_ref(&x), Tolerance::default()).unwrap();
     // a rule that forgets an input is caught too
@@ -30,7 +38,11 @@ fn checker_rejects_a_wrong_backward() {
         let (a, b) = (xs[0].clone(), xs[1].clone());
         let out = tensor::no_grad(|| a.mul(&b));
         let bb = b.clone();
-        Tensor::custom_op(&out, &[a, b], Box::new(move |_o, g| vec![Some(g.mul(&bb)), None]))
+        Tensor::custom_op(
+            &out,
+            &[a, b],
+            Box::new(move |_o, g| vec![Some(g.mul(&bb)), None]),
+        )
     };
     assert!(check_gradients(forgets, &[x, y2], Tolerance::default()).is_err());
 }
@@ -81,9 +93,15 @@ fn backward_frees_the_graph() {
     };
     let loss = h.sqr().sum_all();
     drop(h);
-    assert!(weak.upgrade().is_some(), "graph keeps the intermediate alive before backward");
+    assert!(
+        weak.upgrade().is_some(),
+        "graph keeps the intermediate alive before backward"
+    );
     loss.backward();
-    assert!(weak.upgrade().is_none(), "backward must free intermediates it no longer needs");
+    assert!(
+        weak.upgrade().is_none(),
+        "backward must free intermediates it no longer needs"
+    );
     // the graph is gone: a second backward over it is refused
     let again = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| loss.backward()));
     assert!(again.is_err());
@@ -110,7 +128,14 @@ fn gradient_reversal() {
         assert!((g + 1.4).abs() < 1e-12);
     }
     // it is, by design, not the derivative of its forward: the checker must say so
-    assert!(check_gradients(|t| t[0].grad_reverse(0.3), std::slice::from_ref(&x), Tolerance::default()).is_err());
+    assert!(
+        check_gradients(
+            |t| t[0].grad_reverse(0.3),
+            std::slice::from_ref(&x),
+            Tolerance::default()
+        )
+        .is_err()
+    );
 }
 
 #[test]
@@ -122,15 +147,56 @@ fn dropout_is_seeded_and_scaled() {
     let zeros = a.iter().filter(|&&v| v == 0.0).count() as f64 / a.len() as f64;
     assert!((zeros - 0.3).abs() < 0.05, "drop rate {zeros}");
     assert!(a.iter().all(|&v| v == 0.0 || (v - 1.0 / 0.7).abs() < 1e-12));
-    assert_eq!(x.dropout(0.3, false, &mut tensor::Rng::new(3)).to_vec_f64(), x.to_vec_f64());
+    assert_eq!(
+        x.dropout(0.3, false, &mut tensor::Rng::new(3)).to_vec_f64(),
+        x.to_vec_f64()
+    );
     // dropout2d zeroes whole channels
-    let c = x.dropout2d(0.5, true, &mut tensor::Rng::new(4)).to_vec_f64();
+    let c = x
+        .dropout2d(0.5, true, &mut tensor::Rng::new(4))
+        .to_vec_f64();
     for ch in c.chunks(25) {
         assert!(ch.iter().all(|&v| v == ch[0]));
     }
     assert!(c.chunks(25).any(|ch| ch[0] == 0.0) && c.chunks(25).any(|ch| ch[0] == 2.0));
     // its gradient is the mask
     let xs = random(&[2, 3, 2, 2], 9);
-    check_gradients(|t| t[0].dropout2d(0.5, true, &mut tensor::Rng::new(11)), std::slice::from_ref(&xs), Tolerance::default()).unwrap();
-    check_gradients(|t| t[0].dropout(0.5, true, &mut tensor::Rng::new(12)), std::slice::from_ref(&xs), Tolerance::default()).unwrap();
+    check_gradients(
+        |t| t[0].dropout2d(0.5, true, &mut tensor::Rng::new(11)),
+        std::slice::from_ref(&xs),
+        Tolerance::default(),
+    )
+    .unwrap();
+    check_gradients(
+        |t| t[0].dropout(0.5, true, &mut tensor::Rng::new(12)),
+        std::slice::from_ref(&xs),
+        Tolerance::default(),
+    )
+    .unwrap();
+}
+
+/// Same thread count, same bits: conv, matmul, norms and their gradients.
+#[test]
+fn results_are_deterministic_for_a_thread_count() {
+    let run = || {
+        let x = Tensor::randn(&[2, 64, 20, 20], DType::F32, 1).requires_grad_(true);
+        let w = Tensor::randn(&[64, 2, 3, 3], DType::F32, 2).requires_grad_(true);
+        let w2 = Tensor::randn(&[32, 64, 3, 3], DType::F32, 3).requires_grad_(true);
+        let y = x.conv2d(&w, None, tensor::Conv2dParams::new(1, 1, 1, 32)).group_norm(8, None, None, 1e-5).relu();
+        let z = y.conv2d(&w2, None, tensor::Conv2dParams::new(2, 1, 1, 1));
+        let m = z.flatten(1, 3).matmul(&z.flatten(1, 3).t());
+        let loss = m.sqr().mean_all().add(&z.batch_norm(None, None, None, None, tensor::BatchNormParams { training: true, ..Default::default() }).sum_all());
+        loss.backward();
+        let mut bits: Vec<u32> = vec![loss.to_vec::<f32>()[0].to_bits()];
+        for t in [&x, &w, &w2] {
+            bits.extend(t.grad().unwrap().to_vec::<f32>().iter().map(|v| v.to_bits()));
+        }
+        bits
+    };
+    for threads in [1, 2, 3] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let a = pool.install(run);
+        let b = pool.install(run);
+        assert!(a == b, "two runs on {threads} threads differ");
+    }
 }

@@ -3,11 +3,18 @@
 //! paddings, dilations and groups, on strided inputs too.
 
 use proptest::prelude::*;
-use tensor::gradcheck::{assert_close, check_gradients, random, Tolerance};
+use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{Conv2dParams, DType, Tensor};
 
 #[allow(clippy::too_many_arguments)]
-fn naive(x: &[f64], xs: [usize; 4], w: &[f64], ws: [usize; 4], b: Option<&[f64]>, p: Conv2dParams) -> (Vec<f64>, usize, usize) {
+fn naive(
+    x: &[f64],
+    xs: [usize; 4],
+    w: &[f64],
+    ws: [usize; 4],
+    b: Option<&[f64]>,
+    p: Conv2dParams,
+) -> (Vec<f64>, usize, usize) {
     let [n, c, h, wd] = xs;
     let [o, cg, kh, kw] = ws;
     let g = p.groups;
@@ -25,12 +32,15 @@ fn naive(x: &[f64], xs: [usize; 4], w: &[f64], ws: [usize; 4], b: Option<&[f64]>
                         let ic = gi * cg + ci;
                         for ky in 0..kh {
                             for kx in 0..kw {
-                                let iy = (oy * p.stride.0 + ky * p.dilation.0) as isize - p.padding.0 as isize;
-                                let ix = (ox * p.stride.1 + kx * p.dilation.1) as isize - p.padding.1 as isize;
+                                let iy = (oy * p.stride.0 + ky * p.dilation.0) as isize
+                                    - p.padding.0 as isize;
+                                let ix = (ox * p.stride.1 + kx * p.dilation.1) as isize
+                                    - p.padding.1 as isize;
                                 if iy < 0 || ix < 0 || iy >= h as isize || ix >= wd as isize {
                                     continue;
                                 }
-                                s += x[((ni * c + ic) * h + iy as usize) * wd + ix as usize] * w[((oc * cg + ci) * kh + ky) * kw + kx];
+                                s += x[((ni * c + ic) * h + iy as usize) * wd + ix as usize]
+                                    * w[((oc * cg + ci) * kh + ky) * kw + kx];
                             }
                         }
                     }
@@ -57,50 +67,99 @@ struct Case {
 }
 
 fn case(max_hw: usize) -> impl Strategy<Value = Case> {
-    (1usize..3, 1usize..4, 1usize..4, 1usize..4, 1usize..4, 1usize..4, 1usize..3, 1usize..3, 0usize..3, 0usize..3, 1usize..3, 1usize..3)
+    (
+        1usize..3,
+        1usize..4,
+        1usize..4,
+        1usize..4,
+        1usize..4,
+        1usize..4,
+        1usize..3,
+        1usize..3,
+        0usize..3,
+        0usize..3,
+        1usize..3,
+        1usize..3,
+    )
         .prop_flat_map(move |(n, g, cg, og, kh, kw, sh, sw, ph, pw, dh, dw)| {
             let min_h = (dh * (kh - 1) + 1).saturating_sub(2 * ph).max(1);
             let min_w = (dw * (kw - 1) + 1).saturating_sub(2 * pw).max(1);
-            (min_h..min_h + max_hw, min_w..min_w + max_hw, any::<bool>(), any::<bool>()).prop_map(move |(h, w, bias, strided)| Case {
-                n,
-                g,
-                cg,
-                og,
-                h,
-                w,
-                k: (kh, kw),
-                p: Conv2dParams { stride: (sh, sw), padding: (ph, pw), dilation: (dh, dw), groups: g },
-                bias,
-                strided,
-            })
+            (
+                min_h..min_h + max_hw,
+                min_w..min_w + max_hw,
+                any::<bool>(),
+                any::<bool>(),
+            )
+                .prop_map(move |(h, w, bias, strided)| Case {
+                    n,
+                    g,
+                    cg,
+                    og,
+                    h,
+                    w,
+                    k: (kh, kw),
+                    p: Conv2dParams {
+                        stride: (sh, sw),
+                        padding: (ph, pw),
+                        dilation: (dh, dw),
+                        groups: g,
+                    },
+                    bias,
+                    strided,
+                })
         })
 }
 
 /// The input as a permuted (non-contiguous) view when `strided`.
 fn input_view(x: &Tensor, strided: bool) -> Tensor {
-    if strided { x.permute(&[0, 1, 3, 2]) } else { x.clone() }
+    if strided {
+        x.permute(&[0, 1, 3, 2])
+    } else {
+        x.clone()
+    }
 }
 
 fn run(c: &Case, seed: u64, grads: bool) -> Result<(), TestCaseError> {
-    let xs = if c.strided { [c.n, c.g * c.cg, c.w, c.h] } else { [c.n, c.g * c.cg, c.h, c.w] };
+    let xs = if c.strided {
+        [c.n, c.g * c.cg, c.w, c.h]
+    } else {
+        [c.n, c.g * c.cg, c.h, c.w]
+    };
     let x = random(&xs, seed);
     let w = random(&[c.g * c.og, c.cg, c.k.0, c.k.1], seed + 1);
     let b = random(&[c.g * c.og], seed + 2);
     let xv = input_view(&x, c.strided);
     let bref = b.to_vec_f64();
-    let (want, ho, wo) = naive(&xv.to_vec_f64(), [c.n, c.g * c.cg, c.h, c.w], &w.to_vec_f64(), [c.g * c.og, c.cg, c.k.0, c.k.1], c.bias.then_some(&bref[..]), c.p);
+    let (want, ho, wo) = naive(
+        &xv.to_vec_f64(),
+        [c.n, c.g * c.cg, c.h, c.w],
+        &w.to_vec_f64(),
+        [c.g * c.og, c.cg, c.k.0, c.k.1],
+        c.bias.then_some(&bref[..]),
+        c.p,
+    );
     let bias = c.bias.then(|| b.clone());
     let y = xv.conv2d(&w, bias.as_ref(), c.p);
     prop_assert_eq!(y.shape(), &[c.n, c.g * c.og, ho, wo][..]);
-    assert_close(&y.to_vec_f64(), &want, 1e-12, 1e-12).map_err(|e| TestCaseError::fail(format!("f64 forward: {e}")))?;
-    let y32 = xv.to_dtype(DType::F32).conv2d(&w.to_dtype(DType::F32), bias.map(|b| b.to_dtype(DType::F32)).as_ref(), c.p);
-    assert_close(&y32.to_vec_f64(), &want, 1e-5, 1e-5).map_err(|e| TestCaseError::fail(format!("f32 forward: {e}")))?;
+    assert_close(&y.to_vec_f64(), &want, 1e-12, 1e-12)
+        .map_err(|e| TestCaseError::fail(format!("f64 forward: {e}")))?;
+    let y32 = xv.to_dtype(DType::F32).conv2d(
+        &w.to_dtype(DType::F32),
+        bias.map(|b| b.to_dtype(DType::F32)).as_ref(),
+        c.p,
+    );
+    assert_close(&y32.to_vec_f64(), &want, 1e-5, 1e-5)
+        .map_err(|e| TestCaseError::fail(format!("f32 forward: {e}")))?;
     if grads {
         let strided = c.strided;
         let p = c.p;
         let inputs = if c.bias { vec![x, w, b] } else { vec![x, w] };
-        check_gradients(|t| input_view(&t[0], strided).conv2d(&t[1], t.get(2), p), &inputs, Tolerance::default())
-            .map_err(|e| TestCaseError::fail(format!("gradient: {e}")))?;
+        check_gradients(
+            |t| input_view(&t[0], strided).conv2d(&t[1], t.get(2), p),
+            &inputs,
+            Tolerance::default(),
+        )
+        .map_err(|e| TestCaseError::fail(format!("gradient: {e}")))?;
     }
     Ok(())
 }
@@ -123,11 +182,24 @@ proptest! {
 /// stride 2, against the naive loop.
 #[test]
 fn resnext_shapes() {
-    for (cin, cout, k, s, pad, g, hw) in [(128, 128, 3, 1, 1, 32, 9), (256, 256, 3, 2, 1, 32, 10), (64, 32, 1, 1, 0, 1, 7), (32, 64, 1, 2, 0, 1, 7), (256, 256, 3, 1, 1, 32, 5)] {
+    for (cin, cout, k, s, pad, g, hw) in [
+        (128, 128, 3, 1, 1, 32, 9),
+        (256, 256, 3, 2, 1, 32, 10),
+        (64, 32, 1, 1, 0, 1, 7),
+        (32, 64, 1, 2, 0, 1, 7),
+        (256, 256, 3, 1, 1, 32, 5),
+    ] {
         let p = Conv2dParams::new(s, pad, 1, g);
         let x = random(&[2, cin, hw, hw], 3);
         let w = random(&[cout, cin / g, k, k], 4);
-        let (want, _, _) = naive(&x.to_vec_f64(), [2, cin, hw, hw], &w.to_vec_f64(), [cout, cin / g, k, k], None, p);
+        let (want, _, _) = naive(
+            &x.to_vec_f64(),
+            [2, cin, hw, hw],
+            &w.to_vec_f64(),
+            [cout, cin / g, k, k],
+            None,
+            p,
+        );
         assert_close(&x.conv2d(&w, None, p).to_vec_f64(), &want, 1e-11, 1e-11).unwrap();
         // gradients by the adjoint identity <conv(x), gy> = <x, dX(gy)> = <w, dW(gy)>
         let xl = x.requires_grad_(true);
@@ -145,5 +217,9 @@ fn resnext_shapes() {
 #[test]
 #[should_panic(expected = "groups 3 must divide")]
 fn bad_groups_are_rejected() {
-    let _ = Tensor::zeros(&[1, 4, 5, 5], DType::F32).conv2d(&Tensor::zeros(&[4, 1, 3, 3], DType::F32), None, Conv2dParams::new(1, 1, 1, 3));
+    let _ = Tensor::zeros(&[1, 4, 5, 5], DType::F32).conv2d(
+        &Tensor::zeros(&[4, 1, 3, 3], DType::F32),
+        None,
+        Conv2dParams::new(1, 1, 1, 3),
+    );
 }

@@ -2,7 +2,7 @@
 //! backward against finite differences, on strided inputs too.
 
 use proptest::prelude::*;
-use tensor::gradcheck::{assert_close, check_gradients, random, Tolerance};
+use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{DType, Tensor};
 
 fn shape_strategy() -> impl Strategy<Value = Vec<usize>> {
@@ -11,7 +11,11 @@ fn shape_strategy() -> impl Strategy<Value = Vec<usize>> {
 
 /// Optionally view the input transposed (non-contiguous) before the op.
 fn maybe_strided(x: &Tensor, strided: bool) -> Tensor {
-    if strided && x.rank() >= 2 { x.t() } else { x.clone() }
+    if strided && x.rank() >= 2 {
+        x.t()
+    } else {
+        x.clone()
+    }
 }
 
 type Unary = (&'static str, fn(&Tensor) -> Tensor, fn(f64) -> f64, bool);
@@ -20,20 +24,50 @@ fn unaries() -> Vec<Unary> {
     vec![
         ("neg", |t| t.neg(), |x| -x, false),
         ("exp", |t| t.exp(), f64::exp, false),
-        ("log", |t| t.abs().add_scalar(0.5).log(), |x| (x.abs() + 0.5).ln(), false),
-        ("sqrt", |t| t.abs().add_scalar(0.5).sqrt(), |x| (x.abs() + 0.5).sqrt(), false),
+        (
+            "log",
+            |t| t.abs().add_scalar(0.5).log(),
+            |x| (x.abs() + 0.5).ln(),
+            false,
+        ),
+        (
+            "sqrt",
+            |t| t.abs().add_scalar(0.5).sqrt(),
+            |x| (x.abs() + 0.5).sqrt(),
+            false,
+        ),
         ("abs", |t| t.abs(), f64::abs, false),
         ("relu", |t| t.relu(), |x| x.max(0.0), false),
-        ("sigmoid", |t| t.sigmoid(), |x| 1.0 / (1.0 + (-x).exp()), false),
+        (
+            "sigmoid",
+            |t| t.sigmoid(),
+            |x| 1.0 / (1.0 + (-x).exp()),
+            false,
+        ),
         ("tanh", |t| t.tanh(), f64::tanh, false),
-        ("affine", |t| t.affine(-1.5, 0.25), |x| x * -1.5 + 0.25, false),
+        (
+            "affine",
+            |t| t.affine(-1.5, 0.25),
+            |x| x * -1.5 + 0.25,
+            false,
+        ),
         ("add_scalar", |t| t.add_scalar(2.0), |x| x + 2.0, false),
         ("mul_scalar", |t| t.mul_scalar(3.0), |x| x * 3.0, false),
         ("sub_scalar", |t| t.sub_scalar(1.0), |x| x - 1.0, false),
         ("div_scalar", |t| t.div_scalar(4.0), |x| x / 4.0, false),
-        ("powf", |t| t.abs().add_scalar(0.5).powf(2.5), |x| (x.abs() + 0.5).powf(2.5), false),
+        (
+            "powf",
+            |t| t.abs().add_scalar(0.5).powf(2.5),
+            |x| (x.abs() + 0.5).powf(2.5),
+            false,
+        ),
         ("sqr", |t| t.sqr(), |x| x * x, false),
-        ("clamp", |t| t.clamp(-0.4, 0.3), |x| x.clamp(-0.4, 0.3), true),
+        (
+            "clamp",
+            |t| t.clamp(-0.4, 0.3),
+            |x| x.clamp(-0.4, 0.3),
+            true,
+        ),
     ]
 }
 

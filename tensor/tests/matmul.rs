@@ -2,7 +2,7 @@
 //! a naive triple loop, with gradients.
 
 use proptest::prelude::*;
-use tensor::gradcheck::{assert_close, check_gradients, random, Tolerance};
+use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{DType, Tensor};
 
 fn naive(a: &[f64], b: &[f64], m: usize, k: usize, n: usize) -> Vec<f64> {

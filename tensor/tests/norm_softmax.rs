@@ -2,17 +2,24 @@
 //! against naive loops (f32 and f64), gradients by finite differences.
 
 use proptest::prelude::*;
-use tensor::gradcheck::{assert_close, check_gradients, random, Tolerance};
+use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{BatchNormParams, DType, Tensor};
 
 /// Naive per-channel statistics of `[N, C, S]`.
 fn channel_stats(x: &[f64], n: usize, c: usize, s: usize) -> Vec<(f64, f64, f64)> {
     (0..c)
         .map(|ci| {
-            let vals: Vec<f64> = (0..n).flat_map(|ni| (0..s).map(move |si| (ni, si))).map(|(ni, si)| x[(ni * c + ci) * s + si]).collect();
+            let vals: Vec<f64> = (0..n)
+                .flat_map(|ni| (0..s).map(move |si| (ni, si)))
+                .map(|(ni, si)| x[(ni * c + ci) * s + si])
+                .collect();
             let m = vals.iter().sum::<f64>() / vals.len() as f64;
             let var = vals.iter().map(|v| (v - m).powi(2)).sum::<f64>() / vals.len() as f64;
-            let unb = if vals.len() > 1 { var * vals.len() as f64 / (vals.len() - 1) as f64 } else { f64::NAN };
+            let unb = if vals.len() > 1 {
+                var * vals.len() as f64 / (vals.len() - 1) as f64
+            } else {
+                f64::NAN
+            };
             (m, var, unb)
         })
         .collect()

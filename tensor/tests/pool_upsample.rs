@@ -2,25 +2,54 @@
 //! with gradients, over random kernels, strides, paddings and ceil_mode.
 
 use proptest::prelude::*;
-use tensor::gradcheck::{assert_close, check_gradients, random, random_distinct, Tolerance};
+use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random, random_distinct};
 use tensor::ops::pool::pool_out_size;
 use tensor::{DType, Pool2dParams, Tensor, UpsampleMode};
 
 fn params() -> impl Strategy<Value = (Pool2dParams, usize, usize)> {
-    (1usize..4, 1usize..4, 1usize..3, 1usize..4, any::<bool>(), 1usize..3).prop_flat_map(|(kh, kw, s, s2, ceil, d)| {
-        let p = (0..=kh / 2, 0..=kw / 2);
-        (p, Just((kh, kw, s, s2, ceil, d)), 0usize..6, 0usize..6)
-    }).prop_map(|((ph, pw), (kh, kw, s, s2, ceil, d), eh, ew)| {
-        let p = Pool2dParams { kernel: (kh, kw), stride: (s, s2), padding: (ph, pw), dilation: (d, 1), ceil_mode: ceil };
-        let h = (d * (kh - 1) + 1).saturating_sub(2 * ph).max(1) + eh;
-        let w = kw.saturating_sub(2 * pw).max(1) + ew;
-        (p, h, w)
-    })
+    (
+        1usize..4,
+        1usize..4,
+        1usize..3,
+        1usize..4,
+        any::<bool>(),
+        1usize..3,
+    )
+        .prop_flat_map(|(kh, kw, s, s2, ceil, d)| {
+            let p = (0..=kh / 2, 0..=kw / 2);
+            (p, Just((kh, kw, s, s2, ceil, d)), 0usize..6, 0usize..6)
+        })
+        .prop_map(|((ph, pw), (kh, kw, s, s2, ceil, d), eh, ew)| {
+            let p = Pool2dParams {
+                kernel: (kh, kw),
+                stride: (s, s2),
+                padding: (ph, pw),
+                dilation: (d, 1),
+                ceil_mode: ceil,
+            };
+            let h = (d * (kh - 1) + 1).saturating_sub(2 * ph).max(1) + eh;
+            let w = kw.saturating_sub(2 * pw).max(1) + ew;
+            (p, h, w)
+        })
 }
 
 fn naive_max(x: &[f64], planes: usize, h: usize, w: usize, p: &Pool2dParams) -> Vec<f64> {
-    let ho = pool_out_size(h, p.kernel.0, p.stride.0, p.padding.0, p.dilation.0, p.ceil_mode);
-    let wo = pool_out_size(w, p.kernel.1, p.stride.1, p.padding.1, p.dilation.1, p.ceil_mode);
+    let ho = pool_out_size(
+        h,
+        p.kernel.0,
+        p.stride.0,
+        p.padding.0,
+        p.dilation.0,
+        p.ceil_mode,
+    );
+    let wo = pool_out_size(
+        w,
+        p.kernel.1,
+        p.stride.1,
+        p.padding.1,
+        p.dilation.1,
+        p.ceil_mode,
+    );
     let mut out = vec![];
     for pl in 0..planes {
         for oy in 0..ho {
@@ -28,8 +57,10 @@ fn naive_max(x: &[f64], planes: usize, h: usize, w: usize, p: &Pool2dParams) -> 
                 let mut m = f64::NEG_INFINITY;
                 for ky in 0..p.kernel.0 {
                     for kx in 0..p.kernel.1 {
-                        let iy = (oy * p.stride.0 + ky * p.dilation.0) as isize - p.padding.0 as isize;
-                        let ix = (ox * p.stride.1 + kx * p.dilation.1) as isize - p.padding.1 as isize;
+                        let iy =
+                            (oy * p.stride.0 + ky * p.dilation.0) as isize - p.padding.0 as isize;
+                        let ix =
+                            (ox * p.stride.1 + kx * p.dilation.1) as isize - p.padding.1 as isize;
                         if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
                             m = m.max(x[pl * h * w + iy as usize * w + ix as usize]);
                         }
@@ -43,7 +74,14 @@ fn naive_max(x: &[f64], planes: usize, h: usize, w: usize, p: &Pool2dParams) -> 
 }
 
 /// PyTorch's avg_pool2d rule written out independently.
-fn naive_avg(x: &[f64], planes: usize, h: usize, w: usize, p: &Pool2dParams, include_pad: bool) -> Vec<f64> {
+fn naive_avg(
+    x: &[f64],
+    planes: usize,
+    h: usize,
+    w: usize,
+    p: &Pool2dParams,
+    include_pad: bool,
+) -> Vec<f64> {
     let ho = pool_out_size(h, p.kernel.0, p.stride.0, p.padding.0, 1, p.ceil_mode);
     let wo = pool_out_size(w, p.kernel.1, p.stride.1, p.padding.1, 1, p.ceil_mode);
     let mut out = vec![];
@@ -153,10 +191,27 @@ proptest! {
 #[test]
 fn stem_pool_ceil_mode_shape() {
     let x = Tensor::zeros(&[1, 1, 112, 112], DType::F32);
-    assert_eq!(x.max_pool2d(Pool2dParams::new(3, 2, 0, true)).shape(), &[1, 1, 56, 56]);
+    assert_eq!(
+        x.max_pool2d(Pool2dParams::new(3, 2, 0, true)).shape(),
+        &[1, 1, 56, 56]
+    );
     let x = Tensor::zeros(&[1, 1, 7, 7], DType::F32);
-    assert_eq!(x.max_pool2d(Pool2dParams::new(3, 2, 0, true)).shape(), &[1, 1, 3, 3]);
-    assert_eq!(x.max_pool2d(Pool2dParams::new(2, 2, 0, true)).shape(), &[1, 1, 4, 4]);
-    assert_eq!(x.max_pool2d(Pool2dParams::new(2, 2, 0, false)).shape(), &[1, 1, 3, 3]);
-    assert_eq!(Tensor::zeros(&[1, 1, 2, 2], DType::F32).upsample_nearest(2).shape(), &[1, 1, 4, 4]);
+    assert_eq!(
+        x.max_pool2d(Pool2dParams::new(3, 2, 0, true)).shape(),
+        &[1, 1, 3, 3]
+    );
+    assert_eq!(
+        x.max_pool2d(Pool2dParams::new(2, 2, 0, true)).shape(),
+        &[1, 1, 4, 4]
+    );
+    assert_eq!(
+        x.max_pool2d(Pool2dParams::new(2, 2, 0, false)).shape(),
+        &[1, 1, 3, 3]
+    );
+    assert_eq!(
+        Tensor::zeros(&[1, 1, 2, 2], DType::F32)
+            .upsample_nearest(2)
+            .shape(),
+        &[1, 1, 4, 4]
+    );
 }

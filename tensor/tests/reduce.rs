@@ -2,14 +2,18 @@
 //! against finite differences.
 
 use proptest::prelude::*;
-use tensor::gradcheck::{assert_close, check_gradients, random, random_distinct, Tolerance};
 use tensor::Tensor;
+use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random, random_distinct};
 
 /// Naive reduction: groups elements by their index with `dims` zeroed.
 fn naive(x: &Tensor, dims: &[usize], f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
     let shape = x.shape().to_vec();
     let v = x.to_vec_f64();
-    let out_shape: Vec<usize> = shape.iter().enumerate().map(|(d, &s)| if dims.contains(&d) { 1 } else { s }).collect();
+    let out_shape: Vec<usize> = shape
+        .iter()
+        .enumerate()
+        .map(|(d, &s)| if dims.contains(&d) { 1 } else { s })
+        .collect();
     let n_out: usize = out_shape.iter().product();
     let mut groups = vec![Vec::new(); n_out];
     for (flat, &val) in v.iter().enumerate() {
@@ -31,7 +35,12 @@ fn naive(x: &Tensor, dims: &[usize], f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
 fn case() -> impl Strategy<Value = (Vec<usize>, Vec<usize>, bool, u64)> {
     prop::collection::vec(1usize..4, 1..4).prop_flat_map(|shape| {
         let r = shape.len();
-        (Just(shape), prop::collection::vec(0..r, 1..=r), any::<bool>(), 0u64..1000)
+        (
+            Just(shape),
+            prop::collection::vec(0..r, 1..=r),
+            any::<bool>(),
+            0u64..1000,
+        )
     })
 }
 

@@ -2,8 +2,10 @@
 //! and gradients through every view.
 
 use proptest::prelude::*;
-use tensor::gradcheck::{check_gradients, random, Tolerance};
+use tensor::gradcheck::{Tolerance, check_gradients, random};
 use tensor::{DType, Tensor};
+
+type Case<'a> = (&'static str, Box<dyn Fn(&[Tensor]) -> Tensor + 'a>);
 
 fn tol() -> Tolerance {
     Tolerance::default()
@@ -42,8 +44,17 @@ fn view_values() {
         }
     }
     assert_eq!(p, want);
-    assert_eq!(x.narrow(1, 1, 2).narrow(2, 3, 1).to_vec_f64(), vec![at(0, 1, 3), at(0, 2, 3), at(1, 1, 3), at(1, 2, 3)]);
-    assert_eq!(x.index_select(1, &[2, 0, 2]).narrow(0, 0, 1).narrow(2, 0, 1).to_vec_f64(), vec![at(0, 2, 0), at(0, 0, 0), at(0, 2, 0)]);
+    assert_eq!(
+        x.narrow(1, 1, 2).narrow(2, 3, 1).to_vec_f64(),
+        vec![at(0, 1, 3), at(0, 2, 3), at(1, 1, 3), at(1, 2, 3)]
+    );
+    assert_eq!(
+        x.index_select(1, &[2, 0, 2])
+            .narrow(0, 0, 1)
+            .narrow(2, 0, 1)
+            .to_vec_f64(),
+        vec![at(0, 2, 0), at(0, 0, 0), at(0, 2, 0)]
+    );
     let c = Tensor::cat(&[x.narrow(2, 0, 1), x.narrow(2, 3, 1)], 2).to_vec_f64();
     assert_eq!(c[..4], [at(0, 0, 0), at(0, 0, 3), at(0, 1, 0), at(0, 1, 3)]);
     let s = Tensor::stack(&[x.clone(), x.affine(1.0, 100.0)], 1);
@@ -54,8 +65,16 @@ fn view_values() {
     assert_eq!(parts[1].shape(), &[2, 3, 1]);
     assert_eq!(x.chunk(3, 1).len(), 3);
     assert_eq!(x.flatten(1, 2).shape(), &[2, 12]);
-    assert_eq!(Tensor::from_f64s(&[1.0, 2.0], &[2, 1], DType::F64).expand(&[2, 3]).to_vec_f64(), vec![1.0, 1.0, 1.0, 2.0, 2.0, 2.0]);
-    assert_eq!(x.to_dtype(DType::F32).to_dtype(DType::F64).to_vec_f64(), x.to_vec_f64());
+    assert_eq!(
+        Tensor::from_f64s(&[1.0, 2.0], &[2, 1], DType::F64)
+            .expand(&[2, 3])
+            .to_vec_f64(),
+        vec![1.0, 1.0, 1.0, 2.0, 2.0, 2.0]
+    );
+    assert_eq!(
+        x.to_dtype(DType::F32).to_dtype(DType::F64).to_vec_f64(),
+        x.to_vec_f64()
+    );
 }
 
 proptest! {
@@ -65,7 +84,7 @@ proptest! {
     fn view_gradients(a in 1usize..4, b in 1usize..4, c in 2usize..5, seed in 0u64..1000) {
         let x = random(&[a, b, c], seed);
         let y = random(&[a, b, 3], seed + 1);
-        let cases: Vec<(&str, Box<dyn Fn(&[Tensor]) -> Tensor>)> = vec![
+        let cases: Vec<Case> = vec![
             ("reshape", Box::new(|t| t[0].reshape(&[b, a * c]))),
             ("reshape of strided", Box::new(|t| t[0].permute(&[2, 0, 1]).reshape(&[c * a, b]))),
             ("permute", Box::new(|t| t[0].permute(&[1, 2, 0]))),

@@ -1,7 +1,7 @@
 //! Gradient reversal and user-defined ops with their own gradient rule.
 
-use crate::backprop::{BackwardFn, Op};
 use crate::Tensor;
+use crate::backprop::{BackwardFn, Op};
 
 impl Tensor {
     /// Identity forward; the gradient is multiplied by `-lambda` (the
@@ -25,6 +25,8 @@ impl Tensor {
             }),
             _ => storage,
         };
-        Tensor::from_result(storage, output.shape(), &refs, || Op::Custom(inputs.to_vec(), backward))
+        Tensor::from_result(storage, output.shape(), &refs, || {
+            Op::Custom(inputs.to_vec(), backward)
+        })
     }
 }

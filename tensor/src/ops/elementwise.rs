@@ -4,8 +4,8 @@ use rayon::prelude::*;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
-use crate::layout::{broadcast_shape, walk, Layout};
-use crate::{with_dtype, Tensor};
+use crate::layout::{Layout, broadcast_shape, walk};
+use crate::{Tensor, with_dtype};
 
 /// Below this many elements, kernels stay on the calling thread.
 pub(crate) const PAR_MIN: usize = 1 << 15;
@@ -63,11 +63,13 @@ pub(crate) fn map_slice<T: Float>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> 
         return x.iter().map(|&v| f(v)).collect();
     }
     let mut out = vec![T::ZERO; x.len()];
-    out.par_chunks_mut(PAR_MIN).zip(x.par_chunks(PAR_MIN)).for_each(|(o, i)| {
-        for (o, &i) in o.iter_mut().zip(i) {
-            *o = f(i);
-        }
-    });
+    out.par_chunks_mut(PAR_MIN)
+        .zip(x.par_chunks(PAR_MIN))
+        .for_each(|(o, i)| {
+            for (o, &i) in o.iter_mut().zip(i) {
+                *o = f(i);
+            }
+        });
     out
 }
 
@@ -75,16 +77,25 @@ pub(crate) fn map_slice<T: Float>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> 
 pub(crate) fn zip_slices<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
     debug_assert_eq!(a.len(), b.len());
     let mut out = vec![T::ZERO; a.len()];
-    out.par_chunks_mut(PAR_MIN).zip(a.par_chunks(PAR_MIN).zip(b.par_chunks(PAR_MIN))).for_each(|(o, (a, b))| {
-        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-            *o = f(a, b);
-        }
-    });
+    out.par_chunks_mut(PAR_MIN)
+        .zip(a.par_chunks(PAR_MIN).zip(b.par_chunks(PAR_MIN)))
+        .for_each(|(o, (a, b))| {
+            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                *o = f(a, b);
+            }
+        });
     out
 }
 
 /// `f(a, b)` over two views broadcast to `shape` (row-major output).
-fn broadcast_map<T: Float>(a: &[T], la: &Layout, b: &[T], lb: &Layout, shape: &[usize], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+fn broadcast_map<T: Float>(
+    a: &[T],
+    la: &Layout,
+    b: &[T],
+    lb: &Layout,
+    shape: &[usize],
+    f: impl Fn(T, T) -> T + Sync,
+) -> Vec<T> {
     let n: usize = shape.iter().product();
     let mut out = vec![T::ZERO; n];
     if n == 0 {
@@ -95,11 +106,19 @@ fn broadcast_map<T: Float>(a: &[T], la: &Layout, b: &[T], lb: &Layout, shape: &[
     let per = n / rows.max(1);
     let fill = |r: usize, o: &mut [T]| {
         let (sub_shape, oa, ob) = if shape.is_empty() {
-            (&shape[..], la.offset, lb.offset)
+            (shape, la.offset, lb.offset)
         } else {
-            (&shape[1..], la.offset + r * la.strides[0], lb.offset + r * lb.strides[0])
+            (
+                &shape[1..],
+                la.offset + r * la.strides[0],
+                lb.offset + r * lb.strides[0],
+            )
         };
-        let (sa, sb) = if shape.is_empty() { (&la.strides[..], &lb.strides[..]) } else { (&la.strides[1..], &lb.strides[1..]) };
+        let (sa, sb) = if shape.is_empty() {
+            (&la.strides[..], &lb.strides[..])
+        } else {
+            (&la.strides[1..], &lb.strides[1..])
+        };
         let mut k = 0;
         walk(sub_shape, &[sa, sb], &[oa, ob], |off, len, st| {
             let (mut ia, mut ib) = (off[0], off[1]);
@@ -112,7 +131,9 @@ fn broadcast_map<T: Float>(a: &[T], la: &Layout, b: &[T], lb: &Layout, shape: &[
         });
     };
     if n >= PAR_MIN && rows > 1 {
-        out.par_chunks_mut(per).enumerate().for_each(|(r, o)| fill(r, o));
+        out.par_chunks_mut(per)
+            .enumerate()
+            .for_each(|(r, o)| fill(r, o));
     } else {
         for r in 0..rows {
             fill(r, &mut out[r * per..(r + 1) * per]);
@@ -127,13 +148,26 @@ impl Tensor {
             let f = unary_f::<T>(op);
             T::wrap(self.with_contig(|x: &[T]| map_slice(x, f)))
         });
-        Tensor::from_result(storage, self.shape(), &[self], || Op::Unary(op, self.clone()))
+        Tensor::from_result(storage, self.shape(), &[self], || {
+            Op::Unary(op, self.clone())
+        })
     }
 
     fn binary(&self, rhs: &Tensor, op: BinaryOp) -> Tensor {
-        assert_eq!(self.dtype(), rhs.dtype(), "{op:?}: dtype mismatch {:?} vs {:?}", self.dtype(), rhs.dtype());
-        let shape = broadcast_shape(self.shape(), rhs.shape())
-            .unwrap_or_else(|| panic!("{op:?}: shapes {:?} and {:?} do not broadcast", self.shape(), rhs.shape()));
+        assert_eq!(
+            self.dtype(),
+            rhs.dtype(),
+            "{op:?}: dtype mismatch {:?} vs {:?}",
+            self.dtype(),
+            rhs.dtype()
+        );
+        let shape = broadcast_shape(self.shape(), rhs.shape()).unwrap_or_else(|| {
+            panic!(
+                "{op:?}: shapes {:?} and {:?} do not broadcast",
+                self.shape(),
+                rhs.shape()
+            )
+        });
         let storage = with_dtype!(self.dtype(), T, {
             let f = move |a: T, b: T| match op {
                 BinaryOp::Add => a + b,
@@ -143,18 +177,31 @@ impl Tensor {
             };
             let (sa, sb) = (self.storage(), rhs.storage());
             let (da, db) = (T::slice(&sa), T::slice(&sb));
-            let (ra, rb) = (self.layout().contiguous_range(), rhs.layout().contiguous_range());
+            let (ra, rb) = (
+                self.layout().contiguous_range(),
+                rhs.layout().contiguous_range(),
+            );
             let v = match (ra, rb) {
-                (Some(ra), Some(rb)) if self.shape() == rhs.shape() => zip_slices(&da[ra], &db[rb], f),
+                (Some(ra), Some(rb)) if self.shape() == rhs.shape() => {
+                    zip_slices(&da[ra], &db[rb], f)
+                }
                 _ => {
-                    let la = self.layout().broadcast_to(&shape).expect("broadcast checked");
-                    let lb = rhs.layout().broadcast_to(&shape).expect("broadcast checked");
+                    let la = self
+                        .layout()
+                        .broadcast_to(&shape)
+                        .expect("broadcast checked");
+                    let lb = rhs
+                        .layout()
+                        .broadcast_to(&shape)
+                        .expect("broadcast checked");
                     broadcast_map(da, &la, db, &lb, &shape, f)
                 }
             };
             T::wrap(v)
         });
-        Tensor::from_result(storage, &shape, &[self, rhs], || Op::Binary(op, self.clone(), rhs.clone()))
+        Tensor::from_result(storage, &shape, &[self, rhs], || {
+            Op::Binary(op, self.clone(), rhs.clone())
+        })
     }
 
     pub fn add(&self, rhs: &Tensor) -> Tensor {
@@ -277,13 +324,21 @@ pub(crate) fn unary_backward(op: UnaryOp, x: &Tensor, out: &Tensor, g: &Tensor) 
 
 /// Gradients of a broadcasting binary op at the broadcast shape (the caller
 /// sums them back to each input's shape).
-pub(crate) fn binary_backward(op: BinaryOp, a: &Tensor, b: &Tensor, g: &Tensor) -> (Option<Tensor>, Option<Tensor>) {
+pub(crate) fn binary_backward(
+    op: BinaryOp,
+    a: &Tensor,
+    b: &Tensor,
+    g: &Tensor,
+) -> (Option<Tensor>, Option<Tensor>) {
     let (na, nb) = (a.requires_grad(), b.requires_grad());
     match op {
         BinaryOp::Add => (na.then(|| g.clone()), nb.then(|| g.clone())),
         BinaryOp::Sub => (na.then(|| g.clone()), nb.then(|| g.neg())),
         BinaryOp::Mul => (na.then(|| g.mul(b)), nb.then(|| g.mul(a))),
-        BinaryOp::Div => (na.then(|| g.div(b)), nb.then(|| g.mul(a).div(&b.mul(b)).neg())),
+        BinaryOp::Div => (
+            na.then(|| g.div(b)),
+            nb.then(|| g.mul(a).div(&b.mul(b)).neg()),
+        ),
     }
 }
 

@@ -6,16 +6,27 @@ use rayon::prelude::*;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
-use crate::layout::{broadcast_shape, Layout};
-use crate::{with_dtype, Tensor};
+use crate::layout::{Layout, broadcast_shape};
+use crate::{Tensor, with_dtype};
 
 /// faer parallelism for one product of `flops` multiply-adds.
 pub(crate) fn par_for(flops: usize) -> Par {
-    if flops < (1 << 18) || rayon::current_num_threads() == 1 { Par::Seq } else { Par::rayon(0) }
+    if flops < (1 << 18) || rayon::current_num_threads() == 1 {
+        Par::Seq
+    } else {
+        Par::rayon(0)
+    }
 }
 
 /// A read-only faer view of `rows x cols` elements at `offset` with the given strides.
-pub(crate) fn mat_ref<T: Float>(data: &[T], offset: usize, rows: usize, cols: usize, rs: usize, cs: usize) -> MatRef<'_, T> {
+pub(crate) fn mat_ref<T: Float>(
+    data: &[T],
+    offset: usize,
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+) -> MatRef<'_, T> {
     if rows == 0 || cols == 0 {
         return MatRef::from_row_major_slice(&[], rows, cols);
     }
@@ -24,13 +35,33 @@ pub(crate) fn mat_ref<T: Float>(data: &[T], offset: usize, rows: usize, cols: us
     // SAFETY: every element the view can address, offset + i*rs + j*cs for
     // i < rows, j < cols, is at most `last`, which was checked to lie inside
     // `data`; the returned view borrows `data` immutably for its lifetime.
-    unsafe { MatRef::from_raw_parts(data.as_ptr().add(offset), rows, cols, rs as isize, cs as isize) }
+    unsafe {
+        MatRef::from_raw_parts(
+            data.as_ptr().add(offset),
+            rows,
+            cols,
+            rs as isize,
+            cs as isize,
+        )
+    }
 }
 
 /// `dst (m x n, row-major) (+)= alpha * a * b`.
-pub(crate) fn gemm<T: Float>(dst: &mut [T], m: usize, n: usize, a: MatRef<'_, T>, b: MatRef<'_, T>, accumulate: bool, par: Par) {
+pub(crate) fn gemm<T: Float>(
+    dst: &mut [T],
+    m: usize,
+    n: usize,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    accumulate: bool,
+    par: Par,
+) {
     let dst = MatMut::from_row_major_slice_mut(dst, m, n);
-    let acc = if accumulate { Accum::Add } else { Accum::Replace };
+    let acc = if accumulate {
+        Accum::Add
+    } else {
+        Accum::Replace
+    };
     faer::linalg::matmul::matmul(dst, acc, a, b, T::ONE, par);
 }
 
@@ -40,12 +71,34 @@ impl Tensor {
     pub fn matmul(&self, rhs: &Tensor) -> Tensor {
         let (a, b) = (self, rhs);
         assert_eq!(a.dtype(), b.dtype(), "matmul: dtype mismatch");
-        assert!(a.rank() >= 2 && b.rank() >= 2, "matmul needs rank >= 2, got {:?} x {:?}", a.shape(), b.shape());
+        assert!(
+            a.rank() >= 2 && b.rank() >= 2,
+            "matmul needs rank >= 2, got {:?} x {:?}",
+            a.shape(),
+            b.shape()
+        );
         let (ra, rb) = (a.rank(), b.rank());
-        let (m, k, k2, n) = (a.shape()[ra - 2], a.shape()[ra - 1], b.shape()[rb - 2], b.shape()[rb - 1]);
-        assert_eq!(k, k2, "matmul: inner dims differ, {:?} x {:?}", a.shape(), b.shape());
-        let batch = broadcast_shape(&a.shape()[..ra - 2], &b.shape()[..rb - 2])
-            .unwrap_or_else(|| panic!("matmul: batch dims of {:?} and {:?} do not broadcast", a.shape(), b.shape()));
+        let (m, k, k2, n) = (
+            a.shape()[ra - 2],
+            a.shape()[ra - 1],
+            b.shape()[rb - 2],
+            b.shape()[rb - 1],
+        );
+        assert_eq!(
+            k,
+            k2,
+            "matmul: inner dims differ, {:?} x {:?}",
+            a.shape(),
+            b.shape()
+        );
+        let batch =
+            broadcast_shape(&a.shape()[..ra - 2], &b.shape()[..rb - 2]).unwrap_or_else(|| {
+                panic!(
+                    "matmul: batch dims of {:?} and {:?} do not broadcast",
+                    a.shape(),
+                    b.shape()
+                )
+            });
         let bl = |t: &Tensor| -> Layout {
             let mut s = batch.clone();
             s.extend_from_slice(&t.shape()[t.rank() - 2..]);
@@ -75,7 +128,9 @@ impl Tensor {
             let mut out = vec![T::ZERO; nb * m * n];
             if m * n > 0 {
                 if nb >= 2 * rayon::current_num_threads() {
-                    out.par_chunks_mut(m * n).enumerate().for_each(|(i, d)| one(i, d, Par::Seq));
+                    out.par_chunks_mut(m * n)
+                        .enumerate()
+                        .for_each(|(i, d)| one(i, d, Par::Seq));
                 } else {
                     for (i, d) in out.chunks_mut(m * n).enumerate() {
                         one(i, d, par_for(m * n * k));
@@ -84,7 +139,9 @@ impl Tensor {
             }
             T::wrap(out)
         });
-        Tensor::from_result(storage, &out_shape, &[a, b], || Op::Matmul(a.clone(), b.clone()))
+        Tensor::from_result(storage, &out_shape, &[a, b], || {
+            Op::Matmul(a.clone(), b.clone())
+        })
     }
 }
 

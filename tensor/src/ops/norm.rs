@@ -5,11 +5,15 @@ use rayon::prelude::*;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
-use crate::{with_dtype, Tensor};
+use crate::{Tensor, with_dtype};
 
 /// (N, C, S) of an `[N, C, *]` tensor.
 fn ncs(x: &Tensor, what: &str) -> (usize, usize, usize) {
-    assert!(x.rank() >= 2, "{what}: input must be [N, C, *], got {:?}", x.shape());
+    assert!(
+        x.rank() >= 2,
+        "{what}: input must be [N, C, *], got {:?}",
+        x.shape()
+    );
     let s = x.shape();
     (s[0], s[1], s[2..].iter().product())
 }
@@ -17,7 +21,12 @@ fn ncs(x: &Tensor, what: &str) -> (usize, usize, usize) {
 fn opt_vec<T: Float>(t: Option<&Tensor>, c: usize, what: &str, default: f64) -> Vec<T> {
     match t {
         Some(t) => {
-            assert_eq!(t.shape(), &[c], "{what}: parameter shape {:?}, expected [{c}]", t.shape());
+            assert_eq!(
+                t.shape(),
+                &[c],
+                "{what}: parameter shape {:?}, expected [{c}]",
+                t.shape()
+            );
             t.to_vec::<T>()
         }
         None => vec![T::from_f64(default); c],
@@ -34,7 +43,11 @@ pub struct BatchNormParams {
 
 impl Default for BatchNormParams {
     fn default() -> Self {
-        BatchNormParams { training: false, momentum: 0.1, eps: 1e-5 }
+        BatchNormParams {
+            training: false,
+            momentum: 0.1,
+            eps: 1e-5,
+        }
     }
 }
 
@@ -56,55 +69,99 @@ impl Tensor {
         let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
             let x = self.to_vec::<T>();
             let (mean, invstd): (Vec<f64>, Vec<f64>) = if p.training {
-                assert!(m > 1, "batch_norm: expected more than 1 value per channel when training, got input {:?}", self.shape());
+                assert!(
+                    m > 1,
+                    "batch_norm: expected more than 1 value per channel when training, got input {:?}",
+                    self.shape()
+                );
                 let stats: Vec<(f64, f64)> = (0..c)
                     .into_par_iter()
                     .map(|ci| {
                         let mut sum = 0f64;
                         for ni in 0..n {
-                            sum += x[(ni * c + ci) * s..(ni * c + ci + 1) * s].iter().map(|v| v.to_f64()).sum::<f64>();
+                            sum += x[(ni * c + ci) * s..(ni * c + ci + 1) * s]
+                                .iter()
+                                .map(|v| v.to_f64())
+                                .sum::<f64>();
                         }
                         let mean = sum / m as f64;
                         let mut sq = 0f64;
                         for ni in 0..n {
-                            sq += x[(ni * c + ci) * s..(ni * c + ci + 1) * s].iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>();
+                            sq += x[(ni * c + ci) * s..(ni * c + ci + 1) * s]
+                                .iter()
+                                .map(|v| (v.to_f64() - mean).powi(2))
+                                .sum::<f64>();
                         }
                         (mean, sq / m as f64)
                     })
                     .collect();
                 if let (Some(rm), Some(rv)) = (running_mean, running_var) {
                     let (rmv, rvv) = (rm.to_vec_f64(), rv.to_vec_f64());
-                    let nm: Vec<f64> = rmv.iter().zip(&stats).map(|(r, st)| (1.0 - p.momentum) * r + p.momentum * st.0).collect();
+                    let nm: Vec<f64> = rmv
+                        .iter()
+                        .zip(&stats)
+                        .map(|(r, st)| (1.0 - p.momentum) * r + p.momentum * st.0)
+                        .collect();
                     let nv: Vec<f64> = rvv
                         .iter()
                         .zip(&stats)
-                        .map(|(r, st)| (1.0 - p.momentum) * r + p.momentum * st.1 * m as f64 / (m - 1) as f64)
+                        .map(|(r, st)| {
+                            (1.0 - p.momentum) * r + p.momentum * st.1 * m as f64 / (m - 1) as f64
+                        })
                         .collect();
                     rm.set_data(&Tensor::from_f64s(&nm, &[c], rm.dtype()));
                     rv.set_data(&Tensor::from_f64s(&nv, &[c], rv.dtype()));
                 }
-                stats.iter().map(|&(mu, var)| (mu, 1.0 / (var + p.eps).sqrt())).unzip()
+                stats
+                    .iter()
+                    .map(|&(mu, var)| (mu, 1.0 / (var + p.eps).sqrt()))
+                    .unzip()
             } else {
                 let rm = running_mean.expect("batch_norm: eval mode needs running_mean");
                 let rv = running_var.expect("batch_norm: eval mode needs running_var");
-                assert_eq!(rm.shape(), &[c], "batch_norm: running_mean shape {:?}, expected [{c}]", rm.shape());
-                assert_eq!(rv.shape(), &[c], "batch_norm: running_var shape {:?}, expected [{c}]", rv.shape());
-                (rm.to_vec_f64(), rv.to_vec_f64().iter().map(|v| 1.0 / (v + p.eps).sqrt()).collect())
+                assert_eq!(
+                    rm.shape(),
+                    &[c],
+                    "batch_norm: running_mean shape {:?}, expected [{c}]",
+                    rm.shape()
+                );
+                assert_eq!(
+                    rv.shape(),
+                    &[c],
+                    "batch_norm: running_var shape {:?}, expected [{c}]",
+                    rv.shape()
+                );
+                (
+                    rm.to_vec_f64(),
+                    rv.to_vec_f64()
+                        .iter()
+                        .map(|v| 1.0 / (v + p.eps).sqrt())
+                        .collect(),
+                )
             };
             let w = opt_vec::<T>(weight, c, "batch_norm", 1.0);
             let b = opt_vec::<T>(bias, c, "batch_norm", 0.0);
             // y = x * scale + shift per channel
             let scale: Vec<T> = (0..c).map(|ci| T::from_f64(invstd[ci]) * w[ci]).collect();
-            let shift: Vec<T> = (0..c).map(|ci| b[ci] - T::from_f64(mean[ci]) * scale[ci]).collect();
+            let shift: Vec<T> = (0..c)
+                .map(|ci| b[ci] - T::from_f64(mean[ci]) * scale[ci])
+                .collect();
             let mut out = vec![T::ZERO; x.len()];
-            out.par_chunks_mut(s.max(1)).zip(x.par_chunks(s.max(1))).enumerate().for_each(|(i, (o, xi))| {
-                let ci = i % c;
-                for (o, &v) in o.iter_mut().zip(xi) {
-                    *o = v * scale[ci] + shift[ci];
-                }
-            });
+            out.par_chunks_mut(s.max(1))
+                .zip(x.par_chunks(s.max(1)))
+                .enumerate()
+                .for_each(|(i, (o, xi))| {
+                    let ci = i % c;
+                    for (o, &v) in o.iter_mut().zip(xi) {
+                        *o = v * scale[ci] + shift[ci];
+                    }
+                });
             let dt = self.dtype();
-            (T::wrap(out), Tensor::from_f64s(&mean, &[c], dt), Tensor::from_f64s(&invstd, &[c], dt))
+            (
+                T::wrap(out),
+                Tensor::from_f64s(&mean, &[c], dt),
+                Tensor::from_f64s(&invstd, &[c], dt),
+            )
         });
         let mut inputs = vec![self];
         inputs.extend(weight);
@@ -120,9 +177,18 @@ impl Tensor {
     }
 
     /// `F.group_norm(x, groups, weight, bias, eps)`.
-    pub fn group_norm(&self, groups: usize, weight: Option<&Tensor>, bias: Option<&Tensor>, eps: f64) -> Tensor {
+    pub fn group_norm(
+        &self,
+        groups: usize,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        eps: f64,
+    ) -> Tensor {
         let (n, c, s) = ncs(self, "group_norm");
-        assert!(groups > 0 && c % groups == 0, "group_norm: {groups} groups do not divide {c} channels");
+        assert!(
+            groups > 0 && c % groups == 0,
+            "group_norm: {groups} groups do not divide {c} channels"
+        );
         let cg = c / groups;
         let gsz = cg * s;
         let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
@@ -133,23 +199,31 @@ impl Tensor {
                 .par_chunks(gsz.max(1))
                 .map(|xs| {
                     let mean = xs.iter().map(|v| v.to_f64()).sum::<f64>() / gsz as f64;
-                    let var = xs.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / gsz as f64;
+                    let var =
+                        xs.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / gsz as f64;
                     (mean, 1.0 / (var + eps).sqrt())
                 })
                 .collect();
             let mut out = vec![T::ZERO; x.len()];
-            out.par_chunks_mut(s.max(1)).zip(x.par_chunks(s.max(1))).enumerate().for_each(|(i, (o, xi))| {
-                let (ni, ci) = (i / c, i % c);
-                let (mean, invstd) = stats[ni * groups + ci / cg];
-                let scale = T::from_f64(invstd) * w[ci];
-                let shift = b[ci] - T::from_f64(mean) * scale;
-                for (o, &v) in o.iter_mut().zip(xi) {
-                    *o = v * scale + shift;
-                }
-            });
+            out.par_chunks_mut(s.max(1))
+                .zip(x.par_chunks(s.max(1)))
+                .enumerate()
+                .for_each(|(i, (o, xi))| {
+                    let (ni, ci) = (i / c, i % c);
+                    let (mean, invstd) = stats[ni * groups + ci / cg];
+                    let scale = T::from_f64(invstd) * w[ci];
+                    let shift = b[ci] - T::from_f64(mean) * scale;
+                    for (o, &v) in o.iter_mut().zip(xi) {
+                        *o = v * scale + shift;
+                    }
+                });
             let dt = self.dtype();
             let (mean, invstd): (Vec<f64>, Vec<f64>) = stats.into_iter().unzip();
-            (T::wrap(out), Tensor::from_f64s(&mean, &[n * groups], dt), Tensor::from_f64s(&invstd, &[n * groups], dt))
+            (
+                T::wrap(out),
+                Tensor::from_f64s(&mean, &[n * groups], dt),
+                Tensor::from_f64s(&invstd, &[n * groups], dt),
+            )
         });
         let mut inputs = vec![self];
         inputs.extend(weight);
@@ -217,7 +291,11 @@ pub(crate) fn batch_norm_backward(
         let gb: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
         (T::wrap(gx), T::wrap(gw), T::wrap(gb))
     });
-    (Tensor::new_contig(gx, x.shape()), Tensor::new_contig(gw, &[c]), Tensor::new_contig(gb, &[c]))
+    (
+        Tensor::new_contig(gx, x.shape()),
+        Tensor::new_contig(gw, &[c]),
+        Tensor::new_contig(gb, &[c]),
+    )
 }
 
 pub(crate) fn group_norm_backward(
@@ -279,5 +357,9 @@ pub(crate) fn group_norm_backward(
         let cv = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::from_f64).collect() };
         (T::wrap(gx), T::wrap(cv(gw)), T::wrap(cv(gb)))
     });
-    (Tensor::new_contig(gx, x.shape()), Tensor::new_contig(gw, &[c]), Tensor::new_contig(gb, &[c]))
+    (
+        Tensor::new_contig(gx, x.shape()),
+        Tensor::new_contig(gw, &[c]),
+        Tensor::new_contig(gb, &[c]),
+    )
 }

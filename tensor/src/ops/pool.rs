@@ -7,7 +7,7 @@ use rayon::prelude::*;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
-use crate::{with_dtype, Tensor};
+use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Pool2dParams {
@@ -21,14 +21,24 @@ pub struct Pool2dParams {
 impl Pool2dParams {
     /// Square kernel/stride/padding, dilation 1.
     pub fn new(kernel: usize, stride: usize, padding: usize, ceil_mode: bool) -> Self {
-        Pool2dParams { kernel: (kernel, kernel), stride: (stride, stride), padding: (padding, padding), dilation: (1, 1), ceil_mode }
+        Pool2dParams {
+            kernel: (kernel, kernel),
+            stride: (stride, stride),
+            padding: (padding, padding),
+            dilation: (1, 1),
+            ceil_mode,
+        }
     }
 }
 
 /// PyTorch's `pooling_output_shape`.
 pub fn pool_out_size(len: usize, k: usize, s: usize, p: usize, d: usize, ceil: bool) -> usize {
-    let num = (len + 2 * p) as isize - (d * (k - 1)) as isize - 1 + if ceil { s as isize - 1 } else { 0 };
-    assert!(num >= 0, "pool: kernel {k} (dilation {d}) larger than padded input {len} (padding {p})");
+    let num =
+        (len + 2 * p) as isize - (d * (k - 1)) as isize - 1 + if ceil { s as isize - 1 } else { 0 };
+    assert!(
+        num >= 0,
+        "pool: kernel {k} (dilation {d}) larger than padded input {len} (padding {p})"
+    );
     let mut o = num as usize / s + 1;
     if ceil && (o - 1) * s >= len + p {
         o -= 1;
@@ -37,13 +47,21 @@ pub fn pool_out_size(len: usize, k: usize, s: usize, p: usize, d: usize, ceil: b
 }
 
 fn plane_dims(x: &Tensor, what: &str) -> (usize, usize, usize) {
-    assert_eq!(x.rank(), 4, "{what}: input must be NCHW, got {:?}", x.shape());
+    assert_eq!(
+        x.rank(),
+        4,
+        "{what}: input must be NCHW, got {:?}",
+        x.shape()
+    );
     let s = x.shape();
     (s[0] * s[1], s[2], s[3])
 }
 
 fn check(p: &Pool2dParams, what: &str) {
-    assert!(p.stride.0 > 0 && p.stride.1 > 0 && p.kernel.0 > 0 && p.kernel.1 > 0, "{what}: kernel and stride must be positive");
+    assert!(
+        p.stride.0 > 0 && p.stride.1 > 0 && p.kernel.0 > 0 && p.kernel.1 > 0,
+        "{what}: kernel and stride must be positive"
+    );
     assert!(
         p.padding.0 * 2 <= p.kernel.0 && p.padding.1 * 2 <= p.kernel.1,
         "{what}: padding {:?} must be at most half the kernel {:?}",
@@ -57,45 +75,68 @@ impl Tensor {
     pub fn max_pool2d(&self, p: Pool2dParams) -> Tensor {
         check(&p, "max_pool2d");
         let (planes, h, w) = plane_dims(self, "max_pool2d");
-        let ho = pool_out_size(h, p.kernel.0, p.stride.0, p.padding.0, p.dilation.0, p.ceil_mode);
-        let wo = pool_out_size(w, p.kernel.1, p.stride.1, p.padding.1, p.dilation.1, p.ceil_mode);
+        let ho = pool_out_size(
+            h,
+            p.kernel.0,
+            p.stride.0,
+            p.padding.0,
+            p.dilation.0,
+            p.ceil_mode,
+        );
+        let wo = pool_out_size(
+            w,
+            p.kernel.1,
+            p.stride.1,
+            p.padding.1,
+            p.dilation.1,
+            p.ceil_mode,
+        );
         let (storage, idx) = with_dtype!(self.dtype(), T, {
             let x = self.to_vec::<T>();
             let mut out = vec![T::ZERO; planes * ho * wo];
             let mut idx = vec![0u32; planes * ho * wo];
-            out.par_chunks_mut(ho * wo).zip(idx.par_chunks_mut(ho * wo)).enumerate().for_each(|(pl, (o, ix))| {
-                let xp = &x[pl * h * w..(pl + 1) * h * w];
-                for oy in 0..ho {
-                    for ox in 0..wo {
-                        let (mut best, mut bi) = (T::NEG_INFINITY, u32::MAX);
-                        for ky in 0..p.kernel.0 {
-                            let iy = (oy * p.stride.0 + ky * p.dilation.0) as isize - p.padding.0 as isize;
-                            if iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            for kx in 0..p.kernel.1 {
-                                let ixx = (ox * p.stride.1 + kx * p.dilation.1) as isize - p.padding.1 as isize;
-                                if ixx < 0 || ixx >= w as isize {
+            out.par_chunks_mut(ho * wo)
+                .zip(idx.par_chunks_mut(ho * wo))
+                .enumerate()
+                .for_each(|(pl, (o, ix))| {
+                    let xp = &x[pl * h * w..(pl + 1) * h * w];
+                    for oy in 0..ho {
+                        for ox in 0..wo {
+                            let (mut best, mut bi) = (T::NEG_INFINITY, u32::MAX);
+                            for ky in 0..p.kernel.0 {
+                                let iy = (oy * p.stride.0 + ky * p.dilation.0) as isize
+                                    - p.padding.0 as isize;
+                                if iy < 0 || iy >= h as isize {
                                     continue;
                                 }
-                                let j = iy as usize * w + ixx as usize;
-                                let v = xp[j];
-                                if bi == u32::MAX || v > best || (v.is_nan() && !best.is_nan()) {
-                                    best = v;
-                                    bi = j as u32;
+                                for kx in 0..p.kernel.1 {
+                                    let ixx = (ox * p.stride.1 + kx * p.dilation.1) as isize
+                                        - p.padding.1 as isize;
+                                    if ixx < 0 || ixx >= w as isize {
+                                        continue;
+                                    }
+                                    let j = iy as usize * w + ixx as usize;
+                                    let v = xp[j];
+                                    if bi == u32::MAX || v > best || (v.is_nan() && !best.is_nan())
+                                    {
+                                        best = v;
+                                        bi = j as u32;
+                                    }
                                 }
                             }
+                            o[oy * wo + ox] = best;
+                            ix[oy * wo + ox] = bi;
                         }
-                        o[oy * wo + ox] = best;
-                        ix[oy * wo + ox] = bi;
                     }
-                }
-            });
+                });
             (T::wrap(out), idx)
         });
         let shape = [self.dim(0), self.dim(1), ho, wo];
         let idx = Arc::new(idx);
-        Tensor::from_result(storage, &shape, &[self], || Op::MaxPool2d { x: self.clone(), idx })
+        Tensor::from_result(storage, &shape, &[self], || Op::MaxPool2d {
+            x: self.clone(),
+            idx,
+        })
     }
 
     /// `F.avg_pool2d(x, kernel, stride, padding, ceil_mode, count_include_pad)`.
@@ -119,21 +160,32 @@ impl Tensor {
                                 s += xp[iy * w + ix];
                             }
                         }
-                        o[oy * wo + ox] = if win.div == 0 { T::ZERO } else { s / T::from_usize(win.div) };
+                        o[oy * wo + ox] = if win.div == 0 {
+                            T::ZERO
+                        } else {
+                            s / T::from_usize(win.div)
+                        };
                     }
                 }
             });
             T::wrap(out)
         });
         let shape = [self.dim(0), self.dim(1), ho, wo];
-        Tensor::from_result(storage, &shape, &[self], || Op::AvgPool2d { x: self.clone(), p, count_include_pad })
+        Tensor::from_result(storage, &shape, &[self], || Op::AvgPool2d {
+            x: self.clone(),
+            p,
+            count_include_pad,
+        })
     }
 
     /// `F.adaptive_avg_pool2d(x, (oh, ow))`.
     pub fn adaptive_avg_pool2d(&self, out: (usize, usize)) -> Tensor {
         let (planes, h, w) = plane_dims(self, "adaptive_avg_pool2d");
         let (ho, wo) = out;
-        assert!(ho > 0 && wo > 0, "adaptive_avg_pool2d: output size must be positive");
+        assert!(
+            ho > 0 && wo > 0,
+            "adaptive_avg_pool2d: output size must be positive"
+        );
         let storage = with_dtype!(self.dtype(), T, {
             let x = self.to_vec::<T>();
             let mut o = vec![T::ZERO; planes * ho * wo];
@@ -145,7 +197,10 @@ impl Tensor {
                         let (x0, x1) = adaptive_range(ox, w, wo);
                         let mut s = 0f64;
                         for iy in y0..y1 {
-                            s += xp[iy * w + x0..iy * w + x1].iter().map(|v| v.to_f64()).sum::<f64>();
+                            s += xp[iy * w + x0..iy * w + x1]
+                                .iter()
+                                .map(|v| v.to_f64())
+                                .sum::<f64>();
                         }
                         o[oy * wo + ox] = T::from_f64(s / ((y1 - y0) * (x1 - x0)) as f64);
                     }
@@ -154,7 +209,9 @@ impl Tensor {
             T::wrap(o)
         });
         let shape = [self.dim(0), self.dim(1), ho, wo];
-        Tensor::from_result(storage, &shape, &[self], || Op::AdaptiveAvgPool2d(self.clone()))
+        Tensor::from_result(storage, &shape, &[self], || {
+            Op::AdaptiveAvgPool2d(self.clone())
+        })
     }
 }
 
@@ -168,17 +225,37 @@ struct Window {
 
 /// PyTorch's avg_pool2d window: the divisor counts padding (not the part of
 /// a ceil_mode window past the padding) when `count_include_pad`.
-fn avg_window(oy: usize, ox: usize, h: usize, w: usize, p: &Pool2dParams, count_include_pad: bool) -> Window {
+fn avg_window(
+    oy: usize,
+    ox: usize,
+    h: usize,
+    w: usize,
+    p: &Pool2dParams,
+    count_include_pad: bool,
+) -> Window {
     let hs = (oy * p.stride.0) as isize - p.padding.0 as isize;
     let ws = (ox * p.stride.1) as isize - p.padding.1 as isize;
     let he = (hs + p.kernel.0 as isize).min((h + p.padding.0) as isize);
     let we = (ws + p.kernel.1 as isize).min((w + p.padding.1) as isize);
     let pool = ((he - hs) * (we - ws)) as usize;
     let (y0, x0) = (hs.max(0) as usize, ws.max(0) as usize);
-    let (y1, x1) = (he.min(h as isize).max(0) as usize, we.min(w as isize).max(0) as usize);
+    let (y1, x1) = (
+        he.min(h as isize).max(0) as usize,
+        we.min(w as isize).max(0) as usize,
+    );
     let (y1, x1) = (y1.max(y0), x1.max(x0));
-    let div = if count_include_pad { pool } else { (y1 - y0) * (x1 - x0) };
-    Window { y0, y1, x0, x1, div }
+    let div = if count_include_pad {
+        pool
+    } else {
+        (y1 - y0) * (x1 - x0)
+    };
+    Window {
+        y0,
+        y1,
+        x0,
+        x1,
+        div,
+    }
 }
 
 /// PyTorch's adaptive pooling bin: `[floor(i*n/o), ceil((i+1)*n/o))`.
@@ -193,7 +270,10 @@ pub(crate) fn max_pool2d_backward(x: &Tensor, idx: &[u32], g: &Tensor) -> Tensor
         let gs = g.to_vec::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
-            for (&i, &v) in idx[pl * po..(pl + 1) * po].iter().zip(&gs[pl * po..(pl + 1) * po]) {
+            for (&i, &v) in idx[pl * po..(pl + 1) * po]
+                .iter()
+                .zip(&gs[pl * po..(pl + 1) * po])
+            {
                 if i != u32::MAX {
                     d[i as usize] += v;
                 }
@@ -204,7 +284,12 @@ pub(crate) fn max_pool2d_backward(x: &Tensor, idx: &[u32], g: &Tensor) -> Tensor
     Tensor::new_contig(storage, x.shape())
 }
 
-pub(crate) fn avg_pool2d_backward(x: &Tensor, p: &Pool2dParams, count_include_pad: bool, g: &Tensor) -> Tensor {
+pub(crate) fn avg_pool2d_backward(
+    x: &Tensor,
+    p: &Pool2dParams,
+    count_include_pad: bool,
+    g: &Tensor,
+) -> Tensor {
     let (planes, h, w) = plane_dims(x, "avg_pool2d");
     let (ho, wo) = (g.dim(2), g.dim(3));
     let storage = with_dtype!(x.dtype(), T, {

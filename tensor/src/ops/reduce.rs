@@ -7,7 +7,7 @@ use rayon::prelude::*;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
-use crate::{with_dtype, Tensor};
+use crate::{Tensor, with_dtype};
 
 /// The reduced dims sorted and deduplicated, the kept dims, and the output shape.
 fn plan(shape: &[usize], dims: &[usize], keepdim: bool) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
@@ -15,11 +15,16 @@ fn plan(shape: &[usize], dims: &[usize], keepdim: bool) -> (Vec<usize>, Vec<usiz
     red.sort_unstable();
     red.dedup();
     for &d in &red {
-        assert!(d < shape.len().max(1), "reduce: dim {d} out of range for shape {shape:?}");
+        assert!(
+            d < shape.len().max(1),
+            "reduce: dim {d} out of range for shape {shape:?}"
+        );
     }
     let kept: Vec<usize> = (0..shape.len()).filter(|d| !red.contains(d)).collect();
     let out: Vec<usize> = if keepdim {
-        (0..shape.len()).map(|d| if red.contains(&d) { 1 } else { shape[d] }).collect()
+        (0..shape.len())
+            .map(|d| if red.contains(&d) { 1 } else { shape[d] })
+            .collect()
     } else {
         kept.iter().map(|&d| shape[d]).collect()
     };
@@ -36,11 +41,19 @@ fn rows_of<T: Float>(x: &Tensor, red: &[usize], kept: &[usize]) -> (usize, usize
 }
 
 /// Applies `f(row) -> value` to every row in parallel.
-fn per_row<T: Float>(data: &[T], rows: usize, r: usize, f: impl Fn(&[T]) -> T + Sync + Send) -> Vec<T> {
+fn per_row<T: Float>(
+    data: &[T],
+    rows: usize,
+    r: usize,
+    f: impl Fn(&[T]) -> T + Sync + Send,
+) -> Vec<T> {
     if r == 0 {
         return (0..rows).map(|_| f(&[])).collect();
     }
-    data.par_chunks(r).with_min_len((1 << 14) / r.max(1) + 1).map(f).collect()
+    data.par_chunks(r)
+        .with_min_len((1 << 14) / r.max(1) + 1)
+        .map(f)
+        .collect()
 }
 
 /// Sum in f64 (f32 inputs would lose digits over long rows).
@@ -102,7 +115,11 @@ impl Tensor {
                     best
                 })
                 .collect();
-            let vals: Vec<T> = args.iter().enumerate().map(|(row, &a)| data[row * r + a]).collect();
+            let vals: Vec<T> = args
+                .iter()
+                .enumerate()
+                .map(|(row, &a)| data[row * r + a])
+                .collect();
             // flat input index of (row over kept dims, arg over reduced dims)
             let strides = crate::layout::contiguous_strides(&shape);
             let flat: Vec<usize> = (0..rows)
@@ -123,7 +140,10 @@ impl Tensor {
             (T::wrap(vals), flat)
         });
         let idx = Arc::new(flat.clone());
-        (Tensor::from_result(storage, &out_shape, &[self], || Op::Max(self.clone(), idx)), flat)
+        (
+            Tensor::from_result(storage, &out_shape, &[self], || Op::Max(self.clone(), idx)),
+            flat,
+        )
     }
     /// Index of the maximum along `dim` for every other position (row-major
     /// over the output shape).

@@ -5,7 +5,7 @@ use rayon::prelude::*;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
-use crate::{with_dtype, Tensor};
+use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum UpsampleMode {
@@ -23,7 +23,11 @@ fn taps(inp: usize, out: usize, mode: UpsampleMode) -> Vec<(usize, usize, f64, f
             }
             UpsampleMode::Bilinear { align_corners } => {
                 let src = if align_corners {
-                    if out > 1 { o as f64 * (inp - 1) as f64 / (out - 1) as f64 } else { 0.0 }
+                    if out > 1 {
+                        o as f64 * (inp - 1) as f64 / (out - 1) as f64
+                    } else {
+                        0.0
+                    }
                 } else {
                     ((o as f64 + 0.5) * inp as f64 / out as f64 - 0.5).max(0.0)
                 };
@@ -39,11 +43,19 @@ fn taps(inp: usize, out: usize, mode: UpsampleMode) -> Vec<(usize, usize, f64, f
 impl Tensor {
     /// Resizes the last two dims of an NCHW tensor to `size`.
     pub fn upsample(&self, size: (usize, usize), mode: UpsampleMode) -> Tensor {
-        assert_eq!(self.rank(), 4, "upsample: input must be NCHW, got {:?}", self.shape());
+        assert_eq!(
+            self.rank(),
+            4,
+            "upsample: input must be NCHW, got {:?}",
+            self.shape()
+        );
         let s = self.shape();
         let (planes, h, w) = (s[0] * s[1], s[2], s[3]);
         let (ho, wo) = size;
-        assert!(h > 0 && w > 0 && ho > 0 && wo > 0, "upsample: empty input or output ({h}x{w} -> {ho}x{wo})");
+        assert!(
+            h > 0 && w > 0 && ho > 0 && wo > 0,
+            "upsample: empty input or output ({h}x{w} -> {ho}x{wo})"
+        );
         let (ty, tx) = (taps(h, ho, mode), taps(w, wo, mode));
         let storage = with_dtype!(self.dtype(), T, {
             let x = self.to_vec::<T>();
@@ -62,11 +74,16 @@ impl Tensor {
             });
             T::wrap(out)
         });
-        Tensor::from_result(storage, &[s[0], s[1], ho, wo], &[self], || Op::Upsample(self.clone(), mode))
+        Tensor::from_result(storage, &[s[0], s[1], ho, wo], &[self], || {
+            Op::Upsample(self.clone(), mode)
+        })
     }
     /// Nearest-neighbour upsampling by an integer factor.
     pub fn upsample_nearest(&self, scale: usize) -> Tensor {
-        self.upsample((self.dim(2) * scale, self.dim(3) * scale), UpsampleMode::Nearest)
+        self.upsample(
+            (self.dim(2) * scale, self.dim(3) * scale),
+            UpsampleMode::Nearest,
+        )
     }
     /// Bilinear resize to `size`.
     pub fn upsample_bilinear(&self, size: (usize, usize), align_corners: bool) -> Tensor {

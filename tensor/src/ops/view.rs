@@ -4,16 +4,19 @@
 
 use crate::backprop::Op;
 use crate::dtype::{DType, Float};
-use crate::layout::{walk, Layout};
+use crate::layout::{Layout, walk};
 use crate::tensor::gather;
-use crate::{with_dtype, Tensor};
+use crate::{Tensor, with_dtype};
 use std::sync::Arc;
 
 /// Resolves a dimension given as `isize` (negative counts from the end).
 pub fn norm_dim(d: isize, rank: usize) -> usize {
     let r = rank as isize;
     let v = if d < 0 { d + r } else { d };
-    assert!(v >= 0 && v < r.max(1), "dimension {d} out of range for rank {rank}");
+    assert!(
+        v >= 0 && v < r.max(1),
+        "dimension {d} out of range for rank {rank}"
+    );
     v as usize
 }
 
@@ -22,12 +25,26 @@ impl Tensor {
     /// otherwise a copy (PyTorch's `reshape`).
     pub fn reshape(&self, shape: &[usize]) -> Tensor {
         let n: usize = shape.iter().product();
-        assert_eq!(n, self.numel(), "reshape: cannot view {:?} ({} elements) as {:?}", self.shape(), self.numel(), shape);
+        assert_eq!(
+            n,
+            self.numel(),
+            "reshape: cannot view {:?} ({} elements) as {:?}",
+            self.shape(),
+            self.numel(),
+            shape
+        );
         if self.shape() == shape {
             return self.clone();
         }
-        let src = if self.is_contiguous() { self.clone() } else { self.contiguous() };
-        let layout = Layout { offset: src.layout().offset, ..Layout::contiguous(shape) };
+        let src = if self.is_contiguous() {
+            self.clone()
+        } else {
+            self.contiguous()
+        };
+        let layout = Layout {
+            offset: src.layout().offset,
+            ..Layout::contiguous(shape)
+        };
         src.view(layout, || Op::Reshape(src.clone()))
     }
     /// Flattens dims `start..=end` into one.
@@ -40,16 +57,33 @@ impl Tensor {
     }
     pub fn unsqueeze(&self, dim: usize) -> Tensor {
         let mut shape = self.shape().to_vec();
-        assert!(dim <= shape.len(), "unsqueeze: dim {dim} out of range for rank {}", shape.len());
+        assert!(
+            dim <= shape.len(),
+            "unsqueeze: dim {dim} out of range for rank {}",
+            shape.len()
+        );
         shape.insert(dim, 1);
         let mut strides = self.strides().to_vec();
-        let st = if dim < strides.len() { strides[dim] * self.shape()[dim] } else { 1 };
+        let st = if dim < strides.len() {
+            strides[dim] * self.shape()[dim]
+        } else {
+            1
+        };
         strides.insert(dim, st);
-        let layout = Layout { shape, strides, offset: self.layout().offset };
+        let layout = Layout {
+            shape,
+            strides,
+            offset: self.layout().offset,
+        };
         self.view(layout, || Op::Reshape(self.clone()))
     }
     pub fn squeeze(&self, dim: usize) -> Tensor {
-        assert_eq!(self.shape()[dim], 1, "squeeze: dim {dim} of {:?} is not 1", self.shape());
+        assert_eq!(
+            self.shape()[dim],
+            1,
+            "squeeze: dim {dim} of {:?} is not 1",
+            self.shape()
+        );
         let mut l = self.layout().clone();
         l.shape.remove(dim);
         l.strides.remove(dim);
@@ -61,7 +95,10 @@ impl Tensor {
         let mut seen = vec![false; r];
         assert_eq!(perm.len(), r, "permute: {perm:?} for rank {r}");
         for &p in perm {
-            assert!(p < r && !seen[p], "permute: {perm:?} is not a permutation of 0..{r}");
+            assert!(
+                p < r && !seen[p],
+                "permute: {perm:?} is not a permutation of 0..{r}"
+            );
             seen[p] = true;
         }
         let l = self.layout();
@@ -85,8 +122,17 @@ impl Tensor {
     }
     /// Elements `start..start+len` along `dim` (a view).
     pub fn narrow(&self, dim: usize, start: usize, len: usize) -> Tensor {
-        assert!(dim < self.rank(), "narrow: dim {dim} out of range for {:?}", self.shape());
-        assert!(start + len <= self.shape()[dim], "narrow: {start}..{} out of range for dim {dim} of {:?}", start + len, self.shape());
+        assert!(
+            dim < self.rank(),
+            "narrow: dim {dim} out of range for {:?}",
+            self.shape()
+        );
+        assert!(
+            start + len <= self.shape()[dim],
+            "narrow: {start}..{} out of range for dim {dim} of {:?}",
+            start + len,
+            self.shape()
+        );
         let mut l = self.layout().clone();
         l.offset += start * l.strides[dim];
         l.shape[dim] = len;
@@ -97,10 +143,9 @@ impl Tensor {
         if self.shape() == shape {
             return self.clone();
         }
-        let l = self
-            .layout()
-            .broadcast_to(shape)
-            .unwrap_or_else(|| panic!("expand: {:?} cannot broadcast to {:?}", self.shape(), shape));
+        let l = self.layout().broadcast_to(shape).unwrap_or_else(|| {
+            panic!("expand: {:?} cannot broadcast to {:?}", self.shape(), shape)
+        });
         self.view(l, || Op::Expand(self.clone()))
     }
     pub fn broadcast_as(&self, shape: &[usize]) -> Tensor {
@@ -110,7 +155,10 @@ impl Tensor {
     pub fn split(&self, size: usize, dim: usize) -> Vec<Tensor> {
         assert!(size > 0, "split: size must be positive");
         let n = self.shape()[dim];
-        (0..n).step_by(size).map(|s| self.narrow(dim, s, size.min(n - s))).collect()
+        (0..n)
+            .step_by(size)
+            .map(|s| self.narrow(dim, s, size.min(n - s)))
+            .collect()
     }
     /// `chunks` pieces along `dim` as PyTorch's `chunk` (views).
     pub fn chunk(&self, chunks: usize, dim: usize) -> Vec<Tensor> {
@@ -122,7 +170,11 @@ impl Tensor {
         if self.is_contiguous() {
             return self.clone();
         }
-        let storage = with_dtype!(self.dtype(), T, T::wrap(gather(T::slice(&self.storage()), self.layout())));
+        let storage = with_dtype!(
+            self.dtype(),
+            T,
+            T::wrap(gather(T::slice(&self.storage()), self.layout()))
+        );
         Tensor::from_result(storage, self.shape(), &[self], || Op::Copy(self.clone()))
     }
     /// Converts to another dtype (differentiable).
@@ -131,35 +183,60 @@ impl Tensor {
             return self.clone();
         }
         let v = self.to_vec_f64();
-        let storage = with_dtype!(dtype, T, T::wrap(v.iter().map(|&x| T::from_f64(x)).collect()));
+        let storage = with_dtype!(
+            dtype,
+            T,
+            T::wrap(v.iter().map(|&x| T::from_f64(x)).collect())
+        );
         Tensor::from_result(storage, self.shape(), &[self], || Op::Cast(self.clone()))
     }
     /// Rows `indices` along `dim` (a copy).
     pub fn index_select(&self, dim: usize, indices: &[usize]) -> Tensor {
         let n = self.shape()[dim];
         for &i in indices {
-            assert!(i < n, "index_select: index {i} out of range for dim {dim} of size {n}");
+            assert!(
+                i < n,
+                "index_select: index {i} out of range for dim {dim} of size {n}"
+            );
         }
-        let parts: Vec<Tensor> = crate::no_grad(|| indices.iter().map(|&i| self.narrow(dim, i, 1)).collect());
+        let parts: Vec<Tensor> =
+            crate::no_grad(|| indices.iter().map(|&i| self.narrow(dim, i, 1)).collect());
         let out = crate::no_grad(|| Tensor::cat(&parts, dim));
         let mut shape = self.shape().to_vec();
         shape[dim] = indices.len();
         let storage = (*out.storage()).clone();
         let idx = Arc::new(indices.to_vec());
-        Tensor::from_result(storage, &shape, &[self], || Op::IndexSelect(self.clone(), dim, idx))
+        Tensor::from_result(storage, &shape, &[self], || {
+            Op::IndexSelect(self.clone(), dim, idx)
+        })
     }
     /// Concatenates along `dim`; shapes must agree elsewhere.
     pub fn cat(ts: &[Tensor], dim: usize) -> Tensor {
         assert!(!ts.is_empty(), "cat of no tensors");
         let first = &ts[0];
         let mut shape = first.shape().to_vec();
-        assert!(dim < shape.len(), "cat: dim {dim} out of range for {:?}", shape);
+        assert!(
+            dim < shape.len(),
+            "cat: dim {dim} out of range for {:?}",
+            shape
+        );
         shape[dim] = 0;
         for t in ts {
             assert_eq!(t.dtype(), first.dtype(), "cat: dtype mismatch");
-            assert_eq!(t.rank(), first.rank(), "cat: rank mismatch {:?} vs {:?}", t.shape(), first.shape());
+            assert_eq!(
+                t.rank(),
+                first.rank(),
+                "cat: rank mismatch {:?} vs {:?}",
+                t.shape(),
+                first.shape()
+            );
             for d in 0..t.rank() {
-                assert!(d == dim || t.shape()[d] == first.shape()[d], "cat: {:?} vs {:?} along dim {dim}", t.shape(), first.shape());
+                assert!(
+                    d == dim || t.shape()[d] == first.shape()[d],
+                    "cat: {:?} vs {:?} along dim {dim}",
+                    t.shape(),
+                    first.shape()
+                );
             }
             shape[dim] += t.shape()[dim];
         }
@@ -189,20 +266,30 @@ impl Tensor {
 /// Copies the elements of view `src` into view `dst` (same shape).
 pub(crate) fn copy_into<T: Float>(src: &[T], ls: &Layout, dst: &mut [T], ld: &Layout) {
     debug_assert_eq!(ls.shape, ld.shape);
-    walk(&ls.shape, &[&ls.strides, &ld.strides], &[ls.offset, ld.offset], |o, n, s| {
-        for i in 0..n {
-            dst[o[1] + i * s[1]] = src[o[0] + i * s[0]];
-        }
-    });
+    walk(
+        &ls.shape,
+        &[&ls.strides, &ld.strides],
+        &[ls.offset, ld.offset],
+        |o, n, s| {
+            for i in 0..n {
+                dst[o[1] + i * s[1]] = src[o[0] + i * s[0]];
+            }
+        },
+    );
 }
 
 /// Adds the elements of view `src` into view `dst`.
 pub(crate) fn add_into<T: Float>(src: &[T], ls: &Layout, dst: &mut [T], ld: &Layout) {
-    walk(&ls.shape, &[&ls.strides, &ld.strides], &[ls.offset, ld.offset], |o, n, s| {
-        for i in 0..n {
-            dst[o[1] + i * s[1]] += src[o[0] + i * s[0]];
-        }
-    });
+    walk(
+        &ls.shape,
+        &[&ls.strides, &ld.strides],
+        &[ls.offset, ld.offset],
+        |o, n, s| {
+            for i in 0..n {
+                dst[o[1] + i * s[1]] += src[o[0] + i * s[0]];
+            }
+        },
+    );
 }
 
 pub(crate) fn narrow_backward(g: &Tensor, in_shape: &[usize], dim: usize, start: usize) -> Tensor {
@@ -217,7 +304,12 @@ pub(crate) fn narrow_backward(g: &Tensor, in_shape: &[usize], dim: usize, start:
     Tensor::new_contig(storage, in_shape)
 }
 
-pub(crate) fn index_select_backward(g: &Tensor, in_shape: &[usize], dim: usize, idx: &[usize]) -> Tensor {
+pub(crate) fn index_select_backward(
+    g: &Tensor,
+    in_shape: &[usize],
+    dim: usize,
+    idx: &[usize],
+) -> Tensor {
     let storage = with_dtype!(g.dtype(), T, {
         let mut out = vec![T::ZERO; in_shape.iter().product()];
         let full = Layout::contiguous(in_shape);

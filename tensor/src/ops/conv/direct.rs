@@ -30,9 +30,9 @@ pub(crate) const MAX_OG: usize = 16;
 /// A group's input, zero-padded and split by column stride phase.
 struct Phased<T> {
     buf: Vec<T>,
-    rows: usize,  // padded rows
+    rows: usize,   // padded rows
     phases: usize, // = stride w
-    width: usize, // per phase, with LANES of slack
+    width: usize,  // per phase, with LANES of slack
 }
 
 impl<T: Float> Phased<T> {
@@ -41,7 +41,12 @@ impl<T: Float> Phased<T> {
         let wp = geo.w + 2 * geo.p.padding.1;
         let phases = geo.p.stride.1;
         let width = wp.div_ceil(phases) + LANES;
-        Phased { buf: vec![T::ZERO; geo.cg * rows * phases * width], rows, phases, width }
+        Phased {
+            buf: vec![T::ZERO; geo.cg * rows * phases * width],
+            rows,
+            phases,
+            width,
+        }
     }
     #[inline(always)]
     fn at(&self, ci: usize, row: usize, q: usize) -> usize {
@@ -81,7 +86,10 @@ impl<T: Float> Phased<T> {
                     let first = (q + s - pw % s) % s;
                     let j0 = (first + pw) / s;
                     let dst = &mut self.buf[base + q * self.width + j0..];
-                    for (d, &v) in dst.iter_mut().zip(src[first.min(src.len())..].iter().step_by(s)) {
+                    for (d, &v) in dst
+                        .iter_mut()
+                        .zip(src[first.min(src.len())..].iter().step_by(s))
+                    {
                         *d = v;
                     }
                 }
@@ -121,7 +129,9 @@ fn tap(k: usize, d: usize, s: usize) -> (usize, usize) {
 
 #[inline(always)]
 fn lanes<T: Float>(s: &[T], at: usize) -> &[T; LANES] {
-    s[at..at + LANES].try_into().expect("slack covers a full tile")
+    s[at..at + LANES]
+        .try_into()
+        .expect("slack covers a full tile")
 }
 
 /// Forward of one (image, group): `x` is cg x h x w, `out` og x ho x wo.
@@ -224,7 +234,8 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &m
     let mut ph = Phased::zeros(geo);
     let (taps, step) = (ph.taps(geo), ph.row_step(geo));
     for n in 0..geo.n {
-        let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
+        let xg =
+            &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
         ph.load(xg, geo);
         let gyg = &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane];
         for oy in 0..geo.ho {
@@ -293,11 +304,13 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let k = geo.k();
     let mut out = vec![T::ZERO; geo.n * geo.o * plane];
-    out.par_chunks_mut(geo.og * plane).enumerate().for_each(|(ng, o)| {
-        let (n, g) = (ng / geo.g, ng % geo.g);
-        let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
-        forward_one(xg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, o);
-    });
+    out.par_chunks_mut(geo.og * plane)
+        .enumerate()
+        .for_each(|(ng, o)| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
+            forward_one(xg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, o);
+        });
     out
 }
 
@@ -305,17 +318,21 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let k = geo.k();
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
-    gx.par_chunks_mut(geo.cg * hw).enumerate().for_each(|(ng, d)| {
-        let (n, g) = (ng / geo.g, ng % geo.g);
-        let gyg = &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
-        backward_input_one(gyg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, d);
-    });
+    gx.par_chunks_mut(geo.cg * hw)
+        .enumerate()
+        .for_each(|(ng, d)| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            let gyg = &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
+            backward_input_one(gyg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, d);
+        });
     gx
 }
 
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let k = geo.k();
     let mut gw = vec![T::ZERO; geo.o * k];
-    gw.par_chunks_mut(geo.og * k).enumerate().for_each(|(g, d)| backward_weight_one(gy, x, geo, g, d));
+    gw.par_chunks_mut(geo.og * k)
+        .enumerate()
+        .for_each(|(g, d)| backward_weight_one(gy, x, geo, g, d));
     gw
 }

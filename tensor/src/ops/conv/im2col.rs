@@ -20,7 +20,11 @@ fn tile_rows(geo: &Geom) -> usize {
 pub(crate) fn valid_range(off: isize, s: usize, w: usize, wo: usize) -> (usize, usize) {
     let s = s as isize;
     let lo = if off < 0 { ((-off) + s - 1) / s } else { 0 };
-    let hi = if (w as isize) - off <= 0 { 0 } else { (((w as isize) - off + s - 1) / s).min(wo as isize) };
+    let hi = if (w as isize) - off <= 0 {
+        0
+    } else {
+        (((w as isize) - off + s - 1) / s).min(wo as isize)
+    };
     let lo = lo.min(wo as isize);
     (lo as usize, hi.max(lo) as usize)
 }
@@ -109,9 +113,14 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
             let pt = (oy1 - oy0) * geo.wo;
-            let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
+            let xg = &x
+                [(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
             let wm = mat_ref(w, g * og * k, og, k, k, 1);
-            let par = if seq { faer::Par::Seq } else { par_for(og * k * pt) };
+            let par = if seq {
+                faer::Par::Seq
+            } else {
+                par_for(og * k * pt)
+            };
             let mut out = vec![T::ZERO; og * pt];
             if geo.is_pointwise() {
                 let xm = mat_ref(xg, oy0 * geo.wo, cg, pt, geo.h * geo.w, 1);
@@ -119,22 +128,33 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             } else {
                 col.resize(k * pt, T::ZERO);
                 im2col(xg, geo, oy0, oy1, col);
-                gemm(&mut out, og, pt, wm, mat_ref(col, 0, k, pt, pt, 1), false, par);
+                gemm(
+                    &mut out,
+                    og,
+                    pt,
+                    wm,
+                    mat_ref(col, 0, k, pt, pt, 1),
+                    false,
+                    par,
+                );
             }
             out
         })
         .collect();
     let mut out = vec![T::ZERO; geo.n * geo.o * p];
-    out.par_chunks_mut(og * p).enumerate().for_each(|(ng, dst)| {
-        for t in 0..tiles {
-            let src = &tile_out[ng * tiles + t];
-            let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
-            let pt = (oy1 - oy0) * geo.wo;
-            for r in 0..og {
-                dst[r * p + oy0 * geo.wo..r * p + oy0 * geo.wo + pt].copy_from_slice(&src[r * pt..(r + 1) * pt]);
+    out.par_chunks_mut(og * p)
+        .enumerate()
+        .for_each(|(ng, dst)| {
+            for t in 0..tiles {
+                let src = &tile_out[ng * tiles + t];
+                let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
+                let pt = (oy1 - oy0) * geo.wo;
+                for r in 0..og {
+                    dst[r * p + oy0 * geo.wo..r * p + oy0 * geo.wo + pt]
+                        .copy_from_slice(&src[r * pt..(r + 1) * pt]);
+                }
             }
-        }
-    });
+        });
     out
 }
 
@@ -146,7 +166,11 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
     // (image, tile) pairs of one group, split into fixed ranges so the sum
     // order, and so the result, depends only on the thread count
     let items = geo.n * tiles;
-    let splits = if geo.g >= threads { 1 } else { threads.min(items).max(1) };
+    let splits = if geo.g >= threads {
+        1
+    } else {
+        threads.min(items).max(1)
+    };
     let per = items.div_ceil(splits);
     let seq = geo.g * splits >= threads;
     let partials: Vec<Vec<T>> = (0..geo.g * splits)
@@ -160,15 +184,28 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                 let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
                 let pt = (oy1 - oy0) * geo.wo;
                 let gm = mat_ref(gy, (n * geo.o + g * og) * p + oy0 * geo.wo, og, pt, p, 1);
-                let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
-                let par = if seq { faer::Par::Seq } else { par_for(og * k * pt) };
+                let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w
+                    ..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
+                let par = if seq {
+                    faer::Par::Seq
+                } else {
+                    par_for(og * k * pt)
+                };
                 if geo.is_pointwise() {
                     let xt = mat_ref(xg, oy0 * geo.wo, pt, cg, 1, geo.h * geo.w);
                     gemm(&mut acc, og, k, gm, xt, true, par);
                 } else {
                     col.resize(k * pt, T::ZERO);
                     im2col(xg, geo, oy0, oy1, &mut col);
-                    gemm(&mut acc, og, k, gm, mat_ref(&col, 0, pt, k, 1, pt), true, par);
+                    gemm(
+                        &mut acc,
+                        og,
+                        k,
+                        gm,
+                        mat_ref(&col, 0, pt, k, 1, pt),
+                        true,
+                        par,
+                    );
                 }
             }
             acc
@@ -193,24 +230,42 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     let jobs = geo.n * geo.g;
     let seq = jobs >= 2 * rayon::current_num_threads();
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
-    gx.par_chunks_mut(cg * hw).enumerate().for_each(|(ng, dst)| {
-        let (n, g) = (ng / geo.g, ng % geo.g);
-        let wt = mat_ref(w, g * og * k, k, og, 1, k);
-        let gbase = (n * geo.o + g * og) * p;
-        if geo.is_pointwise() {
-            let par = if seq { faer::Par::Seq } else { par_for(og * k * p) };
-            gemm(dst, cg, p, wt, mat_ref(gy, gbase, og, p, p, 1), false, par);
-            return;
-        }
-        let mut col = Vec::new();
-        for t in 0..tiles {
-            let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
-            let pt = (oy1 - oy0) * geo.wo;
-            let par = if seq { faer::Par::Seq } else { par_for(og * k * pt) };
-            col.resize(k * pt, T::ZERO);
-            gemm(&mut col, k, pt, wt, mat_ref(gy, gbase + oy0 * geo.wo, og, pt, p, 1), false, par);
-            col2im(&col, geo, oy0, oy1, dst);
-        }
-    });
+    gx.par_chunks_mut(cg * hw)
+        .enumerate()
+        .for_each(|(ng, dst)| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            let wt = mat_ref(w, g * og * k, k, og, 1, k);
+            let gbase = (n * geo.o + g * og) * p;
+            if geo.is_pointwise() {
+                let par = if seq {
+                    faer::Par::Seq
+                } else {
+                    par_for(og * k * p)
+                };
+                gemm(dst, cg, p, wt, mat_ref(gy, gbase, og, p, p, 1), false, par);
+                return;
+            }
+            let mut col = Vec::new();
+            for t in 0..tiles {
+                let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
+                let pt = (oy1 - oy0) * geo.wo;
+                let par = if seq {
+                    faer::Par::Seq
+                } else {
+                    par_for(og * k * pt)
+                };
+                col.resize(k * pt, T::ZERO);
+                gemm(
+                    &mut col,
+                    k,
+                    pt,
+                    wt,
+                    mat_ref(gy, gbase + oy0 * geo.wo, og, pt, p, 1),
+                    false,
+                    par,
+                );
+                col2im(&col, geo, oy0, oy1, dst);
+            }
+        });
     gx
 }

@@ -11,7 +11,7 @@ mod im2col;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
-use crate::{with_dtype, Tensor};
+use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Conv2dParams {
@@ -23,14 +23,24 @@ pub struct Conv2dParams {
 
 impl Default for Conv2dParams {
     fn default() -> Self {
-        Conv2dParams { stride: (1, 1), padding: (0, 0), dilation: (1, 1), groups: 1 }
+        Conv2dParams {
+            stride: (1, 1),
+            padding: (0, 0),
+            dilation: (1, 1),
+            groups: 1,
+        }
     }
 }
 
 impl Conv2dParams {
     /// Square stride, padding and dilation.
     pub fn new(stride: usize, padding: usize, dilation: usize, groups: usize) -> Self {
-        Conv2dParams { stride: (stride, stride), padding: (padding, padding), dilation: (dilation, dilation), groups }
+        Conv2dParams {
+            stride: (stride, stride),
+            padding: (padding, padding),
+            dilation: (dilation, dilation),
+            groups,
+        }
     }
 }
 
@@ -60,9 +70,21 @@ impl Geom {
         let (n, c, h, wd) = (x[0], x[1], x[2], x[3]);
         let (o, cg, kh, kw) = (w[0], w[1], w[2], w[3]);
         let g = p.groups;
-        assert!(g >= 1 && c % g == 0 && o % g == 0, "conv2d: groups {g} must divide in channels {c} and out channels {o}");
-        assert_eq!(cg, c / g, "conv2d: weight {w:?} expects {} input channels per group, input {x:?} has {} with groups {g}", cg, c / g);
-        assert!(p.stride.0 > 0 && p.stride.1 > 0 && p.dilation.0 > 0 && p.dilation.1 > 0, "conv2d: stride and dilation must be positive");
+        assert!(
+            g >= 1 && c % g == 0 && o % g == 0,
+            "conv2d: groups {g} must divide in channels {c} and out channels {o}"
+        );
+        assert_eq!(
+            cg,
+            c / g,
+            "conv2d: weight {w:?} expects {} input channels per group, input {x:?} has {} with groups {g}",
+            cg,
+            c / g
+        );
+        assert!(
+            p.stride.0 > 0 && p.stride.1 > 0 && p.dilation.0 > 0 && p.dilation.1 > 0,
+            "conv2d: stride and dilation must be positive"
+        );
         let span_h = p.dilation.0 * (kh - 1) + 1;
         let span_w = p.dilation.1 * (kw - 1) + 1;
         assert!(
@@ -73,7 +95,21 @@ impl Geom {
         );
         let ho = (h + 2 * p.padding.0 - span_h) / p.stride.0 + 1;
         let wo = (wd + 2 * p.padding.1 - span_w) / p.stride.1 + 1;
-        Geom { n, c, h, w: wd, o, kh, kw, ho, wo, g, cg, og: o / g, p }
+        Geom {
+            n,
+            c,
+            h,
+            w: wd,
+            o,
+            kh,
+            kw,
+            ho,
+            wo,
+            g,
+            cg,
+            og: o / g,
+            p,
+        }
     }
     pub fn k(&self) -> usize {
         self.cg * self.kh * self.kw
@@ -98,11 +134,23 @@ impl Tensor {
         assert_eq!(self.dtype(), w.dtype(), "conv2d: dtype mismatch");
         let geo = Geom::new(self.shape(), w.shape(), p);
         if let Some(b) = b {
-            assert_eq!(b.shape(), &[geo.o], "conv2d: bias shape {:?}, expected [{}]", b.shape(), geo.o);
+            assert_eq!(
+                b.shape(),
+                &[geo.o],
+                "conv2d: bias shape {:?}, expected [{}]",
+                b.shape(),
+                geo.o
+            );
         }
         let storage = with_dtype!(self.dtype(), T, {
             let mut out = self.with_contig(|xs: &[T]| {
-                w.with_contig(|ws: &[T]| if geo.use_direct() { direct::forward(xs, ws, &geo) } else { im2col::forward(xs, ws, &geo) })
+                w.with_contig(|ws: &[T]| {
+                    if geo.use_direct() {
+                        direct::forward(xs, ws, &geo)
+                    } else {
+                        im2col::forward(xs, ws, &geo)
+                    }
+                })
             });
             if let Some(b) = b {
                 add_bias(&mut out, &b.to_vec::<T>(), geo.ho * geo.wo);
@@ -111,11 +159,13 @@ impl Tensor {
         });
         let mut inputs = vec![self, w];
         inputs.extend(b);
-        Tensor::from_result(storage, &[geo.n, geo.o, geo.ho, geo.wo], &inputs, || Op::Conv2d {
-            x: self.clone(),
-            w: w.clone(),
-            b: b.cloned(),
-            p,
+        Tensor::from_result(storage, &[geo.n, geo.o, geo.ho, geo.wo], &inputs, || {
+            Op::Conv2d {
+                x: self.clone(),
+                w: w.clone(),
+                b: b.cloned(),
+                p,
+            }
         })
     }
 }
@@ -130,16 +180,28 @@ fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
 }
 
 /// Gradients of `conv2d` to input, weight and (when `has_bias`) bias for output gradient `g`.
-pub fn conv2d_backward(x: &Tensor, w: &Tensor, has_bias: bool, p: &Conv2dParams, g: &Tensor) -> (Tensor, Tensor, Option<Tensor>) {
+pub fn conv2d_backward(
+    x: &Tensor,
+    w: &Tensor,
+    has_bias: bool,
+    p: &Conv2dParams,
+    g: &Tensor,
+) -> (Tensor, Tensor, Option<Tensor>) {
     let geo = Geom::new(x.shape(), w.shape(), *p);
     let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
         let gs = g.to_vec::<T>();
         let (gx, gw) = x.with_contig(|xs: &[T]| {
             w.with_contig(|ws: &[T]| {
                 if geo.use_direct() {
-                    (direct::backward_input(&gs, ws, &geo), direct::backward_weight(&gs, xs, &geo))
+                    (
+                        direct::backward_input(&gs, ws, &geo),
+                        direct::backward_weight(&gs, xs, &geo),
+                    )
                 } else {
-                    (im2col::backward_input(&gs, ws, &geo), im2col::backward_weight(&gs, xs, &geo))
+                    (
+                        im2col::backward_input(&gs, ws, &geo),
+                        im2col::backward_weight(&gs, xs, &geo),
+                    )
                 }
             })
         });
