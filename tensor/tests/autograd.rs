@@ -182,19 +182,43 @@ fn results_are_deterministic_for_a_thread_count() {
         let x = Tensor::randn(&[2, 64, 20, 20], DType::F32, 1).requires_grad_(true);
         let w = Tensor::randn(&[64, 2, 3, 3], DType::F32, 2).requires_grad_(true);
         let w2 = Tensor::randn(&[32, 64, 3, 3], DType::F32, 3).requires_grad_(true);
-        let y = x.conv2d(&w, None, tensor::Conv2dParams::new(1, 1, 1, 32)).group_norm(8, None, None, 1e-5).relu();
+        let y = x
+            .conv2d(&w, None, tensor::Conv2dParams::new(1, 1, 1, 32))
+            .group_norm(8, None, None, 1e-5)
+            .relu();
         let z = y.conv2d(&w2, None, tensor::Conv2dParams::new(2, 1, 1, 1));
         let m = z.flatten(1, 3).matmul(&z.flatten(1, 3).t());
-        let loss = m.sqr().mean_all().add(&z.batch_norm(None, None, None, None, tensor::BatchNormParams { training: true, ..Default::default() }).sum_all());
+        let loss = m.sqr().mean_all().add(
+            &z.batch_norm(
+                None,
+                None,
+                None,
+                None,
+                tensor::BatchNormParams {
+                    training: true,
+                    ..Default::default()
+                },
+            )
+            .sum_all(),
+        );
         loss.backward();
         let mut bits: Vec<u32> = vec![loss.to_vec::<f32>()[0].to_bits()];
         for t in [&x, &w, &w2] {
-            bits.extend(t.grad().unwrap().to_vec::<f32>().iter().map(|v| v.to_bits()));
+            bits.extend(
+                t.grad()
+                    .unwrap()
+                    .to_vec::<f32>()
+                    .iter()
+                    .map(|v| v.to_bits()),
+            );
         }
         bits
     };
     for threads in [1, 2, 3] {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         let a = pool.install(run);
         let b = pool.install(run);
         assert!(a == b, "two runs on {threads} threads differ");
