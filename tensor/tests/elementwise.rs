@@ -1,6 +1,8 @@
 //! Unary and broadcasting binary ops: forward against scalar f64 formulas,
 //! backward against finite differences, on strided inputs too.
 
+mod common;
+
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{DType, Tensor};
@@ -72,7 +74,7 @@ fn unaries() -> Vec<Unary> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(24))]
+    #![proptest_config(common::config(24))]
 
     #[test]
     fn unary_forward_and_grad(shape in shape_strategy(), seed in 0u64..1000, strided in any::<bool>()) {
@@ -121,7 +123,8 @@ proptest! {
             assert_close(&y.to_vec_f64(), &want, 1e-12, 1e-12).map_err(|e| TestCaseError::fail(format!("{name}: {e}")))?;
             check_gradients(|xs| f(&maybe_strided(&xs[0], strided), &maybe_strided(&xs[1].expand(xs[0].shape()), strided)), &[a.clone(), b.clone()], Tolerance::default())
                 .map_err(|e| TestCaseError::fail(format!("{name} (expanded): {e}")))?;
-            check_gradients(|xs| f(&xs[1], &xs[0]), &[a.clone(), b.clone()], Tolerance::default())
+            // (a squared + 0.5 as the divisor, away from 0)
+            check_gradients(|xs| f(&xs[1], &xs[0].sqr().add_scalar(0.5)), &[a.clone(), b.clone()], Tolerance::default())
                 .map_err(|e| TestCaseError::fail(format!("{name} (b op a): {e}")))?;
         }
     }

@@ -1,6 +1,8 @@
 //! Matrix products: every transposition case and broadcast batches, against
 //! a naive triple loop, with gradients.
 
+mod common;
+
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{DType, Tensor};
@@ -18,7 +20,7 @@ fn naive(a: &[f64], b: &[f64], m: usize, k: usize, n: usize) -> Vec<f64> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(32))]
+    #![proptest_config(common::config(32))]
 
     #[test]
     fn all_transposition_cases(m in 1usize..9, k in 1usize..9, n in 1usize..9, ta in any::<bool>(), tb in any::<bool>(), seed in 0u64..1000) {

@@ -1,6 +1,8 @@
 //! batch_norm, group_norm, softmax/log_softmax and the losses: forward
 //! against naive loops (f32 and f64), gradients by finite differences.
 
+mod common;
+
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{BatchNormParams, DType, Tensor};
@@ -26,7 +28,7 @@ fn channel_stats(x: &[f64], n: usize, c: usize, s: usize) -> Vec<(f64, f64, f64)
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(32))]
+    #![proptest_config(common::config(32))]
 
     #[test]
     fn batch_norm_train_and_eval(n in 1usize..4, c in 1usize..4, spatial in prop::collection::vec(1usize..4, 0..3), affine in any::<bool>(), seed in 0u64..1000) {

@@ -1,6 +1,8 @@
 //! Pooling and upsampling against naive PyTorch-rule loops (f32 and f64),
 //! with gradients, over random kernels, strides, paddings and ceil_mode.
 
+mod common;
+
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random, random_distinct};
 use tensor::ops::pool::pool_out_size;
@@ -109,7 +111,7 @@ fn naive_avg(
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(48))]
+    #![proptest_config(common::config(48))]
 
     #[test]
     fn max_pool((p, h, w) in params(), n in 1usize..3, c in 1usize..3, seed in 0u64..1000) {
@@ -117,8 +119,9 @@ proptest! {
         let want = naive_max(&x.to_vec_f64(), n * c, h, w, &p);
         assert_close(&x.max_pool2d(p).to_vec_f64(), &want, 0.0, 0.0).map_err(TestCaseError::fail)?;
         assert_close(&x.to_dtype(DType::F32).max_pool2d(p).to_vec_f64(), &want, 1e-6, 1e-6).map_err(TestCaseError::fail)?;
-        check_gradients(|t| t[0].max_pool2d(p), std::slice::from_ref(&x), Tolerance::default()).map_err(TestCaseError::fail)?;
-        check_gradients(|t| t[0].permute(&[0, 1, 3, 2]).max_pool2d(p), std::slice::from_ref(&random_distinct(&[n, c, w, h], seed, 0.01)), Tolerance::default()).map_err(TestCaseError::fail)?;
+        // windows that see only padding give -inf; clamp so finite differences stay finite
+        check_gradients(|t| t[0].max_pool2d(p).clamp(-1e3, 1e3), std::slice::from_ref(&x), Tolerance::default()).map_err(TestCaseError::fail)?;
+        check_gradients(|t| t[0].permute(&[0, 1, 3, 2]).max_pool2d(p).clamp(-1e3, 1e3), std::slice::from_ref(&random_distinct(&[n, c, w, h], seed, 0.01)), Tolerance::default()).map_err(TestCaseError::fail)?;
     }
 
     #[test]

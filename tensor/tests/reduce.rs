@@ -1,6 +1,8 @@
 //! Reductions over random dim sets: forward against naive loops, gradients
 //! against finite differences.
 
+mod common;
+
 use proptest::prelude::*;
 use tensor::Tensor;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random, random_distinct};
@@ -45,7 +47,7 @@ fn case() -> impl Strategy<Value = (Vec<usize>, Vec<usize>, bool, u64)> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(32))]
+    #![proptest_config(common::config(32))]
 
     #[test]
     fn sum_mean_var_logsumexp((shape, dims, keepdim, seed) in case()) {

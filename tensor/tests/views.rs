@@ -1,6 +1,8 @@
 //! View and copy ops: values against index arithmetic, storage sharing,
 //! and gradients through every view.
 
+mod common;
+
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, check_gradients, random};
 use tensor::{DType, Tensor};
@@ -78,7 +80,7 @@ fn view_values() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(24))]
+    #![proptest_config(common::config(24))]
 
     #[test]
     fn view_gradients(a in 1usize..4, b in 1usize..4, c in 2usize..5, seed in 0u64..1000) {
