@@ -36,6 +36,7 @@ struct Phased<T> {
 }
 
 impl<T: Float> Phased<T> {
+    #[inline(always)]
     fn zeros(geo: &Geom) -> Self {
         let rows = geo.h + 2 * geo.p.padding.0;
         let wp = geo.w + 2 * geo.p.padding.1;
@@ -70,6 +71,7 @@ impl<T: Float> Phased<T> {
         geo.p.stride.0 * self.phases * self.width
     }
     /// Fills from `x` (cg x h x w).
+    #[inline(always)]
     fn load(&mut self, x: &[T], geo: &Geom) {
         let (ph, pw, s) = (geo.p.padding.0, geo.p.padding.1, self.phases);
         for ci in 0..geo.cg {
@@ -78,6 +80,17 @@ impl<T: Float> Phased<T> {
                 let base = self.at(ci, iy + ph, 0);
                 if s == 1 {
                     self.buf[base + pw..base + pw + geo.w].copy_from_slice(src);
+                    continue;
+                }
+                if s == 2 && pw % 2 == 1 && geo.w % 2 == 0 {
+                    // the ResNeXt case (3x3, pad 1, stride 2): even input
+                    // columns go to phase 1, odd ones to phase 0, in order
+                    let (p0, p1) = (base + (pw + 1) / 2, base + self.width + pw / 2);
+                    let half = geo.w / 2;
+                    for (i, pair) in src.chunks_exact(2).enumerate().take(half) {
+                        self.buf[p1 + i] = pair[0];
+                        self.buf[p0 + i] = pair[1];
+                    }
                     continue;
                 }
                 // phase q holds padded columns q, q+s, ..: input columns from
@@ -97,6 +110,7 @@ impl<T: Float> Phased<T> {
         }
     }
     /// Reads the interior back into `x` (cg x h x w): the adjoint of `load`.
+    #[inline(always)]
     fn store(&self, x: &mut [T], geo: &Geom) {
         let (ph, pw, s) = (geo.p.padding.0, geo.p.padding.1, self.phases);
         for ci in 0..geo.cg {

@@ -8,6 +8,7 @@
 
 mod direct;
 mod im2col;
+mod shifted;
 
 use crate::backprop::Op;
 use crate::dtype::Float;
@@ -45,6 +46,13 @@ impl Conv2dParams {
 }
 
 /// Every size a convolution kernel needs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kernel {
+    Direct,
+    Shifted,
+    Im2col,
+}
+
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
     pub n: usize,
@@ -122,9 +130,15 @@ impl Geom {
     pub fn macs(&self) -> usize {
         self.n * self.o * self.ho * self.wo * self.k()
     }
-    /// The direct kernel wins when a group has few output channels.
-    fn use_direct(&self) -> bool {
-        self.g > 1 && self.og <= direct::MAX_OG
+    fn kernel(&self) -> Kernel {
+        if self.g > 1 && self.og <= direct::MAX_OG {
+            // a GEMM with M = og would waste the micro-kernel
+            Kernel::Direct
+        } else if self.p.stride == (1, 1) && !self.is_pointwise() {
+            Kernel::Shifted
+        } else {
+            Kernel::Im2col
+        }
     }
 }
 
@@ -144,12 +158,10 @@ impl Tensor {
         }
         let storage = with_dtype!(self.dtype(), T, {
             let mut out = self.with_contig(|xs: &[T]| {
-                w.with_contig(|ws: &[T]| {
-                    if geo.use_direct() {
-                        direct::forward(xs, ws, &geo)
-                    } else {
-                        im2col::forward(xs, ws, &geo)
-                    }
+                w.with_contig(|ws: &[T]| match geo.kernel() {
+                    Kernel::Direct => direct::forward(xs, ws, &geo),
+                    Kernel::Shifted => shifted::forward(xs, ws, &geo),
+                    Kernel::Im2col => im2col::forward(xs, ws, &geo),
                 })
             });
             if let Some(b) = b {
@@ -169,6 +181,9 @@ impl Tensor {
         })
     }
 }
+
+/// A gradient kernel: (output gradient, weight or input, geometry) -> gradient.
+type Bwd<T> = fn(&[T], &[T], &Geom) -> Vec<T>;
 
 fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
     use rayon::prelude::*;
@@ -192,17 +207,12 @@ pub fn conv2d_backward(
         let gs = g.to_vec::<T>();
         let (gx, gw) = x.with_contig(|xs: &[T]| {
             w.with_contig(|ws: &[T]| {
-                if geo.use_direct() {
-                    (
-                        direct::backward_input(&gs, ws, &geo),
-                        direct::backward_weight(&gs, xs, &geo),
-                    )
-                } else {
-                    (
-                        im2col::backward_input(&gs, ws, &geo),
-                        im2col::backward_weight(&gs, xs, &geo),
-                    )
-                }
+                let (bx, bw): (Bwd<T>, Bwd<T>) = match geo.kernel() {
+                    Kernel::Direct => (direct::backward_input, direct::backward_weight),
+                    Kernel::Shifted => (shifted::backward_input, shifted::backward_weight),
+                    Kernel::Im2col => (im2col::backward_input, im2col::backward_weight),
+                };
+                (bx(&gs, ws, &geo), bw(&gs, xs, &geo))
             })
         });
         let gb = has_bias.then(|| {
