@@ -82,10 +82,10 @@ impl<T: Float> Phased<T> {
                     self.buf[base + pw..base + pw + geo.w].copy_from_slice(src);
                     continue;
                 }
-                if s == 2 && pw % 2 == 1 && geo.w % 2 == 0 {
+                if s == 2 && !pw.is_multiple_of(2) && geo.w.is_multiple_of(2) {
                     // the ResNeXt case (3x3, pad 1, stride 2): even input
                     // columns go to phase 1, odd ones to phase 0, in order
-                    let (p0, p1) = (base + (pw + 1) / 2, base + self.width + pw / 2);
+                    let (p0, p1) = (base + pw.div_ceil(2), base + self.width + pw / 2);
                     let half = geo.w / 2;
                     for (i, pair) in src.chunks_exact(2).enumerate().take(half) {
                         self.buf[p1 + i] = pair[0];
