@@ -28,7 +28,7 @@ const OB: usize = 4;
 pub(crate) const MAX_OG: usize = 16;
 
 /// A group's input, zero-padded and split by column stride phase.
-struct Phased<T> {
+pub(crate) struct Phased<T> {
     buf: Vec<T>,
     rows: usize,   // padded rows
     phases: usize, // = stride w
@@ -121,6 +121,17 @@ impl<T: Float> Phased<T> {
                     dst.copy_from_slice(&self.buf[base + pw..base + pw + geo.w]);
                     continue;
                 }
+                if s == 2 && !pw.is_multiple_of(2) && geo.w.is_multiple_of(2) {
+                    // mirror of the stride-2 case of `load`
+                    let (p0, p1) = (base + pw.div_ceil(2), base + self.width + pw / 2);
+                    let half = geo.w / 2;
+                    let (e, o) = (&self.buf[p1..p1 + half], &self.buf[p0..p0 + half]);
+                    for ((pair, &a), &b) in dst.chunks_exact_mut(2).zip(e).zip(o) {
+                        pair[0] = a;
+                        pair[1] = b;
+                    }
+                    continue;
+                }
                 let (mut q, mut j) = (pw % s, pw / s);
                 for d in dst.iter_mut() {
                     *d = self.buf[base + q * self.width + j];
@@ -150,8 +161,7 @@ fn lanes<T: Float>(s: &[T], at: usize) -> &[T; LANES] {
 
 /// Forward of one (image, group): `x` is cg x h x w, `out` og x ho x wo.
 #[inline(always)]
-fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T]) {
-    let mut ph = Phased::zeros(geo);
+fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut Phased<T>) {
     ph.load(x, geo);
     let og = geo.og;
     let ntap = geo.k();
@@ -193,45 +203,77 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T]) {
     }
 }
 
-/// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w.
+/// Taps per block in the gradient kernels: independent accumulator chains.
+const TB: usize = 8;
+/// Weight-gradient register tile: output channels x taps.
+const WO: usize = 4;
+const WT: usize = 2;
+
+/// The output gradient of one (image, group) with rows padded to whole
+/// `LANES` tiles and channels to `ogp`, zeros elsewhere, so tiles read
+/// full vectors: `ogp x ho x wl`.
 #[inline(always)]
-fn backward_input_job<T: Float>(gy: &[T], w: &[T], geo: &Geom, gx: &mut [T]) {
-    let mut ph = Phased::zeros(geo);
+fn padded_gy<T: Float>(gy: &[T], geo: &Geom, ogp: usize) -> (Vec<T>, usize) {
+    let wl = geo.wo.div_ceil(LANES) * LANES;
+    let mut buf = vec![T::ZERO; ogp * geo.ho * wl];
+    for oc in 0..geo.og {
+        for oy in 0..geo.ho {
+            let s = (oc * geo.ho + oy) * geo.wo;
+            let d = (oc * geo.ho + oy) * wl;
+            buf[d..d + geo.wo].copy_from_slice(&gy[s..s + geo.wo]);
+        }
+    }
+    (buf, wl)
+}
+
+/// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w.
+/// For every output tile the gradients of all `og` channels sit in
+/// registers; blocks of `TB` taps accumulate independently (no FMA chain
+/// longer than `og`) and are added into the phase buffer.
+#[inline(always)]
+fn backward_input_job<T: Float>(gy: &[T], w: &[T], geo: &Geom, gx: &mut [T], ph: &mut Phased<T>) {
+    ph.buf.fill(T::ZERO);
     let og = geo.og;
     let ntap = geo.k();
-    // weights as [tap][oc]
-    let mut wt = vec![T::ZERO; ntap * MAX_OG];
+    let ntp = ntap.div_ceil(TB) * TB;
+    // weights as [tap][oc]; padding taps have zero weights and offset 0
+    let mut wt = vec![T::ZERO; ntp * MAX_OG];
     for oc in 0..og {
         for t in 0..ntap {
             wt[t * MAX_OG + oc] = w[oc * ntap + t];
         }
     }
-    let plane = geo.ho * geo.wo;
-    let (taps, step) = (ph.taps(geo), ph.row_step(geo));
+    let mut taps = ph.taps(geo);
+    taps.resize(ntp, 0);
+    let step = ph.row_step(geo);
+    let (gp, wl) = padded_gy(gy, geo, og);
     for oy in 0..geo.ho {
         for x0 in (0..geo.wo).step_by(LANES) {
-            let xb = LANES.min(geo.wo - x0);
             let mut g = [[T::ZERO; LANES]; MAX_OG];
             for (oc, gr) in g.iter_mut().enumerate().take(og) {
-                let o = oc * plane + oy * geo.wo + x0;
-                gr[..xb].copy_from_slice(&gy[o..o + xb]);
+                *gr = *lanes(&gp, (oc * geo.ho + oy) * wl + x0);
             }
             let base = oy * step + x0;
-            for (t, &tp) in taps.iter().enumerate() {
-                let wv = &wt[t * MAX_OG..(t + 1) * MAX_OG];
-                let mut acc = [T::ZERO; LANES];
-                for oc in 0..og {
-                    for l in 0..LANES {
-                        acc[l] = g[oc][l].mul_add(wv[oc], acc[l]);
+            for tb in (0..ntp).step_by(TB) {
+                let mut acc = [[T::ZERO; LANES]; TB];
+                for (oc, gr) in g.iter().enumerate().take(og) {
+                    for (b, a) in acc.iter_mut().enumerate() {
+                        let wv = wt[(tb + b) * MAX_OG + oc];
+                        for l in 0..LANES {
+                            a[l] = gr[l].mul_add(wv, a[l]);
+                        }
                     }
                 }
-                let at = base + tp;
-                let d: &mut [T; LANES] = (&mut ph.buf[at..at + LANES]).try_into().expect("slack");
-                let mut v = *d;
-                for l in 0..LANES {
-                    v[l] += acc[l];
+                for (b, a) in acc.iter().enumerate() {
+                    let at = base + taps[tb + b];
+                    let d: &mut [T; LANES] =
+                        (&mut ph.buf[at..at + LANES]).try_into().expect("slack");
+                    let mut v = *d;
+                    for l in 0..LANES {
+                        v[l] += a[l];
+                    }
+                    *d = v;
                 }
-                *d = v;
             }
         }
     }
@@ -239,46 +281,67 @@ fn backward_input_job<T: Float>(gy: &[T], w: &[T], geo: &Geom, gx: &mut [T]) {
 }
 
 /// Weight gradient of one group summed over the batch: `gw` og x cg x kh x kw.
+/// Register tiles of `WO` channels x `WT` taps reduce over all output
+/// positions before touching memory.
 #[inline(always)]
 fn backward_weight_job<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]) {
     let (cg, og) = (geo.cg, geo.og);
     let ntap = geo.k();
+    let (ogp, ntp) = (og.div_ceil(WO) * WO, ntap.div_ceil(WT) * WT);
     let plane = geo.ho * geo.wo;
-    let mut acc = vec![[T::ZERO; LANES]; og * ntap];
+    // lane sums per (oc, tap), padded
+    let mut acc = vec![[T::ZERO; LANES]; ogp * ntp];
     let mut ph = Phased::zeros(geo);
-    let (taps, step) = (ph.taps(geo), ph.row_step(geo));
+    let mut taps = ph.taps(geo);
+    taps.resize(ntp, 0);
+    let step = ph.row_step(geo);
     for n in 0..geo.n {
         let xg =
             &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
         ph.load(xg, geo);
-        let gyg = &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane];
-        for oy in 0..geo.ho {
-            for x0 in (0..geo.wo).step_by(LANES) {
-                let xb = LANES.min(geo.wo - x0);
-                let mut gv = [[T::ZERO; LANES]; MAX_OG];
-                for (oc, gr) in gv.iter_mut().enumerate().take(og) {
-                    let o = oc * plane + oy * geo.wo + x0;
-                    gr[..xb].copy_from_slice(&gyg[o..o + xb]);
-                }
-                let base = oy * step + x0;
-                for (t, &tp) in taps.iter().enumerate() {
-                    let s = lanes(&ph.buf, base + tp);
-                    for oc in 0..og {
-                        // through locals: LLVM cannot see that `acc` and
-                        // `ph.buf` do not alias and would not vectorise
-                        let (x, gl) = (*s, gv[oc]);
-                        let mut a = acc[oc * ntap + t];
-                        for l in 0..LANES {
-                            a[l] = x[l].mul_add(gl[l], a[l]);
+        let (gp, wl) = padded_gy(
+            &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane],
+            geo,
+            ogp,
+        );
+        for ob in (0..ogp).step_by(WO) {
+            for tb in (0..ntp).step_by(WT) {
+                let mut a = [[[T::ZERO; LANES]; WT]; WO];
+                for oy in 0..geo.ho {
+                    let base = oy * step;
+                    for x0 in (0..geo.wo).step_by(LANES) {
+                        let mut gv = [[T::ZERO; LANES]; WO];
+                        for (o, gr) in gv.iter_mut().enumerate() {
+                            *gr = *lanes(&gp, ((ob + o) * geo.ho + oy) * wl + x0);
                         }
-                        acc[oc * ntap + t] = a;
+                        let mut sv = [[T::ZERO; LANES]; WT];
+                        for (t, sr) in sv.iter_mut().enumerate() {
+                            *sr = *lanes(&ph.buf, base + taps[tb + t] + x0);
+                        }
+                        for o in 0..WO {
+                            for t in 0..WT {
+                                for l in 0..LANES {
+                                    a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
+                                }
+                            }
+                        }
+                    }
+                }
+                for o in 0..WO {
+                    for t in 0..WT {
+                        let e = &mut acc[(ob + o) * ntp + tb + t];
+                        for l in 0..LANES {
+                            e[l] += a[o][t][l];
+                        }
                     }
                 }
             }
         }
     }
-    for (d, a) in gw.iter_mut().zip(&acc) {
-        *d = T::from_f64(a.iter().map(|v| v.to_f64()).sum());
+    for oc in 0..og {
+        for t in 0..ntap {
+            gw[oc * ntap + t] = T::from_f64(acc[oc * ntp + t].iter().map(|v| v.to_f64()).sum());
+        }
     }
 }
 
@@ -310,21 +373,26 @@ macro_rules! dispatch {
         }
     };
 }
-dispatch!(forward_one, forward_job, (x: &[T], w: &[T], geo: &Geom, out: &mut [T]));
-dispatch!(backward_input_one, backward_input_job, (gy: &[T], w: &[T], geo: &Geom, gx: &mut [T]));
+dispatch!(forward_one, forward_job, (x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut Phased<T>));
+dispatch!(backward_input_one, backward_input_job, (gy: &[T], w: &[T], geo: &Geom, gx: &mut [T], ph: &mut Phased<T>));
 dispatch!(backward_weight_one, backward_weight_job, (gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]));
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let k = geo.k();
     let mut out = vec![T::ZERO; geo.n * geo.o * plane];
+    // one phase buffer per rayon task, reused across its jobs (the padding
+    // stays zero: loads write only the interior)
     out.par_chunks_mut(geo.og * plane)
         .enumerate()
-        .for_each(|(ng, o)| {
-            let (n, g) = (ng / geo.g, ng % geo.g);
-            let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
-            forward_one(xg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, o);
-        });
+        .for_each_init(
+            || Phased::zeros(geo),
+            |ph, (ng, o)| {
+                let (n, g) = (ng / geo.g, ng % geo.g);
+                let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
+                forward_one(xg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, o, ph);
+            },
+        );
     out
 }
 
@@ -332,13 +400,14 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let k = geo.k();
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
-    gx.par_chunks_mut(geo.cg * hw)
-        .enumerate()
-        .for_each(|(ng, d)| {
+    gx.par_chunks_mut(geo.cg * hw).enumerate().for_each_init(
+        || Phased::zeros(geo),
+        |ph, (ng, d)| {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let gyg = &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
-            backward_input_one(gyg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, d);
-        });
+            backward_input_one(gyg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, d, ph);
+        },
+    );
     gx
 }
 
