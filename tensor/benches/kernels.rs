@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use tensor::ops::conv::conv2d_backward;
+use tensor::ops::conv::{conv2d_backward, conv2d_backward_input, conv2d_backward_weight};
 use tensor::{Conv2dParams, DType, Tensor, no_grad};
 
 /// (name, input NCHW, weight OIHW, stride, padding, groups)
@@ -112,5 +112,13 @@ fn main() {
         row(&format!("{name} fwd"), fwd, gflop);
         let bwd = median_secs(reps, || drop(conv2d_backward(&x, &w, false, &prm, &gy)));
         row(&format!("{name} bwd dx+dw"), bwd, 2.0 * gflop);
+        let dx = median_secs(reps, || {
+            drop(conv2d_backward_input(x.shape(), &w, &prm, &gy))
+        });
+        row(&format!("{name} bwd dx"), dx, gflop);
+        let dw = median_secs(reps, || {
+            drop(conv2d_backward_weight(&x, w.shape(), &prm, &gy))
+        });
+        row(&format!("{name} bwd dw"), dw, gflop);
     }
 }

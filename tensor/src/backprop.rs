@@ -190,10 +190,15 @@ impl Op {
                 vec![Some(ga), Some(gb)]
             }
             Conv2d { x, w, b, p } => {
-                let (gx, gw, gb) = conv::conv2d_backward(x, w, b.is_some(), p, g);
-                let mut v = vec![Some(gx), Some(gw)];
-                if b.is_some() {
-                    v.push(gb);
+                // only the gradients that flow somewhere are computed
+                let mut v = vec![
+                    x.requires_grad()
+                        .then(|| conv::conv2d_backward_input(x.shape(), w, p, g)),
+                    w.requires_grad()
+                        .then(|| conv::conv2d_backward_weight(x, w.shape(), p, g)),
+                ];
+                if let Some(b) = b {
+                    v.push(b.requires_grad().then(|| conv::conv2d_backward_bias(g)));
                 }
                 v
             }

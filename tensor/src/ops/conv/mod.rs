@@ -72,7 +72,7 @@ pub(crate) struct Geom {
 }
 
 impl Geom {
-    fn new(x: &[usize], w: &[usize], p: Conv2dParams) -> Geom {
+    pub(crate) fn new(x: &[usize], w: &[usize], p: Conv2dParams) -> Geom {
         assert_eq!(x.len(), 4, "conv2d: input must be NCHW, got {x:?}");
         assert_eq!(w.len(), 4, "conv2d: weight must be OIHW, got {w:?}");
         let (n, c, h, wd) = (x[0], x[1], x[2], x[3]);
@@ -194,7 +194,53 @@ fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
     });
 }
 
-/// Gradients of `conv2d` to input, weight and (when `has_bias`) bias for output gradient `g`.
+fn kernels<T: Float>(geo: &Geom) -> (Bwd<T>, Bwd<T>) {
+    match geo.kernel() {
+        Kernel::Direct => (direct::backward_input, direct::backward_weight),
+        Kernel::Shifted => (shifted::backward_input, shifted::backward_weight),
+        Kernel::Im2col => (im2col::backward_input, im2col::backward_weight),
+    }
+}
+
+/// Gradient of `conv2d` with respect to its input (of shape `x_shape`).
+pub fn conv2d_backward_input(
+    x_shape: &[usize],
+    w: &Tensor,
+    p: &Conv2dParams,
+    g: &Tensor,
+) -> Tensor {
+    let geo = Geom::new(x_shape, w.shape(), *p);
+    let gx = with_dtype!(w.dtype(), T, {
+        g.with_contig(|gs: &[T]| {
+            w.with_contig(|ws: &[T]| T::wrap(kernels::<T>(&geo).0(gs, ws, &geo)))
+        })
+    });
+    Tensor::new_contig(gx, x_shape)
+}
+
+/// Gradient of `conv2d` with respect to its weight (of shape `w_shape`).
+pub fn conv2d_backward_weight(
+    x: &Tensor,
+    w_shape: &[usize],
+    p: &Conv2dParams,
+    g: &Tensor,
+) -> Tensor {
+    let geo = Geom::new(x.shape(), w_shape, *p);
+    let gw = with_dtype!(x.dtype(), T, {
+        g.with_contig(|gs: &[T]| {
+            x.with_contig(|xs: &[T]| T::wrap(kernels::<T>(&geo).1(gs, xs, &geo)))
+        })
+    });
+    Tensor::new_contig(gw, w_shape)
+}
+
+/// Gradient of `conv2d` with respect to its bias: the sum over N, H, W.
+pub fn conv2d_backward_bias(g: &Tensor) -> Tensor {
+    g.sum(&[0, 2, 3], false)
+}
+
+/// Gradients of `conv2d` to input, weight and (when `has_bias`) bias for
+/// output gradient `g`.
 pub fn conv2d_backward(
     x: &Tensor,
     w: &Tensor,
@@ -202,32 +248,9 @@ pub fn conv2d_backward(
     p: &Conv2dParams,
     g: &Tensor,
 ) -> (Tensor, Tensor, Option<Tensor>) {
-    let geo = Geom::new(x.shape(), w.shape(), *p);
-    let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
-        let gs = g.to_vec::<T>();
-        let (gx, gw) = x.with_contig(|xs: &[T]| {
-            w.with_contig(|ws: &[T]| {
-                let (bx, bw): (Bwd<T>, Bwd<T>) = match geo.kernel() {
-                    Kernel::Direct => (direct::backward_input, direct::backward_weight),
-                    Kernel::Shifted => (shifted::backward_input, shifted::backward_weight),
-                    Kernel::Im2col => (im2col::backward_input, im2col::backward_weight),
-                };
-                (bx(&gs, ws, &geo), bw(&gs, xs, &geo))
-            })
-        });
-        let gb = has_bias.then(|| {
-            let plane = geo.ho * geo.wo;
-            let mut acc = vec![0f64; geo.o];
-            for (i, c) in gs.chunks(plane).enumerate() {
-                acc[i % geo.o] += c.iter().map(|v| v.to_f64()).sum::<f64>();
-            }
-            T::wrap(acc.into_iter().map(T::from_f64).collect())
-        });
-        (T::wrap(gx), T::wrap(gw), gb)
-    });
     (
-        Tensor::new_contig(gx, x.shape()),
-        Tensor::new_contig(gw, w.shape()),
-        gb.map(|s| Tensor::new_contig(s, &[geo.o])),
+        conv2d_backward_input(x.shape(), w, p, g),
+        conv2d_backward_weight(x, w.shape(), p, g),
+        has_bias.then(|| conv2d_backward_bias(g)),
     )
 }

@@ -87,51 +87,132 @@ fn mode(geo: &Geom, work: usize) -> (bool, Par) {
     (seq, if seq { Par::Seq } else { par_for(work) })
 }
 
+/// Grid columns per tile: the tile's output (og x TILE) stays in cache
+/// while all kh*kw taps accumulate into it.
+const TILE: usize = 2048;
+
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let gr = Grid::new(geo);
     let (hw, plane_o) = (geo.h * geo.w, geo.ho * geo.wo);
-    let (seq, par) = mode(geo, geo.og * geo.cg * gr.pg);
-    let job = |ng: usize, dst: &mut [T]| {
-        let (n, g) = (ng / geo.g, ng % geo.g);
-        let xp = pad(
-            &gr,
-            &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw],
-            geo.cg,
-            geo,
-        );
-        let mut acc = vec![T::ZERO; geo.og * gr.pg];
-        let mut first = true;
-        for ky in 0..geo.kh {
-            for kx in 0..geo.kw {
-                let xs = mat_ref(&xp, gr.shift(geo, ky, kx), geo.cg, gr.pg, gr.plane, 1);
-                let d = mat_mut(&mut acc, 0, geo.og, gr.pg, gr.pg);
-                let a = if first { Accum::Replace } else { Accum::Add };
-                faer::linalg::matmul::matmul(d, a, w_tap(w, geo, g, ky, kx), xs, T::ONE, par);
-                first = false;
-            }
-        }
-        for oc in 0..geo.og {
-            for oy in 0..geo.ho {
-                let s = oc * gr.pg + oy * gr.wp;
-                dst[oc * plane_o + oy * geo.wo..oc * plane_o + (oy + 1) * geo.wo]
-                    .copy_from_slice(&acc[s..s + geo.wo]);
-            }
-        }
-    };
+    let tiles = gr.pg.div_ceil(TILE);
     let mut out = vec![T::ZERO; geo.n * geo.o * plane_o];
-    if seq {
-        out.par_chunks_mut(geo.og * plane_o)
-            .enumerate()
-            .for_each(|(ng, d)| job(ng, d));
-    } else {
-        out.chunks_mut(geo.og * plane_o)
-            .enumerate()
-            .for_each(|(ng, d)| job(ng, d));
-    }
+    // the padded input of every (image, group), then (job, tile) pairs in parallel
+    let padded: Vec<Vec<T>> = (0..geo.n * geo.g)
+        .into_par_iter()
+        .map(|ng| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            pad(
+                &gr,
+                &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw],
+                geo.cg,
+                geo,
+            )
+        })
+        .collect();
+    let results: Vec<Vec<T>> = (0..geo.n * geo.g * tiles)
+        .into_par_iter()
+        .map(|j| {
+            let (ng, t) = (j / tiles, j % tiles);
+            let g = ng % geo.g;
+            let (p0, p1) = (t * TILE, ((t + 1) * TILE).min(gr.pg));
+            let tl = p1 - p0;
+            let mut acc = vec![T::ZERO; geo.og * tl];
+            for ky in 0..geo.kh {
+                for kx in 0..geo.kw {
+                    let xs = mat_ref(
+                        &padded[ng],
+                        gr.shift(geo, ky, kx) + p0,
+                        geo.cg,
+                        tl,
+                        gr.plane,
+                        1,
+                    );
+                    let d = mat_mut(&mut acc, 0, geo.og, tl, tl);
+                    let a = if ky == 0 && kx == 0 {
+                        Accum::Replace
+                    } else {
+                        Accum::Add
+                    };
+                    faer::linalg::matmul::matmul(
+                        d,
+                        a,
+                        w_tap(w, geo, g, ky, kx),
+                        xs,
+                        T::ONE,
+                        Par::Seq,
+                    );
+                }
+            }
+            acc
+        })
+        .collect();
+    // compact the grid (drop the spare columns of every row)
+    out.par_chunks_mut(geo.og * plane_o)
+        .enumerate()
+        .for_each(|(ng, dst)| {
+            for t in 0..tiles {
+                let acc = &results[ng * tiles + t];
+                let (p0, p1) = (t * TILE, ((t + 1) * TILE).min(gr.pg));
+                let tl = p1 - p0;
+                for oc in 0..geo.og {
+                    for (i, &v) in acc[oc * tl..(oc + 1) * tl].iter().enumerate() {
+                        let p = p0 + i;
+                        let (oy, ox) = (p / gr.wp, p % gr.wp);
+                        if ox < geo.wo {
+                            dst[oc * plane_o + oy * geo.wo + ox] = v;
+                        }
+                    }
+                }
+            }
+        });
     out
 }
 
+/// The input gradient of a stride-1 convolution is itself a stride-1
+/// convolution of the output gradient (channels swapped, kernel flipped,
+/// padding d*(k-1) - p) whenever that padding is not negative.
+pub(crate) fn backward_input_as_conv<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Option<Vec<T>> {
+    let (dh, dw) = geo.p.dilation;
+    let (ph, pw) = geo.p.padding;
+    let (eh, ew) = (dh * (geo.kh - 1), dw * (geo.kw - 1));
+    if ph > eh || pw > ew {
+        return None;
+    }
+    let kk = geo.kh * geo.kw;
+    // w'[g*cg + ci][oc][ky][kx] = w[g*og + oc][ci][kh-1-ky][kw-1-kx]
+    let mut wt = vec![T::ZERO; w.len()];
+    for g in 0..geo.g {
+        for oc in 0..geo.og {
+            for ci in 0..geo.cg {
+                for t in 0..kk {
+                    let (ky, kx) = (t / geo.kw, t % geo.kw);
+                    let src = (((g * geo.og + oc) * geo.cg + ci) * geo.kh + (geo.kh - 1 - ky))
+                        * geo.kw
+                        + (geo.kw - 1 - kx);
+                    wt[((g * geo.cg + ci) * geo.og + oc) * kk + t] = w[src];
+                }
+            }
+        }
+    }
+    let p = super::Conv2dParams {
+        stride: (1, 1),
+        padding: (eh - ph, ew - pw),
+        dilation: (dh, dw),
+        groups: geo.g,
+    };
+    let t = Geom::new(
+        &[geo.n, geo.o, geo.ho, geo.wo],
+        &[geo.c, geo.og, geo.kh, geo.kw],
+        p,
+    );
+    debug_assert_eq!((t.ho, t.wo), (geo.h, geo.w));
+    Some(forward(gy, &wt, &t))
+}
+
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if let Some(gx) = backward_input_as_conv(gy, w, geo) {
+        return gx;
+    }
     let gr = Grid::new(geo);
     let (hw, plane_o) = (geo.h * geo.w, geo.ho * geo.wo);
     let (ph, pw) = geo.p.padding;
@@ -185,16 +266,22 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
     let gr = Grid::new(geo);
     let (hw, plane_o) = (geo.h * geo.w, geo.ho * geo.wo);
     let (k, kk) = (geo.k(), geo.kh * geo.kw);
-    let seq = geo.g >= 2 * rayon::current_num_threads();
-    let par = if seq {
-        Par::Seq
+    let tiles = gr.pg.div_ceil(TILE);
+    // every (image, tile) of one group goes to one of `splits` fixed ranges,
+    // each summing its own partial: the sum order depends only on the
+    // thread count
+    let threads = rayon::current_num_threads();
+    let items = geo.n * tiles;
+    let splits = if geo.g >= threads {
+        1
     } else {
-        par_for(geo.og * geo.cg * gr.pg)
+        threads.min(items).max(1)
     };
-    let job = |g: usize, dst: &mut [T]| {
-        // per tap (og x cg), summed over the batch in order
-        let mut taps = vec![T::ZERO; kk * geo.og * geo.cg];
-        for n in 0..geo.n {
+    let per = items.div_ceil(splits);
+    let inputs: Vec<(Vec<T>, Vec<T>)> = (0..geo.n * geo.g)
+        .into_par_iter()
+        .map(|ng| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
             let xp = pad(
                 &gr,
                 &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw],
@@ -207,33 +294,47 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                 geo.og,
                 geo,
             );
-            let gm = mat_ref(&gyg, 0, geo.og, gr.pg, gr.pg, 1);
-            for ky in 0..geo.kh {
-                for kx in 0..geo.kw {
-                    let t = ky * geo.kw + kx;
-                    let xt = mat_ref(&xp, gr.shift(geo, ky, kx), gr.pg, geo.cg, 1, gr.plane);
-                    let d = mat_mut(&mut taps, t * geo.og * geo.cg, geo.og, geo.cg, geo.cg);
-                    faer::linalg::matmul::matmul(d, Accum::Add, gm, xt, T::ONE, par);
+            (xp, gyg)
+        })
+        .collect();
+    let partials: Vec<Vec<T>> = (0..geo.g * splits)
+        .into_par_iter()
+        .map(|j| {
+            let (g, sp) = (j / splits, j % splits);
+            // per tap (og x cg)
+            let mut taps = vec![T::ZERO; kk * geo.og * geo.cg];
+            for it in sp * per..((sp + 1) * per).min(items) {
+                let (n, t) = (it / tiles, it % tiles);
+                let (xp, gyg) = &inputs[n * geo.g + g];
+                let (p0, p1) = (t * TILE, ((t + 1) * TILE).min(gr.pg));
+                let gm = mat_ref(gyg, p0, geo.og, p1 - p0, gr.pg, 1);
+                for ky in 0..geo.kh {
+                    for kx in 0..geo.kw {
+                        let tp = ky * geo.kw + kx;
+                        let xt =
+                            mat_ref(xp, gr.shift(geo, ky, kx) + p0, p1 - p0, geo.cg, 1, gr.plane);
+                        let d = mat_mut(&mut taps, tp * geo.og * geo.cg, geo.og, geo.cg, geo.cg);
+                        faer::linalg::matmul::matmul(d, Accum::Add, gm, xt, T::ONE, Par::Seq);
+                    }
                 }
             }
-        }
-        for oc in 0..geo.og {
-            for ci in 0..geo.cg {
-                for t in 0..kk {
-                    dst[oc * k + ci * kk + t] = taps[(t * geo.og + oc) * geo.cg + ci];
-                }
-            }
-        }
-    };
+            taps
+        })
+        .collect();
     let mut gw = vec![T::ZERO; geo.o * k];
-    if seq {
-        gw.par_chunks_mut(geo.og * k)
-            .enumerate()
-            .for_each(|(g, d)| job(g, d));
-    } else {
-        gw.chunks_mut(geo.og * k)
-            .enumerate()
-            .for_each(|(g, d)| job(g, d));
-    }
+    gw.par_chunks_mut(geo.og * k)
+        .enumerate()
+        .for_each(|(g, dst)| {
+            for sp in 0..splits {
+                let taps = &partials[g * splits + sp];
+                for oc in 0..geo.og {
+                    for ci in 0..geo.cg {
+                        for t in 0..kk {
+                            dst[oc * k + ci * kk + t] += taps[(t * geo.og + oc) * geo.cg + ci];
+                        }
+                    }
+                }
+            }
+        });
     gw
 }
