@@ -167,7 +167,7 @@ fn run(c: &Case, seed: u64, grads: bool) -> Result<(), TestCaseError> {
 }
 
 proptest! {
-    #![proptest_config(common::config(48))]
+    #![proptest_config(common::config(192))]
 
     #[test]
     fn conv2d_forward_and_gradients(c in case(5), seed in 0u64..1000) {

@@ -74,7 +74,7 @@ fn unaries() -> Vec<Unary> {
 }
 
 proptest! {
-    #![proptest_config(common::config(24))]
+    #![proptest_config(common::config(96))]
 
     #[test]
     fn unary_forward_and_grad(shape in shape_strategy(), seed in 0u64..1000, strided in any::<bool>()) {

@@ -20,7 +20,7 @@ fn naive(a: &[f64], b: &[f64], m: usize, k: usize, n: usize) -> Vec<f64> {
 }
 
 proptest! {
-    #![proptest_config(common::config(32))]
+    #![proptest_config(common::config(128))]
 
     #[test]
     fn all_transposition_cases(m in 1usize..9, k in 1usize..9, n in 1usize..9, ta in any::<bool>(), tb in any::<bool>(), seed in 0u64..1000) {

@@ -28,7 +28,7 @@ fn channel_stats(x: &[f64], n: usize, c: usize, s: usize) -> Vec<(f64, f64, f64)
 }
 
 proptest! {
-    #![proptest_config(common::config(32))]
+    #![proptest_config(common::config(128))]
 
     #[test]
     fn batch_norm_train_and_eval(n in 1usize..4, c in 1usize..4, spatial in prop::collection::vec(1usize..4, 0..3), affine in any::<bool>(), seed in 0u64..1000) {

@@ -111,7 +111,7 @@ fn naive_avg(
 }
 
 proptest! {
-    #![proptest_config(common::config(48))]
+    #![proptest_config(common::config(192))]
 
     #[test]
     fn max_pool((p, h, w) in params(), n in 1usize..3, c in 1usize..3, seed in 0u64..1000) {

@@ -47,7 +47,7 @@ fn case() -> impl Strategy<Value = (Vec<usize>, Vec<usize>, bool, u64)> {
 }
 
 proptest! {
-    #![proptest_config(common::config(32))]
+    #![proptest_config(common::config(128))]
 
     #[test]
     fn sum_mean_var_logsumexp((shape, dims, keepdim, seed) in case()) {

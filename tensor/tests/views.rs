@@ -80,7 +80,7 @@ fn view_values() {
 }
 
 proptest! {
-    #![proptest_config(common::config(24))]
+    #![proptest_config(common::config(96))]
 
     #[test]
     fn view_gradients(a in 1usize..4, b in 1usize..4, c in 2usize..5, seed in 0u64..1000) {
