@@ -1,1 +1,16 @@
-//! `nn`: placeholder; filled by a later issue.
+//! `nn`: modules with PyTorch's parameter names, layers, the ViPER network,
+//! losses, optimisers and checkpoint files, on top of `tensor`.
+
+pub mod error;
+pub mod fpn;
+pub mod heads;
+pub mod init;
+pub mod layers;
+pub mod module;
+pub mod safetensors_io;
+pub mod senet;
+pub mod viper;
+
+pub use error::{Error, Result};
+pub use module::{Ctx, Kind, Module, ModuleExt, StateDict};
+pub use viper::{Viper, ViperOutput};

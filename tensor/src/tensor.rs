@@ -1,7 +1,7 @@
 //! The `Tensor` handle: a shared node holding storage, a layout, and (when
 //! recorded) the op that produced it.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 
 use crate::backprop::{Op, grad_enabled};
@@ -22,7 +22,7 @@ pub(crate) struct Node {
     pub(crate) storage: RwLock<Arc<Storage>>,
     pub(crate) layout: Layout,
     pub(crate) dtype: DType,
-    pub(crate) requires_grad: bool,
+    pub(crate) requires_grad: AtomicBool,
     pub(crate) is_leaf: bool,
     /// The op that made this tensor; taken (and so freed) by `backward`.
     pub(crate) op: Mutex<Option<Op>>,
@@ -79,7 +79,7 @@ impl Tensor {
             storage: RwLock::new(storage),
             layout,
             dtype,
-            requires_grad,
+            requires_grad: AtomicBool::new(requires_grad),
             is_leaf: op.is_none(),
             op: Mutex::new(op),
             grad: Mutex::new(None),
@@ -223,7 +223,13 @@ impl Tensor {
         self.0.layout.is_contiguous()
     }
     pub fn requires_grad(&self) -> bool {
-        self.0.requires_grad
+        self.0.requires_grad.load(Ordering::Relaxed)
+    }
+    /// Turns gradient tracking of a leaf on or off in place (freezing a
+    /// parameter). Results of recorded ops always require grad.
+    pub fn set_requires_grad(&self, on: bool) {
+        assert!(self.is_leaf(), "set_requires_grad on a non-leaf tensor");
+        self.0.requires_grad.store(on, Ordering::Relaxed);
     }
     pub fn is_leaf(&self) -> bool {
         self.0.is_leaf

@@ -1,0 +1,109 @@
+//! Eval-mode parity with the PyTorch reference (`viper_eval.safetensors`):
+//! the fill, every stored output, in float32 (within a small multiple of the
+//! recorded float32 error) and float64 (near-exact); other input sizes.
+
+mod common;
+
+use common::*;
+use nn::{Ctx, ModuleExt};
+use tensor::{no_grad, DType, Tensor};
+
+/// float32 results may be off by this multiple of the error meta.json
+/// recorded for a correct float32 implementation (summation order differs)
+const K32: f64 = 8.0;
+
+#[test]
+fn fill_matches_the_parameter_checksums() {
+    let f = load("viper_eval.safetensors");
+    let sums = f.tensors["param_checksums"].to_vec_f64();
+    let first = &meta()["first_values"];
+    for (k, (name, shape)) in keys().iter().enumerate() {
+        let v = fill(k, name, shape);
+        let s: f64 = v.iter().map(|&x| x as f64).sum();
+        let sq: f64 = v.iter().map(|&x| (x as f64).powi(2)).sum();
+        let (es, esq) = (sums[2 * k], sums[2 * k + 1]);
+        assert!((s - es).abs() <= 1e-9 * es.abs().max(1.0), "{name}: sum {s} != {es}");
+        assert!((sq - esq).abs() <= 1e-9 * esq.abs().max(1.0), "{name}: sum of squares {sq} != {esq}");
+        if let Some(fv) = first.get(name) {
+            for (a, b) in v.iter().zip(fv.as_array().expect("list")) {
+                assert_eq!(*a as f64, b.as_f64().expect("number"), "{name}: first values");
+            }
+        }
+    }
+    // the model takes every key, one-to-one
+    let m = fixture_model(DType::F32);
+    assert_eq!(m.state_dict().len(), 445);
+    assert_eq!(m.num_parameters(), 38_625_153);
+}
+
+fn run_eval(dt: DType) -> (nn::ViperOutput, common::FixtureSet) {
+    let f = load("viper_eval.safetensors");
+    let m = fixture_model(dt);
+    let x = f.tensors["input"].to_dtype(dt);
+    assert_eq!(x.to_vec_f64(), image(&[1, 3, 64, 64], 0.0).to_vec_f64(), "stored input = the formula");
+    let out = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
+    (out, f.tensors)
+}
+
+#[test]
+fn eval_forward_float32() {
+    let (out, refs) = run_eval(DType::F32);
+    let meta = meta();
+    let e = &meta["eval"];
+    check("seg_logits", &out.seg, &refs["seg_logits"], meta_err(e, "seg_logits"), K32, 0.0);
+    check("ft", &out.ft, &refs["ft"], meta_err(e, "ft"), K32, 0.0);
+    check("dom", &out.dom, &refs["dom"], meta_err(e, "dom"), K32, 0.0);
+    check("decoder_out", &out.decoder_out, &refs["decoder_out"], meta_err(e, "decoder_out"), K32, 0.0);
+    check("feat4", &out.feats[3], &refs["feat4"], meta_err(e, "feat4"), K32, 0.0);
+    check("feat5", &out.feats[4], &refs["feat5"], meta_err(e, "feat5"), K32, 0.0);
+    check_feat_stats(&out.feats, &refs["feat_stats"], &refs["feat_shapes"], 1e-5);
+}
+
+#[test]
+fn eval_forward_float64() {
+    // float64 end to end: the only differences left are summation order
+    // and the float32 rounding of the stored large references (<= 6e-8)
+    let (out, refs) = run_eval(DType::F64);
+    for (what, a) in [("seg_logits", &out.seg), ("ft", &out.ft), ("dom", &out.dom), ("decoder_out", &out.decoder_out), ("feat4", &out.feats[3]), ("feat5", &out.feats[4])] {
+        check(what, a, &refs[what], (0.0, 0.0), 0.0, 2e-7);
+    }
+    check_feat_stats(&out.feats, &refs["feat_stats"], &refs["feat_shapes"], 1e-9);
+}
+
+fn check_feat_stats(feats: &[Tensor], stats: &Tensor, shapes: &Tensor, rtol: f64) {
+    let st = stats.to_vec_f64();
+    let sh = shapes.to_vec_f64();
+    for (i, f) in feats.iter().enumerate() {
+        let want_shape: Vec<usize> = sh[4 * i..4 * i + 4].iter().map(|&v| v as usize).collect();
+        assert_eq!(f.shape(), &want_shape[..], "feat{} shape", i + 1);
+        let v = f.to_vec_f64();
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let std = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+        let min = v.iter().cloned().fold(f64::INFINITY, f64::min);
+        let max = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let l2 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let mabs = v.iter().map(|x| x.abs()).sum::<f64>() / n;
+        for (j, (got, name)) in [mean, std, min, max, l2, mabs].iter().zip(["mean", "std", "min", "max", "l2", "mean_abs"]).enumerate() {
+            let want = st[6 * i + j];
+            assert!((got - want).abs() <= rtol * want.abs().max(1e-3), "feat{} {name}: {got} vs {want}", i + 1);
+        }
+    }
+}
+
+/// Any multiple of 32 works; shapes follow and everything is finite.
+#[test]
+fn other_input_sizes() {
+    let m = fixture_model(DType::F32);
+    for (h, w) in [(96, 96), (160, 160), (64, 128)] {
+        let x = image(&[1, 3, h, w], 0.0);
+        let out = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
+        assert_eq!(out.seg.shape(), &[1, 9, h, w]);
+        assert_eq!(out.ft.shape(), &[1, 6]);
+        assert_eq!(out.dom.shape(), &[1, 2]);
+        assert_eq!(out.feats[4].shape(), &[1, 2048, h / 32, w / 32]);
+        for t in [&out.seg, &out.ft, &out.dom] {
+            assert!(t.to_vec_f64().iter().all(|v| v.is_finite()));
+        }
+    }
+}
