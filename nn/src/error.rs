@@ -3,7 +3,10 @@
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path}: {msg}")]
     Format { path: String, msg: String },
     #[error("state dict: {0}")]
@@ -14,9 +17,15 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
     pub fn format(path: impl AsRef<std::path::Path>, msg: impl Into<String>) -> Error {
-        Error::Format { path: path.as_ref().display().to_string(), msg: msg.into() }
+        Error::Format {
+            path: path.as_ref().display().to_string(),
+            msg: msg.into(),
+        }
     }
     pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Error {
-        Error::Io { path: path.as_ref().display().to_string(), source }
+        Error::Io {
+            path: path.as_ref().display().to_string(),
+            source,
+        }
     }
 }

@@ -4,8 +4,8 @@
 use tensor::{DType, Rng, Tensor};
 
 use crate::init::Init;
-use crate::layers::{dropout2d, Conv2d, GroupNorm};
-use crate::module::{visit_child, visit_list, Ctx, Kind, Module};
+use crate::layers::{Conv2d, GroupNorm, dropout2d};
+use crate::module::{Ctx, Kind, Module, visit_child, visit_list};
 
 /// Conv 3x3 (no bias) + GroupNorm(32) + ReLU, then bilinear x2 when `upsample`.
 pub struct Conv3x3GnRelu {
@@ -16,11 +16,19 @@ pub struct Conv3x3GnRelu {
 
 impl Conv3x3GnRelu {
     fn new(cin: usize, cout: usize, upsample: bool, dt: DType, rng: &mut Rng) -> Self {
-        Conv3x3GnRelu { conv: Conv2d::new(cin, cout, 3, 1, 1, 1, false, Init::KaimingRelu, dt, rng), gn: GroupNorm::new(32, cout, dt), upsample }
+        Conv3x3GnRelu {
+            conv: Conv2d::new(cin, cout, 3, 1, 1, 1, false, Init::KaimingRelu, dt, rng),
+            gn: GroupNorm::new(32, cout, dt),
+            upsample,
+        }
     }
     fn forward(&self, x: &Tensor) -> Tensor {
         let y = self.gn.forward(&self.conv.forward(x)).relu();
-        if self.upsample { y.upsample_bilinear((y.dim(2) * 2, y.dim(3) * 2), true) } else { y }
+        if self.upsample {
+            y.upsample_bilinear((y.dim(2) * 2, y.dim(3) * 2), true)
+        } else {
+            y
+        }
     }
 }
 
@@ -55,14 +63,24 @@ impl FpnDecoder {
     pub fn new(dt: DType, rng: &mut Rng) -> Self {
         let (pyr, seg) = (256, 128);
         let p5 = Conv2d::new(2048, pyr, 1, 1, 0, 1, true, Init::KaimingRelu, dt, rng);
-        let skips = [1024, 512, 256].map(|c| Conv2d::new(c, pyr, 1, 1, 0, 1, true, Init::KaimingRelu, dt, rng));
+        let skips = [1024, 512, 256]
+            .map(|c| Conv2d::new(c, pyr, 1, 1, 0, 1, true, Init::KaimingRelu, dt, rng));
         let seg_blocks = [3usize, 2, 1, 0]
             .iter()
             .map(|&n| SegBlock {
-                units: (0..n.max(1)).map(|u| Conv3x3GnRelu::new(if u == 0 { pyr } else { seg }, seg, n > 0, dt, rng)).collect(),
+                units: (0..n.max(1))
+                    .map(|u| {
+                        Conv3x3GnRelu::new(if u == 0 { pyr } else { seg }, seg, n > 0, dt, rng)
+                    })
+                    .collect(),
             })
             .collect();
-        FpnDecoder { p5, skips, seg_blocks, dropout: 0.2 }
+        FpnDecoder {
+            p5,
+            skips,
+            seg_blocks,
+            dropout: 0.2,
+        }
     }
     /// `feats` = the encoder's [f1, c2, c3, c4, c5].
     pub fn forward(&self, feats: &[Tensor], ctx: &mut Ctx) -> Tensor {
@@ -103,7 +121,9 @@ pub struct SegHead {
 
 impl SegHead {
     pub fn new(cin: usize, classes: usize, dt: DType, rng: &mut Rng) -> Self {
-        SegHead { conv: Conv2d::new(cin, classes, 1, 1, 0, 1, true, Init::Xavier, dt, rng) }
+        SegHead {
+            conv: Conv2d::new(cin, classes, 1, 1, 0, 1, true, Init::Xavier, dt, rng),
+        }
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let y = self.conv.forward(x);

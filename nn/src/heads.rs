@@ -6,8 +6,8 @@
 use tensor::{DType, Rng, Tensor};
 
 use crate::init::Init;
-use crate::layers::{dropout, BatchNorm, Conv2d, Linear};
-use crate::module::{visit_child, Ctx, Kind, Module};
+use crate::layers::{BatchNorm, Conv2d, Linear, dropout};
+use crate::module::{Ctx, Kind, Module, visit_child};
 
 /// Which checkpoint names the head carries.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -31,7 +31,14 @@ pub struct FeatureHead {
 }
 
 impl FeatureHead {
-    pub fn new(c: usize, hidden: usize, out: usize, names: HeadNames, dt: DType, rng: &mut Rng) -> Self {
+    pub fn new(
+        c: usize,
+        hidden: usize,
+        out: usize,
+        names: HeadNames,
+        dt: DType,
+        rng: &mut Rng,
+    ) -> Self {
         FeatureHead {
             conv: Conv2d::new(c, c, 1, 1, 0, 1, true, Init::Xavier, dt, rng),
             bn: BatchNorm::new(c, dt),
@@ -49,7 +56,11 @@ impl FeatureHead {
         let h = self.bn1.forward(&self.fc1.forward(&h), ctx).relu();
         let h = dropout(&h, self.p_drop, ctx);
         let y = self.fc2.forward(&h);
-        if self.trailing_dropout { dropout(&y, self.p_drop, ctx) } else { y }
+        if self.trailing_dropout {
+            dropout(&y, self.p_drop, ctx)
+        } else {
+            y
+        }
     }
 }
 

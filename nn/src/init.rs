@@ -10,7 +10,9 @@ pub fn fans(shape: &[usize]) -> (usize, usize) {
 
 fn uniform(shape: &[usize], bound: f64, dt: DType, rng: &mut Rng) -> Tensor {
     let n: usize = shape.iter().product();
-    let v: Vec<f64> = (0..n).map(|_| (2.0 * rng.uniform() - 1.0) * bound).collect();
+    let v: Vec<f64> = (0..n)
+        .map(|_| (2.0 * rng.uniform() - 1.0) * bound)
+        .collect();
     Tensor::from_f64s(&v, shape, dt)
 }
 
@@ -44,7 +46,13 @@ pub enum Init {
 }
 
 /// A weight and optional bias initialised by `init`.
-pub fn weight_and_bias(shape: &[usize], bias: bool, init: Init, dt: DType, rng: &mut Rng) -> (Tensor, Option<Tensor>) {
+pub fn weight_and_bias(
+    shape: &[usize],
+    bias: bool,
+    init: Init,
+    dt: DType,
+    rng: &mut Rng,
+) -> (Tensor, Option<Tensor>) {
     let fan_in = fans(shape).0;
     let w = match init {
         Init::Default => kaiming_uniform(shape, 5f64.sqrt(), dt, rng),

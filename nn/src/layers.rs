@@ -2,8 +2,8 @@
 
 use tensor::{BatchNormParams, Conv2dParams, DType, Rng, Tensor};
 
-use crate::init::{weight_and_bias, Init};
-use crate::module::{param, Ctx, Kind, Module};
+use crate::init::{Init, weight_and_bias};
+use crate::module::{Ctx, Kind, Module, param};
 
 pub struct Conv2d {
     pub weight: Tensor,
@@ -14,9 +14,24 @@ pub struct Conv2d {
 impl Conv2d {
     /// `nn.Conv2d(cin, cout, k, stride, padding, groups=groups, bias=bias)`.
     #[allow(clippy::too_many_arguments)]
-    pub fn new(cin: usize, cout: usize, k: usize, stride: usize, padding: usize, groups: usize, bias: bool, init: Init, dt: DType, rng: &mut Rng) -> Self {
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        groups: usize,
+        bias: bool,
+        init: Init,
+        dt: DType,
+        rng: &mut Rng,
+    ) -> Self {
         let (w, b) = weight_and_bias(&[cout, cin / groups, k, k], bias, init, dt, rng);
-        Conv2d { weight: param(w), bias: b.map(param), p: Conv2dParams::new(stride, padding, 1, groups) }
+        Conv2d {
+            weight: param(w),
+            bias: b.map(param),
+            p: Conv2dParams::new(stride, padding, 1, groups),
+        }
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         x.conv2d(&self.weight, self.bias.as_ref(), self.p)
@@ -40,7 +55,10 @@ pub struct Linear {
 impl Linear {
     pub fn new(cin: usize, cout: usize, bias: bool, init: Init, dt: DType, rng: &mut Rng) -> Self {
         let (w, b) = weight_and_bias(&[cout, cin], bias, init, dt, rng);
-        Linear { weight: param(w), bias: b.map(param) }
+        Linear {
+            weight: param(w),
+            bias: b.map(param),
+        }
     }
     /// `x [N, in] -> [N, out]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
@@ -87,10 +105,21 @@ impl BatchNorm {
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
         if ctx.bn_train {
             let n = self.num_batches_tracked.item();
-            self.num_batches_tracked.set_data(&Tensor::scalar(n + 1.0, self.num_batches_tracked.dtype()));
+            self.num_batches_tracked
+                .set_data(&Tensor::scalar(n + 1.0, self.num_batches_tracked.dtype()));
         }
-        let p = BatchNormParams { training: ctx.bn_train, momentum: self.momentum, eps: self.eps };
-        x.batch_norm(Some(&self.running_mean), Some(&self.running_var), Some(&self.weight), Some(&self.bias), p)
+        let p = BatchNormParams {
+            training: ctx.bn_train,
+            momentum: self.momentum,
+            eps: self.eps,
+        };
+        x.batch_norm(
+            Some(&self.running_mean),
+            Some(&self.running_var),
+            Some(&self.weight),
+            Some(&self.bias),
+            p,
+        )
     }
     /// The per-channel `(scale, shift)` of eval mode: `y = x * scale + shift`.
     pub fn folded(&self) -> (Tensor, Tensor) {
@@ -107,7 +136,11 @@ impl Module for BatchNorm {
         f("bias", &self.bias, Kind::Param);
         f("running_mean", &self.running_mean, Kind::Buffer);
         f("running_var", &self.running_var, Kind::Buffer);
-        f("num_batches_tracked", &self.num_batches_tracked, Kind::Counter);
+        f(
+            "num_batches_tracked",
+            &self.num_batches_tracked,
+            Kind::Counter,
+        );
     }
 }
 
@@ -120,7 +153,12 @@ pub struct GroupNorm {
 
 impl GroupNorm {
     pub fn new(groups: usize, c: usize, dt: DType) -> Self {
-        GroupNorm { groups, weight: param(Tensor::ones(&[c], dt)), bias: param(Tensor::zeros(&[c], dt)), eps: 1e-5 }
+        GroupNorm {
+            groups,
+            weight: param(Tensor::ones(&[c], dt)),
+            bias: param(Tensor::zeros(&[c], dt)),
+            eps: 1e-5,
+        }
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         x.group_norm(self.groups, Some(&self.weight), Some(&self.bias), self.eps)

@@ -70,7 +70,11 @@ pub trait ModuleExt: Module {
     }
     /// Parameters that are currently trained (not frozen).
     fn trainable_parameters(&self) -> Vec<Tensor> {
-        self.named_parameters().into_iter().map(|(_, t)| t).filter(|t| t.requires_grad()).collect()
+        self.named_parameters()
+            .into_iter()
+            .map(|(_, t)| t)
+            .filter(|t| t.requires_grad())
+            .collect()
     }
     fn num_parameters(&self) -> usize {
         self.named_parameters().iter().map(|(_, t)| t.numel()).sum()
@@ -97,7 +101,11 @@ pub trait ModuleExt: Module {
             match dict.get(n) {
                 None => problems.push(format!("missing key {n} (expected shape {:?})", t.shape())),
                 Some(v) if v.shape() != t.shape() && !(v.numel() == 1 && t.numel() == 1) => {
-                    problems.push(format!("key {n}: file has shape {:?}, model expects {:?}", v.shape(), t.shape()))
+                    problems.push(format!(
+                        "key {n}: file has shape {:?}, model expects {:?}",
+                        v.shape(),
+                        t.shape()
+                    ))
                 }
                 _ => {}
             }
@@ -110,7 +118,10 @@ pub trait ModuleExt: Module {
         if !problems.is_empty() {
             let n = problems.len();
             problems.truncate(12);
-            return Err(Error::StateDict(format!("{n} problem(s): {}", problems.join("; "))));
+            return Err(Error::StateDict(format!(
+                "{n} problem(s): {}",
+                problems.join("; ")
+            )));
         }
         self.visit(&mut |n, t, _| {
             let v = dict[n].to_dtype(t.dtype()).reshape(t.shape());
@@ -135,11 +146,19 @@ pub struct Ctx {
 impl Ctx {
     /// Inference: running statistics, no dropout.
     pub fn eval() -> Ctx {
-        Ctx { bn_train: false, dropout: false, rng: Rng::new(0) }
+        Ctx {
+            bn_train: false,
+            dropout: false,
+            rng: Rng::new(0),
+        }
     }
     /// Training as PyTorch's `model.train()`.
     pub fn train(seed: u64) -> Ctx {
-        Ctx { bn_train: true, dropout: true, rng: Rng::new(seed) }
+        Ctx {
+            bn_train: true,
+            dropout: true,
+            rng: Rng::new(seed),
+        }
     }
 }
 

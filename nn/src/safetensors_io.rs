@@ -27,7 +27,8 @@ pub fn read(path: impl AsRef<Path>) -> Result<SafetensorsFile> {
 
 /// Parses safetensors bytes.
 pub fn parse(bytes: &[u8]) -> std::result::Result<SafetensorsFile, String> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| format!("not a valid safetensors file: {e}"))?;
+    let st = SafeTensors::deserialize(bytes)
+        .map_err(|e| format!("not a valid safetensors file: {e}"))?;
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| format!("bad header: {e}"))?;
     let mut tensors = BTreeMap::new();
     let mut integer = BTreeMap::new();
@@ -35,22 +36,42 @@ pub fn parse(bytes: &[u8]) -> std::result::Result<SafetensorsFile, String> {
         let shape = view.shape().to_vec();
         let data = view.data();
         let (t, is_int) = match view.dtype() {
-            Dtype::F32 => (Tensor::from_vec(bytemuck::pod_collect_to_vec::<u8, f32>(data), &shape), false),
-            Dtype::F64 => (Tensor::from_vec(bytemuck::pod_collect_to_vec::<u8, f64>(data), &shape), false),
+            Dtype::F32 => (
+                Tensor::from_vec(bytemuck::pod_collect_to_vec::<u8, f32>(data), &shape),
+                false,
+            ),
+            Dtype::F64 => (
+                Tensor::from_vec(bytemuck::pod_collect_to_vec::<u8, f64>(data), &shape),
+                false,
+            ),
             Dtype::I64 => {
                 let v: Vec<i64> = bytemuck::pod_collect_to_vec(data);
-                (Tensor::from_vec(v.iter().map(|&x| x as f64).collect::<Vec<f64>>(), &shape), true)
+                (
+                    Tensor::from_vec(v.iter().map(|&x| x as f64).collect::<Vec<f64>>(), &shape),
+                    true,
+                )
             }
             Dtype::I32 => {
                 let v: Vec<i32> = bytemuck::pod_collect_to_vec(data);
-                (Tensor::from_vec(v.iter().map(|&x| x as f64).collect::<Vec<f64>>(), &shape), true)
+                (
+                    Tensor::from_vec(v.iter().map(|&x| x as f64).collect::<Vec<f64>>(), &shape),
+                    true,
+                )
             }
-            other => return Err(format!("tensor {name}: dtype {other:?} is not supported (F32, F64, I64, I32 are)")),
+            other => {
+                return Err(format!(
+                    "tensor {name}: dtype {other:?} is not supported (F32, F64, I64, I32 are)"
+                ));
+            }
         };
         integer.insert(name.clone(), is_int);
         tensors.insert(name, t);
     }
-    Ok(SafetensorsFile { tensors, integer, metadata: meta.metadata().clone().unwrap_or_default() })
+    Ok(SafetensorsFile {
+        tensors,
+        integer,
+        metadata: meta.metadata().clone().unwrap_or_default(),
+    })
 }
 
 /// How a tensor is stored.
@@ -62,7 +83,10 @@ pub enum StoreAs {
 }
 
 /// Serialises named tensors (sorted as safetensors does) with optional metadata.
-pub fn serialize(tensors: &[(String, Tensor, StoreAs)], metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>> {
+pub fn serialize(
+    tensors: &[(String, Tensor, StoreAs)],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>> {
     let bufs: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = tensors
         .iter()
         .map(|(n, t, how)| {
@@ -71,25 +95,47 @@ pub fn serialize(tensors: &[(String, Tensor, StoreAs)], metadata: Option<HashMap
                     let v: Vec<i64> = t.to_vec_f64().iter().map(|&x| x as i64).collect();
                     (Dtype::I64, bytemuck::cast_slice(&v).to_vec())
                 }
-                (StoreAs::Native, DType::F32) => (Dtype::F32, bytemuck::cast_slice(&t.to_vec::<f32>()).to_vec()),
-                (StoreAs::Native, DType::F64) => (Dtype::F64, bytemuck::cast_slice(&t.to_vec::<f64>()).to_vec()),
+                (StoreAs::Native, DType::F32) => (
+                    Dtype::F32,
+                    bytemuck::cast_slice(&t.to_vec::<f32>()).to_vec(),
+                ),
+                (StoreAs::Native, DType::F64) => (
+                    Dtype::F64,
+                    bytemuck::cast_slice(&t.to_vec::<f64>()).to_vec(),
+                ),
             };
             (n.clone(), dt, t.shape().to_vec(), bytes)
         })
         .collect();
     let views: Vec<(String, TensorView)> = bufs
         .iter()
-        .map(|(n, dt, s, b)| Ok((n.clone(), TensorView::new(*dt, s.clone(), b).map_err(|e| Error::StateDict(format!("{n}: {e}")))?)))
+        .map(|(n, dt, s, b)| {
+            Ok((
+                n.clone(),
+                TensorView::new(*dt, s.clone(), b)
+                    .map_err(|e| Error::StateDict(format!("{n}: {e}")))?,
+            ))
+        })
         .collect::<Result<_>>()?;
-    safetensors::serialize(views, metadata).map_err(|e| Error::StateDict(format!("cannot serialise: {e}")))
+    safetensors::serialize(views, metadata)
+        .map_err(|e| Error::StateDict(format!("cannot serialise: {e}")))
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, then rename.
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     let path = path.as_ref();
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().ok_or_else(|| Error::format(path, "not a file path"))?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| Error::format(path, "not a file path"))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
     let res = (|| -> std::io::Result<()> {
         use std::io::Write;
         let mut f = std::fs::File::create(&tmp)?;
@@ -105,8 +151,22 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
 }
 
 /// A module's state dict as `safetensors.torch.save_file` writes it.
-pub fn save_module(m: &dyn Module, path: impl AsRef<Path>, metadata: Option<HashMap<String, String>>) -> Result<()> {
+pub fn save_module(
+    m: &dyn Module,
+    path: impl AsRef<Path>,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<()> {
     let mut v = Vec::new();
-    m.visit(&mut |n, t, k| v.push((n.to_string(), t.detach(), if k == Kind::Counter { StoreAs::I64 } else { StoreAs::Native })));
+    m.visit(&mut |n, t, k| {
+        v.push((
+            n.to_string(),
+            t.detach(),
+            if k == Kind::Counter {
+                StoreAs::I64
+            } else {
+                StoreAs::Native
+            },
+        ))
+    });
     write_atomic(path, &serialize(&v, metadata)?)
 }

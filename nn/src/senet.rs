@@ -6,7 +6,7 @@ use tensor::{DType, Pool2dParams, Rng, Tensor};
 
 use crate::init::Init;
 use crate::layers::{BatchNorm, Conv2d};
-use crate::module::{visit_child, visit_list, Ctx, Kind, Module};
+use crate::module::{Ctx, Kind, Module, visit_child, visit_list};
 
 /// Squeeze-and-excitation: channel gates from the global average.
 pub struct SeModule {
@@ -49,18 +49,52 @@ pub struct Bottleneck {
 
 impl Bottleneck {
     /// `planes` p: width = floor(p * 4 / 64) * 32, output 4p, 32 groups.
-    pub fn new(inplanes: usize, planes: usize, stride: usize, downsample: bool, dt: DType, rng: &mut Rng) -> Self {
+    pub fn new(
+        inplanes: usize,
+        planes: usize,
+        stride: usize,
+        downsample: bool,
+        dt: DType,
+        rng: &mut Rng,
+    ) -> Self {
         let width = planes * 4 / 64 * 32;
         let out = planes * 4;
         Bottleneck {
             conv1: Conv2d::new(inplanes, width, 1, 1, 0, 1, false, Init::Default, dt, rng),
             bn1: BatchNorm::new(width, dt),
-            conv2: Conv2d::new(width, width, 3, stride, 1, 32, false, Init::Default, dt, rng),
+            conv2: Conv2d::new(
+                width,
+                width,
+                3,
+                stride,
+                1,
+                32,
+                false,
+                Init::Default,
+                dt,
+                rng,
+            ),
             bn2: BatchNorm::new(width, dt),
             conv3: Conv2d::new(width, out, 1, 1, 0, 1, false, Init::Default, dt, rng),
             bn3: BatchNorm::new(out, dt),
             se_module: SeModule::new(out, 16, dt, rng),
-            downsample: downsample.then(|| (Conv2d::new(inplanes, out, 1, stride, 0, 1, false, Init::Default, dt, rng), BatchNorm::new(out, dt))),
+            downsample: downsample.then(|| {
+                (
+                    Conv2d::new(
+                        inplanes,
+                        out,
+                        1,
+                        stride,
+                        0,
+                        1,
+                        false,
+                        Init::Default,
+                        dt,
+                        rng,
+                    ),
+                    BatchNorm::new(out, dt),
+                )
+            }),
         }
     }
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
@@ -104,25 +138,40 @@ impl Encoder {
         let conv1 = Conv2d::new(3, 64, 7, 2, 3, 1, false, Init::Default, dt, rng);
         let bn1 = BatchNorm::new(64, dt);
         let mut inplanes = 64;
-        let mut stage = |planes: usize, blocks: usize, stride: usize, rng: &mut Rng| -> Vec<Bottleneck> {
-            let v = (0..blocks)
-                .map(|j| {
-                    let b = Bottleneck::new(if j == 0 { inplanes } else { planes * 4 }, planes, if j == 0 { stride } else { 1 }, j == 0, dt, rng);
-                    b
-                })
-                .collect();
-            inplanes = planes * 4;
-            v
-        };
+        let mut stage =
+            |planes: usize, blocks: usize, stride: usize, rng: &mut Rng| -> Vec<Bottleneck> {
+                let v = (0..blocks)
+                    .map(|j| {
+                        Bottleneck::new(
+                            if j == 0 { inplanes } else { planes * 4 },
+                            planes,
+                            if j == 0 { stride } else { 1 },
+                            j == 0,
+                            dt,
+                            rng,
+                        )
+                    })
+                    .collect();
+                inplanes = planes * 4;
+                v
+            };
         let l1 = stage(64, 3, 1, rng);
         let l2 = stage(128, 4, 2, rng);
         let l3 = stage(256, 6, 2, rng);
         let l4 = stage(512, 3, 2, rng);
-        Encoder { conv1, bn1, layers: [l1, l2, l3, l4] }
+        Encoder {
+            conv1,
+            bn1,
+            layers: [l1, l2, l3, l4],
+        }
     }
     /// The stem output (stride 2) and the four stage outputs (strides 4..32).
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Vec<Tensor> {
-        assert!(x.rank() == 4 && x.dim(2) % 32 == 0 && x.dim(3) % 32 == 0, "encoder input must be N x 3 x H x W with H, W multiples of 32, got {:?}", x.shape());
+        assert!(
+            x.rank() == 4 && x.dim(2).is_multiple_of(32) && x.dim(3).is_multiple_of(32),
+            "encoder input must be N x 3 x H x W with H, W multiples of 32, got {:?}",
+            x.shape()
+        );
         let f1 = self.stem(x, ctx);
         let mut h = f1.max_pool2d(Pool2dParams::new(3, 2, 0, true));
         let mut feats = vec![f1];

@@ -10,7 +10,7 @@ use tensor::{DType, Rng, Tensor};
 
 use crate::fpn::{FpnDecoder, SegHead};
 use crate::heads::{FeatureHead, HeadNames};
-use crate::module::{visit_child, Ctx, Kind, Module};
+use crate::module::{Ctx, Kind, Module, visit_child};
 use crate::senet::Encoder;
 
 pub const NUM_BINS: usize = 9;
@@ -47,19 +47,44 @@ impl Viper {
         let segmentation_head = SegHead::new(128, NUM_BINS, dt, &mut rng);
         let ft_head = FeatureHead::new(2048, 512, 6, HeadNames::Regression, dt, &mut rng);
         let domain_head = FeatureHead::new(2048, 512, 2, HeadNames::Sequential, dt, &mut rng);
-        Viper { encoder, decoder, segmentation_head, ft_head, domain_head }
+        Viper {
+            encoder,
+            decoder,
+            segmentation_head,
+            ft_head,
+            domain_head,
+        }
     }
 
     /// Runs the network; `alpha` scales the reversed gradient reaching the
     /// encoder from the domain head.
     pub fn forward(&self, x: &Tensor, alpha: f64, ctx: &mut Ctx) -> ViperOutput {
-        let feats = self.encoder.forward(x, ctx);
+        self.forward_with(x, alpha, ctx, &|t| t)
+    }
+
+    /// `forward` with `deep` applied to the deepest encoder map before the
+    /// decoder and the heads see it (a place to observe its gradient).
+    pub fn forward_with(
+        &self,
+        x: &Tensor,
+        alpha: f64,
+        ctx: &mut Ctx,
+        deep: &dyn Fn(Tensor) -> Tensor,
+    ) -> ViperOutput {
+        let mut feats = self.encoder.forward(x, ctx);
+        feats[4] = deep(feats[4].clone());
         let decoder_out = self.decoder.forward(&feats, ctx);
         let seg = self.segmentation_head.forward(&decoder_out);
         let deep = &feats[4];
         let ft = self.ft_head.forward(deep, ctx);
         let dom = self.domain_head.forward(&deep.grad_reverse(alpha), ctx);
-        ViperOutput { seg, ft, dom, feats, decoder_out }
+        ViperOutput {
+            seg,
+            ft,
+            dom,
+            feats,
+            decoder_out,
+        }
     }
 
     /// Whether the heads end with torchvision MLP's output Dropout (the
@@ -99,9 +124,15 @@ const HEAD_MAP: [(&str, &str, &str); 5] = [
 /// `domain_head.*`) as the canonical name, or `None` if it has no counterpart.
 pub fn from_reference_name(name: &str) -> Option<String> {
     if let Some(rest) = name.strip_prefix("seg.") {
-        return ["encoder.", "decoder.", "segmentation_head."].iter().any(|p| rest.starts_with(p)).then(|| rest.to_string());
+        return ["encoder.", "decoder.", "segmentation_head."]
+            .iter()
+            .any(|p| rest.starts_with(p))
+            .then(|| rest.to_string());
     }
-    for (prefix, canon, col) in [("ft_head.", "bottleneck_logits_model.", 1), ("domain_head.", "domain_classifier_model.", 2)] {
+    for (prefix, canon, col) in [
+        ("ft_head.", "bottleneck_logits_model.", 1),
+        ("domain_head.", "domain_classifier_model.", 2),
+    ] {
         if let Some(rest) = name.strip_prefix(prefix) {
             let (module, leaf) = rest.split_once('.')?;
             let m = HEAD_MAP.iter().find(|r| r.0 == module)?;
@@ -119,11 +150,15 @@ pub fn to_reference_name(name: &str) -> Option<String> {
             return Some(format!("seg.{name}"));
         }
     }
-    for (canon, prefix, col) in [("bottleneck_logits_model.", "ft_head.", 1), ("domain_classifier_model.", "domain_head.", 2)] {
+    for (canon, prefix, col) in [
+        ("bottleneck_logits_model.", "ft_head.", 1),
+        ("domain_classifier_model.", "domain_head.", 2),
+    ] {
         if let Some(rest) = name.strip_prefix(canon) {
             let m = HEAD_MAP.iter().find(|r| {
                 let mapped = if col == 1 { r.1 } else { r.2 };
-                rest.strip_prefix(mapped).is_some_and(|l| l.starts_with('.'))
+                rest.strip_prefix(mapped)
+                    .is_some_and(|l| l.starts_with('.'))
             })?;
             let mapped = if col == 1 { m.1 } else { m.2 };
             return Some(format!("{prefix}{}{}", m.0, &rest[mapped.len()..]));

@@ -6,7 +6,7 @@ mod common;
 
 use common::*;
 use nn::{Ctx, ModuleExt};
-use tensor::{no_grad, DType, Tensor};
+use tensor::{DType, Tensor, no_grad};
 
 /// float32 results may be off by this multiple of the error meta.json
 /// recorded for a correct float32 implementation (summation order differs)
@@ -22,11 +22,21 @@ fn fill_matches_the_parameter_checksums() {
         let s: f64 = v.iter().map(|&x| x as f64).sum();
         let sq: f64 = v.iter().map(|&x| (x as f64).powi(2)).sum();
         let (es, esq) = (sums[2 * k], sums[2 * k + 1]);
-        assert!((s - es).abs() <= 1e-9 * es.abs().max(1.0), "{name}: sum {s} != {es}");
-        assert!((sq - esq).abs() <= 1e-9 * esq.abs().max(1.0), "{name}: sum of squares {sq} != {esq}");
+        assert!(
+            (s - es).abs() <= 1e-9 * es.abs().max(1.0),
+            "{name}: sum {s} != {es}"
+        );
+        assert!(
+            (sq - esq).abs() <= 1e-9 * esq.abs().max(1.0),
+            "{name}: sum of squares {sq} != {esq}"
+        );
         if let Some(fv) = first.get(name) {
             for (a, b) in v.iter().zip(fv.as_array().expect("list")) {
-                assert_eq!(*a as f64, b.as_f64().expect("number"), "{name}: first values");
+                assert_eq!(
+                    *a as f64,
+                    b.as_f64().expect("number"),
+                    "{name}: first values"
+                );
             }
         }
     }
@@ -40,7 +50,11 @@ fn run_eval(dt: DType) -> (nn::ViperOutput, common::FixtureSet) {
     let f = load("viper_eval.safetensors");
     let m = fixture_model(dt);
     let x = f.tensors["input"].to_dtype(dt);
-    assert_eq!(x.to_vec_f64(), image(&[1, 3, 64, 64], 0.0).to_vec_f64(), "stored input = the formula");
+    assert_eq!(
+        x.to_vec_f64(),
+        image(&[1, 3, 64, 64], 0.0).to_vec_f64(),
+        "stored input = the formula"
+    );
     let out = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
     (out, f.tensors)
 }
@@ -50,12 +64,40 @@ fn eval_forward_float32() {
     let (out, refs) = run_eval(DType::F32);
     let meta = meta();
     let e = &meta["eval"];
-    check("seg_logits", &out.seg, &refs["seg_logits"], meta_err(e, "seg_logits"), K32, 0.0);
+    check(
+        "seg_logits",
+        &out.seg,
+        &refs["seg_logits"],
+        meta_err(e, "seg_logits"),
+        K32,
+        0.0,
+    );
     check("ft", &out.ft, &refs["ft"], meta_err(e, "ft"), K32, 0.0);
     check("dom", &out.dom, &refs["dom"], meta_err(e, "dom"), K32, 0.0);
-    check("decoder_out", &out.decoder_out, &refs["decoder_out"], meta_err(e, "decoder_out"), K32, 0.0);
-    check("feat4", &out.feats[3], &refs["feat4"], meta_err(e, "feat4"), K32, 0.0);
-    check("feat5", &out.feats[4], &refs["feat5"], meta_err(e, "feat5"), K32, 0.0);
+    check(
+        "decoder_out",
+        &out.decoder_out,
+        &refs["decoder_out"],
+        meta_err(e, "decoder_out"),
+        K32,
+        0.0,
+    );
+    check(
+        "feat4",
+        &out.feats[3],
+        &refs["feat4"],
+        meta_err(e, "feat4"),
+        K32,
+        0.0,
+    );
+    check(
+        "feat5",
+        &out.feats[4],
+        &refs["feat5"],
+        meta_err(e, "feat5"),
+        K32,
+        0.0,
+    );
     check_feat_stats(&out.feats, &refs["feat_stats"], &refs["feat_shapes"], 1e-5);
 }
 
@@ -64,8 +106,22 @@ fn eval_forward_float64() {
     // float64 end to end: the only differences left are summation order
     // and the float32 rounding of the stored large references (<= 6e-8)
     let (out, refs) = run_eval(DType::F64);
-    for (what, a) in [("seg_logits", &out.seg), ("ft", &out.ft), ("dom", &out.dom), ("decoder_out", &out.decoder_out), ("feat4", &out.feats[3]), ("feat5", &out.feats[4])] {
-        check(what, a, &refs[what], (0.0, 0.0), 0.0, 2e-7);
+    for (what, a) in [
+        ("seg_logits", &out.seg),
+        ("ft", &out.ft),
+        ("dom", &out.dom),
+        ("decoder_out", &out.decoder_out),
+        ("feat4", &out.feats[3]),
+        ("feat5", &out.feats[4]),
+    ] {
+        // references stored in float64 must agree to rounding; those stored
+        // rounded to float32 carry up to 6e-8 relative error
+        let floor = if refs[what].dtype() == DType::F64 {
+            1e-12
+        } else {
+            2e-7
+        };
+        check(what, a, &refs[what], (0.0, 0.0), 0.0, floor);
     }
     check_feat_stats(&out.feats, &refs["feat_stats"], &refs["feat_shapes"], 1e-9);
 }
@@ -84,9 +140,17 @@ fn check_feat_stats(feats: &[Tensor], stats: &Tensor, shapes: &Tensor, rtol: f64
         let max = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let l2 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
         let mabs = v.iter().map(|x| x.abs()).sum::<f64>() / n;
-        for (j, (got, name)) in [mean, std, min, max, l2, mabs].iter().zip(["mean", "std", "min", "max", "l2", "mean_abs"]).enumerate() {
+        for (j, (got, name)) in [mean, std, min, max, l2, mabs]
+            .iter()
+            .zip(["mean", "std", "min", "max", "l2", "mean_abs"])
+            .enumerate()
+        {
             let want = st[6 * i + j];
-            assert!((got - want).abs() <= rtol * want.abs().max(1e-3), "feat{} {name}: {got} vs {want}", i + 1);
+            assert!(
+                (got - want).abs() <= rtol * want.abs().max(1e-3),
+                "feat{} {name}: {got} vs {want}",
+                i + 1
+            );
         }
     }
 }

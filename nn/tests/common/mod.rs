@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use nn::safetensors_io::{self, SafetensorsFile};
-use nn::viper::{from_reference_name, Viper};
+use nn::viper::{Viper, from_reference_name};
 use nn::{ModuleExt, StateDict};
 use tensor::{DType, Tensor};
 
@@ -23,17 +23,23 @@ pub fn load(name: &str) -> SafetensorsFile {
 
 pub fn meta() -> serde_json::Value {
     let p = fixtures_dir().join("meta.json");
-    serde_json::from_str(&std::fs::read_to_string(&p).expect("meta.json")).expect("meta.json parses")
+    serde_json::from_str(&std::fs::read_to_string(&p).expect("meta.json"))
+        .expect("meta.json parses")
 }
 
 /// (name, shape) of every key, in fill order (`state_dict_keys.txt`).
 pub fn keys() -> Vec<(String, Vec<usize>)> {
-    let text = std::fs::read_to_string(fixtures_dir().join("state_dict_keys.txt")).expect("state_dict_keys.txt");
+    let text = std::fs::read_to_string(fixtures_dir().join("state_dict_keys.txt"))
+        .expect("state_dict_keys.txt");
     text.lines()
         .map(|l| {
             let (name, shape) = l.split_once(' ').expect("name [shape]");
             let inner = shape.trim().trim_start_matches('[').trim_end_matches(']');
-            let shape = if inner.is_empty() { vec![] } else { inner.split(',').map(|d| d.parse().expect("dim")).collect() };
+            let shape = if inner.is_empty() {
+                vec![]
+            } else {
+                inner.split(',').map(|d| d.parse().expect("dim")).collect()
+            };
             (name.to_string(), shape)
         })
         .collect()
@@ -41,7 +47,9 @@ pub fn keys() -> Vec<(String, Vec<usize>)> {
 
 /// The splitmix64-based uniform of key `k`, element `i`, in [-1, 1).
 pub fn hash_uniform(k: u64, i: u64) -> f64 {
-    let mut x = (k << 40).wrapping_add(i).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut x = (k << 40)
+        .wrapping_add(i)
+        .wrapping_add(0x9E37_79B9_7F4A_7C15);
     x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     x ^= x >> 31;
@@ -79,7 +87,8 @@ pub fn fill(k: usize, name: &str, shape: &[usize]) -> Vec<f32> {
 pub fn fixture_state_dict() -> StateDict {
     let mut d = StateDict::new();
     for (k, (name, shape)) in keys().iter().enumerate() {
-        let canon = from_reference_name(name).unwrap_or_else(|| panic!("fixture key {name} has no canonical name"));
+        let canon = from_reference_name(name)
+            .unwrap_or_else(|| panic!("fixture key {name} has no canonical name"));
         d.insert(canon, Tensor::from_vec(fill(k, name, shape), shape));
     }
     d
@@ -89,14 +98,17 @@ pub fn fixture_state_dict() -> StateDict {
 pub fn fixture_model(dt: DType) -> Viper {
     let mut m = Viper::new(dt, 0);
     m.set_trailing_dropout(false);
-    m.load_state_dict(&fixture_state_dict()).expect("fixture weights load");
+    m.load_state_dict(&fixture_state_dict())
+        .expect("fixture weights load");
     m
 }
 
 /// `x.flat[j] = sin(0.013 j + 0.4 + phase) + 0.5 cos(0.29 j)`, rounded to f32.
 pub fn image(shape: &[usize], phase: f64) -> Tensor {
     let n: usize = shape.iter().product();
-    let v: Vec<f32> = (0..n).map(|j| ((0.013 * j as f64 + 0.4 + phase).sin() + 0.5 * (0.29 * j as f64).cos()) as f32).collect();
+    let v: Vec<f32> = (0..n)
+        .map(|j| ((0.013 * j as f64 + 0.4 + phase).sin() + 0.5 * (0.29 * j as f64).cos()) as f32)
+        .collect();
     Tensor::from_vec(v, shape)
 }
 
@@ -105,8 +117,16 @@ pub fn errors(a: &Tensor, reference: &Tensor) -> (f64, f64) {
     let (x, y) = (a.to_vec_f64(), reference.to_vec_f64());
     assert_eq!(a.shape(), reference.shape(), "shape mismatch");
     let max_ref = y.iter().fold(0f64, |m, v| m.max(v.abs()));
-    let max_err = x.iter().zip(&y).fold(0f64, |m, (p, q)| m.max((p - q).abs()));
-    let l2e = x.iter().zip(&y).map(|(p, q)| (p - q).powi(2)).sum::<f64>().sqrt();
+    let max_err = x
+        .iter()
+        .zip(&y)
+        .fold(0f64, |m, (p, q)| m.max((p - q).abs()));
+    let l2e = x
+        .iter()
+        .zip(&y)
+        .map(|(p, q)| (p - q).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let l2r = y.iter().map(|q| q * q).sum::<f64>().sqrt();
     (max_err / max_ref.max(1e-300), l2e / l2r.max(1e-300))
 }
@@ -116,22 +136,37 @@ pub fn errors(a: &Tensor, reference: &Tensor) -> (f64, f64) {
 /// floor `floor` for errors that meta.json reports as ~0.
 pub fn check(what: &str, a: &Tensor, reference: &Tensor, meta_err: (f64, f64), k: f64, floor: f64) {
     let (m, l) = errors(a, reference);
+    if std::env::var("PARITY_VERBOSE").is_ok() {
+        eprintln!("{what}: max-rel {m:.3e} l2-rel {l:.3e}");
+    }
     let (tm, tl) = ((k * meta_err.0).max(floor), (k * meta_err.1).max(floor));
-    assert!(m <= tm && l <= tl, "{what}: max-rel error {m:.3e} (allowed {tm:.3e}), l2-rel {l:.3e} (allowed {tl:.3e})");
+    assert!(
+        m <= tm && l <= tl,
+        "{what}: max-rel error {m:.3e} (allowed {tm:.3e}), l2-rel {l:.3e} (allowed {tl:.3e})"
+    );
 }
 
 /// The recorded `[max_abs_err/max_abs_ref, l2_rel]` of `what` in a meta.json section.
 pub fn meta_err(section: &serde_json::Value, what: &str) -> (f64, f64) {
     let e = &section["fp32_vs_fp64 [max_abs_err/max_abs_ref, l2_rel]"][what];
-    (e[0].as_f64().unwrap_or_else(|| panic!("meta has no error for {what}")), e[1].as_f64().expect("l2"))
+    (
+        e[0].as_f64()
+            .unwrap_or_else(|| panic!("meta has no error for {what}")),
+        e[1].as_f64().expect("l2"),
+    )
 }
 
 pub fn names_grad_norms() -> Vec<String> {
-    let text = std::fs::read_to_string(fixtures_dir().join("grad_norms.txt")).expect("grad_norms.txt");
-    text.lines().map(|l| l.split_whitespace().next().expect("name").to_string()).collect()
+    let text =
+        std::fs::read_to_string(fixtures_dir().join("grad_norms.txt")).expect("grad_norms.txt");
+    text.lines()
+        .map(|l| l.split_whitespace().next().expect("name").to_string())
+        .collect()
 }
 
 pub fn canonical(m: &BTreeMap<String, Tensor>, reference_name: &str) -> Tensor {
     let c = from_reference_name(reference_name).expect("mapped");
-    m.get(&c).unwrap_or_else(|| panic!("model has no {c}")).clone()
+    m.get(&c)
+        .unwrap_or_else(|| panic!("model has no {c}"))
+        .clone()
 }
