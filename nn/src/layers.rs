@@ -88,6 +88,8 @@ pub struct BatchNorm {
     pub num_batches_tracked: Tensor,
     pub eps: f64,
     pub momentum: f64,
+    /// folded into the preceding layer: the identity (inference only)
+    pub folded: bool,
 }
 
 impl BatchNorm {
@@ -100,9 +102,14 @@ impl BatchNorm {
             num_batches_tracked: Tensor::zeros(&[], dt),
             eps: 1e-5,
             momentum: 0.1,
+            folded: false,
         }
     }
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
+        if self.folded {
+            assert!(!ctx.bn_train, "a BatchNorm folded for inference cannot run in train mode");
+            return x.clone();
+        }
         if ctx.bn_train {
             let n = self.num_batches_tracked.item();
             self.num_batches_tracked
@@ -120,6 +127,21 @@ impl BatchNorm {
             Some(&self.bias),
             p,
         )
+    }
+    /// Folds this eval-mode BatchNorm into the layer before it, whose
+    /// weight is `[C, ...]` and bias `[C]`: `W' = W * scale`, `b' = b * scale + shift`.
+    pub fn fold_into(&mut self, weight: &mut Tensor, bias: &mut Option<Tensor>) {
+        let (scale, shift) = self.folded();
+        let mut sshape = vec![1; weight.rank()];
+        sshape[0] = scale.numel();
+        let w = weight.detach().mul(&scale.reshape(&sshape));
+        let b = match bias {
+            Some(b) => b.detach().mul(&scale).add(&shift),
+            None => shift,
+        };
+        *weight = param(w);
+        *bias = Some(param(b));
+        self.folded = true;
     }
     /// The per-channel `(scale, shift)` of eval mode: `y = x * scale + shift`.
     pub fn folded(&self) -> (Tensor, Tensor) {

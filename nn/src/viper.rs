@@ -87,6 +87,28 @@ impl Viper {
         }
     }
 
+    /// Folds every BatchNorm into the convolution or linear layer before it
+    /// (exact in eval mode): fewer passes over memory at inference. The
+    /// model is inference-only afterwards.
+    pub fn fold_batchnorm(&mut self) {
+        let e = &mut self.encoder;
+        e.bn1.fold_into(&mut e.conv1.weight, &mut e.conv1.bias);
+        for layer in e.layers.iter_mut() {
+            for b in layer.iter_mut() {
+                b.bn1.fold_into(&mut b.conv1.weight, &mut b.conv1.bias);
+                b.bn2.fold_into(&mut b.conv2.weight, &mut b.conv2.bias);
+                b.bn3.fold_into(&mut b.conv3.weight, &mut b.conv3.bias);
+                if let Some((c, bn)) = &mut b.downsample {
+                    bn.fold_into(&mut c.weight, &mut c.bias);
+                }
+            }
+        }
+        for h in [&mut self.ft_head, &mut self.domain_head] {
+            h.bn.fold_into(&mut h.conv.weight, &mut h.conv.bias);
+            h.bn1.fold_into(&mut h.fc1.weight, &mut h.fc1.bias);
+        }
+    }
+
     /// Whether the heads end with torchvision MLP's output Dropout (the
     /// authors' model: yes; the fixture reference module: no).
     pub fn set_trailing_dropout(&mut self, on: bool) {

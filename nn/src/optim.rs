@@ -1,0 +1,180 @@
+//! Optimisers with PyTorch's update rules (Adam, SGD with momentum) and
+//! learning-rate schedules (StepLR, MultiStepLR); their state is a set of
+//! named tensors, saved beside the model.
+
+use std::collections::BTreeMap;
+
+use tensor::{no_grad, Tensor};
+
+use crate::error::{Error, Result};
+
+/// Adam (`torch.optim.Adam`, `amsgrad = False`, L2 weight decay added to the gradient).
+pub struct Adam {
+    pub lr: f64,
+    pub betas: (f64, f64),
+    pub eps: f64,
+    pub weight_decay: f64,
+    params: Vec<(String, Tensor)>,
+    exp_avg: Vec<Option<Tensor>>,
+    exp_avg_sq: Vec<Option<Tensor>>,
+    step: u64,
+}
+
+impl Adam {
+    pub fn new(params: Vec<(String, Tensor)>, lr: f64) -> Self {
+        let n = params.len();
+        Adam { lr, betas: (0.9, 0.999), eps: 1e-8, weight_decay: 0.0, params, exp_avg: vec![None; n], exp_avg_sq: vec![None; n], step: 0 }
+    }
+    pub fn steps(&self) -> u64 {
+        self.step
+    }
+    /// One update of every parameter that has a gradient.
+    pub fn step(&mut self) {
+        self.step += 1;
+        let (b1, b2) = self.betas;
+        let t = self.step as i32;
+        let bc1 = 1.0 - b1.powi(t);
+        let bc2 = 1.0 - b2.powi(t);
+        no_grad(|| {
+            for (i, (_, p)) in self.params.iter().enumerate() {
+                let Some(mut g) = p.grad() else { continue };
+                if self.weight_decay != 0.0 {
+                    g = g.add(&p.mul_scalar(self.weight_decay));
+                }
+                let m = match &self.exp_avg[i] {
+                    Some(m) => m.mul_scalar(b1).add(&g.mul_scalar(1.0 - b1)),
+                    None => g.mul_scalar(1.0 - b1),
+                };
+                let v = match &self.exp_avg_sq[i] {
+                    Some(v) => v.mul_scalar(b2).add(&g.sqr().mul_scalar(1.0 - b2)),
+                    None => g.sqr().mul_scalar(1.0 - b2),
+                };
+                // PyTorch: p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
+                let denom = v.sqrt().mul_scalar(1.0 / bc2.sqrt()).add_scalar(self.eps);
+                let upd = m.div(&denom).mul_scalar(self.lr / bc1);
+                p.set_data(&p.sub(&upd));
+                self.exp_avg[i] = Some(m);
+                self.exp_avg_sq[i] = Some(v);
+            }
+        });
+    }
+    /// The optimizer state as named tensors (`<param>.exp_avg`, `.exp_avg_sq`, `step`).
+    pub fn state(&self) -> BTreeMap<String, Tensor> {
+        let mut s = BTreeMap::new();
+        s.insert("step".to_string(), Tensor::scalar(self.step as f64, tensor::DType::F64));
+        for (i, (n, _)) in self.params.iter().enumerate() {
+            if let (Some(m), Some(v)) = (&self.exp_avg[i], &self.exp_avg_sq[i]) {
+                s.insert(format!("{n}.exp_avg"), m.clone());
+                s.insert(format!("{n}.exp_avg_sq"), v.clone());
+            }
+        }
+        s
+    }
+    pub fn load_state(&mut self, s: &BTreeMap<String, Tensor>) -> Result<()> {
+        let step = s.get("step").ok_or_else(|| Error::StateDict("optimizer state has no step".into()))?;
+        for (i, (n, p)) in self.params.iter().enumerate() {
+            let (m, v) = (s.get(&format!("{n}.exp_avg")), s.get(&format!("{n}.exp_avg_sq")));
+            match (m, v) {
+                (Some(m), Some(v)) => {
+                    if m.shape() != p.shape() || v.shape() != p.shape() {
+                        return Err(Error::StateDict(format!("optimizer state of {n}: shape {:?}, parameter {:?}", m.shape(), p.shape())));
+                    }
+                    self.exp_avg[i] = Some(m.to_dtype(p.dtype()));
+                    self.exp_avg_sq[i] = Some(v.to_dtype(p.dtype()));
+                }
+                (None, None) => {
+                    self.exp_avg[i] = None;
+                    self.exp_avg_sq[i] = None;
+                }
+                _ => return Err(Error::StateDict(format!("optimizer state of {n} is incomplete"))),
+            }
+        }
+        self.step = step.item() as u64;
+        Ok(())
+    }
+}
+
+/// SGD with momentum (`torch.optim.SGD`, dampening 0, not Nesterov).
+pub struct Sgd {
+    pub lr: f64,
+    pub momentum: f64,
+    pub weight_decay: f64,
+    params: Vec<(String, Tensor)>,
+    buf: Vec<Option<Tensor>>,
+}
+
+impl Sgd {
+    pub fn new(params: Vec<(String, Tensor)>, lr: f64, momentum: f64) -> Self {
+        let n = params.len();
+        Sgd { lr, momentum, weight_decay: 0.0, params, buf: vec![None; n] }
+    }
+    pub fn step(&mut self) {
+        no_grad(|| {
+            for (i, (_, p)) in self.params.iter().enumerate() {
+                let Some(mut g) = p.grad() else { continue };
+                if self.weight_decay != 0.0 {
+                    g = g.add(&p.mul_scalar(self.weight_decay));
+                }
+                if self.momentum != 0.0 {
+                    let b = match &self.buf[i] {
+                        Some(b) => b.mul_scalar(self.momentum).add(&g),
+                        None => g.clone(),
+                    };
+                    g = b.clone();
+                    self.buf[i] = Some(b);
+                }
+                p.set_data(&p.sub(&g.mul_scalar(self.lr)));
+            }
+        });
+    }
+    pub fn state(&self) -> BTreeMap<String, Tensor> {
+        let mut s = BTreeMap::new();
+        for (i, (n, _)) in self.params.iter().enumerate() {
+            if let Some(b) = &self.buf[i] {
+                s.insert(format!("{n}.momentum_buffer"), b.clone());
+            }
+        }
+        s
+    }
+    pub fn load_state(&mut self, s: &BTreeMap<String, Tensor>) -> Result<()> {
+        for (i, (n, p)) in self.params.iter().enumerate() {
+            self.buf[i] = match s.get(&format!("{n}.momentum_buffer")) {
+                Some(b) if b.shape() == p.shape() => Some(b.to_dtype(p.dtype())),
+                Some(b) => return Err(Error::StateDict(format!("momentum of {n}: shape {:?}, parameter {:?}", b.shape(), p.shape()))),
+                None => None,
+            };
+        }
+        Ok(())
+    }
+}
+
+/// Learning rate after `epoch` epochs: multiplied by `gamma` at every
+/// milestone passed (`MultiStepLR`); `StepLR(step, gamma)` is the milestones
+/// step, 2*step, ...
+#[derive(Clone, Debug, PartialEq)]
+pub struct MultiStepLr {
+    pub base_lr: f64,
+    pub milestones: Vec<usize>,
+    pub gamma: f64,
+}
+
+impl MultiStepLr {
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        let passed = self.milestones.iter().filter(|&&m| epoch >= m).count();
+        self.base_lr * self.gamma.powi(passed as i32)
+    }
+}
+
+/// `StepLR(step_size, gamma)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepLr {
+    pub base_lr: f64,
+    pub step_size: usize,
+    pub gamma: f64,
+}
+
+impl StepLr {
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        self.base_lr * self.gamma.powi((epoch / self.step_size.max(1)) as i32)
+    }
+}

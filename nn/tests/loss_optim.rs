@@ -1,0 +1,120 @@
+//! Loss terms on hand-computed cases; Adam, SGD and the schedules against
+//! values printed by PyTorch 2.15 (snippet in each test).
+
+use nn::loss::{domain_cross_entropy, soft_cross_entropy, weighted_ft_mse};
+use nn::optim::{Adam, MultiStepLr, Sgd, StepLr};
+use tensor::{DType, Tensor};
+
+#[test]
+fn soft_cross_entropy_uses_unnormalised_targets() {
+    // zero logits: log_softmax = -ln 9 everywhere, so the loss of a pixel
+    // with bin g is ln 9 * sum_c exp(-|c - g|)
+    let logits = Tensor::zeros(&[1, 9, 1, 3], DType::F64);
+    let bins = [0usize, 4, 8];
+    let mass = |g: usize| (0..9).map(|c| (-((c as f64 - g as f64).abs())).exp()).sum::<f64>();
+    // the spec's target sums for bins 0 and 4
+    assert!((mass(0) - 1.5818).abs() < 1e-4 && (mass(4) - 2.1426).abs() < 1e-4);
+    let want = 9f64.ln() * (mass(0) + mass(4) + mass(8)) / 3.0;
+    assert!((soft_cross_entropy(&logits, &bins, 1.0, None).item() - want).abs() < 1e-12);
+    // omega scales the distance; class weights scale each class's term
+    let want_w2 = 9f64.ln() * (0..9).map(|c| (-(c as f64) / 2.0).exp()).sum::<f64>();
+    assert!((soft_cross_entropy(&Tensor::zeros(&[1, 9, 1, 1], DType::F64), &[0], 2.0, None).item() - want_w2).abs() < 1e-12);
+    let mut cw = vec![1.0; 9];
+    cw[0] = 3.0;
+    let want_cw = 9f64.ln() * (mass(0) + 2.0);
+    assert!((soft_cross_entropy(&Tensor::zeros(&[1, 9, 1, 1], DType::F64), &[0], 1.0, Some(&cw)).item() - want_cw).abs() < 1e-12);
+    // a confident correct prediction costs less than a confident wrong one
+    let mut v = vec![0.0; 9];
+    v[4] = 5.0;
+    let good = Tensor::from_f64s(&v, &[1, 9, 1, 1], DType::F64);
+    assert!(soft_cross_entropy(&good, &[4], 1.0, None).item() < soft_cross_entropy(&good, &[0], 1.0, None).item());
+}
+
+#[test]
+fn weighted_mse_and_domain_ce() {
+    let p = Tensor::from_f64s(&[1.0, 2.0, 3.0, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], &[2, 6], DType::F64);
+    let t = Tensor::zeros(&[2, 6], DType::F64);
+    let force = (1.0 + 4.0 + 9.0) / 6.0;
+    let torque = (0.01 + 0.04 + 0.09) / 6.0;
+    assert!((weighted_ft_mse(&p, &t, 5.6).item() - (force + 5.6 * torque)).abs() < 1e-12);
+    let logits = Tensor::from_f64s(&[2.0, 0.0, 0.0, 2.0], &[2, 2], DType::F64);
+    let ln = |x: f64| x.ln();
+    let want = (ln(1.0 + (-2f64).exp()) + ln(1.0 + 2f64.exp())) / 2.0;
+    assert!((domain_cross_entropy(&logits, 0).item() - want).abs() < 1e-12);
+}
+
+/// Three steps on loss sum(p^2 * [1, 2, 3]) from p = [1, -2, 0.5], as
+/// ```python
+/// p = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64, requires_grad=True)
+/// opt = torch.optim.Adam([p], lr=0.1, weight_decay=0.01)   # / SGD(lr=0.1, momentum=0.9)
+/// for _ in range(3): opt.zero_grad(); (p * p * c).sum().backward(); opt.step()
+/// ```
+fn run(mut step: impl FnMut(), p: &Tensor) -> Vec<Vec<f64>> {
+    let c = Tensor::from_f64s(&[1.0, 2.0, 3.0], &[3], DType::F64);
+    (0..3)
+        .map(|_| {
+            p.zero_grad();
+            p.mul(p).mul(&c).sum_all().backward();
+            step();
+            p.to_vec_f64()
+        })
+        .collect()
+}
+
+fn close(a: &[Vec<f64>], b: &[[f64; 3]]) {
+    for (x, y) in a.iter().zip(b) {
+        for (p, q) in x.iter().zip(y) {
+            assert!((p - q).abs() < 1e-12, "{x:?} vs {y:?}");
+        }
+    }
+}
+
+#[test]
+fn adam_matches_pytorch() {
+    let p = Tensor::from_f64s(&[1.0, -2.0, 0.5], &[3], DType::F64).requires_grad_(true);
+    let mut opt = Adam::new(vec![("p".into(), p.clone())], 0.1);
+    opt.weight_decay = 0.01;
+    let got = run(|| opt.step(), &p);
+    close(&got, &[
+        [0.9000000004975124, -1.9000000001246882, 0.4000000003327787],
+        [0.8004122286867155, -1.800166485862375, 0.30118742027703554],
+        [0.701586272938277, -1.700623391662686, 0.20487125043910198],
+    ]);
+    // the state restores into a fresh optimizer and continues identically
+    let state = opt.state();
+    let q = Tensor::from_f64s(&p.to_vec_f64(), &[3], DType::F64).requires_grad_(true);
+    let mut o2 = Adam::new(vec![("p".into(), q.clone())], 0.1);
+    o2.weight_decay = 0.01;
+    o2.load_state(&state).unwrap();
+    for (t, o) in [(&p, &mut opt as &mut Adam), (&q, &mut o2)] {
+        t.zero_grad();
+        t.sqr().sum_all().backward();
+        o.step();
+    }
+    assert_eq!(p.to_vec_f64(), q.to_vec_f64());
+    assert_eq!(o2.steps(), 4);
+}
+
+#[test]
+fn sgd_momentum_matches_pytorch() {
+    let p = Tensor::from_f64s(&[1.0, -2.0, 0.5], &[3], DType::F64).requires_grad_(true);
+    let mut opt = Sgd::new(vec![("p".into(), p.clone())], 0.1, 0.9);
+    let got = run(|| opt.step(), &p);
+    close(&got, &[[0.8, -1.2, 0.19999999999999998], [0.45999999999999996, 1.1102230246251565e-16, -0.19000000000000009], [0.0619999999999999, 1.0800000000000003, -0.42700000000000005]]);
+    assert!(opt.state().contains_key("p.momentum_buffer"));
+}
+
+#[test]
+fn schedules_match_pytorch() {
+    // MultiStepLR(opt(lr=1), [2, 5], 0.1) over 7 epochs, as printed by PyTorch
+    let s = MultiStepLr { base_lr: 1.0, milestones: vec![2, 5], gamma: 0.1 };
+    let want = [1.0, 1.0, 0.1, 0.1, 0.1, 0.010000000000000002, 0.010000000000000002];
+    for (e, w) in want.iter().enumerate() {
+        assert!((s.lr_at(e) - w).abs() < 1e-15);
+    }
+    let st = StepLr { base_lr: 0.5, step_size: 3, gamma: 0.5 };
+    assert_eq!((0..7).map(|e| st.lr_at(e)).collect::<Vec<_>>(), vec![0.5, 0.5, 0.5, 0.25, 0.25, 0.25, 0.125]);
+    assert!((nn::viper::grl_alpha(1.0 / 30.0) - 0.1651).abs() < 1e-4);
+    assert!((nn::viper::grl_alpha(10.0 / 30.0) - 0.9311).abs() < 1e-4);
+    assert_eq!(nn::viper::grl_alpha(0.0), 0.0);
+}

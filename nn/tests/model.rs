@@ -1,0 +1,138 @@
+//! The network as a module: names, counts, strict loading, freezing,
+//! safetensors round trips, BatchNorm folding, and training that learns.
+
+use nn::loss::{viper_objective, LossWeights};
+use nn::optim::Adam;
+use nn::safetensors_io;
+use nn::{Ctx, Module, ModuleExt, Viper};
+use tensor::{no_grad, DType, Tensor};
+
+#[test]
+fn names_and_counts_match_the_reference() {
+    let m = Viper::new(DType::F32, 1);
+    let sd = m.state_dict();
+    assert_eq!(sd.len(), 445);
+    assert_eq!(m.num_parameters(), 38_625_153);
+    for k in [
+        "encoder.layer0.conv1.weight",
+        "encoder.layer1.0.downsample.1.num_batches_tracked",
+        "encoder.layer4.2.se_module.fc2.bias",
+        "decoder.p4.skip_conv.weight",
+        "decoder.seg_blocks.0.block.2.block.1.bias",
+        "segmentation_head.0.weight",
+        "bottleneck_logits_model.mlp.4.weight",
+        "domain_classifier_model.5.1.running_var",
+    ] {
+        assert!(sd.contains_key(k), "missing {k}");
+    }
+    assert_eq!(sd["encoder.layer2.0.conv2.weight"].shape(), &[256, 8, 3, 3]);
+    let count = |p: &str| sd.keys().filter(|k| k.starts_with(p)).count();
+    assert_eq!([count("encoder."), count("decoder."), count("segmentation_head."), count("domain_classifier_model."), count("bottleneck_logits_model.")], [382, 29, 2, 16, 16]);
+    // names map one-to-one to the reference module's and back
+    for k in sd.keys() {
+        let r = nn::viper::to_reference_name(k).unwrap_or_else(|| panic!("{k} unmapped"));
+        assert_eq!(nn::viper::from_reference_name(&r).as_deref(), Some(k.as_str()));
+    }
+    assert_eq!(nn::viper::from_reference_name("seg.something.else"), None);
+}
+
+#[test]
+fn strict_loading_names_the_problem() {
+    let m = Viper::new(DType::F32, 1);
+    let mut sd: nn::StateDict = m.state_dict().into_iter().map(|(k, v)| (k, v.detach())).collect();
+    sd.remove("decoder.p5.bias");
+    sd.insert("decoder.extra".into(), Tensor::zeros(&[2], DType::F32));
+    sd.insert("segmentation_head.0.bias".into(), Tensor::zeros(&[10], DType::F32));
+    let err = m.load_state_dict(&sd).unwrap_err().to_string();
+    assert!(err.contains("missing key decoder.p5.bias"), "{err}");
+    assert!(err.contains("unexpected key decoder.extra"), "{err}");
+    assert!(err.contains("segmentation_head.0.bias: file has shape [10], model expects [9]"), "{err}");
+}
+
+#[test]
+fn freezing_and_trainable_parameters() {
+    let m = Viper::new(DType::F32, 1);
+    let all = m.trainable_parameters().len();
+    m.set_trainable("encoder.", false);
+    let left = m.trainable_parameters().len();
+    assert!(left < all && left > 0);
+    assert!(!m.encoder.conv1.weight.requires_grad());
+    m.set_trainable("encoder.", true);
+    assert_eq!(m.trainable_parameters().len(), all);
+}
+
+#[test]
+fn safetensors_round_trip() {
+    let dir = std::env::temp_dir().join(format!("nn-st-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.safetensors");
+    let a = Viper::new(DType::F32, 1);
+    a.encoder.bn1.num_batches_tracked.set_data(&Tensor::scalar(7.0, DType::F32));
+    safetensors_io::save_module(&a, &path, None).unwrap();
+    let f = safetensors_io::read(&path).unwrap();
+    assert_eq!(f.tensors.len(), 445);
+    assert!(f.integer["encoder.layer0.bn1.num_batches_tracked"] && !f.integer["encoder.layer0.conv1.weight"]);
+    let b = Viper::new(DType::F32, 2);
+    b.load_state_dict(&f.tensors).unwrap();
+    for ((k, x), (_, y)) in a.state_dict().iter().zip(b.state_dict().iter()) {
+        assert_eq!(x.to_vec_f64(), y.to_vec_f64(), "{k}");
+    }
+    // written again, byte for byte the same file
+    let path2 = dir.join("m2.safetensors");
+    safetensors_io::save_module(&b, &path2, None).unwrap();
+    assert_eq!(std::fs::read(&path).unwrap(), std::fs::read(&path2).unwrap());
+    // a damaged file is an error naming it
+    std::fs::write(&path2, b"not a safetensors file").unwrap();
+    let err = safetensors_io::read(&path2).err().expect("must fail").to_string();
+    assert!(err.contains("m2.safetensors"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn folding_batchnorm_is_exact_in_eval() {
+    let mut m = Viper::new(DType::F64, 3);
+    // non-trivial running statistics
+    m.visit(&mut |n, t, _| {
+        if n.ends_with("running_var") {
+            t.set_data(&Tensor::rand_uniform(t.shape(), 0.5, 2.0, DType::F64, t.numel() as u64));
+        } else if n.ends_with("running_mean") {
+            t.set_data(&Tensor::rand_uniform(t.shape(), -0.2, 0.2, DType::F64, 1 + t.numel() as u64));
+        }
+    });
+    let x = Tensor::rand_uniform(&[1, 3, 64, 64], 0.0, 1.0, DType::F64, 9);
+    let a = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
+    m.fold_batchnorm();
+    let b = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
+    for (p, q) in [(&a.seg, &b.seg), (&a.ft, &b.ft), (&a.dom, &b.dom)] {
+        let (pv, qv) = (p.to_vec_f64(), q.to_vec_f64());
+        let scale = pv.iter().fold(0f64, |s, v| s.max(v.abs()));
+        assert!(pv.iter().zip(&qv).all(|(u, v)| (u - v).abs() <= 1e-10 * scale));
+    }
+}
+
+/// One step of the full objective (full + weak batch, two forward passes)
+/// repeated on a fixed tiny batch: the loss falls.
+#[test]
+fn training_steps_reduce_the_loss() {
+    let m = Viper::new(DType::F32, 4);
+    let mut opt = Adam::new(m.named_parameters(), 1e-3);
+    let full = Tensor::rand_uniform(&[2, 3, 32, 32], 0.0, 1.0, DType::F32, 1);
+    let weak = Tensor::rand_uniform(&[2, 3, 32, 32], 0.0, 1.0, DType::F32, 2);
+    let bins: Vec<usize> = (0..2 * 32 * 32).map(|i| if (i % 32) > 16 { (i / 64) % 9 } else { 0 }).collect();
+    let ft_full = Tensor::from_f64s(&[1.0, -2.0, 3.0, 0.1, 0.0, -0.1, -1.0, 0.5, 2.0, 0.0, 0.2, 0.1], &[2, 6], DType::F32);
+    let ft_weak = ft_full.mul_scalar(0.5);
+    let w = LossWeights::default();
+    let mut losses = vec![];
+    for step in 0..6 {
+        m.zero_grad();
+        let mut ctx = Ctx::train(step);
+        let of = m.forward(&full, 0.5, &mut ctx);
+        let ow = m.forward(&weak, 0.5, &mut ctx);
+        let terms = viper_objective(&of, Some(&ow), &bins, &ft_full, Some(&ft_weak), &w);
+        losses.push(terms.total.item());
+        terms.total.backward();
+        opt.step();
+    }
+    assert!(losses.iter().all(|l| l.is_finite()));
+    assert!(losses[5] < 0.8 * losses[0], "loss did not fall: {losses:?}");
+}
