@@ -107,7 +107,10 @@ impl BatchNorm {
     }
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
         if self.folded {
-            assert!(!ctx.bn_train, "a BatchNorm folded for inference cannot run in train mode");
+            assert!(
+                !ctx.bn_train,
+                "a BatchNorm folded for inference cannot run in train mode"
+            );
             return x.clone();
         }
         if ctx.bn_train {

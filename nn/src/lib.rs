@@ -9,9 +9,11 @@ pub mod layers;
 pub mod loss;
 pub mod module;
 pub mod optim;
+pub mod pth;
 pub mod safetensors_io;
 pub mod senet;
 pub mod viper;
+pub mod weights;
 
 pub use error::{Error, Result};
 pub use module::{Ctx, Kind, Module, ModuleExt, StateDict};

@@ -8,17 +8,41 @@ use tensor::Tensor;
 /// pixel, NOT normalised, class weights `w_c`, mean over the N*H*W pixels
 /// (the weights do not enter the denominator). `bins` holds the
 /// ground-truth bin of every `[N, H, W]` pixel, row-major.
-pub fn soft_cross_entropy(logits: &Tensor, bins: &[usize], omega: f64, class_weights: Option<&[f64]>) -> Tensor {
-    assert_eq!(logits.rank(), 4, "soft_cross_entropy: logits must be N x C x H x W, got {:?}", logits.shape());
+pub fn soft_cross_entropy(
+    logits: &Tensor,
+    bins: &[usize],
+    omega: f64,
+    class_weights: Option<&[f64]>,
+) -> Tensor {
+    assert_eq!(
+        logits.rank(),
+        4,
+        "soft_cross_entropy: logits must be N x C x H x W, got {:?}",
+        logits.shape()
+    );
     let (n, c, h, w) = (logits.dim(0), logits.dim(1), logits.dim(2), logits.dim(3));
-    assert_eq!(bins.len(), n * h * w, "soft_cross_entropy: {} bins for logits {:?}", bins.len(), logits.shape());
+    assert_eq!(
+        bins.len(),
+        n * h * w,
+        "soft_cross_entropy: {} bins for logits {:?}",
+        bins.len(),
+        logits.shape()
+    );
     if let Some(cw) = class_weights {
-        assert_eq!(cw.len(), c, "soft_cross_entropy: {} class weights for {c} classes", cw.len());
+        assert_eq!(
+            cw.len(),
+            c,
+            "soft_cross_entropy: {} class weights for {c} classes",
+            cw.len()
+        );
     }
     let plane = h * w;
     let mut t = vec![0f64; n * c * plane];
     for (pos, &g) in bins.iter().enumerate() {
-        assert!(g < c, "soft_cross_entropy: bin {g} out of range for {c} classes");
+        assert!(
+            g < c,
+            "soft_cross_entropy: bin {g} out of range for {c} classes"
+        );
         let (ni, p) = (pos / plane, pos % plane);
         for ci in 0..c {
             let wc = class_weights.map_or(1.0, |cw| cw[ci]);
@@ -31,8 +55,18 @@ pub fn soft_cross_entropy(logits: &Tensor, bins: &[usize], omega: f64, class_wei
 /// `WeightedMSE`: `MSE(force) + torque_weight * MSE(torque)` over `[N, 6]`
 /// (means over the batch and the 3 components).
 pub fn weighted_ft_mse(pred: &Tensor, target: &Tensor, torque_weight: f64) -> Tensor {
-    assert_eq!(pred.shape(), target.shape(), "weighted_ft_mse: prediction {:?} vs target {:?}", pred.shape(), target.shape());
-    assert!(pred.rank() == 2 && pred.dim(1) == 6, "weighted_ft_mse: expected N x 6, got {:?}", pred.shape());
+    assert_eq!(
+        pred.shape(),
+        target.shape(),
+        "weighted_ft_mse: prediction {:?} vs target {:?}",
+        pred.shape(),
+        target.shape()
+    );
+    assert!(
+        pred.rank() == 2 && pred.dim(1) == 6,
+        "weighted_ft_mse: expected N x 6, got {:?}",
+        pred.shape()
+    );
     let f = pred.narrow(1, 0, 3).mse_loss(&target.narrow(1, 0, 3));
     let t = pred.narrow(1, 3, 3).mse_loss(&target.narrow(1, 3, 3));
     f.add(&t.mul_scalar(torque_weight))
@@ -58,7 +92,15 @@ pub struct LossWeights {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { pressure: 1.0, domain: 0.001, weak_source: 0.005, weak_target: 0.005, torque_ratio: 5.6, omega: 1.0, class_weights: None }
+        LossWeights {
+            pressure: 1.0,
+            domain: 0.001,
+            weak_source: 0.005,
+            weak_target: 0.005,
+            torque_ratio: 5.6,
+            omega: 1.0,
+            class_weights: None,
+        }
     }
 }
 
@@ -84,14 +126,38 @@ pub fn viper_objective(
     w: &LossWeights,
 ) -> LossTerms {
     let zero = || Tensor::scalar(0.0, full.seg.dtype());
-    let term = |weight: f64, f: &dyn Fn() -> Tensor| if weight == 0.0 { zero() } else { f().mul_scalar(weight) };
-    let pressure = term(w.pressure, &|| soft_cross_entropy(&full.seg, bins_full, w.omega, w.class_weights.as_deref()));
-    let ftf = term(w.weak_source, &|| weighted_ft_mse(&full.ft, ft_full, w.torque_ratio));
+    let term = |weight: f64, f: &dyn Fn() -> Tensor| {
+        if weight == 0.0 {
+            zero()
+        } else {
+            f().mul_scalar(weight)
+        }
+    };
+    let pressure = term(w.pressure, &|| {
+        soft_cross_entropy(&full.seg, bins_full, w.omega, w.class_weights.as_deref())
+    });
+    let ftf = term(w.weak_source, &|| {
+        weighted_ft_mse(&full.ft, ft_full, w.torque_ratio)
+    });
     let domain_full = term(w.domain, &|| domain_cross_entropy(&full.dom, 0));
     let (ft_weak_t, domain_weak) = match (weak, ft_weak) {
-        (Some(o), Some(t)) => (term(w.weak_target, &|| weighted_ft_mse(&o.ft, t, w.torque_ratio)), term(w.domain, &|| domain_cross_entropy(&o.dom, 1))),
+        (Some(o), Some(t)) => (
+            term(w.weak_target, &|| weighted_ft_mse(&o.ft, t, w.torque_ratio)),
+            term(w.domain, &|| domain_cross_entropy(&o.dom, 1)),
+        ),
         _ => (zero(), zero()),
     };
-    let total = pressure.add(&ftf).add(&ft_weak_t).add(&domain_full).add(&domain_weak);
-    LossTerms { total, pressure, ft_full: ftf, ft_weak: ft_weak_t, domain_full, domain_weak }
+    let total = pressure
+        .add(&ftf)
+        .add(&ft_weak_t)
+        .add(&domain_full)
+        .add(&domain_weak);
+    LossTerms {
+        total,
+        pressure,
+        ft_full: ftf,
+        ft_weak: ft_weak_t,
+        domain_full,
+        domain_weak,
+    }
 }

@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use tensor::{no_grad, Tensor};
+use tensor::{Tensor, no_grad};
 
 use crate::error::{Error, Result};
 
@@ -23,7 +23,16 @@ pub struct Adam {
 impl Adam {
     pub fn new(params: Vec<(String, Tensor)>, lr: f64) -> Self {
         let n = params.len();
-        Adam { lr, betas: (0.9, 0.999), eps: 1e-8, weight_decay: 0.0, params, exp_avg: vec![None; n], exp_avg_sq: vec![None; n], step: 0 }
+        Adam {
+            lr,
+            betas: (0.9, 0.999),
+            eps: 1e-8,
+            weight_decay: 0.0,
+            params,
+            exp_avg: vec![None; n],
+            exp_avg_sq: vec![None; n],
+            step: 0,
+        }
     }
     pub fn steps(&self) -> u64 {
         self.step
@@ -61,7 +70,10 @@ impl Adam {
     /// The optimizer state as named tensors (`<param>.exp_avg`, `.exp_avg_sq`, `step`).
     pub fn state(&self) -> BTreeMap<String, Tensor> {
         let mut s = BTreeMap::new();
-        s.insert("step".to_string(), Tensor::scalar(self.step as f64, tensor::DType::F64));
+        s.insert(
+            "step".to_string(),
+            Tensor::scalar(self.step as f64, tensor::DType::F64),
+        );
         for (i, (n, _)) in self.params.iter().enumerate() {
             if let (Some(m), Some(v)) = (&self.exp_avg[i], &self.exp_avg_sq[i]) {
                 s.insert(format!("{n}.exp_avg"), m.clone());
@@ -71,13 +83,22 @@ impl Adam {
         s
     }
     pub fn load_state(&mut self, s: &BTreeMap<String, Tensor>) -> Result<()> {
-        let step = s.get("step").ok_or_else(|| Error::StateDict("optimizer state has no step".into()))?;
+        let step = s
+            .get("step")
+            .ok_or_else(|| Error::StateDict("optimizer state has no step".into()))?;
         for (i, (n, p)) in self.params.iter().enumerate() {
-            let (m, v) = (s.get(&format!("{n}.exp_avg")), s.get(&format!("{n}.exp_avg_sq")));
+            let (m, v) = (
+                s.get(&format!("{n}.exp_avg")),
+                s.get(&format!("{n}.exp_avg_sq")),
+            );
             match (m, v) {
                 (Some(m), Some(v)) => {
                     if m.shape() != p.shape() || v.shape() != p.shape() {
-                        return Err(Error::StateDict(format!("optimizer state of {n}: shape {:?}, parameter {:?}", m.shape(), p.shape())));
+                        return Err(Error::StateDict(format!(
+                            "optimizer state of {n}: shape {:?}, parameter {:?}",
+                            m.shape(),
+                            p.shape()
+                        )));
                     }
                     self.exp_avg[i] = Some(m.to_dtype(p.dtype()));
                     self.exp_avg_sq[i] = Some(v.to_dtype(p.dtype()));
@@ -86,7 +107,11 @@ impl Adam {
                     self.exp_avg[i] = None;
                     self.exp_avg_sq[i] = None;
                 }
-                _ => return Err(Error::StateDict(format!("optimizer state of {n} is incomplete"))),
+                _ => {
+                    return Err(Error::StateDict(format!(
+                        "optimizer state of {n} is incomplete"
+                    )));
+                }
             }
         }
         self.step = step.item() as u64;
@@ -106,7 +131,13 @@ pub struct Sgd {
 impl Sgd {
     pub fn new(params: Vec<(String, Tensor)>, lr: f64, momentum: f64) -> Self {
         let n = params.len();
-        Sgd { lr, momentum, weight_decay: 0.0, params, buf: vec![None; n] }
+        Sgd {
+            lr,
+            momentum,
+            weight_decay: 0.0,
+            params,
+            buf: vec![None; n],
+        }
     }
     pub fn step(&mut self) {
         no_grad(|| {
@@ -140,7 +171,13 @@ impl Sgd {
         for (i, (n, p)) in self.params.iter().enumerate() {
             self.buf[i] = match s.get(&format!("{n}.momentum_buffer")) {
                 Some(b) if b.shape() == p.shape() => Some(b.to_dtype(p.dtype())),
-                Some(b) => return Err(Error::StateDict(format!("momentum of {n}: shape {:?}, parameter {:?}", b.shape(), p.shape()))),
+                Some(b) => {
+                    return Err(Error::StateDict(format!(
+                        "momentum of {n}: shape {:?}, parameter {:?}",
+                        b.shape(),
+                        p.shape()
+                    )));
+                }
                 None => None,
             };
         }

@@ -11,28 +11,55 @@ fn soft_cross_entropy_uses_unnormalised_targets() {
     // with bin g is ln 9 * sum_c exp(-|c - g|)
     let logits = Tensor::zeros(&[1, 9, 1, 3], DType::F64);
     let bins = [0usize, 4, 8];
-    let mass = |g: usize| (0..9).map(|c| (-((c as f64 - g as f64).abs())).exp()).sum::<f64>();
+    let mass = |g: usize| {
+        (0..9)
+            .map(|c| (-((c as f64 - g as f64).abs())).exp())
+            .sum::<f64>()
+    };
     // the spec's target sums for bins 0 and 4
     assert!((mass(0) - 1.5818).abs() < 1e-4 && (mass(4) - 2.1426).abs() < 1e-4);
     let want = 9f64.ln() * (mass(0) + mass(4) + mass(8)) / 3.0;
     assert!((soft_cross_entropy(&logits, &bins, 1.0, None).item() - want).abs() < 1e-12);
     // omega scales the distance; class weights scale each class's term
     let want_w2 = 9f64.ln() * (0..9).map(|c| (-(c as f64) / 2.0).exp()).sum::<f64>();
-    assert!((soft_cross_entropy(&Tensor::zeros(&[1, 9, 1, 1], DType::F64), &[0], 2.0, None).item() - want_w2).abs() < 1e-12);
+    assert!(
+        (soft_cross_entropy(&Tensor::zeros(&[1, 9, 1, 1], DType::F64), &[0], 2.0, None).item()
+            - want_w2)
+            .abs()
+            < 1e-12
+    );
     let mut cw = vec![1.0; 9];
     cw[0] = 3.0;
     let want_cw = 9f64.ln() * (mass(0) + 2.0);
-    assert!((soft_cross_entropy(&Tensor::zeros(&[1, 9, 1, 1], DType::F64), &[0], 1.0, Some(&cw)).item() - want_cw).abs() < 1e-12);
+    assert!(
+        (soft_cross_entropy(
+            &Tensor::zeros(&[1, 9, 1, 1], DType::F64),
+            &[0],
+            1.0,
+            Some(&cw)
+        )
+        .item()
+            - want_cw)
+            .abs()
+            < 1e-12
+    );
     // a confident correct prediction costs less than a confident wrong one
     let mut v = vec![0.0; 9];
     v[4] = 5.0;
     let good = Tensor::from_f64s(&v, &[1, 9, 1, 1], DType::F64);
-    assert!(soft_cross_entropy(&good, &[4], 1.0, None).item() < soft_cross_entropy(&good, &[0], 1.0, None).item());
+    assert!(
+        soft_cross_entropy(&good, &[4], 1.0, None).item()
+            < soft_cross_entropy(&good, &[0], 1.0, None).item()
+    );
 }
 
 #[test]
 fn weighted_mse_and_domain_ce() {
-    let p = Tensor::from_f64s(&[1.0, 2.0, 3.0, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], &[2, 6], DType::F64);
+    let p = Tensor::from_f64s(
+        &[1.0, 2.0, 3.0, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        &[2, 6],
+        DType::F64,
+    );
     let t = Tensor::zeros(&[2, 6], DType::F64);
     let force = (1.0 + 4.0 + 9.0) / 6.0;
     let torque = (0.01 + 0.04 + 0.09) / 6.0;
@@ -75,11 +102,14 @@ fn adam_matches_pytorch() {
     let mut opt = Adam::new(vec![("p".into(), p.clone())], 0.1);
     opt.weight_decay = 0.01;
     let got = run(|| opt.step(), &p);
-    close(&got, &[
-        [0.9000000004975124, -1.9000000001246882, 0.4000000003327787],
-        [0.8004122286867155, -1.800166485862375, 0.30118742027703554],
-        [0.701586272938277, -1.700623391662686, 0.20487125043910198],
-    ]);
+    close(
+        &got,
+        &[
+            [0.9000000004975124, -1.9000000001246882, 0.4000000003327787],
+            [0.8004122286867155, -1.800166485862375, 0.30118742027703554],
+            [0.701586272938277, -1.700623391662686, 0.20487125043910198],
+        ],
+    );
     // the state restores into a fresh optimizer and continues identically
     let state = opt.state();
     let q = Tensor::from_f64s(&p.to_vec_f64(), &[3], DType::F64).requires_grad_(true);
@@ -100,20 +130,50 @@ fn sgd_momentum_matches_pytorch() {
     let p = Tensor::from_f64s(&[1.0, -2.0, 0.5], &[3], DType::F64).requires_grad_(true);
     let mut opt = Sgd::new(vec![("p".into(), p.clone())], 0.1, 0.9);
     let got = run(|| opt.step(), &p);
-    close(&got, &[[0.8, -1.2, 0.19999999999999998], [0.45999999999999996, 1.1102230246251565e-16, -0.19000000000000009], [0.0619999999999999, 1.0800000000000003, -0.42700000000000005]]);
+    close(
+        &got,
+        &[
+            [0.8, -1.2, 0.19999999999999998],
+            [
+                0.45999999999999996,
+                1.1102230246251565e-16,
+                -0.19000000000000009,
+            ],
+            [0.0619999999999999, 1.0800000000000003, -0.42700000000000005],
+        ],
+    );
     assert!(opt.state().contains_key("p.momentum_buffer"));
 }
 
 #[test]
 fn schedules_match_pytorch() {
     // MultiStepLR(opt(lr=1), [2, 5], 0.1) over 7 epochs, as printed by PyTorch
-    let s = MultiStepLr { base_lr: 1.0, milestones: vec![2, 5], gamma: 0.1 };
-    let want = [1.0, 1.0, 0.1, 0.1, 0.1, 0.010000000000000002, 0.010000000000000002];
+    let s = MultiStepLr {
+        base_lr: 1.0,
+        milestones: vec![2, 5],
+        gamma: 0.1,
+    };
+    let want = [
+        1.0,
+        1.0,
+        0.1,
+        0.1,
+        0.1,
+        0.010000000000000002,
+        0.010000000000000002,
+    ];
     for (e, w) in want.iter().enumerate() {
         assert!((s.lr_at(e) - w).abs() < 1e-15);
     }
-    let st = StepLr { base_lr: 0.5, step_size: 3, gamma: 0.5 };
-    assert_eq!((0..7).map(|e| st.lr_at(e)).collect::<Vec<_>>(), vec![0.5, 0.5, 0.5, 0.25, 0.25, 0.25, 0.125]);
+    let st = StepLr {
+        base_lr: 0.5,
+        step_size: 3,
+        gamma: 0.5,
+    };
+    assert_eq!(
+        (0..7).map(|e| st.lr_at(e)).collect::<Vec<_>>(),
+        vec![0.5, 0.5, 0.5, 0.25, 0.25, 0.25, 0.125]
+    );
     assert!((nn::viper::grl_alpha(1.0 / 30.0) - 0.1651).abs() < 1e-4);
     assert!((nn::viper::grl_alpha(10.0 / 30.0) - 0.9311).abs() < 1e-4);
     assert_eq!(nn::viper::grl_alpha(0.0), 0.0);

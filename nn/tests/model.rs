@@ -1,11 +1,11 @@
 //! The network as a module: names, counts, strict loading, freezing,
 //! safetensors round trips, BatchNorm folding, and training that learns.
 
-use nn::loss::{viper_objective, LossWeights};
+use nn::loss::{LossWeights, viper_objective};
 use nn::optim::Adam;
 use nn::safetensors_io;
 use nn::{Ctx, Module, ModuleExt, Viper};
-use tensor::{no_grad, DType, Tensor};
+use tensor::{DType, Tensor, no_grad};
 
 #[test]
 fn names_and_counts_match_the_reference() {
@@ -27,11 +27,23 @@ fn names_and_counts_match_the_reference() {
     }
     assert_eq!(sd["encoder.layer2.0.conv2.weight"].shape(), &[256, 8, 3, 3]);
     let count = |p: &str| sd.keys().filter(|k| k.starts_with(p)).count();
-    assert_eq!([count("encoder."), count("decoder."), count("segmentation_head."), count("domain_classifier_model."), count("bottleneck_logits_model.")], [382, 29, 2, 16, 16]);
+    assert_eq!(
+        [
+            count("encoder."),
+            count("decoder."),
+            count("segmentation_head."),
+            count("domain_classifier_model."),
+            count("bottleneck_logits_model.")
+        ],
+        [382, 29, 2, 16, 16]
+    );
     // names map one-to-one to the reference module's and back
     for k in sd.keys() {
         let r = nn::viper::to_reference_name(k).unwrap_or_else(|| panic!("{k} unmapped"));
-        assert_eq!(nn::viper::from_reference_name(&r).as_deref(), Some(k.as_str()));
+        assert_eq!(
+            nn::viper::from_reference_name(&r).as_deref(),
+            Some(k.as_str())
+        );
     }
     assert_eq!(nn::viper::from_reference_name("seg.something.else"), None);
 }
@@ -39,14 +51,24 @@ fn names_and_counts_match_the_reference() {
 #[test]
 fn strict_loading_names_the_problem() {
     let m = Viper::new(DType::F32, 1);
-    let mut sd: nn::StateDict = m.state_dict().into_iter().map(|(k, v)| (k, v.detach())).collect();
+    let mut sd: nn::StateDict = m
+        .state_dict()
+        .into_iter()
+        .map(|(k, v)| (k, v.detach()))
+        .collect();
     sd.remove("decoder.p5.bias");
     sd.insert("decoder.extra".into(), Tensor::zeros(&[2], DType::F32));
-    sd.insert("segmentation_head.0.bias".into(), Tensor::zeros(&[10], DType::F32));
+    sd.insert(
+        "segmentation_head.0.bias".into(),
+        Tensor::zeros(&[10], DType::F32),
+    );
     let err = m.load_state_dict(&sd).unwrap_err().to_string();
     assert!(err.contains("missing key decoder.p5.bias"), "{err}");
     assert!(err.contains("unexpected key decoder.extra"), "{err}");
-    assert!(err.contains("segmentation_head.0.bias: file has shape [10], model expects [9]"), "{err}");
+    assert!(
+        err.contains("segmentation_head.0.bias: file has shape [10], model expects [9]"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -67,11 +89,17 @@ fn safetensors_round_trip() {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.safetensors");
     let a = Viper::new(DType::F32, 1);
-    a.encoder.bn1.num_batches_tracked.set_data(&Tensor::scalar(7.0, DType::F32));
+    a.encoder
+        .bn1
+        .num_batches_tracked
+        .set_data(&Tensor::scalar(7.0, DType::F32));
     safetensors_io::save_module(&a, &path, None).unwrap();
     let f = safetensors_io::read(&path).unwrap();
     assert_eq!(f.tensors.len(), 445);
-    assert!(f.integer["encoder.layer0.bn1.num_batches_tracked"] && !f.integer["encoder.layer0.conv1.weight"]);
+    assert!(
+        f.integer["encoder.layer0.bn1.num_batches_tracked"]
+            && !f.integer["encoder.layer0.conv1.weight"]
+    );
     let b = Viper::new(DType::F32, 2);
     b.load_state_dict(&f.tensors).unwrap();
     for ((k, x), (_, y)) in a.state_dict().iter().zip(b.state_dict().iter()) {
@@ -80,10 +108,16 @@ fn safetensors_round_trip() {
     // written again, byte for byte the same file
     let path2 = dir.join("m2.safetensors");
     safetensors_io::save_module(&b, &path2, None).unwrap();
-    assert_eq!(std::fs::read(&path).unwrap(), std::fs::read(&path2).unwrap());
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        std::fs::read(&path2).unwrap()
+    );
     // a damaged file is an error naming it
     std::fs::write(&path2, b"not a safetensors file").unwrap();
-    let err = safetensors_io::read(&path2).err().expect("must fail").to_string();
+    let err = safetensors_io::read(&path2)
+        .err()
+        .expect("must fail")
+        .to_string();
     assert!(err.contains("m2.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -94,9 +128,21 @@ fn folding_batchnorm_is_exact_in_eval() {
     // non-trivial running statistics
     m.visit(&mut |n, t, _| {
         if n.ends_with("running_var") {
-            t.set_data(&Tensor::rand_uniform(t.shape(), 0.5, 2.0, DType::F64, t.numel() as u64));
+            t.set_data(&Tensor::rand_uniform(
+                t.shape(),
+                0.5,
+                2.0,
+                DType::F64,
+                t.numel() as u64,
+            ));
         } else if n.ends_with("running_mean") {
-            t.set_data(&Tensor::rand_uniform(t.shape(), -0.2, 0.2, DType::F64, 1 + t.numel() as u64));
+            t.set_data(&Tensor::rand_uniform(
+                t.shape(),
+                -0.2,
+                0.2,
+                DType::F64,
+                1 + t.numel() as u64,
+            ));
         }
     });
     let x = Tensor::rand_uniform(&[1, 3, 64, 64], 0.0, 1.0, DType::F64, 9);
@@ -106,7 +152,11 @@ fn folding_batchnorm_is_exact_in_eval() {
     for (p, q) in [(&a.seg, &b.seg), (&a.ft, &b.ft), (&a.dom, &b.dom)] {
         let (pv, qv) = (p.to_vec_f64(), q.to_vec_f64());
         let scale = pv.iter().fold(0f64, |s, v| s.max(v.abs()));
-        assert!(pv.iter().zip(&qv).all(|(u, v)| (u - v).abs() <= 1e-10 * scale));
+        assert!(
+            pv.iter()
+                .zip(&qv)
+                .all(|(u, v)| (u - v).abs() <= 1e-10 * scale)
+        );
     }
 }
 
@@ -118,8 +168,16 @@ fn training_steps_reduce_the_loss() {
     let mut opt = Adam::new(m.named_parameters(), 1e-3);
     let full = Tensor::rand_uniform(&[2, 3, 32, 32], 0.0, 1.0, DType::F32, 1);
     let weak = Tensor::rand_uniform(&[2, 3, 32, 32], 0.0, 1.0, DType::F32, 2);
-    let bins: Vec<usize> = (0..2 * 32 * 32).map(|i| if (i % 32) > 16 { (i / 64) % 9 } else { 0 }).collect();
-    let ft_full = Tensor::from_f64s(&[1.0, -2.0, 3.0, 0.1, 0.0, -0.1, -1.0, 0.5, 2.0, 0.0, 0.2, 0.1], &[2, 6], DType::F32);
+    let bins: Vec<usize> = (0..2 * 32 * 32)
+        .map(|i| if (i % 32) > 16 { (i / 64) % 9 } else { 0 })
+        .collect();
+    let ft_full = Tensor::from_f64s(
+        &[
+            1.0, -2.0, 3.0, 0.1, 0.0, -0.1, -1.0, 0.5, 2.0, 0.0, 0.2, 0.1,
+        ],
+        &[2, 6],
+        DType::F32,
+    );
     let ft_weak = ft_full.mul_scalar(0.5);
     let w = LossWeights::default();
     let mut losses = vec![];

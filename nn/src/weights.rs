@@ -1,0 +1,76 @@
+//! Loading network weights from any supported file, in either naming.
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::module::StateDict;
+use crate::viper::from_reference_name;
+
+/// The file kinds weights come in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightFormat {
+    Safetensors,
+    /// PyTorch zip archive (`torch.save`, protocol >= 1.6)
+    PthZip,
+    /// PyTorch's legacy (pre-1.6) pickle stream
+    PthLegacy,
+}
+
+/// Guesses the format from the first bytes.
+pub fn sniff(bytes: &[u8]) -> Option<WeightFormat> {
+    let st_header = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8")));
+    if bytes.starts_with(b"PK\x03\x04") {
+        Some(WeightFormat::PthZip)
+    } else if bytes.get(8) == Some(&b'{') && st_header.is_some_and(|n| n + 8 <= bytes.len() as u64)
+    {
+        Some(WeightFormat::Safetensors)
+    } else if bytes.first() == Some(&0x80) && bytes.get(1).is_some_and(|p| (2..=5).contains(p)) {
+        Some(WeightFormat::PthLegacy)
+    } else {
+        None
+    }
+}
+
+/// Reads weights and returns them under the canonical names. Names of the
+/// fixture reference module (`seg.*`, `ft_head.*`, `domain_head.*`) are
+/// mapped; a name that is neither is an error.
+pub fn load(path: impl AsRef<Path>) -> Result<StateDict> {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let dict = match sniff(&bytes) {
+        Some(WeightFormat::Safetensors) => {
+            crate::safetensors_io::parse(&bytes)
+                .map_err(|m| Error::format(path, m))?
+                .tensors
+        }
+        Some(WeightFormat::PthZip) | Some(WeightFormat::PthLegacy) => {
+            crate::pth::read(&bytes).map_err(|m| Error::format(path, m))?
+        }
+        None => {
+            return Err(Error::format(
+                path,
+                "neither safetensors nor a PyTorch .pth file",
+            ));
+        }
+    };
+    canonicalise(dict).map_err(|m| Error::format(path, m))
+}
+
+/// Maps reference-module names to canonical ones; canonical names pass.
+pub fn canonicalise(dict: StateDict) -> std::result::Result<StateDict, String> {
+    let reference = dict.keys().any(|k| {
+        k.starts_with("seg.") || k.starts_with("ft_head.") || k.starts_with("domain_head.")
+    });
+    if !reference {
+        return Ok(dict);
+    }
+    let mut out = StateDict::new();
+    for (k, v) in dict {
+        let c = from_reference_name(&k)
+            .ok_or_else(|| format!("key {k} has no counterpart in the ViPER network"))?;
+        out.insert(c, v);
+    }
+    Ok(out)
+}
