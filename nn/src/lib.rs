@@ -2,6 +2,7 @@
 //! losses, optimisers and checkpoint files, on top of `tensor`.
 
 pub mod error;
+pub mod fixtures;
 pub mod fpn;
 pub mod heads;
 pub mod init;

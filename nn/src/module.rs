@@ -94,34 +94,50 @@ pub trait ModuleExt: Module {
     /// unexpected or mis-shaped key is an error naming it and both shapes,
     /// and nothing is changed.
     fn load_state_dict(&self, dict: &StateDict) -> Result<()> {
-        let mut problems = Vec::new();
+        let (mut missing, mut shapes) = (Vec::new(), Vec::new());
         let mut seen = std::collections::BTreeSet::new();
         self.visit(&mut |n, t, _| {
             seen.insert(n.to_string());
             match dict.get(n) {
-                None => problems.push(format!("missing key {n} (expected shape {:?})", t.shape())),
-                Some(v) if v.shape() != t.shape() && !(v.numel() == 1 && t.numel() == 1) => {
-                    problems.push(format!(
+                None => missing.push(format!("missing key {n} (expected shape {:?})", t.shape())),
+                Some(v) if v.shape() != t.shape() && !(v.numel() == 1 && t.numel() == 1) => shapes
+                    .push(format!(
                         "key {n}: file has shape {:?}, model expects {:?}",
                         v.shape(),
                         t.shape()
-                    ))
-                }
+                    )),
                 _ => {}
             }
         });
-        for k in dict.keys() {
-            if !seen.contains(k) {
-                problems.push(format!("unexpected key {k} (shape {:?})", dict[k].shape()));
-            }
-        }
-        if !problems.is_empty() {
-            let n = problems.len();
-            problems.truncate(12);
-            return Err(Error::StateDict(format!(
-                "{n} problem(s): {}",
-                problems.join("; ")
-            )));
+        let unexpected: Vec<String> = dict
+            .keys()
+            .filter(|k| !seen.contains(*k))
+            .map(|k| format!("unexpected key {k} (shape {:?})", dict[k].shape()))
+            .collect();
+        if !(missing.is_empty() && shapes.is_empty() && unexpected.is_empty()) {
+            let part = |v: &[String], what: &str| -> Option<String> {
+                (!v.is_empty()).then(|| {
+                    let more = if v.len() > 6 {
+                        format!(", and {} more", v.len() - 6)
+                    } else {
+                        String::new()
+                    };
+                    format!(
+                        "{} {what}: {}{more}",
+                        v.len(),
+                        v[..v.len().min(6)].join("; ")
+                    )
+                })
+            };
+            let parts: Vec<String> = [
+                part(&unexpected, "unexpected"),
+                part(&shapes, "mis-shaped"),
+                part(&missing, "missing"),
+            ]
+            .into_iter()
+            .flatten()
+            .collect();
+            return Err(Error::StateDict(parts.join(" | ")));
         }
         self.visit(&mut |n, t, _| {
             let v = dict[n].to_dtype(t.dtype()).reshape(t.shape());

@@ -1,0 +1,71 @@
+//! `viper forward`: weights + an input tensor file in, the network's
+//! outputs out, in eval mode. The outside check of PyTorch parity.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use nn::safetensors_io::{self, StoreAs};
+use nn::{Ctx, ModuleExt, Viper};
+use tensor::{DType, no_grad};
+
+/// Loads `weights` (safetensors or `.pth`, either naming) into a network in `dt`.
+pub fn load_model(weights: &Path, dt: DType) -> Result<Viper> {
+    let dict = nn::weights::load(weights)?;
+    let mut model = Viper::new(dt, 0);
+    model.load_state_dict(&dict).with_context(|| {
+        format!(
+            "{}: weights do not fit the ViPER network",
+            weights.display()
+        )
+    })?;
+    // dropout is off in eval mode either way; the authors' heads have it
+    model.set_trailing_dropout(true);
+    Ok(model)
+}
+
+/// Reads float32 `input` (N x 3 x H x W, H and W multiples of 32), runs the
+/// network, writes float32 `seg_logits`, `ft` and `dom`.
+pub fn run(weights: &Path, input: &Path, output: &Path, dt: DType) -> Result<()> {
+    let f = safetensors_io::read(input)?;
+    let Some(x) = f.tensors.get("input") else {
+        bail!(
+            "{}: no tensor named `input` (found: {:?})",
+            input.display(),
+            f.tensors.keys().collect::<Vec<_>>()
+        );
+    };
+    let s = x.shape();
+    if s.len() != 4
+        || s[1] != 3
+        || s[2] == 0
+        || s[3] == 0
+        || !s[2].is_multiple_of(32)
+        || !s[3].is_multiple_of(32)
+    {
+        bail!(
+            "{}: `input` has shape {s:?}; expected N x 3 x H x W with H and W positive multiples of 32",
+            input.display()
+        );
+    }
+    let model = load_model(weights, dt)?;
+    let out = no_grad(|| model.forward(&x.to_dtype(dt), 1.0, &mut Ctx::eval()));
+    let tensors = vec![
+        (
+            "seg_logits".to_string(),
+            out.seg.to_dtype(DType::F32),
+            StoreAs::Native,
+        ),
+        (
+            "ft".to_string(),
+            out.ft.to_dtype(DType::F32),
+            StoreAs::Native,
+        ),
+        (
+            "dom".to_string(),
+            out.dom.to_dtype(DType::F32),
+            StoreAs::Native,
+        ),
+    ];
+    safetensors_io::write_atomic(output, &safetensors_io::serialize(&tensors, None)?)?;
+    Ok(())
+}

@@ -1,0 +1,184 @@
+//! `viper forward` end to end: fixture weights (reference naming, written
+//! as safetensors) and the fixture image in, outputs matching PyTorch out;
+//! bad inputs give messages and a failing exit status.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use nn::safetensors_io::{self, StoreAs};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("viper-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+fn write(path: &Path, tensors: Vec<(String, tensor::Tensor, StoreAs)>) {
+    safetensors_io::write_atomic(path, &safetensors_io::serialize(&tensors, None).unwrap())
+        .unwrap();
+}
+
+fn viper(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_viper"))
+        .args(args)
+        .output()
+        .expect("runs")
+}
+
+#[test]
+fn forward_matches_the_pytorch_fixture() {
+    let weights = tmp("w.safetensors");
+    let sd = nn::fixtures::reference_state_dict();
+    write(
+        &weights,
+        sd.into_iter()
+            .map(|(k, v)| {
+                let how = if k.ends_with("num_batches_tracked") {
+                    StoreAs::I64
+                } else {
+                    StoreAs::Native
+                };
+                (k, v, how)
+            })
+            .collect(),
+    );
+    let input = tmp("in.safetensors");
+    write(
+        &input,
+        vec![(
+            "input".into(),
+            nn::fixtures::image(&[1, 3, 64, 64], 0.0),
+            StoreAs::Native,
+        )],
+    );
+    let output = tmp("out.safetensors");
+    let o = viper(&[
+        "forward",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got = safetensors_io::read(&output).unwrap().tensors;
+    let want = safetensors_io::read(nn::fixtures::fixtures_dir().join("viper_eval.safetensors"))
+        .unwrap()
+        .tensors;
+    for (name, tol) in [("seg_logits", 1e-5), ("ft", 1e-5), ("dom", 1e-5)] {
+        let (g, w) = (got[name].to_vec_f64(), want[name].to_vec_f64());
+        assert_eq!(got[name].shape(), want[name].shape());
+        let scale = w.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let err = g
+            .iter()
+            .zip(&w)
+            .fold(0f64, |m, (a, b)| m.max((a - b).abs()))
+            / scale;
+        assert!(err < tol, "{name}: relative error {err}");
+    }
+}
+
+#[test]
+fn bad_inputs_are_messages_not_panics() {
+    let weights = tmp("small.safetensors");
+    write(
+        &weights,
+        vec![(
+            "foo.weight".into(),
+            tensor::Tensor::zeros(&[2], tensor::DType::F32),
+            StoreAs::Native,
+        )],
+    );
+    let input = tmp("bad_in.safetensors");
+    write(
+        &input,
+        vec![(
+            "input".into(),
+            tensor::Tensor::zeros(&[1, 3, 40, 64], tensor::DType::F32),
+            StoreAs::Native,
+        )],
+    );
+    let out = tmp("o.safetensors");
+    let good_in = tmp("good_in.safetensors");
+    write(
+        &good_in,
+        vec![(
+            "input".into(),
+            tensor::Tensor::zeros(&[1, 3, 32, 32], tensor::DType::F32),
+            StoreAs::Native,
+        )],
+    );
+    let cases: [(&[&str], &str); 3] = [
+        (
+            &[
+                "forward",
+                "--weights",
+                weights.to_str().unwrap(),
+                "--input",
+                input.to_str().unwrap(),
+                "--output",
+                out.to_str().unwrap(),
+            ],
+            "multiples of 32",
+        ),
+        (
+            &[
+                "forward",
+                "--weights",
+                "/nonexistent.pth",
+                "--input",
+                good_in.to_str().unwrap(),
+                "--output",
+                out.to_str().unwrap(),
+            ],
+            "No such file",
+        ),
+        (
+            &[
+                "forward",
+                "--weights",
+                weights.to_str().unwrap(),
+                "--input",
+                weights.to_str().unwrap(),
+                "--output",
+                out.to_str().unwrap(),
+            ],
+            "no tensor named `input`",
+        ),
+    ];
+    for (args, msg) in cases {
+        let o = viper(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(msg) && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+    }
+    // wrong weights: named keys in the message
+    let good_in = tmp("good_in.safetensors");
+    write(
+        &good_in,
+        vec![(
+            "input".into(),
+            tensor::Tensor::zeros(&[1, 3, 32, 32], tensor::DType::F32),
+            StoreAs::Native,
+        )],
+    );
+    let o = viper(&[
+        "forward",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--input",
+        good_in.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("unexpected key foo.weight")
+            && err.contains("missing key"),
+        "{err}"
+    );
+}
