@@ -1,0 +1,95 @@
+//! The whole network: eval forward at 448x448 (batch 1), and one training
+//! step of the reference objective with 2 full + 2 weak images (two forward
+//! passes, one backward, one Adam step). Prints wall time, GFLOP/s (from
+//! the 26.07 G multiply-adds per 448x448 image of spec §1.10) and peak RSS.
+//! Run one mode per process so peak RSS is that mode's:
+//!   cargo bench -p nn --bench network -- infer
+//!   cargo bench -p nn --bench network -- train
+
+use std::time::Instant;
+
+use nn::loss::{viper_objective, LossWeights};
+use nn::optim::Adam;
+use nn::{Ctx, ModuleExt, Viper};
+use tensor::{no_grad, DType, Tensor};
+
+/// Forward multiply-adds per 448x448 image (spec §1.10), scaled by area.
+fn gmacs(size: usize) -> f64 {
+    26.07 * (size as f64 / 448.0).powi(2)
+}
+
+fn peak_rss_mb() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let mode = args.iter().find(|a| *a == "infer" || *a == "train").cloned().unwrap_or_else(|| "infer".into());
+    let size: usize = args.iter().position(|a| a == "--size").and_then(|i| args.get(i + 1)).and_then(|s| s.parse().ok()).unwrap_or(448);
+    let reps: usize = args.iter().position(|a| a == "--reps").and_then(|i| args.get(i + 1)).and_then(|s| s.parse().ok()).unwrap_or(if mode == "infer" { 7 } else { 3 });
+    println!("threads: {}, size {size}, mode {mode}", tensor::num_threads());
+    let base = peak_rss_mb();
+    if mode == "infer" {
+        for fold in [false, true] {
+            let mut m = Viper::new(DType::F32, 0);
+            if fold {
+                m.fold_batchnorm();
+            }
+            let x = Tensor::rand_uniform(&[1, 3, size, size], 0.0, 1.0, DType::F32, 1);
+            let run = || no_grad(|| drop(m.forward(&x, 1.0, &mut Ctx::eval())));
+            let t0 = Instant::now();
+            run();
+            let first = t0.elapsed().as_secs_f64();
+            let t: Vec<f64> = (0..reps)
+                .map(|_| {
+                    let s = Instant::now();
+                    run();
+                    s.elapsed().as_secs_f64()
+                })
+                .collect();
+            let med = median(t);
+            println!("infer bs1 {}: first {:.1} ms, median {:.1} ms, {:.1} GFLOP/s", if fold { "BN folded" } else { "BN as layers" }, first * 1e3, med * 1e3, 2.0 * gmacs(size) / med);
+        }
+    } else {
+        let m = Viper::new(DType::F32, 0);
+        let mut opt = Adam::new(m.named_parameters(), 1e-3);
+        let full = Tensor::rand_uniform(&[2, 3, size, size], 0.0, 1.0, DType::F32, 1);
+        let weak = Tensor::rand_uniform(&[2, 3, size, size], 0.0, 1.0, DType::F32, 2);
+        let bins: Vec<usize> = (0..2 * size * size).map(|i| (i / 97) % 9).collect();
+        let ft = Tensor::randn(&[2, 6], DType::F32, 3);
+        let w = LossWeights::default();
+        let mut phases = (vec![], vec![], vec![]);
+        for rep in 0..=reps {
+            let t0 = Instant::now();
+            m.zero_grad();
+            let mut ctx = Ctx::train(rep as u64);
+            let of = m.forward(&full, 0.5, &mut ctx);
+            let ow = m.forward(&weak, 0.5, &mut ctx);
+            let terms = viper_objective(&of, Some(&ow), &bins, &ft, Some(&ft), &w);
+            drop((of, ow));
+            let t1 = Instant::now();
+            terms.total.backward();
+            let t2 = Instant::now();
+            opt.step();
+            let t3 = Instant::now();
+            if rep > 0 {
+                phases.0.push((t1 - t0).as_secs_f64());
+                phases.1.push((t2 - t1).as_secs_f64());
+                phases.2.push((t3 - t2).as_secs_f64());
+            }
+            println!("  step {rep}: {:.2} s (loss {:.4})", (t3 - t0).as_secs_f64(), terms.total.item());
+        }
+        let (f, b, o) = (median(phases.0.clone()), median(phases.1.clone()), median(phases.2.clone()));
+        let total: Vec<f64> = (0..phases.0.len()).map(|i| phases.0[i] + phases.1[i] + phases.2[i]).collect();
+        let step = median(total);
+        // forward + backward ~ 3x the forward multiply-adds, 4 images
+        println!("train 2+2 step: median {step:.2} s (forward {f:.2}, backward {b:.2}, adam {o:.2}), {:.1} GFLOP/s", 3.0 * 4.0 * 2.0 * gmacs(size) / step);
+    }
+    println!("peak RSS: {:.0} MB (at start {:.0} MB)", peak_rss_mb(), base);
+}
