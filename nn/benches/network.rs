@@ -8,10 +8,10 @@
 
 use std::time::Instant;
 
-use nn::loss::{viper_objective, LossWeights};
+use nn::loss::{LossWeights, viper_objective};
 use nn::optim::Adam;
 use nn::{Ctx, ModuleExt, Viper};
-use tensor::{no_grad, DType, Tensor};
+use tensor::{DType, Tensor, no_grad};
 
 /// Forward multiply-adds per 448x448 image (spec §1.10), scaled by area.
 fn gmacs(size: usize) -> f64 {
@@ -20,7 +20,11 @@ fn gmacs(size: usize) -> f64 {
 
 fn peak_rss_mb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).map_or(f64::NAN, |kb| kb / 1024.0)
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -30,10 +34,27 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let mode = args.iter().find(|a| *a == "infer" || *a == "train").cloned().unwrap_or_else(|| "infer".into());
-    let size: usize = args.iter().position(|a| a == "--size").and_then(|i| args.get(i + 1)).and_then(|s| s.parse().ok()).unwrap_or(448);
-    let reps: usize = args.iter().position(|a| a == "--reps").and_then(|i| args.get(i + 1)).and_then(|s| s.parse().ok()).unwrap_or(if mode == "infer" { 7 } else { 3 });
-    println!("threads: {}, size {size}, mode {mode}", tensor::num_threads());
+    let mode = args
+        .iter()
+        .find(|a| *a == "infer" || *a == "train")
+        .cloned()
+        .unwrap_or_else(|| "infer".into());
+    let size: usize = args
+        .iter()
+        .position(|a| a == "--size")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(448);
+    let reps: usize = args
+        .iter()
+        .position(|a| a == "--reps")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(if mode == "infer" { 7 } else { 3 });
+    println!(
+        "threads: {}, size {size}, mode {mode}",
+        tensor::num_threads()
+    );
     let base = peak_rss_mb();
     if mode == "infer" {
         for fold in [false, true] {
@@ -54,7 +75,13 @@ fn main() {
                 })
                 .collect();
             let med = median(t);
-            println!("infer bs1 {}: first {:.1} ms, median {:.1} ms, {:.1} GFLOP/s", if fold { "BN folded" } else { "BN as layers" }, first * 1e3, med * 1e3, 2.0 * gmacs(size) / med);
+            println!(
+                "infer bs1 {}: first {:.1} ms, median {:.1} ms, {:.1} GFLOP/s",
+                if fold { "BN folded" } else { "BN as layers" },
+                first * 1e3,
+                med * 1e3,
+                2.0 * gmacs(size) / med
+            );
         }
     } else {
         let m = Viper::new(DType::F32, 0);
@@ -83,13 +110,30 @@ fn main() {
                 phases.1.push((t2 - t1).as_secs_f64());
                 phases.2.push((t3 - t2).as_secs_f64());
             }
-            println!("  step {rep}: {:.2} s (loss {:.4})", (t3 - t0).as_secs_f64(), terms.total.item());
+            println!(
+                "  step {rep}: {:.2} s (loss {:.4})",
+                (t3 - t0).as_secs_f64(),
+                terms.total.item()
+            );
         }
-        let (f, b, o) = (median(phases.0.clone()), median(phases.1.clone()), median(phases.2.clone()));
-        let total: Vec<f64> = (0..phases.0.len()).map(|i| phases.0[i] + phases.1[i] + phases.2[i]).collect();
+        let (f, b, o) = (
+            median(phases.0.clone()),
+            median(phases.1.clone()),
+            median(phases.2.clone()),
+        );
+        let total: Vec<f64> = (0..phases.0.len())
+            .map(|i| phases.0[i] + phases.1[i] + phases.2[i])
+            .collect();
         let step = median(total);
         // forward + backward ~ 3x the forward multiply-adds, 4 images
-        println!("train 2+2 step: median {step:.2} s (forward {f:.2}, backward {b:.2}, adam {o:.2}), {:.1} GFLOP/s", 3.0 * 4.0 * 2.0 * gmacs(size) / step);
+        println!(
+            "train 2+2 step: median {step:.2} s (forward {f:.2}, backward {b:.2}, adam {o:.2}), {:.1} GFLOP/s",
+            3.0 * 4.0 * 2.0 * gmacs(size) / step
+        );
     }
-    println!("peak RSS: {:.0} MB (at start {:.0} MB)", peak_rss_mb(), base);
+    println!(
+        "peak RSS: {:.0} MB (at start {:.0} MB)",
+        peak_rss_mb(),
+        base
+    );
 }

@@ -23,7 +23,7 @@ impl Conv3x3GnRelu {
         }
     }
     fn forward(&self, x: &Tensor) -> Tensor {
-        let y = self.gn.forward(&self.conv.forward(x)).relu();
+        let y = self.gn.forward_relu(&self.conv.forward(x));
         if self.upsample {
             y.upsample_bilinear((y.dim(2) * 2, y.dim(3) * 2), true)
         } else {

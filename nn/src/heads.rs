@@ -51,9 +51,9 @@ impl FeatureHead {
         }
     }
     pub fn forward(&self, x: &Tensor, ctx: &mut Ctx) -> Tensor {
-        let h = self.bn.forward(&self.conv.forward(x), ctx).relu();
+        let h = self.bn.forward_relu(&self.conv.forward(x), ctx);
         let h = h.adaptive_avg_pool2d((1, 1)).flatten(1, 3);
-        let h = self.bn1.forward(&self.fc1.forward(&h), ctx).relu();
+        let h = self.bn1.forward_relu(&self.fc1.forward(&h), ctx);
         let h = dropout(&h, self.p_drop, ctx);
         let y = self.fc2.forward(&h);
         if self.trailing_dropout {

@@ -106,30 +106,50 @@ impl BatchNorm {
         }
     }
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
+        match self.begin(ctx) {
+            None => x.clone(),
+            Some(p) => x.batch_norm(
+                Some(&self.running_mean),
+                Some(&self.running_var),
+                Some(&self.weight),
+                Some(&self.bias),
+                p,
+            ),
+        }
+    }
+    /// The op's parameters for this pass (counting the batch in train
+    /// mode), or `None` when folded away.
+    fn begin(&self, ctx: &Ctx) -> Option<BatchNormParams> {
         if self.folded {
             assert!(
                 !ctx.bn_train,
                 "a BatchNorm folded for inference cannot run in train mode"
             );
-            return x.clone();
+            return None;
         }
         if ctx.bn_train {
             let n = self.num_batches_tracked.item();
             self.num_batches_tracked
                 .set_data(&Tensor::scalar(n + 1.0, self.num_batches_tracked.dtype()));
         }
-        let p = BatchNormParams {
+        Some(BatchNormParams {
             training: ctx.bn_train,
             momentum: self.momentum,
             eps: self.eps,
-        };
-        x.batch_norm(
-            Some(&self.running_mean),
-            Some(&self.running_var),
-            Some(&self.weight),
-            Some(&self.bias),
-            p,
-        )
+        })
+    }
+    /// `relu(self.forward(x))` as one fused op (less graph memory).
+    pub fn forward_relu(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
+        match self.begin(ctx) {
+            None => x.relu(),
+            Some(p) => x.batch_norm_relu(
+                Some(&self.running_mean),
+                Some(&self.running_var),
+                Some(&self.weight),
+                Some(&self.bias),
+                p,
+            ),
+        }
     }
     /// Folds this eval-mode BatchNorm into the layer before it, whose
     /// weight is `[C, ...]` and bias `[C]`: `W' = W * scale`, `b' = b * scale + shift`.
@@ -187,6 +207,10 @@ impl GroupNorm {
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         x.group_norm(self.groups, Some(&self.weight), Some(&self.bias), self.eps)
+    }
+    /// `relu(self.forward(x))` as one fused op.
+    pub fn forward_relu(&self, x: &Tensor) -> Tensor {
+        x.group_norm_relu(self.groups, Some(&self.weight), Some(&self.bias), self.eps)
     }
 }
 

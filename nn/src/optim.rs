@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use tensor::{Tensor, no_grad};
+use tensor::{Float, Tensor, no_grad};
 
 use crate::error::{Error, Result};
 
@@ -37,35 +37,56 @@ impl Adam {
     pub fn steps(&self) -> u64 {
         self.step
     }
-    /// One update of every parameter that has a gradient.
+    /// One update of every parameter that has a gradient: one fused pass
+    /// over parameter, gradient and both moments.
     pub fn step(&mut self) {
         self.step += 1;
         let (b1, b2) = self.betas;
         let t = self.step as i32;
-        let bc1 = 1.0 - b1.powi(t);
-        let bc2 = 1.0 - b2.powi(t);
-        no_grad(|| {
-            for (i, (_, p)) in self.params.iter().enumerate() {
-                let Some(mut g) = p.grad() else { continue };
-                if self.weight_decay != 0.0 {
-                    g = g.add(&p.mul_scalar(self.weight_decay));
+        let (bc1, bc2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        let (lr, eps, wd) = (self.lr, self.eps, self.weight_decay);
+        for (i, (_, p)) in self.params.iter().enumerate() {
+            let Some(g) = p.grad() else { continue };
+            let zeros = || p.zeros_like();
+            let m = self.exp_avg[i].clone().unwrap_or_else(zeros);
+            let v = self.exp_avg_sq[i].clone().unwrap_or_else(zeros);
+            let (np, nm, nv) = tensor::with_dtype!(p.dtype(), T, {
+                let (ps, gs, ms, vs) = (
+                    p.to_vec::<T>(),
+                    g.to_vec::<T>(),
+                    m.to_vec::<T>(),
+                    v.to_vec::<T>(),
+                );
+                let n = ps.len();
+                let (mut op, mut om, mut ov) =
+                    (vec![T::ZERO; n], vec![T::ZERO; n], vec![T::ZERO; n]);
+                let (b1t, b2t, wdt) = (T::from_f64(b1), T::from_f64(b2), T::from_f64(wd));
+                let (one_b1, one_b2) = (T::from_f64(1.0 - b1), T::from_f64(1.0 - b2));
+                let (step, sbc2, epst) = (
+                    T::from_f64(lr / bc1),
+                    T::from_f64(1.0 / bc2.sqrt()),
+                    T::from_f64(eps),
+                );
+                for k in 0..n {
+                    // PyTorch: g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
+                    // p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
+                    let gk = gs[k] + wdt * ps[k];
+                    let mk = b1t * ms[k] + one_b1 * gk;
+                    let vk = b2t * vs[k] + one_b2 * gk * gk;
+                    op[k] = ps[k] - step * mk / (vk.sqrt() * sbc2 + epst);
+                    om[k] = mk;
+                    ov[k] = vk;
                 }
-                let m = match &self.exp_avg[i] {
-                    Some(m) => m.mul_scalar(b1).add(&g.mul_scalar(1.0 - b1)),
-                    None => g.mul_scalar(1.0 - b1),
-                };
-                let v = match &self.exp_avg_sq[i] {
-                    Some(v) => v.mul_scalar(b2).add(&g.sqr().mul_scalar(1.0 - b2)),
-                    None => g.sqr().mul_scalar(1.0 - b2),
-                };
-                // PyTorch: p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
-                let denom = v.sqrt().mul_scalar(1.0 / bc2.sqrt()).add_scalar(self.eps);
-                let upd = m.div(&denom).mul_scalar(self.lr / bc1);
-                p.set_data(&p.sub(&upd));
-                self.exp_avg[i] = Some(m);
-                self.exp_avg_sq[i] = Some(v);
-            }
-        });
+                (
+                    Tensor::from_vec(op, p.shape()),
+                    Tensor::from_vec(om, p.shape()),
+                    Tensor::from_vec(ov, p.shape()),
+                )
+            });
+            p.set_data(&np);
+            self.exp_avg[i] = Some(nm);
+            self.exp_avg_sq[i] = Some(nv);
+        }
     }
     /// The optimizer state as named tensors (`<param>.exp_avg`, `.exp_avg_sq`, `step`).
     pub fn state(&self) -> BTreeMap<String, Tensor> {

@@ -98,8 +98,8 @@ impl Bottleneck {
         }
     }
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
-        let h = self.bn1.forward(&self.conv1.forward(x), ctx).relu();
-        let h = self.bn2.forward(&self.conv2.forward(&h), ctx).relu();
+        let h = self.bn1.forward_relu(&self.conv1.forward(x), ctx);
+        let h = self.bn2.forward_relu(&self.conv2.forward(&h), ctx);
         let h = self.bn3.forward(&self.conv3.forward(&h), ctx);
         let h = self.se_module.forward(&h);
         let short = match &self.downsample {
@@ -185,7 +185,7 @@ impl Encoder {
     }
     /// `layer0` without its pool: conv 7x7/2, BN, ReLU.
     pub fn stem(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
-        self.bn1.forward(&self.conv1.forward(x), ctx).relu()
+        self.bn1.forward_relu(&self.conv1.forward(x), ctx)
     }
 }
 

@@ -82,6 +82,8 @@ pub(crate) enum Op {
         mean: Tensor,
         invstd: Tensor,
         training: bool,
+        /// a ReLU was fused onto the output
+        relu: bool,
     },
     GroupNorm {
         x: Tensor,
@@ -90,6 +92,7 @@ pub(crate) enum Op {
         groups: usize,
         mean: Tensor,
         invstd: Tensor,
+        relu: bool,
     },
     Softmax(Tensor, usize),
     LogSoftmax(Tensor, usize),
@@ -217,7 +220,9 @@ impl Op {
                 mean,
                 invstd,
                 training,
+                relu,
             } => {
+                let g = &fused_relu_mask(*relu, out, g);
                 let (gx, gw, gb) =
                     norm::batch_norm_backward(x, w.as_ref(), mean, invstd, *training, g);
                 let mut v = vec![Some(gx)];
@@ -236,7 +241,9 @@ impl Op {
                 groups,
                 mean,
                 invstd,
+                relu,
             } => {
+                let g = &fused_relu_mask(*relu, out, g);
                 let (gx, gw, gb) =
                     norm::group_norm_backward(x, w.as_ref(), *groups, mean, invstd, g);
                 let mut v = vec![Some(gx)];
@@ -253,6 +260,15 @@ impl Op {
             GradReverse(_, lambda) => vec![Some(g.affine(-*lambda, 0.0))],
             Custom(_, f) => f(out, g),
         }
+    }
+}
+
+/// The gradient before a fused ReLU: zero where the output was clamped.
+fn fused_relu_mask(relu: bool, out: &Tensor, g: &Tensor) -> Tensor {
+    if relu {
+        crate::ops::elementwise::unary_backward(UnaryOp::Relu, out, out, g)
+    } else {
+        g.clone()
     }
 }
 

@@ -317,7 +317,15 @@ impl Tensor {
         assert_eq!(self.shape(), src.shape(), "set_data: shape mismatch");
         assert_eq!(self.dtype(), src.dtype(), "set_data: dtype mismatch");
         let l = &self.0.layout;
-        let fresh = if l.offset == 0 && l.is_contiguous() && self.storage().len() == l.numel() {
+        let whole = l.offset == 0 && l.is_contiguous() && self.storage().len() == l.numel();
+        // a contiguous source that owns exactly its elements is shared, not copied
+        let src_whole =
+            src.layout().offset == 0 && src.is_contiguous() && src.storage().len() == src.numel();
+        if whole && src_whole {
+            *self.0.storage.write().expect("storage lock poisoned") = src.storage();
+            return;
+        }
+        let fresh = if whole {
             with_dtype!(self.dtype(), T, T::wrap(src.to_vec::<T>()))
         } else {
             // a strided leaf (a view made leaf by detach): write through its layout

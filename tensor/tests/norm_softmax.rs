@@ -108,6 +108,30 @@ proptest! {
         check_gradients(|t| t[0].permute(&[0, 2, 1]).contiguous().permute(&[0, 2, 1]).group_norm(groups, None, None, 1e-5), &[x], Tolerance { eps: 1e-6, atol: 1e-5, rtol: 1e-4 }).map_err(TestCaseError::fail)?;
     }
 
+    /// The fused norm + ReLU ops equal the two ops and have their gradients.
+    #[test]
+    fn fused_norm_relu(n in 1usize..3, groups in 1usize..3, cg in 1usize..3, s in 2usize..5, seed in 0u64..1000, training in any::<bool>()) {
+        let c = groups * cg;
+        let x = random(&[n, c, s], seed);
+        let w = random(&[c], seed + 1);
+        let b = random(&[c], seed + 2);
+        let rm = Tensor::from_f64s(&vec![0.1; c], &[c], DType::F64);
+        let rv = Tensor::from_f64s(&vec![1.2; c], &[c], DType::F64);
+        let p = BatchNormParams { training, momentum: 0.0, eps: 1e-5 };
+        let a = x.batch_norm_relu(Some(&rm), Some(&rv), Some(&w), Some(&b), p).to_vec_f64();
+        let e = x.batch_norm(Some(&rm), Some(&rv), Some(&w), Some(&b), p).relu().to_vec_f64();
+        assert_close(&a, &e, 0.0, 0.0).map_err(TestCaseError::fail)?;
+        let a = x.group_norm_relu(groups, Some(&w), Some(&b), 1e-5).to_vec_f64();
+        let e = x.group_norm(groups, Some(&w), Some(&b), 1e-5).relu().to_vec_f64();
+        assert_close(&a, &e, 0.0, 0.0).map_err(TestCaseError::fail)?;
+        let tol = Tolerance { eps: 1e-6, atol: 1e-5, rtol: 1e-4 };
+        let (rm2, rv2) = (rm.clone(), rv.clone());
+        check_gradients(move |t| t[0].batch_norm_relu(Some(&rm2), Some(&rv2), Some(&t[1]), Some(&t[2]), p), &[x.clone(), w.clone(), b.clone()], tol).map_err(TestCaseError::fail)?;
+        if cg * s > 1 {
+            check_gradients(|t| t[0].group_norm_relu(groups, Some(&t[1]), Some(&t[2]), 1e-5), &[x, w, b], tol).map_err(TestCaseError::fail)?;
+        }
+    }
+
     #[test]
     fn softmax_log_softmax(shape in prop::collection::vec(1usize..4, 1..4), seed in 0u64..1000, dim_pick in 0usize..3) {
         let dim = dim_pick % shape.len();

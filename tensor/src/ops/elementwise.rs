@@ -34,26 +34,30 @@ pub enum BinaryOp {
     Div,
 }
 
-#[inline(always)]
-fn unary_f<T: Float>(op: UnaryOp) -> impl Fn(T) -> T + Sync {
-    move |x: T| match op {
-        UnaryOp::Neg => -x,
-        UnaryOp::Exp => x.exp(),
-        UnaryOp::Log => x.ln(),
-        UnaryOp::Sqrt => x.sqrt(),
-        UnaryOp::Abs => x.abs(),
-        UnaryOp::Relu => {
-            if x > T::ZERO {
-                x
-            } else {
-                T::ZERO
-            }
+/// Applies a unary op to a contiguous slice. The op is matched once, outside
+/// the element loop, so every arm is its own vectorisable loop.
+fn unary_map<T: Float>(x: &[T], op: UnaryOp) -> Vec<T> {
+    match op {
+        UnaryOp::Neg => map_slice(x, |v| -v),
+        UnaryOp::Exp => map_slice(x, |v| v.exp()),
+        UnaryOp::Log => map_slice(x, |v| v.ln()),
+        UnaryOp::Sqrt => map_slice(x, |v| v.sqrt()),
+        UnaryOp::Abs => map_slice(x, |v| v.abs()),
+        UnaryOp::Relu => map_slice(x, |v| if v > T::ZERO { v } else { T::ZERO }),
+        UnaryOp::Sigmoid => map_slice(x, |v| T::ONE / (T::ONE + (-v).exp())),
+        UnaryOp::Tanh => map_slice(x, |v| v.tanh()),
+        UnaryOp::Affine(m, a) => {
+            let (m, a) = (T::from_f64(m), T::from_f64(a));
+            map_slice(x, move |v| v * m + a)
         }
-        UnaryOp::Sigmoid => T::ONE / (T::ONE + (-x).exp()),
-        UnaryOp::Tanh => x.tanh(),
-        UnaryOp::Affine(m, a) => x * T::from_f64(m) + T::from_f64(a),
-        UnaryOp::Powf(e) => x.powf(T::from_f64(e)),
-        UnaryOp::Clamp(lo, hi) => x.max(T::from_f64(lo)).min(T::from_f64(hi)),
+        UnaryOp::Powf(e) => {
+            let e = T::from_f64(e);
+            map_slice(x, move |v| v.powf(e))
+        }
+        UnaryOp::Clamp(lo, hi) => {
+            let (lo, hi) = (T::from_f64(lo), T::from_f64(hi));
+            map_slice(x, move |v| v.max(lo).min(hi))
+        }
     }
 }
 
@@ -144,10 +148,11 @@ fn broadcast_map<T: Float>(
 
 impl Tensor {
     pub(crate) fn unary(&self, op: UnaryOp) -> Tensor {
-        let storage = with_dtype!(self.dtype(), T, {
-            let f = unary_f::<T>(op);
-            T::wrap(self.with_contig(|x: &[T]| map_slice(x, f)))
-        });
+        let storage = with_dtype!(
+            self.dtype(),
+            T,
+            T::wrap(self.with_contig(|x: &[T]| unary_map(x, op)))
+        );
         Tensor::from_result(storage, self.shape(), &[self], || {
             Op::Unary(op, self.clone())
         })
@@ -169,35 +174,36 @@ impl Tensor {
             )
         });
         let storage = with_dtype!(self.dtype(), T, {
-            let f = move |a: T, b: T| match op {
-                BinaryOp::Add => a + b,
-                BinaryOp::Sub => a - b,
-                BinaryOp::Mul => a * b,
-                BinaryOp::Div => a / b,
-            };
             let (sa, sb) = (self.storage(), rhs.storage());
             let (da, db) = (T::slice(&sa), T::slice(&sb));
+            let same = self.shape() == rhs.shape();
             let (ra, rb) = (
                 self.layout().contiguous_range(),
                 rhs.layout().contiguous_range(),
             );
-            let v = match (ra, rb) {
-                (Some(ra), Some(rb)) if self.shape() == rhs.shape() => {
-                    zip_slices(&da[ra], &db[rb], f)
-                }
-                _ => {
-                    let la = self
-                        .layout()
-                        .broadcast_to(&shape)
-                        .expect("broadcast checked");
-                    let lb = rhs
-                        .layout()
-                        .broadcast_to(&shape)
-                        .expect("broadcast checked");
-                    broadcast_map(da, &la, db, &lb, &shape, f)
-                }
-            };
-            T::wrap(v)
+            let la = self
+                .layout()
+                .broadcast_to(&shape)
+                .expect("broadcast checked");
+            let lb = rhs
+                .layout()
+                .broadcast_to(&shape)
+                .expect("broadcast checked");
+            // matched once, outside the element loops
+            macro_rules! run {
+                ($f:expr) => {
+                    match (ra.clone(), rb.clone()) {
+                        (Some(ra), Some(rb)) if same => zip_slices(&da[ra], &db[rb], $f),
+                        _ => broadcast_map(da, &la, db, &lb, &shape, $f),
+                    }
+                };
+            }
+            T::wrap(match op {
+                BinaryOp::Add => run!(|a: T, b: T| a + b),
+                BinaryOp::Sub => run!(|a: T, b: T| a - b),
+                BinaryOp::Mul => run!(|a: T, b: T| a * b),
+                BinaryOp::Div => run!(|a: T, b: T| a / b),
+            })
         });
         Tensor::from_result(storage, &shape, &[self, rhs], || {
             Op::Binary(op, self.clone(), rhs.clone())
@@ -273,50 +279,46 @@ impl Tensor {
 /// d(op)/dx · g, elementwise, from the input `x` and the output `out`.
 pub(crate) fn unary_backward(op: UnaryOp, x: &Tensor, out: &Tensor, g: &Tensor) -> Tensor {
     let storage = with_dtype!(x.dtype(), T, {
-        let (xs, os, gs) = (x.to_vec::<T>(), out.to_vec::<T>(), g.to_vec::<T>());
-        let n = gs.len();
-        let mut r = vec![T::ZERO; n];
-        let f = |i: usize| -> T {
-            let (x, y, g) = (xs[i], os[i], gs[i]);
-            match op {
-                UnaryOp::Neg => -g,
-                UnaryOp::Exp => g * y,
-                UnaryOp::Log => g / x,
-                UnaryOp::Sqrt => g / (y + y),
-                UnaryOp::Abs => {
-                    if x > T::ZERO {
-                        g
-                    } else if x < T::ZERO {
-                        -g
-                    } else {
-                        T::ZERO
-                    }
-                }
-                UnaryOp::Relu => {
-                    if x > T::ZERO {
-                        g
-                    } else {
-                        T::ZERO
-                    }
-                }
-                UnaryOp::Sigmoid => g * y * (T::ONE - y),
-                UnaryOp::Tanh => g * (T::ONE - y * y),
-                UnaryOp::Affine(m, _) => g * T::from_f64(m),
-                UnaryOp::Powf(e) => g * T::from_f64(e) * x.powf(T::from_f64(e - 1.0)),
-                UnaryOp::Clamp(lo, hi) => {
-                    if x >= T::from_f64(lo) && x <= T::from_f64(hi) {
-                        g
-                    } else {
-                        T::ZERO
-                    }
-                }
+        let gs = g.to_vec::<T>();
+        // the op is matched once; each arm is a plain loop over slices
+        macro_rules! with_x {
+            ($f:expr) => {
+                x.with_contig(|xs: &[T]| zip_slices(xs, &gs, $f))
+            };
+        }
+        macro_rules! with_y {
+            ($f:expr) => {
+                out.with_contig(|ys: &[T]| zip_slices(ys, &gs, $f))
+            };
+        }
+        let r = match op {
+            UnaryOp::Neg => map_slice(&gs, |g| -g),
+            UnaryOp::Exp => with_y!(|y: T, g: T| g * y),
+            UnaryOp::Log => with_x!(|x: T, g: T| g / x),
+            UnaryOp::Sqrt => with_y!(|y: T, g: T| g / (y + y)),
+            UnaryOp::Abs => with_x!(|x: T, g: T| if x > T::ZERO {
+                g
+            } else if x < T::ZERO {
+                -g
+            } else {
+                T::ZERO
+            }),
+            UnaryOp::Relu => with_y!(|y: T, g: T| if y > T::ZERO { g } else { T::ZERO }),
+            UnaryOp::Sigmoid => with_y!(|y: T, g: T| g * y * (T::ONE - y)),
+            UnaryOp::Tanh => with_y!(|y: T, g: T| g * (T::ONE - y * y)),
+            UnaryOp::Affine(m, _) => {
+                let m = T::from_f64(m);
+                map_slice(&gs, move |g| g * m)
+            }
+            UnaryOp::Powf(e) => {
+                let (e, e1) = (T::from_f64(e), T::from_f64(e - 1.0));
+                with_x!(move |x: T, g: T| g * e * x.powf(e1))
+            }
+            UnaryOp::Clamp(lo, hi) => {
+                let (lo, hi) = (T::from_f64(lo), T::from_f64(hi));
+                with_x!(move |x: T, g: T| if x >= lo && x <= hi { g } else { T::ZERO })
             }
         };
-        r.par_chunks_mut(PAR_MIN).enumerate().for_each(|(c, o)| {
-            for (j, o) in o.iter_mut().enumerate() {
-                *o = f(c * PAR_MIN + j);
-            }
-        });
         T::wrap(r)
     });
     Tensor::new_contig(storage, x.shape())

@@ -64,6 +64,31 @@ impl Tensor {
         bias: Option<&Tensor>,
         p: BatchNormParams,
     ) -> Tensor {
+        self.batch_norm_impl(running_mean, running_var, weight, bias, p, false)
+    }
+
+    /// `relu(batch_norm(..))` as one op: one pass, and the graph keeps one
+    /// tensor (the output) where the two ops would keep two.
+    pub fn batch_norm_relu(
+        &self,
+        running_mean: Option<&Tensor>,
+        running_var: Option<&Tensor>,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        p: BatchNormParams,
+    ) -> Tensor {
+        self.batch_norm_impl(running_mean, running_var, weight, bias, p, true)
+    }
+
+    fn batch_norm_impl(
+        &self,
+        running_mean: Option<&Tensor>,
+        running_var: Option<&Tensor>,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        p: BatchNormParams,
+        relu: bool,
+    ) -> Tensor {
         let (n, c, s) = ncs(self, "batch_norm");
         let m = n * s;
         let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
@@ -152,8 +177,15 @@ impl Tensor {
                 .enumerate()
                 .for_each(|(i, (o, xi))| {
                     let ci = i % c;
-                    for (o, &v) in o.iter_mut().zip(xi) {
-                        *o = v * scale[ci] + shift[ci];
+                    let (sc, sh) = (scale[ci], shift[ci]);
+                    if relu {
+                        for (o, &v) in o.iter_mut().zip(xi) {
+                            *o = (v * sc + sh).max(T::ZERO);
+                        }
+                    } else {
+                        for (o, &v) in o.iter_mut().zip(xi) {
+                            *o = v * sc + sh;
+                        }
                     }
                 });
             let dt = self.dtype();
@@ -173,6 +205,7 @@ impl Tensor {
             mean: mean_t,
             invstd: invstd_t,
             training: p.training,
+            relu,
         })
     }
 
@@ -183,6 +216,28 @@ impl Tensor {
         weight: Option<&Tensor>,
         bias: Option<&Tensor>,
         eps: f64,
+    ) -> Tensor {
+        self.group_norm_impl(groups, weight, bias, eps, false)
+    }
+
+    /// `relu(group_norm(..))` as one op (see [`Tensor::batch_norm_relu`]).
+    pub fn group_norm_relu(
+        &self,
+        groups: usize,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        eps: f64,
+    ) -> Tensor {
+        self.group_norm_impl(groups, weight, bias, eps, true)
+    }
+
+    fn group_norm_impl(
+        &self,
+        groups: usize,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
+        eps: f64,
+        relu: bool,
     ) -> Tensor {
         let (n, c, s) = ncs(self, "group_norm");
         assert!(
@@ -213,8 +268,14 @@ impl Tensor {
                     let (mean, invstd) = stats[ni * groups + ci / cg];
                     let scale = T::from_f64(invstd) * w[ci];
                     let shift = b[ci] - T::from_f64(mean) * scale;
-                    for (o, &v) in o.iter_mut().zip(xi) {
-                        *o = v * scale + shift;
+                    if relu {
+                        for (o, &v) in o.iter_mut().zip(xi) {
+                            *o = (v * scale + shift).max(T::ZERO);
+                        }
+                    } else {
+                        for (o, &v) in o.iter_mut().zip(xi) {
+                            *o = v * scale + shift;
+                        }
                     }
                 });
             let dt = self.dtype();
@@ -235,6 +296,7 @@ impl Tensor {
             groups,
             mean: mean_t,
             invstd: invstd_t,
+            relu,
         })
     }
 }
