@@ -1,6 +1,7 @@
 //! `nn`: modules with PyTorch's parameter names, layers, the ViPER network,
 //! losses, optimisers and checkpoint files, on top of `tensor`.
 
+pub mod checkpoint;
 pub mod error;
 pub mod fixtures;
 pub mod fpn;
@@ -13,6 +14,7 @@ pub mod optim;
 pub mod pth;
 pub mod safetensors_io;
 pub mod senet;
+pub mod sequential;
 pub mod viper;
 pub mod weights;
 

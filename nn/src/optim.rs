@@ -8,31 +8,61 @@ use tensor::{Float, Tensor, no_grad};
 
 use crate::error::{Error, Result};
 
-/// Adam (`torch.optim.Adam`, `amsgrad = False`, L2 weight decay added to the gradient).
-pub struct Adam {
+/// Learning rate and weight decay of one parameter group.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Group {
     pub lr: f64,
+    pub weight_decay: f64,
+}
+
+/// Adam (`torch.optim.Adam`, `amsgrad = False`, L2 weight decay added to
+/// the gradient), with parameter groups as PyTorch's `param_groups`.
+pub struct Adam {
     pub betas: (f64, f64),
     pub eps: f64,
-    pub weight_decay: f64,
+    /// hyper-parameters per group; schedules set `groups[i].lr`
+    pub groups: Vec<Group>,
     params: Vec<(String, Tensor)>,
+    group_of: Vec<usize>,
     exp_avg: Vec<Option<Tensor>>,
     exp_avg_sq: Vec<Option<Tensor>>,
     step: u64,
 }
 
 impl Adam {
+    /// One group with learning rate `lr`, no weight decay.
     pub fn new(params: Vec<(String, Tensor)>, lr: f64) -> Self {
+        Adam::with_groups(vec![(
+            params,
+            Group {
+                lr,
+                weight_decay: 0.0,
+            },
+        )])
+    }
+    /// Several groups, each with its own learning rate and weight decay.
+    pub fn with_groups(groups: Vec<(Vec<(String, Tensor)>, Group)>) -> Self {
+        let (mut params, mut group_of, mut hyper) = (Vec::new(), Vec::new(), Vec::new());
+        for (gi, (ps, h)) in groups.into_iter().enumerate() {
+            group_of.extend(std::iter::repeat_n(gi, ps.len()));
+            params.extend(ps);
+            hyper.push(h);
+        }
         let n = params.len();
         Adam {
-            lr,
             betas: (0.9, 0.999),
             eps: 1e-8,
-            weight_decay: 0.0,
+            groups: hyper,
             params,
+            group_of,
             exp_avg: vec![None; n],
             exp_avg_sq: vec![None; n],
             step: 0,
         }
+    }
+    /// Sets the learning rate of every group.
+    pub fn set_lr(&mut self, lr: f64) {
+        self.groups.iter_mut().for_each(|g| g.lr = lr);
     }
     pub fn steps(&self) -> u64 {
         self.step
@@ -44,9 +74,13 @@ impl Adam {
         let (b1, b2) = self.betas;
         let t = self.step as i32;
         let (bc1, bc2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
-        let (lr, eps, wd) = (self.lr, self.eps, self.weight_decay);
+        let eps = self.eps;
         for (i, (_, p)) in self.params.iter().enumerate() {
             let Some(g) = p.grad() else { continue };
+            let Group {
+                lr,
+                weight_decay: wd,
+            } = self.groups[self.group_of[i]].clone();
             let zeros = || p.zeros_like();
             let m = self.exp_avg[i].clone().unwrap_or_else(zeros);
             let v = self.exp_avg_sq[i].clone().unwrap_or_else(zeros);

@@ -2,7 +2,7 @@
 //! values printed by PyTorch 2.15 (snippet in each test).
 
 use nn::loss::{domain_cross_entropy, soft_cross_entropy, weighted_ft_mse};
-use nn::optim::{Adam, MultiStepLr, Sgd, StepLr};
+use nn::optim::{Adam, Group, MultiStepLr, Sgd, StepLr};
 use tensor::{DType, Tensor};
 
 #[test]
@@ -99,8 +99,13 @@ fn close(a: &[Vec<f64>], b: &[[f64; 3]]) {
 #[test]
 fn adam_matches_pytorch() {
     let p = Tensor::from_f64s(&[1.0, -2.0, 0.5], &[3], DType::F64).requires_grad_(true);
-    let mut opt = Adam::new(vec![("p".into(), p.clone())], 0.1);
-    opt.weight_decay = 0.01;
+    let mut opt = Adam::with_groups(vec![(
+        vec![("p".into(), p.clone())],
+        Group {
+            lr: 0.1,
+            weight_decay: 0.01,
+        },
+    )]);
     let got = run(|| opt.step(), &p);
     close(
         &got,
@@ -113,8 +118,13 @@ fn adam_matches_pytorch() {
     // the state restores into a fresh optimizer and continues identically
     let state = opt.state();
     let q = Tensor::from_f64s(&p.to_vec_f64(), &[3], DType::F64).requires_grad_(true);
-    let mut o2 = Adam::new(vec![("p".into(), q.clone())], 0.1);
-    o2.weight_decay = 0.01;
+    let mut o2 = Adam::with_groups(vec![(
+        vec![("p".into(), q.clone())],
+        Group {
+            lr: 0.1,
+            weight_decay: 0.01,
+        },
+    )]);
     o2.load_state(&state).unwrap();
     for (t, o) in [(&p, &mut opt as &mut Adam), (&q, &mut o2)] {
         t.zero_grad();
@@ -177,4 +187,111 @@ fn schedules_match_pytorch() {
     assert!((nn::viper::grl_alpha(1.0 / 30.0) - 0.1651).abs() < 1e-4);
     assert!((nn::viper::grl_alpha(10.0 / 30.0) - 0.9311).abs() < 1e-4);
     assert_eq!(nn::viper::grl_alpha(0.0), 0.0);
+}
+
+/// Two groups: one frozen by lr 0, one trained; the Sequential names its
+/// children like PyTorch; a checkpoint restores model and optimizer.
+#[test]
+fn groups_sequential_and_checkpoints() {
+    use nn::init::Init;
+    use nn::layers::{BatchNorm, Linear};
+    use nn::sequential::{Layer, ReLU, Sequential};
+    use nn::{Ctx, ModuleExt};
+    let mut rng = tensor::Rng::new(1);
+    let net = Sequential::new()
+        .push(Linear::new(3, 4, true, Init::Default, DType::F64, &mut rng))
+        .push(BatchNorm::new(4, DType::F64))
+        .push(ReLU)
+        .push(Linear::new(4, 2, true, Init::Xavier, DType::F64, &mut rng));
+    let names: Vec<String> = net.state_dict().keys().cloned().collect();
+    assert_eq!(
+        names,
+        [
+            "0.bias",
+            "0.weight",
+            "1.bias",
+            "1.num_batches_tracked",
+            "1.running_mean",
+            "1.running_var",
+            "1.weight",
+            "3.bias",
+            "3.weight"
+        ]
+    );
+    let params = net.named_parameters();
+    let (first, rest): (Vec<_>, Vec<_>) =
+        params.into_iter().partition(|(n, _)| n.starts_with("0."));
+    let before: Vec<f64> = first.iter().flat_map(|(_, t)| t.to_vec_f64()).collect();
+    let mut opt = Adam::with_groups(vec![
+        (
+            first.clone(),
+            Group {
+                lr: 0.0,
+                weight_decay: 0.0,
+            },
+        ),
+        (
+            rest,
+            Group {
+                lr: 0.01,
+                weight_decay: 0.0,
+            },
+        ),
+    ]);
+    let x = Tensor::randn(&[5, 3], DType::F64, 2);
+    let step = |opt: &mut Adam| {
+        net.zero_grad();
+        net.forward(&x, &mut Ctx::train(0))
+            .sqr()
+            .mean_all()
+            .backward();
+        opt.step();
+    };
+    step(&mut opt);
+    let after: Vec<f64> = first.iter().flat_map(|(_, t)| t.to_vec_f64()).collect();
+    assert_eq!(before, after, "a group with lr 0 does not move");
+    // checkpoint, continue; restore into a fresh copy, continue: same result
+    let path = std::env::temp_dir().join(format!("ckpt-{}.safetensors", std::process::id()));
+    let extra =
+        std::collections::BTreeMap::from([("epoch".to_string(), Tensor::scalar(3.0, DType::F64))]);
+    nn::checkpoint::save(&path, &net, &opt.state(), &extra, Default::default()).unwrap();
+    step(&mut opt);
+    let want = net
+        .state_dict()
+        .values()
+        .flat_map(|t| t.to_vec_f64())
+        .collect::<Vec<_>>();
+    let ck = nn::checkpoint::load(&path, &net).unwrap();
+    assert_eq!(ck.extra["epoch"].item(), 3.0);
+    let mut opt2 = Adam::with_groups(vec![
+        (
+            net.named_parameters()
+                .into_iter()
+                .filter(|(n, _)| n.starts_with("0."))
+                .collect(),
+            Group {
+                lr: 0.0,
+                weight_decay: 0.0,
+            },
+        ),
+        (
+            net.named_parameters()
+                .into_iter()
+                .filter(|(n, _)| !n.starts_with("0."))
+                .collect(),
+            Group {
+                lr: 0.01,
+                weight_decay: 0.0,
+            },
+        ),
+    ]);
+    opt2.load_state(&ck.optim).unwrap();
+    step(&mut opt2);
+    let got = net
+        .state_dict()
+        .values()
+        .flat_map(|t| t.to_vec_f64())
+        .collect::<Vec<_>>();
+    assert_eq!(got, want);
+    std::fs::remove_file(&path).ok();
 }
