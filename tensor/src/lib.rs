@@ -22,7 +22,7 @@ pub use ops::norm::BatchNormParams;
 pub use ops::pool::Pool2dParams;
 pub use ops::upsample::UpsampleMode;
 pub use rng::Rng;
-pub use tensor::Tensor;
+pub use tensor::{Contig, Tensor};
 
 /// Sets the number of worker threads of the global pool (kernels and
 /// faer). Must be called before any parallel work; otherwise the count

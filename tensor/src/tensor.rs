@@ -258,6 +258,19 @@ impl Tensor {
             None => f(&gather(data, &self.0.layout)),
         }
     }
+    /// The elements in row-major order as a slice-like view: borrowed from
+    /// the storage when the view is contiguous, copied otherwise.
+    pub fn contig<T: Float>(&self) -> Contig<T> {
+        self.check_dtype::<T>();
+        let storage = self.storage();
+        match self.0.layout.contiguous_range() {
+            Some(r) => Contig { storage, range: Some(r), owned: Vec::new() },
+            None => {
+                let owned = gather(T::slice(&storage), &self.0.layout);
+                Contig { storage, range: None, owned }
+            }
+        }
+    }
     /// The elements in row-major order (a copy).
     pub fn to_vec<T: Float>(&self) -> Vec<T> {
         self.with_contig(|s: &[T]| s.to_vec())
@@ -365,4 +378,22 @@ pub(crate) fn gather<T: Copy>(data: &[T], layout: &Layout) -> Vec<T> {
         },
     );
     out
+}
+
+/// A tensor's elements in row-major order, borrowed when possible (see
+/// [`Tensor::contig`]).
+pub struct Contig<T: Float> {
+    storage: Arc<Storage>,
+    range: Option<std::ops::Range<usize>>,
+    owned: Vec<T>,
+}
+
+impl<T: Float> std::ops::Deref for Contig<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        match &self.range {
+            Some(r) => &T::slice(&self.storage)[r.clone()],
+            None => &self.owned,
+        }
+    }
 }

@@ -279,7 +279,7 @@ impl Tensor {
 /// d(op)/dx · g, elementwise, from the input `x` and the output `out`.
 pub(crate) fn unary_backward(op: UnaryOp, x: &Tensor, out: &Tensor, g: &Tensor) -> Tensor {
     let storage = with_dtype!(x.dtype(), T, {
-        let gs = g.to_vec::<T>();
+        let gs = g.contig::<T>();
         // the op is matched once; each arm is a plain loop over slices
         macro_rules! with_x {
             ($f:expr) => {

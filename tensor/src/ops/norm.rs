@@ -92,7 +92,7 @@ impl Tensor {
         let (n, c, s) = ncs(self, "batch_norm");
         let m = n * s;
         let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             let (mean, invstd): (Vec<f64>, Vec<f64>) = if p.training {
                 assert!(
                     m > 1,
@@ -247,7 +247,7 @@ impl Tensor {
         let cg = c / groups;
         let gsz = cg * s;
         let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             let w = opt_vec::<T>(weight, c, "group_norm", 1.0);
             let b = opt_vec::<T>(bias, c, "group_norm", 0.0);
             let stats: Vec<(f64, f64)> = x
@@ -312,8 +312,8 @@ pub(crate) fn batch_norm_backward(
     let (n, c, s) = ncs(x, "batch_norm");
     let m = (n * s) as f64;
     let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
-        let xs = x.to_vec::<T>();
-        let gs = g.to_vec::<T>();
+        let xs = x.contig::<T>();
+        let gs = g.contig::<T>();
         let wv = opt_vec::<T>(w, c, "batch_norm", 1.0);
         let (mu, is) = (mean.to_vec_f64(), invstd.to_vec_f64());
         // per channel: sum(dy), sum(dy * xhat)
@@ -372,8 +372,8 @@ pub(crate) fn group_norm_backward(
     let cg = c / groups;
     let gsz = cg * s;
     let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
-        let xs = x.to_vec::<T>();
-        let gs = g.to_vec::<T>();
+        let xs = x.contig::<T>();
+        let gs = g.contig::<T>();
         let wv = opt_vec::<T>(w, c, "group_norm", 1.0);
         let (mu, is) = (mean.to_vec_f64(), invstd.to_vec_f64());
         let mut gx = vec![T::ZERO; xs.len()];

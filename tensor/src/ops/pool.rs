@@ -92,7 +92,7 @@ impl Tensor {
             p.ceil_mode,
         );
         let (storage, idx) = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             let mut out = vec![T::ZERO; planes * ho * wo];
             let mut idx = vec![0u32; planes * ho * wo];
             out.par_chunks_mut(ho * wo)
@@ -147,7 +147,7 @@ impl Tensor {
         let ho = pool_out_size(h, p.kernel.0, p.stride.0, p.padding.0, 1, p.ceil_mode);
         let wo = pool_out_size(w, p.kernel.1, p.stride.1, p.padding.1, 1, p.ceil_mode);
         let storage = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             let mut out = vec![T::ZERO; planes * ho * wo];
             out.par_chunks_mut(ho * wo).enumerate().for_each(|(pl, o)| {
                 let xp = &x[pl * h * w..(pl + 1) * h * w];
@@ -187,7 +187,7 @@ impl Tensor {
             "adaptive_avg_pool2d: output size must be positive"
         );
         let storage = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             let mut o = vec![T::ZERO; planes * ho * wo];
             o.par_chunks_mut(ho * wo).enumerate().for_each(|(pl, o)| {
                 let xp = &x[pl * h * w..(pl + 1) * h * w];
@@ -267,7 +267,7 @@ pub(crate) fn max_pool2d_backward(x: &Tensor, idx: &[u32], g: &Tensor) -> Tensor
     let (planes, h, w) = plane_dims(x, "max_pool2d");
     let po = g.dim(2) * g.dim(3);
     let storage = with_dtype!(x.dtype(), T, {
-        let gs = g.to_vec::<T>();
+        let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
             for (&i, &v) in idx[pl * po..(pl + 1) * po]
@@ -293,7 +293,7 @@ pub(crate) fn avg_pool2d_backward(
     let (planes, h, w) = plane_dims(x, "avg_pool2d");
     let (ho, wo) = (g.dim(2), g.dim(3));
     let storage = with_dtype!(x.dtype(), T, {
-        let gs = g.to_vec::<T>();
+        let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
             for oy in 0..ho {
@@ -320,7 +320,7 @@ pub(crate) fn adaptive_avg_pool2d_backward(x: &Tensor, g: &Tensor) -> Tensor {
     let (planes, h, w) = plane_dims(x, "adaptive_avg_pool2d");
     let (ho, wo) = (g.dim(2), g.dim(3));
     let storage = with_dtype!(x.dtype(), T, {
-        let gs = g.to_vec::<T>();
+        let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
             for oy in 0..ho {

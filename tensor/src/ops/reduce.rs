@@ -193,9 +193,9 @@ impl Tensor {
 
 pub(crate) fn max_backward(g: &Tensor, x: &Tensor, idx: &[usize]) -> Tensor {
     let storage = with_dtype!(g.dtype(), T, {
-        let gs = g.to_vec::<T>();
+        let gs = g.contig::<T>();
         let mut out = vec![T::ZERO; x.numel()];
-        for (&i, &v) in idx.iter().zip(&gs) {
+        for (&i, &v) in idx.iter().zip(gs.iter()) {
             out[i] += v;
         }
         T::wrap(out)

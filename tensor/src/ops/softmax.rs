@@ -63,7 +63,7 @@ fn log_softmax_lane<T: Float>(x: &[T], out: &mut [T]) {
 impl Tensor {
     pub fn softmax(&self, dim: usize) -> Tensor {
         let storage = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             T::wrap(per_lane(&x, self.shape(), dim, |l, o| {
                 log_softmax_lane(l, o);
                 o.iter_mut().for_each(|v| *v = v.exp());
@@ -75,7 +75,7 @@ impl Tensor {
     }
     pub fn log_softmax(&self, dim: usize) -> Tensor {
         let storage = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             T::wrap(per_lane(&x, self.shape(), dim, log_softmax_lane))
         });
         Tensor::from_result(storage, self.shape(), &[self], || {

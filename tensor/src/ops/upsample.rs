@@ -58,7 +58,7 @@ impl Tensor {
         );
         let (ty, tx) = (taps(h, ho, mode), taps(w, wo, mode));
         let storage = with_dtype!(self.dtype(), T, {
-            let x = self.to_vec::<T>();
+            let x = self.contig::<T>();
             let mut out = vec![T::ZERO; planes * ho * wo];
             out.par_chunks_mut(ho * wo).enumerate().for_each(|(pl, o)| {
                 let xp = &x[pl * h * w..(pl + 1) * h * w];
@@ -97,7 +97,7 @@ pub(crate) fn upsample_backward(x: &Tensor, mode: UpsampleMode, g: &Tensor) -> T
     let (ho, wo) = (g.dim(2), g.dim(3));
     let (ty, tx) = (taps(h, ho, mode), taps(w, wo, mode));
     let storage = with_dtype!(x.dtype(), T, {
-        let gs = g.to_vec::<T>();
+        let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
             let gp = &gs[pl * ho * wo..(pl + 1) * ho * wo];
