@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The whole network, ours then PyTorch's, same machine, back to back, 2 threads:
+# inference at 448x448 batch 1 and one 2+2 training step.
+# Usage: tools/bench/network.sh [VENV]   (VENV from ../shared/torch-reference/setup.sh)
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+VENV=${1:-$HOME/.venvs/viper-torch}
+export RAYON_NUM_THREADS=${THREADS:-2}
+cargo bench -p nn --bench network -- infer --reps 5
+cargo bench -p nn --bench network -- train --reps 2
+"$VENV/bin/python" ../shared/torch-reference/torch_bench.py --sections env,peak,infer,train --threads "$RAYON_NUM_THREADS"
