@@ -264,10 +264,18 @@ impl Tensor {
         self.check_dtype::<T>();
         let storage = self.storage();
         match self.0.layout.contiguous_range() {
-            Some(r) => Contig { storage, range: Some(r), owned: Vec::new() },
+            Some(r) => Contig {
+                storage,
+                range: Some(r),
+                owned: Vec::new(),
+            },
             None => {
                 let owned = gather(T::slice(&storage), &self.0.layout);
-                Contig { storage, range: None, owned }
+                Contig {
+                    storage,
+                    range: None,
+                    owned,
+                }
             }
         }
     }
