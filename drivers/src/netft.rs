@@ -1,0 +1,420 @@
+//! ATI Net F/T over RDT (UDP, big-endian), spec `drivers.md` §1: one-shot
+//! reads with a timeout and retries (the reference blocks forever on a lost
+//! reply), and a streaming mode with a receiver thread that tracks sequence
+//! gaps and reordering. Status words are never dropped: every sample carries
+//! its own, and the client keeps a latched OR of all of them.
+
+use std::collections::VecDeque;
+use std::io::ErrorKind;
+use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant, SystemTime};
+
+/// The RDT port of the box.
+pub const RDT_PORT: u16 = 49152;
+/// First field of every request.
+pub const COMMAND_HEADER: u16 = 0x1234;
+/// Bytes of one response record.
+pub const RECORD_LEN: usize = 36;
+
+/// RDT command codes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u16)]
+pub enum Command {
+    Stop = 0x0000,
+    RealTime = 0x0002,
+    Buffered = 0x0003,
+    MultiUnit = 0x0004,
+    ResetLatch = 0x0041,
+    SetBias = 0x0042,
+}
+
+/// The 8-byte request datagram.
+pub fn encode_request(command: u16, sample_count: u32) -> [u8; 8] {
+    let mut b = [0u8; 8];
+    b[0..2].copy_from_slice(&COMMAND_HEADER.to_be_bytes());
+    b[2..4].copy_from_slice(&command.to_be_bytes());
+    b[4..8].copy_from_slice(&sample_count.to_be_bytes());
+    b
+}
+
+/// Parses a request; `None` if it is not 8 bytes with the right header.
+pub fn decode_request(b: &[u8]) -> Option<(u16, u32)> {
+    if b.len() != 8 || u16::from_be_bytes([b[0], b[1]]) != COMMAND_HEADER {
+        return None;
+    }
+    Some((
+        u16::from_be_bytes([b[2], b[3]]),
+        u32::from_be_bytes([b[4], b[5], b[6], b[7]]),
+    ))
+}
+
+/// One record as the box sends it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RdtRecord {
+    pub rdt_sequence: u32,
+    pub ft_sequence: u32,
+    pub status: u32,
+    pub counts: [i32; 6],
+}
+
+impl RdtRecord {
+    pub fn encode(&self) -> [u8; RECORD_LEN] {
+        let mut b = [0u8; RECORD_LEN];
+        b[0..4].copy_from_slice(&self.rdt_sequence.to_be_bytes());
+        b[4..8].copy_from_slice(&self.ft_sequence.to_be_bytes());
+        b[8..12].copy_from_slice(&self.status.to_be_bytes());
+        for (i, c) in self.counts.iter().enumerate() {
+            b[12 + 4 * i..16 + 4 * i].copy_from_slice(&c.to_be_bytes());
+        }
+        b
+    }
+}
+
+/// The records of one datagram: its length must be a positive multiple of 36.
+pub fn decode_records(b: &[u8]) -> Result<Vec<RdtRecord>, FtError> {
+    if b.is_empty() || !b.len().is_multiple_of(RECORD_LEN) {
+        return Err(FtError::Malformed { len: b.len() });
+    }
+    let be = |o: usize| u32::from_be_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
+    Ok(b.chunks_exact(RECORD_LEN)
+        .enumerate()
+        .map(|(k, _)| {
+            let o = k * RECORD_LEN;
+            RdtRecord {
+                rdt_sequence: be(o),
+                ft_sequence: be(o + 4),
+                status: be(o + 8),
+                counts: std::array::from_fn(|i| be(o + 12 + 4 * i) as i32),
+            }
+        })
+        .collect())
+}
+
+/// Counts per unit; the reference hard-codes 1e6 / 1e6 (N and N·m on a box
+/// configured for SI units).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FtCalibration {
+    pub counts_per_force: f64,
+    pub counts_per_torque: f64,
+    pub force_unit: String,
+    pub torque_unit: String,
+}
+
+impl Default for FtCalibration {
+    fn default() -> Self {
+        FtCalibration {
+            counts_per_force: 1e6,
+            counts_per_torque: 1e6,
+            force_unit: "N".into(),
+            torque_unit: "N-m".into(),
+        }
+    }
+}
+
+impl FtCalibration {
+    /// `[Fx, Fy, Fz, Tx, Ty, Tz]` in units from counts (torques by the torque factor).
+    pub fn wrench(&self, counts: &[i32; 6]) -> [f64; 6] {
+        std::array::from_fn(|i| {
+            counts[i] as f64
+                / if i < 3 {
+                    self.counts_per_force
+                } else {
+                    self.counts_per_torque
+                }
+        })
+    }
+}
+
+/// One reading.
+#[derive(Clone, Copy, Debug)]
+pub struct FtSample {
+    pub rdt_sequence: u32,
+    pub ft_sequence: u32,
+    pub status: u32,
+    pub counts: [i32; 6],
+    pub wrench: [f64; 6],
+    pub t_mono: Instant,
+    pub t_wall: SystemTime,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FtError {
+    #[error("no reply from the F/T sensor at {addr} after {attempts} attempt(s) of {timeout:?}")]
+    Timeout {
+        addr: SocketAddr,
+        attempts: u32,
+        timeout: Duration,
+    },
+    #[error("F/T datagram of {len} bytes (expected a multiple of 36)")]
+    Malformed { len: usize },
+    #[error("F/T sensor at {0} is unreachable (nothing listens on that port)")]
+    Unreachable(SocketAddr),
+    #[error("F/T sensor at {addr} silent for {count} consecutive reads: disconnected")]
+    Disconnected { addr: SocketAddr, count: u32 },
+    #[error("F/T sensor reports status 0x{0:08x}")]
+    DeviceStatus(u32),
+    #[error("F/T I/O: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// A force/torque sensor (the real client, a simulator or a test double).
+pub trait ForceTorqueSensor: Send {
+    fn read(&mut self) -> Result<FtSample, FtError>;
+    fn calibration(&self) -> &FtCalibration;
+}
+
+fn sample(r: &RdtRecord, cal: &FtCalibration) -> FtSample {
+    FtSample {
+        rdt_sequence: r.rdt_sequence,
+        ft_sequence: r.ft_sequence,
+        status: r.status,
+        counts: r.counts,
+        wrench: cal.wrench(&r.counts),
+        t_mono: Instant::now(),
+        t_wall: SystemTime::now(),
+    }
+}
+
+fn connect(addr: impl ToSocketAddrs) -> Result<(UdpSocket, SocketAddr), FtError> {
+    let addr = addr
+        .to_socket_addrs()?
+        .next()
+        .ok_or_else(|| std::io::Error::new(ErrorKind::InvalidInput, "no address"))?;
+    let bind: SocketAddr = if addr.is_ipv4() {
+        "0.0.0.0:0".parse().expect("addr")
+    } else {
+        "[::]:0".parse().expect("addr")
+    };
+    let sock = UdpSocket::bind(bind)?;
+    sock.connect(addr)?;
+    Ok((sock, addr))
+}
+
+/// The one-shot client: one request `{0x1234, 2, 1}` per read, a timeout
+/// per attempt, fresh requests on retry.
+pub struct NetFtClient {
+    sock: UdpSocket,
+    addr: SocketAddr,
+    cal: FtCalibration,
+    pub timeout: Duration,
+    pub retries: u32,
+    /// consecutive timed-out reads after which `read` reports `Disconnected`
+    pub max_silent_reads: u32,
+    /// reject samples whose status is non-zero (default: deliver and latch)
+    pub reject_bad_status: bool,
+    silent_reads: u32,
+    latched: u32,
+    malformed: u64,
+}
+
+impl NetFtClient {
+    pub fn connect(addr: impl ToSocketAddrs) -> Result<Self, FtError> {
+        let (sock, addr) = connect(addr)?;
+        Ok(NetFtClient {
+            sock,
+            addr,
+            cal: FtCalibration::default(),
+            timeout: Duration::from_millis(50),
+            retries: 3,
+            max_silent_reads: 5,
+            reject_bad_status: false,
+            silent_reads: 0,
+            latched: 0,
+            malformed: 0,
+        })
+    }
+    pub fn with_calibration(mut self, cal: FtCalibration) -> Self {
+        self.cal = cal;
+        self
+    }
+    /// OR of every status word seen.
+    pub fn latched_status(&self) -> u32 {
+        self.latched
+    }
+    /// Datagrams of a wrong length seen (and ignored).
+    pub fn malformed_count(&self) -> u64 {
+        self.malformed
+    }
+    /// Sends a bare command (bias, stop, reset latch).
+    pub fn command(&self, c: Command) -> Result<(), FtError> {
+        self.sock.send(&encode_request(c as u16, 0))?;
+        Ok(())
+    }
+}
+
+impl ForceTorqueSensor for NetFtClient {
+    fn read(&mut self) -> Result<FtSample, FtError> {
+        self.sock.set_read_timeout(Some(self.timeout))?;
+        let mut buf = [0u8; 1500];
+        for _attempt in 0..=self.retries {
+            self.sock
+                .send(&encode_request(Command::RealTime as u16, 1))?;
+            let deadline = Instant::now() + self.timeout;
+            loop {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                self.sock.set_read_timeout(Some(left))?;
+                match self.sock.recv(&mut buf) {
+                    Ok(n) => match decode_records(&buf[..n]) {
+                        Ok(recs) => {
+                            let r = recs[recs.len() - 1];
+                            self.silent_reads = 0;
+                            self.latched |= r.status;
+                            if r.status != 0 && self.reject_bad_status {
+                                return Err(FtError::DeviceStatus(r.status));
+                            }
+                            return Ok(sample(&r, &self.cal));
+                        }
+                        Err(_) => self.malformed += 1,
+                    },
+                    Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                        break;
+                    }
+                    Err(e) if e.kind() == ErrorKind::ConnectionRefused => {
+                        return Err(FtError::Unreachable(self.addr));
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+            }
+        }
+        self.silent_reads += 1;
+        if self.silent_reads >= self.max_silent_reads {
+            return Err(FtError::Disconnected {
+                addr: self.addr,
+                count: self.silent_reads,
+            });
+        }
+        Err(FtError::Timeout {
+            addr: self.addr,
+            attempts: self.retries + 1,
+            timeout: self.timeout,
+        })
+    }
+    fn calibration(&self) -> &FtCalibration {
+        &self.cal
+    }
+}
+
+/// What the streaming receiver has seen.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct StreamStats {
+    pub received: u64,
+    /// records missing between consecutive rdt sequence numbers
+    pub lost: u64,
+    /// records older than the newest one (never delivered as newest)
+    pub out_of_order: u64,
+    pub malformed: u64,
+    pub latched_status: u32,
+}
+
+struct Shared {
+    ring: VecDeque<FtSample>,
+    stats: StreamStats,
+    newest_seq: Option<u32>,
+}
+
+/// Streaming mode: `{0x1234, 2, 0}`, a receiver thread, a ring of recent
+/// samples; `{0x1234, 0, 0}` on drop.
+pub struct NetFtStream {
+    sock: UdpSocket,
+    shared: Arc<Mutex<Shared>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl NetFtStream {
+    pub fn start(
+        addr: impl ToSocketAddrs,
+        cal: FtCalibration,
+        capacity: usize,
+    ) -> Result<Self, FtError> {
+        let (sock, _) = connect(addr)?;
+        sock.set_read_timeout(Some(Duration::from_millis(20)))?;
+        sock.send(&encode_request(Command::RealTime as u16, 0))?;
+        let shared = Arc::new(Mutex::new(Shared {
+            ring: VecDeque::with_capacity(capacity),
+            stats: StreamStats::default(),
+            newest_seq: None,
+        }));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (rsock, rshared, rstop) = (sock.try_clone()?, shared.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            let mut buf = [0u8; 65536];
+            while !rstop.load(Ordering::Relaxed) {
+                let n = match rsock.recv(&mut buf) {
+                    Ok(n) => n,
+                    Err(_) => continue,
+                };
+                let mut sh = rshared.lock().expect("stream state");
+                match decode_records(&buf[..n]) {
+                    Err(_) => sh.stats.malformed += 1,
+                    Ok(recs) => {
+                        for r in recs {
+                            sh.stats.received += 1;
+                            sh.stats.latched_status |= r.status;
+                            match sh.newest_seq {
+                                Some(prev) if r.rdt_sequence <= prev => {
+                                    sh.stats.out_of_order += 1;
+                                    continue;
+                                }
+                                Some(prev) => sh.stats.lost += (r.rdt_sequence - prev - 1) as u64,
+                                None => {}
+                            }
+                            sh.newest_seq = Some(r.rdt_sequence);
+                            if sh.ring.len() == capacity.max(1) {
+                                sh.ring.pop_front();
+                            }
+                            sh.ring.push_back(sample(&r, &cal));
+                        }
+                    }
+                }
+            }
+        });
+        Ok(NetFtStream {
+            sock,
+            shared,
+            stop,
+            thread: Some(thread),
+        })
+    }
+    pub fn latest(&self) -> Option<FtSample> {
+        self.shared
+            .lock()
+            .expect("stream state")
+            .ring
+            .back()
+            .copied()
+    }
+    /// The buffered sample closest in time to `t`.
+    pub fn nearest(&self, t: Instant) -> Option<FtSample> {
+        let sh = self.shared.lock().expect("stream state");
+        sh.ring
+            .iter()
+            .min_by_key(|s| {
+                if s.t_mono > t {
+                    s.t_mono - t
+                } else {
+                    t - s.t_mono
+                }
+            })
+            .copied()
+    }
+    pub fn stats(&self) -> StreamStats {
+        self.shared.lock().expect("stream state").stats.clone()
+    }
+}
+
+impl Drop for NetFtStream {
+    fn drop(&mut self) {
+        let _ = self.sock.send(&encode_request(Command::Stop as u16, 0));
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -1,0 +1,4 @@
+//! Loopback simulators of the devices, with fault injection, for tests and
+//! for running the tools without hardware.
+
+pub mod netft;

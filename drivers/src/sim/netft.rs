@@ -1,0 +1,259 @@
+//! A loopback Net F/T: speaks RDT on `127.0.0.1:<ephemeral>` (one-shot,
+//! streaming, buffered, bias, stop) with a fault plan for tests: dropped,
+//! delayed, truncated, oversized, duplicated and reordered replies, an
+//! injected status word, a stalled ft_sequence, total silence.
+
+use std::io;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crate::netft::{Command, RdtRecord, decode_request};
+
+/// The wrench the simulated sensor feels at internal sample `k`.
+pub type Signal = Box<dyn Fn(u64) -> [f64; 6] + Send>;
+
+/// Faults applied to the replies (indices count every datagram sent).
+#[derive(Clone, Debug, Default)]
+pub struct FaultPlan {
+    /// datagram indices (0-based) never sent
+    pub drop: Vec<u64>,
+    pub delay: Duration,
+    /// send 35-byte datagrams
+    pub truncate: bool,
+    /// send 37-byte datagrams
+    pub oversize: bool,
+    /// send every datagram twice
+    pub duplicate: bool,
+    /// swap each pair of consecutive stream datagrams
+    pub reorder: bool,
+    /// the status word of every record
+    pub status: u32,
+    /// ft_sequence stops advancing
+    pub stall_ft_sequence: bool,
+    /// answer nothing at all
+    pub silent: bool,
+}
+
+pub struct SimConfig {
+    pub signal: Signal,
+    pub counts_per_force: f64,
+    pub counts_per_torque: f64,
+    /// records per second while streaming
+    pub stream_rate_hz: f64,
+    /// records per datagram in buffered mode (the box's `comrdtbsiz`)
+    pub buffer_size: usize,
+    pub faults: FaultPlan,
+}
+
+impl SimConfig {
+    /// A constant wrench.
+    pub fn constant(w: [f64; 6]) -> Self {
+        SimConfig {
+            signal: Box::new(move |_| w),
+            counts_per_force: 1e6,
+            counts_per_torque: 1e6,
+            stream_rate_hz: 1000.0,
+            buffer_size: 2,
+            faults: FaultPlan::default(),
+        }
+    }
+}
+
+struct State {
+    cfg: SimConfig,
+    rdt_seq: u32,
+    ft_seq: u32,
+    sent: u64,
+    bias: [f64; 6],
+    held: Option<Vec<u8>>,
+    requests: Vec<(u16, u32)>,
+}
+
+impl State {
+    fn record(&mut self) -> RdtRecord {
+        let w = (self.cfg.signal)(self.ft_seq as u64);
+        let counts = std::array::from_fn(|i| {
+            let cpu = if i < 3 {
+                self.cfg.counts_per_force
+            } else {
+                self.cfg.counts_per_torque
+            };
+            ((w[i] - self.bias[i]) * cpu).round() as i32
+        });
+        let r = RdtRecord {
+            rdt_sequence: self.rdt_seq,
+            ft_sequence: self.ft_seq,
+            status: self.cfg.faults.status,
+            counts,
+        };
+        self.rdt_seq = self.rdt_seq.wrapping_add(1);
+        if !self.cfg.faults.stall_ft_sequence {
+            self.ft_seq = self.ft_seq.wrapping_add(1);
+        }
+        r
+    }
+    fn send(&mut self, sock: &UdpSocket, to: SocketAddr, records: &[RdtRecord], streaming: bool) {
+        let idx = self.sent;
+        self.sent += 1;
+        let f = self.cfg.faults.clone();
+        if f.silent || f.drop.contains(&idx) {
+            return;
+        }
+        let mut bytes: Vec<u8> = records.iter().flat_map(|r| r.encode()).collect();
+        if f.truncate {
+            bytes.pop();
+        }
+        if f.oversize {
+            bytes.push(0);
+        }
+        if !f.delay.is_zero() {
+            std::thread::sleep(f.delay);
+        }
+        if f.reorder && streaming {
+            match self.held.take() {
+                None => {
+                    self.held = Some(bytes);
+                    return;
+                }
+                Some(prev) => {
+                    let _ = sock.send_to(&bytes, to);
+                    let _ = sock.send_to(&prev, to);
+                    return;
+                }
+            }
+        }
+        let _ = sock.send_to(&bytes, to);
+        if f.duplicate {
+            let _ = sock.send_to(&bytes, to);
+        }
+    }
+}
+
+/// A running simulator; stops when dropped.
+pub struct SimNetFt {
+    addr: SocketAddr,
+    state: Arc<Mutex<State>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl SimNetFt {
+    /// Binds `127.0.0.1:0` and serves until dropped.
+    pub fn start(cfg: SimConfig) -> io::Result<Self> {
+        Self::start_on("127.0.0.1:0".parse().expect("addr"), cfg)
+    }
+    pub fn start_on(bind: SocketAddr, cfg: SimConfig) -> io::Result<Self> {
+        let sock = UdpSocket::bind(bind)?;
+        sock.set_read_timeout(Some(Duration::from_millis(2)))?;
+        let addr = sock.local_addr()?;
+        let state = Arc::new(Mutex::new(State {
+            cfg,
+            rdt_seq: 1,
+            ft_seq: 0,
+            sent: 0,
+            bias: [0.0; 6],
+            held: None,
+            requests: Vec::new(),
+        }));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (st, sp) = (state.clone(), stop.clone());
+        let thread = std::thread::spawn(move || serve(sock, st, sp));
+        Ok(SimNetFt {
+            addr,
+            state,
+            stop,
+            thread: Some(thread),
+        })
+    }
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+    /// Every request received: (command, sample count).
+    pub fn requests(&self) -> Vec<(u16, u32)> {
+        self.state.lock().expect("sim").requests.clone()
+    }
+    pub fn set_faults(&self, f: FaultPlan) {
+        self.state.lock().expect("sim").cfg.faults = f;
+    }
+    /// Datagrams sent or deliberately dropped so far.
+    pub fn datagrams(&self) -> u64 {
+        self.state.lock().expect("sim").sent
+    }
+}
+
+impl Drop for SimNetFt {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn serve(sock: UdpSocket, state: Arc<Mutex<State>>, stop: Arc<AtomicBool>) {
+    let mut buf = [0u8; 64];
+    // (peer, buffered, records left or None = until stopped)
+    let mut stream: Option<(SocketAddr, bool, Option<u32>)> = None;
+    let mut next = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        if let Ok((n, peer)) = sock.recv_from(&mut buf) {
+            let mut st = state.lock().expect("sim");
+            let Some((cmd, count)) = decode_request(&buf[..n]) else {
+                continue;
+            };
+            st.requests.push((cmd, count));
+            match cmd {
+                c if c == Command::RealTime as u16 || c == Command::Buffered as u16 => {
+                    let buffered = c == Command::Buffered as u16;
+                    if count == 0 {
+                        stream = Some((peer, buffered, None));
+                        next = Instant::now();
+                    } else if buffered {
+                        let mut left = count as usize;
+                        while left > 0 {
+                            let k = left.min(st.cfg.buffer_size.max(1));
+                            let recs: Vec<RdtRecord> = (0..k).map(|_| st.record()).collect();
+                            st.send(&sock, peer, &recs, false);
+                            left -= k;
+                        }
+                    } else {
+                        for _ in 0..count {
+                            let r = st.record();
+                            st.send(&sock, peer, &[r], false);
+                        }
+                    }
+                }
+                c if c == Command::Stop as u16 => stream = None,
+                c if c == Command::SetBias as u16 => {
+                    let w = (st.cfg.signal)(st.ft_seq as u64);
+                    st.bias = w;
+                }
+                _ => {} // reset latch, multi-unit: accepted, no effect here
+            }
+        }
+        if let Some((peer, buffered, left)) = stream {
+            let mut st = state.lock().expect("sim");
+            let period = Duration::from_secs_f64(1.0 / st.cfg.stream_rate_hz.max(1.0));
+            while Instant::now() >= next {
+                let k = if buffered {
+                    st.cfg.buffer_size.max(1)
+                } else {
+                    1
+                };
+                let recs: Vec<RdtRecord> = (0..k).map(|_| st.record()).collect();
+                st.send(&sock, peer, &recs, true);
+                next += period * k as u32;
+                if let Some(l) = left {
+                    if l <= 1 {
+                        stream = None;
+                        break;
+                    }
+                    stream = Some((peer, buffered, Some(l - 1)));
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,221 @@
+//! The Net F/T client against the loopback simulator (drivers.md §1.7,
+//! tests 1-7): request bytes, conversion, timeouts instead of hangs,
+//! retries, malformed datagrams, buffered mode, streaming order and gaps,
+//! status words.
+
+use std::time::{Duration, Instant};
+
+use drivers::netft::{
+    ForceTorqueSensor, FtCalibration, FtError, NetFtClient, NetFtStream, RdtRecord, decode_records,
+    encode_request,
+};
+use drivers::sim::netft::{FaultPlan, SimConfig, SimNetFt};
+
+fn client(sim: &SimNetFt) -> NetFtClient {
+    let mut c = NetFtClient::connect(sim.addr()).unwrap();
+    c.timeout = Duration::from_millis(40);
+    c
+}
+
+#[test]
+fn one_shot_request_bytes_and_conversion() {
+    assert_eq!(
+        encode_request(2, 1),
+        [0x12, 0x34, 0x00, 0x02, 0x00, 0x00, 0x00, 0x01]
+    );
+    let sim = SimNetFt::start(SimConfig::constant([
+        1.5, -2.5, 9e-6, -7e-6, 12.345678, -1e-6,
+    ]))
+    .unwrap();
+    let mut c = client(&sim);
+    let s = c.read().unwrap();
+    assert_eq!(s.counts, [1_500_000, -2_500_000, 9, -7, 12_345_678, -1]);
+    let want = [1.5, -2.5, 9e-6, -7e-6, 12.345678, -1e-6];
+    for (a, b) in s.wrench.iter().zip(want) {
+        assert!((a - b).abs() < 1e-12, "{:?}", s.wrench);
+    }
+    assert_eq!(sim.requests(), vec![(2, 1)]);
+    // records round-trip through the wire format
+    let r = RdtRecord {
+        rdt_sequence: 7,
+        ft_sequence: 9,
+        status: 0x8000_0001,
+        counts: [1, -2, 3, -4, 5, i32::MIN],
+    };
+    assert_eq!(decode_records(&r.encode()).unwrap(), vec![r]);
+    // torque uses its own factor
+    let cal = FtCalibration {
+        counts_per_torque: 1e9,
+        ..FtCalibration::default()
+    };
+    assert_eq!(
+        cal.wrench(&[1_000_000, 0, 0, 1_000_000_000, 0, 0])[..4],
+        [1.0, 0.0, 0.0, 1.0]
+    );
+}
+
+#[test]
+fn silence_times_out_instead_of_hanging_then_disconnects() {
+    let sim = SimNetFt::start(SimConfig::constant([0.0; 6])).unwrap();
+    sim.set_faults(FaultPlan {
+        silent: true,
+        ..FaultPlan::default()
+    });
+    let mut c = client(&sim);
+    c.retries = 2;
+    c.max_silent_reads = 2;
+    let t0 = Instant::now();
+    let e = c.read().unwrap_err();
+    let took = t0.elapsed();
+    assert!(matches!(e, FtError::Timeout { attempts: 3, .. }), "{e}");
+    assert!(
+        took >= Duration::from_millis(110) && took < Duration::from_millis(1500),
+        "{took:?}"
+    );
+    assert!(matches!(
+        c.read().unwrap_err(),
+        FtError::Disconnected { count: 2, .. }
+    ));
+    // the fresh request of every retry reached the sensor
+    assert_eq!(sim.requests().len(), 6);
+}
+
+#[test]
+fn a_dropped_reply_is_retried() {
+    let sim = SimNetFt::start(SimConfig::constant([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])).unwrap();
+    sim.set_faults(FaultPlan {
+        drop: vec![0],
+        ..FaultPlan::default()
+    });
+    let mut c = client(&sim);
+    let s = c.read().unwrap();
+    assert_eq!(s.counts[0], 1_000_000);
+    assert_eq!(sim.requests().len(), 2);
+}
+
+#[test]
+fn malformed_datagrams_are_counted_and_ignored() {
+    for plan in [
+        FaultPlan {
+            truncate: true,
+            ..FaultPlan::default()
+        },
+        FaultPlan {
+            oversize: true,
+            ..FaultPlan::default()
+        },
+    ] {
+        let sim = SimNetFt::start(SimConfig::constant([1.0; 6])).unwrap();
+        sim.set_faults(plan);
+        let mut c = client(&sim);
+        c.retries = 1;
+        assert!(matches!(c.read(), Err(FtError::Timeout { .. })));
+        assert_eq!(c.malformed_count(), 2);
+    }
+    // buffered: 72 bytes are two records
+    let two = [
+        RdtRecord {
+            rdt_sequence: 1,
+            ft_sequence: 1,
+            status: 0,
+            counts: [1; 6],
+        },
+        RdtRecord {
+            rdt_sequence: 2,
+            ft_sequence: 2,
+            status: 0,
+            counts: [2; 6],
+        },
+    ];
+    let bytes: Vec<u8> = two.iter().flat_map(|r| r.encode()).collect();
+    assert_eq!(decode_records(&bytes).unwrap().len(), 2);
+    assert!(matches!(
+        decode_records(&bytes[..71]),
+        Err(FtError::Malformed { len: 71 })
+    ));
+    assert!(matches!(
+        decode_records(&[]),
+        Err(FtError::Malformed { len: 0 })
+    ));
+}
+
+#[test]
+fn streaming_tracks_order_gaps_and_stops_on_drop() {
+    let sim = SimNetFt::start(SimConfig {
+        stream_rate_hz: 2000.0,
+        ..SimConfig::constant([0.5; 6])
+    })
+    .unwrap();
+    sim.set_faults(FaultPlan {
+        reorder: true,
+        drop: vec![10, 11, 12],
+        ..FaultPlan::default()
+    });
+    let stream = NetFtStream::start(sim.addr(), FtCalibration::default(), 64).unwrap();
+    let t0 = Instant::now();
+    while stream.stats().received < 60 && t0.elapsed() < Duration::from_secs(2) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let st = stream.stats();
+    assert!(st.received >= 60, "{st:?}");
+    // every swapped pair delivers one record older than the newest
+    assert!(st.out_of_order >= 10, "{st:?}");
+    // 3 dropped datagrams (and the reordering) show up as gaps
+    assert!(st.lost >= 3, "{st:?}");
+    let latest = stream.latest().unwrap();
+    assert_eq!(latest.counts, [500_000; 6]);
+    assert!(stream.nearest(Instant::now()).is_some());
+    drop(stream);
+    std::thread::sleep(Duration::from_millis(20));
+    assert_eq!(sim.requests().first(), Some(&(2, 0)));
+    assert_eq!(sim.requests().last(), Some(&(0, 0)), "stop sent on drop");
+    // the simulator stopped streaming
+    let n = sim.datagrams();
+    std::thread::sleep(Duration::from_millis(30));
+    assert!(sim.datagrams() - n <= 1);
+}
+
+#[test]
+fn status_words_are_surfaced_and_latched() {
+    let sim = SimNetFt::start(SimConfig::constant([0.0; 6])).unwrap();
+    let mut c = client(&sim);
+    assert_eq!(c.read().unwrap().status, 0);
+    sim.set_faults(FaultPlan {
+        status: 0x8000_0040,
+        ..FaultPlan::default()
+    });
+    assert_eq!(c.read().unwrap().status, 0x8000_0040);
+    sim.set_faults(FaultPlan::default());
+    assert_eq!(c.read().unwrap().status, 0);
+    assert_eq!(
+        c.latched_status(),
+        0x8000_0040,
+        "the latch keeps past errors"
+    );
+    c.reject_bad_status = true;
+    sim.set_faults(FaultPlan {
+        status: 0x2,
+        ..FaultPlan::default()
+    });
+    assert!(matches!(c.read(), Err(FtError::DeviceStatus(2))));
+}
+
+#[test]
+fn bias_command_and_unreachable_port() {
+    let sim = SimNetFt::start(SimConfig::constant([3.0, 2.0, 1.0, 0.3, 0.2, 0.1])).unwrap();
+    let mut c = client(&sim);
+    c.command(drivers::netft::Command::SetBias).unwrap();
+    std::thread::sleep(Duration::from_millis(20));
+    assert_eq!(c.read().unwrap().counts, [0; 6]);
+    // nothing listening: ICMP port unreachable becomes a clear error
+    let addr = sim.addr();
+    drop(sim);
+    let mut c = NetFtClient::connect(addr).unwrap();
+    c.timeout = Duration::from_millis(30);
+    c.retries = 0;
+    match c.read() {
+        Err(FtError::Unreachable(a)) => assert_eq!(a, addr),
+        Err(FtError::Timeout { .. }) => {} // some kernels drop the ICMP reply; then it is a timeout
+        other => panic!("{other:?}"),
+    }
+}
