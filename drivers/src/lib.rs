@@ -1,8 +1,13 @@
 //! `drivers`: robot I/O with loopback simulators. Independent of `tensor`.
 //!
 //! So far: the ATI Net F/T over RDT/UDP ([`netft`]) and its simulator
-//! ([`sim::netft`]). The Stretch link, cameras, Sensel and the recording
-//! tools follow (issue 5).
+//! ([`sim::netft`]); camera intrinsics and undistortion ([`camera`]);
+//! `.npy`/`.npz` reading ([`npy`]); Sensel units and pressure bins
+//! ([`pressure`]). The Stretch link, capture, Sensel device, ChArUco and the
+//! recording tools follow (issue 5).
 
+pub mod camera;
 pub mod netft;
+pub mod npy;
+pub mod pressure;
 pub mod sim;
