@@ -10,4 +10,5 @@ pub mod camera;
 pub mod netft;
 pub mod npy;
 pub mod pressure;
+pub mod recording;
 pub mod sim;
