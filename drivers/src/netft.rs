@@ -418,3 +418,118 @@ impl Drop for NetFtStream {
         }
     }
 }
+
+/// Force unit names of READCALINFO's codes.
+pub fn force_unit_name(code: u8) -> &'static str {
+    match code {
+        1 => "lbf",
+        2 => "N",
+        3 => "klbf",
+        4 => "kN",
+        5 => "kgf",
+        6 => "gf",
+        _ => "?",
+    }
+}
+
+/// Torque unit names of READCALINFO's codes.
+pub fn torque_unit_name(code: u8) -> &'static str {
+    match code {
+        1 => "lbf-in",
+        2 => "lbf-ft",
+        3 => "N-m",
+        4 => "N-mm",
+        5 => "kgf-cm",
+        6 => "kN-m",
+        _ => "?",
+    }
+}
+
+/// The TCP port of the box's calibration service.
+pub const CAL_PORT: u16 = 49151;
+
+/// READCALINFO over TCP (`addr` normally `box:49151`): 20-byte command,
+/// 24-byte big-endian reply.
+pub fn read_calinfo(addr: SocketAddr, timeout: Duration) -> Result<FtCalibration, FtError> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect_timeout(&addr, timeout)?;
+    s.set_read_timeout(Some(timeout))?;
+    let mut cmd = [0u8; 20];
+    cmd[0] = 0x01;
+    s.write_all(&cmd)?;
+    let mut r = [0u8; 24];
+    s.read_exact(&mut r)?;
+    if u16::from_be_bytes([r[0], r[1]]) != COMMAND_HEADER {
+        return Err(FtError::Malformed { len: 24 });
+    }
+    Ok(FtCalibration {
+        counts_per_force: u32::from_be_bytes([r[4], r[5], r[6], r[7]]) as f64,
+        counts_per_torque: u32::from_be_bytes([r[8], r[9], r[10], r[11]]) as f64,
+        force_unit: force_unit_name(r[2]).into(),
+        torque_unit: torque_unit_name(r[3]).into(),
+    })
+}
+
+/// The calibration from the box's `netftapi2.xml` (`cfgcpf`, `cfgcpt`, `scfgfu`, `scfgtu`).
+pub fn parse_netftapi2_xml(xml: &str) -> Result<FtCalibration, String> {
+    let tag = |t: &str| -> Option<String> {
+        let open = format!("<{t}>");
+        let s = xml.find(&open)? + open.len();
+        let e = xml[s..].find(&format!("</{t}>"))? + s;
+        Some(xml[s..e].trim().to_string())
+    };
+    let num = |t: &str| -> Result<f64, String> {
+        tag(t)
+            .ok_or(format!("netftapi2.xml has no <{t}>"))?
+            .parse()
+            .map_err(|e| format!("<{t}>: {e}"))
+    };
+    Ok(FtCalibration {
+        counts_per_force: num("cfgcpf")?,
+        counts_per_torque: num("cfgcpt")?,
+        force_unit: tag("scfgfu").unwrap_or_else(|| "?".into()),
+        torque_unit: tag("scfgtu").unwrap_or_else(|| "?".into()),
+    })
+}
+
+/// Fetches `/netftapi2.xml` over plain HTTP from `addr` (the box's web server).
+pub fn fetch_xml_calibration(
+    addr: SocketAddr,
+    timeout: Duration,
+) -> Result<FtCalibration, FtError> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect_timeout(&addr, timeout)?;
+    s.set_read_timeout(Some(timeout))?;
+    s.write_all(format!("GET /netftapi2.xml HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes())?;
+    let mut body = String::new();
+    s.read_to_string(&mut body)?;
+    let xml = body
+        .split_once("\r\n\r\n")
+        .map_or(body.as_str(), |(_, b)| b);
+    parse_netftapi2_xml(xml).map_err(|m| {
+        FtError::Io(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("{addr}: {m}"),
+        ))
+    })
+}
+
+impl FtCalibration {
+    /// What differs from the reference's assumption (1e6 counts per N and per N·m).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if self.counts_per_force != 1e6 || self.counts_per_torque != 1e6 {
+            w.push(format!(
+                "the box reports {} counts per force and {} per torque unit; the reference assumes 1e6 / 1e6",
+                self.counts_per_force, self.counts_per_torque
+            ));
+        }
+        if self.force_unit != "N" || self.torque_unit != "N-m" {
+            w.push(format!(
+                "the box is set to {} and {}; the reference assumes N and N-m",
+                self.force_unit, self.torque_unit
+            ));
+        }
+        w
+    }
+}

@@ -219,3 +219,42 @@ fn bias_command_and_unreachable_port() {
         other => panic!("{other:?}"),
     }
 }
+
+/// drivers.md §1.7 test 9: the box's own calibration, by READCALINFO and
+/// by its XML page; an N-mm box is reported.
+#[test]
+fn calibration_from_the_box() {
+    use drivers::netft::{fetch_xml_calibration, read_calinfo};
+    use drivers::sim::netft::SimCalibration;
+    let si = SimCalibration::start(1_000_000, 1_000_000, 2, 3).unwrap();
+    let c = read_calinfo(si.tcp_addr, Duration::from_secs(1)).unwrap();
+    assert_eq!(
+        (
+            c.counts_per_force,
+            c.counts_per_torque,
+            c.force_unit.as_str(),
+            c.torque_unit.as_str()
+        ),
+        (1e6, 1e6, "N", "N-m")
+    );
+    assert!(c.warnings().is_empty());
+    assert_eq!(
+        fetch_xml_calibration(si.http_addr, Duration::from_secs(1)).unwrap(),
+        c
+    );
+    let nmm = SimCalibration::start(1_000_000, 1_000_000_000, 2, 4).unwrap();
+    let c = read_calinfo(nmm.tcp_addr, Duration::from_secs(1)).unwrap();
+    assert_eq!(c.torque_unit, "N-mm");
+    assert_eq!(c.warnings().len(), 2, "{:?}", c.warnings());
+    assert_eq!(
+        fetch_xml_calibration(nmm.http_addr, Duration::from_secs(1))
+            .unwrap()
+            .counts_per_torque,
+        1e9
+    );
+    assert!(
+        drivers::netft::parse_netftapi2_xml("<netft></netft>")
+            .unwrap_err()
+            .contains("cfgcpf")
+    );
+}

@@ -257,3 +257,95 @@ fn serve(sock: UdpSocket, state: Arc<Mutex<State>>, stop: Arc<AtomicBool>) {
         }
     }
 }
+
+/// Serves READCALINFO (TCP) and `/netftapi2.xml` (HTTP) on loopback for
+/// the calibration readers; stops when dropped.
+pub struct SimCalibration {
+    pub tcp_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    stop: Arc<AtomicBool>,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl SimCalibration {
+    pub fn start(
+        counts_per_force: u32,
+        counts_per_torque: u32,
+        force_unit: u8,
+        torque_unit: u8,
+    ) -> io::Result<Self> {
+        use std::io::{Read, Write};
+        use std::net::TcpListener;
+        let tcp = TcpListener::bind("127.0.0.1:0")?;
+        let http = TcpListener::bind("127.0.0.1:0")?;
+        tcp.set_nonblocking(true)?;
+        http.set_nonblocking(true)?;
+        let (tcp_addr, http_addr) = (tcp.local_addr()?, http.local_addr()?);
+        let stop = Arc::new(AtomicBool::new(false));
+        let s1 = stop.clone();
+        let t1 = std::thread::spawn(move || {
+            while !s1.load(Ordering::Relaxed) {
+                match tcp.accept() {
+                    Ok((mut c, _)) => {
+                        let _ = c.set_nonblocking(false);
+                        let mut cmd = [0u8; 20];
+                        if c.read_exact(&mut cmd).is_ok() && cmd[0] == 0x01 {
+                            let mut r = [0u8; 24];
+                            r[0..2].copy_from_slice(&0x1234u16.to_be_bytes());
+                            r[2] = force_unit;
+                            r[3] = torque_unit;
+                            r[4..8].copy_from_slice(&counts_per_force.to_be_bytes());
+                            r[8..12].copy_from_slice(&counts_per_torque.to_be_bytes());
+                            let _ = c.write_all(&r);
+                        }
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(2)),
+                }
+            }
+        });
+        let s2 = stop.clone();
+        let fu = crate::netft::force_unit_name(force_unit);
+        let tu = crate::netft::torque_unit_name(torque_unit);
+        let body = format!(
+            "<?xml version=\"1.0\"?><netft><cfgcpf>{counts_per_force}</cfgcpf><cfgcpt>{counts_per_torque}</cfgcpt><scfgfu>{fu}</scfgfu><scfgtu>{tu}</scfgtu><comrdtrate>7000</comrdtrate></netft>"
+        );
+        let t2 = std::thread::spawn(move || {
+            while !s2.load(Ordering::Relaxed) {
+                match http.accept() {
+                    Ok((mut c, _)) => {
+                        let _ = c.set_nonblocking(false);
+                        let mut req = [0u8; 1024];
+                        let n = c.read(&mut req).unwrap_or(0);
+                        let ok =
+                            String::from_utf8_lossy(&req[..n]).starts_with("GET /netftapi2.xml");
+                        let resp = if ok {
+                            format!(
+                                "HTTP/1.0 200 OK\r\nContent-Type: text/xml\r\nContent-Length: {}\r\n\r\n{body}",
+                                body.len()
+                            )
+                        } else {
+                            "HTTP/1.0 404 Not Found\r\nContent-Length: 0\r\n\r\n".to_string()
+                        };
+                        let _ = c.write_all(resp.as_bytes());
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(2)),
+                }
+            }
+        });
+        Ok(SimCalibration {
+            tcp_addr,
+            http_addr,
+            stop,
+            threads: vec![t1, t2],
+        })
+    }
+}
+
+impl Drop for SimCalibration {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
