@@ -1,1 +1,3 @@
-//! `tools`: placeholder; filled by a later issue.
+//! `tools`: command-line tools around the drivers.
+
+pub mod dataset;
