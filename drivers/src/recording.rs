@@ -94,9 +94,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RecordingError> {
 }
 
 /// `.npy` bytes (format 1.0) of f32 or f64 data.
-pub fn npy_f32(data: &[f32], shape: &[u64]) -> Vec<u8> {
+pub fn npy<T: npyz::AutoSerialize + Copy>(data: &[T], shape: &[u64]) -> Vec<u8> {
     let mut buf = Vec::new();
-    let mut w = npyz::WriteOptions::<f32>::new()
+    let mut w = npyz::WriteOptions::<T>::new()
         .default_dtype()
         .shape(shape)
         .writer(&mut buf)
@@ -107,17 +107,12 @@ pub fn npy_f32(data: &[f32], shape: &[u64]) -> Vec<u8> {
     buf
 }
 
+pub fn npy_f32(data: &[f32], shape: &[u64]) -> Vec<u8> {
+    npy(data, shape)
+}
+
 pub fn npy_f64(data: &[f64], shape: &[u64]) -> Vec<u8> {
-    let mut buf = Vec::new();
-    let mut w = npyz::WriteOptions::<f64>::new()
-        .default_dtype()
-        .shape(shape)
-        .writer(&mut buf)
-        .begin_nd()
-        .expect("in-memory write");
-    w.extend(data.iter().copied()).expect("in-memory write");
-    w.finish().expect("in-memory write");
-    buf
+    npy(data, shape)
 }
 
 /// The board pose saved with each frame (`None`: no pose, placeholders of -1).
