@@ -12,3 +12,4 @@ pub mod npy;
 pub mod pressure;
 pub mod recording;
 pub mod sim;
+pub mod stretch;

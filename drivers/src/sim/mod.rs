@@ -2,3 +2,4 @@
 //! for running the tools without hardware.
 
 pub mod netft;
+pub mod stretch;
