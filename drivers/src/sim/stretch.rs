@@ -58,7 +58,7 @@ impl Default for SimStretch {
             base_theta: Joint::new(0.0, 0.5, f64::NEG_INFINITY, f64::INFINITY),
             lift: Joint::new(0.75, 0.15, 0.0, 1.10),
             arm: Joint::new(0.1, 0.15, 0.0, 0.52),
-            roll: Joint::new(0.0, 3.0, -3.14, 3.14),
+            roll: Joint::new(0.0, 3.0, -std::f64::consts::PI, std::f64::consts::PI),
             pitch: Joint::new(-0.3, 3.0, -1.57, 0.56),
             yaw: Joint::new(0.0, 3.0, -1.75, 4.0),
             gripper: Joint::new(55.0, 100.0, -100.0, 50.0),
