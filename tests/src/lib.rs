@@ -1,1 +1,1 @@
-//! `tests`: placeholder; filled by a later issue.
+//! Workspace-level end-to-end tests live in `tests/` of this crate.

@@ -125,11 +125,6 @@ impl Geom {
     pub fn is_pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.p.stride == (1, 1) && self.p.padding == (0, 0)
     }
-    /// Multiply-adds of the forward pass.
-    #[allow(dead_code)]
-    pub fn macs(&self) -> usize {
-        self.n * self.o * self.ho * self.wo * self.k()
-    }
     fn kernel(&self) -> Kernel {
         if self.g > 1 && self.og <= direct::MAX_OG {
             // a GEMM with M = og would waste the micro-kernel
