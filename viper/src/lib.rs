@@ -3,3 +3,4 @@
 //! and live inference follow (issue 4).
 
 pub mod forward;
+pub mod metrics;
