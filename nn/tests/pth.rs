@@ -33,7 +33,7 @@ fn state_dict_zip_legacy_and_whole_module_agree_with_safetensors() {
         sniff(&bytes("expected.safetensors")),
         Some(WeightFormat::Safetensors)
     );
-    for file in ["sd.pth", "sd_legacy.pth", "module.pth"] {
+    for file in ["sd.pth", "sd_legacy.pth", "module.pth", "module_cuda.pth"] {
         let got = weights::load(data(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
         assert_eq!(
             got.keys().collect::<Vec<_>>(),

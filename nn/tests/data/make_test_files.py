@@ -6,6 +6,7 @@ Values are closed-form (v[i] = sin(i + k)), so the tests need no PyTorch.
   sd_legacy.pth     the same, _use_new_zipfile_serialization=False
   module.pth        torch.save(model): the whole pickled module, its classes
                     under the authors' module paths (prediction.model...)
+  module_cuda.pth   the same, with the storages tagged 'cuda:0' as a GPU save is
   views.pth         dict of tensors sharing one storage: offset, transposed,
                     float64, float16, int64
   expected.safetensors  safetensors.torch.save_file(model.state_dict())
@@ -62,3 +63,14 @@ views = {
 }
 torch.save(views, os.path.join(HERE, "views.pth"))
 print("ok")
+
+# as if saved from a GPU: the storages' location tag is 'cuda:0' (what
+# torch.save records for CUDA tensors); readers must ignore it
+import torch.serialization as ser
+_orig = ser.location_tag
+ser.location_tag = lambda storage: "cuda:0"
+try:
+    torch.save(m, os.path.join(HERE, "module_cuda.pth"))
+finally:
+    ser.location_tag = _orig
+print("ok (cuda-tagged)")
