@@ -63,6 +63,8 @@ fn to_grid<T: Float>(g: &Grid, y: &[T], c: usize, geo: &Geom) -> Vec<T> {
 }
 
 /// A `rows x cols` row-major view with row stride `ld` starting at `off`.
+/// (Built as the transpose of a column-major view: faer 0.24.4's
+/// `from_row_major_slice_with_stride_mut` returns a column-major view.)
 fn mat_mut<T: Float>(
     buf: &mut [T],
     off: usize,
