@@ -169,6 +169,22 @@ fn new_obj(module: &str, name: &str, args: Vec<V>) -> V {
     })))
 }
 
+/// `cls.__new__(cls, *args)`: an ordered dict, or an inert object.
+fn new_instance(cls: &V, args: V) -> V {
+    let args = if let V::Tuple(t) = args {
+        t
+    } else {
+        vec![args]
+    };
+    match cls {
+        V::Global(m, n) if m == "collections" && n == "OrderedDict" => {
+            V::Dict(Rc::new(RefCell::new(vec![])))
+        }
+        V::Global(m, n) => new_obj(m, n, args),
+        _ => new_obj("?", "?", args),
+    }
+}
+
 /// Applies an allow-listed callable; anything else becomes an inert object.
 fn call(f: &V, args: Vec<V>) -> R<V> {
     let V::Global(m, n) = f else {
@@ -485,35 +501,14 @@ impl<'a> Machine<'a> {
                     };
                     self.stack.push(call(&f, args)?);
                 }
-                0x81 => {
+                // NEWOBJ and NEWOBJ_EX (whose keyword arguments are ignored)
+                0x81 | 0x92 => {
+                    if op == 0x92 {
+                        self.pop()?;
+                    }
                     let args = self.pop()?;
                     let cls = self.pop()?;
-                    let args = if let V::Tuple(t) = args {
-                        t
-                    } else {
-                        vec![args]
-                    };
-                    self.stack.push(match &cls {
-                        V::Global(m, n) if m == "collections" && n == "OrderedDict" => {
-                            V::Dict(Rc::new(RefCell::new(vec![])))
-                        }
-                        V::Global(m, n) => new_obj(m, n, args),
-                        _ => new_obj("?", "?", args),
-                    });
-                }
-                0x92 => {
-                    let _kwargs = self.pop()?;
-                    let args = self.pop()?;
-                    let cls = self.pop()?;
-                    let args = if let V::Tuple(t) = args {
-                        t
-                    } else {
-                        vec![args]
-                    };
-                    self.stack.push(match &cls {
-                        V::Global(m, n) => new_obj(m, n, args),
-                        _ => new_obj("?", "?", args),
-                    });
+                    self.stack.push(new_instance(&cls, args));
                 }
                 b'b' => {
                     let state = self.pop()?;

@@ -6,11 +6,8 @@
 //!
 //! Sums are dataset-level (not per-image means), as the reference's.
 
-/// Bin lower edges (kPa) and bin values (`classes_to_scalar`), reference.md §3.
-pub const THRESHOLDS_KPA: [f64; 9] = [0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0];
-pub const BIN_VALUES_KPA: [f64; 9] = [0.0, 0.75, 1.5, 3.0, 6.0, 12.0, 24.0, 48.0, 80.0];
-/// Contact: pressure above this (kPa).
-pub const CONTACT_KPA: f64 = 1.0;
+pub use drivers::pressure::{BIN_VALUES_KPA, CONTACT_KPA, THRESHOLDS_KPA, bin_of};
+
 /// Weak-label contact: force magnitude above this (N).
 pub const WEAK_CONTACT_N: f64 = 3.0;
 
@@ -18,11 +15,6 @@ pub const WEAK_CONTACT_N: f64 = 3.0;
 pub enum Mode {
     Correct,
     PaperCompatible,
-}
-
-/// The bin of a pressure (largest threshold reached).
-pub fn bin_of(kpa: f64) -> usize {
-    THRESHOLDS_KPA.iter().rposition(|&t| kpa >= t).unwrap_or(0)
 }
 
 /// Accumulates the pressure metrics of fully labelled images.

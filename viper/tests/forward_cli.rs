@@ -79,6 +79,32 @@ fn forward_matches_the_pytorch_fixture() {
     }
 }
 
+/// A float32 `input` tensor of `shape` in a file.
+fn input_file(name: &str, shape: &[usize]) -> PathBuf {
+    let p = tmp(name);
+    write(
+        &p,
+        vec![(
+            "input".into(),
+            tensor::Tensor::zeros(shape, tensor::DType::F32),
+            StoreAs::Native,
+        )],
+    );
+    p
+}
+
+fn forward(weights: &Path, input: &Path, output: &Path) -> std::process::Output {
+    viper(&[
+        "forward",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+    ])
+}
+
 #[test]
 fn bad_inputs_are_messages_not_panics() {
     let weights = tmp("small.safetensors");
@@ -90,95 +116,29 @@ fn bad_inputs_are_messages_not_panics() {
             StoreAs::Native,
         )],
     );
-    let input = tmp("bad_in.safetensors");
-    write(
-        &input,
-        vec![(
-            "input".into(),
-            tensor::Tensor::zeros(&[1, 3, 40, 64], tensor::DType::F32),
-            StoreAs::Native,
-        )],
-    );
+    let bad_in = input_file("bad_in.safetensors", &[1, 3, 40, 64]);
+    let good_in = input_file("good_in.safetensors", &[1, 3, 32, 32]);
     let out = tmp("o.safetensors");
-    let good_in = tmp("good_in.safetensors");
-    write(
-        &good_in,
-        vec![(
-            "input".into(),
-            tensor::Tensor::zeros(&[1, 3, 32, 32], tensor::DType::F32),
-            StoreAs::Native,
-        )],
-    );
-    let cases: [(&[&str], &str); 3] = [
+    let cases = [
+        (weights.clone(), bad_in, "multiples of 32"),
         (
-            &[
-                "forward",
-                "--weights",
-                weights.to_str().unwrap(),
-                "--input",
-                input.to_str().unwrap(),
-                "--output",
-                out.to_str().unwrap(),
-            ],
-            "multiples of 32",
-        ),
-        (
-            &[
-                "forward",
-                "--weights",
-                "/nonexistent.pth",
-                "--input",
-                good_in.to_str().unwrap(),
-                "--output",
-                out.to_str().unwrap(),
-            ],
+            PathBuf::from("/nonexistent.pth"),
+            good_in.clone(),
             "No such file",
         ),
-        (
-            &[
-                "forward",
-                "--weights",
-                weights.to_str().unwrap(),
-                "--input",
-                weights.to_str().unwrap(),
-                "--output",
-                out.to_str().unwrap(),
-            ],
-            "no tensor named `input`",
-        ),
+        (weights.clone(), weights.clone(), "no tensor named `input`"),
+        // wrong weights: the keys are named
+        (weights.clone(), good_in, "unexpected key foo.weight"),
     ];
-    for (args, msg) in cases {
-        let o = viper(args);
+    for (w, i, msg) in cases {
+        let o = forward(&w, &i, &out);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(
             !o.status.success() && err.contains(msg) && !err.contains("panicked"),
-            "{args:?}: {err}"
+            "{w:?} {i:?}: {err}"
         );
+        if msg.starts_with("unexpected") {
+            assert!(err.contains("missing key"), "{err}");
+        }
     }
-    // wrong weights: named keys in the message
-    let good_in = tmp("good_in.safetensors");
-    write(
-        &good_in,
-        vec![(
-            "input".into(),
-            tensor::Tensor::zeros(&[1, 3, 32, 32], tensor::DType::F32),
-            StoreAs::Native,
-        )],
-    );
-    let o = viper(&[
-        "forward",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--input",
-        good_in.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-    ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        !o.status.success()
-            && err.contains("unexpected key foo.weight")
-            && err.contains("missing key"),
-        "{err}"
-    );
 }
