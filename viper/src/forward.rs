@@ -8,9 +8,28 @@ use nn::safetensors_io::{self, StoreAs};
 use nn::{Ctx, ModuleExt, Viper};
 use tensor::{DType, no_grad};
 
-/// Loads `weights` (safetensors or `.pth`, either naming) into a network in `dt`.
-pub fn load_model(weights: &Path, dt: DType) -> Result<Viper> {
-    let dict = nn::weights::load(weights)?;
+/// Loads `weights` into a network in `dt`: a safetensors state dict, one of
+/// our training checkpoints (`model.*` tensors), or a PyTorch `.pth` (state
+/// dict or whole module), in either naming. Returns the image size the
+/// weights were trained at when the file records it.
+pub fn load_model(weights: &Path, dt: DType) -> Result<(Viper, Option<usize>)> {
+    let mut dict = nn::weights::load(weights)?;
+    let mut size = None;
+    let mut head = [0u8; 16];
+    let n = std::fs::File::open(weights)
+        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+        .unwrap_or(0);
+    // safetensors: an 8-byte header length, then the JSON header
+    if n > 8 && head[8] == b'{' {
+        let f = safetensors_io::read(weights)?;
+        size = f.metadata.get("image_size").and_then(|v| v.parse().ok());
+        if dict.keys().any(|k| k.starts_with("model.")) {
+            dict = dict
+                .into_iter()
+                .filter_map(|(k, v)| k.strip_prefix("model.").map(|r| (r.to_string(), v)))
+                .collect();
+        }
+    }
     let mut model = Viper::new(dt, 0);
     model.load_state_dict(&dict).with_context(|| {
         format!(
@@ -20,7 +39,7 @@ pub fn load_model(weights: &Path, dt: DType) -> Result<Viper> {
     })?;
     // dropout is off in eval mode either way; the authors' heads have it
     model.set_trailing_dropout(true);
-    Ok(model)
+    Ok((model, size))
 }
 
 /// Reads float32 `input` (N x 3 x H x W, H and W multiples of 32), runs the
@@ -47,7 +66,7 @@ pub fn run(weights: &Path, input: &Path, output: &Path, dt: DType) -> Result<()>
             input.display()
         );
     }
-    let model = load_model(weights, dt)?;
+    let (model, _) = load_model(weights, dt)?;
     let out = no_grad(|| model.forward(&x.to_dtype(dt), 1.0, &mut Ctx::eval()));
     let tensors = vec![
         (

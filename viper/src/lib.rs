@@ -1,6 +1,15 @@
-//! `viper`: the program around the network. So far: running the network on
-//! tensors from files (`viper forward`); datasets, training, evaluation
-//! and live inference follow (issue 4).
+//! `viper`: the program around the network — datasets in the reference's
+//! recording layout, the built-in synthetic data, training with full + weak
+//! batches, the paper's metrics and report, and inference.
 
+pub mod config;
+pub mod data;
+pub mod eval;
 pub mod forward;
+pub mod imageops;
+pub mod infer;
 pub mod metrics;
+pub mod quickstart;
+pub mod report;
+pub mod synth;
+pub mod train;

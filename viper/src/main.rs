@@ -3,7 +3,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
+use viper::config::{Ablation, Config};
+use viper::synth;
 
 #[derive(Parser)]
 #[command(
@@ -22,8 +25,129 @@ enum Precision {
     F64,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum AblationArg {
+    Both,
+    DomainOnly,
+    FtOnly,
+    Neither,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
+    /// Generate synthetic data, train at reduced resolution, evaluate on the wild test set, write a report
+    Quickstart {
+        /// output folder (data, checkpoints, report)
+        #[arg(long, default_value = "quickstart")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 64)]
+        size: usize,
+        #[arg(long, default_value_t = 4)]
+        epochs: usize,
+        /// fully labelled samples per epoch
+        #[arg(long, default_value_t = 256)]
+        samples_per_epoch: usize,
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        #[arg(long, default_value_t = 40)]
+        frames: usize,
+        /// recordings per split: lab train, wild train, lab test, wild test
+        #[arg(long, value_delimiter = ',', default_value = "10,10,2,4")]
+        recordings: Vec<usize>,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Write the built-in synthetic data set (the reference's recording layout)
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 640)]
+        width: usize,
+        #[arg(long, default_value_t = 480)]
+        height: usize,
+        #[arg(long, default_value_t = 50)]
+        frames: usize,
+        /// recordings per split: lab train, wild train, lab test, wild test
+        #[arg(long, value_delimiter = ',', default_value = "16,16,4,8")]
+        recordings: Vec<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Train (config keys mirror the reference's ViPER_final_model)
+    Train {
+        /// TOML config; without it, the defaults on the synthetic layout of --data
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// data root (overrides the config's data_root)
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// run folder: config, checkpoints, logs, curves, final weights
+        #[arg(long)]
+        out: PathBuf,
+        /// continue the run in --out from its last checkpoint
+        #[arg(long)]
+        resume: bool,
+        /// override the config's ablation
+        #[arg(long, value_enum)]
+        ablation: Option<AblationArg>,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Evaluate weights and write a report with pictures
+    Eval {
+        #[arg(long)]
+        weights: PathBuf,
+        /// data root with the reference's test folders (and calibration_data.npz)
+        #[arg(long, required_unless_present = "config")]
+        data: Option<PathBuf>,
+        /// take data_root, test folders and calibration from a config
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// network input size (default: the one recorded in the weights, else 448)
+        #[arg(long)]
+        size: Option<usize>,
+        /// the released evaluator's sample: 1000 images with replacement
+        #[arg(long)]
+        paper_compatible: bool,
+        #[arg(long, default_value_t = 6)]
+        examples: usize,
+        #[arg(long, default_value_t = 14)]
+        batch: usize,
+        /// skip unreadable samples (counted in the report) instead of stopping
+        #[arg(long)]
+        skip_bad: bool,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Run the network on an image, a folder, a recording, or paths on stdin (`-`)
+    Infer {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// undistort with this calibration_data.npz first
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        #[arg(long)]
+        size: Option<usize>,
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Convert PyTorch .pth weights (state dict or whole module) to safetensors
+    Import {
+        #[arg(long)]
+        pth: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+    },
     /// Run the network in eval mode on a tensor file (PyTorch parity check)
     Forward {
         /// weights: safetensors or PyTorch .pth (state dict or whole module), either naming
@@ -41,9 +165,187 @@ enum Cmd {
     },
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
-    let res = match cli.cmd {
+fn four(v: &[usize]) -> Result<[usize; 4]> {
+    v.try_into().map_err(|_| {
+        anyhow::anyhow!(
+            "--recordings {v:?}: expected four counts (lab train, wild train, lab test, wild test)"
+        )
+    })
+}
+
+fn run(cmd: Cmd) -> Result<()> {
+    match cmd {
+        Cmd::Quickstart {
+            out,
+            size,
+            epochs,
+            samples_per_epoch,
+            batch,
+            frames,
+            recordings,
+            quiet,
+        } => {
+            let q = viper::quickstart::QuickOptions {
+                image_size: size,
+                epochs,
+                samples_per_epoch,
+                batch_size: batch,
+                frames_per_recording: frames,
+                recordings: four(&recordings)?,
+                quiet,
+                ..viper::quickstart::QuickOptions::new(&out)
+            };
+            let s = viper::quickstart::run(&q)?;
+            println!(
+                "wild test: contact accuracy {:.1}% (zero guesser {:.1}%), volumetric IoU {:.1}% (zero guesser {:.1}%)",
+                100.0 * s.correct.contact_accuracy(),
+                100.0 * s.zero_correct.contact_accuracy(),
+                100.0 * s.correct.volumetric_iou(),
+                100.0 * s.zero_correct.volumetric_iou()
+            );
+            println!("report: {}", out.join("run").join("report.md").display());
+            Ok(())
+        }
+        Cmd::Synth {
+            out,
+            width,
+            height,
+            frames,
+            recordings,
+            seed,
+        } => {
+            let opts = synth::SynthOptions {
+                width,
+                height,
+                frames_per_recording: frames,
+                recordings: four(&recordings)?,
+                seed,
+            };
+            let bar = indicatif::ProgressBar::new(opts.recordings.iter().sum::<usize>() as u64);
+            let s = synth::generate(&out, &opts, &|| bar.inc(1))?;
+            bar.finish_and_clear();
+            for x in s {
+                println!(
+                    "{}: {} recordings, {} frames, {} in contact",
+                    x.folder, x.recordings, x.frames, x.contact_frames
+                );
+            }
+            Ok(())
+        }
+        Cmd::Train {
+            config,
+            data,
+            out,
+            resume,
+            ablation,
+            quiet,
+        } => {
+            let mut cfg = match (&config, &data, resume) {
+                (Some(c), _, _) => Config::from_file(c)?,
+                (None, _, true) if out.join(viper::train::CONFIG_FILE).exists() => {
+                    Config::from_file(&out.join(viper::train::CONFIG_FILE))?
+                }
+                (None, Some(d), _) => Config::for_synthetic(d),
+                (None, None, _) => bail!("give --config FILE or --data DIR"),
+            };
+            if let Some(d) = data {
+                cfg.data_root = d;
+            }
+            if let Some(a) = ablation {
+                cfg.ablation = match a {
+                    AblationArg::Both => Ablation::Both,
+                    AblationArg::DomainOnly => Ablation::DomainOnly,
+                    AblationArg::FtOnly => Ablation::FtOnly,
+                    AblationArg::Neither => Ablation::Neither,
+                };
+            }
+            viper::train::train(&cfg, &viper::train::TrainOptions { out, resume, quiet })?;
+            Ok(())
+        }
+        Cmd::Eval {
+            weights,
+            data,
+            config,
+            calibration,
+            out,
+            size,
+            paper_compatible,
+            examples,
+            batch,
+            skip_bad,
+            quiet,
+        } => {
+            let mut cfg = match &config {
+                Some(c) => Config::from_file(c)?,
+                None => Config::default(),
+            };
+            if let Some(d) = data {
+                cfg.data_root = d;
+            }
+            let mut sets = Vec::new();
+            for (name, f) in [
+                ("test", &cfg.test_folder),
+                ("weak_test", &cfg.weak_test_folder),
+            ] {
+                let folders = cfg.resolve_all(f);
+                if !folders.is_empty() && folders.iter().all(|p| p.is_dir()) {
+                    sets.push((name.to_string(), folders));
+                }
+            }
+            if sets.is_empty() {
+                bail!(
+                    "{}: has none of the test folders {:?} / {:?}",
+                    cfg.data_root.display(),
+                    cfg.test_folder,
+                    cfg.weak_test_folder
+                );
+            }
+            let o = viper::eval::EvalOptions {
+                weights,
+                sets,
+                calibration: calibration.unwrap_or_else(|| cfg.resolve(&cfg.camera_calibration)),
+                size,
+                out,
+                paper_compatible,
+                examples,
+                batch,
+                skip_bad,
+                quiet,
+                seed: 0,
+            };
+            viper::eval::run(&o, "ViPER evaluation report", "`viper eval`")?;
+            Ok(())
+        }
+        Cmd::Infer {
+            weights,
+            input,
+            out,
+            calibration,
+            size,
+            batch,
+            quiet,
+        } => {
+            let n = viper::infer::run(&viper::infer::InferOptions {
+                weights,
+                input,
+                out: out.clone(),
+                calibration,
+                size,
+                batch,
+                quiet,
+            })?;
+            if !quiet {
+                eprintln!("{n} images; {}", out.join("predictions.jsonl").display());
+            }
+            Ok(())
+        }
+        Cmd::Import { pth, output } => {
+            let (model, _) = viper::forward::load_model(&pth, tensor::DType::F32)
+                .with_context(|| format!("importing {}", pth.display()))?;
+            nn::safetensors_io::save_module(&model, &output, None)?;
+            println!("{} → {}", pth.display(), output.display());
+            Ok(())
+        }
         Cmd::Forward {
             weights,
             input,
@@ -56,8 +358,12 @@ fn main() -> ExitCode {
             };
             viper::forward::run(&weights, &input, &output, dt)
         }
-    };
-    match res {
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli.cmd) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("viper: {e:#}");

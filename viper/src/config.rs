@@ -1,0 +1,204 @@
+//! The training configuration (TOML). Keys are the lower-cased keys of the
+//! reference's `config/ViPER_final_model.yml` and default to its values;
+//! folder keys are relative to `data_root`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+use crate::imageops::Jitter;
+
+/// The loss ablations of the paper's Table II.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ablation {
+    /// the final model: pressure + F/T (both batches) + domain losses
+    Both,
+    /// pressure + domain loss (`werp_final_ablation_pressure_dann`)
+    DomainOnly,
+    /// pressure + F/T loss (`werp_final_ablation_pressure_weak`)
+    FtOnly,
+    /// pressure loss on fully labelled data only (VPEC-like; no weak batch)
+    Neither,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// folder the data folders are relative to
+    pub data_root: PathBuf,
+    pub train_folder: Vec<PathBuf>,
+    pub weak_train_folder: Vec<PathBuf>,
+    pub test_folder: Vec<PathBuf>,
+    pub weak_test_folder: Vec<PathBuf>,
+    /// `calibration_data.npz` of the camera (relative to `data_root`)
+    pub camera_calibration: PathBuf,
+    /// drop unreadable samples (counted and reported) instead of stopping
+    pub skip_bad_samples: bool,
+
+    pub image_size: usize,
+    pub batch_size: usize,
+    pub num_epochs: usize,
+    /// epoch length in fully labelled samples
+    pub train_iters_per_epoch: usize,
+    pub learning_rate_initial: f64,
+    pub lr_milestones: Vec<usize>,
+    pub lr_gamma: f64,
+
+    pub ablation: Ablation,
+    pub lambda_pressure: f64,
+    pub lambda_domain: f64,
+    pub lambda_weak_source: f64,
+    pub lambda_weak_target: f64,
+    /// torque weight of the F/T MSE
+    pub loss_ratio: f64,
+    pub soft_cross_entropy_omega: f64,
+    pub force_classification_nonzero_weight: f64,
+    /// the heads' trailing dropout of torchvision's MLP (the authors' model)
+    pub trailing_dropout: bool,
+
+    /// `["jitter"]` or `[]`
+    pub transform: Vec<String>,
+    pub jitter: Jitter,
+
+    /// validate after every epoch (the reference's default; `--skip_val` off)
+    pub validate: bool,
+    /// cap on validation images per set (all when absent)
+    pub val_samples: Option<usize>,
+    pub seed: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            data_root: PathBuf::from("data"),
+            train_folder: vec!["train/solid".into(), "train/plain_sensel".into()],
+            weak_train_folder: vec!["weak_train".into()],
+            test_folder: vec!["final_test_DONT_TOUCH".into()],
+            weak_test_folder: vec!["final_weak_test_DONT_TOUCH".into()],
+            camera_calibration: "calibration_data.npz".into(),
+            skip_bad_samples: false,
+            image_size: 448,
+            batch_size: 14,
+            num_epochs: 30,
+            train_iters_per_epoch: 10000,
+            learning_rate_initial: 1e-3,
+            lr_milestones: vec![15],
+            lr_gamma: 0.1,
+            ablation: Ablation::Both,
+            lambda_pressure: 1.0,
+            lambda_domain: 0.001,
+            lambda_weak_source: 0.005,
+            lambda_weak_target: 0.005,
+            loss_ratio: 5.6,
+            soft_cross_entropy_omega: 1.0,
+            force_classification_nonzero_weight: 1.0,
+            trailing_dropout: true,
+            transform: vec!["jitter".into()],
+            jitter: Jitter::reference(),
+            validate: true,
+            val_samples: None,
+            seed: 0,
+        }
+    }
+}
+
+impl Config {
+    pub fn from_file(path: &Path) -> Result<Config> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read the config", path.display()))?;
+        let c: Config =
+            toml::from_str(&text).with_context(|| format!("{}: bad config", path.display()))?;
+        c.validate()
+            .with_context(|| format!("{}", path.display()))?;
+        Ok(c)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a config serialises")
+    }
+
+    /// Checks values a run would otherwise fail on late.
+    pub fn validate(&self) -> Result<()> {
+        if self.image_size == 0 || !self.image_size.is_multiple_of(32) {
+            bail!(
+                "image_size = {}: expected a positive multiple of 32",
+                self.image_size
+            );
+        }
+        if self.batch_size < 2 {
+            bail!(
+                "batch_size = {}: expected at least 2 (BatchNorm needs a batch)",
+                self.batch_size
+            );
+        }
+        if self.num_epochs == 0 || self.train_iters_per_epoch == 0 {
+            bail!("num_epochs and train_iters_per_epoch must be positive");
+        }
+        for t in &self.transform {
+            if t != "jitter" {
+                bail!("transform {t:?}: only \"jitter\" is supported");
+            }
+        }
+        if self.train_folder.is_empty() {
+            bail!("train_folder is empty");
+        }
+        Ok(())
+    }
+
+    /// The loss weights with the ablation applied.
+    pub fn loss_weights(&self) -> nn::loss::LossWeights {
+        let (mut d, mut ws, mut wt) = (
+            self.lambda_domain,
+            self.lambda_weak_source,
+            self.lambda_weak_target,
+        );
+        match self.ablation {
+            Ablation::Both => {}
+            Ablation::DomainOnly => (ws, wt) = (0.0, 0.0),
+            Ablation::FtOnly => d = 0.0,
+            Ablation::Neither => (d, ws, wt) = (0.0, 0.0, 0.0),
+        }
+        let nz = self.force_classification_nonzero_weight;
+        nn::loss::LossWeights {
+            pressure: self.lambda_pressure,
+            domain: d,
+            weak_source: ws,
+            weak_target: wt,
+            torque_ratio: self.loss_ratio,
+            omega: self.soft_cross_entropy_omega,
+            class_weights: (nz != 1.0)
+                .then(|| (0..9).map(|c| if c == 0 { 1.0 } else { nz }).collect()),
+        }
+    }
+
+    /// Whether weak batches are drawn at all.
+    pub fn uses_weak_data(&self) -> bool {
+        self.ablation != Ablation::Neither
+    }
+
+    pub fn jitter(&self) -> Option<Jitter> {
+        self.transform
+            .iter()
+            .any(|t| t == "jitter")
+            .then_some(self.jitter)
+    }
+
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        self.data_root.join(p)
+    }
+    pub fn resolve_all(&self, ps: &[PathBuf]) -> Vec<PathBuf> {
+        ps.iter().map(|p| self.resolve(p)).collect()
+    }
+
+    /// Folders of the synthetic data: `train/solid` only (the reference's
+    /// `train/plain_sensel` is not generated).
+    pub fn for_synthetic(root: &Path) -> Config {
+        Config {
+            data_root: root.to_path_buf(),
+            train_folder: vec![crate::synth::LAB_TRAIN.into()],
+            ..Config::default()
+        }
+    }
+}

@@ -1,0 +1,301 @@
+//! Datasets in the reference's recording layout (reference.md §4,
+//! drivers.md §6), with its pairing, sample selection and per-sample
+//! pipeline, and a prefetching batch stream.
+//!
+//! Deviation from the reference, on purpose: the pressure ground truth is
+//! warped with the homography saved in `cam_params/*.npz` instead of
+//! re-detecting the ChArUco board in every image (detection needs the
+//! `opencv` feature; the capture tool saves the same estimate).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result, bail};
+use drivers::camera::{CameraCalibration, Undistorter};
+use drivers::npy::read_npz;
+use drivers::pressure::{bin_of, counts_to_kpa};
+use drivers::recording::{SamplePaths, load_ft, load_sensel, pair_samples, passes_id_filter};
+use rayon::prelude::*;
+use tensor::{DType, Rng, Tensor};
+
+use crate::imageops::{Jitter, resize_bins, resize_planes, warp_perspective};
+
+/// Train stages jitter; test stages only resize. Both apply the
+/// reference's id filter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    Train,
+    Test,
+}
+
+/// One sample at network resolution.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    /// `3 x S x S`, BGR in [0, 1], undistorted
+    pub image: Vec<f32>,
+    /// offset-corrected F/T (N, N·m)
+    pub ft: [f32; 6],
+    /// `S x S` bins, resized as the reference's integer map
+    pub bins: Vec<u8>,
+    /// `S x S` kPa (bilinear resize of the warped map) for kPa-vs-kPa metrics
+    pub kpa: Vec<f32>,
+    /// whether a board pose (and so a pressure label) exists
+    pub has_pose: bool,
+    pub cam: PathBuf,
+}
+
+pub struct Dataset {
+    pub name: String,
+    samples: Vec<SamplePaths>,
+    calib: CameraCalibration,
+    undist: Mutex<HashMap<(usize, usize), Arc<Undistorter>>>,
+    pub size: usize,
+    pub jitter: Option<Jitter>,
+}
+
+impl Dataset {
+    /// Opens the recordings under `roots` (each walked recursively).
+    pub fn open(
+        name: &str,
+        roots: &[PathBuf],
+        calibration: &Path,
+        stage: Stage,
+        size: usize,
+        jitter: Option<Jitter>,
+    ) -> Result<Self> {
+        if roots.is_empty() {
+            bail!("{name}: no data folder given");
+        }
+        for r in roots {
+            if !r.is_dir() {
+                bail!("{name}: data folder {} does not exist", r.display());
+            }
+        }
+        if size == 0 || !size.is_multiple_of(32) {
+            bail!("image size {size}: expected a positive multiple of 32");
+        }
+        let calib = CameraCalibration::from_npz(calibration)
+            .with_context(|| format!("{name}: camera calibration"))?;
+        let all = pair_samples(roots).with_context(|| format!("{name}: pairing recordings"))?;
+        let mut samples = Vec::with_capacity(all.len());
+        for s in all {
+            if passes_id_filter(&s.cam_params)? {
+                samples.push(s);
+            }
+        }
+        if samples.is_empty() {
+            bail!(
+                "{name}: no samples under {}",
+                roots
+                    .iter()
+                    .map(|r| r.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        Ok(Dataset {
+            name: name.to_string(),
+            samples,
+            calib,
+            undist: Mutex::new(HashMap::new()),
+            size,
+            jitter: if stage == Stage::Train { jitter } else { None },
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+    pub fn paths(&self, i: usize) -> &SamplePaths {
+        &self.samples[i]
+    }
+
+    fn undistorter(&self, w: usize, h: usize) -> Arc<Undistorter> {
+        let mut m = self.undist.lock().unwrap_or_else(|e| e.into_inner());
+        m.entry((w, h))
+            .or_insert_with(|| Arc::new(Undistorter::new(&self.calib, w, h)))
+            .clone()
+    }
+
+    /// Loads sample `i`; `seed` draws its colour jitter.
+    pub fn load(&self, i: usize, seed: u64) -> Result<Sample> {
+        let p = &self.samples[i];
+        let ft = load_ft(&p.ft)?;
+        let (bgr, w, h) = read_bgr(&p.cam)?;
+        let s = self.size;
+        let mut image = to_network_input(&self.undistorter(w, h).apply(&bgr, 3), w, h, s);
+        if let Some(j) = &self.jitter {
+            j.apply(&mut image, &mut Rng::new(seed));
+        }
+        let (kpa_full, has_pose) = self.pressure(p, w, h)?;
+        let bins_full: Vec<u8> = kpa_full.iter().map(|&v| bin_of(v as f64) as u8).collect();
+        Ok(Sample {
+            image,
+            ft: ft.map(|v| v as f32),
+            bins: resize_bins(&bins_full, h, w, s, s),
+            kpa: resize_planes(&kpa_full, 1, h, w, s, s),
+            has_pose,
+            cam: p.cam.clone(),
+        })
+    }
+
+    /// kPa in the undistorted `w x h` image (zeros without a board pose).
+    fn pressure(&self, p: &SamplePaths, w: usize, h: usize) -> Result<(Vec<f32>, bool)> {
+        let npz = read_npz(&p.cam_params)?;
+        let hm = npz
+            .get("homography")
+            .with_context(|| format!("{}: no `homography` array", p.cam_params.display()))?;
+        if hm.data.len() != 9 {
+            bail!(
+                "{}: `homography` has shape {:?}, expected [3, 3]",
+                p.cam_params.display(),
+                hm.shape
+            );
+        }
+        if hm.data.iter().all(|&v| v == -1.0) {
+            return Ok((vec![0.0; w * h], false));
+        }
+        let hmat: [f64; 9] = std::array::from_fn(|i| hm.data[i]);
+        let sensel = load_sensel(&p.sensel)?;
+        let kpa: Vec<f32> = sensel
+            .data
+            .iter()
+            .map(|&c| counts_to_kpa(c) as f32)
+            .collect();
+        let (sh, sw) = (sensel.shape[0], sensel.shape[1]);
+        let warped = warp_perspective(&kpa, sh, sw, &hmat, h, w)
+            .with_context(|| format!("{}: the homography is singular", p.cam_params.display()))?;
+        Ok((warped, true))
+    }
+}
+
+/// Reads an image file as interleaved BGR bytes (OpenCV's order, which the
+/// reference's network sees), with its width and height.
+pub fn read_bgr(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
+    let img = image::open(path)
+        .with_context(|| format!("{}: not a readable image", path.display()))?
+        .to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut bgr = img.into_raw();
+    bgr.chunks_exact_mut(3).for_each(|px| px.swap(0, 2));
+    Ok((bgr, w, h))
+}
+
+/// Interleaved BGR bytes → `3 x S x S` planes in [0, 1] (the test-stage
+/// transform: `/255`, bilinear resize).
+pub fn to_network_input(bgr: &[u8], w: usize, h: usize, size: usize) -> Vec<f32> {
+    let mut planes = vec![0f32; 3 * w * h];
+    for (k, px) in bgr.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            planes[c * w * h + k] = px[c] as f32 / 255.0;
+        }
+    }
+    resize_planes(&planes, 3, h, w, size, size)
+}
+
+/// A batch of samples as tensors.
+pub struct Batch {
+    /// `B x 3 x S x S`
+    pub images: Tensor,
+    /// `B x 6`
+    pub ft: Tensor,
+    pub bins: Vec<usize>,
+    pub samples: Vec<Sample>,
+}
+
+impl Batch {
+    pub fn from_samples(samples: Vec<Sample>, size: usize) -> Batch {
+        let b = samples.len();
+        let mut img = Vec::with_capacity(b * 3 * size * size);
+        let mut ft = Vec::with_capacity(b * 6);
+        let mut bins = Vec::with_capacity(b * size * size);
+        for s in &samples {
+            img.extend_from_slice(&s.image);
+            ft.extend_from_slice(&s.ft);
+            bins.extend(s.bins.iter().map(|&v| v as usize));
+        }
+        Batch {
+            images: Tensor::from_vec(img, &[b, 3, size, size]),
+            ft: Tensor::from_vec(ft, &[b, 6]),
+            bins,
+            samples,
+        }
+    }
+    pub fn to_dtype(&self, dt: DType) -> (Tensor, Tensor) {
+        (self.images.to_dtype(dt), self.ft.to_dtype(dt))
+    }
+}
+
+/// Loads a list of indices in parallel; bad samples are an error, or with
+/// `skip_bad` are dropped and counted.
+pub fn load_many(
+    ds: &Dataset,
+    idx: &[(usize, u64)],
+    skip_bad: bool,
+    skipped: &Mutex<Vec<String>>,
+) -> Result<Vec<Sample>> {
+    let res: Vec<Result<Sample>> = idx.par_iter().map(|&(i, s)| ds.load(i, s)).collect();
+    let mut out = Vec::with_capacity(res.len());
+    for r in res {
+        match r {
+            Ok(s) => out.push(s),
+            Err(e) if skip_bad => skipped
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .push(format!("{e:#}")),
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(out)
+}
+
+/// An endless stream of shuffled batches over one dataset (a new shuffle
+/// each time it runs out, like re-creating a PyTorch DataLoader iterator;
+/// no `drop_last`), loaded two batches ahead on a background thread.
+pub struct BatchStream {
+    rx: Receiver<Result<Batch>>,
+    pub skipped: Arc<Mutex<Vec<String>>>,
+}
+
+impl BatchStream {
+    /// `seed` fixes the order and the jitter of every batch.
+    pub fn new(ds: Arc<Dataset>, batch: usize, seed: u64, skip_bad: bool) -> Self {
+        let (tx, rx) = sync_channel(2);
+        let skipped = Arc::new(Mutex::new(Vec::new()));
+        let sk = skipped.clone();
+        std::thread::spawn(move || {
+            let mut rng = Rng::new(seed);
+            let n = ds.len();
+            loop {
+                let mut order: Vec<usize> = (0..n).collect();
+                for i in (1..n).rev() {
+                    order.swap(i, rng.below(i as u64 + 1) as usize);
+                }
+                for chunk in order.chunks(batch) {
+                    let idx: Vec<(usize, u64)> =
+                        chunk.iter().map(|&i| (i, rng.next_u64())).collect();
+                    let r = load_many(&ds, &idx, skip_bad, &sk).and_then(|s| {
+                        if s.is_empty() {
+                            bail!("{}: every sample of a batch failed to load", ds.name)
+                        }
+                        Ok(Batch::from_samples(s, ds.size))
+                    });
+                    let stop = r.is_err();
+                    if tx.send(r).is_err() || stop {
+                        return;
+                    }
+                }
+            }
+        });
+        BatchStream { rx, skipped }
+    }
+
+    pub fn next_batch(&self) -> Result<Batch> {
+        self.rx.recv().context("the data loader thread stopped")?
+    }
+}

@@ -1,0 +1,220 @@
+//! Evaluation of a network on a dataset: the paper's metrics both ways
+//! (kPa against kPa, and the released evaluator's bin-index ground truth),
+//! the zero guesser beside them, and example predictions for the report.
+
+use std::sync::Mutex;
+
+use anyhow::Result;
+use indicatif::ProgressBar;
+use nn::{Ctx, Viper};
+use tensor::{DType, no_grad};
+
+use crate::data::{Batch, Dataset, load_many};
+use crate::metrics::{BIN_VALUES_KPA, CONTACT_KPA, ForceMetrics, Mode, PressureMetrics};
+
+/// One example for the report.
+#[derive(Clone, Debug)]
+pub struct Example {
+    pub name: String,
+    /// `3 x S x S` BGR in [0, 1]
+    pub image: Vec<f32>,
+    pub pred_kpa: Vec<f32>,
+    pub gt_kpa: Option<Vec<f32>>,
+    pub pred_ft: [f64; 6],
+    pub gt_ft: [f64; 6],
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct EvalSet {
+    pub name: String,
+    /// images evaluated (with pressure labels: `correct.images()`)
+    pub images: usize,
+    pub correct: PressureMetrics,
+    pub paper: PressureMetrics,
+    pub zero_correct: PressureMetrics,
+    pub zero_paper: PressureMetrics,
+    pub force: ForceMetrics,
+    pub zero_force: ForceMetrics,
+    pub examples: Vec<Example>,
+    pub skipped: Vec<String>,
+    pub size: usize,
+}
+
+/// Per-pixel arg-max of `B x 9 x S x S` logits.
+pub fn argmax_bins(seg: &tensor::Tensor) -> Vec<usize> {
+    let s = seg.shape().to_vec();
+    let (b, c, hw) = (s[0], s[1], s[2] * s[3]);
+    let v = seg.to_vec_f64();
+    let mut out = vec![0usize; b * hw];
+    for n in 0..b {
+        for p in 0..hw {
+            let mut best = 0;
+            for k in 1..c {
+                if v[(n * c + k) * hw + p] > v[(n * c + best) * hw + p] {
+                    best = k;
+                }
+            }
+            out[n * hw + p] = best;
+        }
+    }
+    out
+}
+
+/// Evaluates `model` (eval mode, α = 0) on `indices` of `ds`, keeping
+/// `keep_examples` evenly spaced examples.
+pub fn evaluate(
+    model: &Viper,
+    ds: &Dataset,
+    indices: &[usize],
+    batch: usize,
+    keep_examples: usize,
+    skip_bad: bool,
+    bar: Option<&ProgressBar>,
+) -> Result<EvalSet> {
+    let size = ds.size;
+    let mut r = EvalSet {
+        name: ds.name.clone(),
+        size,
+        ..Default::default()
+    };
+    let keep: Vec<usize> = (0..keep_examples.min(indices.len()))
+        .map(|k| k * indices.len() / keep_examples.min(indices.len()).max(1))
+        .collect();
+    let skipped = Mutex::new(Vec::new());
+    let mut pos = 0usize;
+    for chunk in indices.chunks(batch.max(1)) {
+        let idx: Vec<(usize, u64)> = chunk.iter().map(|&i| (i, 0)).collect();
+        let samples = load_many(ds, &idx, skip_bad, &skipped)?;
+        if samples.is_empty() {
+            continue;
+        }
+        let b = Batch::from_samples(samples, size);
+        let out = no_grad(|| model.forward(&b.images.to_dtype(DType::F32), 0.0, &mut Ctx::eval()));
+        let bins = argmax_bins(&out.seg);
+        let ft = out.ft.to_vec_f64();
+        let hw = size * size;
+        for (k, s) in b.samples.iter().enumerate() {
+            let pb = &bins[k * hw..(k + 1) * hw];
+            let pft: [f64; 6] = std::array::from_fn(|i| ft[k * 6 + i]);
+            let gft: [f64; 6] = s.ft.map(|v| v as f64);
+            let pred_contact = pb.iter().any(|&b| BIN_VALUES_KPA[b] > CONTACT_KPA);
+            r.force.add(&pft, &gft, pred_contact);
+            r.zero_force.add(&[0.0; 6], &gft, false);
+            if s.has_pose {
+                let g: Vec<f64> = s.kpa.iter().map(|&v| v as f64).collect();
+                let gb: Vec<f64> = s.bins.iter().map(|&v| v as f64).collect();
+                let zeros = vec![0usize; hw];
+                r.correct.add(pb, &g, Mode::Correct);
+                r.zero_correct.add(&zeros, &g, Mode::Correct);
+                // the released evaluator: the (resized) bin index is the "kPa"
+                r.paper.add(pb, &gb, Mode::Correct);
+                r.zero_paper.add(&zeros, &gb, Mode::Correct);
+            }
+            if keep.contains(&pos) {
+                r.examples.push(Example {
+                    name: s
+                        .cam
+                        .strip_prefix(ds_root_hint(&s.cam))
+                        .unwrap_or(&s.cam)
+                        .display()
+                        .to_string(),
+                    image: s.image.clone(),
+                    pred_kpa: pb.iter().map(|&b| BIN_VALUES_KPA[b] as f32).collect(),
+                    gt_kpa: s.has_pose.then(|| s.kpa.clone()),
+                    pred_ft: pft,
+                    gt_ft: gft,
+                });
+            }
+            pos += 1;
+            r.images += 1;
+        }
+        if let Some(bar) = bar {
+            bar.inc(chunk.len() as u64);
+        }
+    }
+    r.skipped = skipped.into_inner().unwrap_or_else(|e| e.into_inner());
+    Ok(r)
+}
+
+/// `<recording>/cam/<stamp>.jpg` is named from its recording folder on.
+fn ds_root_hint(p: &std::path::Path) -> &std::path::Path {
+    p.parent()
+        .and_then(|d| d.parent())
+        .and_then(|d| d.parent())
+        .unwrap_or(std::path::Path::new(""))
+}
+
+/// What `viper eval` evaluates.
+pub struct EvalOptions {
+    pub weights: std::path::PathBuf,
+    /// the sets: (name, folders)
+    pub sets: Vec<(String, Vec<std::path::PathBuf>)>,
+    pub calibration: std::path::PathBuf,
+    pub size: Option<usize>,
+    pub out: std::path::PathBuf,
+    /// the released evaluator's sample: 1000 images drawn with replacement
+    pub paper_compatible: bool,
+    pub examples: usize,
+    pub batch: usize,
+    pub skip_bad: bool,
+    pub quiet: bool,
+    pub seed: u64,
+}
+
+/// Evaluates weights on the sets and writes the report; returns the sets.
+pub fn run(o: &EvalOptions, title: &str, intro: &str) -> Result<Vec<EvalSet>> {
+    let (model, trained) = crate::forward::load_model(&o.weights, DType::F32)?;
+    let size = o.size.or(trained).unwrap_or(448);
+    let mut sets = Vec::new();
+    for (name, folders) in &o.sets {
+        let ds = Dataset::open(
+            name,
+            folders,
+            &o.calibration,
+            crate::data::Stage::Test,
+            size,
+            None,
+        )?;
+        let idx = if o.paper_compatible {
+            crate::metrics::resample_with_replacement(ds.len(), 1000, o.seed)
+        } else {
+            (0..ds.len()).collect()
+        };
+        let bar = if o.quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(idx.len() as u64).with_prefix(format!("evaluate {name}"))
+        };
+        sets.push(evaluate(
+            &model,
+            &ds,
+            &idx,
+            o.batch,
+            o.examples,
+            o.skip_bad,
+            Some(&bar),
+        )?);
+        bar.finish_and_clear();
+    }
+    std::fs::create_dir_all(&o.out)
+        .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", o.out.display()))?;
+    let sample = if o.paper_compatible {
+        "Sample: 1000 images per set drawn with replacement (seeded), as the released stand-alone evaluator."
+    } else {
+        "Sample: every image of each set."
+    };
+    let intro = format!(
+        "{intro}\n\nWeights: `{}`; network input {size}x{size}. {sample}\n\n\
+         Metrics (reference.md §6): volumetric IoU = Σ min / Σ max over all pixels of the set; \
+         contact = any pixel above 1 kPa; weak contact = ‖F‖ > 3 N; RMSEs pooled over components. \
+         \"kPa vs kPa\" rows compare predicted bin values with the true kPa map; \
+         \"paper-compatible\" rows reproduce the released evaluator, whose ground truth is the bin \
+         index (0-8) compared with predicted kPa. The zero guesser predicts no pressure and zero F/T.",
+        o.weights.display()
+    );
+    let path = crate::report::write_report(&o.out, title, &intro, &sets, o.paper_compatible)?;
+    if !o.quiet {
+        eprintln!("report: {}", path.display());
+    }
+    Ok(sets)
+}

@@ -1,0 +1,125 @@
+//! `viper quickstart`: the README's first command. Generates a small
+//! synthetic data set, trains the full ViPER network at reduced resolution
+//! for a few minutes, evaluates it on the held-out wild-domain test set
+//! and writes the report (metrics beside the zero guesser, pictures).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use indicatif::ProgressBar;
+
+use crate::config::Config;
+use crate::eval::{EvalOptions, EvalSet};
+use crate::synth::{self, SynthOptions};
+use crate::train::{TrainOptions, train};
+
+/// The knobs (defaults: about five minutes on 2 cores).
+#[derive(Clone, Debug)]
+pub struct QuickOptions {
+    pub out: PathBuf,
+    pub image_size: usize,
+    pub epochs: usize,
+    pub samples_per_epoch: usize,
+    pub batch_size: usize,
+    pub frames_per_recording: usize,
+    pub recordings: [usize; 4],
+    pub seed: u64,
+    pub quiet: bool,
+}
+
+impl QuickOptions {
+    pub fn new(out: &Path) -> Self {
+        QuickOptions {
+            out: out.to_path_buf(),
+            image_size: 64,
+            epochs: 4,
+            samples_per_epoch: 256,
+            batch_size: 8,
+            frames_per_recording: 40,
+            recordings: [10, 10, 2, 4],
+            seed: 0,
+            quiet: false,
+        }
+    }
+}
+
+/// Runs the whole job; returns the evaluated wild test set.
+pub fn run(q: &QuickOptions) -> Result<EvalSet> {
+    let data = q.out.join("data");
+    let run_dir = q.out.join("run");
+    // 2x the network size keeps the reference's downscaling step small
+    let opts = SynthOptions {
+        width: q.image_size * 2,
+        height: q.image_size * 3 / 2,
+        frames_per_recording: q.frames_per_recording,
+        recordings: q.recordings,
+        seed: q.seed,
+    };
+    if !q.quiet {
+        eprintln!("1/3 synthetic data → {}", data.display());
+    }
+    if !data.join(synth::CALIBRATION).exists() {
+        let bar = if q.quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(q.recordings.iter().sum::<usize>() as u64)
+        };
+        synth::generate(&data, &opts, &|| bar.inc(1))?;
+        bar.finish_and_clear();
+    }
+    let cfg = Config {
+        image_size: q.image_size,
+        batch_size: q.batch_size,
+        num_epochs: q.epochs,
+        train_iters_per_epoch: q.samples_per_epoch,
+        lr_milestones: vec![q.epochs.saturating_sub(1).max(1)],
+        val_samples: Some(64),
+        seed: q.seed,
+        ..Config::for_synthetic(&data)
+    };
+    if !q.quiet {
+        eprintln!(
+            "2/3 training ViPER at {0}x{0}, {1} epochs of {2} fully + {2} weakly labelled samples → {3}",
+            q.image_size,
+            q.epochs,
+            q.samples_per_epoch,
+            run_dir.display()
+        );
+    }
+    let resume = crate::train::latest_checkpoint(&run_dir).is_some();
+    train(
+        &cfg,
+        &TrainOptions {
+            out: run_dir.clone(),
+            resume,
+            quiet: q.quiet,
+        },
+    )?;
+    if !q.quiet {
+        eprintln!("3/3 evaluating on the wild-domain test set");
+    }
+    let eo = EvalOptions {
+        weights: run_dir.join(crate::train::FINAL_WEIGHTS),
+        sets: vec![("wild_test".to_string(), vec![data.join(synth::WILD_TEST)])],
+        calibration: data.join(synth::CALIBRATION),
+        size: Some(q.image_size),
+        out: run_dir.clone(),
+        paper_compatible: false,
+        examples: 6,
+        batch: 16,
+        skip_bad: false,
+        quiet: q.quiet,
+        seed: 0,
+    };
+    let intro = format!(
+        "`viper quickstart`: the full ViPER network (SE-ResNeXt-50 FPN, F/T and domain heads, \
+         randomly initialised) trained on built-in synthetic data — lab domain with pressure labels, \
+         wild domain with F/T labels only — at {0}x{0} for {1} epochs of {2} fully labelled samples \
+         (batch {3}+{3}), then evaluated on the wild-domain test set, whose pressure labels were \
+         never used in training. A short run: the point is that it learns (compare the zero guesser), \
+         not the paper's accuracy.",
+        q.image_size, q.epochs, q.samples_per_epoch, q.batch_size
+    );
+    let mut sets = crate::eval::run(&eo, "ViPER quickstart report", &intro)?;
+    Ok(sets.remove(0))
+}

@@ -1,0 +1,470 @@
+//! Pictures and reports: pressure overlays (the live model's look: kPa ×
+//! 255/20 through an inferno colour map, added to the image), F/T bars,
+//! training curves (plotters), and the Markdown evaluation report.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use anyhow::{Context, Result};
+use image::{Rgb, RgbImage};
+use plotters::prelude::*;
+
+use crate::eval::{EvalSet, Example};
+
+static FONT: Once = Once::new();
+
+fn ensure_font() {
+    FONT.call_once(|| {
+        let bytes: &'static [u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
+        // the font ships with the crate; failure would be a build defect
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, bytes);
+    });
+}
+
+/// Kept as the reference's visualisation: 20 kPa saturates.
+pub const VIS_MAX_KPA: f32 = 20.0;
+
+/// Matplotlib's inferno, piecewise linear through 9 of its samples.
+pub fn inferno(t: f32) -> [u8; 3] {
+    const P: [[f32; 3]; 9] = [
+        [0.0, 0.0, 4.0],
+        [31.0, 12.0, 72.0],
+        [85.0, 15.0, 109.0],
+        [136.0, 34.0, 106.0],
+        [186.0, 54.0, 85.0],
+        [227.0, 89.0, 51.0],
+        [249.0, 140.0, 10.0],
+        [249.0, 201.0, 50.0],
+        [252.0, 255.0, 164.0],
+    ];
+    let x = t.clamp(0.0, 1.0) * 8.0;
+    let i = (x.floor() as usize).min(7);
+    let f = x - i as f32;
+    std::array::from_fn(|c| (P[i][c] * (1.0 - f) + P[i + 1][c] * f).round() as u8)
+}
+
+/// A `3 x S x S` BGR [0, 1] image as RGB.
+pub fn to_rgb(image: &[f32], size: usize) -> RgbImage {
+    let n = size * size;
+    RgbImage::from_fn(size as u32, size as u32, |x, y| {
+        let k = y as usize * size + x as usize;
+        Rgb([image[2 * n + k], image[n + k], image[k]]
+            .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8))
+    })
+}
+
+/// The image with a pressure map (kPa, same size) added on top.
+pub fn overlay(image: &[f32], kpa: &[f32], size: usize) -> RgbImage {
+    let mut img = to_rgb(image, size);
+    for (k, px) in img.pixels_mut().enumerate() {
+        let c = inferno(kpa[k] / VIS_MAX_KPA);
+        for i in 0..3 {
+            px.0[i] = px.0[i].saturating_add(c[i]);
+        }
+    }
+    img
+}
+
+fn upscale(img: &RgbImage, side: u32) -> RgbImage {
+    image::imageops::resize(img, side, side, image::imageops::FilterType::Nearest)
+}
+
+fn blit(dst: &mut RgbImage, src: &RgbImage, x0: u32, y0: u32) {
+    for (x, y, p) in src.enumerate_pixels() {
+        if x0 + x < dst.width() && y0 + y < dst.height() {
+            dst.put_pixel(x0 + x, y0 + y, *p);
+        }
+    }
+}
+
+fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
+    let mut bytes = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .context("PNG encoding")?;
+    drivers::recording::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+/// One example: input, predicted overlay, true overlay, F/T bars.
+pub fn example_png(ex: &Example, size: usize, path: &Path) -> Result<()> {
+    ensure_font();
+    let side = 224u32;
+    let (w, h) = (side * 4 + 50, side + 40);
+    let mut canvas = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let input = to_rgb(&ex.image, size);
+    blit(&mut canvas, &upscale(&input, side), 10, 30);
+    let pred = overlay(&ex.image, &ex.pred_kpa, size);
+    blit(&mut canvas, &upscale(&pred, side), side + 20, 30);
+    if let Some(gt) = &ex.gt_kpa {
+        blit(
+            &mut canvas,
+            &upscale(&overlay(&ex.image, gt, size), side),
+            2 * side + 30,
+            30,
+        );
+    }
+    let mut buf = canvas.into_raw();
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let font = ("sans-serif", 15).into_font();
+        let gt_title = if ex.gt_kpa.is_some() {
+            "true pressure"
+        } else {
+            "true pressure: none (F/T only)"
+        };
+        for (i, t) in ["input", "predicted pressure", gt_title].iter().enumerate() {
+            root.draw_text(
+                t,
+                &font.color(&BLACK),
+                (10 + i as i32 * (side as i32 + 10), 8),
+            )
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        }
+        let area = root.margin(5, 5, 3 * side + 40, 5);
+        ft_bars(&area, &ex.pred_ft, &ex.gt_ft)?;
+        root.present()
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    }
+    let img = RgbImage::from_raw(w, h, buf).context("canvas size")?;
+    save_png(&img, path)
+}
+
+fn ft_bars<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    pred: &[f64; 6],
+    gt: &[f64; 6],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let m = pred
+        .iter()
+        .chain(gt.iter())
+        .fold(1.0f64, |a, v| a.max(v.abs()))
+        * 1.1;
+    let mut chart = ChartBuilder::on(area)
+        .caption("F/T: true (dark) vs predicted (light)", ("sans-serif", 13))
+        .x_label_area_size(20)
+        .y_label_area_size(35)
+        .build_cartesian_2d(0f64..6.0, -m..m)
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(6)
+        .x_label_formatter(&|x| {
+            ["Fx", "Fy", "Fz", "Tx", "Ty", "Tz"]
+                .get(*x as usize)
+                .map(|s| s.to_string())
+                .unwrap_or_default()
+        })
+        .label_style(("sans-serif", 11))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    let gt_c = RGBColor(0, 102, 153);
+    let pr_c = RGBColor(128, 217, 255);
+    chart
+        .draw_series((0..6).map(|i| {
+            Rectangle::new(
+                [(i as f64 + 0.1, 0.0), (i as f64 + 0.5, gt[i])],
+                gt_c.filled(),
+            )
+        }))
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    chart
+        .draw_series((0..6).map(|i| {
+            Rectangle::new(
+                [(i as f64 + 0.5, 0.0), (i as f64 + 0.9, pred[i])],
+                pr_c.filled(),
+            )
+        }))
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    Ok(())
+}
+
+fn read_csv(path: &Path) -> Vec<Vec<String>> {
+    std::fs::read_to_string(path)
+        .map(|t| {
+            t.lines()
+                .skip(1)
+                .map(|l| l.split(',').map(str::to_string).collect())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// `training_curves.png` from the run's CSV logs: loss terms per step and
+/// the validation metrics per epoch.
+pub fn plot_training(out: &Path) -> Result<PathBuf> {
+    ensure_font();
+    let rows = read_csv(&out.join(crate::train::TRAIN_LOG));
+    let val = read_csv(&out.join(crate::train::VAL_LOG));
+    let (w, h) = (1100u32, 450u32);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let (left, right) = root.split_horizontally(600);
+        let f = |r: &Vec<String>, i: usize| r.get(i).and_then(|v| v.parse::<f64>().ok());
+        let series: Vec<(&str, usize, RGBColor)> = vec![
+            ("total", 5, RGBColor(0, 0, 0)),
+            ("pressure", 6, RGBColor(200, 50, 50)),
+            ("F/T (full)", 7, RGBColor(50, 120, 200)),
+            ("F/T (weak)", 8, RGBColor(50, 180, 120)),
+            ("domain", 9, RGBColor(160, 80, 200)),
+        ];
+        let all: Vec<f64> = rows
+            .iter()
+            .flat_map(|r| series.iter().filter_map(|s| f(r, s.1)))
+            .filter(|v| *v > 0.0)
+            .collect();
+        let (lo, hi) = all
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        let (lo, hi) = if all.is_empty() {
+            (1e-3, 1.0)
+        } else {
+            (lo * 0.8, hi * 1.25)
+        };
+        let mut chart = ChartBuilder::on(&left)
+            .caption("training loss terms (weighted)", ("sans-serif", 16))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..rows.len().max(1) as f64, (lo..hi).log_scale())
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .label_style(("sans-serif", 12))
+            .draw()
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        for (name, col, colour) in &series {
+            let pts: Vec<(f64, f64)> = rows
+                .iter()
+                .enumerate()
+                .filter_map(|(i, r)| f(r, *col).filter(|v| *v > 0.0).map(|v| (i as f64, v)))
+                .collect();
+            if pts.is_empty() {
+                continue;
+            }
+            let c = *colour;
+            chart
+                .draw_series(LineSeries::new(pts, c.stroke_width(1)))
+                .map_err(|e| anyhow::anyhow!("drawing: {e}"))?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], c));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 12))
+            .draw()
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+
+        let epochs = val.iter().filter_map(|r| f(r, 0)).fold(0f64, f64::max) + 1.0;
+        let mut chart = ChartBuilder::on(&right)
+            .caption("validation", ("sans-serif", 16))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d(-0.5f64..epochs - 0.5, 0f64..1.0)
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        chart
+            .configure_mesh()
+            .x_desc("epoch")
+            .label_style(("sans-serif", 12))
+            .draw()
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        let sets: Vec<String> = {
+            let mut s: Vec<String> = val.iter().filter_map(|r| r.get(1).cloned()).collect();
+            s.dedup();
+            s.sort();
+            s.dedup();
+            s
+        };
+        let palette = [RGBColor(200, 50, 50), RGBColor(50, 120, 200)];
+        for (si, set) in sets.iter().enumerate() {
+            for (metric, col, dashed) in [("vol IoU", 3, false), ("contact acc", 4, true)] {
+                let pts: Vec<(f64, f64)> = val
+                    .iter()
+                    .filter(|r| r.get(1) == Some(set))
+                    .filter_map(|r| Some((f(r, 0)?, f(r, col)?)))
+                    .collect();
+                let c = palette[si % 2];
+                let style = if dashed {
+                    c.mix(0.5).stroke_width(2)
+                } else {
+                    c.stroke_width(2)
+                };
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), style))
+                    .map_err(|e| anyhow::anyhow!("drawing: {e}"))?
+                    .label(format!("{set}: {metric}"))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], style));
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
+                    .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+            }
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 12))
+            .draw()
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        root.present()
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    }
+    let path = out.join("training_curves.png");
+    save_png(
+        &RgbImage::from_raw(w, h, buf).context("canvas size")?,
+        &path,
+    )?;
+    Ok(path)
+}
+
+fn pct(v: f64) -> String {
+    format!("{:.1}", 100.0 * v)
+}
+
+/// The Markdown table of one evaluated set, model beside the zero guesser.
+pub fn metrics_table(s: &EvalSet, paper_sample: bool) -> String {
+    let mut t = String::new();
+    let _ = writeln!(t, "| metric | model | zero guesser |\n|---|---|---|");
+    let mut row = |name: &str, a: String, b: String| {
+        let _ = writeln!(t, "| {name} | {a} | {b} |");
+    };
+    let (c, z) = (&s.correct, &s.zero_correct);
+    if c.images() > 0 {
+        row(
+            "contact accuracy, % (any pixel > 1 kPa)",
+            pct(c.contact_accuracy()),
+            pct(z.contact_accuracy()),
+        );
+        row(
+            "volumetric IoU, % (kPa vs kPa)",
+            pct(c.volumetric_iou()),
+            pct(z.volumetric_iou()),
+        );
+        row(
+            "log volumetric IoU, %",
+            pct(c.log_volumetric_iou()),
+            pct(z.log_volumetric_iou()),
+        );
+        row(
+            "contact IoU, % (mean of contact / no-contact)",
+            pct(c.contact_iou()),
+            pct(z.contact_iou()),
+        );
+        row(
+            "MSE, kPa²",
+            format!("{:.3}", c.mse()),
+            format!("{:.3}", z.mse()),
+        );
+        row(
+            "MAE, kPa",
+            format!("{:.3}", c.mae()),
+            format!("{:.3}", z.mae()),
+        );
+        let (p, pz) = (&s.paper, &s.zero_paper);
+        let tag = if paper_sample {
+            "paper-compatible"
+        } else {
+            "paper-compatible metric, full set"
+        };
+        row(
+            &format!("volumetric IoU, % ({tag}: bin index as GT)"),
+            pct(p.volumetric_iou()),
+            pct(pz.volumetric_iou()),
+        );
+        row(
+            &format!("MSE / MAE ({tag})"),
+            format!("{:.3} / {:.3}", p.mse(), p.mae()),
+            format!("{:.3} / {:.3}", pz.mse(), pz.mae()),
+        );
+    }
+    let (f, fz) = (&s.force, &s.zero_force);
+    row(
+        "weak contact accuracy, % (‖F‖ > 3 N)",
+        pct(f.weak_contact_accuracy()),
+        pct(fz.weak_contact_accuracy()),
+    );
+    row(
+        "RMSE force, N (pooled over Fx, Fy, Fz)",
+        format!("{:.3}", f.rmse_force()),
+        format!("{:.3}", fz.rmse_force()),
+    );
+    row(
+        "RMSE torque, N·m (pooled over Tx, Ty, Tz)",
+        format!("{:.4}", f.rmse_torque()),
+        format!("{:.4}", fz.rmse_torque()),
+    );
+    let (mf, mt) = f.rmse_magnitudes();
+    let (zf, zt) = fz.rmse_magnitudes();
+    row(
+        "RMSE of ‖F‖, N / of ‖T‖, N·m",
+        format!("{mf:.3} / {mt:.4}"),
+        format!("{zf:.3} / {zt:.4}"),
+    );
+    let comp = |v: [f64; 6]| {
+        v.iter()
+            .map(|x| format!("{x:.3}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    row(
+        "RMSE per component (Fx, Fy, Fz, Tx, Ty, Tz)",
+        comp(f.rmse_components()),
+        comp(fz.rmse_components()),
+    );
+    t
+}
+
+/// Writes `report.md` and its pictures under `dir`.
+pub fn write_report(
+    dir: &Path,
+    title: &str,
+    intro: &str,
+    sets: &[EvalSet],
+    paper_sample: bool,
+) -> Result<PathBuf> {
+    let pics = dir.join("report_images");
+    std::fs::create_dir_all(&pics).with_context(|| format!("{}: cannot create", pics.display()))?;
+    let mut md = format!("# {title}\n\n{intro}\n\n");
+    if dir.join("training_curves.png").exists() {
+        md.push_str("## Training\n\n![training curves](training_curves.png)\n\n");
+    }
+    for s in sets {
+        let _ = writeln!(
+            md,
+            "## {} ({} images, {} with pressure labels)\n",
+            s.name,
+            s.images,
+            s.correct.images()
+        );
+        if !s.skipped.is_empty() {
+            let _ = writeln!(
+                md,
+                "{} samples could not be read and were skipped; first: `{}`\n",
+                s.skipped.len(),
+                s.skipped[0]
+            );
+        }
+        md.push_str(&metrics_table(s, paper_sample));
+        md.push('\n');
+        for (k, ex) in s.examples.iter().enumerate() {
+            let name = format!("{}_{k}.png", s.name);
+            example_png(ex, s.size, &pics.join(&name))?;
+            let _ = writeln!(md, "![{}](report_images/{name})\n", ex.name);
+        }
+    }
+    let path = dir.join("report.md");
+    drivers::recording::write_atomic(&path, md.as_bytes())?;
+    Ok(path)
+}
