@@ -59,8 +59,8 @@ pub fn overlay(image: &[f32], kpa: &[f32], size: usize) -> RgbImage {
     let mut img = to_rgb(image, size);
     for (k, px) in img.pixels_mut().enumerate() {
         let c = inferno(kpa[k] / VIS_MAX_KPA);
-        for i in 0..3 {
-            px.0[i] = px.0[i].saturating_add(c[i]);
+        for (v, add) in px.0.iter_mut().zip(c) {
+            *v = v.saturating_add(add);
         }
     }
     img

@@ -21,8 +21,8 @@
 //!   and are saved as counts. The normal force of each finger is the
 //!   integral of pressure over the cells (kPa × 1.5625 mm²), along the
 //!   surface normal; shear is `μ N` in the plane; torques are the moments
-//!   `r × F` of each finger's force about the sensor origin (40 mm behind
-//!   the camera), `r` the 3-D contact point (ray ∩ plane). F/T files hold
+//!   `r × F` of each finger's force about the sensor origin (50 mm ahead of
+//!   the camera, on the wrist), `r` the 3-D contact point (ray ∩ plane). F/T files hold
 //!   that wrench plus the recording's offset and sensor noise.
 //! * **Image cues**: the pressed surface darkens with pressure (an
 //!   indentation), a bright rim bulges around it; the tip's rubber pad
@@ -241,10 +241,8 @@ impl Scene {
         let yaw = u(rng, -8f64, 8.0).to_radians();
         let e1 = [yaw.cos(), 0.0, yaw.sin()];
         let e2 = [-yaw.sin() * beta.sin() * 0.0, beta.sin(), -beta.cos()];
-        let e2 = scale(
-            sub(e2, scale(e1, dot(e1, e2))),
-            1.0 / dot(e2, e2).sqrt().max(1e-12),
-        );
+        let e2 = sub(e2, scale(e1, dot(e1, e2)));
+        let e2 = scale(e2, 1.0 / dot(e2, e2).sqrt());
         let mut n = cross(e1, e2);
         if n[2] > 0.0 {
             n = scale(n, -1.0); // towards the camera
@@ -355,7 +353,7 @@ impl Scene {
         let n_press = 2 + rng.below(3) as usize;
         let presses = (0..n_press)
             .map(|_| Press {
-                depth: u(rng, 1.0, 7.0),
+                depth: u(rng, 1.0, 5.0),
                 tilt: u(rng, -2.5, 2.5),
                 shear: {
                     let a = u(rng, 0.0, std::f64::consts::TAU);
@@ -475,7 +473,7 @@ impl Scene {
                     cy: py - ry + flat - 0.02 * h * d.sqrt(),
                     a: 0.06 * w * d.sqrt(),
                     b: 0.035 * h * d.sqrt(),
-                    p0: 12.0 * self.stiffness * d.sqrt(),
+                    p0: 6.0 * self.stiffness * d.sqrt(),
                 });
             }
         }
@@ -484,7 +482,7 @@ impl Scene {
         let (rows, cols) = SENSEL_SHAPE;
         let mut sensel = vec![0.0; rows * cols];
         let mut wrench = [0.0; 6];
-        let origin = [0.0, 0.0, -0.04];
+        let origin = [0.0, 0.0, 0.05];
         for (ci, c) in contacts.iter().enumerate() {
             let mut normal = 0.0;
             let (mut mx, mut my, mut mw) = (0.0, 0.0, 0.0);

@@ -1,0 +1,530 @@
+//! Every `viper` subcommand end to end on small synthetic data: synth,
+//! train (and a killed run resumed to the same weights), eval with its
+//! report, infer on a folder and on a stream, import, quickstart; and the
+//! bad inputs each must refuse clearly.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_viper")
+}
+
+fn viper(args: &[&str]) -> Output {
+    Command::new(bin()).args(args).output().expect("runs")
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "failed: {}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+fn fails(o: &Output) -> String {
+    assert!(!o.status.success(), "should have failed");
+    let e = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(!e.contains("panicked"), "a panic, not an error: {e}");
+    e
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("viper-cmd-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    let p = d.join(name);
+    let _ = std::fs::remove_dir_all(&p);
+    p
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// `viper synth` once for the file's tests.
+fn data() -> &'static Path {
+    static D: OnceLock<PathBuf> = OnceLock::new();
+    D.get_or_init(|| {
+        let d = tmp("data");
+        let out = ok(&viper(&[
+            "synth",
+            "--out",
+            s(&d),
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--frames",
+            "8",
+            "--recordings",
+            "2,2,1,1",
+            "--seed",
+            "3",
+        ]));
+        assert!(
+            out.contains("train/solid: 2 recordings, 16 frames"),
+            "{out}"
+        );
+        d
+    })
+}
+
+fn config(dir: &Path, extra: &str) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let p = dir.join("cfg.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "data_root = \"{}\"\ntrain_folder = [\"train/solid\"]\nimage_size = 32\nbatch_size = 2\n\
+             num_epochs = 2\ntrain_iters_per_epoch = 4\nlr_milestones = [1]\nval_samples = 4\n{extra}",
+            s(data())
+        ),
+    )
+    .unwrap();
+    p
+}
+
+/// A trained run shared by the eval / infer tests.
+fn trained() -> &'static Path {
+    static R: OnceLock<PathBuf> = OnceLock::new();
+    R.get_or_init(|| {
+        let dir = tmp("trained");
+        let cfg = config(&tmp("trained-cfg"), "");
+        ok(&viper(&[
+            "train",
+            "--config",
+            s(&cfg),
+            "--out",
+            s(&dir),
+            "--quiet",
+        ]));
+        dir
+    })
+}
+
+#[test]
+fn train_writes_checkpoints_logs_and_curves() {
+    let r = trained();
+    for f in [
+        "config.toml",
+        "train_log.csv",
+        "val_log.csv",
+        "training_curves.png",
+        "model.safetensors",
+        "checkpoints/epoch_000.safetensors",
+        "checkpoints/epoch_001.safetensors",
+    ] {
+        assert!(r.join(f).is_file(), "{f} missing");
+    }
+    let log = std::fs::read_to_string(r.join("train_log.csv")).unwrap();
+    // 2 epochs x 4 samples / batch 2, plus the header
+    assert_eq!(log.lines().count(), 5, "{log}");
+    let lrs: Vec<&str> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(3).unwrap())
+        .collect();
+    assert_eq!(
+        lrs,
+        ["1e-3", "1e-3", "1e-4", "1e-4"],
+        "MultiStepLR at epoch 1"
+    );
+    let val = std::fs::read_to_string(r.join("val_log.csv")).unwrap();
+    assert_eq!(val.lines().count(), 5, "2 epochs x 2 sets: {val}");
+    assert!(image::open(r.join("training_curves.png")).unwrap().width() > 500);
+    // a second run into the same folder must not overwrite it silently
+    let cfg = config(&tmp("again-cfg"), "");
+    let e = fails(&viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(r),
+        "--quiet",
+    ]));
+    assert!(e.contains("--resume"), "{e}");
+}
+
+fn weights_of(path: &Path) -> Vec<(String, Vec<f32>)> {
+    let f = nn::safetensors_io::read(path).unwrap();
+    f.tensors
+        .into_iter()
+        .map(|(k, t)| (k, t.to_vec_f64().iter().map(|&v| v as f32).collect()))
+        .collect()
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_weights() {
+    let extra = "validate = false\nnum_epochs = 3\n";
+    let whole = tmp("whole");
+    let cfg = config(&tmp("whole-cfg"), extra);
+    ok(&viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&whole),
+        "--quiet",
+    ]));
+
+    let cut = tmp("cut");
+    let cfg2 = config(&tmp("cut-cfg"), extra);
+    let mut child = Command::new(bin())
+        .args(["train", "--config", s(&cfg2), "--out", s(&cut), "--quiet"])
+        .spawn()
+        .unwrap();
+    let first = cut.join("checkpoints/epoch_000.safetensors");
+    let t0 = Instant::now();
+    while !first.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint");
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let _ = child.kill(); // SIGKILL: no chance to clean up
+    child.wait().unwrap();
+    assert!(
+        !cut.join("model.safetensors").exists(),
+        "the run finished before it could be killed"
+    );
+    // the folder is readable as it was left: the last checkpoint is whole
+    ok(&viper(&["train", "--out", s(&cut), "--resume", "--quiet"]));
+    let a = weights_of(&whole.join("model.safetensors"));
+    let b = weights_of(&cut.join("model.safetensors"));
+    assert_eq!(a.len(), b.len());
+    for ((ka, va), (kb, vb)) in a.iter().zip(&b) {
+        assert_eq!(ka, kb);
+        assert_eq!(va, vb, "{ka} differs after resuming");
+    }
+    let la = std::fs::read_to_string(whole.join("train_log.csv")).unwrap();
+    let lb = std::fs::read_to_string(cut.join("train_log.csv")).unwrap();
+    let losses = |t: &str| -> Vec<String> {
+        t.lines()
+            .map(|l| l.split(',').take(6).collect::<Vec<_>>().join(","))
+            .collect()
+    };
+    assert_eq!(losses(&la), losses(&lb), "the logs agree too");
+}
+
+#[test]
+fn eval_writes_a_report_with_pictures() {
+    let r = trained();
+    let out = tmp("eval");
+    ok(&viper(&[
+        "eval",
+        "--weights",
+        s(&r.join("model.safetensors")),
+        "--data",
+        s(data()),
+        "--out",
+        s(&out),
+        "--examples",
+        "2",
+        "--quiet",
+    ]));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for want in [
+        "## test",
+        "## weak_test",
+        "volumetric IoU",
+        "zero guesser",
+        "RMSE force",
+        "paper-compatible",
+    ] {
+        assert!(md.contains(want), "report lacks {want}:\n{md}");
+    }
+    let pics: Vec<_> = std::fs::read_dir(out.join("report_images"))
+        .unwrap()
+        .collect();
+    assert_eq!(pics.len(), 4, "2 examples x 2 sets");
+    for p in pics {
+        let img = image::open(p.unwrap().path()).unwrap();
+        assert!(img.width() > 800);
+    }
+    // the released evaluator's sample
+    let out2 = tmp("eval-paper");
+    ok(&viper(&[
+        "eval",
+        "--weights",
+        s(&r.join("model.safetensors")),
+        "--data",
+        s(data()),
+        "--out",
+        s(&out2),
+        "--examples",
+        "0",
+        "--paper-compatible",
+        "--quiet",
+    ]));
+    let md = std::fs::read_to_string(out2.join("report.md")).unwrap();
+    assert!(
+        md.contains("1000 images per set drawn with replacement"),
+        "{md}"
+    );
+    assert!(md.contains("## test (1000 images"), "{md}");
+}
+
+#[test]
+fn infer_on_a_folder_and_on_a_stream() {
+    let r = trained();
+    let rec = data().join("final_weak_test_DONT_TOUCH");
+    let out = tmp("infer");
+    ok(&viper(&[
+        "infer",
+        "--weights",
+        s(&r.join("checkpoints/epoch_001.safetensors")),
+        "--input",
+        s(&rec),
+        "--out",
+        s(&out),
+        "--calibration",
+        s(&data().join("calibration_data.npz")),
+        "--batch",
+        "3",
+        "--quiet",
+    ]));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(out.join("predictions.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 8, "one line per frame of the recording");
+    for l in &lines {
+        assert_eq!(l["ft"].as_array().unwrap().len(), 6);
+        assert!(out.join(l["overlay"].as_str().unwrap()).is_file());
+    }
+    // streaming: paths on stdin, and the trained size taken from the weights
+    let out2 = tmp("infer-stream");
+    let mut child = Command::new(bin())
+        .args([
+            "infer",
+            "--weights",
+            s(&r.join("model.safetensors")),
+            "--input",
+            "-",
+            "--out",
+            s(&out2),
+            "--quiet",
+        ])
+        .stdin(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    {
+        use std::io::Write;
+        let mut stdin = child.stdin.take().unwrap();
+        for l in lines.iter().take(2) {
+            writeln!(stdin, "{}", l["image"].as_str().unwrap()).unwrap();
+        }
+    }
+    assert!(child.wait().unwrap().success());
+    let n = std::fs::read_to_string(out2.join("predictions.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(n, 2);
+    let img = image::open(
+        out2.join("overlays").join(
+            std::fs::read_dir(out2.join("overlays"))
+                .unwrap()
+                .next()
+                .unwrap()
+                .unwrap()
+                .file_name(),
+        ),
+    )
+    .unwrap();
+    assert_eq!(img.width(), 32, "the size recorded at training");
+}
+
+#[test]
+fn import_converts_and_refuses_what_does_not_fit() {
+    // a .pth that is not a ViPER network: refused with the file named
+    let small = Path::new(env!("CARGO_MANIFEST_DIR")).join("../nn/tests/data/sd.pth");
+    let out = tmp("import").with_extension("safetensors");
+    let e = fails(&viper(&["import", "--pth", s(&small), "--output", s(&out)]));
+    assert!(e.contains("sd.pth") && e.contains("do not fit"), "{e}");
+    assert!(!out.exists());
+    // a whole ViPER state dict converts to safetensors under the authors' names
+    let r = trained();
+    let out2 = tmp("import2").with_extension("safetensors");
+    ok(&viper(&[
+        "import",
+        "--pth",
+        s(&r.join("checkpoints/epoch_001.safetensors")),
+        "--output",
+        s(&out2),
+    ]));
+    let f = nn::safetensors_io::read(&out2).unwrap();
+    assert_eq!(f.tensors.len(), 445);
+    assert!(
+        f.tensors
+            .contains_key("bottleneck_logits_model.mlp.0.weight")
+    );
+}
+
+#[test]
+fn bad_inputs_fail_clearly() {
+    let d = data();
+    // missing data folder
+    let e = fails(&viper(&[
+        "train",
+        "--data",
+        "/nonexistent/viper",
+        "--out",
+        s(&tmp("x1")),
+        "--quiet",
+    ]));
+    assert!(e.contains("/nonexistent/viper"), "{e}");
+    // bad config value and unknown key
+    let cfg = config(&tmp("badcfg"), "image_size = 33\n");
+    let e = fails(&viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&tmp("x2")),
+        "--quiet",
+    ]));
+    assert!(
+        e.contains("image_size = 33") && e.contains("cfg.toml"),
+        "{e}"
+    );
+    let cfg = config(&tmp("badcfg2"), "learning_rate = 0.1\n");
+    let e = fails(&viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&tmp("x3")),
+        "--quiet",
+    ]));
+    assert!(e.contains("learning_rate"), "{e}");
+    // truncated checkpoint
+    let r = trained();
+    let bytes = std::fs::read(r.join("model.safetensors")).unwrap();
+    let cut = tmp("cut-weights").with_extension("safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = fails(&viper(&[
+        "eval",
+        "--weights",
+        s(&cut),
+        "--data",
+        s(d),
+        "--out",
+        s(&tmp("x4")),
+        "--quiet",
+    ]));
+    assert!(e.contains("cut-weights"), "{e}");
+    let e = fails(&viper(&[
+        "infer",
+        "--weights",
+        s(&cut),
+        "--input",
+        s(d),
+        "--out",
+        s(&tmp("x5")),
+        "--quiet",
+    ]));
+    assert!(e.contains("cut-weights"), "{e}");
+    // a corrupt JPEG in an eval set: named, or skipped and counted with --skip-bad
+    let broken = tmp("broken");
+    copy_dir(
+        &d.join("final_test_DONT_TOUCH"),
+        &broken.join("final_test_DONT_TOUCH"),
+    );
+    std::fs::copy(
+        d.join("calibration_data.npz"),
+        broken.join("calibration_data.npz"),
+    )
+    .unwrap();
+    let cams = viper::infer::collect_images(&broken).unwrap();
+    std::fs::write(&cams[3], b"\xff\xd8 broken").unwrap();
+    let w = r.join("model.safetensors");
+    let e = fails(&viper(&[
+        "eval",
+        "--weights",
+        s(&w),
+        "--data",
+        s(&broken),
+        "--out",
+        s(&tmp("x6")),
+        "--quiet",
+    ]));
+    assert!(e.contains(&cams[3].display().to_string()), "{e}");
+    let out = tmp("x7");
+    ok(&viper(&[
+        "eval",
+        "--weights",
+        s(&w),
+        "--data",
+        s(&broken),
+        "--out",
+        s(&out),
+        "--skip-bad",
+        "--quiet",
+    ]));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("1 samples could not be read and were skipped"),
+        "{md}"
+    );
+    assert!(md.contains("## test (7 images"), "{md}");
+    // infer on a missing input
+    let e = fails(&viper(&[
+        "infer",
+        "--weights",
+        s(&w),
+        "--input",
+        "/nonexistent.jpg",
+        "--out",
+        s(&tmp("x8")),
+    ]));
+    assert!(e.contains("/nonexistent.jpg"), "{e}");
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let p = e.path();
+        if p.is_dir() {
+            copy_dir(&p, &to.join(e.file_name()));
+        } else {
+            std::fs::copy(&p, to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+#[test]
+fn quickstart_runs_end_to_end_small() {
+    let out = tmp("quick");
+    let o = ok(&viper(&[
+        "quickstart",
+        "--out",
+        s(&out),
+        "--size",
+        "32",
+        "--epochs",
+        "1",
+        "--samples-per-epoch",
+        "4",
+        "--batch",
+        "2",
+        "--frames",
+        "6",
+        "--recordings",
+        "1,1,1,1",
+        "--quiet",
+    ]));
+    assert!(o.contains("zero guesser"), "{o}");
+    let md = std::fs::read_to_string(out.join("run/report.md")).unwrap();
+    assert!(
+        md.contains("## wild_test") && md.contains("training_curves.png"),
+        "{md}"
+    );
+}

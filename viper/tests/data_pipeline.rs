@@ -1,0 +1,350 @@
+//! The synthetic generator and the recording reader: layout, labels that
+//! agree with each other (force = integral of pressure), determinism, the
+//! per-sample pipeline, and the image operations against naive loops.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use drivers::npy::{read_npy, read_npz};
+use drivers::pressure::{cell_force_n, counts_to_kpa};
+use drivers::recording::{load_ft, pair_samples};
+use tensor::Rng;
+use viper::data::{Dataset, Stage};
+use viper::imageops::{Jitter, apply_h, resize_bins, resize_planes, warp_perspective};
+use viper::synth::{self, SynthOptions};
+
+fn tiny() -> SynthOptions {
+    SynthOptions {
+        width: 96,
+        height: 72,
+        frames_per_recording: 12,
+        recordings: [2, 2, 1, 1],
+        seed: 7,
+    }
+}
+
+fn root_for(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("viper-data-{}-{tag}", std::process::id()))
+}
+
+/// One generated set shared by the tests of this file.
+fn data() -> &'static Path {
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    ROOT.get_or_init(|| {
+        let r = root_for("shared");
+        let _ = std::fs::remove_dir_all(&r);
+        synth::generate(&r, &tiny(), &|| {}).unwrap();
+        r
+    })
+}
+
+#[test]
+fn layout_pairs_and_domains() {
+    let r = data();
+    for (folder, n) in [
+        (synth::LAB_TRAIN, 24),
+        (synth::WILD_TRAIN, 24),
+        (synth::LAB_TEST, 12),
+        (synth::WILD_TEST, 12),
+    ] {
+        let s = pair_samples(&[r.join(folder)]).unwrap();
+        assert_eq!(s.len(), n, "{folder}");
+        let posed = s
+            .iter()
+            .filter(|p| {
+                read_npz(&p.cam_params).unwrap()["homography"]
+                    .data
+                    .iter()
+                    .any(|&v| v != -1.0)
+            })
+            .count();
+        // weak training data carries F/T only
+        let expect = if folder == synth::WILD_TRAIN { 0 } else { n };
+        assert_eq!(posed, expect, "{folder}: frames with a board pose");
+    }
+    assert!(r.join(synth::CALIBRATION).is_file());
+}
+
+/// Rodrigues vector → rotation matrix columns.
+fn rotation(r: &[f64]) -> [[f64; 3]; 3] {
+    let th = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+    let k = [r[0] / th, r[1] / th, r[2] / th];
+    let (c, s) = (th.cos(), th.sin());
+    let m = |i: usize, j: usize| {
+        let kk = k[i] * k[j] * (1.0 - c);
+        let cross = match (i, j) {
+            (0, 1) => -k[2],
+            (1, 0) => k[2],
+            (0, 2) => k[1],
+            (2, 0) => -k[1],
+            (1, 2) => -k[0],
+            (2, 1) => k[0],
+            _ => 0.0,
+        };
+        kk + if i == j { c } else { s * cross }
+    };
+    std::array::from_fn(|j| std::array::from_fn(|i| m(i, j)))
+}
+
+#[test]
+fn force_is_the_integral_of_pressure_along_the_normal() {
+    let r = data();
+    let mut pressed = 0;
+    for p in pair_samples(&[r.join(synth::LAB_TRAIN)]).unwrap() {
+        let ft = load_ft(&p.ft).unwrap();
+        let sensel = read_npy(&p.sensel).unwrap();
+        let total: f64 = sensel
+            .data
+            .iter()
+            .map(|&c| cell_force_n(counts_to_kpa(c)))
+            .sum();
+        let pose = read_npz(&p.cam_params).unwrap();
+        // the board's z axis points away from the camera; the contact force pushes back
+        let rot = rotation(&pose["rvec"].data);
+        let n = rot[2].map(|v| -v);
+        let normal = ft[0] * n[0] + ft[1] * n[1] + ft[2] * n[2];
+        assert!(
+            (normal - total).abs() < 0.3,
+            "{}: F·n = {normal:.3} N but the pad integrates to {total:.3} N",
+            p.ft.display()
+        );
+        if total > 1.0 {
+            pressed += 1;
+            // the homography is the pose: H ∝ K [r1 r2 t] diag(pitch, pitch, 1)
+            let cal = synth::calibration(96, 72);
+            let h: Vec<f64> = pose["homography"].data.clone();
+            let t = &pose["tvec"].data;
+            let (u, v) = apply_h(&h.clone().try_into().unwrap(), 10.0, 20.0);
+            let x: Vec<f64> = (0..3)
+                .map(|i| t[i] + 0.00125 * (10.0 * rot[0][i] + 20.0 * rot[1][i]))
+                .collect();
+            assert!(
+                (u - (cal.fx * x[0] / x[2] + cal.cx)).abs() < 1e-6,
+                "{u} {x:?} {rot:?} {t:?} {h:?}"
+            );
+            assert!((v - (cal.fy * x[1] / x[2] + cal.cy)).abs() < 1e-6);
+        }
+    }
+    assert!(pressed >= 4, "only {pressed} pressed frames");
+}
+
+#[test]
+fn same_seed_same_files() {
+    let a = data();
+    let b = root_for("again");
+    let _ = std::fs::remove_dir_all(&b);
+    synth::generate(&b, &tiny(), &|| {}).unwrap();
+    let pa = pair_samples(&[a.join(synth::WILD_TEST)]).unwrap();
+    let pb = pair_samples(&[b.join(synth::WILD_TEST)]).unwrap();
+    for (x, y) in pa.iter().zip(&pb).step_by(5) {
+        for (f, g) in [(&x.cam, &y.cam), (&x.ft, &y.ft), (&x.sensel, &y.sensel)] {
+            assert_eq!(std::fs::read(f).unwrap(), std::fs::read(g).unwrap());
+        }
+    }
+    // a non-empty folder is refused, not mixed into
+    let e = synth::generate(&b, &tiny(), &|| {}).unwrap_err();
+    assert!(format!("{e:#}").contains("not empty"), "{e:#}");
+    std::fs::remove_dir_all(&b).unwrap();
+}
+
+#[test]
+fn reader_pipeline_gives_consistent_samples() {
+    let r = data();
+    let cal = r.join(synth::CALIBRATION);
+    let ds = Dataset::open("t", &[r.join(synth::LAB_TEST)], &cal, Stage::Test, 64, None).unwrap();
+    let mut contact = 0;
+    for i in 0..ds.len() {
+        let s = ds.load(i, 0).unwrap();
+        assert_eq!(s.image.len(), 3 * 64 * 64);
+        assert_eq!(s.bins.len(), 64 * 64);
+        assert!(s.has_pose);
+        assert!(s.image.iter().all(|v| (0.0..=1.0).contains(v)));
+        // the bin map and the kPa map tell the same story
+        let maxk = s.kpa.iter().fold(0f32, |a, &v| a.max(v));
+        let maxb = *s.bins.iter().max().unwrap();
+        if maxk >= 2.0 {
+            assert!(maxb >= 2, "{maxk} kPa but bins up to {maxb}");
+        }
+        if maxk == 0.0 {
+            assert_eq!(maxb, 0);
+        }
+        let fz = (s.ft[0].powi(2) + s.ft[1].powi(2) + s.ft[2].powi(2)).sqrt();
+        if maxk > 4.0 {
+            contact += 1;
+            assert!(fz > 0.5, "pressure {maxk} kPa but |F| = {fz} N");
+        }
+        if maxk == 0.0 {
+            assert!(fz < 0.5, "no pressure but |F| = {fz} N");
+        }
+    }
+    assert!(contact > 0);
+    // weak training frames: no pose, zero pressure
+    let w = Dataset::open(
+        "w",
+        &[r.join(synth::WILD_TRAIN)],
+        &cal,
+        Stage::Train,
+        32,
+        Some(Jitter::reference()),
+    )
+    .unwrap();
+    let s = w.load(0, 1).unwrap();
+    assert!(!s.has_pose && s.bins.iter().all(|&b| b == 0));
+    // jitter is seeded: same seed, same image; other seed, other image
+    assert_eq!(w.load(0, 1).unwrap().image, s.image);
+    assert_ne!(w.load(0, 2).unwrap().image, s.image);
+}
+
+#[test]
+fn bad_inputs_name_the_file() {
+    let r = root_for("bad");
+    let _ = std::fs::remove_dir_all(&r);
+    let o = SynthOptions {
+        recordings: [1, 0, 0, 0],
+        frames_per_recording: 3,
+        ..tiny()
+    };
+    synth::generate(&r, &o, &|| {}).unwrap();
+    let cal = r.join(synth::CALIBRATION);
+    let folder = r.join(synth::LAB_TRAIN);
+    let open = || {
+        Dataset::open(
+            "t",
+            std::slice::from_ref(&folder),
+            &cal,
+            Stage::Test,
+            32,
+            None,
+        )
+    };
+    // missing folder
+    let e = Dataset::open("t", &[r.join("nope")], &cal, Stage::Test, 32, None)
+        .err()
+        .unwrap();
+    assert!(format!("{e:#}").contains("does not exist"), "{e:#}");
+    let ps = pair_samples(std::slice::from_ref(&folder)).unwrap();
+    // corrupt JPEG
+    std::fs::write(&ps[0].cam, b"\xff\xd8\xff\xe0 not really").unwrap();
+    let e = open().unwrap().load(0, 0).unwrap_err();
+    let m = format!("{e:#}");
+    assert!(
+        m.contains(&ps[0].cam.display().to_string()) && m.contains("image"),
+        "{m}"
+    );
+    // wrong Sensel shape
+    std::fs::write(
+        &ps[1].sensel,
+        drivers::recording::npy_f64(&[0.0; 12], &[3, 4]),
+    )
+    .unwrap();
+    let e = open().unwrap().load(1, 0).unwrap_err();
+    let m = format!("{e:#}");
+    assert!(
+        m.contains(&ps[1].sensel.display().to_string()) && m.contains("105, 185"),
+        "{m}"
+    );
+    // skipping counts what it drops
+    let ds = open().unwrap();
+    let skipped = std::sync::Mutex::new(Vec::new());
+    let got = viper::data::load_many(&ds, &[(0, 0), (1, 0), (2, 0)], true, &skipped).unwrap();
+    assert_eq!(got.len(), 1);
+    assert_eq!(skipped.lock().unwrap().len(), 2);
+    assert!(viper::data::load_many(&ds, &[(0, 0)], false, &skipped).is_err());
+    // a missing modality file breaks the pairing, named
+    std::fs::remove_file(&ps[2].ft).unwrap();
+    let e = open().err().unwrap();
+    assert!(format!("{e:#}").contains("different file counts"), "{e:#}");
+    std::fs::remove_dir_all(&r).unwrap();
+}
+
+fn naive_bilinear(src: &[f32], h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+    let mut out = vec![0f32; oh * ow];
+    for y in 0..oh {
+        for x in 0..ow {
+            let sy = ((y as f64 + 0.5) * h as f64 / oh as f64 - 0.5).max(0.0);
+            let sx = ((x as f64 + 0.5) * w as f64 / ow as f64 - 0.5).max(0.0);
+            let at = |yy: f64, xx: f64| {
+                src[(yy as usize).min(h - 1) * w + (xx as usize).min(w - 1)] as f64
+            };
+            let (y0, x0) = (sy.floor(), sx.floor());
+            let (fy, fx) = (sy - y0, sx - x0);
+            out[y * ow + x] = ((1.0 - fy) * ((1.0 - fx) * at(y0, x0) + fx * at(y0, x0 + 1.0))
+                + fy * ((1.0 - fx) * at(y0 + 1.0, x0) + fx * at(y0 + 1.0, x0 + 1.0)))
+                as f32;
+        }
+    }
+    out
+}
+
+#[test]
+fn resize_matches_a_naive_loop_and_rounds_bins() {
+    let mut rng = Rng::new(1);
+    for &(h, w, oh, ow) in &[(7, 9, 4, 5), (5, 5, 11, 13), (48, 64, 32, 32), (1, 3, 2, 6)] {
+        let src: Vec<f32> = (0..h * w).map(|_| rng.uniform() as f32).collect();
+        let a = resize_planes(&src, 1, h, w, oh, ow);
+        let b = naive_bilinear(&src, h, w, oh, ow);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5);
+        }
+    }
+    // a 0 | 8 edge halved: the middle samples interpolate to 4 (an intermediate bin)
+    let bins = [0u8, 0, 8, 8];
+    assert_eq!(resize_bins(&bins, 1, 4, 1, 2), vec![0, 8]);
+    let up = resize_bins(&bins, 1, 4, 1, 8);
+    assert_eq!(up, vec![0, 0, 0, 2, 6, 8, 8, 8]);
+}
+
+#[test]
+fn warp_moves_pixels_where_the_homography_says() {
+    // a translation by (+3, +2) and a scale by 2
+    let (sh, sw) = (6, 8);
+    let src: Vec<f32> = (0..sh * sw).map(|i| i as f32).collect();
+    let h = [2.0, 0.0, 3.0, 0.0, 2.0, 2.0, 0.0, 0.0, 1.0];
+    let out = warp_perspective(&src, sh, sw, &h, 16, 20).unwrap();
+    for y in 0..16 {
+        for x in 0..20 {
+            let (sx, sy) = ((x as f64 - 3.0) / 2.0, (y as f64 - 2.0) / 2.0);
+            let v = out[y * 20 + x];
+            if sx >= 0.0 && sy >= 0.0 && sx <= (sw - 1) as f64 && sy <= (sh - 1) as f64 {
+                // bilinear of a linear ramp is exact
+                let want = sy * sw as f64 + sx;
+                assert!((v as f64 - want).abs() < 1e-4, "({x},{y}): {v} vs {want}");
+            } else if sx < -1.0 || sy < -1.0 || sx > sw as f64 || sy > sh as f64 {
+                assert_eq!(v, 0.0, "({x},{y}) is outside");
+            }
+        }
+    }
+    assert!(warp_perspective(&src, sh, sw, &[0.0; 9], 4, 4).is_none());
+}
+
+#[test]
+fn jitter_identity_and_ranges() {
+    let mut rng = Rng::new(5);
+    let img: Vec<f32> = (0..3 * 16).map(|_| rng.uniform() as f32).collect();
+    let none = Jitter {
+        brightness: 0.0,
+        contrast: 0.0,
+        saturation: 0.0,
+        hue: 0.0,
+    };
+    let mut a = img.clone();
+    none.apply(&mut a, &mut Rng::new(9));
+    for (x, y) in a.iter().zip(&img) {
+        assert!((x - y).abs() < 1e-5);
+    }
+    // brightness alone scales (clamped)
+    let b = Jitter {
+        brightness: 0.5,
+        ..none
+    };
+    let mut c = img.clone();
+    b.apply(&mut c, &mut Rng::new(3));
+    let ratio = c[0] / img[0];
+    assert!((0.5..=1.5).contains(&ratio));
+    for (x, y) in c.iter().zip(&img) {
+        assert!((x - (y * ratio).min(1.0)).abs() < 1e-5);
+    }
+    let mut d = img.clone();
+    Jitter::reference().apply(&mut d, &mut Rng::new(4));
+    assert!(d.iter().all(|v| (0.0..=1.0).contains(v)));
+}
