@@ -49,6 +49,9 @@ enum Cmd {
         samples_per_epoch: usize,
         #[arg(long, default_value_t = 8)]
         batch: usize,
+        /// Adam's learning rate
+        #[arg(long, default_value_t = 3e-4)]
+        lr: f64,
         #[arg(long, default_value_t = 40)]
         frames: usize,
         /// recordings per split: lab train, wild train, lab test, wild test
@@ -181,11 +184,13 @@ fn run(cmd: Cmd) -> Result<()> {
             epochs,
             samples_per_epoch,
             batch,
+            lr,
             frames,
             recordings,
             quiet,
         } => {
             let q = viper::quickstart::QuickOptions {
+                learning_rate: lr,
                 image_size: size,
                 epochs,
                 samples_per_epoch,

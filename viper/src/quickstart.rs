@@ -21,6 +21,9 @@ pub struct QuickOptions {
     pub epochs: usize,
     pub samples_per_epoch: usize,
     pub batch_size: usize,
+    /// below the reference's 1e-3, which suits its ImageNet-initialised
+    /// encoder; from scratch 1e-3 stalls in the all-background solution
+    pub learning_rate: f64,
     pub frames_per_recording: usize,
     pub recordings: [usize; 4],
     pub seed: u64,
@@ -35,6 +38,7 @@ impl QuickOptions {
             epochs: 4,
             samples_per_epoch: 256,
             batch_size: 8,
+            learning_rate: 3e-4,
             frames_per_recording: 40,
             recordings: [10, 10, 2, 4],
             seed: 0,
@@ -70,6 +74,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
     let cfg = Config {
         image_size: q.image_size,
         batch_size: q.batch_size,
+        learning_rate_initial: q.learning_rate,
         num_epochs: q.epochs,
         train_iters_per_epoch: q.samples_per_epoch,
         lr_milestones: vec![q.epochs.saturating_sub(1).max(1)],
@@ -115,10 +120,10 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         "`viper quickstart`: the full ViPER network (SE-ResNeXt-50 FPN, F/T and domain heads, \
          randomly initialised) trained on built-in synthetic data — lab domain with pressure labels, \
          wild domain with F/T labels only — at {0}x{0} for {1} epochs of {2} fully labelled samples \
-         (batch {3}+{3}), then evaluated on the wild-domain test set, whose pressure labels were \
+         (batch {3}+{3}, Adam at {4:e} where the reference's pretrained run uses 1e-3), then evaluated on the wild-domain test set, whose pressure labels were \
          never used in training. A short run: the point is that it learns (compare the zero guesser), \
          not the paper's accuracy.",
-        q.image_size, q.epochs, q.samples_per_epoch, q.batch_size
+        q.image_size, q.epochs, q.samples_per_epoch, q.batch_size, q.learning_rate
     );
     let mut sets = crate::eval::run(&eo, "ViPER quickstart report", &intro)?;
     Ok(sets.remove(0))

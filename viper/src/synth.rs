@@ -251,7 +251,7 @@ impl Scene {
         // the contact row (just below the tips) on the pad's centre line
         let (uc, vc) = (
             (0.5 + u(rng, -0.03, 0.03)) * w as f64,
-            (tip_y - 0.06) * h as f64,
+            (tip_y - 0.1) * h as f64,
         );
         let ray = [(uc - cal.cx) / cal.fx, (vc - cal.cy) / cal.fy, 1.0];
         let centre = scale(ray, zc);
@@ -326,7 +326,7 @@ impl Scene {
         };
         let shadow_dir = (ang.cos() * 0.006, ang.sin() * 0.006);
         let shadow_strength = if lab { 0.5 } else { u(rng, 0.25, 0.6) };
-        let shade_gain = if lab { 0.4 } else { u(rng, 0.15, 0.35) };
+        let shade_gain = if lab { 0.8 } else { u(rng, 0.45, 0.7) };
         let stiffness = if lab {
             u(rng, 0.8, 1.4)
         } else {
@@ -462,18 +462,18 @@ impl Scene {
             );
             let px = (self.tips[f] + dx) * w;
             let py = (self.tip_y + dy) * h;
-            let rx = 0.1 * w * (1.0 + 0.03 * d);
-            let ry = 0.06 * h;
+            let rx = 0.12 * w * (1.0 + 0.03 * d);
+            let ry = 0.07 * h;
             let flat = 0.006 * h * d;
             pads[f] = (px, py, rx, ry, flat);
             if d > 0.0 {
                 contacts.push(Contact {
                     cx: px,
                     // the tip's far edge touches the surface, beyond the pad as seen
-                    cy: py - ry + flat - 0.02 * h * d.sqrt(),
-                    a: 0.06 * w * d.sqrt(),
-                    b: 0.035 * h * d.sqrt(),
-                    p0: 6.0 * self.stiffness * d.sqrt(),
+                    cy: py - ry + flat - 0.03 * h * d.sqrt(),
+                    a: 0.07 * w * d.sqrt(),
+                    b: 0.05 * h * d.sqrt(),
+                    p0: 4.0 * self.stiffness * d.sqrt(),
                 });
             }
         }
@@ -590,7 +590,7 @@ impl Scene {
                         rim = rim.max(smoothstep(0.6, 0.8, r2) * (1.0 - smoothstep(0.9, 1.0, r2)));
                     }
                 }
-                let shade = 1.0 - self.shade_gain * (p / 60.0).min(1.0).sqrt();
+                let shade = 1.0 - self.shade_gain * (p / 30.0).min(1.0).sqrt();
                 c = c.map(|v| (v * shade + 0.25 * self.shade_gain * rim).min(1.0));
                 // shadows of the fingertips, offset by their height above the surface
                 for (f, &(px, py, rx, ry, _)) in pads.iter().enumerate() {

@@ -159,7 +159,7 @@ fn weights_of(path: &Path) -> Vec<(String, Vec<f32>)> {
 
 #[test]
 fn a_killed_run_resumes_to_the_same_weights() {
-    let extra = "validate = false\nnum_epochs = 3\n";
+    let extra = "validate = false\n";
     let whole = tmp("whole");
     let cfg = config(&tmp("whole-cfg"), extra);
     ok(&viper(&[

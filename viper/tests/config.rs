@@ -1,0 +1,69 @@
+//! The config's defaults are the reference's final config; the ablations
+//! switch off the terms the paper's Table II says.
+
+use viper::config::{Ablation, Config};
+
+#[test]
+fn defaults_mirror_the_final_config() {
+    let c = Config::default();
+    assert_eq!(
+        (c.batch_size, c.num_epochs, c.train_iters_per_epoch),
+        (14, 30, 10000)
+    );
+    assert_eq!(
+        (c.learning_rate_initial, c.lr_milestones.clone(), c.lr_gamma),
+        (1e-3, vec![15], 0.1)
+    );
+    assert_eq!(c.image_size, 448);
+    assert_eq!(c.transform, vec!["jitter".to_string()]);
+    assert_eq!(
+        (
+            c.jitter.brightness,
+            c.jitter.contrast,
+            c.jitter.saturation,
+            c.jitter.hue
+        ),
+        (0.5, 0.5, 0.5, 0.5)
+    );
+    let w = c.loss_weights();
+    assert_eq!(
+        (w.pressure, w.domain, w.weak_source, w.weak_target),
+        (1.0, 0.001, 0.005, 0.005)
+    );
+    assert_eq!((w.torque_ratio, w.omega), (5.6, 1.0));
+    assert!(w.class_weights.is_none());
+    // a written config reads back the same
+    let back: Config = toml::from_str(&c.to_toml()).unwrap();
+    assert_eq!(back, c);
+}
+
+#[test]
+fn ablations_drop_their_terms() {
+    let with = |a| Config {
+        ablation: a,
+        ..Config::default()
+    };
+    let w = with(Ablation::DomainOnly).loss_weights();
+    assert_eq!((w.domain, w.weak_source, w.weak_target), (0.001, 0.0, 0.0));
+    let w = with(Ablation::FtOnly).loss_weights();
+    assert_eq!(
+        (w.domain, w.weak_source, w.weak_target),
+        (0.0, 0.005, 0.005)
+    );
+    let w = with(Ablation::Neither).loss_weights();
+    assert_eq!((w.domain, w.weak_source, w.weak_target), (0.0, 0.0, 0.0));
+    assert!(!with(Ablation::Neither).uses_weak_data());
+    assert!(with(Ablation::FtOnly).uses_weak_data());
+    let c: Config =
+        toml::from_str("ablation = \"ft_only\"\nforce_classification_nonzero_weight = 2.0")
+            .unwrap();
+    let w = c.loss_weights();
+    assert_eq!(
+        w.class_weights.unwrap(),
+        vec![1.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0]
+    );
+    assert!(
+        toml::from_str::<Config>("lambda_domian = 1.0").is_err(),
+        "unknown keys are refused"
+    );
+}
