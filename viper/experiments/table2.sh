@@ -3,15 +3,20 @@
 # + domain, + F/T, both) trained on the synthetic lab (full labels) + wild
 # (F/T labels only) data, evaluated on the wild-domain test set.
 #
-#   viper/experiments/table2.sh [OUT_DIR]        (env: SIZE EPOCHS SAMPLES BATCH SEEDS)
+#   viper/experiments/table2.sh [OUT_DIR]        (env: SIZE EPOCHS SAMPLES BATCH LR SEEDS)
+#
+# Short from-scratch runs, so the quickstart's settings: Adam 3e-4, no decoder
+# dropout, no colour jitter (the reference: 1e-3, 0.2, jitter, 30 epochs from
+# an ImageNet encoder).
 #
 # Writes OUT_DIR/table2.md; EXPERIMENTS.md holds the figures of the last run.
 set -euo pipefail
 OUT=${1:-experiments-out}
 SIZE=${SIZE:-64}
-EPOCHS=${EPOCHS:-6}
-SAMPLES=${SAMPLES:-256}
-BATCH=${BATCH:-8}
+EPOCHS=${EPOCHS:-10}
+SAMPLES=${SAMPLES:-128}
+BATCH=${BATCH:-4}
+LR=${LR:-3e-4}
 SEEDS=${SEEDS:-0}
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 cargo build --release -q -p viper --manifest-path "$ROOT/Cargo.toml"
@@ -37,6 +42,9 @@ train_iters_per_epoch = $SAMPLES
 lr_milestones = [$((EPOCHS - 1))]
 validate = false
 seed = $seed
+learning_rate_initial = $LR
+decoder_dropout = 0.0
+transform = []
 TOML
     RESUME=""
     [ -d "$RUN/checkpoints" ] && RESUME="--resume"

@@ -57,6 +57,8 @@ pub struct Config {
     pub force_classification_nonzero_weight: f64,
     /// the heads' trailing dropout of torchvision's MLP (the authors' model)
     pub trailing_dropout: bool,
+    /// smp FPN's `decoder_dropout` (Dropout2d before the segmentation head)
+    pub decoder_dropout: f64,
 
     /// `["jitter"]` or `[]`
     pub transform: Vec<String>,
@@ -95,6 +97,7 @@ impl Default for Config {
             soft_cross_entropy_omega: 1.0,
             force_classification_nonzero_weight: 1.0,
             trailing_dropout: true,
+            decoder_dropout: 0.2,
             transform: vec!["jitter".into()],
             jitter: Jitter::reference(),
             validate: true,
@@ -140,6 +143,12 @@ impl Config {
             if t != "jitter" {
                 bail!("transform {t:?}: only \"jitter\" is supported");
             }
+        }
+        if !(0.0..1.0).contains(&self.decoder_dropout) {
+            bail!(
+                "decoder_dropout = {}: expected a probability in [0, 1)",
+                self.decoder_dropout
+            );
         }
         if self.train_folder.is_empty() {
             bail!("train_folder is empty");

@@ -42,12 +42,12 @@ enum Cmd {
         out: PathBuf,
         #[arg(long, default_value_t = 64)]
         size: usize,
-        #[arg(long, default_value_t = 4)]
+        #[arg(long, default_value_t = 10)]
         epochs: usize,
         /// fully labelled samples per epoch
-        #[arg(long, default_value_t = 256)]
+        #[arg(long, default_value_t = 128)]
         samples_per_epoch: usize,
-        #[arg(long, default_value_t = 8)]
+        #[arg(long, default_value_t = 4)]
         batch: usize,
         /// Adam's learning rate
         #[arg(long, default_value_t = 3e-4)]

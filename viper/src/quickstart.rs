@@ -13,7 +13,7 @@ use crate::eval::{EvalOptions, EvalSet};
 use crate::synth::{self, SynthOptions};
 use crate::train::{TrainOptions, train};
 
-/// The knobs (defaults: about five minutes on 2 cores).
+/// The knobs (defaults: about seven minutes on 2 cores).
 #[derive(Clone, Debug)]
 pub struct QuickOptions {
     pub out: PathBuf,
@@ -35,9 +35,9 @@ impl QuickOptions {
         QuickOptions {
             out: out.to_path_buf(),
             image_size: 64,
-            epochs: 4,
-            samples_per_epoch: 256,
-            batch_size: 8,
+            epochs: 10,
+            samples_per_epoch: 128,
+            batch_size: 4,
             learning_rate: 3e-4,
             frames_per_recording: 40,
             recordings: [10, 10, 2, 4],
@@ -78,7 +78,11 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         num_epochs: q.epochs,
         train_iters_per_epoch: q.samples_per_epoch,
         lr_milestones: vec![q.epochs.saturating_sub(1).max(1)],
-        val_samples: Some(64),
+        val_samples: Some(32),
+        // short from-scratch runs: no channel dropout before the segmentation
+        // head and no colour jitter, which the reference's 30 epochs afford
+        decoder_dropout: 0.0,
+        transform: vec![],
         seed: q.seed,
         ..Config::for_synthetic(&data)
     };
@@ -120,7 +124,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         "`viper quickstart`: the full ViPER network (SE-ResNeXt-50 FPN, F/T and domain heads, \
          randomly initialised) trained on built-in synthetic data — lab domain with pressure labels, \
          wild domain with F/T labels only — at {0}x{0} for {1} epochs of {2} fully labelled samples \
-         (batch {3}+{3}, Adam at {4:e} where the reference's pretrained run uses 1e-3), then evaluated on the wild-domain test set, whose pressure labels were \
+         (batch {3}+{3}; Adam at {4:e}, no decoder dropout and no colour jitter, where the reference's 30-epoch run from an ImageNet encoder uses 1e-3, 0.2 and jitter), then evaluated on the wild-domain test set, whose pressure labels were \
          never used in training. A short run: the point is that it learns (compare the zero guesser), \
          not the paper's accuracy.",
         q.image_size, q.epochs, q.samples_per_epoch, q.batch_size, q.learning_rate

@@ -155,8 +155,12 @@ where
     chart
         .configure_mesh()
         .disable_x_mesh()
-        .x_labels(6)
+        .x_labels(13)
         .x_label_formatter(&|x| {
+            // labels at the bar centres (i + 0.5)
+            if (x.fract() - 0.5).abs() > 1e-6 {
+                return String::new();
+            }
             ["Fx", "Fy", "Fz", "Tx", "Ty", "Tz"]
                 .get(*x as usize)
                 .map(|s| s.to_string())

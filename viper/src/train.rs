@@ -189,6 +189,7 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
 
     let mut model = Viper::new(DType::F32, cfg.seed);
     model.set_trailing_dropout(cfg.trailing_dropout);
+    model.decoder.dropout = cfg.decoder_dropout;
     let mut opt = Adam::new(model.named_parameters(), cfg.learning_rate_initial);
     let sched = MultiStepLr {
         base_lr: cfg.learning_rate_initial,
