@@ -6,6 +6,7 @@
 //! ([`pressure`]). The Stretch link, capture, Sensel device, ChArUco and the
 //! recording tools follow (issue 5).
 
+pub mod board;
 pub mod camera;
 pub mod netft;
 pub mod npy;
