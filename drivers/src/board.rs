@@ -162,8 +162,9 @@ pub fn homography_4(src: [(f64, f64); 4], dst: [(f64, f64); 4]) -> Option<[f64; 
         for row in 0..8 {
             if row != col {
                 let f = a[row][col] / a[col][col];
-                for k in col..9 {
-                    a[row][k] -= f * a[col][k];
+                let pivot_row = a[col];
+                for (x, p) in a[row][col..].iter_mut().zip(&pivot_row[col..]) {
+                    *x -= f * p;
                 }
             }
         }
@@ -172,6 +173,9 @@ pub fn homography_4(src: [(f64, f64); 4], dst: [(f64, f64); 4]) -> Option<[f64; 
     Some([h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0])
 }
 
+/// A homography (row-major) and the 4 projected pad corners.
+pub type PadProjection = ([f64; 9], [(f64, f64); 4]);
+
 /// The Sensel → undistorted-image homography and the 4 projected corners
 /// (`imgpts`) for a board pose, as the capture code computes them.
 pub fn pad_homography(
@@ -179,7 +183,7 @@ pub fn pad_homography(
     board: &Board,
     rvec: [f64; 3],
     tvec: [f64; 3],
-) -> Option<([f64; 9], [(f64, f64); 4])> {
+) -> Option<PadProjection> {
     let (rows, cols) = (SENSEL_SHAPE.0 as f64, SENSEL_SHAPE.1 as f64);
     let c = board.sensel_corners();
     let img = [
