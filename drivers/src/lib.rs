@@ -14,3 +14,4 @@ pub mod pressure;
 pub mod recording;
 pub mod sim;
 pub mod stretch;
+pub mod stretch_link;

@@ -2,7 +2,7 @@
 //! reference's JSON dictionaries (ViPER: `x`/`theta` relative, the rest
 //! absolute), status as the 14-key `pos_dict`, Python-JSON reading (bare
 //! `NaN`/`Infinity` tokens), and the 0.2 s staleness rule. The ZeroMQ
-//! transport is not here yet (issue 5).
+//! transport is `stretch_link`.
 
 use std::time::{Duration, Instant};
 

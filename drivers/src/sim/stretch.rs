@@ -125,3 +125,136 @@ impl SimStretch {
         })
     }
 }
+
+/// Faults the served simulator can be told to inject.
+#[derive(Clone, Debug, Default)]
+pub struct Faults {
+    /// publish nothing (the client's status goes stale)
+    pub silent: bool,
+    /// the next this many status messages are not JSON
+    pub malformed: usize,
+    /// report the lift position as NaN (Python's `NaN` token)
+    pub nan_lift: bool,
+}
+
+/// The simulator on ZeroMQ, robot side of ViPER's PUB/SUB protocol: its
+/// command subscriber connects to the desktop's publisher; its status
+/// publisher is bound on 127.0.0.1 (a free port) and sends the status as
+/// indented JSON with a `message_id` every `period`.
+pub struct SimStretchServer {
+    pub status_endpoint: String,
+    pub robot: std::sync::Arc<std::sync::Mutex<SimStretch>>,
+    pub faults: std::sync::Arc<std::sync::Mutex<Faults>>,
+    /// `message_id`s of the commands received, in arrival order
+    pub seen: std::sync::Arc<std::sync::Mutex<Vec<u64>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl SimStretchServer {
+    pub fn start(
+        cmd_endpoint: &str,
+        period: std::time::Duration,
+    ) -> Result<Self, crate::stretch_link::LinkError> {
+        use std::sync::atomic::Ordering;
+        use std::sync::{Arc, Mutex};
+        use zeromq::{Socket, SocketRecv, SocketSend};
+        let err = |what, ep: &str, e: zeromq::ZmqError| crate::stretch_link::LinkError::Socket {
+            what,
+            endpoint: ep.to_string(),
+            msg: e.to_string(),
+        };
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .expect("a tokio runtime");
+        let (mut sub, mut publ) = {
+            let _in_rt = rt.enter();
+            (zeromq::SubSocket::new(), zeromq::PubSocket::new())
+        };
+        let status_endpoint = rt
+            .block_on(async {
+                sub.connect(cmd_endpoint)
+                    .await
+                    .map_err(|e| err("connect", cmd_endpoint, e))?;
+                sub.subscribe("")
+                    .await
+                    .map_err(|e| err("subscribe", cmd_endpoint, e))?;
+                publ.bind("tcp://127.0.0.1:0")
+                    .await
+                    .map_err(|e| err("bind", "tcp://127.0.0.1:0", e))
+            })?
+            .to_string();
+        let robot = Arc::new(Mutex::new(SimStretch::default()));
+        let faults = Arc::new(Mutex::new(Faults::default()));
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (r, f, s, st) = (robot.clone(), faults.clone(), seen.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            rt.block_on(async move {
+                let mut id = 0u64;
+                let mut last = std::time::Instant::now();
+                while !st.load(Ordering::Relaxed) {
+                    // commands that arrived meanwhile
+                    while let Ok(Ok(m)) =
+                        tokio::time::timeout(std::time::Duration::from_millis(1), sub.recv()).await
+                    {
+                        let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_vec()).collect();
+                        let text = String::from_utf8_lossy(&bytes);
+                        if let Ok(c) = Command::from_json(&text) {
+                            r.lock().unwrap_or_else(|e| e.into_inner()).apply(&c);
+                            if let Some(i) = crate::stretch::parse_python_json(&text)
+                                .ok()
+                                .and_then(|v| v.get("message_id").and_then(|i| i.as_u64()))
+                            {
+                                s.lock().unwrap_or_else(|e| e.into_inner()).push(i);
+                            }
+                        }
+                    }
+                    let now = std::time::Instant::now();
+                    let dt = now.duration_since(last).as_secs_f64();
+                    last = now;
+                    let mut status = {
+                        let mut rb = r.lock().unwrap_or_else(|e| e.into_inner());
+                        rb.step(dt);
+                        rb.status()
+                    };
+                    let fl = f.lock().unwrap_or_else(|e| e.into_inner()).clone();
+                    if !fl.silent {
+                        status["message_id"] = json!(id);
+                        let mut text = crate::stretch_link::to_json_indent4(&status);
+                        if fl.nan_lift {
+                            let pos = status["lift"]["pos"].to_string();
+                            text = text.replacen(&format!("\"pos\": {pos}"), "\"pos\": NaN", 1);
+                        }
+                        if fl.malformed > 0 {
+                            text = format!("{{\"base\": {{\"x\": {}", &text[..text.len() / 3]);
+                            f.lock().unwrap_or_else(|e| e.into_inner()).malformed -= 1;
+                        }
+                        let _ = publ.send(zeromq::ZmqMessage::from(text)).await;
+                        id += 1;
+                    }
+                    tokio::time::sleep(period).await;
+                }
+            })
+        });
+        Ok(SimStretchServer {
+            status_endpoint,
+            robot,
+            faults,
+            seen,
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for SimStretchServer {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

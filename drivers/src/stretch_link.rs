@@ -1,0 +1,216 @@
+//! ViPER's Stretch link over ZeroMQ (pure Rust, no libzmq; drivers.md §2,
+//! reference.md §9.1): the desktop publishes JSON commands on its bound
+//! PUB socket (5556), the robot publishes its status at ~50 Hz on its bound
+//! PUB socket (5557), each side subscribes to the other with the empty
+//! topic. A background thread keeps the newest status; motion is refused
+//! while it is older than 0.2 s or malformed.
+//!
+//! The API is blocking: the sockets live on a private tokio runtime with one
+//! worker thread (which keeps their connections serviced), so callers need
+//! no async code.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use zeromq::{Socket, SocketRecv, SocketSend, ZmqMessage};
+
+use crate::stretch::{Command, PosDict, StatusCache, StretchError, parse_python_json};
+
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("ZeroMQ {what} {endpoint}: {msg}")]
+    Socket {
+        what: &'static str,
+        endpoint: String,
+        msg: String,
+    },
+    #[error(transparent)]
+    Robot(#[from] StretchError),
+    #[error("no status socket connected (call connect_status first)")]
+    NotConnected,
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("a tokio runtime (no I/O resources left?)")
+}
+
+fn sock_err(what: &'static str, endpoint: &str, e: impl std::fmt::Display) -> LinkError {
+    LinkError::Socket {
+        what,
+        endpoint: endpoint.to_string(),
+        msg: e.to_string(),
+    }
+}
+
+/// What the status thread has seen.
+#[derive(Clone, Debug, Default)]
+pub struct LinkCounters {
+    pub received: u64,
+    /// messages that were not JSON or lacked status fields (skipped)
+    pub malformed: u64,
+    pub last_error: Option<String>,
+}
+
+struct Shared {
+    cache: StatusCache,
+    counters: LinkCounters,
+}
+
+/// The desktop side of ViPER's PUB/SUB protocol.
+pub struct PubSubClient {
+    // the socket before its runtime: fields drop in order
+    cmd: zeromq::PubSocket,
+    rt: tokio::runtime::Runtime,
+    cmd_endpoint: String,
+    next_id: u64,
+    shared: Arc<Mutex<Shared>>,
+    stop: Arc<AtomicBool>,
+    status_thread: Option<JoinHandle<()>>,
+}
+
+impl PubSubClient {
+    /// Binds the command publisher (`tcp://*:5556` on the robot network;
+    /// `tcp://127.0.0.1:0` picks a free port for tests).
+    pub fn bind(cmd_endpoint: &str, stale_after: Duration) -> Result<Self, LinkError> {
+        let rt = runtime();
+        // sockets spawn their tasks on the runtime they are made in
+        let mut cmd = {
+            let _in_rt = rt.enter();
+            zeromq::PubSocket::new()
+        };
+        let ep = rt
+            .block_on(cmd.bind(cmd_endpoint))
+            .map_err(|e| sock_err("bind", cmd_endpoint, e))?;
+        Ok(PubSubClient {
+            cmd,
+            rt,
+            cmd_endpoint: ep.to_string(),
+            next_id: 0,
+            shared: Arc::new(Mutex::new(Shared {
+                cache: StatusCache::new(stale_after),
+                counters: LinkCounters::default(),
+            })),
+            stop: Arc::new(AtomicBool::new(false)),
+            status_thread: None,
+        })
+    }
+
+    /// The endpoint the robot's command subscriber connects to.
+    pub fn cmd_endpoint(&self) -> &str {
+        &self.cmd_endpoint
+    }
+
+    /// Subscribes to the robot's status publisher; a thread keeps the newest.
+    pub fn connect_status(&mut self, endpoint: &str) -> Result<(), LinkError> {
+        let rt = runtime();
+        let mut sub = {
+            let _in_rt = rt.enter();
+            zeromq::SubSocket::new()
+        };
+        rt.block_on(async {
+            sub.connect(endpoint).await?;
+            sub.subscribe("").await
+        })
+        .map_err(|e| sock_err("connect", endpoint, e))?;
+        let (shared, stop) = (self.shared.clone(), self.stop.clone());
+        self.status_thread = Some(std::thread::spawn(move || {
+            rt.block_on(async move {
+                while !stop.load(Ordering::Relaxed) {
+                    let Ok(r) = tokio::time::timeout(Duration::from_millis(50), sub.recv()).await
+                    else {
+                        continue;
+                    };
+                    let now = Instant::now();
+                    let mut s = shared.lock().unwrap_or_else(|e| e.into_inner());
+                    match r {
+                        Ok(msg) => {
+                            let bytes: Vec<u8> = msg.iter().flat_map(|f| f.to_vec()).collect();
+                            let parsed = std::str::from_utf8(&bytes)
+                                .map_err(|e| StretchError::Json(e.to_string()))
+                                .and_then(parse_python_json)
+                                .and_then(|v| PosDict::from_status(&v));
+                            match parsed {
+                                Ok(p) => {
+                                    s.cache.update(p, now);
+                                    s.counters.received += 1;
+                                }
+                                Err(e) => {
+                                    s.counters.malformed += 1;
+                                    s.counters.last_error = Some(e.to_string());
+                                }
+                            }
+                        }
+                        Err(e) => s.counters.last_error = Some(e.to_string()),
+                    }
+                }
+            })
+        }));
+        Ok(())
+    }
+
+    /// The newest status, if fresh.
+    pub fn status(&self) -> Result<PosDict, LinkError> {
+        if self.status_thread.is_none() {
+            return Err(LinkError::NotConnected);
+        }
+        let s = self.shared.lock().unwrap_or_else(|e| e.into_inner());
+        Ok(s.cache.fresh(Instant::now())?.clone())
+    }
+
+    /// Waits up to `timeout` for a fresh status.
+    pub fn wait_status(&self, timeout: Duration) -> Result<PosDict, LinkError> {
+        let t0 = Instant::now();
+        loop {
+            match self.status() {
+                Ok(p) => return Ok(p),
+                Err(e) if t0.elapsed() >= timeout => return Err(e),
+                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+    }
+
+    pub fn counters(&self) -> LinkCounters {
+        self.shared
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .counters
+            .clone()
+    }
+
+    /// Sends a command (with the next `message_id`); refused while the
+    /// robot's status is stale or missing. Returns the id.
+    pub fn send(&mut self, c: &Command) -> Result<u64, LinkError> {
+        self.status()?;
+        let id = self.next_id;
+        let body = c.to_json(id)?;
+        self.rt
+            .block_on(self.cmd.send(ZmqMessage::from(body)))
+            .map_err(|e| sock_err("send", &self.cmd_endpoint, e))?;
+        self.next_id += 1;
+        Ok(id)
+    }
+}
+
+impl Drop for PubSubClient {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.status_thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// JSON as Python's `json.dumps(d, indent=4)` lays it out.
+pub fn to_json_indent4(v: &serde_json::Value) -> String {
+    let mut buf = Vec::new();
+    let fmt = serde_json::ser::PrettyFormatter::with_indent(b"    ");
+    let mut ser = serde_json::Serializer::with_formatter(&mut buf, fmt);
+    serde::Serialize::serialize(v, &mut ser).expect("a JSON value serialises");
+    String::from_utf8(buf).expect("serde_json writes UTF-8")
+}
