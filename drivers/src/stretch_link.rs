@@ -214,3 +214,144 @@ pub fn to_json_indent4(v: &serde_json::Value) -> String {
     serde::Serialize::serialize(v, &mut ser).expect("a JSON value serialises");
     String::from_utf8(buf).expect("serde_json writes UTF-8")
 }
+
+/// A `stretch_remote` move (reference.md §9.2): unlike ViPER's protocol,
+/// `x` is absolute; `delta_x` / `delta_rz` are relative base motions.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RemoteMove {
+    pub x: Option<f64>,
+    pub y: Option<f64>,
+    pub z: Option<f64>,
+    pub delta_x: Option<f64>,
+    pub delta_rz: Option<f64>,
+    pub roll: Option<f64>,
+    pub pitch: Option<f64>,
+    pub yaw: Option<f64>,
+    pub gripper: Option<f64>,
+}
+
+impl RemoteMove {
+    pub fn fields(&self) -> [(&'static str, Option<f64>); 9] {
+        [
+            ("x", self.x),
+            ("y", self.y),
+            ("z", self.z),
+            ("delta_x", self.delta_x),
+            ("delta_rz", self.delta_rz),
+            ("roll", self.roll),
+            ("pitch", self.pitch),
+            ("yaw", self.yaw),
+            ("gripper", self.gripper),
+        ]
+    }
+    pub fn from_json(v: &serde_json::Value) -> RemoteMove {
+        let g = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
+        RemoteMove {
+            x: g("x"),
+            y: g("y"),
+            z: g("z"),
+            delta_x: g("delta_x"),
+            delta_rz: g("delta_rz"),
+            roll: g("roll"),
+            pitch: g("pitch"),
+            yaw: g("yaw"),
+            gripper: g("gripper"),
+        }
+    }
+}
+
+/// The `stretch_remote` client: REQ with a receive timeout; after a
+/// timeout the socket is dropped and a fresh one made on the next call
+/// (a REQ socket cannot send again before it has received).
+pub struct RemoteClient {
+    sock: Option<zeromq::ReqSocket>,
+    rt: tokio::runtime::Runtime,
+    pub endpoint: String,
+    pub timeout: Duration,
+}
+
+impl RemoteClient {
+    /// `timeout`: the reference's 800 ms.
+    pub fn new(endpoint: &str, timeout: Duration) -> Self {
+        RemoteClient {
+            sock: None,
+            rt: runtime(),
+            endpoint: endpoint.to_string(),
+            timeout,
+        }
+    }
+
+    /// One request: an optional move and the status (14-key compact dict
+    /// or the full status) in reply.
+    pub fn request(
+        &mut self,
+        mv: Option<&RemoteMove>,
+        compact: bool,
+    ) -> Result<serde_json::Value, LinkError> {
+        let mut body = serde_json::Map::new();
+        if let Some(m) = mv {
+            let mut d = serde_json::Map::new();
+            for (k, v) in m.fields() {
+                if let Some(v) = v {
+                    if !v.is_finite() {
+                        return Err(StretchError::NonFinite { key: k, value: v }.into());
+                    }
+                    d.insert(k.into(), v.into());
+                }
+            }
+            body.insert("move".into(), d.into());
+        }
+        body.insert("compact_status".into(), compact.into());
+        let text = serde_json::Value::Object(body).to_string();
+        if self.sock.is_none() {
+            let mut s = {
+                let _in_rt = self.rt.enter();
+                zeromq::ReqSocket::new()
+            };
+            self.rt
+                .block_on(s.connect(&self.endpoint))
+                .map_err(|e| sock_err("connect", &self.endpoint, e))?;
+            self.sock = Some(s);
+        }
+        let sock = self.sock.as_mut().expect("made above");
+        let (timeout, ep) = (self.timeout, self.endpoint.clone());
+        let r = self.rt.block_on(async {
+            sock.send(ZmqMessage::from(text))
+                .await
+                .map_err(|e| sock_err("send", &ep, e))?;
+            match tokio::time::timeout(timeout, sock.recv()).await {
+                Ok(Ok(m)) => Ok(m),
+                Ok(Err(e)) => Err(sock_err("receive", &ep, e)),
+                Err(_) => Err(LinkError::Socket {
+                    what: "receive",
+                    endpoint: ep.clone(),
+                    msg: format!("no reply within {timeout:?}"),
+                }),
+            }
+        });
+        match r {
+            Ok(m) => {
+                let bytes: Vec<u8> = m.iter().flat_map(|f| f.to_vec()).collect();
+                let text = String::from_utf8_lossy(&bytes);
+                Ok(parse_python_json(&text)?)
+            }
+            Err(e) => {
+                // lazy pirate: a new socket next time
+                if let Some(s) = self.sock.take() {
+                    let _in_rt = self.rt.enter();
+                    drop(s);
+                }
+                Err(e)
+            }
+        }
+    }
+}
+
+impl Drop for RemoteClient {
+    fn drop(&mut self) {
+        if let Some(s) = self.sock.take() {
+            let _in_rt = self.rt.enter();
+            drop(s);
+        }
+    }
+}

@@ -98,3 +98,85 @@ fn nan_and_malformed_status() {
     wait_until(&c, "a good status again", |p| p.z.is_finite());
     assert!(c.counters().last_error.is_some());
 }
+
+mod remote {
+    use super::*;
+    use drivers::sim::stretch::SimRemoteServer;
+    use drivers::stretch_link::{RemoteClient, RemoteMove};
+
+    fn poll(c: &mut RemoteClient, key: &str, want: f64) {
+        let t0 = Instant::now();
+        loop {
+            let s = c.request(None, true).unwrap();
+            if (s[key].as_f64().unwrap() - want).abs() < 1e-3 {
+                return;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "{key} never reached {want}: {s}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    #[test]
+    fn absolute_x_relative_delta_and_compact_status() {
+        let sim = SimRemoteServer::start().unwrap();
+        let mut c = RemoteClient::new(&sim.endpoint, Duration::from_millis(800));
+        let full = c.request(None, false).unwrap();
+        assert!(
+            full["end_of_arm"]["stretch_gripper"]["pos_pct"].is_number(),
+            "{full}"
+        );
+        let mv = |x: Option<f64>, dx: Option<f64>| RemoteMove {
+            x,
+            delta_x: dx,
+            z: Some(0.6),
+            ..Default::default()
+        };
+        // x is absolute here: twice 0.03 ends at 0.03
+        c.request(Some(&mv(Some(0.03), None)), true).unwrap();
+        c.request(Some(&mv(Some(0.03), None)), true).unwrap();
+        poll(&mut c, "x", 0.03);
+        poll(&mut c, "z", 0.6);
+        // delta_x is relative
+        c.request(Some(&mv(None, Some(0.02))), true).unwrap();
+        poll(&mut c, "x", 0.05);
+        let s = c.request(None, true).unwrap();
+        assert_eq!(s.as_object().unwrap().len(), 14);
+    }
+
+    #[test]
+    fn a_late_reply_times_out_and_the_next_call_recovers() {
+        let sim = SimRemoteServer::start().unwrap();
+        let mut c = RemoteClient::new(&sim.endpoint, Duration::from_millis(300));
+        c.request(None, true).unwrap();
+        *sim.reply_delay.lock().unwrap() = Duration::from_millis(1000);
+        let e = c.request(None, true).unwrap_err();
+        assert!(e.to_string().contains("no reply within"), "{e}");
+        *sim.reply_delay.lock().unwrap() = Duration::ZERO;
+        // the server is still busy with the late reply for a moment; then a fresh socket works
+        std::thread::sleep(Duration::from_millis(900));
+        let t0 = Instant::now();
+        loop {
+            match c.request(None, true) {
+                Ok(s) => {
+                    assert!(s["z"].is_number());
+                    break;
+                }
+                Err(e) => assert!(
+                    t0.elapsed() < Duration::from_secs(5),
+                    "never recovered: {e}"
+                ),
+            }
+        }
+        let bad = RemoteMove {
+            z: Some(f64::NAN),
+            ..Default::default()
+        };
+        assert!(
+            c.request(Some(&bad), true).is_err(),
+            "NaN is refused before sending"
+        );
+    }
+}

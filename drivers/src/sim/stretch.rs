@@ -258,3 +258,120 @@ impl Drop for SimStretchServer {
         }
     }
 }
+
+impl SimStretch {
+    /// Applies a `stretch_remote` move: `x` absolute (translate by x − base
+    /// x), `delta_x` only without `x`, `delta_rz` only without both.
+    pub fn apply_remote(&mut self, m: &crate::stretch_link::RemoteMove) {
+        match (m.x, m.delta_x, m.delta_rz) {
+            (Some(x), _, _) => self.base_x.target = x,
+            (None, Some(d), _) => self.base_x.target += d,
+            (None, None, Some(r)) => self.base_theta.target += r,
+            _ => {}
+        }
+        self.apply(&Command {
+            y: m.y,
+            z: m.z,
+            roll: m.roll,
+            pitch: m.pitch,
+            yaw: m.yaw,
+            gripper: m.gripper,
+            ..Command::default()
+        });
+    }
+
+    /// The 14-key compact status of the reply.
+    pub fn compact_status(&self) -> serde_json::Value {
+        let p = crate::stretch::PosDict::from_status(&self.status()).expect("the sim's own status");
+        let m: serde_json::Map<String, serde_json::Value> = p
+            .entries()
+            .iter()
+            .map(|(k, v)| (k.to_string(), json!(v)))
+            .collect();
+        serde_json::Value::Object(m)
+    }
+}
+
+/// The simulator as a `stretch_remote` REP server on 127.0.0.1 (free port);
+/// the joints advance in real time; `reply_delay` injects a slow reply.
+pub struct SimRemoteServer {
+    pub endpoint: String,
+    pub reply_delay: std::sync::Arc<std::sync::Mutex<std::time::Duration>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl SimRemoteServer {
+    pub fn start() -> Result<Self, crate::stretch_link::LinkError> {
+        use std::sync::atomic::Ordering;
+        use std::sync::{Arc, Mutex};
+        use zeromq::{Socket, SocketRecv, SocketSend};
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .expect("a tokio runtime");
+        let mut rep = {
+            let _in_rt = rt.enter();
+            zeromq::RepSocket::new()
+        };
+        let endpoint = rt
+            .block_on(rep.bind("tcp://127.0.0.1:0"))
+            .map_err(|e| crate::stretch_link::LinkError::Socket {
+                what: "bind",
+                endpoint: "tcp://127.0.0.1:0".into(),
+                msg: e.to_string(),
+            })?
+            .to_string();
+        let delay = Arc::new(Mutex::new(std::time::Duration::ZERO));
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (d, st) = (delay.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            rt.block_on(async move {
+                let mut robot = SimStretch::default();
+                let mut last = std::time::Instant::now();
+                while !st.load(Ordering::Relaxed) {
+                    let r = tokio::time::timeout(std::time::Duration::from_millis(20), rep.recv())
+                        .await;
+                    let now = std::time::Instant::now();
+                    robot.step(now.duration_since(last).as_secs_f64());
+                    last = now;
+                    let Ok(Ok(m)) = r else { continue };
+                    let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_vec()).collect();
+                    let req = crate::stretch::parse_python_json(&String::from_utf8_lossy(&bytes));
+                    let reply = match req {
+                        Ok(v) => {
+                            if let Some(mv) = v.get("move") {
+                                robot.apply_remote(&crate::stretch_link::RemoteMove::from_json(mv));
+                            }
+                            if v.get("compact_status").and_then(|c| c.as_bool()) == Some(true) {
+                                robot.compact_status()
+                            } else {
+                                robot.status()
+                            }
+                        }
+                        Err(e) => json!({"error": e.to_string()}),
+                    };
+                    let wait = *d.lock().unwrap_or_else(|e| e.into_inner());
+                    tokio::time::sleep(wait).await;
+                    let _ = rep.send(zeromq::ZmqMessage::from(reply.to_string())).await;
+                }
+            })
+        });
+        Ok(SimRemoteServer {
+            endpoint,
+            reply_delay: delay,
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+impl Drop for SimRemoteServer {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
