@@ -10,7 +10,12 @@ use drivers::stretch_link::{LinkError, PubSubClient};
 
 fn pair() -> (PubSubClient, SimStretchServer) {
     let mut c = PubSubClient::bind("tcp://127.0.0.1:0", Duration::from_millis(200)).unwrap();
-    let sim = SimStretchServer::start(c.cmd_endpoint(), Duration::from_millis(20)).unwrap();
+    let sim = SimStretchServer::start(
+        c.cmd_endpoint(),
+        "tcp://127.0.0.1:0",
+        Duration::from_millis(20),
+    )
+    .unwrap();
     c.connect_status(&sim.status_endpoint).unwrap();
     c.wait_status(Duration::from_secs(5)).unwrap();
     // the robot's command subscription settles before its status flows; give it a beat more
@@ -121,7 +126,7 @@ mod remote {
 
     #[test]
     fn absolute_x_relative_delta_and_compact_status() {
-        let sim = SimRemoteServer::start().unwrap();
+        let sim = SimRemoteServer::start("tcp://127.0.0.1:0").unwrap();
         let mut c = RemoteClient::new(&sim.endpoint, Duration::from_millis(800));
         let full = c.request(None, false).unwrap();
         assert!(
@@ -148,7 +153,7 @@ mod remote {
 
     #[test]
     fn a_late_reply_times_out_and_the_next_call_recovers() {
-        let sim = SimRemoteServer::start().unwrap();
+        let sim = SimRemoteServer::start("tcp://127.0.0.1:0").unwrap();
         let mut c = RemoteClient::new(&sim.endpoint, Duration::from_millis(300));
         c.request(None, true).unwrap();
         *sim.reply_delay.lock().unwrap() = Duration::from_millis(1000);

@@ -45,6 +45,33 @@ enum Device {
         #[arg(long)]
         seconds: Option<f64>,
     },
+    /// The Stretch robot, ViPER's PUB/SUB protocol: subscribes to the desktop's commands, publishes status at 50 Hz
+    Stretch {
+        /// the desktop's command publisher (ViPER: tcp://<desktop>:5556)
+        #[arg(long)]
+        cmd: String,
+        /// where to bind the status publisher (ViPER: port 5557)
+        #[arg(long, default_value = "tcp://127.0.0.1:5557")]
+        status: String,
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
+    /// The Stretch robot, stretch_remote's REQ/REP protocol
+    StretchRemote {
+        #[arg(long, default_value = "tcp://127.0.0.1:5556")]
+        bind: String,
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
+}
+
+fn run_for(seconds: Option<f64>) {
+    match seconds {
+        Some(s) => std::thread::sleep(Duration::from_secs_f64(s)),
+        None => loop {
+            std::thread::sleep(Duration::from_secs(3600));
+        },
+    }
 }
 
 #[derive(Subcommand)]
@@ -80,12 +107,35 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 drivers::sim::netft::SimConfig::constant(w),
             )?;
             println!("netft simulator on {}", sim.addr());
-            match seconds {
-                Some(s) => std::thread::sleep(Duration::from_secs_f64(s)),
-                None => loop {
-                    std::thread::sleep(Duration::from_secs(3600));
+            run_for(seconds);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Sim {
+            device:
+                Device::Stretch {
+                    cmd,
+                    status,
+                    seconds,
                 },
-            }
+        } => {
+            let sim = drivers::sim::stretch::SimStretchServer::start(
+                &cmd,
+                &status,
+                Duration::from_millis(20),
+            )?;
+            println!(
+                "stretch simulator: status on {}, commands from {cmd}",
+                sim.status_endpoint
+            );
+            run_for(seconds);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Sim {
+            device: Device::StretchRemote { bind, seconds },
+        } => {
+            let sim = drivers::sim::stretch::SimRemoteServer::start(&bind)?;
+            println!("stretch_remote simulator on {}", sim.endpoint);
+            run_for(seconds);
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Dataset {

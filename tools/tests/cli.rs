@@ -101,3 +101,31 @@ fn netft_simulator_as_a_program() {
     child.kill().ok();
     child.wait().ok();
 }
+
+#[test]
+fn sim_stretch_remote_answers_a_client() {
+    use std::io::BufRead;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tools"))
+        .args([
+            "sim",
+            "stretch-remote",
+            "--bind",
+            "tcp://127.0.0.1:0",
+            "--seconds",
+            "20",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let ep = line.trim().rsplit(' ').next().unwrap().to_string();
+    assert!(ep.starts_with("tcp://127.0.0.1:"), "{line}");
+    let mut c = drivers::stretch_link::RemoteClient::new(&ep, Duration::from_secs(2));
+    let s = c.request(None, true).unwrap();
+    assert!(s["gripper"].is_number(), "{s}");
+    let _ = child.kill();
+    let _ = child.wait();
+}

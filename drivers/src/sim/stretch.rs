@@ -152,8 +152,10 @@ pub struct SimStretchServer {
 }
 
 impl SimStretchServer {
+    /// `status_bind`: `tcp://127.0.0.1:0` for a free port.
     pub fn start(
         cmd_endpoint: &str,
+        status_bind: &str,
         period: std::time::Duration,
     ) -> Result<Self, crate::stretch_link::LinkError> {
         use std::sync::atomic::Ordering;
@@ -181,9 +183,9 @@ impl SimStretchServer {
                 sub.subscribe("")
                     .await
                     .map_err(|e| err("subscribe", cmd_endpoint, e))?;
-                publ.bind("tcp://127.0.0.1:0")
+                publ.bind(status_bind)
                     .await
-                    .map_err(|e| err("bind", "tcp://127.0.0.1:0", e))
+                    .map_err(|e| err("bind", status_bind, e))
             })?
             .to_string();
         let robot = Arc::new(Mutex::new(SimStretch::default()));
@@ -302,7 +304,8 @@ pub struct SimRemoteServer {
 }
 
 impl SimRemoteServer {
-    pub fn start() -> Result<Self, crate::stretch_link::LinkError> {
+    /// `bind`: `tcp://127.0.0.1:0` for a free port.
+    pub fn start(bind: &str) -> Result<Self, crate::stretch_link::LinkError> {
         use std::sync::atomic::Ordering;
         use std::sync::{Arc, Mutex};
         use zeromq::{Socket, SocketRecv, SocketSend};
@@ -316,10 +319,10 @@ impl SimRemoteServer {
             zeromq::RepSocket::new()
         };
         let endpoint = rt
-            .block_on(rep.bind("tcp://127.0.0.1:0"))
+            .block_on(rep.bind(bind))
             .map_err(|e| crate::stretch_link::LinkError::Socket {
                 what: "bind",
-                endpoint: "tcp://127.0.0.1:0".into(),
+                endpoint: bind.into(),
                 msg: e.to_string(),
             })?
             .to_string();
