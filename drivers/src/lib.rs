@@ -13,5 +13,6 @@ pub mod npy;
 pub mod pressure;
 pub mod recording;
 pub mod sim;
+pub mod source;
 pub mod stretch;
 pub mod stretch_link;

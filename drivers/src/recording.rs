@@ -384,7 +384,9 @@ pub fn pair_samples(roots: &[PathBuf]) -> Result<Vec<SamplePaths>, RecordingErro
             .join(", ");
         return Err(RecordingError::Layout {
             root,
-            msg: format!("modalities have different file counts: {counts:?}"),
+            msg: format!(
+                "modalities have different file counts: {counts:?} (an interrupted recording? `tools dataset repair` trims the frame in flight)"
+            ),
         });
     }
     let n = counts.first().map_or(0, |c| c.1);
@@ -470,4 +472,64 @@ pub fn load_sensel(path: &Path) -> Result<Array, RecordingError> {
 /// Parses raw `.npy` bytes (re-exported for tools).
 pub fn npy_from_bytes(b: &[u8]) -> Result<Array, String> {
     parse_npy(b)
+}
+
+/// Trims what a killed [`RecordingWriter`] can leave in one recording
+/// folder: temp files of interrupted writes, and the files of the frame in
+/// flight (written before its camera image, which comes last). Returns the
+/// files removed; an error if the folder is short of something else.
+pub fn repair(dir: &Path) -> Result<Vec<PathBuf>, RecordingError> {
+    let mut removed = Vec::new();
+    let mut lists: BTreeMap<&str, Vec<(u64, PathBuf)>> = BTreeMap::new();
+    for m in MODALITIES {
+        let d = dir.join(m);
+        let mut l = Vec::new();
+        for e in std::fs::read_dir(&d).map_err(|e| ferr(&d, e))? {
+            let p = e.map_err(|e| ferr(&d, e))?.path();
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
+            if name.starts_with('.') {
+                std::fs::remove_file(&p).map_err(|e| ferr(&p, e))?;
+                removed.push(p);
+                continue;
+            }
+            let stem = p
+                .file_stem()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_default();
+            let key =
+                parse_stamp(&stem).ok_or_else(|| ferr(&p, "file name is not a time stamp"))?;
+            l.push((key, p));
+        }
+        l.sort();
+        lists.insert(m, l);
+    }
+    let frames = lists["cam"].len();
+    for (m, l) in &lists {
+        if l.len() < frames {
+            return Err(RecordingError::Layout {
+                root: dir.display().to_string(),
+                msg: format!(
+                    "{m} has {} files for {frames} camera frames: not an interrupted write",
+                    l.len()
+                ),
+            });
+        }
+        if l.len() > frames + 1 {
+            return Err(RecordingError::Layout {
+                root: dir.display().to_string(),
+                msg: format!(
+                    "{m} has {} files for {frames} camera frames: more than one frame in flight",
+                    l.len()
+                ),
+            });
+        }
+        for (_, p) in &l[frames..] {
+            std::fs::remove_file(p).map_err(|e| ferr(p, e))?;
+            removed.push(p.clone());
+        }
+    }
+    Ok(removed)
 }

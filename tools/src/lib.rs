@@ -1,3 +1,4 @@
 //! `tools`: command-line tools around the drivers.
 
 pub mod dataset;
+pub mod record;

@@ -24,6 +24,34 @@ enum Cmd {
         #[command(subcommand)]
         device: Device,
     },
+    /// Record camera, F/T, robot state and Sensel into the reference's layout
+    Record {
+        /// stage folder (e.g. data/weak_train); the recording is <out>/<folder>_<k>
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "rec")]
+        folder: String,
+        /// `synthetic` or a folder of images to replay
+        #[arg(long, default_value = "synthetic")]
+        camera: String,
+        /// the Net F/T box (host:port)
+        #[arg(long)]
+        netft: String,
+        /// the robot's status publisher (ViPER: tcp://<robot>:5557); none: no robot state
+        #[arg(long)]
+        robot: Option<String>,
+        /// where to bind the command publisher the robot subscribes to
+        #[arg(long, default_value = "tcp://127.0.0.1:0")]
+        robot_cmd_bind: String,
+        /// a recording's sensel/ folder to replay; none: zero frames (no pad)
+        #[arg(long)]
+        sensel: Option<PathBuf>,
+        /// frames to record (0: until stopped)
+        #[arg(long, default_value_t = 0)]
+        frames: u64,
+        #[arg(long, default_value_t = 25.0)]
+        rate: f64,
+    },
     /// Datasets in the reference's recording layout
     Dataset {
         #[command(subcommand)]
@@ -78,6 +106,8 @@ fn run_for(seconds: Option<f64>) {
 enum DatasetCmd {
     /// Check counts, names, dtypes, shapes and offsets as the loader will read them
     Check { roots: Vec<PathBuf> },
+    /// Trim what an interrupted recording left (temp files, the frame in flight)
+    Repair { recordings: Vec<PathBuf> },
 }
 
 fn main() -> ExitCode {
@@ -136,6 +166,73 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let sim = drivers::sim::stretch::SimRemoteServer::start(&bind)?;
             println!("stretch_remote simulator on {}", sim.endpoint);
             run_for(seconds);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Record {
+            out,
+            folder,
+            camera,
+            netft,
+            robot,
+            robot_cmd_bind,
+            sensel,
+            frames,
+            rate,
+        } => {
+            let mut cam: Box<dyn drivers::source::CameraSource> = if camera == "synthetic" {
+                Box::new(drivers::source::SyntheticCamera::new(640, 480))
+            } else {
+                Box::new(drivers::source::ReplayCamera::open(camera.as_ref(), true)?)
+            };
+            let mut ft = drivers::netft::NetFtClient::connect(netft.as_str())
+                .map_err(|e| anyhow::anyhow!("Net F/T at {netft}: {e}"))?;
+            let mut pad: Box<dyn drivers::source::SenselSource> = match &sensel {
+                Some(d) => Box::new(drivers::source::ReplaySensel::open(d)?),
+                None => Box::new(drivers::source::NoSensel),
+            };
+            let link = match &robot {
+                Some(ep) => {
+                    let mut c = drivers::stretch_link::PubSubClient::bind(
+                        &robot_cmd_bind,
+                        Duration::from_millis(200),
+                    )?;
+                    c.connect_status(ep)?;
+                    c.wait_status(Duration::from_secs(5))
+                        .map_err(|e| anyhow::anyhow!("robot at {ep}: {e}"))?;
+                    Some(c)
+                }
+                None => None,
+            };
+            let status = || -> anyhow::Result<drivers::stretch::PosDict> {
+                Ok(link.as_ref().expect("only called with a robot").status()?)
+            };
+            let bar = if frames > 0 {
+                indicatif::ProgressBar::new(frames)
+            } else {
+                indicatif::ProgressBar::new_spinner()
+            };
+            let mut rec = tools::record::Recorder {
+                camera: cam.as_mut(),
+                ft: &mut ft,
+                robot: link
+                    .as_ref()
+                    .map(|_| &status as &dyn Fn() -> anyhow::Result<_>),
+                sensel: pad.as_mut(),
+            };
+            let dir = tools::record::record(&mut rec, &out, &folder, frames, rate, &|k| {
+                bar.set_position(k)
+            })?;
+            bar.finish_and_clear();
+            println!("recorded {}", dir.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Dataset {
+            cmd: DatasetCmd::Repair { recordings },
+        } => {
+            for r in &recordings {
+                let removed = drivers::recording::repair(r)?;
+                println!("{}: removed {} files", r.display(), removed.len());
+            }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Dataset {

@@ -1,0 +1,181 @@
+//! Frame sources for capture: cameras (a replayed folder of images, a
+//! synthetic pattern) and Sensel frames (replayed recordings, or none). Live
+//! V4L2 capture and the Sensel device library are not built in (no device or
+//! vendor library on these machines); they would implement the same traits.
+
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    #[error("{path}: {msg}")]
+    File { path: String, msg: String },
+    #[error("{0}: no more frames")]
+    Exhausted(String),
+}
+
+fn ferr(p: &Path, msg: impl std::fmt::Display) -> SourceError {
+    SourceError::File {
+        path: p.display().to_string(),
+        msg: msg.to_string(),
+    }
+}
+
+/// Wall-clock milliseconds (the recording layout's time stamps).
+pub fn now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+/// One camera frame, interleaved BGR as OpenCV delivers it.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub bgr: Vec<u8>,
+    pub width: u32,
+    pub height: u32,
+    pub t_ms: u64,
+}
+
+pub trait CameraSource: Send {
+    fn grab(&mut self) -> Result<Frame, SourceError>;
+}
+
+/// Replays the images of a folder (sorted by name), once or in a loop.
+pub struct ReplayCamera {
+    files: Vec<PathBuf>,
+    next: usize,
+    pub looping: bool,
+    dir: PathBuf,
+}
+
+impl ReplayCamera {
+    pub fn open(dir: &Path, looping: bool) -> Result<Self, SourceError> {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| ferr(dir, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension()
+                    .map(|e| e.to_string_lossy().to_ascii_lowercase())
+                    .is_some_and(|e| e == "jpg" || e == "jpeg" || e == "png")
+            })
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(ferr(dir, "holds no .jpg or .png images"));
+        }
+        Ok(ReplayCamera {
+            files,
+            next: 0,
+            looping,
+            dir: dir.to_path_buf(),
+        })
+    }
+}
+
+impl CameraSource for ReplayCamera {
+    fn grab(&mut self) -> Result<Frame, SourceError> {
+        if self.next >= self.files.len() {
+            if !self.looping {
+                return Err(SourceError::Exhausted(self.dir.display().to_string()));
+            }
+            self.next = 0;
+        }
+        let p = &self.files[self.next];
+        self.next += 1;
+        let img = image::open(p).map_err(|e| ferr(p, e))?.to_rgb8();
+        let (width, height) = img.dimensions();
+        let mut bgr = img.into_raw();
+        bgr.chunks_exact_mut(3).for_each(|px| px.swap(0, 2));
+        Ok(Frame {
+            bgr,
+            width,
+            height,
+            t_ms: now_ms(),
+        })
+    }
+}
+
+/// A moving test pattern (bars that shift every frame), for running the
+/// capture chain without a camera.
+pub struct SyntheticCamera {
+    pub width: u32,
+    pub height: u32,
+    n: u32,
+}
+
+impl SyntheticCamera {
+    pub fn new(width: u32, height: u32) -> Self {
+        SyntheticCamera {
+            width,
+            height,
+            n: 0,
+        }
+    }
+}
+
+impl CameraSource for SyntheticCamera {
+    fn grab(&mut self) -> Result<Frame, SourceError> {
+        let (w, h, n) = (self.width, self.height, self.n);
+        self.n += 1;
+        let mut bgr = Vec::with_capacity((w * h * 3) as usize);
+        for y in 0..h {
+            for x in 0..w {
+                let band = ((x + 4 * n) / 16) % 2 == 0;
+                let v = if band { 200 } else { 60 };
+                bgr.extend_from_slice(&[v, (y * 255 / h.max(1)) as u8, 255 - v]);
+            }
+        }
+        Ok(Frame {
+            bgr,
+            width: w,
+            height: h,
+            t_ms: now_ms(),
+        })
+    }
+}
+
+/// Sensel frames: 105 x 185 counts.
+pub trait SenselSource: Send {
+    fn frame(&mut self) -> Result<Vec<f64>, SourceError>;
+}
+
+/// No pad in the scene (weakly labelled data): zero frames.
+pub struct NoSensel;
+
+impl SenselSource for NoSensel {
+    fn frame(&mut self) -> Result<Vec<f64>, SourceError> {
+        Ok(vec![0.0; 105 * 185])
+    }
+}
+
+/// Replays the `sensel/*.npy` frames of a recording, in a loop.
+pub struct ReplaySensel {
+    files: Vec<PathBuf>,
+    next: usize,
+}
+
+impl ReplaySensel {
+    pub fn open(dir: &Path) -> Result<Self, SourceError> {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| ferr(dir, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "npy"))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(ferr(dir, "holds no .npy Sensel frames"));
+        }
+        Ok(ReplaySensel { files, next: 0 })
+    }
+}
+
+impl SenselSource for ReplaySensel {
+    fn frame(&mut self) -> Result<Vec<f64>, SourceError> {
+        let p = &self.files[self.next % self.files.len()];
+        self.next += 1;
+        let a = crate::recording::load_sensel(p).map_err(|e| ferr(p, e))?;
+        Ok(a.data)
+    }
+}

@@ -1,0 +1,85 @@
+//! `tools record`: synchronised capture of camera, F/T, robot state and
+//! Sensel into the reference's recording layout (drivers.md §6). The F/T
+//! offset (`ft_calibration.npy`) is the first reading; every file is
+//! written atomically, the camera image last, so a killed run leaves
+//! complete frames plus at most the one in flight, which
+//! [`drivers::recording::repair`] trims.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use drivers::netft::ForceTorqueSensor;
+use drivers::recording::{FrameRecord, RecordingWriter};
+use drivers::source::{CameraSource, SenselSource, now_ms};
+use drivers::stretch::PosDict;
+
+pub struct Recorder<'a> {
+    pub camera: &'a mut dyn CameraSource,
+    pub ft: &'a mut dyn ForceTorqueSensor,
+    /// the robot's newest fresh status, or `None` without a robot
+    pub robot: Option<&'a dyn Fn() -> Result<PosDict>>,
+    pub sensel: &'a mut dyn SenselSource,
+}
+
+/// Records `frames` frames (0: until the process is stopped) at most at
+/// `rate_hz` into `<stage_dir>/<folder>_<k>`; returns the folder.
+pub fn record(
+    r: &mut Recorder,
+    stage_dir: &Path,
+    folder: &str,
+    frames: u64,
+    rate_hz: f64,
+    progress: &dyn Fn(u64),
+) -> Result<PathBuf> {
+    let first = r.ft.read().context("first F/T reading (the offset)")?;
+    let offset = first.wrench.map(|v| v as f32);
+    let mut w = RecordingWriter::create(stage_dir, folder, offset)?;
+    let period = Duration::from_secs_f64(1.0 / rate_hz.max(1e-3));
+    let mut k = 0u64;
+    while frames == 0 || k < frames {
+        let t0 = Instant::now();
+        let img = r.camera.grab()?;
+        let ft = r.ft.read().context("F/T reading")?;
+        let t_ft = ft
+            .t_wall
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_millis() as u64)
+            .unwrap_or_else(|_| now_ms());
+        let state = match r.robot {
+            None => Some(None),
+            Some(f) => {
+                let p = f().context("robot status")?;
+                let m: BTreeMap<String, f64> = p
+                    .entries()
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), *v))
+                    .collect();
+                Some(Some(m))
+            }
+        };
+        let sensel = r.sensel.frame()?;
+        let t_sensel = now_ms();
+        w.write(&FrameRecord {
+            bgr: &img.bgr,
+            width: img.width,
+            height: img.height,
+            t_cam_ms: img.t_ms,
+            ft: ft.wrench.map(|v| v as f32),
+            t_ft_ms: t_ft,
+            state,
+            sensel: &sensel,
+            t_sensel_ms: t_sensel,
+            // board detection needs the `opencv` feature: no pose saved
+            cam_params: None,
+            t_cam_params_ms: now_ms(),
+        })?;
+        k += 1;
+        progress(k);
+        if let Some(rest) = period.checked_sub(t0.elapsed()) {
+            std::thread::sleep(rest);
+        }
+    }
+    Ok(w.dir)
+}

@@ -1,0 +1,157 @@
+//! `tools record` against the simulators: the layout the loader reads, with
+//! robot state and offset; a kill -9 mid-run leaves complete frames, and
+//! `tools dataset repair` trims the frame in flight.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use drivers::recording::{load_ft, load_state, pair_samples};
+use drivers::sim::netft::{SimConfig, SimNetFt};
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("tools-rec-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn records_against_the_simulators() {
+    let ftsim = SimNetFt::start_on(
+        "127.0.0.1:0".parse().unwrap(),
+        SimConfig::constant([1.0, -2.0, 3.0, 0.1, 0.2, 0.3]),
+    )
+    .unwrap();
+    let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
+    let mut link =
+        drivers::stretch_link::PubSubClient::bind("tcp://127.0.0.1:0", Duration::from_millis(200))
+            .unwrap();
+    let robot = drivers::sim::stretch::SimStretchServer::start(
+        link.cmd_endpoint(),
+        "tcp://127.0.0.1:0",
+        Duration::from_millis(20),
+    )
+    .unwrap();
+    link.connect_status(&robot.status_endpoint).unwrap();
+    link.wait_status(Duration::from_secs(5)).unwrap();
+    let status = || -> anyhow::Result<drivers::stretch::PosDict> { Ok(link.status()?) };
+    let mut cam = drivers::source::SyntheticCamera::new(64, 48);
+    let mut pad = drivers::source::NoSensel;
+    let mut rec = tools::record::Recorder {
+        camera: &mut cam,
+        ft: &mut ft,
+        robot: Some(&status),
+        sensel: &mut pad,
+    };
+    let out = tmp("lib");
+    let dir = tools::record::record(&mut rec, &out, "seq", 6, 100.0, &|_| {}).unwrap();
+    assert_eq!(dir, out.join("seq_0"));
+    let s = pair_samples(std::slice::from_ref(&out)).unwrap();
+    assert_eq!(s.len(), 6);
+    for p in &s {
+        // the offset is the first reading: a constant wrench reads as zero
+        let f = load_ft(&p.ft).unwrap();
+        assert!(f.iter().all(|v| v.abs() < 1e-5), "{f:?}");
+        let st = load_state(&p.state).unwrap();
+        assert_eq!(st[13], 55.0, "gripper position from the robot: {st:?}");
+        assert!((st[8] - 0.75).abs() < 1e-9, "lift: {st:?}");
+    }
+}
+
+fn count(d: &Path) -> usize {
+    // finished images only (not the temp file of one being written)
+    std::fs::read_dir(d)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+                .count()
+        })
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_killed_recording_is_readable_after_repair() {
+    let ftsim = SimNetFt::start_on(
+        "127.0.0.1:0".parse().unwrap(),
+        SimConfig::constant([0.0, 0.0, 5.0, 0.0, 0.0, 0.0]),
+    )
+    .unwrap();
+    let out = tmp("kill");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tools"))
+        .args([
+            "record",
+            "--out",
+            out.to_str().unwrap(),
+            "--folder",
+            "k",
+            "--netft",
+            &ftsim.addr().to_string(),
+            "--rate",
+            "200",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let cam = out.join("k_0").join("cam");
+    let t0 = Instant::now();
+    while count(&cam) < 8 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "recording did not start"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let rec = out.join("k_0");
+    let o = Command::new(env!("CARGO_BIN_EXE_tools"))
+        .args(["dataset", "repair", rec.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = pair_samples(std::slice::from_ref(&out)).unwrap();
+    assert!(s.len() >= 8);
+    let o = Command::new(env!("CARGO_BIN_EXE_tools"))
+        .args(["dataset", "check", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+}
+
+#[test]
+fn repair_trims_the_frame_in_flight_only() {
+    let ftsim = SimNetFt::start_on(
+        "127.0.0.1:0".parse().unwrap(),
+        SimConfig::constant([0.0; 6]),
+    )
+    .unwrap();
+    let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
+    let mut cam = drivers::source::SyntheticCamera::new(32, 24);
+    let mut pad = drivers::source::NoSensel;
+    let mut rec = tools::record::Recorder {
+        camera: &mut cam,
+        ft: &mut ft,
+        robot: None,
+        sensel: &mut pad,
+    };
+    let out = tmp("trim");
+    let dir = tools::record::record(&mut rec, &out, "t", 3, 1000.0, &|_| {}).unwrap();
+    // what a kill between the F/T file and the image leaves
+    std::fs::write(
+        dir.join("ft/9999999999_999.npy"),
+        drivers::recording::npy_f32(&[0.0; 6], &[6]),
+    )
+    .unwrap();
+    std::fs::write(dir.join("state/9999999999_999.txt"), "null").unwrap();
+    std::fs::write(dir.join("cam/.9999999999_999.jpg.tmp42"), b"half").unwrap();
+    let e = pair_samples(std::slice::from_ref(&out)).unwrap_err();
+    assert!(e.to_string().contains("tools dataset repair"), "{e}");
+    let removed = drivers::recording::repair(&dir).unwrap();
+    assert_eq!(removed.len(), 3, "{removed:?}");
+    assert_eq!(pair_samples(std::slice::from_ref(&out)).unwrap().len(), 3);
+    // a folder missing a whole modality file is not "in flight": refused
+    let s = pair_samples(std::slice::from_ref(&out)).unwrap();
+    std::fs::remove_file(&s[0].sensel).unwrap();
+    assert!(drivers::recording::repair(&dir).is_err());
+}
