@@ -8,6 +8,7 @@
 
 pub mod board;
 pub mod camera;
+pub mod grasp;
 pub mod netft;
 pub mod npy;
 pub mod pressure;
