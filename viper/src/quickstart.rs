@@ -77,7 +77,8 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         learning_rate_initial: q.learning_rate,
         num_epochs: q.epochs,
         train_iters_per_epoch: q.samples_per_epoch,
-        lr_milestones: vec![q.epochs.saturating_sub(1).max(1)],
+        // contacts start to appear after ~200 steps: no decay in so short a run
+        lr_milestones: vec![],
         val_samples: Some(32),
         // short from-scratch runs: no channel dropout before the segmentation
         // head and no colour jitter, which the reference's 30 epochs afford
@@ -124,7 +125,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         "`viper quickstart`: the full ViPER network (SE-ResNeXt-50 FPN, F/T and domain heads, \
          randomly initialised) trained on built-in synthetic data — lab domain with pressure labels, \
          wild domain with F/T labels only — at {0}x{0} for {1} epochs of {2} fully labelled samples \
-         (batch {3}+{3}; Adam at {4:e}, no decoder dropout and no colour jitter, where the reference's 30-epoch run from an ImageNet encoder uses 1e-3, 0.2 and jitter), then evaluated on the wild-domain test set, whose pressure labels were \
+         (batch {3}+{3}; Adam at a constant {4:e}, no decoder dropout and no colour jitter, where the reference's 30-epoch run from an ImageNet encoder uses 1e-3, 0.2 and jitter), then evaluated on the wild-domain test set, whose pressure labels were \
          never used in training. A short run: the point is that it learns (compare the zero guesser), \
          not the paper's accuracy.",
         q.image_size, q.epochs, q.samples_per_epoch, q.batch_size, q.learning_rate
