@@ -68,6 +68,9 @@ pub struct Config {
     pub validate: bool,
     /// cap on validation images per set (all when absent)
     pub val_samples: Option<usize>,
+    /// epoch checkpoints to keep (0: all, as the reference); each holds the
+    /// weights and Adam's moments (~460 MB)
+    pub keep_checkpoints: usize,
     pub seed: u64,
 }
 
@@ -102,6 +105,7 @@ impl Default for Config {
             jitter: Jitter::reference(),
             validate: true,
             val_samples: None,
+            keep_checkpoints: 0,
             seed: 0,
         }
     }

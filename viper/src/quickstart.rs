@@ -13,7 +13,7 @@ use crate::eval::{EvalOptions, EvalSet};
 use crate::synth::{self, SynthOptions};
 use crate::train::{TrainOptions, train};
 
-/// The knobs (defaults: about seven minutes on 2 cores).
+/// The knobs (defaults: about eight minutes on 2 cores).
 #[derive(Clone, Debug)]
 pub struct QuickOptions {
     pub out: PathBuf,
@@ -80,6 +80,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         // contacts start to appear after ~200 steps: no decay in so short a run
         lr_milestones: vec![],
         val_samples: Some(32),
+        keep_checkpoints: 1,
         // short from-scratch runs: no channel dropout before the segmentation
         // head and no colour jitter, which the reference's 30 epochs afford
         decoder_dropout: 0.0,

@@ -373,6 +373,16 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
             &extra,
             meta,
         )?;
+        if cfg.keep_checkpoints > 0 {
+            // the new one is whole on disk before older ones go
+            for e in 0..(epoch + 1).saturating_sub(cfg.keep_checkpoints) {
+                let p = checkpoint_path(out, e);
+                if p.exists() {
+                    std::fs::remove_file(&p)
+                        .with_context(|| format!("{}: cannot remove", p.display()))?;
+                }
+            }
+        }
     }
     let meta: HashMap<String, String> = [("image_size".to_string(), cfg.image_size.to_string())]
         .into_iter()

@@ -34,7 +34,7 @@ fn fails(o: &Output) -> String {
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("viper-cmd-{}", std::process::id()));
+    let d = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("viper-cmd");
     std::fs::create_dir_all(&d).unwrap();
     let p = d.join(name);
     let _ = std::fs::remove_dir_all(&p);
@@ -523,6 +523,11 @@ fn quickstart_runs_end_to_end_small() {
     ]));
     assert!(o.contains("zero guesser"), "{o}");
     let md = std::fs::read_to_string(out.join("run/report.md")).unwrap();
+    // the quickstart keeps only its newest checkpoint
+    let cks: Vec<_> = std::fs::read_dir(out.join("run/checkpoints"))
+        .unwrap()
+        .collect();
+    assert_eq!(cks.len(), 1);
     assert!(
         md.contains("## wild_test") && md.contains("training_curves.png"),
         "{md}"

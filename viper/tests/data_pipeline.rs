@@ -24,7 +24,7 @@ fn tiny() -> SynthOptions {
 }
 
 fn root_for(tag: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("viper-data-{}-{tag}", std::process::id()))
+    std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("viper-data-{tag}"))
 }
 
 /// One generated set shared by the tests of this file.

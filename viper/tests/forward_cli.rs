@@ -8,7 +8,7 @@ use std::process::Command;
 use nn::safetensors_io::{self, StoreAs};
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("viper-cli-{}", std::process::id()));
+    let d = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("viper-cli");
     std::fs::create_dir_all(&d).unwrap();
     d.join(name)
 }
