@@ -4,8 +4,6 @@
 
 use std::collections::BTreeMap;
 
-use rayon::prelude::*;
-
 use tensor::{Float, Tensor, no_grad};
 
 use crate::error::{Error, Result};
@@ -77,64 +75,51 @@ impl Adam {
         let t = self.step as i32;
         let (bc1, bc2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
         let eps = self.eps;
-        // parameters are independent: update them in parallel
-        let updates: Vec<Option<(Tensor, Tensor, Tensor)>> = self
-            .params
-            .par_iter()
-            .enumerate()
-            .map(|(i, (_, p))| {
-                let g = p.grad()?;
-                let Group {
-                    lr,
-                    weight_decay: wd,
-                } = self.groups[self.group_of[i]].clone();
-                let zeros = || p.zeros_like();
-                let m = self.exp_avg[i].clone().unwrap_or_else(zeros);
-                let v = self.exp_avg_sq[i].clone().unwrap_or_else(zeros);
-                Some(tensor::with_dtype!(p.dtype(), T, {
-                    let (ps, gs, ms, vs) = (
-                        p.contig::<T>(),
-                        g.contig::<T>(),
-                        m.contig::<T>(),
-                        v.contig::<T>(),
-                    );
-                    let n = ps.len();
-                    let (mut op, mut om, mut ov) = (
-                        Vec::with_capacity(n),
-                        Vec::with_capacity(n),
-                        Vec::with_capacity(n),
-                    );
-                    let (b1t, b2t, wdt) = (T::from_f64(b1), T::from_f64(b2), T::from_f64(wd));
-                    let (one_b1, one_b2) = (T::from_f64(1.0 - b1), T::from_f64(1.0 - b2));
-                    let (step, sbc2, epst) = (
-                        T::from_f64(lr / bc1),
-                        T::from_f64(1.0 / bc2.sqrt()),
-                        T::from_f64(eps),
-                    );
-                    for k in 0..n {
-                        // PyTorch: g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
-                        // p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
-                        let gk = gs[k] + wdt * ps[k];
-                        let mk = b1t * ms[k] + one_b1 * gk;
-                        let vk = b2t * vs[k] + one_b2 * gk * gk;
-                        op.push(ps[k] - step * mk / (vk.sqrt() * sbc2 + epst));
-                        om.push(mk);
-                        ov.push(vk);
-                    }
-                    (
-                        Tensor::from_vec(op, p.shape()),
-                        Tensor::from_vec(om, p.shape()),
-                        Tensor::from_vec(ov, p.shape()),
-                    )
-                }))
-            })
-            .collect();
-        for (i, u) in updates.into_iter().enumerate() {
-            if let Some((np, nm, nv)) = u {
-                self.params[i].1.set_data(&np);
-                self.exp_avg[i] = Some(nm);
-                self.exp_avg_sq[i] = Some(nv);
-            }
+        for (i, (_, p)) in self.params.iter().enumerate() {
+            let Some(g) = p.grad() else { continue };
+            let Group {
+                lr,
+                weight_decay: wd,
+            } = self.groups[self.group_of[i]].clone();
+            let zeros = || p.zeros_like();
+            let m = self.exp_avg[i].clone().unwrap_or_else(zeros);
+            let v = self.exp_avg_sq[i].clone().unwrap_or_else(zeros);
+            let (np, nm, nv) = tensor::with_dtype!(p.dtype(), T, {
+                let (ps, gs, ms, vs) = (
+                    p.to_vec::<T>(),
+                    g.to_vec::<T>(),
+                    m.to_vec::<T>(),
+                    v.to_vec::<T>(),
+                );
+                let n = ps.len();
+                let (mut op, mut om, mut ov) =
+                    (vec![T::ZERO; n], vec![T::ZERO; n], vec![T::ZERO; n]);
+                let (b1t, b2t, wdt) = (T::from_f64(b1), T::from_f64(b2), T::from_f64(wd));
+                let (one_b1, one_b2) = (T::from_f64(1.0 - b1), T::from_f64(1.0 - b2));
+                let (step, sbc2, epst) = (
+                    T::from_f64(lr / bc1),
+                    T::from_f64(1.0 / bc2.sqrt()),
+                    T::from_f64(eps),
+                );
+                for k in 0..n {
+                    // PyTorch: g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
+                    // p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
+                    let gk = gs[k] + wdt * ps[k];
+                    let mk = b1t * ms[k] + one_b1 * gk;
+                    let vk = b2t * vs[k] + one_b2 * gk * gk;
+                    op[k] = ps[k] - step * mk / (vk.sqrt() * sbc2 + epst);
+                    om[k] = mk;
+                    ov[k] = vk;
+                }
+                (
+                    Tensor::from_vec(op, p.shape()),
+                    Tensor::from_vec(om, p.shape()),
+                    Tensor::from_vec(ov, p.shape()),
+                )
+            });
+            p.set_data(&np);
+            self.exp_avg[i] = Some(nm);
+            self.exp_avg_sq[i] = Some(nv);
         }
     }
     /// The optimizer state as named tensors (`<param>.exp_avg`, `.exp_avg_sq`, `step`).
