@@ -130,10 +130,8 @@ impl PubSubClient {
                     let mut s = shared.lock().unwrap_or_else(|e| e.into_inner());
                     match r {
                         Ok(msg) => {
-                            let bytes: Vec<u8> = msg.iter().flat_map(|f| f.to_vec()).collect();
-                            let parsed = std::str::from_utf8(&bytes)
-                                .map_err(|e| StretchError::Json(e.to_string()))
-                                .and_then(parse_python_json)
+                            let parsed = message_text(&msg)
+                                .and_then(|t| parse_python_json(&t))
                                 .and_then(|v| PosDict::from_status(&v));
                             match parsed {
                                 Ok(p) => {
@@ -204,6 +202,12 @@ impl Drop for PubSubClient {
             let _ = t.join();
         }
     }
+}
+
+/// A message's frames joined as UTF-8 text (the JSON of either protocol).
+pub fn message_text(m: &ZmqMessage) -> Result<String, StretchError> {
+    let bytes: Vec<u8> = m.iter().flat_map(|f| f.to_vec()).collect();
+    String::from_utf8(bytes).map_err(|e| StretchError::Json(e.to_string()))
 }
 
 /// JSON as Python's `json.dumps(d, indent=4)` lays it out.
@@ -330,11 +334,7 @@ impl RemoteClient {
             }
         });
         match r {
-            Ok(m) => {
-                let bytes: Vec<u8> = m.iter().flat_map(|f| f.to_vec()).collect();
-                let text = String::from_utf8_lossy(&bytes);
-                Ok(parse_python_json(&text)?)
-            }
+            Ok(m) => Ok(parse_python_json(&message_text(&m)?)?),
             Err(e) => {
                 // lazy pirate: a new socket next time
                 if let Some(s) = self.sock.take() {

@@ -9,7 +9,6 @@ use std::time::{Duration, Instant};
 use drivers::grasp::{Estimate, Estimator, GraspConfig, GraspController, State, Stop};
 use drivers::pressure::{BIN_VALUES_KPA, bin_of};
 use drivers::sim::stretch::{SimStretch, SimStretchServer};
-use drivers::stretch::Command;
 use drivers::stretch_link::PubSubClient;
 
 const W: usize = 112;
@@ -207,5 +206,4 @@ fn stops_on_over_force_stale_status_and_lost_sensor() {
     let e = g.step(&mut c, &mut world, (56.0, 70.0)).unwrap_err();
     assert!(e.to_string().contains("motion blocked"), "{e}");
     assert_eq!(g.log.len(), n);
-    let _ = Command::default();
 }

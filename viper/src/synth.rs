@@ -240,7 +240,7 @@ impl Scene {
         let beta = u(rng, 25f64, 40.0).to_radians();
         let yaw = u(rng, -8f64, 8.0).to_radians();
         let e1 = [yaw.cos(), 0.0, yaw.sin()];
-        let e2 = [-yaw.sin() * beta.sin() * 0.0, beta.sin(), -beta.cos()];
+        let e2 = [0.0, beta.sin(), -beta.cos()];
         let e2 = sub(e2, scale(e1, dot(e1, e2)));
         let e2 = scale(e2, 1.0 / dot(e2, e2).sqrt());
         let mut n = cross(e1, e2);
@@ -483,7 +483,7 @@ impl Scene {
         let mut sensel = vec![0.0; rows * cols];
         let mut wrench = [0.0; 6];
         let origin = [0.0, 0.0, 0.05];
-        for (ci, c) in contacts.iter().enumerate() {
+        for c in &contacts {
             let mut normal = 0.0;
             let (mut mx, mut my, mut mw) = (0.0, 0.0, 0.0);
             for r in 0..rows {
@@ -503,7 +503,6 @@ impl Scene {
             if mw == 0.0 {
                 continue; // the patch fell outside the pad
             }
-            let _ = ci;
             let p = PIXEL_PITCH_M;
             let point = add(
                 self.o,

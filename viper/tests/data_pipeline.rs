@@ -65,25 +65,10 @@ fn layout_pairs_and_domains() {
     assert!(r.join(synth::CALIBRATION).is_file());
 }
 
-/// Rodrigues vector → rotation matrix columns.
+/// Rodrigues vector → rotation matrix columns (the board code's rotation, transposed).
 fn rotation(r: &[f64]) -> [[f64; 3]; 3] {
-    let th = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-    let k = [r[0] / th, r[1] / th, r[2] / th];
-    let (c, s) = (th.cos(), th.sin());
-    let m = |i: usize, j: usize| {
-        let kk = k[i] * k[j] * (1.0 - c);
-        let cross = match (i, j) {
-            (0, 1) => -k[2],
-            (1, 0) => k[2],
-            (0, 2) => k[1],
-            (2, 0) => -k[1],
-            (1, 2) => -k[0],
-            (2, 1) => k[0],
-            _ => 0.0,
-        };
-        kk + if i == j { c } else { s * cross }
-    };
-    std::array::from_fn(|j| std::array::from_fn(|i| m(i, j)))
+    let m = drivers::board::rodrigues([r[0], r[1], r[2]]);
+    std::array::from_fn(|j| std::array::from_fn(|i| m[i][j]))
 }
 
 #[test]

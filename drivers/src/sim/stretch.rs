@@ -202,8 +202,7 @@ impl SimStretchServer {
                     while let Ok(Ok(m)) =
                         tokio::time::timeout(std::time::Duration::from_millis(1), sub.recv()).await
                     {
-                        let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_vec()).collect();
-                        let text = String::from_utf8_lossy(&bytes);
+                        let text = crate::stretch_link::message_text(&m).unwrap_or_default();
                         if let Ok(c) = Command::from_json(&text) {
                             r.lock().unwrap_or_else(|e| e.into_inner()).apply(&c);
                             if let Some(i) = crate::stretch::parse_python_json(&text)
@@ -340,8 +339,8 @@ impl SimRemoteServer {
                     robot.step(now.duration_since(last).as_secs_f64());
                     last = now;
                     let Ok(Ok(m)) = r else { continue };
-                    let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_vec()).collect();
-                    let req = crate::stretch::parse_python_json(&String::from_utf8_lossy(&bytes));
+                    let req = crate::stretch_link::message_text(&m)
+                        .and_then(|t| crate::stretch::parse_python_json(&t));
                     let reply = match req {
                         Ok(v) => {
                             if let Some(mv) = v.get("move") {
