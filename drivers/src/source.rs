@@ -38,6 +38,17 @@ pub struct Frame {
     pub t_ms: u64,
 }
 
+/// Reads an image file as interleaved BGR bytes (OpenCV's order), with its size.
+pub fn read_bgr(p: &Path) -> Result<(Vec<u8>, u32, u32), SourceError> {
+    let img = image::open(p)
+        .map_err(|e| ferr(p, format!("not a readable image: {e}")))?
+        .to_rgb8();
+    let (width, height) = img.dimensions();
+    let mut bgr = img.into_raw();
+    bgr.chunks_exact_mut(3).for_each(|px| px.swap(0, 2));
+    Ok((bgr, width, height))
+}
+
 pub trait CameraSource: Send {
     fn grab(&mut self) -> Result<Frame, SourceError>;
 }
@@ -84,10 +95,7 @@ impl CameraSource for ReplayCamera {
         }
         let p = &self.files[self.next];
         self.next += 1;
-        let img = image::open(p).map_err(|e| ferr(p, e))?.to_rgb8();
-        let (width, height) = img.dimensions();
-        let mut bgr = img.into_raw();
-        bgr.chunks_exact_mut(3).for_each(|px| px.swap(0, 2));
+        let (bgr, width, height) = read_bgr(p)?;
         Ok(Frame {
             bgr,
             width,

@@ -177,13 +177,8 @@ impl Dataset {
 /// Reads an image file as interleaved BGR bytes (OpenCV's order, which the
 /// reference's network sees), with its width and height.
 pub fn read_bgr(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
-    let img = image::open(path)
-        .with_context(|| format!("{}: not a readable image", path.display()))?
-        .to_rgb8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let mut bgr = img.into_raw();
-    bgr.chunks_exact_mut(3).for_each(|px| px.swap(0, 2));
-    Ok((bgr, w, h))
+    let (bgr, w, h) = drivers::source::read_bgr(path)?;
+    Ok((bgr, w as usize, h as usize))
 }
 
 /// Interleaved BGR bytes → `3 x S x S` planes in [0, 1] (the test-stage
