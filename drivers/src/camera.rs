@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use crate::npy::{NpyError, read_npz};
+use crate::npy::{NpyError, npy_f64, npz_bytes, read_npz};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct CameraCalibration {
@@ -48,6 +48,16 @@ impl CameraCalibration {
             cy: m[5],
             dist: std::array::from_fn(|i| dist.data[i]),
         })
+    }
+
+    /// `np.savez(mtx=K, dist=d)` bytes, as the reference's calibration file
+    /// (`mtx` 3x3 and `dist` 1x5, float64).
+    pub fn to_npz(&self) -> Vec<u8> {
+        let k = [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0];
+        npz_bytes(&[
+            ("mtx", npy_f64(&k, &[3, 3])),
+            ("dist", npy_f64(&self.dist, &[1, 5])),
+        ])
     }
 
     /// The forward model: ideal normalised (x, y) to distorted normalised coordinates.

@@ -17,3 +17,5 @@ pub mod sim;
 pub mod source;
 pub mod stretch;
 pub mod stretch_link;
+#[cfg(feature = "opencv")]
+pub mod vision;

@@ -1,9 +1,11 @@
-//! NumPy `.npy` and `.npz` (uncompressed, as `np.savez` writes) reading,
-//! through `npyz`; every element is returned as f64.
+//! NumPy `.npy` and `.npz` (uncompressed, as `np.savez` writes), through
+//! `npyz`: reading returns every element as f64; writing takes f32 or f64.
 
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::Path;
+
+use npyz::WriterBuilder;
 
 #[derive(Debug, thiserror::Error)]
 #[error("{path}: {msg}")]
@@ -109,4 +111,40 @@ pub fn read_npz(path: impl AsRef<Path>) -> Result<BTreeMap<String, Array>, NpyEr
         );
     }
     Ok(out)
+}
+
+/// `.npy` bytes (format 1.0) of f32 or f64 data.
+pub fn npy<T: npyz::AutoSerialize + Copy>(data: &[T], shape: &[u64]) -> Vec<u8> {
+    let mut buf = Vec::new();
+    let mut w = npyz::WriteOptions::<T>::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(&mut buf)
+        .begin_nd()
+        .expect("in-memory write");
+    w.extend(data.iter().copied()).expect("in-memory write");
+    w.finish().expect("in-memory write");
+    buf
+}
+
+pub fn npy_f32(data: &[f32], shape: &[u64]) -> Vec<u8> {
+    npy(data, shape)
+}
+
+pub fn npy_f64(data: &[f64], shape: &[u64]) -> Vec<u8> {
+    npy(data, shape)
+}
+
+/// `np.savez` bytes: an uncompressed zip of `.npy` members, by key.
+pub fn npz_bytes(members: &[(&str, Vec<u8>)]) -> Vec<u8> {
+    use std::io::Write;
+    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    for (name, bytes) in members {
+        z.start_file(format!("{name}.npy"), opts)
+            .expect("in-memory zip");
+        z.write_all(bytes).expect("in-memory zip");
+    }
+    z.finish().expect("in-memory zip").into_inner()
 }

@@ -17,9 +17,7 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use npyz::WriterBuilder;
-
-use crate::npy::{Array, parse_npy, read_npy, read_npz};
+use crate::npy::{Array, npy_f32, npy_f64, npz_bytes, parse_npy, read_npy, read_npz};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
@@ -93,28 +91,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RecordingError> {
     })
 }
 
-/// `.npy` bytes (format 1.0) of f32 or f64 data.
-pub fn npy<T: npyz::AutoSerialize + Copy>(data: &[T], shape: &[u64]) -> Vec<u8> {
-    let mut buf = Vec::new();
-    let mut w = npyz::WriteOptions::<T>::new()
-        .default_dtype()
-        .shape(shape)
-        .writer(&mut buf)
-        .begin_nd()
-        .expect("in-memory write");
-    w.extend(data.iter().copied()).expect("in-memory write");
-    w.finish().expect("in-memory write");
-    buf
-}
-
-pub fn npy_f32(data: &[f32], shape: &[u64]) -> Vec<u8> {
-    npy(data, shape)
-}
-
-pub fn npy_f64(data: &[f64], shape: &[u64]) -> Vec<u8> {
-    npy(data, shape)
-}
-
 /// The board pose saved with each frame (`None`: no pose, placeholders of -1).
 #[derive(Clone, Debug, PartialEq)]
 pub struct CamParams {
@@ -146,15 +122,7 @@ pub fn cam_params_npz(p: Option<&CamParams>) -> Vec<u8> {
             ("ids", npy_f64(&[-1.0; 4], &[4, 1])),
         ],
     };
-    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opts =
-        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    for (name, bytes) in members {
-        z.start_file(format!("{name}.npy"), opts)
-            .expect("in-memory zip");
-        z.write_all(&bytes).expect("in-memory zip");
-    }
-    z.finish().expect("in-memory zip").into_inner()
+    npz_bytes(&members)
 }
 
 /// One synchronised frame to record.

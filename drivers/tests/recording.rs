@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use drivers::netft::{ForceTorqueSensor, NetFtClient};
+use drivers::npy::npy_f32;
 use drivers::recording::*;
 use drivers::sim::netft::{SimConfig, SimNetFt};
 

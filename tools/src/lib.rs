@@ -1,4 +1,5 @@
 //! `tools`: command-line tools around the drivers.
 
+pub mod calibrate;
 pub mod dataset;
 pub mod record;

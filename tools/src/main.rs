@@ -52,6 +52,18 @@ enum Cmd {
         #[arg(long, default_value_t = 25.0)]
         rate: f64,
     },
+    /// Calibrate a camera from chessboard views (needs the `opencv` feature)
+    Calibrate {
+        /// folder of .png/.jpg views
+        #[arg(long)]
+        images: PathBuf,
+        /// inner corners, COLSxROWS
+        #[arg(long, default_value = "9x6")]
+        pattern: String,
+        /// the calibration_data.npz to write (mtx, dist)
+        #[arg(long)]
+        output: PathBuf,
+    },
     /// Datasets in the reference's recording layout
     Dataset {
         #[command(subcommand)]
@@ -224,6 +236,28 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             })?;
             bar.finish_and_clear();
             println!("recorded {}", dir.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Calibrate {
+            images,
+            pattern,
+            output,
+        } => {
+            let s = tools::calibrate::calibrate(&images, &pattern, &output)?;
+            for r in &s.rejected {
+                println!("no complete {pattern} board in {r}: skipped");
+            }
+            println!(
+                "{} views, RMS reprojection error {:.6} px\nfx {} fy {} cx {} cy {}\ndist {:?}\nwrote {}",
+                s.used,
+                s.rms,
+                s.fx,
+                s.fy,
+                s.cx,
+                s.cy,
+                s.dist,
+                output.display()
+            );
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Dataset {

@@ -140,7 +140,7 @@ fn repair_trims_the_frame_in_flight_only() {
     // what a kill between the F/T file and the image leaves
     std::fs::write(
         dir.join("ft/9999999999_999.npy"),
-        drivers::recording::npy_f32(&[0.0; 6], &[6]),
+        drivers::npy::npy_f32(&[0.0; 6], &[6]),
     )
     .unwrap();
     std::fs::write(dir.join("state/9999999999_999.txt"), "null").unwrap();

@@ -38,13 +38,12 @@
 //!   shading and varying stiffness; training recordings keep F/T only
 //!   (zero Sensel frames, no pose), test recordings keep full labels.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use drivers::camera::CameraCalibration;
 use drivers::pressure::{PIXEL_PITCH_M, SENSEL_SHAPE, cell_force_n, counts_to_kpa};
-use drivers::recording::{CamParams, FrameRecord, RecordingWriter, npy_f64};
+use drivers::recording::{CamParams, FrameRecord, RecordingWriter};
 use rayon::prelude::*;
 use tensor::Rng;
 
@@ -119,23 +118,6 @@ pub fn calibration(width: usize, height: usize) -> CameraCalibration {
         cy: UC684.cy * sy,
         dist: UC684.dist,
     }
-}
-
-/// `np.savez(mtx=K, dist=d)` as the reference's calibration file.
-pub fn calibration_npz(c: &CameraCalibration) -> Vec<u8> {
-    let k = [c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0];
-    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opts =
-        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    for (name, bytes) in [
-        ("mtx", npy_f64(&k, &[3, 3])),
-        ("dist", npy_f64(&c.dist, &[1, 5])),
-    ] {
-        z.start_file(format!("{name}.npy"), opts)
-            .expect("in-memory zip");
-        z.write_all(&bytes).expect("in-memory zip");
-    }
-    z.finish().expect("in-memory zip").into_inner()
 }
 
 type V3 = [f64; 3];
@@ -718,7 +700,7 @@ pub fn generate(
     }
     std::fs::create_dir_all(root).with_context(|| format!("{}: cannot create", root.display()))?;
     let cal = calibration(opts.width, opts.height);
-    drivers::recording::write_atomic(&root.join(CALIBRATION), &calibration_npz(&cal))?;
+    drivers::recording::write_atomic(&root.join(CALIBRATION), &cal.to_npz())?;
     let distort = distortion_map(&cal, opts.width, opts.height);
     let splits = [
         (LAB_TRAIN, Domain::Lab, true, "lab"),

@@ -217,11 +217,7 @@ fn bad_inputs_name_the_file() {
         "{m}"
     );
     // wrong Sensel shape
-    std::fs::write(
-        &ps[1].sensel,
-        drivers::recording::npy_f64(&[0.0; 12], &[3, 4]),
-    )
-    .unwrap();
+    std::fs::write(&ps[1].sensel, drivers::npy::npy_f64(&[0.0; 12], &[3, 4])).unwrap();
     let e = open().unwrap().load(1, 0).unwrap_err();
     let m = format!("{e:#}");
     assert!(
