@@ -97,13 +97,20 @@ impl CameraCalibration {
     }
 }
 
-/// Precomputed undistortion maps for one image size.
+/// Precomputed undistortion maps for one image size, in OpenCV's fixed
+/// point (`initUndistortRectifyMap` to `CV_16SC2` + `remap` `INTER_LINEAR`):
+/// sample positions rounded to 1/32 px, bilinear weights in 15-bit integers.
+/// On sharp edges a float map differs from `cv2.undistort` by up to 5 grey
+/// levels (measured on the chessboard views); this one agrees within 1.
 pub struct Undistorter {
     pub width: usize,
     pub height: usize,
-    /// raw-image sample position of every output pixel
-    map: Vec<(f32, f32)>,
+    /// raw-image tap (x0, y0) and the 1/32-px fractions of every output pixel
+    map: Vec<(i32, i32, u8, u8)>,
 }
+
+/// 1/32-px steps, as OpenCV's `INTER_BITS = 5`.
+const TAB: f64 = 32.0;
 
 impl Undistorter {
     pub fn new(cal: &CameraCalibration, width: usize, height: usize) -> Self {
@@ -111,7 +118,18 @@ impl Undistorter {
             .flat_map(|v| (0..width).map(move |u| (u, v)))
             .map(|(u, v)| {
                 let (x, y) = cal.distort_pixel(u as f64, v as f64);
-                (x as f32, y as f32)
+                // cvRound: round half to even; the saturation keeps far-off
+                // samples far off (they read as border)
+                let (ix, iy) = (
+                    (x * TAB).round_ties_even().clamp(-1e9, 1e9) as i64,
+                    (y * TAB).round_ties_even().clamp(-1e9, 1e9) as i64,
+                );
+                (
+                    (ix >> 5) as i32,
+                    (iy >> 5) as i32,
+                    (ix & 31) as u8,
+                    (iy & 31) as u8,
+                )
             });
         Undistorter {
             width,
@@ -121,6 +139,8 @@ impl Undistorter {
     }
 
     /// Undistorts an interleaved image with `channels` bytes per pixel.
+    /// Panics if `src` is not `width x height x channels` (the undistorter is
+    /// built for one frame size).
     pub fn apply(&self, src: &[u8], channels: usize) -> Vec<u8> {
         assert_eq!(
             src.len(),
@@ -129,23 +149,27 @@ impl Undistorter {
             self.width,
             self.height
         );
-        let (w, h) = (self.width as isize, self.height as isize);
+        let (w, h) = (self.width as i32, self.height as i32);
         let mut out = vec![0u8; src.len()];
-        for (i, &(x, y)) in self.map.iter().enumerate() {
-            let (x0, y0) = (x.floor() as isize, y.floor() as isize);
-            let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-            // constant-0 border: taps outside count as black
-            let px = |xx: isize, yy: isize, c: usize| -> f32 {
-                if xx < 0 || yy < 0 || xx >= w || yy >= h {
-                    0.0
-                } else {
-                    src[((yy * w + xx) as usize) * channels + c] as f32
-                }
-            };
+        for (i, &(x0, y0, ax, ay)) in self.map.iter().enumerate() {
+            let (ax, ay) = (ax as i32, ay as i32);
+            // the weights sum to 1 << 15 exactly (i * j * 32 for linear taps)
+            let wts = [
+                (32 - ax) * (32 - ay) * 32,
+                ax * (32 - ay) * 32,
+                (32 - ax) * ay * 32,
+                ax * ay * 32,
+            ];
+            let taps = [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)];
             for c in 0..channels {
-                let v = (1.0 - fy) * ((1.0 - fx) * px(x0, y0, c) + fx * px(x0 + 1, y0, c))
-                    + fy * ((1.0 - fx) * px(x0, y0 + 1, c) + fx * px(x0 + 1, y0 + 1, c));
-                out[i * channels + c] = v.round().clamp(0.0, 255.0) as u8;
+                let mut acc = 0i32;
+                for (&(xx, yy), &wt) in taps.iter().zip(&wts) {
+                    // constant-0 border: taps outside count as black
+                    if xx >= 0 && yy >= 0 && xx < w && yy < h {
+                        acc += src[((yy * w + xx) as usize) * channels + c] as i32 * wt;
+                    }
+                }
+                out[i * channels + c] = ((acc + (1 << 14)) >> 15).clamp(0, 255) as u8;
             }
         }
         out

@@ -251,6 +251,19 @@ pub struct BoardPose {
     pub markers_used: i32,
 }
 
+/// How marker corners are located.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CornerRefinement {
+    /// As the reference labelled its data (OpenCV 4.5's default): the
+    /// contour's polygon corners, biased about half a pixel inward, which
+    /// moves the far corners of the tilted pad by a few pixels.
+    Reference,
+    /// `cornerSubPix` on each marker corner (OpenCV's `CORNER_REFINE_SUBPIX`)
+    /// with a 5x5 window: larger ones reach the neighbouring black squares
+    /// of markers ~35 px wide and pull corners off by pixels.
+    Subpixel,
+}
+
 /// Detects the reference's ChArUco board in raw (distorted) camera frames.
 pub struct BoardDetector {
     board: Board,
@@ -277,7 +290,11 @@ pub fn marker_image(id: i32, side: i32) -> Result<Vec<u8>, VisionError> {
 }
 
 impl BoardDetector {
-    pub fn new(board: &Board, cal: &CameraCalibration) -> Result<Self, VisionError> {
+    pub fn new(
+        board: &Board,
+        cal: &CameraCalibration,
+        refinement: CornerRefinement,
+    ) -> Result<Self, VisionError> {
         let dictionary = dictionary()?;
         let markers = board.markers();
         let obj: Vector<Vector<Point3f>> = markers
@@ -294,6 +311,10 @@ impl BoardDetector {
         params.set_adaptive_thresh_win_size_step(2);
         params.set_perspective_remove_pixel_per_cell(12);
         params.set_min_marker_perimeter_rate(0.01);
+        if refinement == CornerRefinement::Subpixel {
+            params.set_corner_refinement_method(aruco::CORNER_REFINE_SUBPIX);
+            params.set_corner_refinement_win_size(2);
+        }
         Ok(BoardDetector {
             board: board.clone(),
             cv_board,
