@@ -13,6 +13,8 @@ pub mod netft;
 pub mod npy;
 pub mod pressure;
 pub mod recording;
+#[cfg(feature = "sensel-ffi")]
+pub mod sensel_ffi;
 pub mod sim;
 pub mod source;
 pub mod stretch;

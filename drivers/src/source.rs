@@ -12,6 +12,8 @@ pub enum SourceError {
     File { path: String, msg: String },
     #[error("{0}: no more frames")]
     Exhausted(String),
+    #[error("{device}: {msg}")]
+    Device { device: String, msg: String },
 }
 
 fn ferr(p: &Path, msg: impl std::fmt::Display) -> SourceError {
