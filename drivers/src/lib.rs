@@ -19,5 +19,7 @@ pub mod sim;
 pub mod source;
 pub mod stretch;
 pub mod stretch_link;
+#[cfg(feature = "v4l")]
+pub mod v4l2;
 #[cfg(feature = "opencv")]
 pub mod vision;

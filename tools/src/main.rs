@@ -31,7 +31,7 @@ enum Cmd {
         out: PathBuf,
         #[arg(long, default_value = "rec")]
         folder: String,
-        /// `synthetic` or a folder of images to replay
+        /// `synthetic`, a folder of images to replay, or a V4L2 device such as /dev/video0 (feature `v4l`)
         #[arg(long, default_value = "synthetic")]
         camera: String,
         /// the Net F/T box (host:port)
@@ -43,7 +43,7 @@ enum Cmd {
         /// where to bind the command publisher the robot subscribes to
         #[arg(long, default_value = "tcp://127.0.0.1:0")]
         robot_cmd_bind: String,
-        /// a recording's sensel/ folder to replay; none: zero frames (no pad)
+        /// a recording's sensel/ folder to replay, or `device` for the live pad (feature `sensel-ffi`); none: zero frames (no pad)
         #[arg(long)]
         sensel: Option<PathBuf>,
         /// frames to record (0: until stopped)
@@ -191,17 +191,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             frames,
             rate,
         } => {
-            let mut cam: Box<dyn drivers::source::CameraSource> = if camera == "synthetic" {
-                Box::new(drivers::source::SyntheticCamera::new(640, 480))
-            } else {
-                Box::new(drivers::source::ReplayCamera::open(camera.as_ref(), true)?)
-            };
+            let mut cam = tools::record::open_camera(&camera)?;
             let mut ft = drivers::netft::NetFtClient::connect(netft.as_str())
                 .map_err(|e| anyhow::anyhow!("Net F/T at {netft}: {e}"))?;
-            let mut pad: Box<dyn drivers::source::SenselSource> = match &sensel {
-                Some(d) => Box::new(drivers::source::ReplaySensel::open(d)?),
-                None => Box::new(drivers::source::NoSensel),
-            };
+            let mut pad = tools::record::open_sensel(sensel.as_deref())?;
             let link = match &robot {
                 Some(ep) => {
                     let mut c = drivers::stretch_link::PubSubClient::bind(
