@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand};
 #[command(
     name = "tools",
     version,
-    about = "ViPER tools: simulators and dataset checks"
+    about = "ViPER tools: recording, calibration, viewing, simulators and dataset checks"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -63,6 +63,22 @@ enum Cmd {
         /// the calibration_data.npz to write (mtx, dist)
         #[arg(long)]
         output: PathBuf,
+    },
+    /// Browse a recording: per-frame PNGs (image under its pressure label, F/T, robot state), an F/T plot, index.md
+    View {
+        /// the recording folder (cam/, ft/, sensel/, cam_params/, state/)
+        recording: PathBuf,
+        /// the camera's calibration_data.npz
+        #[arg(long)]
+        calibration: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// a picture of every k-th frame
+        #[arg(long, default_value_t = 10)]
+        every: usize,
+        /// resolution the label is shown at (the network's input size)
+        #[arg(long, default_value_t = 448)]
+        size: usize,
     },
     /// Datasets in the reference's recording layout
     Dataset {
@@ -250,6 +266,29 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 s.cy,
                 s.dist,
                 output.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::View {
+            recording,
+            calibration,
+            out,
+            every,
+            size,
+        } => {
+            let s = viper::view::view(&viper::view::ViewOptions {
+                recording,
+                calibration,
+                out,
+                every,
+                size,
+            })?;
+            println!(
+                "{} frames, {} pictures, {} and {}",
+                s.frames,
+                s.pictures.len(),
+                s.plot.display(),
+                s.index.display()
             );
             Ok(ExitCode::SUCCESS)
         }

@@ -13,3 +13,4 @@ pub mod quickstart;
 pub mod report;
 pub mod synth;
 pub mod train;
+pub mod view;

@@ -14,7 +14,7 @@ use crate::eval::{EvalSet, Example};
 
 static FONT: Once = Once::new();
 
-fn ensure_font() {
+pub(crate) fn ensure_font() {
     FONT.call_once(|| {
         let bytes: &'static [u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
         // the font ships with the crate; failure would be a build defect
@@ -66,11 +66,11 @@ pub fn overlay(image: &[f32], kpa: &[f32], size: usize) -> RgbImage {
     img
 }
 
-fn upscale(img: &RgbImage, side: u32) -> RgbImage {
+pub(crate) fn upscale(img: &RgbImage, side: u32) -> RgbImage {
     image::imageops::resize(img, side, side, image::imageops::FilterType::Nearest)
 }
 
-fn blit(dst: &mut RgbImage, src: &RgbImage, x0: u32, y0: u32) {
+pub(crate) fn blit(dst: &mut RgbImage, src: &RgbImage, x0: u32, y0: u32) {
     for (x, y, p) in src.enumerate_pixels() {
         if x0 + x < dst.width() && y0 + y < dst.height() {
             dst.put_pixel(x0 + x, y0 + y, *p);
@@ -78,7 +78,7 @@ fn blit(dst: &mut RgbImage, src: &RgbImage, x0: u32, y0: u32) {
     }
 }
 
-fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
+pub(crate) fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
     let mut bytes = Vec::new();
     img.write_to(
         &mut std::io::Cursor::new(&mut bytes),
