@@ -3,7 +3,9 @@
 //! (the ViPER model, or a test double), with the reference's defects fixed:
 //! * image axes are explicit: the peaks' mean **column** is compared with
 //!   the target's column (base x), the mean **row** with its row (arm y);
-//!   the reference's 3-D array made them swap (drivers.md §5.2);
+//!   the reference's 3-D array made them swap (drivers.md §5.2). The
+//!   `legacy_axis_semantics` flag reproduces the swap (and its one-axis
+//!   blur) for parity; the closed-loop test shows where each one grasps;
 //! * the hover step uses the parameterised vertical loop it meant to call
 //!   (the released one raises `TypeError`);
 //! * the object is held while lifting (the reference re-opens the gripper
@@ -37,6 +39,11 @@ pub trait Estimator {
 pub trait Robot {
     fn status(&self) -> Result<PosDict, LinkError>;
     fn send(&mut self, c: &Command) -> Result<u64, LinkError>;
+    /// The controllers' fixed waits (the poke's settle times); a simulated
+    /// robot advances its own clock instead of sleeping.
+    fn pause(&mut self, d: std::time::Duration) {
+        std::thread::sleep(d);
+    }
 }
 
 impl Robot for PubSubClient {
@@ -57,20 +64,24 @@ pub struct Peak {
 
 /// 11 x 11 box blur, then local maxima above `threshold` kPa at least
 /// `min_distance` pixels apart (as `peak_local_max`, strongest first).
+/// `rows_only`: the reference's blur, 11 taps along the rows (H) axis only,
+/// which is what `cv2.blur` did to its `1 x H x W` array.
 pub fn find_peaks(
     kpa: &[f32],
     w: usize,
     h: usize,
     min_distance: usize,
     threshold: f32,
+    rows_only: bool,
 ) -> Vec<Peak> {
     let r = 5isize;
+    let rx = if rows_only { 0 } else { r };
     let mut blur = vec![0f32; w * h];
     for y in 0..h as isize {
         for x in 0..w as isize {
             let mut s = 0.0;
             for dy in -r..=r {
-                for dx in -r..=r {
+                for dx in -rx..=rx {
                     // border: reflect-101, as OpenCV's default
                     let refl = |v: isize, n: isize| {
                         let v = if v < 0 { -v } else { v };
@@ -81,7 +92,7 @@ pub fn find_peaks(
                         + xx.clamp(0, w as isize - 1)) as usize];
                 }
             }
-            blur[(y * w as isize + x) as usize] = s / 121.0;
+            blur[(y * w as isize + x) as usize] = s / ((2 * r + 1) * (2 * rx + 1)) as f32;
         }
     }
     let mut cand: Vec<Peak> = Vec::new();
@@ -124,6 +135,59 @@ pub fn find_peaks(
     out
 }
 
+/// What the controllers read off one pressure estimate.
+#[derive(Clone, Debug)]
+pub struct Contact {
+    /// sum of kPa over the pixels (the reference's `force_pred.sum()`)
+    pub sum: f64,
+    pub peaks: Vec<Peak>,
+    /// the peaks' mean as (compared with the target's column, with its
+    /// row); `None` below two peaks, where the reference computed NaN
+    pub mean: Option<(f64, f64)>,
+    /// kPa summed over the left and right image halves
+    pub left: f64,
+    pub right: f64,
+}
+
+impl Contact {
+    /// `legacy`: the reference's axis swap (the mean row is compared with
+    /// the target column and vice versa) and its one-axis blur.
+    pub fn of(e: &Estimate, legacy: bool) -> Contact {
+        let sum: f64 = e.kpa.iter().map(|&v| v as f64).sum();
+        let peaks = find_peaks(&e.kpa, e.width, e.height, 20, 2.0, legacy);
+        let mean = (peaks.len() >= 2).then(|| {
+            let n = peaks.len() as f64;
+            let col = peaks.iter().map(|p| p.col as f64).sum::<f64>() / n;
+            let row = peaks.iter().map(|p| p.row as f64).sum::<f64>() / n;
+            if legacy { (row, col) } else { (col, row) }
+        });
+        let (mut left, mut right) = (0.0, 0.0);
+        for (i, &v) in e.kpa.iter().enumerate() {
+            if (i % e.width.max(1)) < e.width / 2 {
+                left += v as f64;
+            } else {
+                right += v as f64;
+            }
+        }
+        Contact {
+            sum,
+            peaks,
+            mean,
+            left,
+            right,
+        }
+    }
+}
+
+/// The 30 N guard on the wrench's force part.
+pub fn check_force(e: &Estimate, limit: f64) -> Result<(), Stop> {
+    let f = (e.ft[0] * e.ft[0] + e.ft[1] * e.ft[1] + e.ft[2] * e.ft[2]).sqrt();
+    if !f.is_finite() || f > limit {
+        return Err(Stop::OverForce(f));
+    }
+    Ok(())
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum State {
     Hover,
@@ -155,6 +219,8 @@ pub struct GraspConfig {
     pub close_target: f64,
     pub max_force_n: f64,
     pub lift_z: f64,
+    /// reproduce the reference's swapped image axes (drivers.md §5.2)
+    pub legacy_axis_semantics: bool,
 }
 
 impl Default for GraspConfig {
@@ -176,6 +242,7 @@ impl Default for GraspConfig {
             close_target: -35.0,
             max_force_n: 30.0,
             lift_z: 0.9,
+            legacy_axis_semantics: false,
         }
     }
 }
@@ -238,32 +305,19 @@ impl GraspController {
     ) -> Result<State, Stop> {
         let s = robot.status()?;
         let e = est.estimate().map_err(Stop::SensorLost)?;
-        let f = (e.ft[0] * e.ft[0] + e.ft[1] * e.ft[1] + e.ft[2] * e.ft[2]).sqrt();
-        if !f.is_finite() || f > self.cfg.max_force_n {
-            return Err(Stop::OverForce(f));
-        }
-        let sum: f64 = e.kpa.iter().map(|&v| v as f64).sum();
-        let peaks = find_peaks(&e.kpa, e.width, e.height, 20, 2.0);
-        let two = peaks.len() >= 2;
-        let (mean_col, mean_row) = if two {
-            let n = peaks.len() as f64;
-            (
-                peaks.iter().map(|p| p.col as f64).sum::<f64>() / n,
-                peaks.iter().map(|p| p.row as f64).sum::<f64>() / n,
-            )
-        } else {
-            (f64::NAN, f64::NAN)
-        };
+        check_force(&e, self.cfg.max_force_n)?;
+        let c = Contact::of(&e, self.cfg.legacy_axis_semantics);
+        let (sum, peaks) = (c.sum, c.peaks.len());
         match self.state {
             State::Hover => {
-                self.vertical(robot, &s, sum, peaks.len(), self.cfg.hover)?;
-                if sum > self.cfg.hover.0 && two {
+                self.vertical(robot, &s, sum, peaks, self.cfg.hover)?;
+                if sum > self.cfg.hover.0 && c.mean.is_some() {
                     self.state = State::Approach;
                 }
             }
             State::Approach => {
-                self.vertical(robot, &s, sum, peaks.len(), self.cfg.approach)?;
-                if two {
+                self.vertical(robot, &s, sum, peaks, self.cfg.approach)?;
+                if let Some((mean_col, mean_row)) = c.mean {
                     let (tc, tr) = target;
                     let slop = self.cfg.slop_px;
                     let dx = if mean_col < tc - slop {
@@ -307,7 +361,7 @@ impl GraspController {
                         },
                     )?;
                 } else {
-                    self.vertical(robot, &s, sum, peaks.len(), self.cfg.grasp)?;
+                    self.vertical(robot, &s, sum, peaks, self.cfg.grasp)?;
                 }
                 if s.gripper < self.cfg.close_target {
                     self.state = State::Lift;

@@ -11,6 +11,7 @@ pub mod camera;
 pub mod grasp;
 pub mod netft;
 pub mod npy;
+pub mod poke;
 pub mod pressure;
 pub mod recording;
 #[cfg(feature = "sensel-ffi")]

@@ -126,6 +126,52 @@ impl SimStretch {
     }
 }
 
+/// The simulated robot driven in-process on a simulated clock, for
+/// deterministic controller runs (the served simulator's timing depends on
+/// the machine): commands apply at once, [`crate::grasp::Robot::pause`] and
+/// [`StepRobot::tick`] advance the joints, status reads the model.
+#[derive(Clone, Debug, Default)]
+pub struct StepRobot {
+    pub sim: SimStretch,
+    /// simulated seconds since the start
+    pub t: f64,
+    next_id: u64,
+}
+
+impl StepRobot {
+    pub fn new(sim: SimStretch) -> Self {
+        StepRobot {
+            sim,
+            t: 0.0,
+            next_id: 0,
+        }
+    }
+    /// Advances the model by `dt` seconds in 10 ms steps.
+    pub fn tick(&mut self, dt: f64) {
+        let n = (dt / 0.01).round().max(1.0) as usize;
+        for _ in 0..n {
+            self.sim.step(dt / n as f64);
+        }
+        self.t += dt;
+    }
+}
+
+impl crate::grasp::Robot for StepRobot {
+    fn status(&self) -> Result<crate::stretch::PosDict, crate::stretch_link::LinkError> {
+        Ok(crate::stretch::PosDict::from_status(&self.sim.status())?)
+    }
+    fn send(&mut self, c: &Command) -> Result<u64, crate::stretch_link::LinkError> {
+        // the wire's refusal of non-finite values, without the wire
+        c.to_json(self.next_id)?;
+        self.sim.apply(c);
+        self.next_id += 1;
+        Ok(self.next_id - 1)
+    }
+    fn pause(&mut self, d: std::time::Duration) {
+        self.tick(d.as_secs_f64());
+    }
+}
+
 /// Faults the served simulator can be told to inject.
 #[derive(Clone, Debug, Default)]
 pub struct Faults {
