@@ -30,6 +30,10 @@ pub enum LinkError {
     Robot(#[from] StretchError),
     #[error("no status socket connected (call connect_status first)")]
     NotConnected,
+    #[error("no robot subscribed to the commands on {endpoint} within {waited:?}")]
+    NoSubscriber { endpoint: String, waited: Duration },
+    #[error("leveling failed: {0}")]
+    Level(String),
 }
 
 fn runtime() -> tokio::runtime::Runtime {
@@ -64,11 +68,16 @@ struct Shared {
 
 /// The desktop side of ViPER's PUB/SUB protocol.
 pub struct PubSubClient {
-    // the socket before its runtime: fields drop in order
-    cmd: zeromq::PubSocket,
+    // the socket before its runtime: fields drop in order. XPUB rather than
+    // PUB: it hears subscriptions, so a command sent before the robot's
+    // subscriber has joined is held instead of silently dropped.
+    cmd: zeromq::XPubSocket,
     rt: tokio::runtime::Runtime,
     cmd_endpoint: String,
     next_id: u64,
+    subscribed: bool,
+    /// how long a command waits for the robot's first subscription
+    pub subscribe_timeout: Duration,
     shared: Arc<Mutex<Shared>>,
     stop: Arc<AtomicBool>,
     status_thread: Option<JoinHandle<()>>,
@@ -82,7 +91,7 @@ impl PubSubClient {
         // sockets spawn their tasks on the runtime they are made in
         let mut cmd = {
             let _in_rt = rt.enter();
-            zeromq::PubSocket::new()
+            zeromq::XPubSocket::new()
         };
         let ep = rt
             .block_on(cmd.bind(cmd_endpoint))
@@ -92,6 +101,8 @@ impl PubSubClient {
             rt,
             cmd_endpoint: ep.to_string(),
             next_id: 0,
+            subscribed: false,
+            subscribe_timeout: Duration::from_secs(2),
             shared: Arc::new(Mutex::new(Shared {
                 cache: StatusCache::new(stale_after),
                 counters: LinkCounters::default(),
@@ -181,10 +192,88 @@ impl PubSubClient {
             .clone()
     }
 
+    /// Reads subscription messages for up to `wait` (XPUB records a
+    /// subscriber's topics only as they are read); true once any robot
+    /// subscriber has joined.
+    fn hear_subscriptions(&mut self, wait: Duration) -> bool {
+        let t0 = Instant::now();
+        loop {
+            let left = wait
+                .saturating_sub(t0.elapsed())
+                .max(Duration::from_millis(1));
+            let (rt, cmd) = (&self.rt, &mut self.cmd);
+            // the timer needs the runtime's context: build it inside
+            match rt.block_on(async { tokio::time::timeout(left, cmd.recv()).await }) {
+                Ok(Ok(m)) => {
+                    if m.get(0).is_some_and(|f| f.first() == Some(&1)) {
+                        self.subscribed = true;
+                    }
+                }
+                _ => return self.subscribed,
+            }
+            if self.subscribed && t0.elapsed() >= wait {
+                return true;
+            }
+        }
+    }
+
+    /// Waits until the robot's command subscriber has joined.
+    pub fn wait_subscribed(&mut self, timeout: Duration) -> Result<(), LinkError> {
+        let t0 = Instant::now();
+        while !self.hear_subscriptions(Duration::from_millis(10)) {
+            if t0.elapsed() >= timeout {
+                return Err(LinkError::NoSubscriber {
+                    endpoint: self.cmd_endpoint.clone(),
+                    waited: timeout,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The reference's `level_robot`: wrist and gripper to zero, one second
+    /// to get there, then a fresh status must show |roll|, |pitch|, |yaw|
+    /// <= `eps_rpy` rad and |gripper| <= `eps_grip` pct.
+    pub fn level(&mut self, eps_rpy: f64, eps_grip: f64) -> Result<PosDict, LinkError> {
+        self.send(&Command {
+            roll: Some(0.0),
+            pitch: Some(0.0),
+            yaw: Some(0.0),
+            gripper: Some(0.0),
+            ..Command::default()
+        })?;
+        std::thread::sleep(Duration::from_secs(1));
+        let s = self.status()?;
+        let mut bad = Vec::new();
+        for (name, v) in [("roll", s.roll), ("pitch", s.pitch), ("yaw", Some(s.yaw))] {
+            if let Some(v) = v
+                && (v.is_nan() || v.abs() > eps_rpy)
+            {
+                bad.push(format!("{name} is {v:.3} rad (limit {eps_rpy})"));
+            }
+        }
+        if s.gripper.is_nan() || s.gripper.abs() > eps_grip {
+            bad.push(format!(
+                "gripper is {:.2} pct (limit {eps_grip})",
+                s.gripper
+            ));
+        }
+        if bad.is_empty() {
+            Ok(s)
+        } else {
+            Err(LinkError::Level(bad.join(", ")))
+        }
+    }
+
     /// Sends a command (with the next `message_id`); refused while the
-    /// robot's status is stale or missing. Returns the id.
+    /// robot's status is stale or missing; held until the robot's command
+    /// subscriber has joined (up to `subscribe_timeout`). Returns the id.
     pub fn send(&mut self, c: &Command) -> Result<u64, LinkError> {
         self.status()?;
+        self.hear_subscriptions(Duration::ZERO);
+        if !self.subscribed {
+            self.wait_subscribed(self.subscribe_timeout)?;
+        }
         let id = self.next_id;
         let body = c.to_json(id)?;
         self.rt

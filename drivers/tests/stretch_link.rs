@@ -1,6 +1,8 @@
 //! The ZeroMQ Stretch link against the simulated robot on loopback
-//! (drivers.md §2.7 tests 1-5): round trip, relative base moves, ordered
-//! message ids, stale status blocking motion, NaN and malformed status.
+//! (drivers.md §2.7 tests 1-9): round trip, relative base moves, ordered
+//! message ids, stale status blocking motion, NaN and malformed status,
+//! leveling, a late robot subscriber, the REQ/REP timeout and a status
+//! publisher restart. (Test 10, pyzmq interop, is not done.)
 
 use std::time::{Duration, Instant};
 
@@ -18,8 +20,6 @@ fn pair() -> (PubSubClient, SimStretchServer) {
     .unwrap();
     c.connect_status(&sim.status_endpoint).unwrap();
     c.wait_status(Duration::from_secs(5)).unwrap();
-    // the robot's command subscription settles before its status flows; give it a beat more
-    std::thread::sleep(Duration::from_millis(100));
     (c, sim)
 }
 
@@ -184,4 +184,73 @@ mod remote {
             "NaN is refused before sending"
         );
     }
+}
+
+#[test]
+fn leveling_passes_at_zero_and_names_a_stuck_wrist() {
+    let (mut c, sim) = pair();
+    let s = c.level(0.1, 0.5).unwrap();
+    assert!(s.yaw.abs() <= 0.1 && s.gripper.abs() <= 0.5);
+    sim.faults.lock().unwrap().stuck_roll = Some(0.2);
+    let e = c.level(0.1, 0.5).unwrap_err().to_string();
+    assert!(
+        e.contains("leveling failed: roll is 0.200 rad (limit 0.1)"),
+        "{e}"
+    );
+}
+
+/// The robot's status flows before its command subscriber joins: the first
+/// command is held until the subscription is heard, not dropped as a plain
+/// PUB socket would drop it.
+#[test]
+fn a_command_before_the_robot_subscribes_is_held() {
+    let mut c = PubSubClient::bind("tcp://127.0.0.1:0", Duration::from_millis(200)).unwrap();
+    let sim = SimStretchServer::start_with(
+        c.cmd_endpoint(),
+        "tcp://127.0.0.1:0",
+        Duration::from_millis(20),
+        Duration::from_millis(400),
+    )
+    .unwrap();
+    c.connect_status(&sim.status_endpoint).unwrap();
+    c.wait_status(Duration::from_secs(5)).unwrap();
+    let t0 = Instant::now();
+    c.send(&Command {
+        z: Some(0.8),
+        ..Default::default()
+    })
+    .unwrap();
+    assert!(
+        t0.elapsed() > Duration::from_millis(100),
+        "held until the robot subscribed"
+    );
+    wait_until(&c, "lift at 0.8", |p| (p.z - 0.8).abs() < 1e-3);
+    assert_eq!(sim.seen.lock().unwrap().clone(), vec![0]);
+    // a robot that never subscribes is an error naming the endpoint
+    let mut lonely = PubSubClient::bind("tcp://127.0.0.1:0", Duration::from_millis(200)).unwrap();
+    lonely.subscribe_timeout = Duration::from_millis(200);
+    lonely.connect_status(&sim.status_endpoint).unwrap();
+    lonely.wait_status(Duration::from_secs(5)).unwrap();
+    let e = lonely.send(&Command::default()).unwrap_err().to_string();
+    assert!(
+        e.contains("no robot subscribed") && e.contains(lonely.cmd_endpoint()),
+        "{e}"
+    );
+}
+
+/// The robot's status publisher goes away and comes back on the same
+/// port: the subscriber reconnects by itself and status resumes.
+#[test]
+fn status_resumes_after_a_publisher_restart() {
+    let (c, sim) = pair();
+    let ep = sim.status_endpoint.clone();
+    let before = c.counters().received;
+    drop(sim);
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(c.status().is_err(), "stale while the publisher is down");
+    let sim2 = SimStretchServer::start(c.cmd_endpoint(), &ep, Duration::from_millis(20)).unwrap();
+    assert_eq!(sim2.status_endpoint, ep);
+    c.wait_status(Duration::from_secs(10))
+        .expect("status resumed after the restart");
+    assert!(c.counters().received > before);
 }

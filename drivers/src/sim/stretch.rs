@@ -181,6 +181,8 @@ pub struct Faults {
     pub malformed: usize,
     /// report the lift position as NaN (Python's `NaN` token)
     pub nan_lift: bool,
+    /// the wrist roll is stuck at this angle (rad) whatever is commanded
+    pub stuck_roll: Option<f64>,
 }
 
 /// The simulator on ZeroMQ, robot side of ViPER's PUB/SUB protocol: its
@@ -204,6 +206,17 @@ impl SimStretchServer {
         status_bind: &str,
         period: std::time::Duration,
     ) -> Result<Self, crate::stretch_link::LinkError> {
+        Self::start_with(cmd_endpoint, status_bind, period, std::time::Duration::ZERO)
+    }
+
+    /// As [`Self::start`], with the command subscriber connecting only after
+    /// `subscribe_after` (a robot that joins late: status flows first).
+    pub fn start_with(
+        cmd_endpoint: &str,
+        status_bind: &str,
+        period: std::time::Duration,
+        subscribe_after: std::time::Duration,
+    ) -> Result<Self, crate::stretch_link::LinkError> {
         use std::sync::atomic::Ordering;
         use std::sync::{Arc, Mutex};
         use zeromq::{Socket, SocketRecv, SocketSend};
@@ -221,19 +234,23 @@ impl SimStretchServer {
             let _in_rt = rt.enter();
             (zeromq::SubSocket::new(), zeromq::PubSocket::new())
         };
+        let late = !subscribe_after.is_zero();
         let status_endpoint = rt
             .block_on(async {
-                sub.connect(cmd_endpoint)
-                    .await
-                    .map_err(|e| err("connect", cmd_endpoint, e))?;
-                sub.subscribe("")
-                    .await
-                    .map_err(|e| err("subscribe", cmd_endpoint, e))?;
+                if !late {
+                    sub.connect(cmd_endpoint)
+                        .await
+                        .map_err(|e| err("connect", cmd_endpoint, e))?;
+                    sub.subscribe("")
+                        .await
+                        .map_err(|e| err("subscribe", cmd_endpoint, e))?;
+                }
                 publ.bind(status_bind)
                     .await
                     .map_err(|e| err("bind", status_bind, e))
             })?
             .to_string();
+        let cmd_endpoint = cmd_endpoint.to_string();
         let robot = Arc::new(Mutex::new(SimStretch::default()));
         let faults = Arc::new(Mutex::new(Faults::default()));
         let seen = Arc::new(Mutex::new(Vec::new()));
@@ -242,8 +259,17 @@ impl SimStretchServer {
         let thread = std::thread::spawn(move || {
             rt.block_on(async move {
                 let mut id = 0u64;
-                let mut last = std::time::Instant::now();
+                let start = std::time::Instant::now();
+                let mut last = start;
+                let mut subscribed = !late;
                 while !st.load(Ordering::Relaxed) {
+                    if !subscribed && start.elapsed() >= subscribe_after {
+                        // errors surface as commands never arriving
+                        if sub.connect(&cmd_endpoint).await.is_ok() {
+                            let _ = sub.subscribe("").await;
+                        }
+                        subscribed = true;
+                    }
                     // commands that arrived meanwhile
                     while let Ok(Ok(m)) =
                         tokio::time::timeout(std::time::Duration::from_millis(1), sub.recv()).await
@@ -262,12 +288,16 @@ impl SimStretchServer {
                     let now = std::time::Instant::now();
                     let dt = now.duration_since(last).as_secs_f64();
                     last = now;
+                    let fl = f.lock().unwrap_or_else(|e| e.into_inner()).clone();
                     let mut status = {
                         let mut rb = r.lock().unwrap_or_else(|e| e.into_inner());
                         rb.step(dt);
+                        if let Some(v) = fl.stuck_roll {
+                            rb.roll.pos = v;
+                            rb.roll.target = v;
+                        }
                         rb.status()
                     };
-                    let fl = f.lock().unwrap_or_else(|e| e.into_inner()).clone();
                     if !fl.silent {
                         status["message_id"] = json!(id);
                         let mut text = crate::stretch_link::to_json_indent4(&status);
