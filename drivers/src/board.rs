@@ -2,7 +2,7 @@
 //! the pure-Rust part of the registration: marker object points in the
 //! legacy (OpenCV < 4.6) layout, the Sensel rectangle in the board frame,
 //! and the pad → undistorted-image homography from a board pose. Marker
-//! detection and pose estimation need the `opencv` feature (not here yet).
+//! detection and pose estimation are in `vision` (feature `opencv`).
 
 use crate::pressure::SENSEL_SHAPE;
 

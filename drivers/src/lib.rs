@@ -1,10 +1,14 @@
 //! `drivers`: robot I/O with loopback simulators. Independent of `tensor`.
 //!
-//! So far: the ATI Net F/T over RDT/UDP ([`netft`]) and its simulator
-//! ([`sim::netft`]); camera intrinsics and undistortion ([`camera`]);
-//! `.npy`/`.npz` reading ([`npy`]); Sensel units and pressure bins
-//! ([`pressure`]). The Stretch link, capture, Sensel device, ChArUco and the
-//! recording tools follow (issue 5).
+//! The ATI Net F/T over RDT/UDP ([`netft`], [`sim::netft`]); the Stretch
+//! link over ZeroMQ ([`stretch`], [`stretch_link`], [`sim::stretch`]);
+//! camera intrinsics and undistortion ([`camera`]), frame sources
+//! ([`source`], and live V4L2 capture in `v4l2` with the `v4l` feature);
+//! Sensel units and bins ([`pressure`]) and the live pad (`sensel_ffi`,
+//! feature `sensel-ffi`); ChArUco geometry ([`board`]) and, with the
+//! `opencv` feature, detection and calibration (`vision`); the grasp and
+//! poke controllers ([`grasp`], [`poke`]); the recording layout
+//! ([`recording`], [`npy`]).
 
 pub mod board;
 pub mod camera;

@@ -1,7 +1,8 @@
 //! Frame sources for capture: cameras (a replayed folder of images, a
-//! synthetic pattern) and Sensel frames (replayed recordings, or none). Live
-//! V4L2 capture and the Sensel device library are not built in (no device or
-//! vendor library on these machines); they would implement the same traits.
+//! synthetic pattern) and Sensel frames (replayed recordings, or none). The
+//! live devices implement the same traits behind features: V4L2 capture
+//! (`v4l2`, feature `v4l`) and the Sensel pad (`sensel_ffi`, feature
+//! `sensel-ffi`).
 
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};

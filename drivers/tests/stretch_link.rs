@@ -254,3 +254,23 @@ fn status_resumes_after_a_publisher_restart() {
         .expect("status resumed after the restart");
     assert!(c.counters().received > before);
 }
+
+/// A robot that consumes commands slowly: they queue up and are applied in
+/// order, none lost, while its status stays fresh enough to keep sending.
+#[test]
+fn a_slow_command_consumer_gets_every_command_in_order() {
+    let (mut c, sim) = pair();
+    sim.faults.lock().unwrap().command_delay = Some(Duration::from_millis(30));
+    for _ in 0..15 {
+        c.send(&Command {
+            x: Some(0.01),
+            ..Default::default()
+        })
+        .unwrap();
+    }
+    wait_until(&c, "base at 0.15", |p| (p.x - 0.15).abs() < 1e-3);
+    assert_eq!(
+        sim.seen.lock().unwrap().clone(),
+        (0..15).collect::<Vec<u64>>()
+    );
+}

@@ -183,6 +183,9 @@ pub struct Faults {
     pub nan_lift: bool,
     /// the wrist roll is stuck at this angle (rad) whatever is commanded
     pub stuck_roll: Option<f64>,
+    /// a slow command consumer: at most one command per status period, each
+    /// taking this long (the rest queue up in ZeroMQ)
+    pub command_delay: Option<std::time::Duration>,
 }
 
 /// The simulator on ZeroMQ, robot side of ViPER's PUB/SUB protocol: its
@@ -270,10 +273,20 @@ impl SimStretchServer {
                         }
                         subscribed = true;
                     }
-                    // commands that arrived meanwhile
-                    while let Ok(Ok(m)) =
-                        tokio::time::timeout(std::time::Duration::from_millis(1), sub.recv()).await
-                    {
+                    // commands that arrived meanwhile (one per period when slow)
+                    let slow = f.lock().unwrap_or_else(|e| e.into_inner()).command_delay;
+                    let mut taken = 0;
+                    while slow.is_none() || taken == 0 {
+                        let Ok(Ok(m)) =
+                            tokio::time::timeout(std::time::Duration::from_millis(1), sub.recv())
+                                .await
+                        else {
+                            break;
+                        };
+                        taken += 1;
+                        if let Some(d) = slow {
+                            tokio::time::sleep(d).await;
+                        }
                         let text = crate::stretch_link::message_text(&m).unwrap_or_default();
                         if let Ok(c) = Command::from_json(&text) {
                             r.lock().unwrap_or_else(|e| e.into_inner()).apply(&c);
