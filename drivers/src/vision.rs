@@ -11,13 +11,15 @@
 //!   because OpenCV 4.6's own `CharucoBoard` puts every marker of a board with
 //!   an even row count one square off (drivers.md §4.4);
 //! - `cv::undistort(img, K, dist, None, K)`, for parity tests of
-//!   [`crate::camera::Undistorter`].
+//!   [`crate::camera::Undistorter`];
+//! - [`VideoReplay`], a camera source replaying a video file through
+//!   OpenCV's `VideoCapture` (its own MJPEG/AVI reader, FFmpeg for the rest).
 
 use std::path::{Path, PathBuf};
 
 use opencv::core::{self, Mat, Point2f, Point3f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
-use opencv::{aruco, calib3d, imgcodecs, imgproc};
+use opencv::{aruco, calib3d, imgcodecs, imgproc, videoio};
 
 use crate::board::{Board, pad_homography};
 use crate::camera::CameraCalibration;
@@ -413,5 +415,78 @@ impl BoardDetector {
             1.0,
         ];
         Ok(pad_homography(&k, &self.board, pose.rvec, pose.tvec).map(|h| (pose, h)))
+    }
+}
+
+/// Replays the frames of a video file as a camera: BGR, as the reference's
+/// `cv2.VideoCapture` delivers them; once, or in a loop.
+pub struct VideoReplay {
+    cap: videoio::VideoCapture,
+    path: PathBuf,
+    pub looping: bool,
+    /// frames delivered so far
+    pub frames: u64,
+}
+
+impl VideoReplay {
+    pub fn open(path: &Path, looping: bool) -> Result<Self, VisionError> {
+        let name = path
+            .to_str()
+            .ok_or_else(|| file_err(path, "path is not valid UTF-8"))?;
+        if !path.is_file() {
+            return Err(file_err(path, "no such video file"));
+        }
+        let cap = videoio::VideoCapture::from_file(name, videoio::CAP_ANY)?;
+        if !cap.is_opened()? {
+            return Err(file_err(
+                path,
+                "OpenCV cannot open this as a video (unknown container or codec)",
+            ));
+        }
+        Ok(VideoReplay {
+            cap,
+            path: path.to_path_buf(),
+            looping,
+            frames: 0,
+        })
+    }
+
+    fn read(&mut self) -> Result<Option<Mat>, VisionError> {
+        let mut m = Mat::default();
+        Ok((self.cap.read(&mut m)? && !m.empty()).then_some(m))
+    }
+}
+
+impl crate::source::CameraSource for VideoReplay {
+    fn grab(&mut self) -> Result<crate::source::Frame, crate::source::SourceError> {
+        let name = self.path.display().to_string();
+        let err = |e: VisionError| crate::source::SourceError::File {
+            path: name.clone(),
+            msg: e.to_string(),
+        };
+        let mut m = self.read().map_err(err)?;
+        if m.is_none() && self.looping && self.frames > 0 {
+            self.cap
+                .set(videoio::CAP_PROP_POS_FRAMES, 0.0)
+                .map_err(|e| err(e.into()))?;
+            m = self.read().map_err(err)?;
+        }
+        let m = m.ok_or_else(|| crate::source::SourceError::Exhausted(name.clone()))?;
+        if m.typ() != core::CV_8UC3 {
+            return Err(err(VisionError::Input(format!(
+                "frame {} is not 8-bit BGR (OpenCV type {})",
+                self.frames,
+                m.typ()
+            ))));
+        }
+        let size = m.size().map_err(|e| err(e.into()))?;
+        let bgr = mat_bytes(&m).map_err(err)?;
+        self.frames += 1;
+        Ok(crate::source::Frame {
+            bgr,
+            width: size.width as u32,
+            height: size.height as u32,
+            t_ms: crate::source::now_ms(),
+        })
     }
 }

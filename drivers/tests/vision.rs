@@ -228,3 +228,74 @@ fn the_board_is_found_at_its_rendered_pose() {
     let e = sub.detect(&[0u8; 10], 640, 480).unwrap_err().to_string();
     assert!(e.contains("640x480x3"), "{e}");
 }
+
+#[test]
+fn a_video_file_replays_as_a_camera() {
+    use drivers::source::CameraSource;
+    use drivers::vision::VideoReplay;
+    use opencv::prelude::*;
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("video-replay");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("clip.avi");
+    // ten frames of distinct grey levels, MJPG in AVI (OpenCV's own writer)
+    {
+        let fourcc = opencv::videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
+        let mut w = opencv::videoio::VideoWriter::new(
+            path.to_str().unwrap(),
+            fourcc,
+            10.0,
+            opencv::core::Size::new(640, 480),
+            true,
+        )
+        .unwrap();
+        assert!(w.is_opened().unwrap());
+        for k in 0..10u8 {
+            let m = opencv::core::Mat::new_rows_cols_with_default(
+                480,
+                640,
+                opencv::core::CV_8UC3,
+                opencv::core::Scalar::all(40.0 + 20.0 * k as f64),
+            )
+            .unwrap();
+            w.write(&m).unwrap();
+        }
+    }
+    let mean = |f: &drivers::source::Frame| {
+        f.bgr.iter().map(|&v| v as f64).sum::<f64>() / f.bgr.len() as f64
+    };
+    let mut once = VideoReplay::open(&path, false).unwrap();
+    for k in 0..10 {
+        let f = once.grab().unwrap();
+        assert_eq!((f.width, f.height), (640, 480));
+        let m = mean(&f);
+        assert!(
+            (m - (40.0 + 20.0 * k as f64)).abs() < 3.0,
+            "frame {k}: mean {m}"
+        );
+    }
+    let e = once.grab().unwrap_err().to_string();
+    assert!(e.contains("no more frames"), "{e}");
+    let mut looped = VideoReplay::open(&path, true).unwrap();
+    for _ in 0..10 {
+        looped.grab().unwrap();
+    }
+    assert!(
+        (mean(&looped.grab().unwrap()) - 40.0).abs() < 3.0,
+        "the loop restarts"
+    );
+    // not a video / not there: errors naming the file
+    std::fs::write(dir.join("junk.avi"), b"RIFF junk").unwrap();
+    let e = VideoReplay::open(&dir.join("junk.avi"), false)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("junk.avi"), "{e}");
+    let e = VideoReplay::open(&dir.join("none.avi"), false)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("none.avi") && e.contains("no such video file"),
+        "{e}"
+    );
+}

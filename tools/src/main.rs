@@ -31,7 +31,7 @@ enum Cmd {
         out: PathBuf,
         #[arg(long, default_value = "rec")]
         folder: String,
-        /// `synthetic`, a folder of images to replay, or a V4L2 device such as /dev/video0 (feature `v4l`)
+        /// `synthetic`, a folder of images or a video file (feature `opencv`) to replay, or a V4L2 device such as /dev/video0 (feature `v4l`)
         #[arg(long, default_value = "synthetic")]
         camera: String,
         /// the Net F/T box (host:port)

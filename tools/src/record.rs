@@ -85,7 +85,8 @@ pub fn record(
 }
 
 /// The `--camera` argument: `synthetic`, a V4L2 device (`/dev/video*`,
-/// feature `v4l`) or a folder of images to replay in a loop.
+/// feature `v4l`), a video file (feature `opencv`) or a folder of images,
+/// replayed in a loop.
 pub fn open_camera(spec: &str) -> anyhow::Result<Box<dyn CameraSource>> {
     if spec == "synthetic" {
         return Ok(Box::new(drivers::source::SyntheticCamera::new(640, 480)));
@@ -100,6 +101,18 @@ pub fn open_camera(spec: &str) -> anyhow::Result<Box<dyn CameraSource>> {
         anyhow::bail!(
             "--camera {spec}: this `tools` was built without the `v4l` feature \
              (rebuild with `cargo build --release -p tools --features v4l`, which needs libclang-dev)"
+        );
+    }
+    if Path::new(spec).is_file() {
+        #[cfg(feature = "opencv")]
+        return Ok(Box::new(drivers::vision::VideoReplay::open(
+            spec.as_ref(),
+            true,
+        )?));
+        #[cfg(not(feature = "opencv"))]
+        anyhow::bail!(
+            "--camera {spec}: replaying a video file needs the `opencv` feature \
+             (a folder of images replays without it)"
         );
     }
     Ok(Box::new(drivers::source::ReplayCamera::open(
