@@ -6,17 +6,15 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+mod common;
+
+use common::grasp_world;
 use drivers::grasp::{Estimate, Estimator, GraspConfig, GraspController, State, Stop};
-use drivers::pressure::{BIN_VALUES_KPA, bin_of};
 use drivers::sim::stretch::{SimStretch, SimStretchServer};
 use drivers::stretch_link::PubSubClient;
 
-const W: usize = 112;
-const TABLE_Z: f64 = 0.86;
-
-/// Two pressure blobs at fixed image places (the camera rides on the
-/// gripper), closer together as the gripper closes, stronger with the
-/// fingertips' penetration below the table; quantised to bin values.
+/// The shared contact world on the served simulator's robot, with an extra
+/// force and a sensor failure to inject.
 struct World {
     robot: Arc<Mutex<SimStretch>>,
     extra_force: f64,
@@ -28,27 +26,9 @@ impl Estimator for World {
         if self.fail {
             return Err("camera frame timed out".into());
         }
-        let r = self.robot.lock().unwrap().clone();
-        let depth = (TABLE_Z - r.lift.pos).max(0.0);
-        let amp = 5000.0 * depth; // kPa
-        let sep = (10.0 + 0.3 * (r.gripper.pos + 50.0)).max(12.0);
-        let mut kpa = vec![0f32; W * W];
-        for y in 0..W {
-            for x in 0..W {
-                let mut p = 0.0;
-                for c in [56.0 - sep, 56.0 + sep] {
-                    let d2 = (x as f64 - c).powi(2) + (y as f64 - 70.0).powi(2);
-                    p += amp * (-d2 / 32.0).exp();
-                }
-                kpa[y * W + x] = BIN_VALUES_KPA[bin_of(p)] as f32;
-            }
-        }
-        Ok(Estimate {
-            kpa,
-            width: W,
-            height: W,
-            ft: [0.0, 0.0, 2000.0 * depth + self.extra_force, 0.0, 0.0, 0.0],
-        })
+        let mut e = grasp_world(&self.robot.lock().unwrap());
+        e.ft[2] += self.extra_force;
+        Ok(e)
     }
 }
 
