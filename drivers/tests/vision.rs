@@ -70,84 +70,6 @@ fn undistortion_matches_opencv_on_the_real_views() {
     }
 }
 
-/// A raw (distorted) 640x480 view of the `angled_6x2` board at a known pose:
-/// every pixel is traced back through the lens model to the board plane and
-/// shaded from the legacy layout (black squares, DICT_4X4_1000 markers in
-/// the white ones, white paper around), 4x4 supersampled.
-fn render_board(
-    cal: &CameraCalibration,
-    board: &drivers::board::Board,
-    rvec: [f64; 3],
-    tvec: [f64; 3],
-) -> Vec<u8> {
-    const SIDE: usize = 60; // marker image: 6 cells of 10 px
-    let markers: Vec<Vec<u8>> = (0..6)
-        .map(|id| drivers::vision::marker_image(id, SIDE as i32).unwrap())
-        .collect();
-    let r = drivers::board::rodrigues(rvec);
-    let (s, m) = (board.square, board.marker);
-    let d = (s - m) / 2.0;
-    // legacy ids: rows from the top, white squares (y % 2 != x % 2) only
-    let id_of = |x: usize, y: usize| -> usize {
-        let order: Vec<(usize, usize)> = (0..board.squares_y)
-            .rev()
-            .flat_map(|yy| (0..board.squares_x).map(move |xx| (xx, yy)))
-            .filter(|&(xx, yy)| yy % 2 != xx % 2)
-            .collect();
-        order.iter().position(|&q| q == (x, y)).unwrap()
-    };
-    let shade = |bx: f64, by: f64| -> f64 {
-        let (w, h) = (board.squares_x as f64 * s, board.squares_y as f64 * s);
-        if bx < 0.0 || by < 0.0 || bx >= w || by >= h {
-            return 255.0;
-        }
-        let (x, y) = ((bx / s) as usize, (by / s) as usize);
-        if y % 2 == x % 2 {
-            return 0.0;
-        }
-        let (lx, top) = (bx - (x as f64 * s + d), (y as f64 * s + d + m) - by);
-        if lx < 0.0 || top < 0.0 || lx >= m || top >= m {
-            return 255.0;
-        }
-        let (col, row) = (
-            (lx / m * SIDE as f64) as usize,
-            (top / m * SIDE as f64) as usize,
-        );
-        markers[id_of(x, y)][row * SIDE + col] as f64
-    };
-    let n = [r[0][2], r[1][2], r[2][2]]; // board normal in the camera frame
-    let nt = n[0] * tvec[0] + n[1] * tvec[1] + n[2] * tvec[2];
-    let mut out = vec![0u8; 640 * 480 * 3];
-    for v in 0..480 {
-        for u in 0..640 {
-            let mut acc = 0.0;
-            for sy in 0..4 {
-                for sx in 0..4 {
-                    let (pu, pv) = (
-                        u as f64 + (sx as f64 - 1.5) / 4.0,
-                        v as f64 + (sy as f64 - 1.5) / 4.0,
-                    );
-                    let (uu, vv) = cal.undistort_pixel(pu, pv);
-                    let ray = [(uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, 1.0];
-                    let t = nt / (n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2]);
-                    let p = [
-                        ray[0] * t - tvec[0],
-                        ray[1] * t - tvec[1],
-                        ray[2] * t - tvec[2],
-                    ];
-                    // board coordinates: R^T (P - t)
-                    let bx = r[0][0] * p[0] + r[1][0] * p[1] + r[2][0] * p[2];
-                    let by = r[0][1] * p[0] + r[1][1] * p[1] + r[2][1] * p[2];
-                    acc += shade(bx, by);
-                }
-            }
-            let g = (acc / 16.0).round() as u8;
-            out[(v * 640 + u) * 3..][..3].fill(g);
-        }
-    }
-    out
-}
-
 /// Worst distance (px) between where `pts` project with the estimated and
 /// with the true pose.
 fn reprojection_gap(
@@ -197,7 +119,7 @@ fn the_board_is_found_at_its_rendered_pose() {
     let sub = BoardDetector::new(&board, &cal, CornerRefinement::Subpixel).unwrap();
     let reference = BoardDetector::new(&board, &cal, CornerRefinement::Reference).unwrap();
     for (rvec, tvec) in POSES {
-        let img = render_board(&cal, &board, rvec, tvec);
+        let img = drivers::vision::render_board_view(&cal, &board, rvec, tvec, 640, 480).unwrap();
         for (det, marker_tol, pad_tol) in [(&sub, 0.4, 4.0), (&reference, 1.0, 8.0)] {
             let (pose, (_, corners)) = det
                 .register(&img, 640, 480)

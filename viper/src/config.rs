@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
+pub use crate::data::PadPose;
 use crate::imageops::Jitter;
 
 /// The loss ablations of the paper's Table II.
@@ -36,6 +37,10 @@ pub struct Config {
     pub camera_calibration: PathBuf,
     /// drop unreadable samples (counted and reported) instead of stopping
     pub skip_bad_samples: bool,
+    /// pressure labels from the saved homography (`saved`) or the board
+    /// re-detected per image as the reference's loader (`redetect`, needs
+    /// the `opencv` feature)
+    pub pad_pose: PadPose,
 
     pub image_size: usize,
     pub batch_size: usize,
@@ -84,6 +89,7 @@ impl Default for Config {
             weak_test_folder: vec!["final_weak_test_DONT_TOUCH".into()],
             camera_calibration: "calibration_data.npz".into(),
             skip_bad_samples: false,
+            pad_pose: PadPose::Saved,
             image_size: 448,
             batch_size: 14,
             num_epochs: 30,
@@ -157,6 +163,7 @@ impl Config {
         if self.train_folder.is_empty() {
             bail!("train_folder is empty");
         }
+        self.pad_pose.check()?;
         Ok(())
     }
 

@@ -2,10 +2,11 @@
 //! drivers.md §6), with its pairing, sample selection and per-sample
 //! pipeline, and a prefetching batch stream.
 //!
-//! Deviation from the reference, on purpose: the pressure ground truth is
-//! warped with the homography saved in `cam_params/*.npz` instead of
-//! re-detecting the ChArUco board in every image (detection needs the
-//! `opencv` feature; the capture tool saves the same estimate).
+//! The pressure ground truth is warped by default with the homography saved
+//! in `cam_params/*.npz` (the capture tool's estimate from the same image);
+//! the reference's loader re-detects the ChArUco board in every image
+//! instead, which `pad_pose = "redetect"` does (with the `opencv` feature;
+//! the synthetic data has no board in its images, so it stays on `saved`).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -28,6 +29,31 @@ use crate::imageops::{Jitter, resize_bins, resize_planes, warp_perspective};
 pub enum Stage {
     Train,
     Test,
+}
+
+/// Where a pressure label's pad → image homography comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PadPose {
+    /// the homography the capture tool saved in `cam_params/` (default)
+    #[default]
+    Saved,
+    /// the ChArUco board re-detected on the raw image, as the reference's
+    /// loader does (`preprocess_sensel`); needs the `opencv` feature
+    Redetect,
+}
+
+impl PadPose {
+    /// Refuses what this build cannot do.
+    pub fn check(self) -> Result<()> {
+        if self == PadPose::Redetect && !cfg!(feature = "opencv") {
+            bail!(
+                "pad_pose = \"redetect\" needs board detection: build viper with the `opencv` feature \
+                 (`cargo build --release -p viper --features opencv`)"
+            );
+        }
+        Ok(())
+    }
 }
 
 /// One sample at network resolution.
@@ -53,6 +79,7 @@ pub struct Dataset {
     undist: Mutex<HashMap<(usize, usize), Arc<Undistorter>>>,
     pub size: usize,
     pub jitter: Option<Jitter>,
+    pad_pose: PadPose,
 }
 
 impl Dataset {
@@ -102,7 +129,15 @@ impl Dataset {
             undist: Mutex::new(HashMap::new()),
             size,
             jitter: if stage == Stage::Train { jitter } else { None },
+            pad_pose: PadPose::Saved,
         })
+    }
+
+    /// Labels from the saved homography or a re-detected board.
+    pub fn with_pad_pose(mut self, p: PadPose) -> Result<Self> {
+        p.check()?;
+        self.pad_pose = p;
+        Ok(self)
     }
 
     pub fn len(&self) -> usize {
@@ -132,7 +167,7 @@ impl Dataset {
         if let Some(j) = &self.jitter {
             j.apply(&mut image, &mut Rng::new(seed));
         }
-        let (kpa_full, has_pose) = self.pressure(p, w, h)?;
+        let (kpa_full, has_pose) = self.pressure(p, &bgr, w, h)?;
         let bins_full: Vec<u8> = kpa_full.iter().map(|&v| bin_of(v as f64) as u8).collect();
         Ok(Sample {
             image,
@@ -144,8 +179,69 @@ impl Dataset {
         })
     }
 
-    /// kPa in the undistorted `w x h` image (zeros without a board pose).
-    fn pressure(&self, p: &SamplePaths, w: usize, h: usize) -> Result<(Vec<f32>, bool)> {
+    /// kPa in the undistorted `w x h` image (zeros without a board pose);
+    /// `bgr` is the raw frame, for re-detection.
+    fn pressure(
+        &self,
+        p: &SamplePaths,
+        bgr: &[u8],
+        w: usize,
+        h: usize,
+    ) -> Result<(Vec<f32>, bool)> {
+        let hmat = match self.pad_pose {
+            PadPose::Saved => self.saved_homography(p)?,
+            PadPose::Redetect => self.redetected_homography(&p.cam, bgr, w, h)?,
+        };
+        let Some(hmat) = hmat else {
+            return Ok((vec![0.0; w * h], false));
+        };
+        let sensel = load_sensel(&p.sensel)?;
+        let kpa: Vec<f32> = sensel
+            .data
+            .iter()
+            .map(|&c| counts_to_kpa(c) as f32)
+            .collect();
+        let (sh, sw) = (sensel.shape[0], sensel.shape[1]);
+        let warped = warp_perspective(&kpa, sh, sw, &hmat, h, w)
+            .with_context(|| format!("{}: the homography is singular", p.cam_params.display()))?;
+        Ok((warped, true))
+    }
+
+    #[cfg(feature = "opencv")]
+    fn redetected_homography(
+        &self,
+        cam: &Path,
+        bgr: &[u8],
+        w: usize,
+        h: usize,
+    ) -> Result<Option<[f64; 9]>> {
+        use drivers::vision::{BoardDetector, CornerRefinement};
+        // the reference's detector: unrefined marker corners, as its labels
+        let det = BoardDetector::new(
+            &drivers::board::Board::angled_6x2(),
+            &self.calib,
+            CornerRefinement::Reference,
+        )?;
+        let found = det
+            .register(bgr, w as u32, h as u32)
+            .with_context(|| format!("{}: board detection", cam.display()))?;
+        Ok(found.map(|(_, (hm, _))| hm))
+    }
+
+    #[cfg(not(feature = "opencv"))]
+    fn redetected_homography(
+        &self,
+        _cam: &Path,
+        _bgr: &[u8],
+        _w: usize,
+        _h: usize,
+    ) -> Result<Option<[f64; 9]>> {
+        PadPose::Redetect.check()?;
+        Ok(None)
+    }
+
+    /// The saved `cam_params` homography (`None`: the capture saw no board).
+    fn saved_homography(&self, p: &SamplePaths) -> Result<Option<[f64; 9]>> {
         let npz = read_npz(&p.cam_params)?;
         let hm = npz
             .get("homography")
@@ -158,19 +254,9 @@ impl Dataset {
             );
         }
         if hm.data.iter().all(|&v| v == -1.0) {
-            return Ok((vec![0.0; w * h], false));
+            return Ok(None);
         }
-        let hmat: [f64; 9] = std::array::from_fn(|i| hm.data[i]);
-        let sensel = load_sensel(&p.sensel)?;
-        let kpa: Vec<f32> = sensel
-            .data
-            .iter()
-            .map(|&c| counts_to_kpa(c) as f32)
-            .collect();
-        let (sh, sw) = (sensel.shape[0], sensel.shape[1]);
-        let warped = warp_perspective(&kpa, sh, sw, &hmat, h, w)
-            .with_context(|| format!("{}: the homography is singular", p.cam_params.display()))?;
-        Ok((warped, true))
+        Ok(Some(std::array::from_fn(|i| hm.data[i])))
     }
 }
 

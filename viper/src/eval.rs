@@ -159,6 +159,8 @@ pub struct EvalOptions {
     pub skip_bad: bool,
     pub quiet: bool,
     pub seed: u64,
+    /// where the labels' pad pose comes from (fully labelled sets)
+    pub pad_pose: crate::data::PadPose,
 }
 
 /// Evaluates weights on the sets and writes the report; returns the sets.
@@ -174,7 +176,8 @@ pub fn run(o: &EvalOptions, title: &str, intro: &str) -> Result<Vec<EvalSet>> {
             crate::data::Stage::Test,
             size,
             None,
-        )?;
+        )?
+        .with_pad_pose(o.pad_pose)?;
         let idx = if o.paper_compatible {
             crate::metrics::resample_with_replacement(ds.len(), 1000, o.seed)
         } else {

@@ -317,6 +317,7 @@ fn run(cmd: Cmd) -> Result<()> {
                 skip_bad,
                 quiet,
                 seed: 0,
+                pad_pose: cfg.pad_pose,
             };
             viper::eval::run(&o, "ViPER evaluation report", "`viper eval`")?;
             Ok(())

@@ -121,6 +121,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         skip_bad: false,
         quiet: q.quiet,
         seed: 0,
+        pad_pose: crate::data::PadPose::Saved,
     };
     let intro = format!(
         "`viper quickstart`: the full ViPER network (SE-ResNeXt-50 FPN, F/T and domain heads, \

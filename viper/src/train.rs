@@ -132,14 +132,15 @@ pub fn validation_sets(cfg: &Config) -> Result<Vec<Dataset>> {
         if folders.is_empty() {
             continue;
         }
-        v.push(Dataset::open(
+        let ds = Dataset::open(
             name,
             &cfg.resolve_all(folders),
             &cal,
             Stage::Test,
             cfg.image_size,
             None,
-        )?);
+        )?;
+        v.push(ds.with_pad_pose(cfg.pad_pose)?);
     }
     Ok(v)
 }
@@ -161,14 +162,17 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
     nn::safetensors_io::write_atomic(&cfg_path, cfg.to_toml().as_bytes())?;
 
     let cal = cfg.resolve(&cfg.camera_calibration);
-    let full = Arc::new(Dataset::open(
-        "train",
-        &cfg.resolve_all(&cfg.train_folder),
-        &cal,
-        Stage::Train,
-        cfg.image_size,
-        cfg.jitter(),
-    )?);
+    let full = Arc::new(
+        Dataset::open(
+            "train",
+            &cfg.resolve_all(&cfg.train_folder),
+            &cal,
+            Stage::Train,
+            cfg.image_size,
+            cfg.jitter(),
+        )?
+        .with_pad_pose(cfg.pad_pose)?,
+    );
     let weak = if cfg.uses_weak_data() {
         Some(Arc::new(Dataset::open(
             "weak_train",

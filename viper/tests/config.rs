@@ -67,3 +67,18 @@ fn ablations_drop_their_terms() {
         "unknown keys are refused"
     );
 }
+
+#[test]
+fn pad_pose_parses_and_redetection_needs_opencv() {
+    let c: Config = toml::from_str("pad_pose = \"saved\"").unwrap();
+    assert_eq!(c.pad_pose, viper::config::PadPose::Saved);
+    let c: Config = toml::from_str("pad_pose = \"redetect\"").unwrap();
+    let r = c.validate();
+    if cfg!(feature = "opencv") {
+        r.unwrap();
+    } else {
+        let e = format!("{:#}", r.unwrap_err());
+        assert!(e.contains("pad_pose") && e.contains("opencv"), "{e}");
+    }
+    assert!(toml::from_str::<Config>("pad_pose = \"guess\"").is_err());
+}
