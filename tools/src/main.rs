@@ -46,6 +46,11 @@ enum Cmd {
         /// a recording's sensel/ folder to replay, or `device` for the live pad (feature `sensel-ffi`); none: zero frames (no pad)
         #[arg(long)]
         sensel: Option<PathBuf>,
+        /// the camera's calibration_data.npz: register the ChArUco board in
+        /// every frame and save its pose (feature `opencv`); without it no
+        /// pose is saved (weakly labelled data)
+        #[arg(long)]
+        calibration: Option<PathBuf>,
         /// frames to record (0: until stopped)
         #[arg(long, default_value_t = 0)]
         frames: u64,
@@ -204,9 +209,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             robot,
             robot_cmd_bind,
             sensel,
+            calibration,
             frames,
             rate,
         } => {
+            let reg = match &calibration {
+                Some(c) => Some(tools::record::board_registration(c)?),
+                None => None,
+            };
             let mut cam = tools::record::open_camera(&camera)?;
             let mut ft = drivers::netft::NetFtClient::connect(netft.as_str())
                 .map_err(|e| anyhow::anyhow!("Net F/T at {netft}: {e}"))?;
@@ -239,6 +249,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     .as_ref()
                     .map(|_| &status as &dyn Fn() -> anyhow::Result<_>),
                 sensel: pad.as_mut(),
+                registration: reg.as_deref(),
             };
             let dir = tools::record::record(&mut rec, &out, &folder, frames, rate, &|k| {
                 bar.set_position(k)

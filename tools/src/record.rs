@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use drivers::netft::ForceTorqueSensor;
-use drivers::recording::{FrameRecord, RecordingWriter};
-use drivers::source::{CameraSource, SenselSource, now_ms};
+use drivers::recording::{CamParams, FrameRecord, RecordingWriter};
+use drivers::source::{CameraSource, Frame, SenselSource, now_ms};
 use drivers::stretch::PosDict;
 
 pub struct Recorder<'a> {
@@ -21,6 +21,48 @@ pub struct Recorder<'a> {
     /// the robot's newest fresh status, or `None` without a robot
     pub robot: Option<&'a dyn Fn() -> Result<PosDict>>,
     pub sensel: &'a mut dyn SenselSource,
+    /// the board pose of a frame (`None` without registration: placeholders,
+    /// as for weakly labelled data)
+    pub registration: Option<Registration<'a>>,
+}
+
+/// A frame's board pose, as `cam_params/` saves it.
+pub type Registration<'a> = &'a dyn Fn(&Frame) -> Result<Option<CamParams>>;
+pub type BoxedRegistration = Box<dyn Fn(&Frame) -> Result<Option<CamParams>>>;
+
+/// The capture tool's registration (feature `opencv`): the board of
+/// `recording/aruco.py` detected with the reference's settings, its pose and
+/// the pad homography, saved per frame in `cam_params/`.
+#[cfg(feature = "opencv")]
+pub fn board_registration(calibration: &Path) -> Result<BoxedRegistration> {
+    let cal = drivers::camera::CameraCalibration::from_npz(calibration)?;
+    let det = drivers::vision::BoardDetector::new(
+        &drivers::board::Board::angled_6x2(),
+        &cal,
+        drivers::vision::CornerRefinement::Reference,
+    )?;
+    Ok(Box::new(move |f: &Frame| -> Result<Option<CamParams>> {
+        Ok(det
+            .register(&f.bgr, f.width, f.height)?
+            .map(|(pose, (homography, c))| CamParams {
+                homography,
+                rvec: pose.rvec,
+                tvec: pose.tvec,
+                imgpts: [
+                    c[0].0, c[0].1, c[1].0, c[1].1, c[2].0, c[2].1, c[3].0, c[3].1,
+                ],
+                ids: pose.ids,
+            }))
+    }))
+}
+
+#[cfg(not(feature = "opencv"))]
+pub fn board_registration(calibration: &Path) -> Result<BoxedRegistration> {
+    anyhow::bail!(
+        "--calibration {}: registering the board needs the `opencv` feature \
+         (`cargo build --release -p tools --features opencv`)",
+        calibration.display()
+    )
 }
 
 /// Records `frames` frames (0: until the process is stopped) at most at
@@ -61,6 +103,10 @@ pub fn record(
         };
         let sensel = r.sensel.frame()?;
         let t_sensel = now_ms();
+        let pose = match r.registration {
+            Some(reg) => reg(&img).context("board registration")?,
+            None => None,
+        };
         w.write(&FrameRecord {
             bgr: &img.bgr,
             width: img.width,
@@ -71,8 +117,7 @@ pub fn record(
             state,
             sensel: &sensel,
             t_sensel_ms: t_sensel,
-            // board detection needs the `opencv` feature: no pose saved
-            cam_params: None,
+            cam_params: pose.as_ref(),
             t_cam_params_ms: now_ms(),
         })?;
         k += 1;

@@ -42,6 +42,7 @@ fn records_against_the_simulators() {
         ft: &mut ft,
         robot: Some(&status),
         sensel: &mut pad,
+        registration: None,
     };
     let out = tmp("lib");
     let dir = tools::record::record(&mut rec, &out, "seq", 6, 100.0, &|_| {}).unwrap();
@@ -134,6 +135,7 @@ fn repair_trims_the_frame_in_flight_only() {
         ft: &mut ft,
         robot: None,
         sensel: &mut pad,
+        registration: None,
     };
     let out = tmp("trim");
     let dir = tools::record::record(&mut rec, &out, "t", 3, 1000.0, &|_| {}).unwrap();
@@ -154,4 +156,67 @@ fn repair_trims_the_frame_in_flight_only() {
     let s = pair_samples(std::slice::from_ref(&out)).unwrap();
     std::fs::remove_file(&s[0].sensel).unwrap();
     assert!(drivers::recording::repair(&dir).is_err());
+}
+
+/// With a calibration (feature `opencv`), every frame's board pose and pad
+/// homography are saved as the capture tool saves them.
+#[cfg(feature = "opencv")]
+#[test]
+fn recording_registers_the_board_in_every_frame() {
+    use drivers::board::{Board, pad_homography};
+    let cal_path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/viper-release/calibration/camera_data/uc684/calibration_data.npz");
+    let cal = drivers::camera::CameraCalibration::from_npz(&cal_path).unwrap();
+    let board = Board::angled_6x2();
+    let (rvec, tvec) = ([2.8, -0.25, 0.1], [-0.1, 0.05, 0.3]);
+    let view = drivers::vision::render_board_view(&cal, &board, rvec, tvec, 640, 480).unwrap();
+    let cams = tmp("board-cam");
+    std::fs::create_dir_all(&cams).unwrap();
+    let rgb: Vec<u8> = view
+        .chunks_exact(3)
+        .flat_map(|p| [p[2], p[1], p[0]])
+        .collect();
+    image::RgbImage::from_raw(640, 480, rgb)
+        .unwrap()
+        .save(cams.join("0001.png"))
+        .unwrap();
+    let ftsim = SimNetFt::start_on(
+        "127.0.0.1:0".parse().unwrap(),
+        SimConfig::constant([0.0; 6]),
+    )
+    .unwrap();
+    let out = tmp("board-rec");
+    let o = Command::new(env!("CARGO_BIN_EXE_tools"))
+        .args(["record", "--out"])
+        .arg(&out)
+        .arg("--camera")
+        .arg(&cams)
+        .args([
+            "--netft",
+            &ftsim.addr().to_string(),
+            "--frames",
+            "3",
+            "--calibration",
+        ])
+        .arg(&cal_path)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = pair_samples(std::slice::from_ref(&out)).unwrap();
+    assert_eq!(s.len(), 3);
+    let k = [cal.fx, 0.0, cal.cx, 0.0, cal.fy, cal.cy, 0.0, 0.0, 1.0];
+    let (_, want) = pad_homography(&k, &board, rvec, tvec).unwrap();
+    for p in &s {
+        assert!(drivers::recording::passes_id_filter(&p.cam_params).unwrap());
+        let a = drivers::npy::read_npz(&p.cam_params).unwrap();
+        let imgpts = &a["imgpts"].data;
+        for (i, w) in want.iter().enumerate() {
+            let d = (imgpts[2 * i] - w.0).hypot(imgpts[2 * i + 1] - w.1);
+            // the reference's unrefined corners: a few px at the pad corners
+            assert!(d < 8.0, "pad corner {i} off by {d} px");
+        }
+        let mut ids: Vec<f64> = a["ids"].data.clone();
+        ids.sort_by(f64::total_cmp);
+        assert_eq!(ids, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+    }
 }
