@@ -17,8 +17,11 @@ use crate::metrics::{BIN_VALUES_KPA, CONTACT_KPA};
 
 pub struct InferOptions {
     pub weights: PathBuf,
-    /// a file, a folder, or `-` for paths on stdin
+    /// a file, a folder, `-` for paths on stdin, or `camera:SPEC` for live
+    /// frames (`camera:synthetic`, `camera:/dev/video0` with the `v4l` feature)
     pub input: PathBuf,
+    /// live frames to process (0: until stopped)
+    pub frames: u64,
     pub out: PathBuf,
     pub calibration: Option<PathBuf>,
     pub size: Option<usize>,
@@ -76,37 +79,60 @@ struct Runner {
     written: usize,
 }
 
+/// One image to run: a name for the JSON line, BGR bytes and size.
+struct Item {
+    name: String,
+    bgr: Vec<u8>,
+    w: usize,
+    h: usize,
+}
+
 impl Runner {
-    fn prepare(&mut self, path: &Path) -> Result<Vec<f32>> {
-        let (bgr, w, h) = read_bgr(path)?;
+    fn prepare(&mut self, it: &Item) -> Vec<f32> {
+        let (w, h) = (it.w, it.h);
         let bgr = match &self.calib {
             Some(c) => {
                 if self.undist.as_ref().is_none_or(|(s, _)| *s != (w, h)) {
                     self.undist = Some(((w, h), Undistorter::new(c, w, h)));
                 }
                 let (_, u) = self.undist.as_ref().expect("set above");
-                u.apply(&bgr, 3)
+                u.apply(&it.bgr, 3)
             }
-            None => bgr,
+            None => it.bgr.clone(),
         };
-        Ok(to_network_input(&bgr, w, h, self.size))
+        to_network_input(&bgr, w, h, self.size)
     }
 
     fn run(&mut self, paths: &[PathBuf]) -> Result<()> {
-        let s = self.size;
-        let mut imgs = Vec::with_capacity(paths.len() * 3 * s * s);
-        let mut inputs = Vec::new();
+        let mut items = Vec::with_capacity(paths.len());
         for p in paths {
-            let v = self.prepare(p)?;
+            let (bgr, w, h) = read_bgr(p)?;
+            items.push(Item {
+                name: p.display().to_string(),
+                bgr,
+                w,
+                h,
+            });
+        }
+        self.run_items(&items, false)
+    }
+
+    /// `live`: the overlay goes to `overlays/live.png`, replaced each frame.
+    fn run_items(&mut self, items: &[Item], live: bool) -> Result<()> {
+        let s = self.size;
+        let mut imgs = Vec::with_capacity(items.len() * 3 * s * s);
+        let mut inputs = Vec::new();
+        for it in items {
+            let v = self.prepare(it);
             imgs.extend_from_slice(&v);
             inputs.push(v);
         }
-        let x = Tensor::from_vec(imgs, &[paths.len(), 3, s, s]);
+        let x = Tensor::from_vec(imgs, &[items.len(), 3, s, s]);
         let out = no_grad(|| self.model.forward(&x, 1.0, &mut Ctx::eval()));
         let bins = argmax_bins(&out.seg);
         let ft = out.ft.to_vec_f64();
         let hw = s * s;
-        for (k, p) in paths.iter().enumerate() {
+        for (k, it) in items.iter().enumerate() {
             let kpa: Vec<f32> = bins[k * hw..(k + 1) * hw]
                 .iter()
                 .map(|&b| BIN_VALUES_KPA[b] as f32)
@@ -114,11 +140,15 @@ impl Runner {
             let max = kpa.iter().fold(0f32, |a, &v| a.max(v));
             let f: Vec<f64> = ft[k * 6..k * 6 + 6].to_vec();
             let fmag = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
-            let stem = p
-                .file_stem()
-                .map(|s| s.to_string_lossy().to_string())
-                .unwrap_or_else(|| "image".into());
-            let name = format!("{:06}_{stem}.png", self.written);
+            let name = if live {
+                "live.png".to_string()
+            } else {
+                let stem = Path::new(&it.name)
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().to_string())
+                    .unwrap_or_else(|| "image".into());
+                format!("{:06}_{stem}.png", self.written)
+            };
             let img = crate::report::overlay(&inputs[k], &kpa, s);
             let mut bytes = Vec::new();
             img.write_to(
@@ -127,13 +157,14 @@ impl Runner {
             )?;
             drivers::recording::write_atomic(&self.out.join("overlays").join(&name), &bytes)?;
             let line = serde_json::json!({
-                "image": p.display().to_string(),
+                "image": it.name,
                 "ft": f,
                 "force_n": fmag,
                 "contact": max as f64 > CONTACT_KPA,
                 "max_kpa": max,
                 "contact_pixels": kpa.iter().filter(|&&v| v as f64 > CONTACT_KPA).count(),
                 "overlay": format!("overlays/{name}"),
+                "t_ms": drivers::source::now_ms(),
             });
             writeln!(self.jsonl, "{line}")?;
             self.written += 1;
@@ -141,6 +172,26 @@ impl Runner {
         self.jsonl.flush()?;
         Ok(())
     }
+}
+
+/// A live camera for `camera:SPEC`.
+fn open_camera(spec: &str) -> Result<Box<dyn drivers::source::CameraSource>> {
+    if spec == "synthetic" {
+        return Ok(Box::new(drivers::source::SyntheticCamera::new(640, 480)));
+    }
+    if spec.starts_with("/dev/video") {
+        #[cfg(feature = "v4l")]
+        return Ok(Box::new(drivers::v4l2::V4l2Camera::open(
+            spec.as_ref(),
+            std::time::Duration::from_secs(2),
+        )?));
+        #[cfg(not(feature = "v4l"))]
+        bail!(
+            "camera:{spec}: this viper was built without the `v4l` feature \
+             (`cargo build --release -p viper --features v4l`, which needs libclang-dev)"
+        );
+    }
+    bail!("camera:{spec}: expected camera:synthetic or camera:/dev/videoN")
 }
 
 /// Runs inference; returns the number of images processed.
@@ -173,6 +224,25 @@ pub fn run(o: &InferOptions) -> Result<usize> {
         jsonl,
         written: 0,
     };
+    if let Some(spec) = o.input.to_str().and_then(|t| t.strip_prefix("camera:")) {
+        // live: one frame at a time, newest overlay in overlays/live.png
+        let mut cam = open_camera(spec)?;
+        let mut k = 0u64;
+        while o.frames == 0 || k < o.frames {
+            let f = cam.grab()?;
+            r.run_items(
+                &[Item {
+                    name: format!("camera:{spec}#{k}"),
+                    bgr: f.bgr,
+                    w: f.width as usize,
+                    h: f.height as usize,
+                }],
+                true,
+            )?;
+            k += 1;
+        }
+        return Ok(r.written);
+    }
     if o.input.as_os_str() == "-" {
         // streaming: one path per line, one JSON line out as soon as it is done
         for line in std::io::stdin().lock().lines() {

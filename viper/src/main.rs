@@ -130,8 +130,13 @@ enum Cmd {
     Infer {
         #[arg(long)]
         weights: PathBuf,
+        /// an image, a folder or recording, `-` (paths on stdin), or
+        /// camera:synthetic / camera:/dev/videoN (live; feature `v4l` for devices)
         #[arg(long)]
         input: PathBuf,
+        /// live frames to process (0: until stopped)
+        #[arg(long, default_value_t = 0)]
+        frames: u64,
         #[arg(long)]
         out: PathBuf,
         /// undistort with this calibration_data.npz first
@@ -325,6 +330,7 @@ fn run(cmd: Cmd) -> Result<()> {
         Cmd::Infer {
             weights,
             input,
+            frames,
             out,
             calibration,
             size,
@@ -334,6 +340,7 @@ fn run(cmd: Cmd) -> Result<()> {
             let n = viper::infer::run(&viper::infer::InferOptions {
                 weights,
                 input,
+                frames,
                 out: out.clone(),
                 calibration,
                 size,

@@ -339,6 +339,40 @@ fn infer_on_a_folder_and_on_a_stream() {
     )
     .unwrap();
     assert_eq!(img.width(), 32, "the size recorded at training");
+    // live: frames from a camera, the newest overlay kept in overlays/live.png
+    let out3 = tmp("infer-live");
+    ok(&viper(&[
+        "infer",
+        "--weights",
+        s(&r.join("model.safetensors")),
+        "--input",
+        "camera:synthetic",
+        "--frames",
+        "3",
+        "--out",
+        s(&out3),
+        "--quiet",
+    ]));
+    let live: Vec<serde_json::Value> = std::fs::read_to_string(out3.join("predictions.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(live.len(), 3);
+    assert_eq!(live[2]["image"], "camera:synthetic#2");
+    assert_eq!(live[2]["overlay"], "overlays/live.png");
+    assert!(out3.join("overlays/live.png").is_file());
+    let e = viper(&[
+        "infer",
+        "--weights",
+        s(&r.join("model.safetensors")),
+        "--input",
+        "camera:/nowhere",
+        "--out",
+        s(&out3),
+    ]);
+    assert!(!e.status.success());
+    assert!(String::from_utf8_lossy(&e.stderr).contains("camera:/nowhere"));
 }
 
 #[test]
