@@ -7,11 +7,12 @@
 //! Sensel units and bins ([`pressure`]) and the live pad (`sensel_ffi`,
 //! feature `sensel-ffi`); ChArUco geometry ([`board`]) and, with the
 //! `opencv` feature, detection and calibration (`vision`); the grasp and
-//! poke controllers ([`grasp`], [`poke`]); the recording layout
+//! poke controllers ([`grasp`], [`poke`], sharing [`control`]); the recording layout
 //! ([`recording`], [`npy`]).
 
 pub mod board;
 pub mod camera;
+pub mod control;
 pub mod grasp;
 pub mod netft;
 pub mod npy;

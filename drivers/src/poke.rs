@@ -2,7 +2,7 @@
 //! turn the arm until the tracked target is centred, drive the base forward
 //! until the fingertips touch, centre the contact on the target, then press
 //! the gripper against it. On the same [`Robot`] and [`Estimator`] as the
-//! grasp controller, with the same safety (fresh status, 30 N, no
+//! grasp controller ([`crate::control`]), with the same safety (fresh status, 30 N, no
 //! non-finite command) and these fixes:
 //! * below two peaks the reference's means were NaN, so its error was NaN
 //!   and NaN moves could be sent; here the step goes back to `navigate`
@@ -23,7 +23,7 @@
 
 use std::time::Duration;
 
-use crate::grasp::{Contact, Estimator, Robot, Stop, check_force};
+use crate::control::{Contact, Estimator, Robot, Stop, check_force};
 use crate::stretch::Command;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -514,15 +514,17 @@ pub fn render_board_view(
     let r = crate::board::rodrigues(rvec);
     let (s, m) = (board.square, board.marker);
     let d = (s - m) / 2.0;
-    // legacy ids: rows from the top, white squares (y % 2 != x % 2) only
-    let id_of = |x: usize, y: usize| -> usize {
-        let order: Vec<(usize, usize)> = (0..board.squares_y)
-            .rev()
-            .flat_map(|yy| (0..board.squares_x).map(move |xx| (xx, yy)))
-            .filter(|&(xx, yy)| yy % 2 != xx % 2)
-            .collect();
-        order.iter().position(|&q| q == (x, y)).unwrap()
-    };
+    // legacy ids per square: rows from the top, white squares (y % 2 != x % 2)
+    let mut id_at = vec![0usize; board.squares_x * board.squares_y];
+    let mut next = 0;
+    for yy in (0..board.squares_y).rev() {
+        for xx in 0..board.squares_x {
+            if yy % 2 != xx % 2 {
+                id_at[yy * board.squares_x + xx] = next;
+                next += 1;
+            }
+        }
+    }
     let shade = |bx: f64, by: f64| -> f64 {
         let (w, h) = (board.squares_x as f64 * s, board.squares_y as f64 * s);
         if bx < 0.0 || by < 0.0 || bx >= w || by >= h {
@@ -540,7 +542,7 @@ pub fn render_board_view(
             (lx / m * SIDE as f64) as usize,
             (top / m * SIDE as f64) as usize,
         );
-        markers[id_of(x, y)][row * SIDE + col] as f64
+        markers[id_at[y * board.squares_x + x]][row * SIDE + col] as f64
     };
     let n = [r[0][2], r[1][2], r[2][2]]; // board normal in the camera frame
     let nt = n[0] * tvec[0] + n[1] * tvec[1] + n[2] * tvec[2];

@@ -9,7 +9,8 @@ use std::path::PathBuf;
 mod common;
 
 use common::{blobs, grasp_world};
-use drivers::grasp::{Estimate, Estimator, GraspConfig, GraspController, State};
+use drivers::control::{Estimate, Estimator, Robot};
+use drivers::grasp::{GraspConfig, GraspController, State};
 use drivers::poke::{PokeConfig, PokeController, PokeState};
 use drivers::sim::stretch::{SimStretch, StepRobot};
 use drivers::stretch::Command;
@@ -92,7 +93,7 @@ struct GraspRun {
 fn run_grasp(cfg: GraspConfig, max_steps: usize) -> GraspRun {
     let mut robot = StepRobot::new(SimStretch::default());
     let home = cfg.home.clone();
-    drivers::grasp::Robot::send(&mut robot, &home).unwrap();
+    robot.send(&home).unwrap();
     robot.tick(5.0);
     let mut g = GraspController::new(cfg);
     let obj = (-0.037, 0.08);
@@ -188,7 +189,7 @@ struct PokeRun {
 fn run_poke(cfg: PokeConfig, max_steps: usize) -> PokeRun {
     let mut robot = StepRobot::new(SimStretch::default());
     let home = cfg.home.clone();
-    drivers::grasp::Robot::send(&mut robot, &home).unwrap();
+    robot.send(&home).unwrap();
     robot.tick(5.0);
     // the object 60 px right of centre, 12 px below the contact row
     let obj = (0.1 + 0.06, robot.sim.lift.pos + 0.012);

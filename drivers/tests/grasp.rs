@@ -9,7 +9,8 @@ use std::time::{Duration, Instant};
 mod common;
 
 use common::grasp_world;
-use drivers::grasp::{Estimate, Estimator, GraspConfig, GraspController, State, Stop};
+use drivers::control::{Estimate, Estimator, Stop};
+use drivers::grasp::{GraspConfig, GraspController, State};
 use drivers::sim::stretch::{SimStretch, SimStretchServer};
 use drivers::stretch_link::PubSubClient;
 

@@ -128,7 +128,7 @@ impl SimStretch {
 
 /// The simulated robot driven in-process on a simulated clock, for
 /// deterministic controller runs (the served simulator's timing depends on
-/// the machine): commands apply at once, [`crate::grasp::Robot::pause`] and
+/// the machine): commands apply at once, [`crate::control::Robot::pause`] and
 /// [`StepRobot::tick`] advance the joints, status reads the model.
 #[derive(Clone, Debug, Default)]
 pub struct StepRobot {
@@ -156,7 +156,7 @@ impl StepRobot {
     }
 }
 
-impl crate::grasp::Robot for StepRobot {
+impl crate::control::Robot for StepRobot {
     fn status(&self) -> Result<crate::stretch::PosDict, crate::stretch_link::LinkError> {
         Ok(crate::stretch::PosDict::from_status(&self.sim.status())?)
     }

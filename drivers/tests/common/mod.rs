@@ -1,7 +1,7 @@
 //! The contact world the controller tests share: two fingertip pressure
 //! blobs as the network would output them.
 
-use drivers::grasp::Estimate;
+use drivers::control::Estimate;
 use drivers::pressure::{BIN_VALUES_KPA, bin_of};
 use drivers::sim::stretch::SimStretch;
 
