@@ -244,6 +244,34 @@ pub fn undistort(
     mat_bytes(&dst)
 }
 
+/// The reference calibration script's `calibresult.png`: `image`
+/// undistorted with `getOptimalNewCameraMatrix(alpha = 1)` and cropped to
+/// its valid-pixel ROI. Returns BGR bytes, width, height.
+pub fn calibration_preview(
+    cal: &CameraCalibration,
+    image: &Path,
+) -> Result<(Vec<u8>, u32, u32), VisionError> {
+    let name = image
+        .to_str()
+        .ok_or_else(|| file_err(image, "path is not valid UTF-8"))?;
+    let img = imgcodecs::imread(name, imgcodecs::IMREAD_COLOR)?;
+    if img.empty() {
+        return Err(file_err(image, "not a readable image"));
+    }
+    let size = img.size()?;
+    let (k, dist) = (k_mat(cal)?, dist_mat(cal)?);
+    let mut roi = core::Rect::default();
+    let new_k =
+        calib3d::get_optimal_new_camera_matrix(&k, &dist, size, 1.0, size, Some(&mut roi), false)?;
+    let mut und = Mat::default();
+    calib3d::undistort(&img, &mut und, &k, &dist, &new_k)?;
+    if roi.width <= 0 || roi.height <= 0 {
+        return Err(file_err(image, "the undistorted image has no valid region"));
+    }
+    let crop = Mat::roi(&und, roi)?.try_clone()?;
+    Ok((mat_bytes(&crop)?, roi.width as u32, roi.height as u32))
+}
+
 /// A board pose as the capture code stores it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BoardPose {

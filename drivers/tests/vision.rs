@@ -221,3 +221,26 @@ fn a_video_file_replays_as_a_camera() {
         "{e}"
     );
 }
+
+/// The reference's `calibresult.png` is the last view (in name order)
+/// undistorted with the alpha = 1 camera matrix and cropped to its ROI:
+/// from the shipped calibration we rebuild it bit for bit (508 x 322).
+#[test]
+fn the_calibration_preview_matches_the_shipped_calibresult() {
+    let dir = release().join("fisheye");
+    let cal = CameraCalibration::from_npz(dir.join("calibration_data.npz")).unwrap();
+    let (want, ww, wh) = drivers::source::read_bgr(&dir.join("calibresult.png")).unwrap();
+    let last = calibration_images(&dir.join("calibration_images"))
+        .unwrap()
+        .pop()
+        .unwrap();
+    let (got, w, h) = drivers::vision::calibration_preview(&cal, &last).unwrap();
+    assert_eq!((w, h), (ww, wh));
+    let worst = got
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| a.abs_diff(*b))
+        .max()
+        .unwrap();
+    assert_eq!(worst, 0, "{}", last.display());
+}

@@ -21,6 +21,8 @@ pub fn parse_pattern(s: &str) -> anyhow::Result<(u32, u32)> {
 #[derive(Debug)]
 pub struct Summary {
     pub rms: f64,
+    /// `calibresult.png` beside the output, as the reference's script writes it
+    pub preview: Option<std::path::PathBuf>,
     pub used: usize,
     pub rejected: Vec<String>,
     pub fx: f64,
@@ -37,8 +39,24 @@ pub fn calibrate(images: &Path, pattern: &str, output: &Path) -> anyhow::Result<
     let c = drivers::vision::calibrate_chessboard(&files, pattern)?;
     drivers::recording::write_atomic(output, &c.calibration.to_npz())?;
     let k = &c.calibration;
+    // the last view undistorted with the alpha = 1 matrix, cropped to its ROI
+    let last = c.used.last().expect("a calibration uses at least 3 views");
+    let (bgr, w, h) = drivers::vision::calibration_preview(k, last)?;
+    let rgb: Vec<u8> = bgr
+        .chunks_exact(3)
+        .flat_map(|p| [p[2], p[1], p[0]])
+        .collect();
+    let img = image::RgbImage::from_raw(w, h, rgb).expect("w x h x 3 bytes");
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    let preview = output
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join("calibresult.png");
+    drivers::recording::write_atomic(&preview, &png)?;
     Ok(Summary {
         rms: c.rms,
+        preview: Some(preview),
         used: c.used.len(),
         rejected: c.rejected.iter().map(|p| p.display().to_string()).collect(),
         fx: k.fx,

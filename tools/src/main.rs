@@ -278,6 +278,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 s.dist,
                 output.display()
             );
+            if let Some(p) = &s.preview {
+                println!(
+                    "wrote {} (the last view undistorted, alpha = 1)",
+                    p.display()
+                );
+            }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::View {

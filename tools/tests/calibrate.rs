@@ -78,6 +78,21 @@ fn reproduces_the_shipped_fisheye_calibration() {
         (a["mtx"].shape.clone(), a["dist"].shape.clone()),
         (vec![3, 3], vec![1, 5])
     );
+    // calibresult.png as the reference writes it, next to the npz; against the
+    // shipped one (our calibration differs from it by 4e-5 px on f): it
+    // matches to 0.001 grey levels on average
+    assert!(text.contains("calibresult.png"), "{text}");
+    let (got, w, h) = drivers::source::read_bgr(&d.join("calibresult.png")).unwrap();
+    let (want, ww, wh) = drivers::source::read_bgr(&views().join("calibresult.png")).unwrap();
+    assert_eq!((w, h), (ww, wh));
+    let mean = got
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| a.abs_diff(*b) as f64)
+        .sum::<f64>()
+        / got.len() as f64;
+    println!("calibresult.png: mean |diff| {mean}");
+    assert!(mean < 0.05, "mean |diff| {mean} (measured 0.001)");
 }
 
 #[cfg(feature = "opencv")]
