@@ -129,43 +129,6 @@ pub fn record(
     Ok(w.dir)
 }
 
-/// The `--camera` argument: `synthetic`, a V4L2 device (`/dev/video*`,
-/// feature `v4l`), a video file (feature `opencv`) or a folder of images,
-/// replayed in a loop.
-pub fn open_camera(spec: &str) -> anyhow::Result<Box<dyn CameraSource>> {
-    if spec == "synthetic" {
-        return Ok(Box::new(drivers::source::SyntheticCamera::new(640, 480)));
-    }
-    if spec.starts_with("/dev/video") {
-        #[cfg(feature = "v4l")]
-        return Ok(Box::new(drivers::v4l2::V4l2Camera::open(
-            spec.as_ref(),
-            std::time::Duration::from_secs(2),
-        )?));
-        #[cfg(not(feature = "v4l"))]
-        anyhow::bail!(
-            "--camera {spec}: this `tools` was built without the `v4l` feature \
-             (rebuild with `cargo build --release -p tools --features v4l`, which needs libclang-dev)"
-        );
-    }
-    if Path::new(spec).is_file() {
-        #[cfg(feature = "opencv")]
-        return Ok(Box::new(drivers::vision::VideoReplay::open(
-            spec.as_ref(),
-            true,
-        )?));
-        #[cfg(not(feature = "opencv"))]
-        anyhow::bail!(
-            "--camera {spec}: replaying a video file needs the `opencv` feature \
-             (a folder of images replays without it)"
-        );
-    }
-    Ok(Box::new(drivers::source::ReplayCamera::open(
-        spec.as_ref(),
-        true,
-    )?))
-}
-
 /// The `--sensel` argument: none (no pad: zero frames), `device` (the live
 /// pad, feature `sensel-ffi`) or a recording's `sensel/` folder to replay.
 pub fn open_sensel(spec: Option<&Path>) -> anyhow::Result<Box<dyn SenselSource>> {

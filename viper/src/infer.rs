@@ -174,26 +174,6 @@ impl Runner {
     }
 }
 
-/// A live camera for `camera:SPEC`.
-fn open_camera(spec: &str) -> Result<Box<dyn drivers::source::CameraSource>> {
-    if spec == "synthetic" {
-        return Ok(Box::new(drivers::source::SyntheticCamera::new(640, 480)));
-    }
-    if spec.starts_with("/dev/video") {
-        #[cfg(feature = "v4l")]
-        return Ok(Box::new(drivers::v4l2::V4l2Camera::open(
-            spec.as_ref(),
-            std::time::Duration::from_secs(2),
-        )?));
-        #[cfg(not(feature = "v4l"))]
-        bail!(
-            "camera:{spec}: this viper was built without the `v4l` feature \
-             (`cargo build --release -p viper --features v4l`, which needs libclang-dev)"
-        );
-    }
-    bail!("camera:{spec}: expected camera:synthetic or camera:/dev/videoN")
-}
-
 /// Runs inference; returns the number of images processed.
 pub fn run(o: &InferOptions) -> Result<usize> {
     if o.batch == 0 {
@@ -226,7 +206,8 @@ pub fn run(o: &InferOptions) -> Result<usize> {
     };
     if let Some(spec) = o.input.to_str().and_then(|t| t.strip_prefix("camera:")) {
         // live: one frame at a time, newest overlay in overlays/live.png
-        let mut cam = open_camera(spec)?;
+        let mut cam =
+            drivers::source::open_camera(spec).with_context(|| format!("camera:{spec}"))?;
         let mut k = 0u64;
         while o.frames == 0 || k < o.frames {
             let f = cam.grab()?;
