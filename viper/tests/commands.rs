@@ -93,7 +93,8 @@ fn trained() -> &'static Path {
     static R: OnceLock<PathBuf> = OnceLock::new();
     R.get_or_init(|| {
         let dir = tmp("trained");
-        let cfg = config(&tmp("trained-cfg"), "");
+        // each checkpoint holds the Adam moments too (~460 MB): keep one
+        let cfg = config(&tmp("trained-cfg"), "keep_checkpoints = 1\n");
         ok(&viper(&[
             "train",
             "--config",
@@ -115,11 +116,14 @@ fn train_writes_checkpoints_logs_and_curves() {
         "val_log.csv",
         "training_curves.png",
         "model.safetensors",
-        "checkpoints/epoch_000.safetensors",
         "checkpoints/epoch_001.safetensors",
     ] {
         assert!(r.join(f).is_file(), "{f} missing");
     }
+    assert!(
+        !r.join("checkpoints/epoch_000.safetensors").exists(),
+        "keep_checkpoints = 1 keeps only the newest"
+    );
     let log = std::fs::read_to_string(r.join("train_log.csv")).unwrap();
     // 2 epochs x 4 samples / batch 2, plus the header
     assert_eq!(log.lines().count(), 5, "{log}");
@@ -159,7 +163,7 @@ fn weights_of(path: &Path) -> Vec<(String, Vec<f32>)> {
 
 #[test]
 fn a_killed_run_resumes_to_the_same_weights() {
-    let extra = "validate = false\n";
+    let extra = "validate = false\nkeep_checkpoints = 1\n";
     let whole = tmp("whole");
     let cfg = config(&tmp("whole-cfg"), extra);
     ok(&viper(&[
@@ -209,6 +213,9 @@ fn a_killed_run_resumes_to_the_same_weights() {
             .collect()
     };
     assert_eq!(losses(&la), losses(&lb), "the logs agree too");
+    // ~1 GB of checkpoints each: not left behind on success
+    let _ = std::fs::remove_dir_all(&whole);
+    let _ = std::fs::remove_dir_all(&cut);
 }
 
 #[test]
@@ -566,4 +573,5 @@ fn quickstart_runs_end_to_end_small() {
         md.contains("## wild_test") && md.contains("training_curves.png"),
         "{md}"
     );
+    let _ = std::fs::remove_dir_all(&out);
 }
