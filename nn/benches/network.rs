@@ -5,6 +5,8 @@
 //! Run one mode per process so peak RSS is that mode's:
 //!   cargo bench -p nn --bench network -- infer
 //!   cargo bench -p nn --bench network -- train
+//! `--size S` scales the images, `--full N --weak M` the training batches
+//! (the quickstart's step: `train --size 64 --full 4 --weak 4`).
 
 use std::time::Instant;
 
@@ -39,18 +41,16 @@ fn main() {
         .find(|a| *a == "infer" || *a == "train")
         .cloned()
         .unwrap_or_else(|| "infer".into());
-    let size: usize = args
-        .iter()
-        .position(|a| a == "--size")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(448);
-    let reps: usize = args
-        .iter()
-        .position(|a| a == "--reps")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(if mode == "infer" { 7 } else { 3 });
+    let flag = |name: &str, default: usize| -> usize {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(default)
+    };
+    let reps = flag("--reps", if mode == "infer" { 7 } else { 3 });
+    let (nfull, nweak) = (flag("--full", 2), flag("--weak", 2));
+    let size = flag("--size", 448);
     println!(
         "threads: {}, size {size}, mode {mode}",
         tensor::num_threads()
@@ -86,10 +86,11 @@ fn main() {
     } else {
         let m = Viper::new(DType::F32, 0);
         let mut opt = Adam::new(m.named_parameters(), 1e-3);
-        let full = Tensor::rand_uniform(&[2, 3, size, size], 0.0, 1.0, DType::F32, 1);
-        let weak = Tensor::rand_uniform(&[2, 3, size, size], 0.0, 1.0, DType::F32, 2);
-        let bins: Vec<usize> = (0..2 * size * size).map(|i| (i / 97) % 9).collect();
-        let ft = Tensor::randn(&[2, 6], DType::F32, 3);
+        let full = Tensor::rand_uniform(&[nfull, 3, size, size], 0.0, 1.0, DType::F32, 1);
+        let weak = Tensor::rand_uniform(&[nweak, 3, size, size], 0.0, 1.0, DType::F32, 2);
+        let bins: Vec<usize> = (0..nfull * size * size).map(|i| (i / 97) % 9).collect();
+        let ft = Tensor::randn(&[nfull, 6], DType::F32, 3);
+        let ftw = Tensor::randn(&[nweak, 6], DType::F32, 4);
         let w = LossWeights::default();
         let mut phases = (vec![], vec![], vec![]);
         for rep in 0..=reps {
@@ -98,7 +99,7 @@ fn main() {
             let mut ctx = Ctx::train(rep as u64);
             let of = m.forward(&full, 0.5, &mut ctx);
             let ow = m.forward(&weak, 0.5, &mut ctx);
-            let terms = viper_objective(&of, Some(&ow), &bins, &ft, Some(&ft), &w);
+            let terms = viper_objective(&of, Some(&ow), &bins, &ft, Some(&ftw), &w);
             drop((of, ow));
             let t1 = Instant::now();
             terms.total.backward();
@@ -125,10 +126,11 @@ fn main() {
             .map(|i| phases.0[i] + phases.1[i] + phases.2[i])
             .collect();
         let step = median(total);
-        // forward + backward ~ 3x the forward multiply-adds, 4 images
+        // forward + backward ~ 3x the forward multiply-adds
+        let imgs = (nfull + nweak) as f64;
         println!(
-            "train 2+2 step: median {step:.2} s (forward {f:.2}, backward {b:.2}, adam {o:.2}), {:.1} GFLOP/s",
-            3.0 * 4.0 * 2.0 * gmacs(size) / step
+            "train {nfull}+{nweak} step: median {step:.3} s (forward {f:.3}, backward {b:.3}, adam {o:.3}), {:.1} GFLOP/s",
+            3.0 * imgs * 2.0 * gmacs(size) / step
         );
     }
     println!(

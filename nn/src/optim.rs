@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 
+use rayon::prelude::*;
 use tensor::{Float, Tensor, no_grad};
 
 use crate::error::{Error, Result};
@@ -86,10 +87,10 @@ impl Adam {
             let v = self.exp_avg_sq[i].clone().unwrap_or_else(zeros);
             let (np, nm, nv) = tensor::with_dtype!(p.dtype(), T, {
                 let (ps, gs, ms, vs) = (
-                    p.to_vec::<T>(),
-                    g.to_vec::<T>(),
-                    m.to_vec::<T>(),
-                    v.to_vec::<T>(),
+                    p.contig::<T>(),
+                    g.contig::<T>(),
+                    m.contig::<T>(),
+                    v.contig::<T>(),
                 );
                 let n = ps.len();
                 let (mut op, mut om, mut ov) =
@@ -101,16 +102,29 @@ impl Adam {
                     T::from_f64(1.0 / bc2.sqrt()),
                     T::from_f64(eps),
                 );
-                for k in 0..n {
-                    // PyTorch: g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
-                    // p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
-                    let gk = gs[k] + wdt * ps[k];
-                    let mk = b1t * ms[k] + one_b1 * gk;
-                    let vk = b2t * vs[k] + one_b2 * gk * gk;
-                    op[k] = ps[k] - step * mk / (vk.sqrt() * sbc2 + epst);
-                    om[k] = mk;
-                    ov[k] = vk;
-                }
+                // elementwise, so the result does not depend on the split;
+                // memory-bound, so both cores' bandwidth counts
+                const CHUNK: usize = 1 << 14;
+                op.par_chunks_mut(CHUNK)
+                    .zip(om.par_chunks_mut(CHUNK))
+                    .zip(ov.par_chunks_mut(CHUNK))
+                    .enumerate()
+                    .for_each(|(c, ((op, om), ov))| {
+                        let o = c * CHUNK;
+                        let r = o..o + op.len();
+                        let (ps, gs, ms, vs) =
+                            (&ps[r.clone()], &gs[r.clone()], &ms[r.clone()], &vs[r]);
+                        for k in 0..op.len() {
+                            // PyTorch: g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
+                            // p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
+                            let gk = gs[k] + wdt * ps[k];
+                            let mk = b1t * ms[k] + one_b1 * gk;
+                            let vk = b2t * vs[k] + one_b2 * gk * gk;
+                            op[k] = ps[k] - step * mk / (vk.sqrt() * sbc2 + epst);
+                            om[k] = mk;
+                            ov[k] = vk;
+                        }
+                    });
                 (
                     Tensor::from_vec(op, p.shape()),
                     Tensor::from_vec(om, p.shape()),

@@ -190,6 +190,12 @@ fn resnext_shapes() {
         (64, 32, 1, 1, 0, 1, 7),
         (32, 64, 1, 2, 0, 1, 7),
         (256, 256, 3, 1, 1, 32, 5),
+        // small feature maps (the network at 64x64): products narrower than
+        // faer's tile, computed column-major and transposed
+        (1024, 256, 1, 1, 0, 1, 4),
+        (512, 1024, 1, 2, 0, 1, 8),
+        (32, 64, 1, 1, 0, 1, 4),
+        (64, 192, 3, 1, 1, 1, 3),
     ] {
         let p = Conv2dParams::new(s, pad, 1, g);
         let x = random(&[2, cin, hw, hw], 3);

@@ -37,6 +37,23 @@ proptest! {
         check_gradients(|t| av(&t[0]).matmul(&bv(&t[1])), &[a, b], Tolerance::default()).map_err(TestCaseError::fail)?;
     }
 
+    /// Few contiguous output columns against many rows: the product runs
+    /// column-major and is transposed back (`ops::matmul::gemm`).
+    #[test]
+    fn narrow_products(n in 1usize..20, extra in 0usize..40, k in 16usize..30, ta in any::<bool>(), tb in any::<bool>(), seed in 0u64..1000) {
+        let m = 2 * n + extra;
+        let a = random(&[m, k], seed);
+        let b = random(&[k, n], seed + 1);
+        let want = naive(&a.to_vec_f64(), &b.to_vec_f64(), m, k, n);
+        let av = |a: &Tensor| if ta { a.t().contiguous().t() } else { a.clone() };
+        let bv = |b: &Tensor| if tb { b.t().contiguous().t() } else { b.clone() };
+        let got = av(&a).matmul(&bv(&b));
+        assert_close(&got.to_vec_f64(), &want, 1e-12, 1e-12).map_err(TestCaseError::fail)?;
+        let got32 = av(&a).to_dtype(DType::F32).matmul(&bv(&b).to_dtype(DType::F32));
+        assert_close(&got32.to_vec_f64(), &want, 1e-5, 1e-5).map_err(TestCaseError::fail)?;
+        check_gradients(|t| av(&t[0]).matmul(&bv(&t[1])), &[a, b], Tolerance::default()).map_err(TestCaseError::fail)?;
+    }
+
     #[test]
     fn batched_with_broadcast(bs in 1usize..4, m in 1usize..5, k in 1usize..5, n in 1usize..5, bcast in 0u8..3, seed in 0u64..1000) {
         let (sa, sb) = match bcast {

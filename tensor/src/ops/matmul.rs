@@ -46,7 +46,18 @@ pub(crate) fn mat_ref<T: Float>(
     }
 }
 
-/// `dst (m x n, row-major) (+)= alpha * a * b`.
+/// Below this many contiguous columns a row-major product is computed
+/// column-major and transposed (see `gemm`).
+const NARROW: usize = 64;
+
+/// `dst (m x n, row-major) (+)= a * b`.
+///
+/// faer's micro-kernels tile the destination's contiguous dimension (96
+/// rows on AVX-512); for a row-major `dst` that is `n`. Convolutions at
+/// small spatial sizes give `n` = 4..16 output pixels against hundreds of
+/// channels in `m`, where the row-major product runs 1-of-6-vector tiles.
+/// Then the product goes into a column-major scratch (tiled over `m`) and
+/// is transposed into `dst`: m*n copies against m*n*k multiply-adds.
 pub(crate) fn gemm<T: Float>(
     dst: &mut [T],
     m: usize,
@@ -56,12 +67,24 @@ pub(crate) fn gemm<T: Float>(
     accumulate: bool,
     par: Par,
 ) {
-    let dst = MatMut::from_row_major_slice_mut(dst, m, n);
     let acc = if accumulate {
         Accum::Add
     } else {
         Accum::Replace
     };
+    if n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= 16 {
+        let mut t = vec![T::ZERO; m * n];
+        let tm = MatMut::from_column_major_slice_mut(&mut t, m, n);
+        faer::linalg::matmul::matmul(tm, Accum::Replace, a, b, T::ONE, par);
+        for (i, row) in dst.chunks_exact_mut(n).enumerate() {
+            for (j, d) in row.iter_mut().enumerate() {
+                let v = t[j * m + i];
+                *d = if accumulate { *d + v } else { v };
+            }
+        }
+        return;
+    }
+    let dst = MatMut::from_row_major_slice_mut(dst, m, n);
     faer::linalg::matmul::matmul(dst, acc, a, b, T::ONE, par);
 }
 

@@ -1,5 +1,7 @@
 //! im2col + GEMM convolution over tiles of output rows, so the column
-//! buffer stays small (and in cache) and tiles run in parallel.
+//! buffer stays small (and in cache) and tiles run in parallel. Small
+//! output maps are convolved for the whole batch at once (`batched`): the
+//! images' columns side by side make one product of N x the width.
 
 use rayon::prelude::*;
 
@@ -9,6 +11,14 @@ use crate::ops::matmul::{gemm, mat_ref, par_for};
 
 /// Output columns per tile (whole output rows).
 const TILE_COLS: usize = 1024;
+
+/// Output maps of at most this many pixels are convolved batch-wide.
+const SMALL_MAP: usize = 256;
+
+/// True when the batch-wide products are used (see the module comment).
+pub(crate) fn batched(geo: &Geom) -> bool {
+    geo.n > 1 && geo.ho * geo.wo <= SMALL_MAP
+}
 
 fn tile_rows(geo: &Geom) -> usize {
     (TILE_COLS / geo.wo.max(1)).clamp(1, geo.ho.max(1))
@@ -100,7 +110,149 @@ fn col2im<T: Float>(col: &[T], geo: &Geom, oy0: usize, oy1: usize, x: &mut [T]) 
     }
 }
 
+/// Faer parallelism for one of `jobs` concurrent products of `flops`.
+fn par_among(jobs: usize, flops: usize) -> faer::Par {
+    if jobs >= 2 * rayon::current_num_threads() {
+        faer::Par::Seq
+    } else {
+        par_for(flops)
+    }
+}
+
+/// The column matrices of group `g` of every image, side by side:
+/// `k x (n*p)`, image `i` in columns `i*p..(i+1)*p`.
+fn batch_cols<T: Float>(x: &[T], geo: &Geom, g: usize) -> Vec<T> {
+    let (p, k, cg, hw) = (geo.ho * geo.wo, geo.k(), geo.cg, geo.h * geo.w);
+    let np = geo.n * p;
+    let mut cols = vec![T::ZERO; k * np];
+    let mut one = vec![T::ZERO; if geo.is_pointwise() { 0 } else { k * p }];
+    for i in 0..geo.n {
+        let xg = &x[(i * geo.c + g * cg) * hw..(i * geo.c + (g + 1) * cg) * hw];
+        let src = if geo.is_pointwise() {
+            xg
+        } else {
+            im2col(xg, geo, 0, geo.ho, &mut one);
+            &one[..]
+        };
+        for r in 0..k {
+            cols[r * np + i * p..r * np + (i + 1) * p].copy_from_slice(&src[r * p..(r + 1) * p]);
+        }
+    }
+    cols
+}
+
+/// Rows `[r0, r0 + rows)` of every image's `[ch, p]` planes, side by side:
+/// `rows x (n*p)`.
+fn batch_rows<T: Float>(y: &[T], n: usize, ch: usize, r0: usize, rows: usize, p: usize) -> Vec<T> {
+    let np = n * p;
+    let mut out = vec![T::ZERO; rows * np];
+    for i in 0..n {
+        for r in 0..rows {
+            let src = &y[(i * ch + r0 + r) * p..(i * ch + r0 + r + 1) * p];
+            out[r * np + i * p..r * np + (i + 1) * p].copy_from_slice(src);
+        }
+    }
+    out
+}
+
+fn forward_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
+    let np = geo.n * p;
+    let per_group: Vec<Vec<T>> = (0..geo.g)
+        .into_par_iter()
+        .map(|g| {
+            let cols = batch_cols(x, geo, g);
+            let mut out = vec![T::ZERO; og * np];
+            let wm = mat_ref(w, g * og * k, og, k, k, 1);
+            let cm = mat_ref(&cols, 0, k, np, np, 1);
+            gemm(
+                &mut out,
+                og,
+                np,
+                wm,
+                cm,
+                false,
+                par_among(geo.g, og * k * np),
+            );
+            out
+        })
+        .collect();
+    let mut out = vec![T::ZERO; geo.n * geo.o * p];
+    out.par_chunks_mut(og * p)
+        .enumerate()
+        .for_each(|(ig, dst)| {
+            let (i, g) = (ig / geo.g, ig % geo.g);
+            for r in 0..og {
+                dst[r * p..(r + 1) * p]
+                    .copy_from_slice(&per_group[g][r * np + i * p..r * np + (i + 1) * p]);
+            }
+        });
+    out
+}
+
+fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+    let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
+    let np = geo.n * p;
+    let mut gw = vec![T::ZERO; geo.o * k];
+    // one product per group with K = n*p: no partial sums to add up
+    gw.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
+        let cols = batch_cols(x, geo, g);
+        let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
+        let gm = mat_ref(&gyc, 0, og, np, np, 1);
+        let ct = mat_ref(&cols, 0, np, k, 1, np);
+        gemm(dst, og, k, gm, ct, false, par_among(geo.g, og * k * np));
+    });
+    gw
+}
+
+fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
+    let (np, hw) = (geo.n * p, geo.h * geo.w);
+    let per_group: Vec<Vec<T>> = (0..geo.g)
+        .into_par_iter()
+        .map(|g| {
+            let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
+            let mut cols = vec![T::ZERO; k * np];
+            let wt = mat_ref(w, g * og * k, k, og, 1, k);
+            let gm = mat_ref(&gyc, 0, og, np, np, 1);
+            gemm(
+                &mut cols,
+                k,
+                np,
+                wt,
+                gm,
+                false,
+                par_among(geo.g, og * k * np),
+            );
+            cols
+        })
+        .collect();
+    let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
+    gx.par_chunks_mut(cg * hw)
+        .enumerate()
+        .for_each(|(ig, dst)| {
+            let (i, g) = (ig / geo.g, ig % geo.g);
+            let cols = &per_group[g];
+            let img = |r: usize| &cols[r * np + i * p..r * np + (i + 1) * p];
+            if geo.is_pointwise() {
+                for r in 0..k {
+                    dst[r * hw..(r + 1) * hw].copy_from_slice(img(r));
+                }
+            } else {
+                let mut one = vec![T::ZERO; k * p];
+                for r in 0..k {
+                    one[r * p..(r + 1) * p].copy_from_slice(img(r));
+                }
+                col2im(&one, geo, 0, geo.ho, dst);
+            }
+        });
+    gx
+}
+
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if batched(geo) {
+        return forward_batched(x, w, geo);
+    }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
@@ -159,6 +311,9 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
 }
 
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+    if batched(geo) {
+        return backward_weight_batched(gy, x, geo);
+    }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
@@ -223,6 +378,9 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
 }
 
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if batched(geo) {
+        return backward_input_batched(gy, w, geo);
+    }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let hw = geo.h * geo.w;
     let tr = tile_rows(geo);

@@ -129,7 +129,8 @@ impl Geom {
         if self.g > 1 && self.og <= direct::MAX_OG {
             // a GEMM with M = og would waste the micro-kernel
             Kernel::Direct
-        } else if self.p.stride == (1, 1) && !self.is_pointwise() {
+        } else if self.p.stride == (1, 1) && !self.is_pointwise() && !im2col::batched(self) {
+            // small maps go batch-wide through im2col instead
             Kernel::Shifted
         } else {
             Kernel::Im2col
