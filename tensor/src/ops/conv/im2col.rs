@@ -1,7 +1,10 @@
 //! im2col + GEMM convolution over tiles of output rows, so the column
-//! buffer stays small (and in cache) and tiles run in parallel. Small
-//! output maps are convolved for the whole batch at once (`batched`): the
-//! images' columns side by side make one product of N x the width.
+//! buffer stays small (and in cache) and tiles run in parallel. On small
+//! output maps the gradients are computed for the whole batch at once
+//! (`batched`): the images' columns side by side make one product of N x
+//! the width. (The forward stays per image: batch-wide it measured no
+//! faster, and its other rounding moved the ill-conditioned batch-norm
+//! parity gradients by 2x.)
 
 use rayon::prelude::*;
 
@@ -39,8 +42,15 @@ pub(crate) fn valid_range(off: isize, s: usize, w: usize, wo: usize) -> (usize, 
     (lo as usize, hi.max(lo) as usize)
 }
 
-/// Column matrix (k x (oy1-oy0)*wo) of one image-group `x` (cg x h x w).
-fn im2col<T: Float>(x: &[T], geo: &Geom, oy0: usize, oy1: usize, col: &mut [T]) {
+/// Column matrix (k x (oy1-oy0)*wo) of one image-group `x` (cg x h x w),
+/// row `r` written at `col[r*rs + off..]`.
+fn im2col<T: Float>(
+    x: &[T],
+    geo: &Geom,
+    (oy0, oy1): (usize, usize),
+    col: &mut [T],
+    (rs, off): (usize, usize),
+) {
     let (h, w, wo) = (geo.h, geo.w, geo.wo);
     let (sh, sw) = geo.p.stride;
     let (dh, dw) = geo.p.dilation;
@@ -51,7 +61,7 @@ fn im2col<T: Float>(x: &[T], geo: &Geom, oy0: usize, oy1: usize, col: &mut [T]) 
         for ky in 0..geo.kh {
             for kx in 0..geo.kw {
                 let row = (ci * geo.kh + ky) * geo.kw + kx;
-                let dst = &mut col[row * pt..(row + 1) * pt];
+                let dst = &mut col[row * rs + off..row * rs + off + pt];
                 let offx = (kx * dw) as isize - pw as isize;
                 let (lo, hi) = valid_range(offx, sw, w, wo);
                 for oy in oy0..oy1 {
@@ -64,6 +74,9 @@ fn im2col<T: Float>(x: &[T], geo: &Geom, oy0: usize, oy1: usize, col: &mut [T]) 
                     let src = &plane[iy as usize * w..(iy as usize + 1) * w];
                     d[..lo].fill(T::ZERO);
                     d[hi..].fill(T::ZERO);
+                    if lo == hi {
+                        continue; // no tap of this row lands inside the input
+                    }
                     let base = offx + (lo * sw) as isize;
                     if sw == 1 {
                         d[lo..hi].copy_from_slice(&src[base as usize..base as usize + (hi - lo)]);
@@ -78,8 +91,15 @@ fn im2col<T: Float>(x: &[T], geo: &Geom, oy0: usize, oy1: usize, col: &mut [T]) 
     }
 }
 
-/// Adjoint of `im2col`: adds the column matrix back into `x` (cg x h x w).
-fn col2im<T: Float>(col: &[T], geo: &Geom, oy0: usize, oy1: usize, x: &mut [T]) {
+/// Adjoint of `im2col`: adds the column matrix (row `r` at `col[r*rs +
+/// off..]`) back into `x` (cg x h x w).
+fn col2im<T: Float>(
+    col: &[T],
+    geo: &Geom,
+    (oy0, oy1): (usize, usize),
+    x: &mut [T],
+    (rs, off): (usize, usize),
+) {
     let (h, w, wo) = (geo.h, geo.w, geo.wo);
     let (sh, sw) = geo.p.stride;
     let (dh, dw) = geo.p.dilation;
@@ -90,7 +110,7 @@ fn col2im<T: Float>(col: &[T], geo: &Geom, oy0: usize, oy1: usize, x: &mut [T]) 
         for ky in 0..geo.kh {
             for kx in 0..geo.kw {
                 let row = (ci * geo.kh + ky) * geo.kw + kx;
-                let srcrow = &col[row * pt..(row + 1) * pt];
+                let srcrow = &col[row * rs + off..row * rs + off + pt];
                 let offx = (kx * dw) as isize - pw as isize;
                 let (lo, hi) = valid_range(offx, sw, w, wo);
                 for oy in oy0..oy1 {
@@ -122,22 +142,32 @@ fn par_among(jobs: usize, flops: usize) -> faer::Par {
 /// The column matrices of group `g` of every image, side by side:
 /// `k x (n*p)`, image `i` in columns `i*p..(i+1)*p`.
 fn batch_cols<T: Float>(x: &[T], geo: &Geom, g: usize) -> Vec<T> {
-    let (p, k, cg, hw) = (geo.ho * geo.wo, geo.k(), geo.cg, geo.h * geo.w);
+    let (p, cg, hw, kk) = (geo.ho * geo.wo, geo.cg, geo.h * geo.w, geo.kh * geo.kw);
     let np = geo.n * p;
-    let mut cols = vec![T::ZERO; k * np];
-    let mut one = vec![T::ZERO; if geo.is_pointwise() { 0 } else { k * p }];
-    for i in 0..geo.n {
-        let xg = &x[(i * geo.c + g * cg) * hw..(i * geo.c + (g + 1) * cg) * hw];
-        let src = if geo.is_pointwise() {
-            xg
-        } else {
-            im2col(xg, geo, 0, geo.ho, &mut one);
-            &one[..]
-        };
-        for r in 0..k {
-            cols[r * np + i * p..r * np + (i + 1) * p].copy_from_slice(&src[r * p..(r + 1) * p]);
-        }
-    }
+    let mut cols = vec![T::ZERO; geo.k() * np];
+    // channel ranges in parallel: each owns a contiguous block of rows
+    let per = cg.div_ceil(4 * rayon::current_num_threads()).max(1);
+    cols.par_chunks_mut(per * kk * np)
+        .enumerate()
+        .for_each(|(j, chunk)| {
+            let (c0, c1) = (j * per, ((j + 1) * per).min(cg));
+            let sub = Geom {
+                cg: c1 - c0,
+                ..*geo
+            };
+            for i in 0..geo.n {
+                let base = i * geo.c + g * cg;
+                let xs = &x[(base + c0) * hw..(base + c1) * hw];
+                if geo.is_pointwise() {
+                    for r in 0..c1 - c0 {
+                        chunk[r * np + i * p..r * np + (i + 1) * p]
+                            .copy_from_slice(&xs[r * hw..(r + 1) * hw]);
+                    }
+                } else {
+                    im2col(xs, &sub, (0, geo.ho), chunk, (np, i * p));
+                }
+            }
+        });
     cols
 }
 
@@ -152,41 +182,6 @@ fn batch_rows<T: Float>(y: &[T], n: usize, ch: usize, r0: usize, rows: usize, p:
             out[r * np + i * p..r * np + (i + 1) * p].copy_from_slice(src);
         }
     }
-    out
-}
-
-fn forward_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
-    let np = geo.n * p;
-    let per_group: Vec<Vec<T>> = (0..geo.g)
-        .into_par_iter()
-        .map(|g| {
-            let cols = batch_cols(x, geo, g);
-            let mut out = vec![T::ZERO; og * np];
-            let wm = mat_ref(w, g * og * k, og, k, k, 1);
-            let cm = mat_ref(&cols, 0, k, np, np, 1);
-            gemm(
-                &mut out,
-                og,
-                np,
-                wm,
-                cm,
-                false,
-                par_among(geo.g, og * k * np),
-            );
-            out
-        })
-        .collect();
-    let mut out = vec![T::ZERO; geo.n * geo.o * p];
-    out.par_chunks_mut(og * p)
-        .enumerate()
-        .for_each(|(ig, dst)| {
-            let (i, g) = (ig / geo.g, ig % geo.g);
-            for r in 0..og {
-                dst[r * p..(r + 1) * p]
-                    .copy_from_slice(&per_group[g][r * np + i * p..r * np + (i + 1) * p]);
-            }
-        });
     out
 }
 
@@ -233,26 +228,19 @@ fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
         .for_each(|(ig, dst)| {
             let (i, g) = (ig / geo.g, ig % geo.g);
             let cols = &per_group[g];
-            let img = |r: usize| &cols[r * np + i * p..r * np + (i + 1) * p];
             if geo.is_pointwise() {
                 for r in 0..k {
-                    dst[r * hw..(r + 1) * hw].copy_from_slice(img(r));
+                    dst[r * hw..(r + 1) * hw]
+                        .copy_from_slice(&cols[r * np + i * p..r * np + (i + 1) * p]);
                 }
             } else {
-                let mut one = vec![T::ZERO; k * p];
-                for r in 0..k {
-                    one[r * p..(r + 1) * p].copy_from_slice(img(r));
-                }
-                col2im(&one, geo, 0, geo.ho, dst);
+                col2im(cols, geo, (0, geo.ho), dst, (np, i * p));
             }
         });
     gx
 }
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    if batched(geo) {
-        return forward_batched(x, w, geo);
-    }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
@@ -279,7 +267,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
                 gemm(&mut out, og, pt, wm, xm, false, par);
             } else {
                 col.resize(k * pt, T::ZERO);
-                im2col(xg, geo, oy0, oy1, col);
+                im2col(xg, geo, (oy0, oy1), col, (pt, 0));
                 gemm(
                     &mut out,
                     og,
@@ -351,7 +339,7 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                     gemm(&mut acc, og, k, gm, xt, true, par);
                 } else {
                     col.resize(k * pt, T::ZERO);
-                    im2col(xg, geo, oy0, oy1, &mut col);
+                    im2col(xg, geo, (oy0, oy1), &mut col, (pt, 0));
                     gemm(
                         &mut acc,
                         og,
@@ -422,7 +410,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
                     false,
                     par,
                 );
-                col2im(&col, geo, oy0, oy1, dst);
+                col2im(&col, geo, (oy0, oy1), dst, (pt, 0));
             }
         });
     gx

@@ -129,8 +129,7 @@ impl Geom {
         if self.g > 1 && self.og <= direct::MAX_OG {
             // a GEMM with M = og would waste the micro-kernel
             Kernel::Direct
-        } else if self.p.stride == (1, 1) && !self.is_pointwise() && !im2col::batched(self) {
-            // small maps go batch-wide through im2col instead
+        } else if self.p.stride == (1, 1) && !self.is_pointwise() {
             Kernel::Shifted
         } else {
             Kernel::Im2col
@@ -192,7 +191,16 @@ fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
 
 fn kernels<T: Float>(geo: &Geom) -> (Bwd<T>, Bwd<T>) {
     match geo.kernel() {
+        // on maps of <= 8x8 the direct weight gradient is mostly overhead;
+        // the batch-wide product (K = n*p) wins there
+        Kernel::Direct if im2col::batched(geo) && geo.ho * geo.wo <= 64 => {
+            (direct::backward_input, im2col::backward_weight)
+        }
         Kernel::Direct => (direct::backward_input, direct::backward_weight),
+        // small maps: the batch-wide products
+        Kernel::Shifted if im2col::batched(geo) => {
+            (im2col::backward_input, im2col::backward_weight)
+        }
         Kernel::Shifted => (shifted::backward_input, shifted::backward_weight),
         Kernel::Im2col => (im2col::backward_input, im2col::backward_weight),
     }
