@@ -19,39 +19,60 @@ fn naive(a: &[f64], b: &[f64], m: usize, k: usize, n: usize) -> Vec<f64> {
     c
 }
 
+/// `[m, k] x [k, n]` against the naive loop in f64 and f32, with gradients;
+/// `ta` / `tb` pass transposed storage viewed back (same values, strided).
+fn product_case(
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+    seed: u64,
+) -> Result<(), TestCaseError> {
+    let a = random(&[m, k], seed);
+    let b = random(&[k, n], seed + 1);
+    let want = naive(&a.to_vec_f64(), &b.to_vec_f64(), m, k, n);
+    let av = |a: &Tensor| {
+        if ta {
+            a.t().contiguous().t()
+        } else {
+            a.clone()
+        }
+    };
+    let bv = |b: &Tensor| {
+        if tb {
+            b.t().contiguous().t()
+        } else {
+            b.clone()
+        }
+    };
+    let got = av(&a).matmul(&bv(&b));
+    assert_close(&got.to_vec_f64(), &want, 1e-12, 1e-12).map_err(TestCaseError::fail)?;
+    let got32 = av(&a)
+        .to_dtype(DType::F32)
+        .matmul(&bv(&b).to_dtype(DType::F32));
+    assert_close(&got32.to_vec_f64(), &want, 1e-5, 1e-5).map_err(TestCaseError::fail)?;
+    check_gradients(
+        |t| av(&t[0]).matmul(&bv(&t[1])),
+        &[a, b],
+        Tolerance::default(),
+    )
+    .map_err(TestCaseError::fail)
+}
+
 proptest! {
     #![proptest_config(common::config(128))]
 
     #[test]
     fn all_transposition_cases(m in 1usize..9, k in 1usize..9, n in 1usize..9, ta in any::<bool>(), tb in any::<bool>(), seed in 0u64..1000) {
-        let a = random(&[m, k], seed);
-        let b = random(&[k, n], seed + 1);
-        let want = naive(&a.to_vec_f64(), &b.to_vec_f64(), m, k, n);
-        // pass transposed storage viewed back: same values, strided layout
-        let av = |a: &Tensor| if ta { a.t().contiguous().t() } else { a.clone() };
-        let bv = |b: &Tensor| if tb { b.t().contiguous().t() } else { b.clone() };
-        let got = av(&a).matmul(&bv(&b));
-        assert_close(&got.to_vec_f64(), &want, 1e-12, 1e-12).map_err(TestCaseError::fail)?;
-        let got32 = av(&a).to_dtype(DType::F32).matmul(&bv(&b).to_dtype(DType::F32));
-        assert_close(&got32.to_vec_f64(), &want, 1e-5, 1e-5).map_err(TestCaseError::fail)?;
-        check_gradients(|t| av(&t[0]).matmul(&bv(&t[1])), &[a, b], Tolerance::default()).map_err(TestCaseError::fail)?;
+        product_case(m, k, n, ta, tb, seed)?;
     }
 
     /// Few contiguous output columns against many rows: the product runs
     /// column-major and is transposed back (`ops::matmul::gemm`).
     #[test]
     fn narrow_products(n in 1usize..20, extra in 0usize..40, k in 16usize..30, ta in any::<bool>(), tb in any::<bool>(), seed in 0u64..1000) {
-        let m = 2 * n + extra;
-        let a = random(&[m, k], seed);
-        let b = random(&[k, n], seed + 1);
-        let want = naive(&a.to_vec_f64(), &b.to_vec_f64(), m, k, n);
-        let av = |a: &Tensor| if ta { a.t().contiguous().t() } else { a.clone() };
-        let bv = |b: &Tensor| if tb { b.t().contiguous().t() } else { b.clone() };
-        let got = av(&a).matmul(&bv(&b));
-        assert_close(&got.to_vec_f64(), &want, 1e-12, 1e-12).map_err(TestCaseError::fail)?;
-        let got32 = av(&a).to_dtype(DType::F32).matmul(&bv(&b).to_dtype(DType::F32));
-        assert_close(&got32.to_vec_f64(), &want, 1e-5, 1e-5).map_err(TestCaseError::fail)?;
-        check_gradients(|t| av(&t[0]).matmul(&bv(&t[1])), &[a, b], Tolerance::default()).map_err(TestCaseError::fail)?;
+        product_case(2 * n + extra, k, n, ta, tb, seed)?;
     }
 
     #[test]
