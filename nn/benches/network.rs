@@ -35,6 +35,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
+    tensor::on_pool(run);
+}
+
+fn run() {
     let args: Vec<String> = std::env::args().collect();
     let mode = args
         .iter()

@@ -31,11 +31,53 @@ pub use tensor::{Contig, Tensor};
 pub fn set_num_threads(n: usize) -> Result<(), String> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(n)
+        .stack_size(WORKER_STACK)
         .build_global()
         .map_err(|e| {
             format!("cannot set the thread count to {n}: {e} (the pool was already started)")
         })
 }
+
+/// Runs `f` on a worker thread of the global pool and returns its result.
+///
+/// A parallel kernel called from a pool worker queues its parts on that
+/// worker and runs them there and on the others; called from any other
+/// thread (`main`, a test), every parallel op is handed to the pool and the
+/// caller sleeps until it is done — two thread switches per op, which for
+/// the thousands of small ops of a step at 64x64 cost more than the ops.
+/// Drivers of whole runs (training, evaluation, benchmarks) wrap their
+/// work in this. Grad mode is per thread: `f` sees the default (enabled).
+///
+/// On glibc it first limits malloc to one arena: a worker thread would
+/// otherwise allocate from its own arena of 64 MiB heaps, mapped and
+/// unmapped as a step's activations come and go (measured: the 448x448
+/// training forward 25-75 % slower there than on `main`; with one arena,
+/// as fast).
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    single_malloc_arena();
+    // a whole program runs there: give the workers a main thread's stack
+    // (an error only means the pool was started before, as it stays)
+    let _ = rayon::ThreadPoolBuilder::new()
+        .stack_size(WORKER_STACK)
+        .build_global();
+    rayon::join(f, || ()).0
+}
+
+/// Stack of the pool's workers: 16 MiB (a main thread has 8, other threads 2).
+const WORKER_STACK: usize = 16 << 20;
+
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn single_malloc_arena() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // SAFETY: mallopt only sets a parameter of glibc's allocator (under
+        // its own lock); M_ARENA_MAX accepts any positive count.
+        unsafe { libc::mallopt(libc::M_ARENA_MAX, 1) };
+    });
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn single_malloc_arena() {}
 
 /// Worker threads the kernels use.
 pub fn num_threads() -> usize {

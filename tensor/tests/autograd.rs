@@ -224,3 +224,27 @@ fn results_are_deterministic_for_a_thread_count() {
         assert!(a == b, "two runs on {threads} threads differ");
     }
 }
+
+#[test]
+fn on_pool_runs_on_a_worker_with_gradients_on() {
+    assert!(rayon::current_thread_index().is_none(), "a test thread");
+    let (worker, grad) = tensor::on_pool(|| {
+        let x = random(&[3, 4], 1).requires_grad_(true);
+        let y = x.matmul(&x.t()).sum_all();
+        y.backward();
+        (
+            rayon::current_thread_index(),
+            x.grad().map(|g| g.to_vec_f64()),
+        )
+    });
+    assert!(worker.is_some(), "ran on a pool worker");
+    let x = random(&[3, 4], 1).to_vec_f64();
+    // d/dx[r][c] of sum(x x^T) = 2 * sum_i x[i][c]
+    let want: Vec<f64> = (0..12)
+        .map(|k| 2.0 * (0..3).map(|i| x[i * 4 + k % 4]).sum::<f64>())
+        .collect();
+    let got = grad.expect("a gradient");
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-9, "{g} vs {w}");
+    }
+}

@@ -376,7 +376,8 @@ fn run(cmd: Cmd) -> Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli.cmd) {
+    // on a pool worker, so the kernels' parallel parts start where they run
+    match tensor::on_pool(|| run(cli.cmd)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("viper: {e:#}");
