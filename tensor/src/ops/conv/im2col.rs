@@ -245,7 +245,6 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
     let jobs = geo.n * geo.g * tiles;
-    let seq = jobs >= 2 * rayon::current_num_threads();
     let tile_out: Vec<Vec<T>> = (0..jobs)
         .into_par_iter()
         .map_init(Vec::new, |col: &mut Vec<T>, j| {
@@ -256,11 +255,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let xg = &x
                 [(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
             let wm = mat_ref(w, g * og * k, og, k, k, 1);
-            let par = if seq {
-                faer::Par::Seq
-            } else {
-                par_for(og * k * pt)
-            };
+            let par = par_among(jobs, og * k * pt);
             let mut out = vec![T::ZERO; og * pt];
             if geo.is_pointwise() {
                 let xm = mat_ref(xg, oy0 * geo.wo, cg, pt, geo.h * geo.w, 1);
@@ -374,7 +369,6 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
     let jobs = geo.n * geo.g;
-    let seq = jobs >= 2 * rayon::current_num_threads();
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
     gx.par_chunks_mut(cg * hw)
         .enumerate()
@@ -383,11 +377,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
             let wt = mat_ref(w, g * og * k, k, og, 1, k);
             let gbase = (n * geo.o + g * og) * p;
             if geo.is_pointwise() {
-                let par = if seq {
-                    faer::Par::Seq
-                } else {
-                    par_for(og * k * p)
-                };
+                let par = par_among(jobs, og * k * p);
                 gemm(dst, cg, p, wt, mat_ref(gy, gbase, og, p, p, 1), false, par);
                 return;
             }
@@ -395,11 +385,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
             for t in 0..tiles {
                 let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
                 let pt = (oy1 - oy0) * geo.wo;
-                let par = if seq {
-                    faer::Par::Seq
-                } else {
-                    par_for(og * k * pt)
-                };
+                let par = par_among(jobs, og * k * pt);
                 col.resize(k * pt, T::ZERO);
                 gemm(
                     &mut col,
