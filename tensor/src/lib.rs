@@ -9,6 +9,7 @@
 pub mod backprop;
 pub mod dtype;
 pub mod gradcheck;
+pub mod isa;
 pub mod layout;
 pub mod ops;
 pub mod rng;
@@ -17,7 +18,7 @@ mod tensor;
 pub use backprop::{BackwardFn, GradModeGuard, grad_enabled, no_grad, no_grad_guard};
 pub use dtype::{DType, Float, Storage};
 pub use layout::Layout;
-pub use ops::conv::Conv2dParams;
+pub use ops::conv::{Conv2dParams, ConvKernel, ConvPlan, conv2d_plan};
 pub use ops::norm::BatchNormParams;
 pub use ops::pool::Pool2dParams;
 pub use ops::upsample::UpsampleMode;

@@ -48,7 +48,10 @@ pub(crate) fn mat_ref<T: Float>(
 
 /// Below this many contiguous columns a row-major product is computed
 /// column-major and transposed (see `gemm`).
-const NARROW: usize = 64;
+pub(crate) const NARROW: usize = 64;
+/// ... when the inner dimension is at least this long (shorter ones are
+/// memory-bound either way).
+pub(crate) const NARROW_MIN_K: usize = 16;
 
 /// `dst (m x n, row-major) (+)= a * b`.
 ///
@@ -72,7 +75,7 @@ pub(crate) fn gemm<T: Float>(
     } else {
         Accum::Replace
     };
-    if n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= 16 {
+    if n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= NARROW_MIN_K {
         let mut t = vec![T::ZERO; m * n];
         let tm = MatMut::from_column_major_slice_mut(&mut t, m, n);
         faer::linalg::matmul::matmul(tm, Accum::Replace, a, b, T::ONE, par);

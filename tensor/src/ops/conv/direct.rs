@@ -19,11 +19,13 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
+#[cfg(target_arch = "x86_64")]
+use crate::isa::Isa;
 
 /// Output columns per register tile (one zmm of f32).
-const LANES: usize = 16;
+pub(crate) const LANES: usize = 16;
 /// Output channels per register tile.
-const OB: usize = 4;
+pub(crate) const OB: usize = 4;
 /// Largest channels-per-group the input-gradient tile holds in registers.
 pub(crate) const MAX_OG: usize = 16;
 
@@ -204,10 +206,10 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
 }
 
 /// Taps per block in the gradient kernels: independent accumulator chains.
-const TB: usize = 8;
+pub(crate) const TB: usize = 8;
 /// Weight-gradient register tile: output channels x taps.
-const WO: usize = 4;
-const WT: usize = 2;
+pub(crate) const WO: usize = 4;
+pub(crate) const WT: usize = 2;
 
 /// The output gradient of one (image, group) with rows padded to whole
 /// `LANES` tiles and channels to `ogp`, zeros elsewhere, so tiles read
@@ -345,8 +347,8 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &m
     }
 }
 
-/// Compiles `$job` a second time with wide vectors enabled and picks the
-/// best version the CPU supports.
+/// Compiles `$job` a second time with wide vectors enabled and runs the
+/// version `isa::active()` picks.
 macro_rules! dispatch {
     ($name:ident, $job:ident, ($($arg:ident: $ty:ty),*)) => {
         fn $name<T: Float>($($arg: $ty),*) {
@@ -360,13 +362,12 @@ macro_rules! dispatch {
                 fn avx2<T: Float>($($arg: $ty),*) {
                     $job::<T>($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
-                    // SAFETY: the CPU was just checked to support every feature `wide` enables.
-                    return unsafe { wide::<T>($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU was just checked to support every feature `avx2` enables.
-                    return unsafe { avx2::<T>($($arg),*) };
+                match crate::isa::active() {
+                    // SAFETY: `active` returns Avx512 only when the CPU supports every feature `wide` enables.
+                    Isa::Avx512 => return unsafe { wide::<T>($($arg),*) },
+                    // SAFETY: `active` returns Avx2 only when the CPU supports AVX2 and FMA.
+                    Isa::Avx2 => return unsafe { avx2::<T>($($arg),*) },
+                    Isa::Scalar => {}
                 }
             }
             $job::<T>($($arg),*)

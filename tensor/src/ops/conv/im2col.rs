@@ -13,10 +13,10 @@ use crate::dtype::Float;
 use crate::ops::matmul::{gemm, mat_ref, par_for};
 
 /// Output columns per tile (whole output rows).
-const TILE_COLS: usize = 1024;
+pub(crate) const TILE_COLS: usize = 1024;
 
 /// Output maps of at most this many pixels are convolved batch-wide.
-const SMALL_MAP: usize = 256;
+pub(crate) const SMALL_MAP: usize = 256;
 
 /// True when the batch-wide products are used (see the module comment).
 pub(crate) fn batched(geo: &Geom) -> bool {
@@ -185,7 +185,7 @@ fn batch_rows<T: Float>(y: &[T], n: usize, ch: usize, r0: usize, rows: usize, p:
     out
 }
 
-fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
     let np = geo.n * p;
     let mut gw = vec![T::ZERO; geo.o * k];
@@ -200,7 +200,7 @@ fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     gw
 }
 
-fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let (np, hw) = (geo.n * p, geo.h * geo.w);
     let per_group: Vec<Vec<T>> = (0..geo.g)
@@ -294,9 +294,6 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
 }
 
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
-    if batched(geo) {
-        return backward_weight_batched(gy, x, geo);
-    }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
@@ -361,9 +358,6 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
 }
 
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    if batched(geo) {
-        return backward_input_batched(gy, w, geo);
-    }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let hw = geo.h * geo.w;
     let tr = tile_rows(geo);

@@ -45,13 +45,67 @@ impl Conv2dParams {
     }
 }
 
-/// Every size a convolution kernel needs.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Kernel {
+/// A convolution kernel (see BENCHMARKS.md, "Which kernel runs where").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvKernel {
+    /// `direct.rs`: grouped, few output channels per group.
     Direct,
+    /// `shifted.rs`: stride 1, one GEMM per kernel tap.
     Shifted,
+    /// `im2col.rs`, per image and tile of output rows.
     Im2col,
+    /// `im2col.rs`, the whole batch in one product (small maps, gradients only).
+    Im2colBatched,
 }
+
+/// Which kernel computes the forward and each gradient of a convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvPlan {
+    pub forward: ConvKernel,
+    pub input_grad: ConvKernel,
+    pub weight_grad: ConvKernel,
+}
+
+/// The plan for input shape `x` (NCHW) and weight shape `w` (OIHW): the one
+/// place kernels are chosen, public so tests can check that a shape meant
+/// for a kernel branch reaches it.
+pub fn conv2d_plan(x: &[usize], w: &[usize], p: Conv2dParams) -> ConvPlan {
+    Geom::new(x, w, p).plan()
+}
+
+/// The tile sizes the kernels are built from, so tests can derive shapes
+/// that reach every branch (whole tiles, remainders, several tiles) and
+/// keep reaching them when a constant changes.
+pub mod tiles {
+    /// direct: output columns per register tile
+    pub const DIRECT_LANES: usize = super::direct::LANES;
+    /// direct: output channels per forward register tile
+    pub const DIRECT_OB: usize = super::direct::OB;
+    /// direct: most output channels per group (input-gradient registers)
+    pub const DIRECT_MAX_OG: usize = super::direct::MAX_OG;
+    /// direct: taps per input-gradient block
+    pub const DIRECT_TB: usize = super::direct::TB;
+    /// direct: weight-gradient register tile, channels x taps
+    pub const DIRECT_WO: usize = super::direct::WO;
+    pub const DIRECT_WT: usize = super::direct::WT;
+    /// direct: maps of at most this many output pixels take the batch-wide
+    /// weight gradient
+    pub const DIRECT_SMALL_WGRAD: usize = super::DIRECT_SMALL_WGRAD;
+    /// im2col: output columns per row tile
+    pub const IM2COL_TILE_COLS: usize = super::im2col::TILE_COLS;
+    /// im2col: maps of at most this many output pixels run batch-wide
+    pub const SMALL_MAP: usize = super::im2col::SMALL_MAP;
+    /// shifted: padded-grid columns per tile
+    pub const SHIFTED_TILE: usize = super::shifted::TILE;
+    /// products with fewer output columns than this (and at least twice
+    /// as many rows, inner dimension >= `NARROW_MIN_K`) run transposed
+    pub const NARROW: usize = crate::ops::matmul::NARROW;
+    pub const NARROW_MIN_K: usize = crate::ops::matmul::NARROW_MIN_K;
+}
+
+/// On maps of at most this many output pixels the direct weight gradient is
+/// mostly overhead; the batch-wide product (K = n*p) wins there.
+const DIRECT_SMALL_WGRAD: usize = 64;
 
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
@@ -125,14 +179,30 @@ impl Geom {
     pub fn is_pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.p.stride == (1, 1) && self.p.padding == (0, 0)
     }
-    fn kernel(&self) -> Kernel {
+    fn forward_kernel(&self) -> ConvKernel {
         if self.g > 1 && self.og <= direct::MAX_OG {
             // a GEMM with M = og would waste the micro-kernel
-            Kernel::Direct
+            ConvKernel::Direct
         } else if self.p.stride == (1, 1) && !self.is_pointwise() {
-            Kernel::Shifted
+            ConvKernel::Shifted
         } else {
-            Kernel::Im2col
+            ConvKernel::Im2col
+        }
+    }
+    fn plan(&self) -> ConvPlan {
+        use ConvKernel::*;
+        let forward = self.forward_kernel();
+        let small = im2col::batched(self);
+        let (input_grad, weight_grad) = match forward {
+            Direct if small && self.ho * self.wo <= DIRECT_SMALL_WGRAD => (Direct, Im2colBatched),
+            Direct => (Direct, Direct),
+            Shifted | Im2col if small => (Im2colBatched, Im2colBatched),
+            other => (other, other),
+        };
+        ConvPlan {
+            forward,
+            input_grad,
+            weight_grad,
         }
     }
 }
@@ -153,10 +223,10 @@ impl Tensor {
         }
         let storage = with_dtype!(self.dtype(), T, {
             let mut out = self.with_contig(|xs: &[T]| {
-                w.with_contig(|ws: &[T]| match geo.kernel() {
-                    Kernel::Direct => direct::forward(xs, ws, &geo),
-                    Kernel::Shifted => shifted::forward(xs, ws, &geo),
-                    Kernel::Im2col => im2col::forward(xs, ws, &geo),
+                w.with_contig(|ws: &[T]| match geo.forward_kernel() {
+                    ConvKernel::Direct => direct::forward(xs, ws, &geo),
+                    ConvKernel::Shifted => shifted::forward(xs, ws, &geo),
+                    ConvKernel::Im2col | ConvKernel::Im2colBatched => im2col::forward(xs, ws, &geo),
                 })
             });
             if let Some(b) = b {
@@ -189,20 +259,21 @@ fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
     });
 }
 
-fn kernels<T: Float>(geo: &Geom) -> (Bwd<T>, Bwd<T>) {
-    match geo.kernel() {
-        // on maps of <= 8x8 the direct weight gradient is mostly overhead;
-        // the batch-wide product (K = n*p) wins there
-        Kernel::Direct if im2col::batched(geo) && geo.ho * geo.wo <= 64 => {
-            (direct::backward_input, im2col::backward_weight)
-        }
-        Kernel::Direct => (direct::backward_input, direct::backward_weight),
-        // small maps: the batch-wide products
-        Kernel::Shifted if im2col::batched(geo) => {
-            (im2col::backward_input, im2col::backward_weight)
-        }
-        Kernel::Shifted => (shifted::backward_input, shifted::backward_weight),
-        Kernel::Im2col => (im2col::backward_input, im2col::backward_weight),
+fn input_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
+    match geo.plan().input_grad {
+        ConvKernel::Direct => direct::backward_input,
+        ConvKernel::Shifted => shifted::backward_input,
+        ConvKernel::Im2col => im2col::backward_input,
+        ConvKernel::Im2colBatched => im2col::backward_input_batched,
+    }
+}
+
+fn weight_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
+    match geo.plan().weight_grad {
+        ConvKernel::Direct => direct::backward_weight,
+        ConvKernel::Shifted => shifted::backward_weight,
+        ConvKernel::Im2col => im2col::backward_weight,
+        ConvKernel::Im2colBatched => im2col::backward_weight_batched,
     }
 }
 
@@ -216,7 +287,7 @@ pub fn conv2d_backward_input(
     let geo = Geom::new(x_shape, w.shape(), *p);
     let gx = with_dtype!(w.dtype(), T, {
         g.with_contig(|gs: &[T]| {
-            w.with_contig(|ws: &[T]| T::wrap(kernels::<T>(&geo).0(gs, ws, &geo)))
+            w.with_contig(|ws: &[T]| T::wrap(input_grad_kernel::<T>(&geo)(gs, ws, &geo)))
         })
     });
     Tensor::new_contig(gx, x_shape)
@@ -232,7 +303,7 @@ pub fn conv2d_backward_weight(
     let geo = Geom::new(x.shape(), w_shape, *p);
     let gw = with_dtype!(x.dtype(), T, {
         g.with_contig(|gs: &[T]| {
-            x.with_contig(|xs: &[T]| T::wrap(kernels::<T>(&geo).1(gs, xs, &geo)))
+            x.with_contig(|xs: &[T]| T::wrap(weight_grad_kernel::<T>(&geo)(gs, xs, &geo)))
         })
     });
     Tensor::new_contig(gw, w_shape)

@@ -91,7 +91,7 @@ fn mode(geo: &Geom, work: usize) -> (bool, Par) {
 
 /// Grid columns per tile: the tile's output (og x TILE) stays in cache
 /// while all kh*kw taps accumulate into it.
-const TILE: usize = 2048;
+pub(crate) const TILE: usize = 2048;
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let gr = Grid::new(geo);

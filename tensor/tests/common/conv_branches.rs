@@ -1,0 +1,313 @@
+//! Fixed convolution cases that reach every branch of every convolution
+//! kernel, with shapes derived from the kernels' own tile constants
+//! (`tensor::ops::conv::tiles`), so they keep covering when a constant
+//! changes. Each case states the branch it is for and the kernels it must
+//! be routed to (checked with `conv2d_plan`, so a routing change that
+//! would leave a branch untested fails loudly).
+//!
+//! How the branches are covered:
+//! * direct (`ops/conv/direct.rs`): several 16-column register tiles with
+//!   a remainder (`wo = 2*LANES + 3`), output channels that are not a
+//!   multiple of the register block (`og = OB + 1`) and the full
+//!   input-gradient register set (`og = MAX_OG`); tap counts with a
+//!   remainder over `TB` and `WT` (27, 9 taps); the three phase-split
+//!   copies (stride 1; stride 2 with odd padding and even width; the
+//!   general path: odd width, even padding, stride 3 with dilation); the
+//!   batch loop of the weight gradient (n = 2); the batch-wide weight
+//!   gradient on maps of at most `DIRECT_SMALL_WGRAD` pixels.
+//! * shifted (`ops/conv/shifted.rs`): a grid of more than `SHIFTED_TILE`
+//!   columns (two tiles, the second partial) in the forward and weight
+//!   gradient, with the weight gradient's per-thread splits; the input
+//!   gradient as a flipped convolution and, when padding exceeds
+//!   `dilation*(k-1)`, the scatter path in both its sequential-jobs and
+//!   parallel-product modes; grouped convolutions with more than `MAX_OG`
+//!   channels per group.
+//! * im2col (`ops/conv/im2col.rs`): more than `IM2COL_TILE_COLS` output
+//!   columns (several row tiles, the last partial) for the column and the
+//!   pointwise (no-copy) paths, strided 1x1, rows with no tap inside the
+//!   input and rows entirely in the padding, grouped with more than
+//!   `MAX_OG` channels per group at stride 2, enough jobs to run the
+//!   products sequentially.
+//! * batch-wide gradients (maps of at most `SMALL_MAP` pixels, n > 1):
+//!   dense 3x3, pointwise, strided, grouped, and more channels than
+//!   one parallel chunk of column rows.
+//! * the transposed narrow product (`ops/matmul.rs`): fewer than `NARROW`
+//!   output columns, at least twice as many rows, K >= `NARROW_MIN_K`.
+
+use super::conv_ref::Shapes;
+use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
+use tensor::ops::conv::tiles::*;
+use tensor::{Conv2dParams, ConvKernel, ConvPlan, DType, conv2d_plan};
+
+use ConvKernel::{Direct, Im2col, Im2colBatched as Batched, Shifted};
+
+pub struct Case {
+    pub name: &'static str,
+    pub s: Shapes,
+    pub plan: [ConvKernel; 3],
+}
+
+fn p(stride: usize, padding: usize, dilation: usize, groups: usize) -> Conv2dParams {
+    Conv2dParams::new(stride, padding, dilation, groups)
+}
+
+fn case(
+    name: &'static str,
+    x: [usize; 4],
+    w: [usize; 4],
+    p: Conv2dParams,
+    plan: [ConvKernel; 3],
+) -> Case {
+    Case {
+        name,
+        s: Shapes { x, w, p },
+        plan,
+    }
+}
+
+/// Input width giving `wo` outputs for a k-tap kernel at stride s, padding pad, dilation d.
+fn width_for(wo: usize, k: usize, s: usize, pad: usize, d: usize) -> usize {
+    (wo - 1) * s + d * (k - 1) + 1 - 2 * pad
+}
+
+pub fn cases() -> Vec<Case> {
+    let (l, ob, mog) = (DIRECT_LANES, DIRECT_OB, DIRECT_MAX_OG);
+    let side = |px: usize| (px as f64).sqrt() as usize; // largest square map within px
+    let dd = [Direct, Direct, Direct];
+    // im2col: a map of more than TILE_COLS outputs, wo = 40 columns per row
+    let (t_wo, t_ho) = (40, IM2COL_TILE_COLS / 40 + 3);
+    // shifted: a padded grid of more than SHIFTED_TILE columns (wp = 42)
+    let s_h = SHIFTED_TILE / 42 + 3;
+    // the smallest square map above SMALL_MAP, so n > 1 stays per image
+    let big = side(SMALL_MAP) + 1;
+    vec![
+        case(
+            "direct: column tiles with remainder, og = OB+1, 27 taps, stride 1",
+            [2, 2 * 3, 3, 2 * l + 3],
+            [2 * (ob + 1), 3, 3, 3],
+            p(1, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: og = MAX_OG (full input-gradient registers), 9 taps",
+            [1, 2, 4, l + 1],
+            [2 * mog, 1, 3, 3],
+            p(1, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: stride 2, odd padding, even width (the ResNeXt phase split)",
+            [2, 2 * 4, 9, 2 * (l + 2)],
+            [2 * 2 * ob, 4, 3, 3],
+            p(2, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: stride 2, odd width (general phase split)",
+            [1, 3 * 2, 7, width_for(l + 2, 3, 2, 1, 1) + 1],
+            [3 * 3, 2, 3, 3],
+            p(2, 1, 1, 3),
+            dd,
+        ),
+        case(
+            "direct: stride 3, dilation 2, even padding (general phase split)",
+            [1, 2 * 2, 9, width_for(l + 1, 3, 3, 2, 2)],
+            [2 * 3, 2, 3, 3],
+            p(3, 2, 2, 2),
+            dd,
+        ),
+        case(
+            "direct: batch-wide weight gradient on a map <= DIRECT_SMALL_WGRAD",
+            [2, 2 * 2, side(DIRECT_SMALL_WGRAD), side(DIRECT_SMALL_WGRAD)],
+            [2 * (ob + 1), 2, 3, 3],
+            p(1, 1, 1, 2),
+            [Direct, Direct, Batched],
+        ),
+        case(
+            "shifted: two grid tiles (second partial), weight-gradient splits",
+            [1, 2, s_h, 40],
+            [3, 2, 3, 3],
+            p(1, 1, 1, 1),
+            [Shifted; 3],
+        ),
+        case(
+            "shifted: grouped with og = MAX_OG+1, asymmetric dilation",
+            [1, 2 * 2, 6, 7],
+            [2 * (mog + 1), 2, 3, 2],
+            Conv2dParams {
+                dilation: (2, 1),
+                ..p(1, 1, 1, 2)
+            },
+            [Shifted; 3],
+        ),
+        case(
+            "shifted: input gradient by scatter (padding > k-1), parallel products",
+            [1, 3, 9, 11],
+            [4, 3, 1, 1],
+            p(1, 1, 1, 1),
+            [Shifted; 3],
+        ),
+        case(
+            "shifted: input gradient by scatter, sequential jobs (n*g >= 2*threads)",
+            [4, 2 * 2, big, big],
+            [2 * (mog + 1), 2, 2, 2],
+            p(1, 2, 1, 2),
+            [Shifted; 3],
+        ),
+        case(
+            "im2col: several row tiles (last partial), 3x3 stride 2",
+            [1, 2, 2 * t_ho, 2 * t_wo],
+            [3, 2, 3, 3],
+            p(2, 1, 1, 1),
+            [Im2col; 3],
+        ),
+        case(
+            "im2col: several row tiles, pointwise (no copy)",
+            [1, 3, t_ho, t_wo],
+            [4, 3, 1, 1],
+            p(1, 0, 1, 1),
+            [Im2col; 3],
+        ),
+        case(
+            "im2col: 1x1 stride 2, several row tiles",
+            [1, 2, 2 * t_ho - 1, 2 * t_wo - 1],
+            [3, 2, 1, 1],
+            p(2, 0, 1, 1),
+            [Im2col; 3],
+        ),
+        case(
+            "im2col: rows in the padding and rows with no tap inside the input",
+            [1, 2, 3, 2],
+            [3, 2, 3, 3],
+            p(2, 3, 3, 1),
+            [Im2col; 3],
+        ),
+        case(
+            "im2col: grouped with og = MAX_OG+1, stride 2",
+            [1, 2 * 2, 7, 7],
+            [2 * (mog + 1), 2, 3, 3],
+            p(2, 1, 1, 2),
+            [Im2col; 3],
+        ),
+        case(
+            "im2col: sequential products (jobs >= 2*threads), 1x1 stride 2",
+            [4, 2, 2 * big - 1, 2 * big - 1],
+            [3, 2, 1, 1],
+            p(2, 0, 1, 1),
+            [Im2col; 3],
+        ),
+        case(
+            "batch-wide: dense 3x3, more channels than one chunk of column rows",
+            [2, 20, 4, 4],
+            [4, 20, 3, 3],
+            p(1, 1, 1, 1),
+            [Shifted, Batched, Batched],
+        ),
+        case(
+            "batch-wide: pointwise",
+            [3, 5, 4, 5],
+            [6, 5, 1, 1],
+            p(1, 0, 1, 1),
+            [Im2col, Batched, Batched],
+        ),
+        case(
+            "batch-wide: 3x3 stride 2, grouped og = MAX_OG+1",
+            [2, 2 * 3, 9, 9],
+            [2 * (mog + 1), 3, 3, 3],
+            p(2, 1, 1, 2),
+            [Im2col, Batched, Batched],
+        ),
+        case(
+            "narrow product: pointwise with fewer than NARROW columns",
+            [1, NARROW_MIN_K, 4, 4],
+            [2 * 16 + 3, NARROW_MIN_K, 1, 1],
+            p(1, 0, 1, 1),
+            [Im2col; 3],
+        ),
+    ]
+}
+
+fn plan_of(c: &Case) -> [ConvKernel; 3] {
+    let ConvPlan {
+        forward,
+        input_grad,
+        weight_grad,
+    } = conv2d_plan(&c.s.x, &c.s.w, c.s.p);
+    [forward, input_grad, weight_grad]
+}
+
+fn err<'a>(c: &'a Case, what: &str) -> impl Fn(String) -> String + 'a {
+    let what = what.to_string();
+    move |e| format!("{}: {what}: {e}", c.name)
+}
+
+/// Forward (f64 and f32) and the three gradients (f64 and f32) against the
+/// loops of `conv_ref`, and with `finite_differences` the gradients
+/// against central differences too.
+pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
+    let got = plan_of(c);
+    if got != c.plan {
+        return Err(format!(
+            "{}: routed to {got:?}, the case is for {:?}",
+            c.name, c.plan
+        ));
+    }
+    let s = &c.s;
+    let out = s.out();
+    if c.name.starts_with("narrow") && out[2] * out[3] >= NARROW {
+        return Err(format!("{}: {out:?} is not narrow", c.name));
+    }
+    let x = random(&s.x, 11);
+    let w = random(&s.w, 12);
+    let b = random(&[s.w[0]], 13);
+    let gy = random(&out, 14);
+    let (xv, wv, bv, gyv) = (
+        x.to_vec_f64(),
+        w.to_vec_f64(),
+        b.to_vec_f64(),
+        gy.to_vec_f64(),
+    );
+    let want = s.forward(&xv, &wv, Some(&bv));
+    let (gx, gw, gb) = s.backward(&xv, &wv, &gyv);
+    for (dt, tol) in [(DType::F64, 1e-11), (DType::F32, 2e-5)] {
+        let xl = x.to_dtype(dt).requires_grad_(true);
+        let wl = w.to_dtype(dt).requires_grad_(true);
+        let bl = b.to_dtype(dt).requires_grad_(true);
+        let y = xl.conv2d(&wl, Some(&bl), s.p);
+        assert_close(&y.to_vec_f64(), &want, tol, tol)
+            .map_err(err(c, &format!("{dt:?} forward")))?;
+        y.backward_with(&gy.to_dtype(dt));
+        for (name, t, r) in [
+            ("input", &xl, &gx),
+            ("weight", &wl, &gw),
+            ("bias", &bl, &gb),
+        ] {
+            let g = t
+                .grad()
+                .ok_or_else(|| format!("{}: no {name} gradient", c.name))?;
+            // gradients sum over up to n*ho*wo terms in f32
+            let gt = if dt == DType::F32 { 20.0 * tol } else { tol };
+            assert_close(&g.to_vec_f64(), r, gt, gt)
+                .map_err(err(c, &format!("{dt:?} {name} gradient")))?;
+        }
+    }
+    if finite_differences {
+        let p = s.p;
+        check_gradients(
+            |t| t[0].conv2d(&t[1], Some(&t[2]), p),
+            &[x, w, b],
+            Tolerance::default(),
+        )
+        .map_err(err(c, "finite differences"))?;
+    }
+    Ok(())
+}
+
+/// Runs every case, collecting all failures into one report.
+pub fn check_all(finite_differences: bool) {
+    let failures: Vec<String> = cases()
+        .iter()
+        .filter_map(|c| check(c, finite_differences).err())
+        .collect();
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
