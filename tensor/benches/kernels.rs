@@ -11,17 +11,32 @@ use tensor::{Conv2dParams, DType, Tensor, no_grad};
 /// (name, input NCHW, weight OIHW, stride, padding, groups)
 type ConvCase = (&'static str, [usize; 4], [usize; 4], usize, usize, usize);
 
-fn median_secs(reps: usize, mut f: impl FnMut()) -> f64 {
-    f(); // warm-up
-    let mut t: Vec<f64> = (0..reps)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64()
-        })
-        .collect();
+fn median(mut t: Vec<f64>) -> f64 {
     t.sort_by(f64::total_cmp);
-    t[reps / 2]
+    t[t.len() / 2]
+}
+
+fn timed(f: &mut impl FnMut()) -> f64 {
+    let s = Instant::now();
+    f();
+    s.elapsed().as_secs_f64()
+}
+
+/// Median seconds of `f` with our packed GEMM and, when `compare`, with
+/// every product through faer, the two alternated repetition by
+/// repetition so the VM's drift hits both alike.
+fn median_secs(reps: usize, compare: bool, mut f: impl FnMut()) -> (f64, Option<f64>) {
+    f(); // warm-up
+    let (mut ours, mut faer) = (Vec::new(), Vec::new());
+    for _ in 0..reps {
+        ours.push(timed(&mut f));
+        if compare {
+            tensor::ops::matmul::force_faer(true);
+            faer.push(timed(&mut f));
+            tensor::ops::matmul::force_faer(false);
+        }
+    }
+    (median(ours), compare.then(|| median(faer)))
 }
 
 fn main() {
@@ -30,21 +45,24 @@ fn main() {
         .and_then(|v| v.parse().ok());
     let quick = std::env::args().any(|a| a == "--quick");
     let reps = if quick { 3 } else { 11 };
+    // BENCH_COMPARE_FAER=1: every figure also with faer's GEMM in place of ours
+    let compare = std::env::var_os("BENCH_COMPARE_FAER").is_some();
     println!("threads: {}", tensor::num_threads());
     println!(
-        "{:<44} {:>10} {:>10} {:>8}",
-        "op", "ms", "GFLOP/s", "% peak"
+        "{:<44} {:>10} {:>10} {:>8} {:>10}",
+        "op", "ms", "GFLOP/s", "% peak", "faer ms"
     );
-    let row = |name: &str, secs: f64, gflop: f64| {
+    let row = |name: &str, (secs, faer): (f64, Option<f64>), gflop: f64| {
         let gfs = gflop / secs;
         let share = peak.map_or("-".to_string(), |p| format!("{:.1}", 100.0 * gfs / p));
-        println!("{name:<44} {:>10.2} {gfs:>10.1} {share:>8}", secs * 1e3);
+        let faer = faer.map_or("-".to_string(), |f| format!("{:.2}", f * 1e3));
+        println!("{name:<44} {:>10.2} {gfs:>10.1} {share:>8} {faer:>10}", secs * 1e3);
     };
     let _g = tensor::no_grad_guard();
 
     let a = Tensor::randn(&[1024, 1024], DType::F32, 1);
     let b = Tensor::randn(&[1024, 1024], DType::F32, 2);
-    let gemm = median_secs(reps, || drop(a.matmul(&b)));
+    let gemm = median_secs(reps, compare, || drop(a.matmul(&b)));
     row("gemm 1024^3", gemm, 2.0 * 1024f64.powi(3) / 1e9);
 
     let convs: [ConvCase; 6] = [
@@ -108,15 +126,15 @@ fn main() {
         let y = no_grad(|| x.conv2d(&w, None, prm));
         let gy = Tensor::randn(y.shape(), DType::F32, 5);
         let gflop = 2.0 * (y.numel() * ws[1] * ws[2] * ws[3]) as f64 / 1e9;
-        let fwd = median_secs(reps, || drop(x.conv2d(&w, None, prm)));
+        let fwd = median_secs(reps, compare, || drop(x.conv2d(&w, None, prm)));
         row(&format!("{name} fwd"), fwd, gflop);
-        let bwd = median_secs(reps, || drop(conv2d_backward(&x, &w, false, &prm, &gy)));
+        let bwd = median_secs(reps, compare, || drop(conv2d_backward(&x, &w, false, &prm, &gy)));
         row(&format!("{name} bwd dx+dw"), bwd, 2.0 * gflop);
-        let dx = median_secs(reps, || {
+        let dx = median_secs(reps, compare, || {
             drop(conv2d_backward_input(x.shape(), &w, &prm, &gy))
         });
         row(&format!("{name} bwd dx"), dx, gflop);
-        let dw = median_secs(reps, || {
+        let dw = median_secs(reps, compare, || {
             drop(conv2d_backward_weight(&x, w.shape(), &prm, &gy))
         });
         row(&format!("{name} bwd dw"), dw, gflop);

@@ -218,3 +218,93 @@ fn stem_pool_ceil_mode_shape() {
         &[1, 1, 4, 4]
     );
 }
+
+/// Output lengths PyTorch 2.15 gives, (length, kernel, stride, padding,
+/// dilation, ceil_mode, output), read off `F.max_pool2d` on a 1 x length
+/// input (and, for dilation 1, `F.avg_pool2d`, which agreed): hand-picked
+/// ceil_mode edges (the last window starting in the padding is dropped)
+/// and the network's stem pool, then a seeded random sweep. Checked against
+/// both ops here, so our size rule is tested against PyTorch rather than
+/// against itself.
+const TORCH_POOL_SIZES: &[(usize, usize, usize, usize, usize, bool, usize)] = &[
+    (1, 1, 1, 0, 1, true, 1),
+    (1, 2, 4, 1, 1, true, 1),
+    (2, 2, 2, 1, 1, true, 2),
+    (2, 2, 3, 1, 1, true, 1),
+    (3, 3, 2, 1, 1, false, 2),
+    (3, 3, 5, 1, 1, true, 1),
+    (4, 1, 4, 0, 3, false, 1),
+    (4, 2, 1, 0, 1, true, 3),
+    (4, 2, 4, 0, 1, true, 1),
+    (4, 2, 4, 0, 3, false, 1),
+    (4, 3, 3, 1, 1, true, 2),
+    (5, 1, 3, 0, 1, true, 2),
+    (5, 2, 2, 1, 1, true, 3),
+    (5, 2, 4, 1, 3, true, 2),
+    (6, 2, 3, 1, 3, true, 3),
+    (6, 2, 4, 1, 3, true, 2),
+    (6, 3, 3, 1, 1, true, 3),
+    (7, 1, 2, 0, 3, true, 4),
+    (7, 2, 2, 0, 1, false, 3),
+    (7, 2, 2, 0, 1, true, 4),
+    (7, 3, 2, 0, 1, true, 3),
+    (8, 2, 1, 1, 1, true, 9),
+    (8, 2, 3, 1, 1, true, 3),
+    (8, 2, 3, 1, 2, false, 3),
+    (8, 2, 4, 1, 2, false, 2),
+    (8, 4, 1, 1, 1, false, 7),
+    (8, 4, 1, 1, 2, true, 4),
+    (8, 4, 2, 1, 1, false, 4),
+    (9, 1, 3, 0, 3, true, 3),
+    (9, 1, 4, 0, 2, false, 3),
+    (9, 2, 4, 1, 1, true, 3),
+    (9, 3, 2, 1, 2, true, 4),
+    (10, 2, 4, 0, 3, false, 2),
+    (10, 3, 3, 1, 1, true, 4),
+    (10, 3, 4, 0, 3, true, 2),
+    (10, 3, 4, 1, 1, true, 3),
+    (10, 4, 4, 0, 1, true, 3),
+    (11, 2, 1, 1, 1, false, 12),
+    (11, 2, 1, 1, 1, true, 12),
+    (11, 2, 3, 0, 2, false, 3),
+    (11, 3, 3, 0, 1, true, 4),
+    (11, 3, 3, 1, 2, false, 3),
+    (11, 3, 4, 0, 1, false, 3),
+    (11, 3, 4, 0, 2, false, 2),
+    (11, 4, 2, 2, 3, false, 3),
+    (12, 1, 2, 0, 1, false, 6),
+    (12, 2, 1, 0, 3, false, 9),
+    (12, 4, 2, 1, 1, true, 6),
+    (12, 4, 2, 1, 2, true, 5),
+    (13, 1, 1, 0, 2, true, 13),
+    (13, 1, 4, 0, 2, false, 4),
+    (13, 4, 1, 0, 2, true, 7),
+    (13, 4, 4, 1, 2, true, 3),
+    (14, 4, 3, 2, 3, true, 4),
+    (15, 3, 1, 0, 1, false, 13),
+    (15, 4, 1, 2, 2, true, 13),
+    (17, 3, 1, 1, 3, true, 13),
+    (20, 4, 2, 1, 3, false, 7),
+    (112, 3, 2, 0, 1, true, 56),
+    (113, 3, 2, 0, 1, true, 56),
+];
+
+#[test]
+fn pool_sizes_match_pytorch() {
+    for &(len, k, s, pad, d, ceil, want) in TORCH_POOL_SIZES {
+        let p = Pool2dParams {
+            kernel: (1, k),
+            stride: (1, s),
+            padding: (0, pad),
+            dilation: (1, d),
+            ceil_mode: ceil,
+        };
+        let x = Tensor::zeros(&[1, 1, 1, len], DType::F32);
+        let case = format!("length {len} kernel {k} stride {s} padding {pad} dilation {d} ceil {ceil}");
+        assert_eq!(x.max_pool2d(p).shape()[3], want, "max_pool2d, {case}");
+        assert_eq!(pool_out_size(len, k, s, pad, d, ceil), want, "pool_out_size, {case}");
+        if d == 1 {
+            assert_eq!(x.avg_pool2d(p, true).shape()[3], want, "avg_pool2d, {case}");
+        }
+    }
+}

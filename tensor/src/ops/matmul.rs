@@ -1,11 +1,14 @@
 //! Matrix products through faer. Operands are passed to faer as strided
 //! views, so transposed arguments are never materialised.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use crate::backprop::Op;
-use crate::dtype::Float;
+use crate::dtype::{DType, Float};
+use crate::ops::packed;
 use crate::layout::{Layout, broadcast_shape};
 use crate::{Tensor, with_dtype};
 
@@ -18,7 +21,63 @@ pub(crate) fn par_for(flops: usize) -> Par {
     }
 }
 
-/// A read-only faer view of `rows x cols` elements at `offset` with the given strides.
+/// A read-only strided view of `rows x cols` elements: (i, j) at
+/// `data[off + i*rs + j*cs]`. What every product takes; turned into a faer
+/// view or one of our packed kernel's views as the product goes.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct MatView<'a, T> {
+    data: &'a [T],
+    off: usize,
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a, T: Float> MatView<'a, T> {
+    pub(crate) fn ncols(&self) -> usize {
+        self.cols
+    }
+    /// The transposed view (no copy).
+    pub(crate) fn t(self) -> Self {
+        MatView {
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+            ..self
+        }
+    }
+    pub(crate) fn faer(self) -> MatRef<'a, T> {
+        if self.rows == 0 || self.cols == 0 {
+            return MatRef::from_row_major_slice(&[], self.rows, self.cols);
+        }
+        // SAFETY: every element the view can address, off + i*rs + j*cs for
+        // i < rows, j < cols, is at most the last one, checked to lie inside
+        // `data` by `mat_ref`; the view borrows `data` immutably for 'a.
+        unsafe {
+            MatRef::from_raw_parts(
+                self.data.as_ptr().add(self.off),
+                self.rows,
+                self.cols,
+                self.rs as isize,
+                self.cs as isize,
+            )
+        }
+    }
+    fn packed(self) -> Option<packed::View<'a>> {
+        Some(packed::View {
+            data: as_f32(self.data)?,
+            off: self.off,
+            rows: self.rows,
+            cols: self.cols,
+            rs: self.rs,
+            cs: self.cs,
+        })
+    }
+}
+
+/// A view of `rows x cols` elements at `offset` with the given strides.
 pub(crate) fn mat_ref<T: Float>(
     data: &[T],
     offset: usize,
@@ -26,24 +85,27 @@ pub(crate) fn mat_ref<T: Float>(
     cols: usize,
     rs: usize,
     cs: usize,
-) -> MatRef<'_, T> {
-    if rows == 0 || cols == 0 {
-        return MatRef::from_row_major_slice(&[], rows, cols);
+) -> MatView<'_, T> {
+    if rows > 0 && cols > 0 {
+        let last = offset + (rows - 1) * rs + (cols - 1) * cs;
+        assert!(last < data.len(), "internal: matrix view out of bounds");
     }
-    let last = offset + (rows - 1) * rs + (cols - 1) * cs;
-    assert!(last < data.len(), "internal: matrix view out of bounds");
-    // SAFETY: every element the view can address, offset + i*rs + j*cs for
-    // i < rows, j < cols, is at most `last`, which was checked to lie inside
-    // `data`; the returned view borrows `data` immutably for its lifetime.
-    unsafe {
-        MatRef::from_raw_parts(
-            data.as_ptr().add(offset),
-            rows,
-            cols,
-            rs as isize,
-            cs as isize,
-        )
+    MatView {
+        data,
+        off: offset,
+        rows,
+        cols,
+        rs,
+        cs,
     }
+}
+
+fn as_f32<T: Float>(s: &[T]) -> Option<&[f32]> {
+    (T::DTYPE == DType::F32).then(|| bytemuck::cast_slice(s))
+}
+
+fn as_f32_mut<T: Float>(s: &mut [T]) -> Option<&mut [f32]> {
+    (T::DTYPE == DType::F32).then(|| bytemuck::cast_slice_mut(s))
 }
 
 /// Below this many contiguous columns a row-major product is computed
@@ -55,30 +117,25 @@ pub(crate) const NARROW_MIN_K: usize = 16;
 
 /// `dst (m x n, row-major) (+)= a * b`.
 ///
-/// faer's micro-kernels tile the destination's contiguous dimension (96
-/// rows on AVX-512); for a row-major `dst` that is `n`. Convolutions at
-/// small spatial sizes give `n` = 4..16 output pixels against hundreds of
-/// channels in `m`, where the row-major product runs 1-of-6-vector tiles.
-/// Then the product goes into a column-major scratch (tiled over `m`) and
-/// is transposed into `dst`: m*n copies against m*n*k multiply-adds.
+/// Both our packed kernel and faer's vectorise the destination's
+/// contiguous dimension, `n` here. Convolutions at small spatial sizes give
+/// `n` = 4..16 output pixels against hundreds of channels in `m`, where
+/// those tiles would be mostly empty. Then `b^T a^T` goes into a row-major
+/// `n x m` scratch and is transposed into `dst`: m*n copies against m*n*k
+/// multiply-adds.
 pub(crate) fn gemm<T: Float>(
     dst: &mut [T],
     m: usize,
     n: usize,
-    a: MatRef<'_, T>,
-    b: MatRef<'_, T>,
+    a: MatView<'_, T>,
+    b: MatView<'_, T>,
     accumulate: bool,
     par: Par,
 ) {
-    let acc = if accumulate {
-        Accum::Add
-    } else {
-        Accum::Replace
-    };
+    debug_assert_eq!((a.rows, b.cols), (m, n));
     if n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= NARROW_MIN_K {
         let mut t = vec![T::ZERO; m * n];
-        let tm = MatMut::from_column_major_slice_mut(&mut t, m, n);
-        faer::linalg::matmul::matmul(tm, Accum::Replace, a, b, T::ONE, par);
+        gemm_ld(&mut t, m, b.t(), a.t(), false, par);
         for (i, row) in dst.chunks_exact_mut(n).enumerate() {
             for (j, d) in row.iter_mut().enumerate() {
                 let v = t[j * m + i];
@@ -87,8 +144,65 @@ pub(crate) fn gemm<T: Float>(
         }
         return;
     }
-    let dst = MatMut::from_row_major_slice_mut(dst, m, n);
-    faer::linalg::matmul::matmul(dst, acc, a, b, T::ONE, par);
+    gemm_ld(dst, n, a, b, accumulate, par);
+}
+
+/// The tile and block sizes of our packed f32 kernel, so tests can derive
+/// shapes that reach every branch (see `tests/common/gemm_cases.rs`).
+pub mod packed_tiles {
+    /// rows of C per register tile
+    pub const MR: usize = crate::ops::packed::MR;
+    /// columns of C per register tile
+    pub const NR: usize = crate::ops::packed::NR;
+    /// depth of one packed block
+    pub const KC: usize = crate::ops::packed::KC;
+    /// rows of A per packed block
+    pub const MC: usize = crate::ops::packed::MC;
+    /// columns of B per packed block
+    pub const NC: usize = crate::ops::packed::NC;
+}
+
+static FAER_ONLY: AtomicBool = AtomicBool::new(false);
+
+/// Routes every product through faer instead of our packed f32 kernel (for
+/// benchmarks that compare the two in one process, and tests).
+pub fn force_faer(on: bool) {
+    FAER_ONLY.store(on, Ordering::Relaxed);
+}
+
+/// `dst (a.rows x b.cols, row-major at row stride ldc) (+)= a * b`: our
+/// packed kernel for f32 where the CPU has it, faer otherwise.
+pub(crate) fn gemm_ld<T: Float>(
+    dst: &mut [T],
+    ldc: usize,
+    a: MatView<'_, T>,
+    b: MatView<'_, T>,
+    accumulate: bool,
+    par: Par,
+) {
+    let (m, n) = (a.rows, b.cols);
+    if packed::available()
+        && !FAER_ONLY.load(Ordering::Relaxed)
+        && let (Some(pa), Some(pb)) = (a.packed(), b.packed())
+        && let Some(d) = as_f32_mut(dst)
+    {
+        return packed::gemm(d, ldc, pa, pb, accumulate, matches!(par, Par::Rayon(_)));
+    }
+    let acc = if accumulate {
+        Accum::Add
+    } else {
+        Accum::Replace
+    };
+    faer::linalg::matmul::matmul(mat_mut(dst, 0, m, n, ldc), acc, a.faer(), b.faer(), T::ONE, par);
+}
+
+/// A `rows x cols` row-major view with row stride `ld` starting at `off`.
+/// (Built as the transpose of a column-major view: faer 0.24.4's
+/// `from_row_major_slice_with_stride_mut` returns a column-major view.)
+fn mat_mut<T: Float>(buf: &mut [T], off: usize, rows: usize, cols: usize, ld: usize) -> MatMut<'_, T> {
+    let len = if rows == 0 { 0 } else { (rows - 1) * ld + cols };
+    MatMut::from_column_major_slice_with_stride_mut(&mut buf[off..off + len], cols, rows, ld)
+        .transpose_mut()
 }
 
 impl Tensor {

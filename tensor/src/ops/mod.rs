@@ -6,6 +6,7 @@ pub mod custom;
 pub mod dropout;
 pub mod elementwise;
 pub mod matmul;
+pub(crate) mod packed;
 pub mod norm;
 pub mod pool;
 pub mod reduce;

@@ -5,12 +5,12 @@
 //! no column matrix, full-size GEMMs. Outputs are computed on the
 //! padded-width grid (`wp - wo` spare columns per row) and compacted.
 
-use faer::{Accum, MatMut, MatRef, Par};
+use faer::Par;
 use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-use crate::ops::matmul::{mat_ref, par_for};
+use crate::ops::matmul::{MatView, gemm, gemm_ld, mat_ref, par_for};
 
 /// Padded row width, channel stride (padded rows + 1 spare row, so every
 /// shifted view stays inside its channel), grid outputs per channel.
@@ -62,23 +62,8 @@ fn to_grid<T: Float>(g: &Grid, y: &[T], c: usize, geo: &Geom) -> Vec<T> {
     buf
 }
 
-/// A `rows x cols` row-major view with row stride `ld` starting at `off`.
-/// (Built as the transpose of a column-major view: faer 0.24.4's
-/// `from_row_major_slice_with_stride_mut` returns a column-major view.)
-fn mat_mut<T: Float>(
-    buf: &mut [T],
-    off: usize,
-    rows: usize,
-    cols: usize,
-    ld: usize,
-) -> MatMut<'_, T> {
-    let len = if rows == 0 { 0 } else { (rows - 1) * ld + cols };
-    MatMut::from_column_major_slice_with_stride_mut(&mut buf[off..off + len], cols, rows, ld)
-        .transpose_mut()
-}
-
 /// Weight of tap (ky, kx) of group `g` as an (og x cg) view.
-fn w_tap<'a, T: Float>(w: &'a [T], geo: &Geom, g: usize, ky: usize, kx: usize) -> MatRef<'a, T> {
+fn w_tap<'a, T: Float>(w: &'a [T], geo: &Geom, g: usize, ky: usize, kx: usize) -> MatView<'a, T> {
     let k = geo.k();
     let kk = geo.kh * geo.kw;
     mat_ref(w, g * geo.og * k + ky * geo.kw + kx, geo.og, geo.cg, k, kk)
@@ -129,18 +114,14 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
                         gr.plane,
                         1,
                     );
-                    let d = mat_mut(&mut acc, 0, geo.og, tl, tl);
-                    let a = if ky == 0 && kx == 0 {
-                        Accum::Replace
-                    } else {
-                        Accum::Add
-                    };
-                    faer::linalg::matmul::matmul(
-                        d,
-                        a,
+                    let first = ky == 0 && kx == 0;
+                    gemm(
+                        &mut acc,
+                        geo.og,
+                        tl,
                         w_tap(w, geo, g, ky, kx),
                         xs,
-                        T::ONE,
+                        !first,
                         Par::Seq,
                     );
                 }
@@ -232,13 +213,13 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
         for ky in 0..geo.kh {
             for kx in 0..geo.kw {
                 // scatter: the adjoint of the forward's shifted read
-                let d = mat_mut(&mut dxp, gr.shift(geo, ky, kx), geo.cg, gr.pg, gr.plane);
-                faer::linalg::matmul::matmul(
-                    d,
-                    Accum::Add,
-                    w_tap(w, geo, g, ky, kx).transpose(),
+                let at = gr.shift(geo, ky, kx);
+                gemm_ld(
+                    &mut dxp[at..],
+                    gr.plane,
+                    w_tap(w, geo, g, ky, kx).t(),
                     gm,
-                    T::ONE,
+                    true,
                     par,
                 );
             }
@@ -315,8 +296,8 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                         let tp = ky * geo.kw + kx;
                         let xt =
                             mat_ref(xp, gr.shift(geo, ky, kx) + p0, p1 - p0, geo.cg, 1, gr.plane);
-                        let d = mat_mut(&mut taps, tp * geo.og * geo.cg, geo.og, geo.cg, geo.cg);
-                        faer::linalg::matmul::matmul(d, Accum::Add, gm, xt, T::ONE, Par::Seq);
+                        let d = &mut taps[tp * geo.og * geo.cg..(tp + 1) * geo.og * geo.cg];
+                        gemm(d, geo.og, geo.cg, gm, xt, true, Par::Seq);
                     }
                 }
             }

@@ -1,0 +1,113 @@
+//! Products that reach every branch of our packed f32 GEMM
+//! (`ops/packed.rs`), through `Tensor::matmul`, with shapes derived from
+//! its tile constants (`tensor::ops::matmul::packed_tiles`):
+//! * rows: fewer than one `MR` panel; a remainder below `MR / 2` (merged
+//!   with the last whole panel and split in two); a remainder of at least
+//!   `MR / 2` (its own panel); exactly `MR`; more than one `MC` block;
+//! * columns: one vector (16), 17 (the second vector masked), exactly `NR`,
+//!   a last panel of at most 16 columns (the one-vector tile), more than
+//!   one `NC` block;
+//! * depth: below, at and above the transpose's 16-row block, exactly `KC`,
+//!   two and three `KC` blocks (the later ones added to C);
+//! * operand layouts: row-major, column-major (the transposing packs) and
+//!   both strides > 1 (the element-wise packs), for A and B;
+//! * split between threads by rows and by columns (and bit-identical
+//!   results on 1 and 2 threads);
+//! * the narrow product (fewer than `NARROW` columns, computed transposed).
+
+use tensor::gradcheck::assert_close;
+use tensor::ops::conv::tiles::{NARROW, NARROW_MIN_K};
+use tensor::ops::matmul::packed_tiles::{KC, MC, MR, NC, NR};
+use tensor::{DType, Tensor};
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Layout {
+    Row,
+    Col,
+    Strided,
+}
+
+pub const LAYOUTS: [Layout; 3] = [Layout::Row, Layout::Col, Layout::Strided];
+
+/// A `rows x cols` f32 view in the given layout, and the same values in f64.
+fn operand(rows: usize, cols: usize, l: Layout, seed: u64) -> (Tensor, Vec<f64>) {
+    let t = match l {
+        Layout::Row => Tensor::rand_uniform(&[rows, cols], -1.0, 1.0, DType::F32, seed),
+        Layout::Col => Tensor::rand_uniform(&[cols, rows], -1.0, 1.0, DType::F32, seed).t(),
+        // strides (2*cols, 2)
+        Layout::Strided => Tensor::rand_uniform(&[rows, cols, 2], -1.0, 1.0, DType::F32, seed)
+            .narrow(2, 1, 1)
+            .squeeze(2),
+    };
+    let v = t.to_vec_f64();
+    (t, v)
+}
+
+/// `a (m x k) * b (k x n)` in the layouts given, against the f64 loop.
+pub fn check(m: usize, n: usize, k: usize, la: Layout, lb: Layout) -> Result<(), String> {
+    let (a, av) = operand(m, k, la, (m * 31 + k) as u64);
+    let (b, bv) = operand(k, n, lb, (n * 17 + k) as u64 + 1);
+    let mut want = vec![0.0; m * n];
+    for i in 0..m {
+        for p in 0..k {
+            let x = av[i * k + p];
+            for j in 0..n {
+                want[i * n + j] += x * bv[p * n + j];
+            }
+        }
+    }
+    let got = a.matmul(&b);
+    if got.shape() != [m, n] {
+        return Err(format!("{m}x{n}x{k}: shape {:?}", got.shape()));
+    }
+    assert_close(&got.to_vec_f64(), &want, 3e-6 * k as f64, 1e-5)
+        .map_err(|e| format!("{m}x{n}x{k} {la:?} x {lb:?}: {e}"))
+}
+
+/// Row counts: one short panel, a merged small remainder, a remainder panel
+/// of its own, exactly MR, and two MC blocks (the second with a merged
+/// remainder).
+pub fn rows() -> [usize; 5] {
+    [MR / 2 - 1, 2 * MR + MR / 2 - 1, MR + MR / 2 + 1, MR, MC + 2 * MR + 3]
+}
+
+/// Column counts (all >= NARROW or with m < 2n, so not the narrow route
+/// unless meant): one vector, a masked second vector, exactly NR, a
+/// one-vector last panel, two NC blocks.
+pub fn cols() -> [usize; 5] {
+    [16, 17, NR, 3 * NR + NR / 2 - 3, NC + NR + 5]
+}
+
+/// Depths: 1, below / above the 16-row transpose block, KC, KC + 17 (two
+/// blocks, the second with a transpose remainder), 2 KC + 33.
+pub fn depths() -> [usize; 7] {
+    [1, 15, 17, KC, KC + 17, 2 * KC + 33, 16]
+}
+
+/// Every case, its failures collected.
+pub fn check_all() -> Vec<String> {
+    let mut fails = Vec::new();
+    let mut run = |r: Result<(), String>| fails.extend(r.err());
+    for la in LAYOUTS {
+        for lb in LAYOUTS {
+            // rows x columns at a depth of two blocks (columns past NC only row-major)
+            for m in rows() {
+                for n in cols() {
+                    if n > NC && (la, lb) != (Layout::Row, Layout::Row) {
+                        continue;
+                    }
+                    // keep these off the narrow route
+                    let n = if n < NARROW && m >= 2 * n { n.max(m / 2 + 1) } else { n };
+                    run(check(m, n, KC + 17, la, lb));
+                }
+            }
+            // depths at one shape with remainders on both sides
+            for k in depths() {
+                run(check(MR + MR / 2 + 1, NR + NR / 2, k, la, lb));
+            }
+            // the narrow route: n < NARROW, m >= 2n, k >= NARROW_MIN_K
+            run(check(2 * MR + 5, 5, NARROW_MIN_K + 3, la, lb));
+        }
+    }
+    fails
+}
