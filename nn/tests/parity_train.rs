@@ -13,20 +13,25 @@ use tensor::{DType, Rng, Tensor};
 
 const K32: f64 = 8.0;
 
-/// min |x| / rms(x) over the input of the ReLU that ends block layer2.2, in
-/// float64 with frozen BatchNorm on the train fixture's input.
-fn relu_margin_after_layer2_2() -> f64 {
+/// min |x| / rms(x) over the input of the ReLU that ends encoder block
+/// `layer{layer+1}.{block}` (0-based `layer` into `encoder.layers`), in
+/// float64 on `fixture`'s input, BatchNorm frozen or with batch statistics.
+fn relu_margin_after_block(fixture: &str, bn_train: bool, layer: usize, block: usize) -> f64 {
     let m = fixture_model(DType::F64);
-    let f = load("viper_train.safetensors").tensors;
-    let ctx = Ctx::eval();
+    let f = load(fixture).tensors;
+    let ctx = Ctx {
+        bn_train,
+        dropout: false,
+        rng: Rng::new(0),
+    };
     let mut h = tensor::no_grad(|| {
         m.encoder
             .stem(&f["input"].to_dtype(DType::F64), &ctx)
             .max_pool2d(tensor::Pool2dParams::new(3, 2, 0, true))
     });
-    for (li, layer) in m.encoder.layers.iter().enumerate().take(2) {
-        for (bi, b) in layer.iter().enumerate() {
-            if (li, bi) == (1, 2) {
+    for (li, layer_blocks) in m.encoder.layers.iter().enumerate().take(layer + 1) {
+        for (bi, b) in layer_blocks.iter().enumerate() {
+            if (li, bi) == (layer, block) {
                 let pre = tensor::no_grad(|| {
                     let h1 = b.bn1.forward(&b.conv1.forward(&h), &ctx).relu();
                     let h2 = b.bn2.forward(&b.conv2.forward(&h1), &ctx).relu();
@@ -312,7 +317,7 @@ fn check_run_loose(
 #[test]
 fn train_frozen_batchnorm_float32() {
     assert!(
-        relu_margin_after_layer2_2() < 6e-8,
+        relu_margin_after_block("viper_train.safetensors", false, 1, 2) < 6e-8,
         "the fixture's near-zero ReLU input moved: revisit the loose bound"
     );
     let r = run(DType::F32, false, "viper_train.safetensors");
@@ -355,13 +360,48 @@ fn train_frozen_batchnorm_float64() {
 
 /// The whole network with batch statistics: badly conditioned at batch 2
 /// with 2x2 deepest maps (meta.json: float32 itself is off by up to 0.6 %
-/// on some gradients), so the bound is K32 times those recorded errors.
+/// on some gradients), so the bound is K32 times those recorded errors,
+/// except upstream of the ReLU that ends `layer2.0`: its input has an
+/// element 2.9e-7 rms from zero in float64 (checked below; and layer1.2's
+/// first ReLU one at 1.8e-7), at float32's resolution after a dozen
+/// layers, so which side it lands on is rounding luck. Measured there, for
+/// `layer0.bn1.bias`'s gradient (PyTorch's own float32 error 1.5e-3, the
+/// K32 bound 1.2e-2): 6.3e-3 with faer's products, 2.8e-3 / 1.9e-2 /
+/// 1.3e-2 / 1.2e-2 with our packed kernel at KC = 64 / 128 / 256 / 512,
+/// all equally valid float32 sums. Those gradients (layer0, layer1,
+/// layer2.0 and the input) get a 5e-2 bound in float32; the float64 test
+/// below checks them to 3e-7.
 #[test]
 fn train_batchnorm_whole_network_loose() {
+    assert!(
+        relu_margin_after_block("viper_train_bn.safetensors", true, 1, 0) < 6e-7,
+        "the fixture's near-zero ReLU input moved: revisit the loose bound"
+    );
     let r = run(DType::F32, true, "viper_train_bn.safetensors");
-    check_run(&r, "viper_train_bn.safetensors", "train_bn", K32, 0.0);
+    let loose = Loose {
+        prefixes: &[
+            "seg.encoder.layer0.",
+            "seg.encoder.layer1.",
+            "seg.encoder.layer2.0.",
+        ],
+        tol: 5e-2,
+    };
+    check_run_loose(
+        &r,
+        "viper_train_bn.safetensors",
+        "train_bn",
+        K32,
+        0.0,
+        Some(loose),
+    );
     let f = load("viper_train_bn.safetensors").tensors;
     let sd = r.model.state_dict();
+    // running statistics of the deep layers carry the forward's float32
+    // error, which PyTorch's own run shows at the output (seg_logits); the
+    // bound is the larger of 1e-5 and that (measured: layer0 4.5e-8, the deep
+    // ones 5e-6..1.02e-5 with our products, up to 9.6e-6 with faer's)
+    let out_err = meta_err(&meta()["train_bn"], "seg_logits");
+    let stat_tol = (out_err.0.max(1e-5), out_err.1.max(1e-5));
     for name in [
         "seg.encoder.layer0.bn1.running_mean",
         "seg.encoder.layer0.bn1.running_var",
@@ -376,7 +416,7 @@ fn train_batchnorm_whole_network_loose() {
             name,
             &canonical(&sd, name),
             &f[name],
-            (1e-5, 1e-5),
+            stat_tol,
             1.0,
             0.0,
         );

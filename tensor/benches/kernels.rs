@@ -56,7 +56,10 @@ fn main() {
         let gfs = gflop / secs;
         let share = peak.map_or("-".to_string(), |p| format!("{:.1}", 100.0 * gfs / p));
         let faer = faer.map_or("-".to_string(), |f| format!("{:.2}", f * 1e3));
-        println!("{name:<44} {:>10.2} {gfs:>10.1} {share:>8} {faer:>10}", secs * 1e3);
+        println!(
+            "{name:<44} {:>10.2} {gfs:>10.1} {share:>8} {faer:>10}",
+            secs * 1e3
+        );
     };
     let _g = tensor::no_grad_guard();
 
@@ -128,7 +131,9 @@ fn main() {
         let gflop = 2.0 * (y.numel() * ws[1] * ws[2] * ws[3]) as f64 / 1e9;
         let fwd = median_secs(reps, compare, || drop(x.conv2d(&w, None, prm)));
         row(&format!("{name} fwd"), fwd, gflop);
-        let bwd = median_secs(reps, compare, || drop(conv2d_backward(&x, &w, false, &prm, &gy)));
+        let bwd = median_secs(reps, compare, || {
+            drop(conv2d_backward(&x, &w, false, &prm, &gy))
+        });
         row(&format!("{name} bwd dx+dw"), bwd, 2.0 * gflop);
         let dx = median_secs(reps, compare, || {
             drop(conv2d_backward_input(x.shape(), &w, &prm, &gy))

@@ -2,22 +2,44 @@
 //! Usage: gemm_probe M N K [ta tb]  (ta/tb = 1: that operand transposed)
 use tensor::{DType, Tensor};
 fn main() {
-    let v: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    let v: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
     let (m, n, k) = (v[0], v[1], v[2]);
     let (ta, tb) = (v.get(3) == Some(&1), v.get(4) == Some(&1));
-    let a = if ta { Tensor::randn(&[k, m], DType::F32, 1).t() } else { Tensor::randn(&[m, k], DType::F32, 1) };
-    let b = if tb { Tensor::randn(&[n, k], DType::F32, 2).t() } else { Tensor::randn(&[k, n], DType::F32, 2) };
+    let a = if ta {
+        Tensor::randn(&[k, m], DType::F32, 1).t()
+    } else {
+        Tensor::randn(&[m, k], DType::F32, 1)
+    };
+    let b = if tb {
+        Tensor::randn(&[n, k], DType::F32, 2).t()
+    } else {
+        Tensor::randn(&[k, n], DType::F32, 2)
+    };
     let _g = tensor::no_grad_guard();
     let reps = (2e10 / (2.0 * (m * n * k) as f64)).clamp(3.0, 200.0) as usize;
-    let mut time = |faer: bool| {
+    let time = |faer: bool| {
         tensor::ops::matmul::force_faer(faer);
         drop(a.matmul(&b));
         let t = std::time::Instant::now();
-        for _ in 0..reps { drop(a.matmul(&b)); }
+        for _ in 0..reps {
+            drop(a.matmul(&b));
+        }
         t.elapsed().as_secs_f64() / reps as f64
     };
     let (mut o, mut f) = (f64::MAX, f64::MAX);
-    for _ in 0..3 { o = o.min(time(false)); f = f.min(time(true)); }
+    for _ in 0..3 {
+        o = o.min(time(false));
+        f = f.min(time(true));
+    }
     let gf = |s: f64| 2.0 * (m * n * k) as f64 / s / 1e9;
-    println!("{m}x{n}x{k} ta={ta} tb={tb}: ours {:.3} ms {:.1} GF/s | faer {:.3} ms {:.1} GF/s", o * 1e3, gf(o), f * 1e3, gf(f));
+    println!(
+        "{m}x{n}x{k} ta={ta} tb={tb}: ours {:.3} ms {:.1} GF/s | faer {:.3} ms {:.1} GF/s",
+        o * 1e3,
+        gf(o),
+        f * 1e3,
+        gf(f)
+    );
 }

@@ -11,7 +11,12 @@ use tensor::{DType, Tensor};
 #[test]
 fn every_packed_gemm_branch() {
     let fails = gemm_cases::check_all();
-    assert!(fails.is_empty(), "{} products wrong:\n{}", fails.len(), fails.join("\n"));
+    assert!(
+        fails.is_empty(),
+        "{} products wrong:\n{}",
+        fails.len(),
+        fails.join("\n")
+    );
 }
 
 /// Split by columns (n >= m) and by rows (m > n): each element is the same
@@ -22,12 +27,17 @@ fn bit_identical_on_one_and_two_threads() {
         let a = Tensor::randn(&[m, k], DType::F32, 1);
         let b = Tensor::randn(&[k, n], DType::F32, 2);
         let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
             pool.install(|| a.matmul(&b).to_vec::<f32>())
         };
         let (one, two) = (on(1), on(2));
         assert!(
-            one.iter().zip(&two).all(|(x, y)| x.to_bits() == y.to_bits()),
+            one.iter()
+                .zip(&two)
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
             "{m}x{n}x{k}: 1 and 2 threads differ"
         );
     }

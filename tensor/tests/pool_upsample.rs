@@ -300,9 +300,14 @@ fn pool_sizes_match_pytorch() {
             ceil_mode: ceil,
         };
         let x = Tensor::zeros(&[1, 1, 1, len], DType::F32);
-        let case = format!("length {len} kernel {k} stride {s} padding {pad} dilation {d} ceil {ceil}");
+        let case =
+            format!("length {len} kernel {k} stride {s} padding {pad} dilation {d} ceil {ceil}");
         assert_eq!(x.max_pool2d(p).shape()[3], want, "max_pool2d, {case}");
-        assert_eq!(pool_out_size(len, k, s, pad, d, ceil), want, "pool_out_size, {case}");
+        assert_eq!(
+            pool_out_size(len, k, s, pad, d, ceil),
+            want,
+            "pool_out_size, {case}"
+        );
         if d == 1 {
             assert_eq!(x.avg_pool2d(p, true).shape()[3], want, "avg_pool2d, {case}");
         }

@@ -8,8 +8,8 @@ use rayon::prelude::*;
 
 use crate::backprop::Op;
 use crate::dtype::{DType, Float};
-use crate::ops::packed;
 use crate::layout::{Layout, broadcast_shape};
+use crate::ops::packed;
 use crate::{Tensor, with_dtype};
 
 /// faer parallelism for one product of `flops` multiply-adds.
@@ -193,13 +193,26 @@ pub(crate) fn gemm_ld<T: Float>(
     } else {
         Accum::Replace
     };
-    faer::linalg::matmul::matmul(mat_mut(dst, 0, m, n, ldc), acc, a.faer(), b.faer(), T::ONE, par);
+    faer::linalg::matmul::matmul(
+        mat_mut(dst, 0, m, n, ldc),
+        acc,
+        a.faer(),
+        b.faer(),
+        T::ONE,
+        par,
+    );
 }
 
 /// A `rows x cols` row-major view with row stride `ld` starting at `off`.
 /// (Built as the transpose of a column-major view: faer 0.24.4's
 /// `from_row_major_slice_with_stride_mut` returns a column-major view.)
-fn mat_mut<T: Float>(buf: &mut [T], off: usize, rows: usize, cols: usize, ld: usize) -> MatMut<'_, T> {
+fn mat_mut<T: Float>(
+    buf: &mut [T],
+    off: usize,
+    rows: usize,
+    cols: usize,
+    ld: usize,
+) -> MatMut<'_, T> {
     let len = if rows == 0 { 0 } else { (rows - 1) * ld + cols };
     MatMut::from_column_major_slice_with_stride_mut(&mut buf[off..off + len], cols, rows, ld)
         .transpose_mut()

@@ -92,9 +92,7 @@ pub(crate) fn gemm(
     assert!(available(), "internal: packed gemm without AVX-512");
     if k == 0 {
         if !accumulate {
-            c.chunks_mut(ldc)
-                .take(m)
-                .for_each(|r| r[..n].fill(0.0));
+            c.chunks_mut(ldc).take(m).for_each(|r| r[..n].fill(0.0));
         }
         return;
     }
@@ -104,7 +102,11 @@ pub(crate) fn gemm(
         1
     };
     // split the larger side into whole tiles, one range per thread
-    let (by_cols, tile, len) = if n >= m { (true, NR, n) } else { (false, MR, m) };
+    let (by_cols, tile, len) = if n >= m {
+        (true, NR, n)
+    } else {
+        (false, MR, m)
+    };
     let parts = threads.min(len.div_ceil(tile)).max(1);
     let per = len.div_ceil(tile).div_ceil(parts) * tile;
     let out = Out {
@@ -117,10 +119,18 @@ pub(crate) fn gemm(
             return;
         }
         let (a, b, at) = if by_cols {
-            let b = View { off: b.off + lo * b.cs, cols: hi - lo, ..b };
+            let b = View {
+                off: b.off + lo * b.cs,
+                cols: hi - lo,
+                ..b
+            };
             (a, b, lo)
         } else {
-            let a = View { off: a.off + lo * a.rs, rows: hi - lo, ..a };
+            let a = View {
+                off: a.off + lo * a.rs,
+                rows: hi - lo,
+                ..a
+            };
             (a, b, lo * ldc)
         };
         // SAFETY: C holds (m-1)*ldc + n elements (asserted above); this
@@ -152,10 +162,10 @@ unsafe impl Sync for Out {}
 unsafe impl Send for Out {}
 
 impl Out {
+    /// The window starting `off` elements in (inside C: see `gemm`).
     fn at(self, off: usize) -> Out {
-        // SAFETY: callers pass offsets inside C (see `gemm`).
         Out {
-            ptr: unsafe { self.ptr.add(off) },
+            ptr: self.ptr.wrapping_add(off),
             ldc: self.ldc,
         }
     }
@@ -301,13 +311,21 @@ unsafe fn transpose16_avx512(src: &[&[f32; 16]; 16], valid: usize, dst: *mut f32
     // interleaved, t[2q+1] the same at 4L+2, 4L+3
     let t: [__m512; 16] = std::array::from_fn(|i| {
         let (a, b) = (r[i & !1], r[i | 1]);
-        if i % 2 == 0 { _mm512_unpacklo_ps(a, b) } else { _mm512_unpackhi_ps(a, b) }
+        if i % 2 == 0 {
+            _mm512_unpacklo_ps(a, b)
+        } else {
+            _mm512_unpackhi_ps(a, b)
+        }
     });
     // u[4g + c], lane L: rows 4g..4g+4 of column 4L + c
     let u: [__m512; 16] = std::array::from_fn(|i| {
         let (g, c) = (i / 4, i % 4);
         let (a, b) = (t[4 * g + (c / 2)], t[4 * g + 2 + (c / 2)]);
-        if c % 2 == 0 { _mm512_shuffle_ps::<0x44>(a, b) } else { _mm512_shuffle_ps::<0xEE>(a, b) }
+        if c % 2 == 0 {
+            _mm512_shuffle_ps::<0x44>(a, b)
+        } else {
+            _mm512_shuffle_ps::<0xEE>(a, b)
+        }
     });
     for c in 0..4 {
         let v = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
@@ -364,7 +382,8 @@ fn row_panels(mc: usize) -> ([(usize, usize); MAX_PANELS], usize) {
 }
 
 /// Rows `[ic, ic+mc)`, columns `[pc, pc+kc)` of A as `MR`-row panels
-/// `[panel][p][MR]` cut by `row_panels`, short panels zero-padded.
+/// `[panel][p][MR]` cut by `row_panels`. The slots of a short panel past
+/// its rows are left as they are: its tile reads only its own rows.
 fn pack_a(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f32]) {
     let (panels, count) = row_panels(mc);
     for (&(r0, h), panel) in panels[..count].iter().zip(out.chunks_exact_mut(kc * MR)) {
@@ -374,10 +393,10 @@ fn pack_a(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f
             for (p, col) in panel.chunks_exact_mut(MR).enumerate() {
                 let s = a.off + (pc + p) * a.cs + i0;
                 col[..h].copy_from_slice(&a.data[s..s + h]);
-                col[h..].fill(0.0);
             }
         } else if a.cs == 1 {
-            // row-major A (weights): transpose MR rows of kc values
+            // row-major A (weights): transpose MR rows of kc values (a short
+            // panel repeats its last row into the unread slots)
             let rows: [&[f32]; MR] = std::array::from_fn(|i| {
                 let s = a.off + (i0 + i.min(h - 1)) * a.rs + pc;
                 &a.data[s..s + kc]
@@ -387,16 +406,10 @@ fn pack_a(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f
                     *d = rows[i][p];
                 }
             }
-            if h < MR {
-                // the rows past the end repeat the last one above: zero them
-                for col in panel.chunks_exact_mut(MR) {
-                    col[h..].fill(0.0);
-                }
-            }
         } else {
             for (p, col) in panel.chunks_exact_mut(MR).enumerate() {
-                for (i, d) in col.iter_mut().enumerate() {
-                    *d = if i < h { a.at(i0 + i, pc + p) } else { 0.0 };
+                for (i, d) in col[..h].iter_mut().enumerate() {
+                    *d = a.at(i0 + i, pc + p);
                 }
             }
         }
@@ -422,6 +435,7 @@ unsafe fn tile(mr: usize, nr: usize, kc: usize, ap: &[f32], bp: &[f32], c: Out, 
                 // SAFETY: the panels hold kc*MR and kc*NR floats (checked),
                 // C's rows and the masked columns are the caller's contract.
                 $(($r, false) => unsafe { micro::<$r, 2>(kc, a, b, c.ptr, c.ldc, add, [m0, m1]) },
+                  // SAFETY: as above, with one vector of columns.
                   ($r, true) => unsafe { micro::<$r, 1>(kc, a, b, c.ptr, c.ldc, add, [m0, m1]) },)*
                 _ => unreachable!(),
             }
@@ -459,7 +473,8 @@ unsafe fn micro<const M: usize, const V: usize>(
     let mut acc = [[_mm512_setzero_ps(); V]; M];
     for p in 0..kc {
         // SAFETY: p < kc and V <= 2, so these reads stay inside the panels (caller).
-        let bv: [__m512; V] = std::array::from_fn(|v| unsafe { _mm512_loadu_ps(b.add(p * NR + 16 * v)) });
+        let bv: [__m512; V] =
+            std::array::from_fn(|v| unsafe { _mm512_loadu_ps(b.add(p * NR + 16 * v)) });
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: i < M <= MR, inside the A panel (caller).
             let av = _mm512_set1_ps(unsafe { *a.add(p * MR + i) });
@@ -473,7 +488,11 @@ unsafe fn micro<const M: usize, const V: usize>(
             // SAFETY: row i < M of C, columns limited by the masks (caller).
             unsafe {
                 let r = c.add(i * ldc + 16 * v);
-                let x = if add { _mm512_add_ps(x, _mm512_maskz_loadu_ps(masks[v], r)) } else { x };
+                let x = if add {
+                    _mm512_add_ps(x, _mm512_maskz_loadu_ps(masks[v], r))
+                } else {
+                    x
+                };
                 _mm512_mask_storeu_ps(r, masks[v], x);
             }
         }

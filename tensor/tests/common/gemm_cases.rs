@@ -68,7 +68,13 @@ pub fn check(m: usize, n: usize, k: usize, la: Layout, lb: Layout) -> Result<(),
 /// of its own, exactly MR, and two MC blocks (the second with a merged
 /// remainder).
 pub fn rows() -> [usize; 5] {
-    [MR / 2 - 1, 2 * MR + MR / 2 - 1, MR + MR / 2 + 1, MR, MC + 2 * MR + 3]
+    [
+        MR / 2 - 1,
+        2 * MR + MR / 2 - 1,
+        MR + MR / 2 + 1,
+        MR,
+        MC + 2 * MR + 3,
+    ]
 }
 
 /// Column counts (all >= NARROW or with m < 2n, so not the narrow route
@@ -97,7 +103,11 @@ pub fn check_all() -> Vec<String> {
                         continue;
                     }
                     // keep these off the narrow route
-                    let n = if n < NARROW && m >= 2 * n { n.max(m / 2 + 1) } else { n };
+                    let n = if n < NARROW && m >= 2 * n {
+                        n.max(m / 2 + 1)
+                    } else {
+                        n
+                    };
                     run(check(m, n, KC + 17, la, lb));
                 }
             }

@@ -1,0 +1,40 @@
+//! The branch cases of the convolution kernels (`conv_branches.rs`) and of
+//! the packed GEMM (`gemm_branches.rs`) under every instruction set this
+//! CPU supports (`tensor::isa::set_max_isa`): each compiled version of the
+//! dispatched kernels, and faer where our packed kernel does not run. Alone
+//! in its test binary: the cap is process-wide.
+
+#[path = "common/conv_branches.rs"]
+mod branches;
+#[path = "common/conv_ref.rs"]
+mod conv_ref;
+#[path = "common/gemm_cases.rs"]
+mod gemm_cases;
+
+use tensor::isa::{self, Isa};
+
+#[test]
+fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
+    let mut ran = Vec::new();
+    for i in Isa::ALL.into_iter().filter(|i| i.supported()) {
+        isa::set_max_isa(i);
+        assert_eq!(isa::active(), i);
+        branches::check_all(false);
+        let fails = gemm_cases::check_all();
+        assert!(fails.is_empty(), "{i:?}: {}", fails.join("\n"));
+        ran.push(i);
+    }
+    isa::set_max_isa(Isa::Avx512);
+    // and at the widest cap with every product through faer instead
+    tensor::ops::matmul::force_faer(true);
+    branches::check_all(false);
+    tensor::ops::matmul::force_faer(false);
+    eprintln!("instruction sets checked: {ran:?}");
+    // CI sets this on its AVX-512 machines, so the wide paths cannot be skipped there
+    if std::env::var_os("VIPER_REQUIRE_AVX512").is_some() {
+        assert!(
+            ran.contains(&Isa::Avx512),
+            "AVX-512 required but not supported"
+        );
+    }
+}
