@@ -53,7 +53,8 @@ pub fn set_num_threads(n: usize) -> Result<(), String> {
 /// otherwise allocate from its own arena of 64 MiB heaps, mapped and
 /// unmapped as a step's activations come and go (measured: the 448x448
 /// training forward 25-75 % slower there than on `main`; with one arena,
-/// as fast).
+/// as fast); and it serves large blocks from that heap instead of fresh
+/// mappings (see `single_malloc_arena`).
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     single_malloc_arena();
     // a whole program runs there: give the workers a main thread's stack
@@ -72,8 +73,18 @@ fn single_malloc_arena() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         // SAFETY: mallopt only sets a parameter of glibc's allocator (under
-        // its own lock); M_ARENA_MAX accepts any positive count.
-        unsafe { libc::mallopt(libc::M_ARENA_MAX, 1) };
+        // its own lock); each value is in its documented range.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 1);
+            // Activations above glibc's mmap threshold (up to 32 MiB) were
+            // mapped fresh and unmapped on free, so every step faulted
+            // them in again and the kernel zeroed each page: 30 % of the
+            // 448x448 training step's cycles in `clear_page`. From the heap,
+            // kept (no trimming), freed activations are reused in place:
+            // that step 7.2 -> 6.0 s, the same peak RSS.
+            libc::mallopt(libc::M_MMAP_MAX, 0);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        }
     });
 }
 
