@@ -412,14 +412,7 @@ fn train_batchnorm_whole_network_loose() {
         "domain_head.bn1.running_mean",
         "domain_head.bn1.running_var",
     ] {
-        check(
-            name,
-            &canonical(&sd, name),
-            &f[name],
-            stat_tol,
-            1.0,
-            0.0,
-        );
+        check(name, &canonical(&sd, name), &f[name], stat_tol, 1.0, 0.0);
     }
 }
 

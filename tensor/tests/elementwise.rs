@@ -135,3 +135,63 @@ proptest! {
 fn incompatible_shapes_are_rejected() {
     let _ = Tensor::zeros(&[2, 3], DType::F32).add(&Tensor::zeros(&[4], DType::F32));
 }
+
+/// A per-channel value broadcast over a dense tensor (`[N, C, H, W]` with
+/// `[N, C, 1, 1]` or `[1, C, 1, 1]`, either side): the blocked path of
+/// `broadcast_map` (dense side contiguous, the other constant over >= 16
+/// trailing elements, at least `PAR_MIN` = 2^15 elements). Bit for bit the
+/// op on the materialised broadcast, in f32 and f64; gradients by finite
+/// differences.
+#[test]
+fn per_channel_broadcast_blocks() {
+    let big = [2, 3, 74, 74]; // 32856 >= 2^15 elements
+    for bshape in [[2, 3, 1, 1], [1, 3, 1, 1]] {
+        for dt in [DType::F32, DType::F64] {
+            let x = random(&big, 1).to_dtype(dt);
+            let s = random(&bshape, 2).abs().add_scalar(0.5).to_dtype(dt);
+            let se = s.expand(&big).contiguous();
+            type Bin = fn(&Tensor, &Tensor) -> Tensor;
+            let ops: [(&str, Bin); 4] = [
+                ("add", |a, b| a.add(b)),
+                ("sub", |a, b| a.sub(b)),
+                ("mul", |a, b| a.mul(b)),
+                ("div", |a, b| a.div(b)),
+            ];
+            for (name, f) in ops {
+                for (got, want) in [(f(&x, &s), f(&x, &se)), (f(&s, &x), f(&se, &x))] {
+                    assert_eq!(got.shape(), &big[..]);
+                    let (g, w) = (got.to_vec_f64(), want.to_vec_f64());
+                    assert!(
+                        g.iter().zip(&w).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{name} {bshape:?} {dt:?}: blocked broadcast differs"
+                    );
+                }
+            }
+        }
+    }
+    // gradients at 2^15 elements: the scale's entry by entry; the input's
+    // along random directions (entry by entry would take 65k evaluations)
+    let x = random(&[1, 2, 128, 128], 3);
+    let s = random(&[1, 2, 1, 1], 4);
+    check_gradients(
+        |t| x.mul(&t[0]),
+        std::slice::from_ref(&s),
+        Tolerance::default(),
+    )
+    .unwrap();
+    let r = random(x.shape(), 5);
+    let loss = |x: &Tensor| x.mul(&s).mul(&r).sum_all().item();
+    let xl = x.requires_grad_(true);
+    xl.mul(&s).mul(&r).sum_all().backward();
+    let gx = xl.grad().unwrap();
+    for seed in 0..3 {
+        let v = random(x.shape(), 100 + seed);
+        let h = 1e-6;
+        let fd = (loss(&x.add(&v.mul_scalar(h))) - loss(&x.sub(&v.mul_scalar(h)))) / (2.0 * h);
+        let an = gx.mul(&v).sum_all().item();
+        assert!(
+            (fd - an).abs() <= 1e-6 * an.abs().max(1.0),
+            "direction {seed}: {fd} vs {an}"
+        );
+    }
+}

@@ -4,8 +4,8 @@
 mod common;
 
 use proptest::prelude::*;
-use tensor::Tensor;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random, random_distinct};
+use tensor::{DType, Tensor};
 
 /// Naive reduction: groups elements by their index with `dims` zeroed.
 fn naive(x: &Tensor, dims: &[usize], f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
@@ -121,4 +121,44 @@ proptest! {
         }
         prop_assert_eq!(k, a.len());
     }
+}
+
+/// Sums whose kept dims are one block with >= 16 reduced values after it
+/// (`[N, C, H, W]` over N, H, W, or over C, H, W; over H, W): summed in
+/// place, segment by segment. Bit for bit the f64 running sum in the row
+/// order (kept dims first, then reduced), in f32 and f64; a pattern that
+/// does not qualify (kept dims 1 and 3) alongside.
+#[test]
+fn sums_over_trailing_blocks_in_place() {
+    let shape = [3, 4, 5, 7];
+    for dt in [DType::F32, DType::F64] {
+        let x = random(&shape, 9).to_dtype(dt);
+        for (dims, kept) in [
+            (&[0usize, 2, 3][..], &[1usize][..]),
+            (&[1, 2, 3], &[0]),
+            (&[2, 3], &[0, 1]),
+            (&[0, 2], &[1, 3]),
+        ] {
+            let red: Vec<usize> = dims.to_vec();
+            let perm: Vec<usize> = kept.iter().chain(&red).copied().collect();
+            let p = x.permute(&perm).to_vec_f64();
+            let r: usize = red.iter().map(|&d| shape[d]).product();
+            let want: Vec<f64> = p
+                .chunks(r)
+                .map(|row| {
+                    let s = row.iter().fold(-0.0f64, |a, &v| a + v);
+                    if dt == DType::F32 { s as f32 as f64 } else { s }
+                })
+                .collect();
+            let got = x.sum(dims, false).to_vec_f64();
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{dims:?} {dt:?}: {got:?} vs {want:?}"
+            );
+        }
+    }
+    let x = random(&[2, 3, 4, 5], 10);
+    check_gradients(|t| t[0].sum(&[0, 2, 3], true), &[x], Tolerance::default()).unwrap();
 }

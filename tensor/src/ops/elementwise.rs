@@ -91,6 +91,62 @@ pub(crate) fn zip_slices<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Syn
     out
 }
 
+/// Elements of the trailing dims over which `l` (broadcast to `shape`)
+/// stays constant (stride 0), and `l`'s offset of block `q` of them.
+fn constant_tail<'a>(l: &'a Layout, shape: &'a [usize]) -> (usize, impl Fn(usize) -> usize + 'a) {
+    let t = l.strides.iter().rev().take_while(|&&s| s == 0).count();
+    let outer = shape.len() - t;
+    let inner = shape[outer..].iter().product();
+    let at = move |q: usize| {
+        let (mut rem, mut off) = (q, l.offset);
+        for d in (0..outer).rev() {
+            off += (rem % shape[d]) * l.strides[d];
+            rem /= shape[d];
+        }
+        off
+    };
+    (inner, at)
+}
+
+/// The common broadcast of a per-channel (or per-row) value over a dense
+/// tensor, e.g. `[N, C, H, W] * [N, C, 1, 1]`: when one side is contiguous
+/// over `shape` and the other constant over at least 16 trailing
+/// elements, `f` runs over contiguous blocks with that constant, in
+/// parallel (the general walk goes element by element). Same `f(a, b)`
+/// per element, so the same results.
+fn dense_by_blocks<T: Float>(
+    a: &[T],
+    la: &Layout,
+    b: &[T],
+    lb: &Layout,
+    shape: &[usize],
+    f: &(impl Fn(T, T) -> T + Sync),
+) -> Option<Vec<T>> {
+    let n: usize = shape.iter().product();
+    let (ia, ta) = constant_tail(la, shape);
+    let (ib, tb) = constant_tail(lb, shape);
+    let (dense, inner, swap) = match (la.contiguous_range(), lb.contiguous_range()) {
+        (Some(r), _) if ib >= 16 && ia == 1 => (r, ib, false),
+        (_, Some(r)) if ia >= 16 && ib == 1 => (r, ia, true),
+        _ => return None,
+    };
+    if n < PAR_MIN || dense.len() != n {
+        return None;
+    }
+    let mut out = vec![T::ZERO; n];
+    out.par_chunks_mut(inner).enumerate().for_each(|(q, o)| {
+        let src = &if swap { b } else { a }[dense.start + q * inner..][..inner];
+        if swap {
+            let c = a[ta(q)];
+            o.iter_mut().zip(src).for_each(|(o, &v)| *o = f(c, v));
+        } else {
+            let c = b[tb(q)];
+            o.iter_mut().zip(src).for_each(|(o, &v)| *o = f(v, c));
+        }
+    });
+    Some(out)
+}
+
 /// `f(a, b)` over two views broadcast to `shape` (row-major output).
 fn broadcast_map<T: Float>(
     a: &[T],
@@ -101,6 +157,9 @@ fn broadcast_map<T: Float>(
     f: impl Fn(T, T) -> T + Sync,
 ) -> Vec<T> {
     let n: usize = shape.iter().product();
+    if let Some(out) = dense_by_blocks(a, la, b, lb, shape, &f) {
+        return out;
+    }
     let mut out = vec![T::ZERO; n];
     if n == 0 {
         return out;

@@ -56,6 +56,37 @@ fn per_row<T: Float>(
         .collect()
 }
 
+/// When the kept dims are one block `[k0, k1)` and the reduced dims after
+/// it span at least 16 values: `(lead, rows, inner)`, each output's row
+/// being `lead` segments of `inner` contiguous values of the row-major
+/// input. `None` for other patterns (or nothing kept), which take the copy
+/// `rows_of` makes.
+fn segmented(shape: &[usize], kept: &[usize]) -> Option<(usize, usize, usize)> {
+    let (&k0, &k1) = (kept.first()?, kept.last()?);
+    let inner: usize = shape[k1 + 1..].iter().product();
+    (k1 - k0 + 1 == kept.len() && inner >= 16).then(|| {
+        (
+            shape[..k0].iter().product(),
+            shape[k0..=k1].iter().product(),
+            inner,
+        )
+    })
+}
+
+/// The sums over the segments of `segmented`, in the order `rows_of` puts
+/// the values (so the f64 sums are the same), without its copy.
+fn sum_segments<T: Float>(x: &[T], (lead, rows, inner): (usize, usize, usize)) -> Vec<T> {
+    let sum = |q: usize| {
+        // one running sum in row order, from -0.0 as `Iterator::sum` starts
+        let acc = (0..lead).fold(-0.0f64, |acc, l| {
+            let at = (l * rows + q) * inner;
+            x[at..at + inner].iter().fold(acc, |a, v| a + v.to_f64())
+        });
+        T::from_f64(acc)
+    };
+    (0..rows).into_par_iter().map(sum).collect()
+}
+
 /// Sum in f64 (f32 inputs would lose digits over long rows).
 fn sum_row<T: Float>(row: &[T]) -> T {
     T::from_f64(row.iter().map(|v| v.to_f64()).sum::<f64>())
@@ -65,8 +96,12 @@ impl Tensor {
     pub fn sum(&self, dims: &[usize], keepdim: bool) -> Tensor {
         let (red, kept, out_shape) = plan(self.shape(), dims, keepdim);
         let storage = with_dtype!(self.dtype(), T, {
-            let (rows, r, data) = rows_of::<T>(self, &red, &kept);
-            T::wrap(per_row(&data, rows, r, sum_row))
+            if let Some(seg) = segmented(self.shape(), &kept) {
+                T::wrap(self.with_contig(|x: &[T]| sum_segments(x, seg)))
+            } else {
+                let (rows, r, data) = rows_of::<T>(self, &red, &kept);
+                T::wrap(per_row(&data, rows, r, sum_row))
+            }
         });
         Tensor::from_result(storage, &out_shape, &[self], || Op::Sum(self.clone(), red))
     }

@@ -62,6 +62,17 @@ impl Tensor {
             let mut out = vec![T::ZERO; planes * ho * wo];
             out.par_chunks_mut(ho * wo).enumerate().for_each(|(pl, o)| {
                 let xp = &x[pl * h * w..(pl + 1) * h * w];
+                if mode == UpsampleMode::Nearest {
+                    // one tap of weight 1: a gather (the weighted form below
+                    // would give NaN next to an infinity)
+                    for (orow, &(y0, ..)) in o.chunks_exact_mut(wo).zip(&ty) {
+                        let src = &xp[y0 * w..(y0 + 1) * w];
+                        for (d, &(x0, ..)) in orow.iter_mut().zip(&tx) {
+                            *d = src[x0];
+                        }
+                    }
+                    return;
+                }
                 for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
                     let (wy0, wy1) = (T::from_f64(wy0), T::from_f64(wy1));
                     for (ox, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
@@ -101,6 +112,15 @@ pub(crate) fn upsample_backward(x: &Tensor, mode: UpsampleMode, g: &Tensor) -> T
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
             let gp = &gs[pl * ho * wo..(pl + 1) * ho * wo];
+            if mode == UpsampleMode::Nearest {
+                for (grow, &(y0, ..)) in gp.chunks_exact(wo).zip(&ty) {
+                    let dst = &mut d[y0 * w..(y0 + 1) * w];
+                    for (&v, &(x0, ..)) in grow.iter().zip(&tx) {
+                        dst[x0] += v;
+                    }
+                }
+                return;
+            }
             for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
                 let (wy0, wy1) = (T::from_f64(wy0), T::from_f64(wy1));
                 for (ox, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
