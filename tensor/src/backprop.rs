@@ -6,11 +6,12 @@ use std::cell::Cell;
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use crate::Tensor;
+use crate::dtype::Float;
 use crate::ops::conv::Conv2dParams;
 use crate::ops::elementwise::{BinaryOp, UnaryOp};
 use crate::ops::pool::Pool2dParams;
 use crate::ops::upsample::UpsampleMode;
+use crate::{Tensor, with_dtype};
 
 thread_local! {
     static GRAD_ENABLED: Cell<bool> = const { Cell::new(true) };
@@ -274,9 +275,47 @@ fn fused_relu_mask(relu: bool, out: &Tensor, g: &Tensor) -> Tensor {
 
 fn accumulate(map: &mut HashMap<usize, Tensor>, id: usize, g: Tensor) {
     match map.remove(&id) {
-        Some(prev) => map.insert(id, prev.add(&g)),
+        Some(prev) => map.insert(id, add_into(prev, &g)),
         None => map.insert(id, g),
     };
+}
+
+/// `prev + g`, written into `prev`'s buffer when nothing else can see it
+/// (the common case: a gradient an op just made), else a new tensor. The
+/// same additions either way.
+fn add_into(prev: Tensor, g: &Tensor) -> Tensor {
+    let whole = |t: &Tensor| {
+        let l = t.layout();
+        l.offset == 0 && l.is_contiguous() && t.storage().len() == l.numel()
+    };
+    // no other handle on this node (an op may hand the same gradient to
+    // two inputs), and the buffer exactly its elements
+    let alone = Arc::strong_count(&prev.0) == 1;
+    if !alone || prev.shape() != g.shape() || prev.dtype() != g.dtype() || !whole(&prev) {
+        return prev.add(g);
+    }
+    let added = {
+        let mut guard = prev.0.storage.write().expect("storage lock poisoned");
+        // unique: no other tensor (or view) holds this buffer either
+        match Arc::get_mut(&mut guard) {
+            Some(st) => {
+                with_dtype!(g.dtype(), T, {
+                    g.with_contig(|gs: &[T]| add_assign(T::slice_mut(st), gs))
+                });
+                true
+            }
+            None => false,
+        }
+    };
+    if added { prev } else { prev.add(g) }
+}
+
+fn add_assign<T: Float>(d: &mut [T], s: &[T]) {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 15;
+    d.par_chunks_mut(CHUNK)
+        .zip(s.par_chunks(CHUNK))
+        .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, &s)| *d += s));
 }
 
 impl Tensor {

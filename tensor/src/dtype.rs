@@ -70,6 +70,7 @@ pub trait Float:
     }
     fn wrap(v: Vec<Self>) -> Storage;
     fn slice(s: &Storage) -> &[Self];
+    fn slice_mut(s: &mut Storage) -> &mut [Self];
 }
 
 macro_rules! impl_float {
@@ -133,6 +134,17 @@ macro_rules! impl_float {
                         "internal dtype mismatch: expected {:?}, storage holds {:?}",
                         DType::$variant,
                         other.dtype()
+                    ),
+                }
+            }
+            fn slice_mut(s: &mut Storage) -> &mut [Self] {
+                let held = s.dtype();
+                match s {
+                    Storage::$variant(v) => v,
+                    _ => panic!(
+                        "internal dtype mismatch: expected {:?}, storage holds {:?}",
+                        DType::$variant,
+                        held
                     ),
                 }
             }

@@ -248,3 +248,21 @@ fn on_pool_runs_on_a_worker_with_gradients_on() {
         assert!((g - w).abs() < 1e-9, "{g} vs {w}");
     }
 }
+
+/// Gradients accumulate in place into a buffer nothing else holds; an op
+/// that hands one gradient tensor to two inputs (add) must not see it
+/// changed under the other (u and v below get the same tensor from the
+/// first add, then u's grows by the exp branch).
+#[test]
+fn in_place_accumulation_keeps_shared_gradients() {
+    let x = random(&[3, 5], 21);
+    check_gradients(
+        |t| {
+            let (u, v) = (t[0].mul_scalar(2.0), t[0].mul_scalar(3.0));
+            u.add(&v).add(&u.exp()).add(&v.sqr())
+        },
+        &[x],
+        Tolerance::default(),
+    )
+    .unwrap();
+}
