@@ -23,8 +23,9 @@
 //!   parallel-product modes; grouped convolutions with more than `MAX_OG`
 //!   channels per group.
 //! * im2col (`ops/conv/im2col.rs`): more than `IM2COL_TILE_COLS` output
-//!   columns (several row tiles, the last partial) for the column and the
-//!   pointwise (no-copy) paths, strided 1x1, rows with no tap inside the
+//!   columns (several row tiles, the last partial) for the column path and
+//!   the pointwise one (one product per image forward, tiles in its weight
+//!   gradient), strided 1x1, pointwise with enough jobs to run sequentially, rows with no tap inside the
 //!   input and rows entirely in the padding, grouped with more than
 //!   `MAX_OG` channels per group at stride 2, enough jobs to run the
 //!   products sequentially.
@@ -162,7 +163,7 @@ pub fn cases() -> Vec<Case> {
             [Im2col; 3],
         ),
         case(
-            "im2col: several row tiles, pointwise (no copy)",
+            "im2col: pointwise past TILE_COLS outputs (one product forward, row tiles in the weight gradient)",
             [1, 3, t_ho, t_wo],
             [4, 3, 1, 1],
             p(1, 0, 1, 1),
@@ -173,6 +174,13 @@ pub fn cases() -> Vec<Case> {
             [1, 2, 2 * t_ho - 1, 2 * t_wo - 1],
             [3, 2, 1, 1],
             p(2, 0, 1, 1),
+            [Im2col; 3],
+        ),
+        case(
+            "im2col: pointwise, sequential products (jobs >= 2*threads)",
+            [4, 3, big, big],
+            [5, 3, 1, 1],
+            p(1, 0, 1, 1),
             [Im2col; 3],
         ),
         case(

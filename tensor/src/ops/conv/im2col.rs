@@ -240,7 +240,28 @@ pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) ->
     gx
 }
 
+/// A pointwise convolution: per (image, group) one product straight into
+/// the output, the input plane read in place (the product blocks itself,
+/// so row tiles would only add a copy of the output).
+fn forward_pointwise<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let (p, og, cg) = (geo.ho * geo.wo, geo.og, geo.cg);
+    let jobs = geo.n * geo.g;
+    let mut out = vec![T::ZERO; geo.n * geo.o * p];
+    out.par_chunks_mut(og * p)
+        .enumerate()
+        .for_each(|(ng, dst)| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            let wm = mat_ref(w, g * og * cg, og, cg, cg, 1);
+            let xm = mat_ref(x, (n * geo.c + g * cg) * p, cg, p, p, 1);
+            gemm(dst, og, p, wm, xm, false, par_among(jobs, og * cg * p));
+        });
+    out
+}
+
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if geo.is_pointwise() {
+        return forward_pointwise(x, w, geo);
+    }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
@@ -257,22 +278,17 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let wm = mat_ref(w, g * og * k, og, k, k, 1);
             let par = par_among(jobs, og * k * pt);
             let mut out = vec![T::ZERO; og * pt];
-            if geo.is_pointwise() {
-                let xm = mat_ref(xg, oy0 * geo.wo, cg, pt, geo.h * geo.w, 1);
-                gemm(&mut out, og, pt, wm, xm, false, par);
-            } else {
-                col.resize(k * pt, T::ZERO);
-                im2col(xg, geo, (oy0, oy1), col, (pt, 0));
-                gemm(
-                    &mut out,
-                    og,
-                    pt,
-                    wm,
-                    mat_ref(col, 0, k, pt, pt, 1),
-                    false,
-                    par,
-                );
-            }
+            col.resize(k * pt, T::ZERO);
+            im2col(xg, geo, (oy0, oy1), col, (pt, 0));
+            gemm(
+                &mut out,
+                og,
+                pt,
+                wm,
+                mat_ref(col, 0, k, pt, pt, 1),
+                false,
+                par,
+            );
             out
         })
         .collect();
