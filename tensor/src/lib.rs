@@ -80,10 +80,10 @@ fn single_malloc_arena() {
             // mapped fresh and unmapped on free, so every step faulted
             // them in again and the kernel zeroed each page: 30 % of the
             // 448x448 training step's cycles in `clear_page`. From the heap,
-            // kept (no trimming), freed activations are reused in place:
+            // never trimmed (-1), freed activations are reused in place:
             // that step 7.2 -> 6.0 s, the same peak RSS.
             libc::mallopt(libc::M_MMAP_MAX, 0);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, -1);
         }
     });
 }
