@@ -73,6 +73,7 @@ impl<'a, T: Float> MatView<'a, T> {
             cols: self.cols,
             rs: self.rs,
             cs: self.cs,
+            rows_at: None,
         })
     }
 }
@@ -201,6 +202,43 @@ pub(crate) fn gemm_ld<T: Float>(
         T::ONE,
         par,
     );
+}
+
+/// Whether `gemm_gathered` runs for element type `T`.
+pub(crate) fn gathered_available<T: Float>() -> bool {
+    T::DTYPE == DType::F32 && packed::available() && !FAER_ONLY.load(Ordering::Relaxed)
+}
+
+/// `dst (a.rows x cols, row-major at row stride ldc) = a * B` where row `r`
+/// of B is `b[off + rows_at[r]..][..cols]`: rows gathered from anywhere in
+/// one pass of our packed kernel. Only where that kernel runs (f32 on
+/// AVX-512); otherwise `false` and nothing is written, and the caller
+/// takes another route.
+pub(crate) fn gemm_gathered<T: Float>(
+    dst: &mut [T],
+    ldc: usize,
+    a: MatView<'_, T>,
+    b: &[T],
+    (off, rows_at, cols): (usize, &[usize], usize),
+    par: Par,
+) -> bool {
+    if !gathered_available::<T>() {
+        return false;
+    }
+    let (Some(pa), Some(data), Some(d)) = (a.packed(), as_f32(b), as_f32_mut(dst)) else {
+        return false;
+    };
+    let pb = packed::View {
+        data,
+        off,
+        rows: rows_at.len(),
+        cols,
+        rs: 0,
+        cs: 1,
+        rows_at: Some(rows_at),
+    };
+    packed::gemm(d, ldc, pa, pb, false, matches!(par, Par::Rayon(_)));
+    true
 }
 
 /// A `rows x cols` row-major view with row stride `ld` starting at `off`.

@@ -33,7 +33,9 @@ pub(crate) const MC: usize = 8 * MR;
 pub(crate) const NC: usize = 32 * NR;
 
 /// A strided, read-only `rows x cols` view: element (i, j) at
-/// `data[off + i*rs + j*cs]`.
+/// `data[off + i*rs + j*cs]`, or with `rows_at`, at
+/// `data[off + rows_at[i] + j*cs]` (rows gathered from anywhere: a
+/// convolution's kernel taps as shifted views of one padded input).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct View<'a> {
     pub data: &'a [f32],
@@ -42,18 +44,30 @@ pub(crate) struct View<'a> {
     pub cols: usize,
     pub rs: usize,
     pub cs: usize,
+    pub rows_at: Option<&'a [usize]>,
 }
 
 impl View<'_> {
+    /// Where row `i` starts.
+    #[inline(always)]
+    fn row(&self, i: usize) -> usize {
+        self.off + self.rows_at.map_or(i * self.rs, |r| r[i])
+    }
     /// Whether every element lies inside `data`.
     fn in_bounds(&self) -> bool {
-        self.rows == 0
-            || self.cols == 0
-            || self.off + (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < self.data.len()
+        if self.rows == 0 || self.cols == 0 {
+            return true;
+        }
+        let last_row = match self.rows_at {
+            Some(r) if r.len() < self.rows => return false,
+            Some(r) => self.off + r[..self.rows].iter().copied().max().unwrap_or(0),
+            None => self.off + (self.rows - 1) * self.rs,
+        };
+        last_row + (self.cols - 1) * self.cs < self.data.len()
     }
     #[inline(always)]
     fn at(&self, i: usize, j: usize) -> f32 {
-        self.data[self.off + i * self.rs + j * self.cs]
+        self.data[self.row(i) + j * self.cs]
     }
 }
 
@@ -75,7 +89,7 @@ pub(crate) fn gemm(
 ) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert!(
-        b.rows == k && a.in_bounds() && b.in_bounds() && ldc >= n,
+        b.rows == k && a.in_bounds() && b.in_bounds() && a.rows_at.is_none() && ldc >= n,
         "internal: packed gemm operands {}x{} * {}x{}",
         a.rows,
         a.cols,
@@ -235,7 +249,7 @@ fn pack_b(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f
     {
         let j0 = jc + jp * NR;
         let w = NR.min(jc + nc - j0);
-        if b.rs == 1 && b.cs != 1 {
+        if b.rs == 1 && b.cs != 1 && b.rows_at.is_none() {
             // column-major B (transposed operands): transpose NR columns of kc values
             pack_b_transposed(b, pc, kc, j0, w, panel);
             continue;
@@ -243,7 +257,7 @@ fn pack_b(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f
         for (p, row) in panel.chunks_exact_mut(NR).enumerate() {
             let (head, tail) = row.split_at_mut(w);
             if b.cs == 1 {
-                let s = b.off + (pc + p) * b.rs + j0;
+                let s = b.row(pc + p) + j0;
                 head.copy_from_slice(&b.data[s..s + w]);
             } else {
                 for (j, d) in head.iter_mut().enumerate() {

@@ -10,7 +10,9 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-use crate::ops::matmul::{MatView, gemm, gemm_ld, mat_ref, par_for};
+use crate::ops::matmul::{
+    MatView, gathered_available, gemm, gemm_gathered, gemm_ld, mat_ref, par_for,
+};
 
 /// Padded row width, channel stride (padded rows + 1 spare row, so every
 /// shifted view stays inside its channel), grid outputs per channel.
@@ -78,7 +80,54 @@ fn mode(geo: &Geom, work: usize) -> (bool, Par) {
 /// while all kh*kw taps accumulate into it.
 pub(crate) const TILE: usize = 2048;
 
+/// The forward as one product per (image, group) with K = cg*kh*kw: the
+/// B rows of tap (ci, ky, kx) are the padded input shifted by that tap,
+/// gathered by our packed kernel while it packs (no im2col, one pass over
+/// the output instead of one per tap, the weights packed once). Where that
+/// kernel does not run, the per-tap products of `forward`.
+fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let gr = Grid::new(geo);
+    let (hw, plane_o, k) = (geo.h * geo.w, geo.ho * geo.wo, geo.k());
+    let mut rows_at = Vec::with_capacity(k);
+    for ci in 0..geo.cg {
+        for ky in 0..geo.kh {
+            for kx in 0..geo.kw {
+                rows_at.push(ci * gr.plane + gr.shift(geo, ky, kx));
+            }
+        }
+    }
+    let jobs = geo.n * geo.g;
+    let mut out = vec![T::ZERO; geo.n * geo.o * plane_o];
+    out.par_chunks_mut(geo.og * plane_o)
+        .enumerate()
+        .for_each(|(ng, dst)| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
+            let xp = pad(&gr, xg, geo.cg, geo);
+            let wm = mat_ref(w, g * geo.og * k, geo.og, k, k, 1);
+            let mut acc = vec![T::ZERO; geo.og * gr.pg];
+            let par = if jobs >= 2 * rayon::current_num_threads() {
+                Par::Seq
+            } else {
+                par_for(geo.og * k * gr.pg)
+            };
+            let ran = gemm_gathered(&mut acc, gr.pg, wm, &xp, (0, &rows_at, gr.pg), par);
+            assert!(ran, "internal: gathered product unavailable");
+            // compact the grid (drop the spare columns of every row)
+            for (oc, row) in dst.chunks_exact_mut(plane_o).enumerate() {
+                for (oy, r) in row.chunks_exact_mut(geo.wo).enumerate() {
+                    let s = oc * gr.pg + oy * gr.wp;
+                    r.copy_from_slice(&acc[s..s + geo.wo]);
+                }
+            }
+        });
+    out
+}
+
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if gathered_available::<T>() {
+        return forward_gathered(x, w, geo);
+    }
     let gr = Grid::new(geo);
     let (hw, plane_o) = (geo.h * geo.w, geo.ho * geo.wo);
     let tiles = gr.pg.div_ceil(TILE);
