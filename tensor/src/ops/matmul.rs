@@ -74,6 +74,7 @@ impl<'a, T: Float> MatView<'a, T> {
             rs: self.rs,
             cs: self.cs,
             rows_at: None,
+            cols_at: None,
         })
     }
 }
@@ -236,8 +237,41 @@ pub(crate) fn gemm_gathered<T: Float>(
         rs: 0,
         cs: 1,
         rows_at: Some(rows_at),
+        cols_at: None,
     };
     packed::gemm(d, ldc, pa, pb, false, matches!(par, Par::Rayon(_)));
+    true
+}
+
+/// `dst (a.rows x cols_at.len(), row-major at row stride ldc) (+)= a * B`
+/// where column `j` of B is `b[off + cols_at[j]..][..rows]` (the transpose
+/// of `gemm_gathered`'s B). Same availability and fallback rule.
+pub(crate) fn gemm_gathered_cols<T: Float>(
+    dst: &mut [T],
+    ldc: usize,
+    a: MatView<'_, T>,
+    b: &[T],
+    (off, cols_at, rows): (usize, &[usize], usize),
+    accumulate: bool,
+    par: Par,
+) -> bool {
+    if !gathered_available::<T>() {
+        return false;
+    }
+    let (Some(pa), Some(data), Some(d)) = (a.packed(), as_f32(b), as_f32_mut(dst)) else {
+        return false;
+    };
+    let pb = packed::View {
+        data,
+        off,
+        rows,
+        cols: cols_at.len(),
+        rs: 1,
+        cs: 0,
+        rows_at: None,
+        cols_at: Some(cols_at),
+    };
+    packed::gemm(d, ldc, pa, pb, accumulate, matches!(par, Par::Rayon(_)));
     true
 }
 

@@ -33,9 +33,10 @@ pub(crate) const MC: usize = 8 * MR;
 pub(crate) const NC: usize = 32 * NR;
 
 /// A strided, read-only `rows x cols` view: element (i, j) at
-/// `data[off + i*rs + j*cs]`, or with `rows_at`, at
-/// `data[off + rows_at[i] + j*cs]` (rows gathered from anywhere: a
-/// convolution's kernel taps as shifted views of one padded input).
+/// `data[off + i*rs + j*cs]`; with `rows_at`, row i starts at
+/// `off + rows_at[i]`, with `cols_at`, column j at `off + cols_at[j]`
+/// (rows or columns gathered from anywhere: a convolution's kernel taps as
+/// shifted views of one padded input).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct View<'a> {
     pub data: &'a [f32],
@@ -45,29 +46,64 @@ pub(crate) struct View<'a> {
     pub rs: usize,
     pub cs: usize,
     pub rows_at: Option<&'a [usize]>,
+    pub cols_at: Option<&'a [usize]>,
 }
 
-impl View<'_> {
+impl<'a> View<'a> {
+    #[inline(always)]
+    fn row_part(&self, i: usize) -> usize {
+        self.rows_at.map_or(i * self.rs, |r| r[i])
+    }
+    #[inline(always)]
+    fn col_part(&self, j: usize) -> usize {
+        self.cols_at.map_or(j * self.cs, |c| c[j])
+    }
     /// Where row `i` starts.
     #[inline(always)]
     fn row(&self, i: usize) -> usize {
-        self.off + self.rows_at.map_or(i * self.rs, |r| r[i])
+        self.off + self.row_part(i)
+    }
+    /// Where column `j` starts.
+    #[inline(always)]
+    fn col(&self, j: usize) -> usize {
+        self.off + self.col_part(j)
     }
     /// Whether every element lies inside `data`.
     fn in_bounds(&self) -> bool {
         if self.rows == 0 || self.cols == 0 {
             return true;
         }
-        let last_row = match self.rows_at {
-            Some(r) if r.len() < self.rows => return false,
-            Some(r) => self.off + r[..self.rows].iter().copied().max().unwrap_or(0),
-            None => self.off + (self.rows - 1) * self.rs,
+        let last = |t: Option<&[usize]>, n: usize, stride: usize| match t {
+            Some(t) if t.len() < n => None,
+            Some(t) => t[..n].iter().copied().max(),
+            None => Some((n - 1) * stride),
         };
-        last_row + (self.cols - 1) * self.cs < self.data.len()
+        match (
+            last(self.rows_at, self.rows, self.rs),
+            last(self.cols_at, self.cols, self.cs),
+        ) {
+            (Some(r), Some(c)) => self.off + r + c < self.data.len(),
+            _ => false,
+        }
     }
     #[inline(always)]
     fn at(&self, i: usize, j: usize) -> f32 {
-        self.data[self.row(i) + j * self.cs]
+        self.data[self.off + self.row_part(i) + self.col_part(j)]
+    }
+    /// Columns `[lo, hi)`.
+    fn cols_range(self, lo: usize, hi: usize) -> View<'a> {
+        match self.cols_at {
+            Some(c) => View {
+                cols_at: Some(&c[lo..hi]),
+                cols: hi - lo,
+                ..self
+            },
+            None => View {
+                off: self.off + lo * self.cs,
+                cols: hi - lo,
+                ..self
+            },
+        }
     }
 }
 
@@ -89,7 +125,12 @@ pub(crate) fn gemm(
 ) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert!(
-        b.rows == k && a.in_bounds() && b.in_bounds() && a.rows_at.is_none() && ldc >= n,
+        b.rows == k
+            && a.in_bounds()
+            && b.in_bounds()
+            && a.rows_at.is_none()
+            && a.cols_at.is_none()
+            && ldc >= n,
         "internal: packed gemm operands {}x{} * {}x{}",
         a.rows,
         a.cols,
@@ -133,11 +174,7 @@ pub(crate) fn gemm(
             return;
         }
         let (a, b, at) = if by_cols {
-            let b = View {
-                off: b.off + lo * b.cs,
-                cols: hi - lo,
-                ..b
-            };
+            let b = b.cols_range(lo, hi);
             (a, b, lo)
         } else {
             let a = View {
@@ -249,14 +286,14 @@ fn pack_b(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f
     {
         let j0 = jc + jp * NR;
         let w = NR.min(jc + nc - j0);
-        if b.rs == 1 && b.cs != 1 && b.rows_at.is_none() {
+        if b.rs == 1 && (b.cs != 1 || b.cols_at.is_some()) && b.rows_at.is_none() {
             // column-major B (transposed operands): transpose NR columns of kc values
             pack_b_transposed(b, pc, kc, j0, w, panel);
             continue;
         }
         for (p, row) in panel.chunks_exact_mut(NR).enumerate() {
             let (head, tail) = row.split_at_mut(w);
-            if b.cs == 1 {
+            if b.cs == 1 && b.cols_at.is_none() {
                 let s = b.row(pc + p) + j0;
                 head.copy_from_slice(&b.data[s..s + w]);
             } else {
@@ -276,7 +313,7 @@ fn pack_b(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f
 fn pack_b_transposed(b: &View<'_>, pc: usize, kc: usize, j0: usize, w: usize, panel: &mut [f32]) {
     for half in 0..NR / 16 {
         let cols: [&[f32]; 16] = std::array::from_fn(|j| {
-            let s = b.off + (j0 + (half * 16 + j).min(w - 1)) * b.cs + pc;
+            let s = b.col(j0 + (half * 16 + j).min(w - 1)) + pc;
             &b.data[s..s + kc]
         });
         let valid = w.saturating_sub(half * 16).min(16);

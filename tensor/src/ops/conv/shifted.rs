@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use super::Geom;
 use crate::dtype::Float;
 use crate::ops::matmul::{
-    MatView, gathered_available, gemm, gemm_gathered, gemm_ld, mat_ref, par_for,
+    MatView, gathered_available, gemm, gemm_gathered, gemm_gathered_cols, gemm_ld, mat_ref, par_for,
 };
 
 /// Padded row width, channel stride (padded rows + 1 spare row, so every
@@ -34,6 +34,19 @@ impl Grid {
     }
     fn shift(&self, geo: &Geom, ky: usize, kx: usize) -> usize {
         ky * geo.p.dilation.0 * self.wp + kx * geo.p.dilation.1
+    }
+    /// Where tap (ci, ky, kx) reads in a padded (cg x plane) input, in the
+    /// weights' (ci, ky, kx) order.
+    fn tap_offsets(&self, geo: &Geom) -> Vec<usize> {
+        let mut v = Vec::with_capacity(geo.k());
+        for ci in 0..geo.cg {
+            for ky in 0..geo.kh {
+                for kx in 0..geo.kw {
+                    v.push(ci * self.plane + self.shift(geo, ky, kx));
+                }
+            }
+        }
+        v
     }
 }
 
@@ -88,14 +101,7 @@ pub(crate) const TILE: usize = 2048;
 fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let gr = Grid::new(geo);
     let (hw, plane_o, k) = (geo.h * geo.w, geo.ho * geo.wo, geo.k());
-    let mut rows_at = Vec::with_capacity(k);
-    for ci in 0..geo.cg {
-        for ky in 0..geo.kh {
-            for kx in 0..geo.kw {
-                rows_at.push(ci * gr.plane + gr.shift(geo, ky, kx));
-            }
-        }
-    }
+    let rows_at = gr.tap_offsets(geo);
     let jobs = geo.n * geo.g;
     let mut out = vec![T::ZERO; geo.n * geo.o * plane_o];
     out.par_chunks_mut(geo.og * plane_o)
@@ -294,7 +300,46 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     gx
 }
 
+/// The weight gradient of group g as one product per image, summed over
+/// the batch in image order: `gw_g (og x cg*kh*kw) += gy_n (og x grid) *
+/// B_n`, column (ci, ky, kx) of B_n the padded input shifted by that tap
+/// (gathered by the packed kernel). Where that kernel does not run, the
+/// per-tap products of `backward_weight`.
+fn backward_weight_gathered<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+    let gr = Grid::new(geo);
+    let (hw, plane_o, k) = (geo.h * geo.w, geo.ho * geo.wo, geo.k());
+    let cols_at = gr.tap_offsets(geo);
+    let mut gw = vec![T::ZERO; geo.o * k];
+    let par = if geo.g >= 2 * rayon::current_num_threads() {
+        Par::Seq
+    } else {
+        par_for(geo.og * k * gr.pg)
+    };
+    gw.par_chunks_mut(geo.og * k)
+        .enumerate()
+        .for_each(|(g, dst)| {
+            for n in 0..geo.n {
+                let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
+                let xp = pad(&gr, xg, geo.cg, geo);
+                let gyg = to_grid(
+                    &gr,
+                    &gy[(n * geo.o + g * geo.og) * plane_o
+                        ..(n * geo.o + (g + 1) * geo.og) * plane_o],
+                    geo.og,
+                    geo,
+                );
+                let gm = mat_ref(&gyg, 0, geo.og, gr.pg, gr.pg, 1);
+                let ran = gemm_gathered_cols(dst, k, gm, &xp, (0, &cols_at, gr.pg), n > 0, par);
+                assert!(ran, "internal: gathered product unavailable");
+            }
+        });
+    gw
+}
+
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+    if gathered_available::<T>() {
+        return backward_weight_gathered(gy, x, geo);
+    }
     let gr = Grid::new(geo);
     let (hw, plane_o) = (geo.h * geo.w, geo.ho * geo.wo);
     let (k, kk) = (geo.k(), geo.kh * geo.kw);
