@@ -210,48 +210,24 @@ pub(crate) fn gathered_available<T: Float>() -> bool {
     T::DTYPE == DType::F32 && packed::available() && !FAER_ONLY.load(Ordering::Relaxed)
 }
 
-/// `dst (a.rows x cols, row-major at row stride ldc) = a * B` where row `r`
-/// of B is `b[off + rows_at[r]..][..cols]`: rows gathered from anywhere in
-/// one pass of our packed kernel. Only where that kernel runs (f32 on
-/// AVX-512); otherwise `false` and nothing is written, and the caller
-/// takes another route.
+/// How `gemm_gathered` finds B in its buffer: row `r` of B at
+/// `off + at[r]` (`cols` long, contiguous), or column `j` at `off + at[j]`
+/// (`rows` long, contiguous).
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Gather<'a> {
+    Rows { at: &'a [usize], cols: usize },
+    Cols { at: &'a [usize], rows: usize },
+}
+
+/// `dst (a.rows x B's columns, row-major at row stride ldc) (+)= a * B`
+/// with B gathered from `b` as `g` says, in one pass of our packed kernel.
+/// Only where that kernel runs (`gathered_available`); otherwise `false`
+/// and nothing is written, and the caller takes another route.
 pub(crate) fn gemm_gathered<T: Float>(
     dst: &mut [T],
     ldc: usize,
     a: MatView<'_, T>,
-    b: &[T],
-    (off, rows_at, cols): (usize, &[usize], usize),
-    par: Par,
-) -> bool {
-    if !gathered_available::<T>() {
-        return false;
-    }
-    let (Some(pa), Some(data), Some(d)) = (a.packed(), as_f32(b), as_f32_mut(dst)) else {
-        return false;
-    };
-    let pb = packed::View {
-        data,
-        off,
-        rows: rows_at.len(),
-        cols,
-        rs: 0,
-        cs: 1,
-        rows_at: Some(rows_at),
-        cols_at: None,
-    };
-    packed::gemm(d, ldc, pa, pb, false, matches!(par, Par::Rayon(_)));
-    true
-}
-
-/// `dst (a.rows x cols_at.len(), row-major at row stride ldc) (+)= a * B`
-/// where column `j` of B is `b[off + cols_at[j]..][..rows]` (the transpose
-/// of `gemm_gathered`'s B). Same availability and fallback rule.
-pub(crate) fn gemm_gathered_cols<T: Float>(
-    dst: &mut [T],
-    ldc: usize,
-    a: MatView<'_, T>,
-    b: &[T],
-    (off, cols_at, rows): (usize, &[usize], usize),
+    (b, off, g): (&[T], usize, Gather<'_>),
     accumulate: bool,
     par: Par,
 ) -> bool {
@@ -261,15 +237,19 @@ pub(crate) fn gemm_gathered_cols<T: Float>(
     let (Some(pa), Some(data), Some(d)) = (a.packed(), as_f32(b), as_f32_mut(dst)) else {
         return false;
     };
+    let (rows, cols, rs, cs, rows_at, cols_at) = match g {
+        Gather::Rows { at, cols } => (at.len(), cols, 0, 1, Some(at), None),
+        Gather::Cols { at, rows } => (rows, at.len(), 1, 0, None, Some(at)),
+    };
     let pb = packed::View {
         data,
         off,
         rows,
-        cols: cols_at.len(),
-        rs: 1,
-        cs: 0,
-        rows_at: None,
-        cols_at: Some(cols_at),
+        cols,
+        rs,
+        cs,
+        rows_at,
+        cols_at,
     };
     packed::gemm(d, ldc, pa, pb, accumulate, matches!(par, Par::Rayon(_)));
     true

@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use super::Geom;
 use crate::dtype::Float;
 use crate::ops::matmul::{
-    MatView, gathered_available, gemm, gemm_gathered, gemm_gathered_cols, gemm_ld, mat_ref, par_for,
+    Gather, MatView, gathered_available, gemm, gemm_gathered, gemm_ld, mat_ref, par_for,
 };
 
 /// Padded row width, channel stride (padded rows + 1 spare row, so every
@@ -117,7 +117,11 @@ fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             } else {
                 par_for(geo.og * k * gr.pg)
             };
-            let ran = gemm_gathered(&mut acc, gr.pg, wm, &xp, (0, &rows_at, gr.pg), par);
+            let b = Gather::Rows {
+                at: &rows_at,
+                cols: gr.pg,
+            };
+            let ran = gemm_gathered(&mut acc, gr.pg, wm, (&xp, 0, b), false, par);
             assert!(ran, "internal: gathered product unavailable");
             // compact the grid (drop the spare columns of every row)
             for (oc, row) in dst.chunks_exact_mut(plane_o).enumerate() {
@@ -329,7 +333,11 @@ fn backward_weight_gathered<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
                     geo,
                 );
                 let gm = mat_ref(&gyg, 0, geo.og, gr.pg, gr.pg, 1);
-                let ran = gemm_gathered_cols(dst, k, gm, &xp, (0, &cols_at, gr.pg), n > 0, par);
+                let b = Gather::Cols {
+                    at: &cols_at,
+                    rows: gr.pg,
+                };
+                let ran = gemm_gathered(dst, k, gm, (&xp, 0, b), n > 0, par);
                 assert!(ran, "internal: gathered product unavailable");
             }
         });
