@@ -9,8 +9,13 @@
 //! the A block (96 KiB) in L2 while the tile walks across the B block.
 //!
 //! Edges: rows past the last whole `MR` take a micro-kernel compiled for
-//! their count (no wasted FMAs), columns past the last whole `NR` are
-//! zero-padded in the B panel and stored with masks.
+//! their count (no wasted FMAs; a remainder under `MR / 2` is merged with
+//! the last whole panel and split evenly), columns past the last whole
+//! `NR` are zero-padded in the B panel and stored with masks (a last panel
+//! of at most 16 columns with a one-vector tile). Column-major operands are
+//! packed through a 16x16 register transpose. A view's rows (or columns)
+//! may come from an offset table (`View::rows_at`), which is how stride-1
+//! convolutions run as one product without im2col.
 //!
 //! Every element of C is the same sum in the same order (the `KC` blocks
 //! in order, each summed in registers from zero and added to C) however
