@@ -91,6 +91,17 @@ impl Tensor {
             p.dilation.1,
             p.ceil_mode,
         );
+        // offset of the window's first tap when the whole window lies inside
+        // the input
+        let inside = |o: usize, s: usize, pad: usize, k: usize, d: usize, len: usize| {
+            let first = (o * s).checked_sub(pad)?;
+            (first + (k - 1) * d < len).then_some(first)
+        };
+        let interior = |oy: usize, ox: usize| {
+            let y = inside(oy, p.stride.0, p.padding.0, p.kernel.0, p.dilation.0, h)?;
+            let x = inside(ox, p.stride.1, p.padding.1, p.kernel.1, p.dilation.1, w)?;
+            Some(y * w + x)
+        };
         let (storage, idx) = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
             let mut out = vec![T::ZERO; planes * ho * wo];
@@ -102,6 +113,25 @@ impl Tensor {
                     let xp = &x[pl * h * w..(pl + 1) * h * w];
                     for oy in 0..ho {
                         for ox in 0..wo {
+                            if let Some(base) = interior(oy, ox) {
+                                // the whole window inside the input: no bounds
+                                // checks, the same order and comparisons
+                                let (mut best, mut bi) = (xp[base], base);
+                                for ky in 0..p.kernel.0 {
+                                    let row = base + ky * p.dilation.0 * w;
+                                    for kx in 0..p.kernel.1 {
+                                        let j = row + kx * p.dilation.1;
+                                        let v = xp[j];
+                                        if v > best || (v.is_nan() && !best.is_nan()) {
+                                            best = v;
+                                            bi = j;
+                                        }
+                                    }
+                                }
+                                o[oy * wo + ox] = best;
+                                ix[oy * wo + ox] = bi as u32;
+                                continue;
+                            }
                             let (mut best, mut bi) = (T::NEG_INFINITY, u32::MAX);
                             for ky in 0..p.kernel.0 {
                                 let iy = (oy * p.stride.0 + ky * p.dilation.0) as isize
