@@ -1,5 +1,6 @@
-//! Matrix products through faer. Operands are passed to faer as strided
-//! views, so transposed arguments are never materialised.
+//! Matrix products: our packed f32 kernel (`packed.rs`) where the CPU has
+//! AVX-512, faer otherwise and for f64. Operands are strided views, so
+//! transposed arguments are never materialised.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -18,6 +19,16 @@ pub(crate) fn par_for(flops: usize) -> Par {
         Par::Seq
     } else {
         Par::rayon(0)
+    }
+}
+
+/// Parallelism for one of `jobs` products of `flops` running at once: the
+/// jobs themselves fill the pool when there are at least two per thread.
+pub(crate) fn par_among(jobs: usize, flops: usize) -> Par {
+    if jobs >= 2 * rayon::current_num_threads() {
+        Par::Seq
+    } else {
+        par_for(flops)
     }
 }
 
@@ -183,8 +194,7 @@ pub(crate) fn gemm_ld<T: Float>(
     par: Par,
 ) {
     let (m, n) = (a.rows, b.cols);
-    if packed::available()
-        && !FAER_ONLY.load(Ordering::Relaxed)
+    if gathered_available::<T>()
         && let (Some(pa), Some(pb)) = (a.packed(), b.packed())
         && let Some(d) = as_f32_mut(dst)
     {
@@ -205,7 +215,8 @@ pub(crate) fn gemm_ld<T: Float>(
     );
 }
 
-/// Whether `gemm_gathered` runs for element type `T`.
+/// Whether our packed kernel runs products of `T` (and so `gemm_gathered`
+/// is available): f32 on AVX-512, unless `force_faer`.
 pub(crate) fn gathered_available<T: Float>() -> bool {
     T::DTYPE == DType::F32 && packed::available() && !FAER_ONLY.load(Ordering::Relaxed)
 }
@@ -221,8 +232,8 @@ pub(crate) enum Gather<'a> {
 
 /// `dst (a.rows x B's columns, row-major at row stride ldc) (+)= a * B`
 /// with B gathered from `b` as `g` says, in one pass of our packed kernel.
-/// Only where that kernel runs (`gathered_available`); otherwise `false`
-/// and nothing is written, and the caller takes another route.
+/// Only where that kernel runs: callers check `gathered_available` and take
+/// another route otherwise.
 pub(crate) fn gemm_gathered<T: Float>(
     dst: &mut [T],
     ldc: usize,
@@ -230,13 +241,17 @@ pub(crate) fn gemm_gathered<T: Float>(
     (b, off, g): (&[T], usize, Gather<'_>),
     accumulate: bool,
     par: Par,
-) -> bool {
-    if !gathered_available::<T>() {
-        return false;
-    }
-    let (Some(pa), Some(data), Some(d)) = (a.packed(), as_f32(b), as_f32_mut(dst)) else {
-        return false;
-    };
+) {
+    assert!(
+        gathered_available::<T>(),
+        "internal: gathered product without the packed kernel"
+    );
+    let f32_only = "checked: T is f32";
+    let (pa, data, d) = (
+        a.packed().expect(f32_only),
+        as_f32(b).expect(f32_only),
+        as_f32_mut(dst).expect(f32_only),
+    );
     let (rows, cols, rs, cs, rows_at, cols_at) = match g {
         Gather::Rows { at, cols } => (at.len(), cols, 0, 1, Some(at), None),
         Gather::Cols { at, rows } => (rows, at.len(), 1, 0, None, Some(at)),
@@ -252,7 +267,6 @@ pub(crate) fn gemm_gathered<T: Float>(
         cols_at,
     };
     packed::gemm(d, ldc, pa, pb, accumulate, matches!(par, Par::Rayon(_)));
-    true
 }
 
 /// A `rows x cols` row-major view with row stride `ld` starting at `off`.

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-use crate::ops::matmul::{gemm, mat_ref, par_for};
+use crate::ops::matmul::{gemm, mat_ref, par_among, par_for};
 
 /// Output columns per tile (whole output rows).
 pub(crate) const TILE_COLS: usize = 1024;
@@ -127,15 +127,6 @@ fn col2im<T: Float>(
                 }
             }
         }
-    }
-}
-
-/// Faer parallelism for one of `jobs` concurrent products of `flops`.
-fn par_among(jobs: usize, flops: usize) -> faer::Par {
-    if jobs >= 2 * rayon::current_num_threads() {
-        faer::Par::Seq
-    } else {
-        par_for(flops)
     }
 }
 

@@ -50,7 +50,7 @@ impl Conv2dParams {
 pub enum ConvKernel {
     /// `direct.rs`: grouped, few output channels per group.
     Direct,
-    /// `shifted.rs`: stride 1, one GEMM per kernel tap.
+    /// `shifted.rs`: stride 1, products over the input shifted by each tap.
     Shifted,
     /// `im2col.rs`, per image and tile of output rows.
     Im2col,

@@ -1,9 +1,11 @@
 //! Stride-1 convolutions without im2col: on a zero-padded input whose rows
 //! keep their padded width `wp`, the input of kernel tap (ky, kx) for all
-//! output positions is the same buffer shifted by `ky*dh*wp + kx*dw`. The
-//! convolution is then one accumulating GEMM per tap over a strided view —
-//! no column matrix, full-size GEMMs. Outputs are computed on the
-//! padded-width grid (`wp - wo` spare columns per row) and compacted.
+//! output positions is the same buffer shifted by `ky*dh*wp + kx*dw`. With
+//! our packed kernel the forward and the weight gradient are one product
+//! per image whose operand rows (columns) are those shifted views; with
+//! faer, one accumulating GEMM per tap over a strided view. No column
+//! matrix either way. Outputs are computed on the padded-width grid
+//! (`wp - wo` spare columns per row) and compacted.
 
 use faer::Par;
 use rayon::prelude::*;
@@ -11,7 +13,7 @@ use rayon::prelude::*;
 use super::Geom;
 use crate::dtype::Float;
 use crate::ops::matmul::{
-    Gather, MatView, gathered_available, gemm, gemm_gathered, gemm_ld, mat_ref, par_for,
+    Gather, MatView, gathered_available, gemm, gemm_gathered, gemm_ld, mat_ref, par_among,
 };
 
 /// Padded row width, channel stride (padded rows + 1 spare row, so every
@@ -86,7 +88,7 @@ fn w_tap<'a, T: Float>(w: &'a [T], geo: &Geom, g: usize, ky: usize, kx: usize) -
 
 fn mode(geo: &Geom, work: usize) -> (bool, Par) {
     let seq = geo.n * geo.g >= 2 * rayon::current_num_threads();
-    (seq, if seq { Par::Seq } else { par_for(work) })
+    (seq, par_among(geo.n * geo.g, work))
 }
 
 /// Grid columns per tile: the tile's output (og x TILE) stays in cache
@@ -112,17 +114,12 @@ fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let xp = pad(&gr, xg, geo.cg, geo);
             let wm = mat_ref(w, g * geo.og * k, geo.og, k, k, 1);
             let mut acc = vec![T::ZERO; geo.og * gr.pg];
-            let par = if jobs >= 2 * rayon::current_num_threads() {
-                Par::Seq
-            } else {
-                par_for(geo.og * k * gr.pg)
-            };
+            let par = par_among(jobs, geo.og * k * gr.pg);
             let b = Gather::Rows {
                 at: &rows_at,
                 cols: gr.pg,
             };
-            let ran = gemm_gathered(&mut acc, gr.pg, wm, (&xp, 0, b), false, par);
-            assert!(ran, "internal: gathered product unavailable");
+            gemm_gathered(&mut acc, gr.pg, wm, (&xp, 0, b), false, par);
             // compact the grid (drop the spare columns of every row)
             for (oc, row) in dst.chunks_exact_mut(plane_o).enumerate() {
                 for (oy, r) in row.chunks_exact_mut(geo.wo).enumerate() {
@@ -314,11 +311,7 @@ fn backward_weight_gathered<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane_o, k) = (geo.h * geo.w, geo.ho * geo.wo, geo.k());
     let cols_at = gr.tap_offsets(geo);
     let mut gw = vec![T::ZERO; geo.o * k];
-    let par = if geo.g >= 2 * rayon::current_num_threads() {
-        Par::Seq
-    } else {
-        par_for(geo.og * k * gr.pg)
-    };
+    let par = par_among(geo.g, geo.og * k * gr.pg);
     gw.par_chunks_mut(geo.og * k)
         .enumerate()
         .for_each(|(g, dst)| {
@@ -337,8 +330,7 @@ fn backward_weight_gathered<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
                     at: &cols_at,
                     rows: gr.pg,
                 };
-                let ran = gemm_gathered(dst, k, gm, (&xp, 0, b), n > 0, par);
-                assert!(ran, "internal: gathered product unavailable");
+                gemm_gathered(dst, k, gm, (&xp, 0, b), n > 0, par);
             }
         });
     gw
