@@ -8,6 +8,8 @@
 //! `--size S` scales the images, `--full N --weak M` the training batches
 //! (the quickstart's step: `train --size 64 --full 4 --weak 4`).
 
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use nn::loss::{LossWeights, viper_objective};
@@ -27,6 +29,48 @@ fn peak_rss_mb() -> f64 {
         .and_then(|l| l.split_whitespace().nth(1))
         .and_then(|v| v.parse::<f64>().ok())
         .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// The system allocator, counting the bytes live and their peak: with the
+/// peak RSS it tells what the graph keeps from what the heap wastes.
+struct Counting;
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: every call is forwarded unchanged to `System`; the counters are
+// only atomics beside it.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        // SAFETY: the caller's contract for `alloc` is passed on as is.
+        let p = unsafe { System.alloc(l) };
+        if !p.is_null() {
+            let live = LIVE.fetch_add(l.size(), Ordering::Relaxed) + l.size();
+            PEAK.fetch_max(live, Ordering::Relaxed);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: as for `alloc`: `p` came from `System.alloc` with `l`.
+        unsafe { System.dealloc(p, l) };
+        LIVE.fetch_sub(l.size(), Ordering::Relaxed);
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
+        // SAFETY: as for `alloc`: `p` came from `System` with `l`.
+        let q = unsafe { System.realloc(p, l, new) };
+        if !q.is_null() {
+            let live = LIVE.fetch_add(new, Ordering::Relaxed) + new;
+            PEAK.fetch_max(live, Ordering::Relaxed);
+            LIVE.fetch_sub(l.size(), Ordering::Relaxed);
+        }
+        q
+    }
+}
+
+#[global_allocator]
+static ALLOC: Counting = Counting;
+
+fn mb(bytes: usize) -> f64 {
+    bytes as f64 / (1 << 20) as f64
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -105,6 +149,7 @@ fn run() {
             let ow = m.forward(&weak, 0.5, &mut ctx);
             let terms = viper_objective(&of, Some(&ow), &bins, &ft, Some(&ftw), &w);
             drop((of, ow));
+            let after_forward = LIVE.load(Ordering::Relaxed);
             let t1 = Instant::now();
             terms.total.backward();
             let t2 = Instant::now();
@@ -116,9 +161,10 @@ fn run() {
                 phases.2.push((t3 - t2).as_secs_f64());
             }
             println!(
-                "  step {rep}: {:.2} s (loss {:.4})",
+                "  step {rep}: {:.2} s (loss {:.4}), live heap after forward {:.0} MB",
                 (t3 - t0).as_secs_f64(),
-                terms.total.item()
+                terms.total.item(),
+                mb(after_forward)
             );
         }
         let (f, b, o) = (
@@ -138,8 +184,9 @@ fn run() {
         );
     }
     println!(
-        "peak RSS: {:.0} MB (at start {:.0} MB)",
+        "peak RSS: {:.0} MB (at start {:.0} MB), peak live heap {:.0} MB",
         peak_rss_mb(),
-        base
+        base,
+        mb(PEAK.load(Ordering::Relaxed))
     );
 }

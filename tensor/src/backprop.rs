@@ -1,16 +1,20 @@
-//! Reverse-mode autograd: the recorded `Op` of every result, grad mode, and
-//! `backward`, which walks the graph once in reverse topological order and
-//! frees each node's op (and so its saved inputs) as soon as it is used.
+//! Reverse-mode autograd: grad mode, the graph (one [`GradNode`] per
+//! tensor, holding the [`Backward`] rule of the op that made it) and
+//! `backward`, which walks that graph once in reverse topological order.
+//!
+//! A rule lives beside its op in `ops/` and keeps only what its formula
+//! reads: handles on the inputs' (or the output's) values where needed,
+//! else shapes. The graph's edges point to the inputs' `GradNode`s, which
+//! hold no values, so an activation that no rule saved is freed as soon as
+//! the forward pass drops it. `backward` frees each rule (and so what it
+//! saved) as soon as it has run.
 
 use std::cell::Cell;
 use std::collections::HashMap;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 
 use crate::dtype::Float;
-use crate::ops::conv::Conv2dParams;
-use crate::ops::elementwise::{BinaryOp, UnaryOp};
-use crate::ops::pool::Pool2dParams;
-use crate::ops::upsample::UpsampleMode;
 use crate::{Tensor, with_dtype};
 
 thread_local! {
@@ -42,235 +46,148 @@ pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
 /// Gradient rule of a user-defined op: `(output, grad_output) -> grad per input`.
 pub type BackwardFn = Box<dyn Fn(&Tensor, &Tensor) -> Vec<Option<Tensor>> + Send + Sync>;
 
-/// How a result was computed, with what its gradient rule needs.
-pub(crate) enum Op {
-    Reshape(Tensor),
-    Permute(Tensor, Vec<usize>),
-    Narrow(Tensor, usize, usize),
-    Expand(Tensor),
-    IndexSelect(Tensor, usize, Arc<Vec<usize>>),
-    Cat(Vec<Tensor>, usize),
-    Copy(Tensor),
-    Cast(Tensor),
-    Unary(UnaryOp, Tensor),
-    Binary(BinaryOp, Tensor, Tensor),
-    Sum(Tensor, Vec<usize>),
-    /// flat row-major indices into the input of each selected element
-    Max(Tensor, Arc<Vec<usize>>),
-    Matmul(Tensor, Tensor),
-    Conv2d {
-        x: Tensor,
-        w: Tensor,
-        b: Option<Tensor>,
-        p: Conv2dParams,
-    },
-    MaxPool2d {
-        x: Tensor,
-        idx: Arc<Vec<u32>>,
-    },
-    AvgPool2d {
-        x: Tensor,
-        p: Pool2dParams,
-        count_include_pad: bool,
-    },
-    AdaptiveAvgPool2d(Tensor),
-    Upsample(Tensor, UpsampleMode),
-    /// x, weight, bias, per-channel mean and 1/std used, and whether they were batch statistics
-    BatchNorm {
-        x: Tensor,
-        w: Option<Tensor>,
-        b: Option<Tensor>,
-        mean: Tensor,
-        invstd: Tensor,
-        training: bool,
-        /// a ReLU was fused onto the output
-        relu: bool,
-    },
-    GroupNorm {
-        x: Tensor,
-        w: Option<Tensor>,
-        b: Option<Tensor>,
-        groups: usize,
-        mean: Tensor,
-        invstd: Tensor,
-        relu: bool,
-    },
-    Softmax(Tensor, usize),
-    LogSoftmax(Tensor, usize),
-    GradReverse(Tensor, f64),
-    Custom(Vec<Tensor>, BackwardFn),
+/// The gradient rule of one recorded op. Given the gradient `g` of the
+/// op's output, returns one entry per input in the order the op was
+/// recorded with; `needs[i]` says whether input `i` takes a gradient, and
+/// a rule skips the work for those that do not (`None`). Runs in no-grad
+/// mode. What a rule saved must be [`saved`] handles: values, not graph.
+pub(crate) trait Backward: Send + Sync {
+    fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>>;
 }
 
-impl Op {
-    pub(crate) fn inputs(&self) -> Vec<&Tensor> {
-        use Op::*;
-        match self {
-            Reshape(x)
-            | Permute(x, _)
-            | Narrow(x, ..)
-            | Expand(x)
-            | IndexSelect(x, ..)
-            | Copy(x)
-            | Cast(x)
-            | Unary(_, x)
-            | Sum(x, _)
-            | Max(x, _)
-            | MaxPool2d { x, .. }
-            | AvgPool2d { x, .. }
-            | AdaptiveAvgPool2d(x)
-            | Upsample(x, _)
-            | Softmax(x, _)
-            | LogSoftmax(x, _)
-            | GradReverse(x, _) => vec![x],
-            Binary(_, a, b) | Matmul(a, b) => vec![a, b],
-            Cat(v, _) | Custom(v, _) => v.iter().collect(),
-            Conv2d { x, w, b, .. } => {
-                let mut v = vec![x, w];
-                v.extend(b.as_ref());
-                v
-            }
-            BatchNorm { x, w, b, .. } | GroupNorm { x, w, b, .. } => {
-                let mut v = vec![x];
-                v.extend(w.as_ref());
-                v.extend(b.as_ref());
-                v
-            }
+/// A handle on `t`'s values for a rule to keep: shares the storage, cut
+/// from the graph (the graph's edges are the node's, not the rule's).
+pub(crate) fn saved(t: &Tensor) -> Tensor {
+    t.detach()
+}
+
+static NEXT_ID: AtomicUsize = AtomicUsize::new(1);
+
+/// A tensor's place in the graph: a leaf (which may collect a gradient) or
+/// the result of a recorded op (its rule and its inputs' nodes).
+pub(crate) struct GradNode {
+    id: usize,
+    requires_grad: AtomicBool,
+    is_leaf: bool,
+    /// Taken (and so freed) by `backward`.
+    recorded: Mutex<Option<Recorded>>,
+    /// Accumulated gradient of a leaf that requires grad.
+    grad: Mutex<Option<Tensor>>,
+}
+
+struct Recorded {
+    rule: Box<dyn Backward>,
+    /// per input: its node and shape, or `None` when it takes no gradient
+    inputs: Vec<Option<Edge>>,
+}
+
+struct Edge {
+    node: Arc<GradNode>,
+    shape: Box<[usize]>,
+}
+
+impl GradNode {
+    pub(crate) fn leaf(requires_grad: bool) -> Arc<GradNode> {
+        GradNode::make(requires_grad, None)
+    }
+
+    /// The node of a result of `inputs`: recorded with `rule` when grad
+    /// mode is on and an input requires grad, else a plain leaf.
+    pub(crate) fn result(
+        inputs: &[&Tensor],
+        rule: impl FnOnce() -> Box<dyn Backward>,
+    ) -> Arc<GradNode> {
+        if !track(inputs) {
+            return GradNode::leaf(false);
         }
+        let inputs = inputs
+            .iter()
+            .map(|t| {
+                t.requires_grad().then(|| Edge {
+                    node: t.0.autograd.clone(),
+                    shape: t.shape().into(),
+                })
+            })
+            .collect();
+        GradNode::make(
+            true,
+            Some(Recorded {
+                rule: rule(),
+                inputs,
+            }),
+        )
     }
 
-    pub(crate) fn into_inputs(self) -> Vec<Tensor> {
-        self.inputs().into_iter().cloned().collect()
+    fn make(requires_grad: bool, recorded: Option<Recorded>) -> Arc<GradNode> {
+        Arc::new(GradNode {
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            requires_grad: AtomicBool::new(requires_grad),
+            is_leaf: recorded.is_none(),
+            recorded: Mutex::new(recorded),
+            grad: Mutex::new(None),
+        })
     }
 
-    /// Gradients of the inputs (in `inputs()` order) given the output `out`
-    /// (detached) and its gradient `g`. Runs in no-grad mode.
-    fn backward(&self, out: &Tensor, g: &Tensor) -> Vec<Option<Tensor>> {
-        use crate::ops::*;
-        use Op::*;
-        match self {
-            Reshape(x) | Copy(x) => vec![Some(g.reshape(x.shape()))],
-            Cast(x) => vec![Some(g.to_dtype(x.dtype()))],
-            Permute(_, perm) => {
-                let mut inv = vec![0; perm.len()];
-                for (i, &p) in perm.iter().enumerate() {
-                    inv[p] = i;
-                }
-                vec![Some(g.permute(&inv))]
-            }
-            Narrow(x, dim, start) => vec![Some(view::narrow_backward(g, x.shape(), *dim, *start))],
-            Expand(x) => vec![Some(g.sum_to(x.shape()))],
-            IndexSelect(x, dim, idx) => {
-                vec![Some(view::index_select_backward(g, x.shape(), *dim, idx))]
-            }
-            Cat(xs, dim) => {
-                let mut start = 0;
-                xs.iter()
-                    .map(|x| {
-                        let n = x.dim(*dim);
-                        let gi = g.narrow(*dim, start, n);
-                        start += n;
-                        Some(gi)
-                    })
-                    .collect()
-            }
-            Unary(op, x) => vec![Some(elementwise::unary_backward(*op, x, out, g))],
-            Binary(op, a, b) => {
-                let (ga, gb) = elementwise::binary_backward(*op, a, b, g);
-                vec![
-                    ga.map(|t| t.sum_to(a.shape())),
-                    gb.map(|t| t.sum_to(b.shape())),
-                ]
-            }
-            Sum(x, dims) => {
-                let mut keep = x.shape().to_vec();
-                for &d in dims {
-                    keep[d] = 1;
-                }
-                vec![Some(g.reshape(&keep).expand(x.shape()))]
-            }
-            Max(x, idx) => vec![Some(reduce::max_backward(g, x, idx))],
-            Matmul(a, b) => {
-                let (ga, gb) = matmul::matmul_backward(a, b, g);
-                vec![Some(ga), Some(gb)]
-            }
-            Conv2d { x, w, b, p } => {
-                // only the gradients that flow somewhere are computed
-                let mut v = vec![
-                    x.requires_grad()
-                        .then(|| conv::conv2d_backward_input(x.shape(), w, p, g)),
-                    w.requires_grad()
-                        .then(|| conv::conv2d_backward_weight(x, w.shape(), p, g)),
-                ];
-                if let Some(b) = b {
-                    v.push(b.requires_grad().then(|| conv::conv2d_backward_bias(g)));
-                }
-                v
-            }
-            MaxPool2d { x, idx } => vec![Some(pool::max_pool2d_backward(x, idx, g))],
-            AvgPool2d {
-                x,
-                p,
-                count_include_pad,
-            } => vec![Some(pool::avg_pool2d_backward(x, p, *count_include_pad, g))],
-            AdaptiveAvgPool2d(x) => vec![Some(pool::adaptive_avg_pool2d_backward(x, g))],
-            Upsample(x, mode) => vec![Some(upsample::upsample_backward(x, *mode, g))],
-            BatchNorm {
-                x,
-                w,
-                b,
-                mean,
-                invstd,
-                training,
-                relu,
-            } => {
-                let g = &fused_relu_mask(*relu, out, g);
-                let (gx, gw, gb) =
-                    norm::batch_norm_backward(x, w.as_ref(), mean, invstd, *training, g);
-                let mut v = vec![Some(gx)];
-                if w.is_some() {
-                    v.push(Some(gw));
-                }
-                if b.is_some() {
-                    v.push(Some(gb));
-                }
-                v
-            }
-            GroupNorm {
-                x,
-                w,
-                b,
-                groups,
-                mean,
-                invstd,
-                relu,
-            } => {
-                let g = &fused_relu_mask(*relu, out, g);
-                let (gx, gw, gb) =
-                    norm::group_norm_backward(x, w.as_ref(), *groups, mean, invstd, g);
-                let mut v = vec![Some(gx)];
-                if w.is_some() {
-                    v.push(Some(gw));
-                }
-                if b.is_some() {
-                    v.push(Some(gb));
-                }
-                v
-            }
-            Softmax(_, dim) => vec![Some(softmax::softmax_backward(out, g, *dim))],
-            LogSoftmax(_, dim) => vec![Some(softmax::log_softmax_backward(out, g, *dim))],
-            GradReverse(_, lambda) => vec![Some(g.affine(-*lambda, 0.0))],
-            Custom(_, f) => f(out, g),
+    pub(crate) fn id(&self) -> usize {
+        self.id
+    }
+    pub(crate) fn requires_grad(&self) -> bool {
+        self.requires_grad.load(Ordering::Relaxed)
+    }
+    pub(crate) fn set_requires_grad(&self, on: bool) {
+        self.requires_grad.store(on, Ordering::Relaxed);
+    }
+    pub(crate) fn is_leaf(&self) -> bool {
+        self.is_leaf
+    }
+    pub(crate) fn grad(&self) -> Option<Tensor> {
+        self.grad.lock().expect("grad lock poisoned").clone()
+    }
+    pub(crate) fn set_grad(&self, g: Option<Tensor>) {
+        *self.grad.lock().expect("grad lock poisoned") = g;
+    }
+
+    fn take_recorded(&self) -> Option<Recorded> {
+        self.recorded.lock().expect("graph lock poisoned").take()
+    }
+
+    /// The nodes of the inputs that take a gradient.
+    fn input_nodes(&self) -> Vec<Arc<GradNode>> {
+        match &*self.recorded.lock().expect("graph lock poisoned") {
+            Some(r) => r.inputs.iter().flatten().map(|e| e.node.clone()).collect(),
+            None => Vec::new(),
         }
     }
 }
 
-/// The gradient before a fused ReLU: zero where the output was clamped.
-fn fused_relu_mask(relu: bool, out: &Tensor, g: &Tensor) -> Tensor {
-    if relu {
-        crate::ops::elementwise::unary_backward(UnaryOp::Relu, out, out, g)
-    } else {
-        g.clone()
+impl Recorded {
+    fn into_input_nodes(self) -> impl Iterator<Item = Arc<GradNode>> {
+        self.inputs.into_iter().flatten().map(|e| e.node)
     }
+}
+
+impl Drop for GradNode {
+    // Dropping a long chain of nodes recursively could overflow the stack:
+    // unlink the graph iteratively instead. (A rule's saved handles have
+    // graphs of their own only in user closures of `custom_op`.)
+    fn drop(&mut self) {
+        let Some(rec) = self.recorded.get_mut().ok().and_then(|r| r.take()) else {
+            return;
+        };
+        let mut stack: Vec<Arc<GradNode>> = rec.into_input_nodes().collect();
+        while let Some(n) = stack.pop() {
+            if let Ok(mut node) = Arc::try_unwrap(n)
+                && let Some(rec) = node.recorded.get_mut().ok().and_then(|r| r.take())
+            {
+                stack.extend(rec.into_input_nodes());
+            }
+        }
+    }
+}
+
+/// True when an op on `inputs` must be recorded.
+pub(crate) fn track(inputs: &[&Tensor]) -> bool {
+    grad_enabled() && inputs.iter().any(|t| t.requires_grad())
 }
 
 fn accumulate(map: &mut HashMap<usize, Tensor>, id: usize, g: Tensor) {
@@ -345,9 +262,10 @@ impl Tensor {
             self.shape()
         );
         let _ng = no_grad_guard();
-        let mut order = topo_order(self);
+        let root = self.0.autograd.clone();
         let mut grads: HashMap<usize, Tensor> = HashMap::new();
-        grads.insert(self.id(), grad.to_dtype(self.dtype()));
+        grads.insert(root.id(), grad.to_dtype(self.dtype()));
+        let mut order = topo_order(root);
         for slot in order.iter_mut().rev() {
             let node = slot.take().expect("visited once");
             let Some(g) = grads.remove(&node.id()) else {
@@ -362,22 +280,32 @@ impl Tensor {
                 node.set_grad(Some(new));
                 continue;
             }
-            let op = node.0.op.lock().expect("op lock poisoned").take();
-            let Some(op) = op else {
+            let Some(Recorded { rule, inputs }) = node.take_recorded() else {
                 panic!(
                     "backward through a graph that was already freed (a second backward over the same results?)"
                 );
             };
-            let out = node.detach();
             drop(node);
-            let gin = op.backward(&out, &g);
-            drop((g, out));
-            for (inp, gi) in op.inputs().into_iter().zip(gin) {
-                if let Some(gi) = gi
-                    && inp.requires_grad()
-                {
-                    assert_eq!(gi.shape(), inp.shape(), "internal: gradient shape mismatch");
-                    accumulate(&mut grads, inp.id(), gi);
+            let needs: Vec<bool> = inputs.iter().map(Option::is_some).collect();
+            let gin = rule.backward(&g, &needs);
+            drop((g, rule));
+            assert_eq!(
+                gin.len(),
+                inputs.len(),
+                "a gradient rule returned {} gradients for {} inputs",
+                gin.len(),
+                inputs.len()
+            );
+            for (edge, gi) in inputs.into_iter().zip(gin) {
+                if let (Some(edge), Some(gi)) = (edge, gi) {
+                    assert_eq!(
+                        gi.shape(),
+                        &*edge.shape,
+                        "a gradient rule returned shape {:?} for an input of shape {:?}",
+                        gi.shape(),
+                        edge.shape
+                    );
+                    accumulate(&mut grads, edge.node.id(), gi);
                 }
             }
         }
@@ -385,29 +313,21 @@ impl Tensor {
 }
 
 /// Post-order DFS over the nodes that require grad (inputs before users).
-fn topo_order(root: &Tensor) -> Vec<Option<Tensor>> {
+fn topo_order(root: Arc<GradNode>) -> Vec<Option<Arc<GradNode>>> {
     let mut seen = std::collections::HashSet::new();
     let mut order = Vec::new();
     // (node, inputs already pushed)
-    let mut stack = vec![(root.clone(), false)];
-    while let Some((t, expanded)) = stack.pop() {
+    let mut stack = vec![(root, false)];
+    while let Some((n, expanded)) = stack.pop() {
         if expanded {
-            order.push(Some(t));
+            order.push(Some(n));
             continue;
         }
-        if !seen.insert(t.id()) {
+        if !seen.insert(n.id()) {
             continue;
         }
-        let inputs: Vec<Tensor> = match &*t.0.op.lock().expect("op lock poisoned") {
-            Some(op) => op
-                .inputs()
-                .into_iter()
-                .filter(|i| i.requires_grad())
-                .cloned()
-                .collect(),
-            None => Vec::new(),
-        };
-        stack.push((t, true));
+        let inputs = n.input_nodes();
+        stack.push((n, true));
         for i in inputs {
             if !seen.contains(&i.id()) {
                 stack.push((i, false));

@@ -1,16 +1,13 @@
 //! The `Tensor` handle: a shared node holding storage, a layout, and (when
 //! recorded) the op that produced it.
 
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex, RwLock};
+use std::sync::{Arc, RwLock};
 
-use crate::backprop::{Op, grad_enabled};
+use crate::backprop::{Backward, GradNode};
 use crate::dtype::{DType, Float, Storage};
 use crate::layout::{Layout, walk};
 use crate::rng::Rng;
 use crate::with_dtype;
-
-static NEXT_ID: AtomicUsize = AtomicUsize::new(1);
 
 /// An n-dimensional array of f32 or f64 with reverse-mode autograd.
 /// Cloning is cheap (an `Arc`); views share storage.
@@ -18,34 +15,11 @@ static NEXT_ID: AtomicUsize = AtomicUsize::new(1);
 pub struct Tensor(pub(crate) Arc<Node>);
 
 pub(crate) struct Node {
-    pub(crate) id: usize,
     pub(crate) storage: RwLock<Arc<Storage>>,
     pub(crate) layout: Layout,
     pub(crate) dtype: DType,
-    pub(crate) requires_grad: AtomicBool,
-    pub(crate) is_leaf: bool,
-    /// The op that made this tensor; taken (and so freed) by `backward`.
-    pub(crate) op: Mutex<Option<Op>>,
-    /// Accumulated gradient of a leaf that requires grad.
-    pub(crate) grad: Mutex<Option<Tensor>>,
-}
-
-impl Drop for Node {
-    // Dropping a long chain of nodes recursively could overflow the stack:
-    // unlink the graph iteratively instead.
-    fn drop(&mut self) {
-        let mut stack: Vec<Tensor> = match self.op.get_mut().ok().and_then(|o| o.take()) {
-            Some(op) => op.into_inputs(),
-            None => return,
-        };
-        while let Some(t) = stack.pop() {
-            if let Ok(node) = Arc::try_unwrap(t.0)
-                && let Some(op) = node.op.lock().ok().and_then(|mut o| o.take())
-            {
-                stack.extend(op.into_inputs());
-            }
-        }
-    }
+    /// Where this tensor sits in the graph (holds no values).
+    pub(crate) autograd: Arc<GradNode>,
 }
 
 impl std::fmt::Debug for Tensor {
@@ -62,45 +36,36 @@ impl std::fmt::Debug for Tensor {
 }
 
 impl Tensor {
-    pub(crate) fn make(storage: Arc<Storage>, layout: Layout, op: Option<Op>) -> Tensor {
-        let requires_grad = op.is_some();
-        Tensor::make_node(storage, layout, op, requires_grad)
-    }
-
-    fn make_node(
-        storage: Arc<Storage>,
-        layout: Layout,
-        op: Option<Op>,
-        requires_grad: bool,
-    ) -> Tensor {
-        let dtype = storage.dtype();
+    pub(crate) fn make(storage: Arc<Storage>, layout: Layout, autograd: Arc<GradNode>) -> Tensor {
         Tensor(Arc::new(Node {
-            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            dtype: storage.dtype(),
             storage: RwLock::new(storage),
             layout,
-            dtype,
-            requires_grad: AtomicBool::new(requires_grad),
-            is_leaf: op.is_none(),
-            op: Mutex::new(op),
-            grad: Mutex::new(None),
+            autograd,
         }))
     }
 
     /// A new result tensor from freshly computed contiguous data; records
-    /// `op` only when grad mode is on and an input requires grad.
-    pub(crate) fn from_result(
+    /// the gradient rule made by `rule` when grad mode is on and an input
+    /// requires grad. `rule` gets a handle on the output's values (see
+    /// [`crate::backprop::saved`]) for rules that read them.
+    pub(crate) fn from_result<R: Backward + 'static>(
         storage: Storage,
         shape: &[usize],
         inputs: &[&Tensor],
-        op: impl FnOnce() -> Op,
+        rule: impl FnOnce(&Tensor) -> R,
     ) -> Tensor {
         assert_eq!(
             storage.len(),
             shape.iter().product::<usize>(),
             "internal: result size mismatch"
         );
-        let op = track(inputs).then(op);
-        Tensor::make(Arc::new(storage), Layout::contiguous(shape), op)
+        let (storage, layout) = (Arc::new(storage), Layout::contiguous(shape));
+        let autograd = GradNode::result(inputs, || {
+            let out = Tensor::make(storage.clone(), layout.clone(), GradNode::leaf(false));
+            Box::new(rule(&out))
+        });
+        Tensor::make(storage, layout, autograd)
     }
 
     /// A contiguous result that records nothing (gradient kernels, constants).
@@ -110,13 +75,21 @@ impl Tensor {
             shape.iter().product::<usize>(),
             "internal: result size mismatch"
         );
-        Tensor::make(Arc::new(storage), Layout::contiguous(shape), None)
+        Tensor::make(
+            Arc::new(storage),
+            Layout::contiguous(shape),
+            GradNode::leaf(false),
+        )
     }
 
     /// A view of this tensor's storage with another layout.
-    pub(crate) fn view(&self, layout: Layout, op: impl FnOnce() -> Op) -> Tensor {
-        let op = track(&[self]).then(op);
-        Tensor::make(self.storage(), layout, op)
+    pub(crate) fn view<R: Backward + 'static>(
+        &self,
+        layout: Layout,
+        rule: impl FnOnce() -> R,
+    ) -> Tensor {
+        let autograd = GradNode::result(&[self], || Box::new(rule()));
+        Tensor::make(self.storage(), layout, autograd)
     }
 
     // ---- construction ----
@@ -131,7 +104,11 @@ impl Tensor {
             shape,
             n
         );
-        Tensor::make(Arc::new(T::wrap(data)), Layout::contiguous(shape), None)
+        Tensor::make(
+            Arc::new(T::wrap(data)),
+            Layout::contiguous(shape),
+            GradNode::leaf(false),
+        )
     }
     pub fn from_slice<T: Float>(data: &[T], shape: &[usize]) -> Tensor {
         Tensor::from_vec(data.to_vec(), shape)
@@ -193,7 +170,7 @@ impl Tensor {
     // ---- accessors ----
 
     pub fn id(&self) -> usize {
-        self.0.id
+        self.0.autograd.id()
     }
     pub fn shape(&self) -> &[usize] {
         &self.0.layout.shape
@@ -223,16 +200,16 @@ impl Tensor {
         self.0.layout.is_contiguous()
     }
     pub fn requires_grad(&self) -> bool {
-        self.0.requires_grad.load(Ordering::Relaxed)
+        self.0.autograd.requires_grad()
     }
     /// Turns gradient tracking of a leaf on or off in place (freezing a
     /// parameter). Results of recorded ops always require grad.
     pub fn set_requires_grad(&self, on: bool) {
         assert!(self.is_leaf(), "set_requires_grad on a non-leaf tensor");
-        self.0.requires_grad.store(on, Ordering::Relaxed);
+        self.0.autograd.set_requires_grad(on);
     }
     pub fn is_leaf(&self) -> bool {
-        self.0.is_leaf
+        self.0.autograd.is_leaf()
     }
     /// The shared storage (all of it, not only this view's part).
     pub fn storage(&self) -> Arc<Storage> {
@@ -315,18 +292,18 @@ impl Tensor {
 
     /// A leaf sharing this storage that does (or does not) require grad.
     pub fn requires_grad_(&self, on: bool) -> Tensor {
-        Tensor::make_node(self.storage(), self.0.layout.clone(), None, on)
+        Tensor::make(self.storage(), self.0.layout.clone(), GradNode::leaf(on))
     }
     /// A leaf sharing storage, cut from the graph.
     pub fn detach(&self) -> Tensor {
-        Tensor::make(self.storage(), self.0.layout.clone(), None)
+        Tensor::make(self.storage(), self.0.layout.clone(), GradNode::leaf(false))
     }
     /// The gradient accumulated by `backward` (leaves only).
     pub fn grad(&self) -> Option<Tensor> {
-        self.0.grad.lock().expect("grad lock poisoned").clone()
+        self.0.autograd.grad()
     }
     pub fn set_grad(&self, g: Option<Tensor>) {
-        *self.0.grad.lock().expect("grad lock poisoned") = g;
+        self.0.autograd.set_grad(g);
     }
     pub fn zero_grad(&self) {
         self.set_grad(None);
@@ -363,11 +340,6 @@ impl Tensor {
         };
         *self.0.storage.write().expect("storage lock poisoned") = Arc::new(fresh);
     }
-}
-
-/// True when an op on `inputs` must be recorded.
-pub(crate) fn track(inputs: &[&Tensor]) -> bool {
-    grad_enabled() && inputs.iter().any(|t| t.requires_grad())
 }
 
 /// Copies a strided view into a new contiguous buffer.

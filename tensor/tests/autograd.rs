@@ -108,6 +108,41 @@ fn backward_frees_the_graph() {
 }
 
 #[test]
+fn the_graph_keeps_only_what_gradient_rules_read() {
+    // add, relu's mask (its output), a conv whose weight is frozen: the
+    // sum `h` and the relu's input are read by no rule, so dropping the
+    // forward's handles frees them before backward
+    let x = Tensor::randn(&[1, 2, 5, 5], DType::F64, 1).requires_grad_(true);
+    let w = Tensor::randn(&[3, 2, 3, 3], DType::F64, 2);
+    let h = x.add(&x);
+    let r = h.add_scalar(0.5).relu();
+    let y = r.conv2d(&w, None, tensor::Conv2dParams::default());
+    let weak = |t: &Tensor| std::sync::Arc::downgrade(&t.storage());
+    let (wh, wr, wx) = (weak(&h), weak(&r), weak(&x));
+    let loss = y.sum_all();
+    drop((h, r, y));
+    assert!(wh.upgrade().is_none(), "an add's inputs are not kept");
+    assert!(wr.upgrade().is_some(), "relu keeps its output (the mask)");
+    assert!(wx.upgrade().is_some());
+    loss.backward();
+    assert!(wr.upgrade().is_none(), "and frees it after backward");
+    // d/dx of sum(conv(relu(2x + 0.5), w)): 2 * mask * (conv's input gradient)
+    let ones = Tensor::ones(&[1, 3, 3, 3], DType::F64);
+    let gin = tensor::ops::conv::conv2d_backward_input(
+        &[1, 2, 5, 5],
+        &w,
+        &tensor::Conv2dParams::default(),
+        &ones,
+    );
+    let got = x.grad().unwrap().to_vec_f64();
+    let xs = x.to_vec_f64();
+    for ((g, gi), xv) in got.iter().zip(gin.to_vec_f64()).zip(xs) {
+        let want = if 2.0 * xv + 0.5 > 0.0 { 2.0 * gi } else { 0.0 };
+        assert!((g - want).abs() < 1e-12, "{g} vs {want}");
+    }
+}
+
+#[test]
 fn deep_graphs_drop_without_overflowing_the_stack() {
     let x = Tensor::ones(&[4], DType::F32).requires_grad_(true);
     let mut y = x.clone();

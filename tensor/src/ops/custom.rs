@@ -1,14 +1,14 @@
 //! Gradient reversal and user-defined ops with their own gradient rule.
 
 use crate::Tensor;
-use crate::backprop::{BackwardFn, Op};
+use crate::backprop::{Backward, BackwardFn, saved};
 
 impl Tensor {
     /// Identity forward; the gradient is multiplied by `-lambda` (the
     /// domain-adversarial gradient reversal layer).
     pub fn grad_reverse(&self, lambda: f64) -> Tensor {
         let l = self.layout().clone();
-        self.view(l, || Op::GradReverse(self.clone(), lambda))
+        self.view(l, || GradReverse(lambda))
     }
 
     /// Wraps an already computed `output` of `inputs` as a graph node whose
@@ -25,8 +25,28 @@ impl Tensor {
             }),
             _ => storage,
         };
-        Tensor::from_result(storage, output.shape(), &refs, || {
-            Op::Custom(inputs.to_vec(), backward)
+        Tensor::from_result(storage, output.shape(), &refs, |y| Custom {
+            y: saved(y),
+            f: backward,
         })
+    }
+}
+
+/// The gradient times `-lambda`.
+struct GradReverse(f64);
+impl Backward for GradReverse {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(g.affine(-self.0, 0.0))]
+    }
+}
+
+/// The user's rule and the output it is given.
+struct Custom {
+    y: Tensor,
+    f: BackwardFn,
+}
+impl Backward for Custom {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        (self.f)(&self.y, g)
     }
 }

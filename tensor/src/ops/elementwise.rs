@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::Op;
+use crate::backprop::{Backward, saved};
 use crate::dtype::Float;
 use crate::layout::{Layout, broadcast_shape, walk};
 use crate::{Tensor, with_dtype};
@@ -212,8 +212,13 @@ impl Tensor {
             T,
             T::wrap(self.with_contig(|x: &[T]| unary_map(x, op)))
         );
-        Tensor::from_result(storage, self.shape(), &[self], || {
-            Op::Unary(op, self.clone())
+        Tensor::from_result(storage, self.shape(), &[self], |y| Unary {
+            op,
+            reads: match op.derivative_reads() {
+                Reads::Input => Some(saved(self)),
+                Reads::Output => Some(saved(y)),
+                Reads::Nothing => None,
+            },
         })
     }
 
@@ -264,8 +269,21 @@ impl Tensor {
                 BinaryOp::Div => run!(|a: T, b: T| a / b),
             })
         });
-        Tensor::from_result(storage, &shape, &[self, rhs], || {
-            Op::Binary(op, self.clone(), rhs.clone())
+        let (na, nb) = (self.requires_grad(), rhs.requires_grad());
+        Tensor::from_result(storage, &shape, &[self, rhs], |_| {
+            // each operand only where the other's (or its own) gradient reads it
+            let (keep_a, keep_b) = match op {
+                BinaryOp::Add | BinaryOp::Sub => (false, false),
+                BinaryOp::Mul => (nb, na),
+                BinaryOp::Div => (nb, true),
+            };
+            Binary {
+                op,
+                a: keep_a.then(|| saved(self)),
+                b: keep_b.then(|| saved(rhs)),
+                a_shape: self.shape().to_vec(),
+                b_shape: rhs.shape().to_vec(),
+            }
         })
     }
 
@@ -335,71 +353,109 @@ impl Tensor {
     }
 }
 
-/// d(op)/dx · g, elementwise, from the input `x` and the output `out`.
-pub(crate) fn unary_backward(op: UnaryOp, x: &Tensor, out: &Tensor, g: &Tensor) -> Tensor {
-    let storage = with_dtype!(x.dtype(), T, {
+// ---- gradient rules ----
+
+/// What a unary op's derivative is computed from.
+enum Reads {
+    Input,
+    Output,
+    Nothing,
+}
+
+impl UnaryOp {
+    fn derivative_reads(self) -> Reads {
+        use UnaryOp::*;
+        match self {
+            Log | Abs | Powf(_) | Clamp(..) => Reads::Input,
+            Exp | Sqrt | Relu | Sigmoid | Tanh => Reads::Output,
+            Neg | Affine(..) => Reads::Nothing,
+        }
+    }
+}
+
+/// The input or the output, as the op's derivative reads.
+struct Unary {
+    op: UnaryOp,
+    reads: Option<Tensor>,
+}
+impl Backward for Unary {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(unary_backward(self.op, self.reads.as_ref(), g))]
+    }
+}
+
+/// d(op)/dx · g, elementwise, from `v`: the input or the output as
+/// [`UnaryOp::derivative_reads`] says (none for linear ops).
+pub(crate) fn unary_backward(op: UnaryOp, v: Option<&Tensor>, g: &Tensor) -> Tensor {
+    let storage = with_dtype!(g.dtype(), T, {
         let gs = g.contig::<T>();
         // the op is matched once; each arm is a plain loop over slices
-        macro_rules! with_x {
+        macro_rules! with_v {
             ($f:expr) => {
-                x.with_contig(|xs: &[T]| zip_slices(xs, &gs, $f))
-            };
-        }
-        macro_rules! with_y {
-            ($f:expr) => {
-                out.with_contig(|ys: &[T]| zip_slices(ys, &gs, $f))
+                v.expect("the rule saved what the derivative reads")
+                    .with_contig(|vs: &[T]| zip_slices(vs, &gs, $f))
             };
         }
         let r = match op {
             UnaryOp::Neg => map_slice(&gs, |g| -g),
-            UnaryOp::Exp => with_y!(|y: T, g: T| g * y),
-            UnaryOp::Log => with_x!(|x: T, g: T| g / x),
-            UnaryOp::Sqrt => with_y!(|y: T, g: T| g / (y + y)),
-            UnaryOp::Abs => with_x!(|x: T, g: T| if x > T::ZERO {
+            UnaryOp::Exp => with_v!(|y: T, g: T| g * y),
+            UnaryOp::Log => with_v!(|x: T, g: T| g / x),
+            UnaryOp::Sqrt => with_v!(|y: T, g: T| g / (y + y)),
+            UnaryOp::Abs => with_v!(|x: T, g: T| if x > T::ZERO {
                 g
             } else if x < T::ZERO {
                 -g
             } else {
                 T::ZERO
             }),
-            UnaryOp::Relu => with_y!(|y: T, g: T| if y > T::ZERO { g } else { T::ZERO }),
-            UnaryOp::Sigmoid => with_y!(|y: T, g: T| g * y * (T::ONE - y)),
-            UnaryOp::Tanh => with_y!(|y: T, g: T| g * (T::ONE - y * y)),
+            UnaryOp::Relu => with_v!(|y: T, g: T| if y > T::ZERO { g } else { T::ZERO }),
+            UnaryOp::Sigmoid => with_v!(|y: T, g: T| g * y * (T::ONE - y)),
+            UnaryOp::Tanh => with_v!(|y: T, g: T| g * (T::ONE - y * y)),
             UnaryOp::Affine(m, _) => {
                 let m = T::from_f64(m);
                 map_slice(&gs, move |g| g * m)
             }
             UnaryOp::Powf(e) => {
                 let (e, e1) = (T::from_f64(e), T::from_f64(e - 1.0));
-                with_x!(move |x: T, g: T| g * e * x.powf(e1))
+                with_v!(move |x: T, g: T| g * e * x.powf(e1))
             }
             UnaryOp::Clamp(lo, hi) => {
                 let (lo, hi) = (T::from_f64(lo), T::from_f64(hi));
-                with_x!(move |x: T, g: T| if x >= lo && x <= hi { g } else { T::ZERO })
+                with_v!(move |x: T, g: T| if x >= lo && x <= hi { g } else { T::ZERO })
             }
         };
         T::wrap(r)
     });
-    Tensor::new_contig(storage, x.shape())
+    Tensor::new_contig(storage, g.shape())
 }
 
-/// Gradients of a broadcasting binary op at the broadcast shape (the caller
-/// sums them back to each input's shape).
-pub(crate) fn binary_backward(
+/// The operands the gradients read (see `binary`), and both shapes (the
+/// gradients, at the broadcast shape, are summed back to each).
+struct Binary {
     op: BinaryOp,
-    a: &Tensor,
-    b: &Tensor,
-    g: &Tensor,
-) -> (Option<Tensor>, Option<Tensor>) {
-    let (na, nb) = (a.requires_grad(), b.requires_grad());
-    match op {
-        BinaryOp::Add => (na.then(|| g.clone()), nb.then(|| g.clone())),
-        BinaryOp::Sub => (na.then(|| g.clone()), nb.then(|| g.neg())),
-        BinaryOp::Mul => (na.then(|| g.mul(b)), nb.then(|| g.mul(a))),
-        BinaryOp::Div => (
-            na.then(|| g.div(b)),
-            nb.then(|| g.mul(a).div(&b.mul(b)).neg()),
-        ),
+    a: Option<Tensor>,
+    b: Option<Tensor>,
+    a_shape: Vec<usize>,
+    b_shape: Vec<usize>,
+}
+impl Backward for Binary {
+    fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
+        let kept = "the rule saved what the gradient reads";
+        let a = || self.a.as_ref().expect(kept);
+        let b = || self.b.as_ref().expect(kept);
+        let (ga, gb) = match self.op {
+            BinaryOp::Add => (needs[0].then(|| g.clone()), needs[1].then(|| g.clone())),
+            BinaryOp::Sub => (needs[0].then(|| g.clone()), needs[1].then(|| g.neg())),
+            BinaryOp::Mul => (needs[0].then(|| g.mul(b())), needs[1].then(|| g.mul(a()))),
+            BinaryOp::Div => (
+                needs[0].then(|| g.div(b())),
+                needs[1].then(|| g.mul(a()).div(&b().mul(b())).neg()),
+            ),
+        };
+        vec![
+            ga.map(|t| t.sum_to(&self.a_shape)),
+            gb.map(|t| t.sum_to(&self.b_shape)),
+        ]
     }
 }
 

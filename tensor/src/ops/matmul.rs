@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use crate::backprop::Op;
+use crate::backprop::{Backward, saved};
 use crate::dtype::{DType, Float};
 use crate::layout::{Layout, broadcast_shape};
 use crate::ops::packed;
@@ -358,14 +358,24 @@ impl Tensor {
             }
             T::wrap(out)
         });
-        Tensor::from_result(storage, &out_shape, &[a, b], || {
-            Op::Matmul(a.clone(), b.clone())
+        Tensor::from_result(storage, &out_shape, &[a, b], |_| Matmul {
+            a: saved(a),
+            b: saved(b),
         })
     }
 }
 
-pub(crate) fn matmul_backward(a: &Tensor, b: &Tensor, g: &Tensor) -> (Tensor, Tensor) {
-    let ga = g.matmul(&b.t()).sum_to(a.shape());
-    let gb = a.t().matmul(g).sum_to(b.shape());
-    (ga, gb)
+/// Gradient rule: both operands (each one's gradient reads the other).
+struct Matmul {
+    a: Tensor,
+    b: Tensor,
+}
+impl Backward for Matmul {
+    fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
+        let (a, b) = (&self.a, &self.b);
+        vec![
+            needs[0].then(|| g.matmul(&b.t()).sum_to(a.shape())),
+            needs[1].then(|| a.t().matmul(g).sum_to(b.shape())),
+        ]
+    }
 }

@@ -3,8 +3,9 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::Op;
+use crate::backprop::{Backward, saved};
 use crate::dtype::Float;
+use crate::ops::elementwise::{UnaryOp, unary_backward};
 use crate::{Tensor, with_dtype};
 
 /// (N, C, S) of an `[N, C, *]` tensor.
@@ -198,14 +199,16 @@ impl Tensor {
         let mut inputs = vec![self];
         inputs.extend(weight);
         inputs.extend(bias);
-        Tensor::from_result(storage, self.shape(), &inputs, || Op::BatchNorm {
-            x: self.clone(),
-            w: weight.cloned(),
-            b: bias.cloned(),
+        Tensor::from_result(storage, self.shape(), &inputs, |y| Norm {
+            kind: NormKind::Batch {
+                training: p.training,
+            },
+            x: saved(self),
+            w: weight.map(saved),
+            has_bias: bias.is_some(),
             mean: mean_t,
             invstd: invstd_t,
-            training: p.training,
-            relu,
+            relu_out: relu.then(|| saved(y)),
         })
     }
 
@@ -289,19 +292,69 @@ impl Tensor {
         let mut inputs = vec![self];
         inputs.extend(weight);
         inputs.extend(bias);
-        Tensor::from_result(storage, self.shape(), &inputs, || Op::GroupNorm {
-            x: self.clone(),
-            w: weight.cloned(),
-            b: bias.cloned(),
-            groups,
+        Tensor::from_result(storage, self.shape(), &inputs, |y| Norm {
+            kind: NormKind::Group { groups },
+            x: saved(self),
+            w: weight.map(saved),
+            has_bias: bias.is_some(),
             mean: mean_t,
             invstd: invstd_t,
-            relu,
+            relu_out: relu.then(|| saved(y)),
         })
     }
 }
 
-pub(crate) fn batch_norm_backward(
+// ---- gradient rule ----
+
+#[derive(Clone, Copy)]
+enum NormKind {
+    /// `training`: the statistics were the batch's (their gradient flows)
+    Batch {
+        training: bool,
+    },
+    Group {
+        groups: usize,
+    },
+}
+
+/// Both norms: the input, the weight, the statistics used, and the output
+/// when a ReLU was fused onto it (its mask).
+struct Norm {
+    kind: NormKind,
+    x: Tensor,
+    w: Option<Tensor>,
+    has_bias: bool,
+    mean: Tensor,
+    invstd: Tensor,
+    relu_out: Option<Tensor>,
+}
+impl Backward for Norm {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        let masked;
+        let g = match &self.relu_out {
+            Some(y) => {
+                masked = unary_backward(UnaryOp::Relu, Some(y), g);
+                &masked
+            }
+            None => g,
+        };
+        let (x, w, mean, invstd) = (&self.x, self.w.as_ref(), &self.mean, &self.invstd);
+        let (gx, gw, gb) = match self.kind {
+            NormKind::Batch { training } => batch_norm_backward(x, w, mean, invstd, training, g),
+            NormKind::Group { groups } => group_norm_backward(x, w, groups, mean, invstd, g),
+        };
+        let mut v = vec![Some(gx)];
+        if w.is_some() {
+            v.push(Some(gw));
+        }
+        if self.has_bias {
+            v.push(Some(gb));
+        }
+        v
+    }
+}
+
+fn batch_norm_backward(
     x: &Tensor,
     w: Option<&Tensor>,
     mean: &Tensor,
@@ -360,7 +413,7 @@ pub(crate) fn batch_norm_backward(
     )
 }
 
-pub(crate) fn group_norm_backward(
+fn group_norm_backward(
     x: &Tensor,
     w: Option<&Tensor>,
     groups: usize,

@@ -1,11 +1,9 @@
 //! max_pool2d, avg_pool2d and adaptive_avg_pool2d over NCHW planes,
 //! PyTorch's window and output-size rules (ceil_mode included).
 
-use std::sync::Arc;
-
 use rayon::prelude::*;
 
-use crate::backprop::Op;
+use crate::backprop::Backward;
 use crate::dtype::Float;
 use crate::{Tensor, with_dtype};
 
@@ -162,9 +160,8 @@ impl Tensor {
             (T::wrap(out), idx)
         });
         let shape = [self.dim(0), self.dim(1), ho, wo];
-        let idx = Arc::new(idx);
-        Tensor::from_result(storage, &shape, &[self], || Op::MaxPool2d {
-            x: self.clone(),
+        Tensor::from_result(storage, &shape, &[self], |_| MaxPool2d {
+            shape: self.shape().to_vec(),
             idx,
         })
     }
@@ -201,8 +198,8 @@ impl Tensor {
             T::wrap(out)
         });
         let shape = [self.dim(0), self.dim(1), ho, wo];
-        Tensor::from_result(storage, &shape, &[self], || Op::AvgPool2d {
-            x: self.clone(),
+        Tensor::from_result(storage, &shape, &[self], |_| AvgPool2d {
+            shape: self.shape().to_vec(),
             p,
             count_include_pad,
         })
@@ -239,8 +236,8 @@ impl Tensor {
             T::wrap(o)
         });
         let shape = [self.dim(0), self.dim(1), ho, wo];
-        Tensor::from_result(storage, &shape, &[self], || {
-            Op::AdaptiveAvgPool2d(self.clone())
+        Tensor::from_result(storage, &shape, &[self], |_| {
+            AdaptiveAvgPool2d(self.shape().to_vec())
         })
     }
 }
@@ -293,10 +290,47 @@ pub(crate) fn adaptive_range(i: usize, n: usize, o: usize) -> (usize, usize) {
     (i * n / o, ((i + 1) * n).div_ceil(o))
 }
 
-pub(crate) fn max_pool2d_backward(x: &Tensor, idx: &[u32], g: &Tensor) -> Tensor {
-    let (planes, h, w) = plane_dims(x, "max_pool2d");
+// ---- gradient rules (the input's NCHW shape, and what the window needs) ----
+
+/// The flat in-plane index of each output's maximum (`u32::MAX`: none).
+struct MaxPool2d {
+    shape: Vec<usize>,
+    idx: Vec<u32>,
+}
+impl Backward for MaxPool2d {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(max_pool2d_backward(&self.shape, &self.idx, g))]
+    }
+}
+
+struct AvgPool2d {
+    shape: Vec<usize>,
+    p: Pool2dParams,
+    count_include_pad: bool,
+}
+impl Backward for AvgPool2d {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        let gx = avg_pool2d_backward(&self.shape, &self.p, self.count_include_pad, g);
+        vec![Some(gx)]
+    }
+}
+
+struct AdaptiveAvgPool2d(Vec<usize>);
+impl Backward for AdaptiveAvgPool2d {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(adaptive_avg_pool2d_backward(&self.0, g))]
+    }
+}
+
+/// (planes, h, w) of an NCHW shape.
+fn planes_of(shape: &[usize]) -> (usize, usize, usize) {
+    (shape[0] * shape[1], shape[2], shape[3])
+}
+
+fn max_pool2d_backward(shape: &[usize], idx: &[u32], g: &Tensor) -> Tensor {
+    let (planes, h, w) = planes_of(shape);
     let po = g.dim(2) * g.dim(3);
-    let storage = with_dtype!(x.dtype(), T, {
+    let storage = with_dtype!(g.dtype(), T, {
         let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
@@ -311,18 +345,18 @@ pub(crate) fn max_pool2d_backward(x: &Tensor, idx: &[u32], g: &Tensor) -> Tensor
         });
         T::wrap(gx)
     });
-    Tensor::new_contig(storage, x.shape())
+    Tensor::new_contig(storage, shape)
 }
 
-pub(crate) fn avg_pool2d_backward(
-    x: &Tensor,
+fn avg_pool2d_backward(
+    shape: &[usize],
     p: &Pool2dParams,
     count_include_pad: bool,
     g: &Tensor,
 ) -> Tensor {
-    let (planes, h, w) = plane_dims(x, "avg_pool2d");
+    let (planes, h, w) = planes_of(shape);
     let (ho, wo) = (g.dim(2), g.dim(3));
-    let storage = with_dtype!(x.dtype(), T, {
+    let storage = with_dtype!(g.dtype(), T, {
         let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
@@ -343,13 +377,13 @@ pub(crate) fn avg_pool2d_backward(
         });
         T::wrap(gx)
     });
-    Tensor::new_contig(storage, x.shape())
+    Tensor::new_contig(storage, shape)
 }
 
-pub(crate) fn adaptive_avg_pool2d_backward(x: &Tensor, g: &Tensor) -> Tensor {
-    let (planes, h, w) = plane_dims(x, "adaptive_avg_pool2d");
+fn adaptive_avg_pool2d_backward(shape: &[usize], g: &Tensor) -> Tensor {
+    let (planes, h, w) = planes_of(shape);
     let (ho, wo) = (g.dim(2), g.dim(3));
-    let storage = with_dtype!(x.dtype(), T, {
+    let storage = with_dtype!(g.dtype(), T, {
         let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
@@ -368,5 +402,5 @@ pub(crate) fn adaptive_avg_pool2d_backward(x: &Tensor, g: &Tensor) -> Tensor {
         });
         T::wrap(gx)
     });
-    Tensor::new_contig(storage, x.shape())
+    Tensor::new_contig(storage, shape)
 }

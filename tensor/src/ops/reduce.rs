@@ -1,11 +1,9 @@
 //! Reductions over any set of dimensions: sum, mean, var, max/argmax,
 //! logsumexp, and `sum_to` (the adjoint of broadcasting).
 
-use std::sync::Arc;
-
 use rayon::prelude::*;
 
-use crate::backprop::Op;
+use crate::backprop::Backward;
 use crate::dtype::Float;
 use crate::{Tensor, with_dtype};
 
@@ -103,7 +101,10 @@ impl Tensor {
                 T::wrap(per_row(&data, rows, r, sum_row))
             }
         });
-        Tensor::from_result(storage, &out_shape, &[self], || Op::Sum(self.clone(), red))
+        Tensor::from_result(storage, &out_shape, &[self], |_| Sum {
+            shape: self.shape().to_vec(),
+            dims: red,
+        })
     }
     pub fn sum_all(&self) -> Tensor {
         let dims: Vec<usize> = (0..self.rank()).collect();
@@ -174,9 +175,12 @@ impl Tensor {
                 .collect();
             (T::wrap(vals), flat)
         });
-        let idx = Arc::new(flat.clone());
+        let idx = flat.clone();
         (
-            Tensor::from_result(storage, &out_shape, &[self], || Op::Max(self.clone(), idx)),
+            Tensor::from_result(storage, &out_shape, &[self], |_| Max {
+                shape: self.shape().to_vec(),
+                idx,
+            }),
             flat,
         )
     }
@@ -226,14 +230,37 @@ impl Tensor {
     }
 }
 
-pub(crate) fn max_backward(g: &Tensor, x: &Tensor, idx: &[usize]) -> Tensor {
-    let storage = with_dtype!(g.dtype(), T, {
-        let gs = g.contig::<T>();
-        let mut out = vec![T::ZERO; x.numel()];
-        for (&i, &v) in idx.iter().zip(gs.iter()) {
-            out[i] += v;
+// ---- gradient rules ----
+
+struct Sum {
+    shape: Vec<usize>,
+    dims: Vec<usize>,
+}
+impl Backward for Sum {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        let mut keep = self.shape.clone();
+        for &d in &self.dims {
+            keep[d] = 1;
         }
-        T::wrap(out)
-    });
-    Tensor::new_contig(storage, x.shape())
+        vec![Some(g.reshape(&keep).expand(&self.shape))]
+    }
+}
+
+/// The flat row-major index into the input of each selected element.
+struct Max {
+    shape: Vec<usize>,
+    idx: Vec<usize>,
+}
+impl Backward for Max {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        let storage = with_dtype!(g.dtype(), T, {
+            let gs = g.contig::<T>();
+            let mut out = vec![T::ZERO; self.shape.iter().product()];
+            for (&i, &v) in self.idx.iter().zip(gs.iter()) {
+                out[i] += v;
+            }
+            T::wrap(out)
+        });
+        vec![Some(Tensor::new_contig(storage, &self.shape))]
+    }
 }

@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::Op;
+use crate::backprop::{Backward, saved};
 use crate::dtype::Float;
 use crate::{Tensor, with_dtype};
 
@@ -69,8 +69,9 @@ impl Tensor {
                 o.iter_mut().for_each(|v| *v = v.exp());
             }))
         });
-        Tensor::from_result(storage, self.shape(), &[self], || {
-            Op::Softmax(self.clone(), dim)
+        Tensor::from_result(storage, self.shape(), &[self], |y| Softmax {
+            y: saved(y),
+            dim,
         })
     }
     pub fn log_softmax(&self, dim: usize) -> Tensor {
@@ -78,8 +79,9 @@ impl Tensor {
             let x = self.contig::<T>();
             T::wrap(per_lane(&x, self.shape(), dim, log_softmax_lane))
         });
-        Tensor::from_result(storage, self.shape(), &[self], || {
-            Op::LogSoftmax(self.clone(), dim)
+        Tensor::from_result(storage, self.shape(), &[self], |y| LogSoftmax {
+            y: saved(y),
+            dim,
         })
     }
 
@@ -138,12 +140,27 @@ impl Tensor {
     }
 }
 
-pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, dim: usize) -> Tensor {
-    let s = y.mul(g).sum(&[dim], true);
-    y.mul(&g.sub(&s))
+// ---- gradient rules: the output `y` ----
+
+struct Softmax {
+    y: Tensor,
+    dim: usize,
+}
+impl Backward for Softmax {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        let y = &self.y;
+        let s = y.mul(g).sum(&[self.dim], true);
+        vec![Some(y.mul(&g.sub(&s)))]
+    }
 }
 
-pub(crate) fn log_softmax_backward(y: &Tensor, g: &Tensor, dim: usize) -> Tensor {
-    let s = g.sum(&[dim], true);
-    g.sub(&y.exp().mul(&s))
+struct LogSoftmax {
+    y: Tensor,
+    dim: usize,
+}
+impl Backward for LogSoftmax {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        let s = g.sum(&[self.dim], true);
+        vec![Some(g.sub(&self.y.exp().mul(&s)))]
+    }
 }

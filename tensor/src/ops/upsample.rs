@@ -3,7 +3,7 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::Op;
+use crate::backprop::Backward;
 use crate::dtype::Float;
 use crate::{Tensor, with_dtype};
 
@@ -85,8 +85,9 @@ impl Tensor {
             });
             T::wrap(out)
         });
-        Tensor::from_result(storage, &[s[0], s[1], ho, wo], &[self], || {
-            Op::Upsample(self.clone(), mode)
+        Tensor::from_result(storage, &[s[0], s[1], ho, wo], &[self], |_| Upsample {
+            shape: s.to_vec(),
+            mode,
         })
     }
     /// Nearest-neighbour upsampling by an integer factor.
@@ -102,12 +103,22 @@ impl Tensor {
     }
 }
 
-pub(crate) fn upsample_backward(x: &Tensor, mode: UpsampleMode, g: &Tensor) -> Tensor {
-    let s = x.shape();
+/// Gradient rule: the input's NCHW shape and the mode.
+struct Upsample {
+    shape: Vec<usize>,
+    mode: UpsampleMode,
+}
+impl Backward for Upsample {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(upsample_backward(&self.shape, self.mode, g))]
+    }
+}
+
+fn upsample_backward(s: &[usize], mode: UpsampleMode, g: &Tensor) -> Tensor {
     let (planes, h, w) = (s[0] * s[1], s[2], s[3]);
     let (ho, wo) = (g.dim(2), g.dim(3));
     let (ty, tx) = (taps(h, ho, mode), taps(w, wo, mode));
-    let storage = with_dtype!(x.dtype(), T, {
+    let storage = with_dtype!(g.dtype(), T, {
         let gs = g.contig::<T>();
         let mut gx = vec![T::ZERO; planes * h * w];
         gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, d)| {
@@ -135,5 +146,5 @@ pub(crate) fn upsample_backward(x: &Tensor, mode: UpsampleMode, g: &Tensor) -> T
         });
         T::wrap(gx)
     });
-    Tensor::new_contig(storage, x.shape())
+    Tensor::new_contig(storage, s)
 }

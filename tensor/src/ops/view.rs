@@ -2,12 +2,11 @@
 //! squeeze/unsqueeze and split/chunk are views that share storage;
 //! index_select, cat/stack and contiguous copy.
 
-use crate::backprop::Op;
+use crate::backprop::Backward;
 use crate::dtype::{DType, Float};
 use crate::layout::{Layout, walk};
 use crate::tensor::gather;
 use crate::{Tensor, with_dtype};
-use std::sync::Arc;
 
 /// Resolves a dimension given as `isize` (negative counts from the end).
 pub fn norm_dim(d: isize, rank: usize) -> usize {
@@ -45,7 +44,7 @@ impl Tensor {
             offset: src.layout().offset,
             ..Layout::contiguous(shape)
         };
-        src.view(layout, || Op::Reshape(src.clone()))
+        src.view(layout, || Reshape(src.shape().to_vec()))
     }
     /// Flattens dims `start..=end` into one.
     pub fn flatten(&self, start: usize, end: usize) -> Tensor {
@@ -75,7 +74,7 @@ impl Tensor {
             strides,
             offset: self.layout().offset,
         };
-        self.view(layout, || Op::Reshape(self.clone()))
+        self.view(layout, || Reshape(self.shape().to_vec()))
     }
     pub fn squeeze(&self, dim: usize) -> Tensor {
         assert_eq!(
@@ -87,7 +86,7 @@ impl Tensor {
         let mut l = self.layout().clone();
         l.shape.remove(dim);
         l.strides.remove(dim);
-        self.view(l, || Op::Reshape(self.clone()))
+        self.view(l, || Reshape(self.shape().to_vec()))
     }
     /// Reorders dimensions: output dim i is input dim `perm[i]`.
     pub fn permute(&self, perm: &[usize]) -> Tensor {
@@ -107,7 +106,7 @@ impl Tensor {
             strides: perm.iter().map(|&p| l.strides[p]).collect(),
             offset: l.offset,
         };
-        self.view(layout, || Op::Permute(self.clone(), perm.to_vec()))
+        self.view(layout, || Permute(perm.to_vec()))
     }
     pub fn transpose(&self, a: usize, b: usize) -> Tensor {
         let mut perm: Vec<usize> = (0..self.rank()).collect();
@@ -136,7 +135,11 @@ impl Tensor {
         let mut l = self.layout().clone();
         l.offset += start * l.strides[dim];
         l.shape[dim] = len;
-        self.view(l, || Op::Narrow(self.clone(), dim, start))
+        self.view(l, || Narrow {
+            shape: self.shape().to_vec(),
+            dim,
+            start,
+        })
     }
     /// Broadcasts to `shape` without copying (stride 0 on expanded dims).
     pub fn expand(&self, shape: &[usize]) -> Tensor {
@@ -146,7 +149,7 @@ impl Tensor {
         let l = self.layout().broadcast_to(shape).unwrap_or_else(|| {
             panic!("expand: {:?} cannot broadcast to {:?}", self.shape(), shape)
         });
-        self.view(l, || Op::Expand(self.clone()))
+        self.view(l, || Expand(self.shape().to_vec()))
     }
     pub fn broadcast_as(&self, shape: &[usize]) -> Tensor {
         self.expand(shape)
@@ -175,7 +178,9 @@ impl Tensor {
             T,
             T::wrap(gather(T::slice(&self.storage()), self.layout()))
         );
-        Tensor::from_result(storage, self.shape(), &[self], || Op::Copy(self.clone()))
+        Tensor::from_result(storage, self.shape(), &[self], |_| {
+            Reshape(self.shape().to_vec())
+        })
     }
     /// Converts to another dtype (differentiable).
     pub fn to_dtype(&self, dtype: DType) -> Tensor {
@@ -188,7 +193,7 @@ impl Tensor {
             T,
             T::wrap(v.iter().map(|&x| T::from_f64(x)).collect())
         );
-        Tensor::from_result(storage, self.shape(), &[self], || Op::Cast(self.clone()))
+        Tensor::from_result(storage, self.shape(), &[self], |_| Cast(self.dtype()))
     }
     /// Rows `indices` along `dim` (a copy).
     pub fn index_select(&self, dim: usize, indices: &[usize]) -> Tensor {
@@ -205,9 +210,11 @@ impl Tensor {
         let mut shape = self.shape().to_vec();
         shape[dim] = indices.len();
         let storage = (*out.storage()).clone();
-        let idx = Arc::new(indices.to_vec());
-        Tensor::from_result(storage, &shape, &[self], || {
-            Op::IndexSelect(self.clone(), dim, idx)
+        let idx = indices.to_vec();
+        Tensor::from_result(storage, &shape, &[self], |_| IndexSelect {
+            shape: self.shape().to_vec(),
+            dim,
+            idx,
         })
     }
     /// Concatenates along `dim`; shapes must agree elsewhere.
@@ -254,7 +261,10 @@ impl Tensor {
             T::wrap(out)
         });
         let refs: Vec<&Tensor> = ts.iter().collect();
-        Tensor::from_result(storage, &shape, &refs, || Op::Cat(ts.to_vec(), dim))
+        Tensor::from_result(storage, &shape, &refs, |_| Cat {
+            dim,
+            sizes: ts.iter().map(|t| t.shape()[dim]).collect(),
+        })
     }
     /// Stacks along a new dimension `dim`.
     pub fn stack(ts: &[Tensor], dim: usize) -> Tensor {
@@ -326,4 +336,86 @@ pub(crate) fn index_select_backward(
         T::wrap(out)
     });
     Tensor::new_contig(storage, in_shape)
+}
+
+// ---- gradient rules ----
+
+/// reshape, squeeze/unsqueeze and contiguous copy: the input's shape.
+struct Reshape(Vec<usize>);
+impl Backward for Reshape {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(g.reshape(&self.0))]
+    }
+}
+
+struct Cast(DType);
+impl Backward for Cast {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(g.to_dtype(self.0))]
+    }
+}
+
+struct Permute(Vec<usize>);
+impl Backward for Permute {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        let mut inv = vec![0; self.0.len()];
+        for (i, &p) in self.0.iter().enumerate() {
+            inv[p] = i;
+        }
+        vec![Some(g.permute(&inv))]
+    }
+}
+
+struct Narrow {
+    shape: Vec<usize>,
+    dim: usize,
+    start: usize,
+}
+impl Backward for Narrow {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(narrow_backward(g, &self.shape, self.dim, self.start))]
+    }
+}
+
+struct Expand(Vec<usize>);
+impl Backward for Expand {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(g.sum_to(&self.0))]
+    }
+}
+
+struct IndexSelect {
+    shape: Vec<usize>,
+    dim: usize,
+    idx: Vec<usize>,
+}
+impl Backward for IndexSelect {
+    fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
+        vec![Some(index_select_backward(
+            g,
+            &self.shape,
+            self.dim,
+            &self.idx,
+        ))]
+    }
+}
+
+/// The input sizes along `dim`.
+struct Cat {
+    dim: usize,
+    sizes: Vec<usize>,
+}
+impl Backward for Cat {
+    fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
+        let mut start = 0;
+        self.sizes
+            .iter()
+            .zip(needs)
+            .map(|(&n, &need)| {
+                let gi = need.then(|| g.narrow(self.dim, start, n));
+                start += n;
+                gi
+            })
+            .collect()
+    }
 }

@@ -10,7 +10,7 @@ mod direct;
 mod im2col;
 mod shifted;
 
-use crate::backprop::Op;
+use crate::backprop::{Backward, saved};
 use crate::dtype::Float;
 use crate::{Tensor, with_dtype};
 
@@ -236,14 +236,43 @@ impl Tensor {
         });
         let mut inputs = vec![self, w];
         inputs.extend(b);
-        Tensor::from_result(storage, &[geo.n, geo.o, geo.ho, geo.wo], &inputs, || {
-            Op::Conv2d {
-                x: self.clone(),
-                w: w.clone(),
-                b: b.cloned(),
+        Tensor::from_result(storage, &[geo.n, geo.o, geo.ho, geo.wo], &inputs, |_| {
+            // the weight gradient reads x, the input gradient w
+            Conv2d {
+                x: w.requires_grad().then(|| saved(self)),
+                w: self.requires_grad().then(|| saved(w)),
+                x_shape: self.shape().to_vec(),
+                w_shape: w.shape().to_vec(),
                 p,
             }
         })
+    }
+}
+
+/// Gradient rule: the input when the weight takes a gradient, the weight
+/// when the input does. Only the gradients that flow somewhere are made.
+struct Conv2d {
+    x: Option<Tensor>,
+    w: Option<Tensor>,
+    x_shape: Vec<usize>,
+    w_shape: Vec<usize>,
+    p: Conv2dParams,
+}
+impl Backward for Conv2d {
+    fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
+        let kept = "the rule saved what the gradient reads";
+        let mut v = vec![
+            needs[0].then(|| {
+                conv2d_backward_input(&self.x_shape, self.w.as_ref().expect(kept), &self.p, g)
+            }),
+            needs[1].then(|| {
+                conv2d_backward_weight(self.x.as_ref().expect(kept), &self.w_shape, &self.p, g)
+            }),
+        ];
+        if let Some(&nb) = needs.get(2) {
+            v.push(nb.then(|| conv2d_backward_bias(g)));
+        }
+        v
     }
 }
 
