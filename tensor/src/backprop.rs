@@ -55,10 +55,33 @@ pub(crate) trait Backward: Send + Sync {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>>;
 }
 
-/// A handle on `t`'s values for a rule to keep: shares the storage, cut
-/// from the graph (the graph's edges are the node's, not the rule's).
-pub(crate) fn saved(t: &Tensor) -> Tensor {
-    t.detach()
+/// What a rule keeps of a tensor its formula reads: a handle on the values
+/// (sharing the storage, cut from the graph: the edges are the node's, not
+/// the rule's), or, for a result that is cheap to remake from what its own
+/// rule keeps anyway, the way to remake it (see [`Tensor::remade_by`]).
+pub(crate) enum Saved {
+    Values(Tensor),
+    Remade(Remake),
+}
+
+/// Remakes a result's values from what its op's rule keeps.
+pub(crate) type Remake = Arc<dyn Fn() -> Tensor + Send + Sync>;
+
+impl Saved {
+    /// The values (remade on each call when they were not kept).
+    pub(crate) fn get(&self) -> Tensor {
+        match self {
+            Saved::Values(t) => t.clone(),
+            Saved::Remade(f) => f(),
+        }
+    }
+}
+
+pub(crate) fn saved(t: &Tensor) -> Saved {
+    match &t.0.remake {
+        Some(f) => Saved::Remade(f.clone()),
+        None => Saved::Values(t.detach()),
+    }
 }
 
 static NEXT_ID: AtomicUsize = AtomicUsize::new(1);

@@ -3,7 +3,7 @@
 
 use std::sync::{Arc, RwLock};
 
-use crate::backprop::{Backward, GradNode};
+use crate::backprop::{Backward, GradNode, Remake};
 use crate::dtype::{DType, Float, Storage};
 use crate::layout::{Layout, walk};
 use crate::rng::Rng;
@@ -20,6 +20,8 @@ pub(crate) struct Node {
     pub(crate) dtype: DType,
     /// Where this tensor sits in the graph (holds no values).
     pub(crate) autograd: Arc<GradNode>,
+    /// How a rule that reads this result can remake it instead of keeping it.
+    pub(crate) remake: Option<Remake>,
 }
 
 impl std::fmt::Debug for Tensor {
@@ -42,7 +44,20 @@ impl Tensor {
             storage: RwLock::new(storage),
             layout,
             autograd,
+            remake: None,
         }))
+    }
+
+    /// Marks a just-made recorded result as cheap to remake by `f` (from
+    /// values its own rule keeps): rules that read it keep `f`, not the
+    /// values, and the activation is freed with the forward's handle.
+    pub(crate) fn remade_by(mut self, f: Remake) -> Tensor {
+        if self.requires_grad()
+            && let Some(node) = Arc::get_mut(&mut self.0)
+        {
+            node.remake = Some(f);
+        }
+        self
     }
 
     /// A new result tensor from freshly computed contiguous data; records

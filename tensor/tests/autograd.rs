@@ -140,6 +140,23 @@ fn the_graph_keeps_only_what_gradient_rules_read() {
         let want = if 2.0 * xv + 0.5 > 0.0 { 2.0 * gi } else { 0.0 };
         assert!((g - want).abs() < 1e-12, "{g} vs {want}");
     }
+    // a BatchNorm's output read by a conv is remade from the norm's input
+    let bn = tensor::BatchNormParams {
+        training: true,
+        ..Default::default()
+    };
+    let z = x.batch_norm_relu(None, None, None, None, bn);
+    let wz = weak(&z);
+    let loss = z
+        .conv2d(
+            &w.requires_grad_(true),
+            None,
+            tensor::Conv2dParams::default(),
+        )
+        .sum_all();
+    drop(z);
+    assert!(wz.upgrade().is_none(), "a norm's output is not kept");
+    loss.backward();
 }
 
 #[test]

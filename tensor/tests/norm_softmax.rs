@@ -5,7 +5,7 @@ mod common;
 
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
-use tensor::{BatchNormParams, DType, Tensor};
+use tensor::{BatchNormParams, Conv2dParams, DType, Tensor};
 
 /// Naive per-channel statistics of `[N, C, S]`.
 fn channel_stats(x: &[f64], n: usize, c: usize, s: usize) -> Vec<(f64, f64, f64)> {
@@ -130,6 +130,32 @@ proptest! {
         if cg * s > 1 {
             check_gradients(|t| t[0].group_norm_relu(groups, Some(&t[1]), Some(&t[2]), 1e-5), &[x, w, b], tol).map_err(TestCaseError::fail)?;
         }
+    }
+
+    /// A norm's output is not kept by the rules that read it: they remake it
+    /// from the norm's input. Here the SE gate's product and a convolution
+    /// read it; their gradients must be those of kept values.
+    #[test]
+    fn remade_norm_outputs_read_by_later_rules(n in 1usize..3, groups in 1usize..3, cg in 1usize..3, seed in 0u64..1000, training in any::<bool>(), relu in any::<bool>()) {
+        let c = groups * cg;
+        let x = random(&[n, c, 3, 3], seed);
+        let (w, b) = (random(&[c], seed + 1), random(&[c], seed + 2));
+        let gate = random(&[n, c, 1, 1], seed + 3);
+        let wc = random(&[2, c, 3, 3], seed + 4);
+        let rm = Tensor::from_f64s(&vec![0.1; c], &[c], DType::F64);
+        let rv = Tensor::from_f64s(&vec![1.2; c], &[c], DType::F64);
+        let p = BatchNormParams { training, momentum: 0.0, eps: 1e-5 };
+        let conv = Conv2dParams { padding: (1, 1), ..Default::default() };
+        let tol = Tolerance { eps: 1e-6, atol: 1e-5, rtol: 1e-4 };
+        let f = move |t: &[Tensor]| {
+            let y = if relu {
+                t[0].batch_norm_relu(Some(&rm), Some(&rv), Some(&t[1]), Some(&t[2]), p)
+            } else {
+                t[0].batch_norm(Some(&rm), Some(&rv), Some(&t[1]), Some(&t[2]), p)
+            };
+            y.mul(&t[3]).conv2d(&t[4], None, conv).add(&y.sqr().sum(&[1], true))
+        };
+        check_gradients(f, &[x, w, b, gate, wc], tol).map_err(TestCaseError::fail)?;
     }
 
     #[test]

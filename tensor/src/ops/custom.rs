@@ -1,7 +1,7 @@
 //! Gradient reversal and user-defined ops with their own gradient rule.
 
 use crate::Tensor;
-use crate::backprop::{Backward, BackwardFn, saved};
+use crate::backprop::{Backward, BackwardFn, Saved, saved};
 
 impl Tensor {
     /// Identity forward; the gradient is multiplied by `-lambda` (the
@@ -42,11 +42,11 @@ impl Backward for GradReverse {
 
 /// The user's rule and the output it is given.
 struct Custom {
-    y: Tensor,
+    y: Saved,
     f: BackwardFn,
 }
 impl Backward for Custom {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
-        (self.f)(&self.y, g)
+        (self.f)(&self.y.get(), g)
     }
 }

@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, saved};
+use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::Float;
 use crate::layout::{Layout, broadcast_shape, walk};
 use crate::{Tensor, with_dtype};
@@ -376,11 +376,12 @@ impl UnaryOp {
 /// The input or the output, as the op's derivative reads.
 struct Unary {
     op: UnaryOp,
-    reads: Option<Tensor>,
+    reads: Option<Saved>,
 }
 impl Backward for Unary {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
-        vec![Some(unary_backward(self.op, self.reads.as_ref(), g))]
+        let v = self.reads.as_ref().map(Saved::get);
+        vec![Some(unary_backward(self.op, v.as_ref(), g))]
     }
 }
 
@@ -433,16 +434,20 @@ pub(crate) fn unary_backward(op: UnaryOp, v: Option<&Tensor>, g: &Tensor) -> Ten
 /// gradients, at the broadcast shape, are summed back to each).
 struct Binary {
     op: BinaryOp,
-    a: Option<Tensor>,
-    b: Option<Tensor>,
+    a: Option<Saved>,
+    b: Option<Saved>,
     a_shape: Vec<usize>,
     b_shape: Vec<usize>,
 }
 impl Backward for Binary {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
         let kept = "the rule saved what the gradient reads";
-        let a = || self.a.as_ref().expect(kept);
-        let b = || self.b.as_ref().expect(kept);
+        let (a, b) = (
+            self.a.as_ref().map(Saved::get),
+            self.b.as_ref().map(Saved::get),
+        );
+        let a = || a.as_ref().expect(kept);
+        let b = || b.as_ref().expect(kept);
         let (ga, gb) = match self.op {
             BinaryOp::Add => (needs[0].then(|| g.clone()), needs[1].then(|| g.clone())),
             BinaryOp::Sub => (needs[0].then(|| g.clone()), needs[1].then(|| g.neg())),

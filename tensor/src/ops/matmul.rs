@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, saved};
+use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::{DType, Float};
 use crate::layout::{Layout, broadcast_shape};
 use crate::ops::packed;
@@ -367,12 +367,12 @@ impl Tensor {
 
 /// Gradient rule: both operands (each one's gradient reads the other).
 struct Matmul {
-    a: Tensor,
-    b: Tensor,
+    a: Saved,
+    b: Saved,
 }
 impl Backward for Matmul {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
-        let (a, b) = (&self.a, &self.b);
+        let (a, b) = (&self.a.get(), &self.b.get());
         vec![
             needs[0].then(|| g.matmul(&b.t()).sum_to(a.shape())),
             needs[1].then(|| a.t().matmul(g).sum_to(b.shape())),

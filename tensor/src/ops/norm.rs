@@ -3,7 +3,9 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, saved};
+use std::sync::Arc;
+
+use crate::backprop::{Backward, Remake, Saved, saved};
 use crate::dtype::Float;
 use crate::ops::elementwise::{UnaryOp, unary_backward};
 use crate::{Tensor, with_dtype};
@@ -69,7 +71,11 @@ impl Tensor {
     }
 
     /// `relu(batch_norm(..))` as one op: one pass, and the graph keeps one
-    /// tensor (the output) where the two ops would keep two.
+    /// tensor (the input) where the two ops would keep two.
+    ///
+    /// Both forms keep no output: the rules that read it (the ReLU mask, a
+    /// convolution's weight gradient, a product's) remake it from the input
+    /// with the same loop, bit for bit, for one pass over memory each.
     pub fn batch_norm_relu(
         &self,
         running_mean: Option<&Tensor>,
@@ -92,7 +98,7 @@ impl Tensor {
     ) -> Tensor {
         let (n, c, s) = ncs(self, "batch_norm");
         let m = n * s;
-        let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
+        let (storage, mean_t, invstd_t, remake) = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
             let (mean, invstd): (Vec<f64>, Vec<f64>) = if p.training {
                 assert!(
@@ -172,34 +178,27 @@ impl Tensor {
             let shift: Vec<T> = (0..c)
                 .map(|ci| b[ci] - T::from_f64(mean[ci]) * scale[ci])
                 .collect();
-            let mut out = vec![T::ZERO; x.len()];
-            out.par_chunks_mut(s.max(1))
-                .zip(x.par_chunks(s.max(1)))
-                .enumerate()
-                .for_each(|(i, (o, xi))| {
-                    let ci = i % c;
-                    let (sc, sh) = (scale[ci], shift[ci]);
-                    if relu {
-                        for (o, &v) in o.iter_mut().zip(xi) {
-                            *o = (v * sc + sh).max(T::ZERO);
-                        }
-                    } else {
-                        for (o, &v) in o.iter_mut().zip(xi) {
-                            *o = v * sc + sh;
-                        }
-                    }
-                });
+            let out = affine_channels(&x, &scale, &shift, s, relu);
+            // the same loop again, for rules that read the output
+            let remake: Remake = {
+                let (x, shape) = (self.detach(), self.shape().to_vec());
+                Arc::new(move || {
+                    let y = x.with_contig(|xs: &[T]| affine_channels(xs, &scale, &shift, s, relu));
+                    Tensor::new_contig(T::wrap(y), &shape)
+                })
+            };
             let dt = self.dtype();
             (
                 T::wrap(out),
                 Tensor::from_f64s(&mean, &[c], dt),
                 Tensor::from_f64s(&invstd, &[c], dt),
+                remake,
             )
         });
         let mut inputs = vec![self];
         inputs.extend(weight);
         inputs.extend(bias);
-        Tensor::from_result(storage, self.shape(), &inputs, |y| Norm {
+        Tensor::from_result(storage, self.shape(), &inputs, |_| Norm {
             kind: NormKind::Batch {
                 training: p.training,
             },
@@ -208,8 +207,9 @@ impl Tensor {
             has_bias: bias.is_some(),
             mean: mean_t,
             invstd: invstd_t,
-            relu_out: relu.then(|| saved(y)),
+            relu_out: relu.then(|| Saved::Remade(remake.clone())),
         })
+        .remade_by(remake)
     }
 
     /// `F.group_norm(x, groups, weight, bias, eps)`.
@@ -304,6 +304,28 @@ impl Tensor {
     }
 }
 
+/// `x * scale + shift` per channel (then ReLU) over `[N, C, S]` planes of `s`.
+fn affine_channels<T: Float>(x: &[T], scale: &[T], shift: &[T], s: usize, relu: bool) -> Vec<T> {
+    let c = scale.len();
+    let mut out = vec![T::ZERO; x.len()];
+    out.par_chunks_mut(s.max(1))
+        .zip(x.par_chunks(s.max(1)))
+        .enumerate()
+        .for_each(|(i, (o, xi))| {
+            let (sc, sh) = (scale[i % c], shift[i % c]);
+            if relu {
+                for (o, &v) in o.iter_mut().zip(xi) {
+                    *o = (v * sc + sh).max(T::ZERO);
+                }
+            } else {
+                for (o, &v) in o.iter_mut().zip(xi) {
+                    *o = v * sc + sh;
+                }
+            }
+        });
+    out
+}
+
 // ---- gradient rule ----
 
 #[derive(Clone, Copy)]
@@ -321,24 +343,25 @@ enum NormKind {
 /// when a ReLU was fused onto it (its mask).
 struct Norm {
     kind: NormKind,
-    x: Tensor,
-    w: Option<Tensor>,
+    x: Saved,
+    w: Option<Saved>,
     has_bias: bool,
     mean: Tensor,
     invstd: Tensor,
-    relu_out: Option<Tensor>,
+    relu_out: Option<Saved>,
 }
 impl Backward for Norm {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
         let masked;
         let g = match &self.relu_out {
             Some(y) => {
-                masked = unary_backward(UnaryOp::Relu, Some(y), g);
+                masked = unary_backward(UnaryOp::Relu, Some(&y.get()), g);
                 &masked
             }
             None => g,
         };
-        let (x, w, mean, invstd) = (&self.x, self.w.as_ref(), &self.mean, &self.invstd);
+        let (x, w) = (&self.x.get(), self.w.as_ref().map(Saved::get));
+        let (w, mean, invstd) = (w.as_ref(), &self.mean, &self.invstd);
         let (gx, gw, gb) = match self.kind {
             NormKind::Batch { training } => batch_norm_backward(x, w, mean, invstd, training, g),
             NormKind::Group { groups } => group_norm_backward(x, w, groups, mean, invstd, g),

@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, saved};
+use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::Float;
 use crate::{Tensor, with_dtype};
 
@@ -143,24 +143,24 @@ impl Tensor {
 // ---- gradient rules: the output `y` ----
 
 struct Softmax {
-    y: Tensor,
+    y: Saved,
     dim: usize,
 }
 impl Backward for Softmax {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
-        let y = &self.y;
+        let y = &self.y.get();
         let s = y.mul(g).sum(&[self.dim], true);
         vec![Some(y.mul(&g.sub(&s)))]
     }
 }
 
 struct LogSoftmax {
-    y: Tensor,
+    y: Saved,
     dim: usize,
 }
 impl Backward for LogSoftmax {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
         let s = g.sum(&[self.dim], true);
-        vec![Some(g.sub(&self.y.exp().mul(&s)))]
+        vec![Some(g.sub(&self.y.get().exp().mul(&s)))]
     }
 }

@@ -10,7 +10,7 @@ mod direct;
 mod im2col;
 mod shifted;
 
-use crate::backprop::{Backward, saved};
+use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::Float;
 use crate::{Tensor, with_dtype};
 
@@ -252,8 +252,8 @@ impl Tensor {
 /// Gradient rule: the input when the weight takes a gradient, the weight
 /// when the input does. Only the gradients that flow somewhere are made.
 struct Conv2d {
-    x: Option<Tensor>,
-    w: Option<Tensor>,
+    x: Option<Saved>,
+    w: Option<Saved>,
     x_shape: Vec<usize>,
     w_shape: Vec<usize>,
     p: Conv2dParams,
@@ -263,10 +263,20 @@ impl Backward for Conv2d {
         let kept = "the rule saved what the gradient reads";
         let mut v = vec![
             needs[0].then(|| {
-                conv2d_backward_input(&self.x_shape, self.w.as_ref().expect(kept), &self.p, g)
+                conv2d_backward_input(
+                    &self.x_shape,
+                    &self.w.as_ref().expect(kept).get(),
+                    &self.p,
+                    g,
+                )
             }),
             needs[1].then(|| {
-                conv2d_backward_weight(self.x.as_ref().expect(kept), &self.w_shape, &self.p, g)
+                conv2d_backward_weight(
+                    &self.x.as_ref().expect(kept).get(),
+                    &self.w_shape,
+                    &self.p,
+                    g,
+                )
             }),
         ];
         if let Some(&nb) = needs.get(2) {
