@@ -1,5 +1,7 @@
 //! Elementwise unary and broadcasting binary ops, with their gradients.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use crate::backprop::{Backward, Saved, saved};
@@ -9,6 +11,30 @@ use crate::{Tensor, with_dtype};
 
 /// Below this many elements, kernels stay on the calling thread.
 pub(crate) const PAR_MIN: usize = 1 << 15;
+
+/// `n` elements made by `fill(q, chunk)` over consecutive chunks of `chunk`
+/// elements (the last may be shorter), in parallel, with no zero-fill
+/// first: a kernel that writes every element anyway would otherwise pay one
+/// more pass over memory (measured: 8 % of the 448x448 training step in
+/// `memset`).
+///
+/// # Safety
+/// `fill` must write every element of each chunk it is given.
+pub(crate) unsafe fn par_fill<T: Send>(
+    n: usize,
+    chunk: usize,
+    fill: impl Fn(usize, &mut [MaybeUninit<T>]) + Sync,
+) -> Vec<T> {
+    let mut out = Vec::with_capacity(n);
+    out.spare_capacity_mut()[..n]
+        .par_chunks_mut(chunk.max(1))
+        .enumerate()
+        .for_each(|(q, d)| fill(q, d));
+    // SAFETY: the capacity is `n`, and the caller's `fill` has initialised
+    // all `n` elements (the chunks cover them).
+    unsafe { out.set_len(n) };
+    out
+}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum UnaryOp {
@@ -66,29 +92,30 @@ pub(crate) fn map_slice<T: Float>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> 
     if x.len() < PAR_MIN {
         return x.iter().map(|&v| f(v)).collect();
     }
-    let mut out = vec![T::ZERO; x.len()];
-    out.par_chunks_mut(PAR_MIN)
-        .zip(x.par_chunks(PAR_MIN))
-        .for_each(|(o, i)| {
-            for (o, &i) in o.iter_mut().zip(i) {
-                *o = f(i);
+    // SAFETY: chunk q of the output and of `x` have the same length, and
+    // the zip writes each output element.
+    unsafe {
+        par_fill(x.len(), PAR_MIN, |q, o| {
+            for (o, &i) in o.iter_mut().zip(&x[q * PAR_MIN..]) {
+                o.write(f(i));
             }
-        });
-    out
+        })
+    }
 }
 
 /// `f(a, b)` over two same-length slices.
 pub(crate) fn zip_slices<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
-    debug_assert_eq!(a.len(), b.len());
-    let mut out = vec![T::ZERO; a.len()];
-    out.par_chunks_mut(PAR_MIN)
-        .zip(a.par_chunks(PAR_MIN).zip(b.par_chunks(PAR_MIN)))
-        .for_each(|(o, (a, b))| {
+    assert_eq!(a.len(), b.len(), "internal: zip of unequal slices");
+    // SAFETY: chunk q of the output, `a` and `b` have the same length, and
+    // the zip writes each output element.
+    unsafe {
+        par_fill(a.len(), PAR_MIN, |q, o| {
+            let (a, b) = (&a[q * PAR_MIN..], &b[q * PAR_MIN..]);
             for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                *o = f(a, b);
+                o.write(f(a, b));
             }
-        });
-    out
+        })
+    }
 }
 
 /// Elements of the trailing dims over which `l` (broadcast to `shape`)
@@ -133,17 +160,24 @@ fn dense_by_blocks<T: Float>(
     if n < PAR_MIN || dense.len() != n {
         return None;
     }
-    let mut out = vec![T::ZERO; n];
-    out.par_chunks_mut(inner).enumerate().for_each(|(q, o)| {
-        let src = &if swap { b } else { a }[dense.start + q * inner..][..inner];
-        if swap {
-            let c = a[ta(q)];
-            o.iter_mut().zip(src).for_each(|(o, &v)| *o = f(c, v));
-        } else {
-            let c = b[tb(q)];
-            o.iter_mut().zip(src).for_each(|(o, &v)| *o = f(v, c));
-        }
-    });
+    // SAFETY: every chunk is `inner` long (n is a multiple of it) and
+    // `src` is too; the zip writes each output element.
+    let out = unsafe {
+        par_fill(n, inner, |q, o| {
+            let src = &if swap { b } else { a }[dense.start + q * inner..][..inner];
+            if swap {
+                let c = a[ta(q)];
+                o.iter_mut().zip(src).for_each(|(o, &v)| {
+                    o.write(f(c, v));
+                });
+            } else {
+                let c = b[tb(q)];
+                o.iter_mut().zip(src).for_each(|(o, &v)| {
+                    o.write(f(v, c));
+                });
+            }
+        })
+    };
     Some(out)
 }
 

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use crate::backprop::{Backward, Remake, Saved, saved};
 use crate::dtype::Float;
-use crate::ops::elementwise::{UnaryOp, unary_backward};
+use crate::ops::elementwise::{UnaryOp, par_fill, unary_backward};
 use crate::{Tensor, with_dtype};
 
 /// (N, C, S) of an `[N, C, *]` tensor.
@@ -307,23 +307,23 @@ impl Tensor {
 /// `x * scale + shift` per channel (then ReLU) over `[N, C, S]` planes of `s`.
 fn affine_channels<T: Float>(x: &[T], scale: &[T], shift: &[T], s: usize, relu: bool) -> Vec<T> {
     let c = scale.len();
-    let mut out = vec![T::ZERO; x.len()];
-    out.par_chunks_mut(s.max(1))
-        .zip(x.par_chunks(s.max(1)))
-        .enumerate()
-        .for_each(|(i, (o, xi))| {
+    // SAFETY: chunk i of the output and of `x` have the same length (`s`,
+    // the last possibly shorter alike), and the zip writes each element.
+    unsafe {
+        par_fill(x.len(), s, |i, o| {
+            let xi = &x[i * s..];
             let (sc, sh) = (scale[i % c], shift[i % c]);
             if relu {
                 for (o, &v) in o.iter_mut().zip(xi) {
-                    *o = (v * sc + sh).max(T::ZERO);
+                    o.write((v * sc + sh).max(T::ZERO));
                 }
             } else {
                 for (o, &v) in o.iter_mut().zip(xi) {
-                    *o = v * sc + sh;
+                    o.write(v * sc + sh);
                 }
             }
-        });
-    out
+        })
+    }
 }
 
 // ---- gradient rule ----
@@ -408,23 +408,26 @@ fn batch_norm_backward(
                 (sd, sdx)
             })
             .collect();
-        let mut gx = vec![T::ZERO; xs.len()];
-        gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(i, o)| {
-            let ci = i % c;
-            let r = i * s..(i + 1) * s;
-            let k = wv[ci].to_f64() * is[ci];
-            if training {
-                let (md, mdx) = (sums[ci].0 / m, sums[ci].1 / m);
-                for ((o, &xv), &gv) in o.iter_mut().zip(&xs[r.clone()]).zip(&gs[r]) {
-                    let xhat = (xv.to_f64() - mu[ci]) * is[ci];
-                    *o = T::from_f64(k * (gv.to_f64() - md - xhat * mdx));
+        // SAFETY: chunk i is plane i (`s` long) and so are the zipped
+        // ranges of `xs` and `gs`: each element is written.
+        let gx = unsafe {
+            par_fill(xs.len(), s, |i, o| {
+                let ci = i % c;
+                let r = i * s..(i + 1) * s;
+                let k = wv[ci].to_f64() * is[ci];
+                if training {
+                    let (md, mdx) = (sums[ci].0 / m, sums[ci].1 / m);
+                    for ((o, &xv), &gv) in o.iter_mut().zip(&xs[r.clone()]).zip(&gs[r]) {
+                        let xhat = (xv.to_f64() - mu[ci]) * is[ci];
+                        o.write(T::from_f64(k * (gv.to_f64() - md - xhat * mdx)));
+                    }
+                } else {
+                    for (o, &gv) in o.iter_mut().zip(&gs[r]) {
+                        o.write(T::from_f64(k * gv.to_f64()));
+                    }
                 }
-            } else {
-                for (o, &gv) in o.iter_mut().zip(&gs[r]) {
-                    *o = T::from_f64(k * gv.to_f64());
-                }
-            }
-        });
+            })
+        };
         let gw: Vec<T> = sums.iter().map(|s| T::from_f64(s.1)).collect();
         let gb: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
         (T::wrap(gx), T::wrap(gw), T::wrap(gb))
