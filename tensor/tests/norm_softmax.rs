@@ -27,6 +27,46 @@ fn channel_stats(x: &[f64], n: usize, c: usize, s: usize) -> Vec<(f64, f64, f64)
         .collect()
 }
 
+/// The statistics and gradient sums run in `LANES` partial sums plus a
+/// tail: planes of two whole lane blocks and a tail (and a group of
+/// several such planes) reach both, forward against the naive loop and
+/// gradients by finite differences (the random cases above are smaller
+/// than one block).
+#[test]
+fn norm_sums_cover_their_lanes() {
+    use tensor::ops::norm::LANES;
+    let (n, c, s) = (2, 3, 2 * LANES + 5);
+    let x = random(&[n, c, s], 7).mul_scalar(2.0).add_scalar(0.3);
+    let (w, b) = (random(&[c], 8), random(&[c], 9));
+    let st = channel_stats(&x.to_vec_f64(), n, c, s);
+    let p = BatchNormParams {
+        training: true,
+        momentum: 0.0,
+        eps: 1e-5,
+    };
+    let y = x.batch_norm(None, None, None, None, p).to_vec_f64();
+    let want: Vec<f64> = x
+        .to_vec_f64()
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| (v - st[(i / s) % c].0) / (st[(i / s) % c].1 + 1e-5).sqrt())
+        .collect();
+    assert_close(&y, &want, 1e-10, 1e-10).unwrap();
+    let tol = Tolerance {
+        eps: 1e-6,
+        atol: 1e-5,
+        rtol: 1e-4,
+    };
+    let g = random(&[n, c, s], 10);
+    let f = |t: &[Tensor]| {
+        t[0].batch_norm(None, None, Some(&t[1]), Some(&t[2]), p)
+            .mul(&g)
+    };
+    check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
+    let f = |t: &[Tensor]| t[0].group_norm(3, Some(&t[1]), Some(&t[2]), 1e-5).mul(&g);
+    check_gradients(f, &[x, w, b], tol).unwrap();
+}
+
 proptest! {
     #![proptest_config(common::config(128))]
 

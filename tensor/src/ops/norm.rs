@@ -111,18 +111,12 @@ impl Tensor {
                     .map(|ci| {
                         let mut sum = 0f64;
                         for ni in 0..n {
-                            sum += x[(ni * c + ci) * s..(ni * c + ci + 1) * s]
-                                .iter()
-                                .map(|v| v.to_f64())
-                                .sum::<f64>();
+                            sum += sum_f64(&x[(ni * c + ci) * s..(ni * c + ci + 1) * s]);
                         }
                         let mean = sum / m as f64;
                         let mut sq = 0f64;
                         for ni in 0..n {
-                            sq += x[(ni * c + ci) * s..(ni * c + ci + 1) * s]
-                                .iter()
-                                .map(|v| (v.to_f64() - mean).powi(2))
-                                .sum::<f64>();
+                            sq += sum_sq_dev(&x[(ni * c + ci) * s..(ni * c + ci + 1) * s], mean);
                         }
                         (mean, sq / m as f64)
                     })
@@ -256,9 +250,8 @@ impl Tensor {
             let stats: Vec<(f64, f64)> = x
                 .par_chunks(gsz.max(1))
                 .map(|xs| {
-                    let mean = xs.iter().map(|v| v.to_f64()).sum::<f64>() / gsz as f64;
-                    let var =
-                        xs.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / gsz as f64;
+                    let mean = sum_f64(xs) / gsz as f64;
+                    let var = sum_sq_dev(xs, mean) / gsz as f64;
                     (mean, 1.0 / (var + eps).sqrt())
                 })
                 .collect();
@@ -302,6 +295,61 @@ impl Tensor {
             relu_out: relu.then(|| saved(y)),
         })
     }
+}
+
+/// Independent f64 partial sums: the add chain no longer bounds the loop
+/// (one add per lane every few cycles), the accuracy stays f64's; only
+/// the order of the additions differs from one running sum.
+pub const LANES: usize = 32;
+
+/// Σ x, in f64.
+fn sum_f64<T: Float>(x: &[T]) -> f64 {
+    let mut acc = [0f64; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += v.to_f64();
+        }
+    }
+    let tail: f64 = it.remainder().iter().map(|v| v.to_f64()).sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// Σ (x - m)², in f64.
+fn sum_sq_dev<T: Float>(x: &[T], m: f64) -> f64 {
+    let mut acc = [0f64; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for (a, v) in acc.iter_mut().zip(c) {
+            let d = v.to_f64() - m;
+            *a += d * d;
+        }
+    }
+    let tail: f64 = it
+        .remainder()
+        .iter()
+        .map(|v| (v.to_f64() - m).powi(2))
+        .sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// (Σ g, Σ g (x - m)), in f64.
+fn sum_and_dot_dev<T: Float>(g: &[T], x: &[T], m: f64) -> (f64, f64) {
+    let (mut sg, mut sgx) = ([0f64; LANES], [0f64; LANES]);
+    let (mut gi, mut xi) = (g.chunks_exact(LANES), x.chunks_exact(LANES));
+    for (gc, xc) in (&mut gi).zip(&mut xi) {
+        for l in 0..LANES {
+            let gv = gc[l].to_f64();
+            sg[l] += gv;
+            sgx[l] += gv * (xc[l].to_f64() - m);
+        }
+    }
+    let (mut tg, mut tgx) = (0f64, 0f64);
+    for (&gv, &xv) in gi.remainder().iter().zip(xi.remainder()) {
+        tg += gv.to_f64();
+        tgx += gv.to_f64() * (xv.to_f64() - m);
+    }
+    (sg.iter().sum::<f64>() + tg, sgx.iter().sum::<f64>() + tgx)
 }
 
 /// `x * scale + shift` per channel (then ReLU) over `[N, C, S]` planes of `s`.
@@ -399,13 +447,11 @@ fn batch_norm_backward(
                 let (mut sd, mut sdx) = (0f64, 0f64);
                 for ni in 0..n {
                     let r = (ni * c + ci) * s..(ni * c + ci + 1) * s;
-                    for (&xv, &gv) in xs[r.clone()].iter().zip(&gs[r]) {
-                        let gv = gv.to_f64();
-                        sd += gv;
-                        sdx += gv * (xv.to_f64() - mu[ci]) * is[ci];
-                    }
+                    let (d, dx) = sum_and_dot_dev(&gs[r.clone()], &xs[r], mu[ci]);
+                    sd += d;
+                    sdx += dx;
                 }
-                (sd, sdx)
+                (sd, sdx * is[ci])
             })
             .collect();
         // SAFETY: chunk i is plane i (`s` long) and so are the zipped
