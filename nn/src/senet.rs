@@ -22,9 +22,12 @@ impl SeModule {
         }
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        x.mul(&self.gate(x))
+    }
+    /// The channel gates `[N, C, 1, 1]` of `x`.
+    pub fn gate(&self, x: &Tensor) -> Tensor {
         let s = x.adaptive_avg_pool2d((1, 1));
-        let s = self.fc2.forward(&self.fc1.forward(&s).relu()).sigmoid();
-        x.mul(&s)
+        self.fc2.forward(&self.fc1.forward(&s).relu()).sigmoid()
     }
 }
 
@@ -101,12 +104,13 @@ impl Bottleneck {
         let h = self.bn1.forward_relu(&self.conv1.forward(x), ctx);
         let h = self.bn2.forward_relu(&self.conv2.forward(&h), ctx);
         let h = self.bn3.forward(&self.conv3.forward(&h), ctx);
-        let h = self.se_module.forward(&h);
+        let gate = self.se_module.gate(&h);
         let short = match &self.downsample {
             Some((c, bn)) => bn.forward(&c.forward(x), ctx),
             None => x.clone(),
         };
-        h.add(&short).relu()
+        // relu(h * gate + short) in one pass
+        h.gate_add_relu(&gate, &short)
     }
 }
 

@@ -34,7 +34,7 @@ fn channel_stats(x: &[f64], n: usize, c: usize, s: usize) -> Vec<(f64, f64, f64)
 /// than one block).
 #[test]
 fn norm_sums_cover_their_lanes() {
-    use tensor::ops::norm::LANES;
+    use tensor::ops::reduce::LANES;
     let (n, c, s) = (2, 3, 2 * LANES + 5);
     let x = random(&[n, c, s], 7).mul_scalar(2.0).add_scalar(0.3);
     let (w, b) = (random(&[c], 8), random(&[c], 9));

@@ -5,6 +5,7 @@ pub mod conv;
 pub mod custom;
 pub mod dropout;
 pub mod elementwise;
+pub mod fused;
 pub mod matmul;
 pub mod norm;
 pub(crate) mod packed;

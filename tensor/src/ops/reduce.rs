@@ -230,6 +230,61 @@ impl Tensor {
     }
 }
 
+/// Independent f64 partial sums: the add chain no longer bounds the loop
+/// (one add per lane every few cycles), the accuracy stays f64's; only
+/// the order of the additions differs from one running sum.
+pub const LANES: usize = 32;
+
+/// Σ x, in f64.
+pub(crate) fn sum_f64<T: Float>(x: &[T]) -> f64 {
+    let mut acc = [0f64; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += v.to_f64();
+        }
+    }
+    let tail: f64 = it.remainder().iter().map(|v| v.to_f64()).sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// Σ (x - m)², in f64.
+pub(crate) fn sum_sq_dev<T: Float>(x: &[T], m: f64) -> f64 {
+    let mut acc = [0f64; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for (a, v) in acc.iter_mut().zip(c) {
+            let d = v.to_f64() - m;
+            *a += d * d;
+        }
+    }
+    let tail: f64 = it
+        .remainder()
+        .iter()
+        .map(|v| (v.to_f64() - m).powi(2))
+        .sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// (Σ g, Σ g (x - m)), in f64.
+pub(crate) fn sum_and_dot_dev<T: Float>(g: &[T], x: &[T], m: f64) -> (f64, f64) {
+    let (mut sg, mut sgx) = ([0f64; LANES], [0f64; LANES]);
+    let (mut gi, mut xi) = (g.chunks_exact(LANES), x.chunks_exact(LANES));
+    for (gc, xc) in (&mut gi).zip(&mut xi) {
+        for l in 0..LANES {
+            let gv = gc[l].to_f64();
+            sg[l] += gv;
+            sgx[l] += gv * (xc[l].to_f64() - m);
+        }
+    }
+    let (mut tg, mut tgx) = (0f64, 0f64);
+    for (&gv, &xv) in gi.remainder().iter().zip(xi.remainder()) {
+        tg += gv.to_f64();
+        tgx += gv.to_f64() * (xv.to_f64() - m);
+    }
+    (sg.iter().sum::<f64>() + tg, sgx.iter().sum::<f64>() + tgx)
+}
+
 // ---- gradient rules ----
 
 struct Sum {
