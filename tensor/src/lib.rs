@@ -1,29 +1,39 @@
 //! `tensor`: n-dimensional f32/f64 arrays with reverse-mode autograd and
-//! fast CPU kernels (GEMM through faer, convolutions parallel with rayon).
+//! fast CPU kernels (our packed f32 GEMM on AVX-512, faer elsewhere;
+//! convolutions and elementwise kernels parallel with rayon).
 //!
 //! Layout: `dtype` (element types and storage), `layout` (shape/strides),
-//! `tensor` (the handle), `backprop` (graph and `backward`), `ops/` (one
-//! file per op family, forward and backward side by side), `gradcheck`
-//! (finite-difference checker shared by every test).
+//! `node` (what a tensor is: storage, layout, its graph node and the
+//! gradient rule of the op that made it), `tensor` (the handle's methods),
+//! `grad_mode`, `backprop` (the walk of `backward`), `ops/` (one file per
+//! op family: forward, its gradient rule and kernels side by side),
+//! `gradcheck` (finite-difference checker shared by every test).
+//!
+//! Adding an op touches `ops/` only: a forward that calls
+//! `Tensor::from_result` (or `view`) with a struct implementing
+//! `node::Backward` that keeps what its gradient reads.
 
-pub mod backprop;
+mod backprop;
 pub mod dtype;
+mod grad_mode;
 pub mod gradcheck;
 pub mod isa;
 pub mod layout;
+mod node;
 pub mod ops;
 pub mod rng;
 mod tensor;
 
-pub use backprop::{BackwardFn, GradModeGuard, grad_enabled, no_grad, no_grad_guard};
 pub use dtype::{DType, Float, Storage};
+pub use grad_mode::{GradModeGuard, grad_enabled, no_grad, no_grad_guard};
 pub use layout::Layout;
+pub use node::{BackwardFn, Tensor};
 pub use ops::conv::{Conv2dParams, ConvKernel, ConvPlan, conv2d_plan};
 pub use ops::norm::BatchNormParams;
 pub use ops::pool::Pool2dParams;
 pub use ops::upsample::UpsampleMode;
 pub use rng::Rng;
-pub use tensor::{Contig, Tensor};
+pub use tensor::Contig;
 
 /// Sets the number of worker threads of the global pool (kernels and
 /// faer). Must be called before any parallel work; otherwise the count

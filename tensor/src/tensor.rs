@@ -1,28 +1,13 @@
-//! The `Tensor` handle: a shared node holding storage, a layout, and (when
-//! recorded) the op that produced it.
+//! The `Tensor` handle's methods: construction, accessors, the handles
+//! autograd needs (detach, grad); the type itself is in `node.rs`.
 
 use std::sync::{Arc, RwLock};
 
-use crate::backprop::{Backward, GradNode, Remake};
 use crate::dtype::{DType, Float, Storage};
 use crate::layout::{Layout, walk};
+use crate::node::{Backward, GradNode, Node, Remake, Tensor};
 use crate::rng::Rng;
 use crate::with_dtype;
-
-/// An n-dimensional array of f32 or f64 with reverse-mode autograd.
-/// Cloning is cheap (an `Arc`); views share storage.
-#[derive(Clone)]
-pub struct Tensor(pub(crate) Arc<Node>);
-
-pub(crate) struct Node {
-    pub(crate) storage: RwLock<Arc<Storage>>,
-    pub(crate) layout: Layout,
-    pub(crate) dtype: DType,
-    /// Where this tensor sits in the graph (holds no values).
-    pub(crate) autograd: Arc<GradNode>,
-    /// How a rule that reads this result can remake it instead of keeping it.
-    pub(crate) remake: Option<Remake>,
-}
 
 impl std::fmt::Debug for Tensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -63,7 +48,7 @@ impl Tensor {
     /// A new result tensor from freshly computed contiguous data; records
     /// the gradient rule made by `rule` when grad mode is on and an input
     /// requires grad. `rule` gets a handle on the output's values (see
-    /// [`crate::backprop::saved`]) for rules that read them.
+    /// [`crate::node::saved`]) for rules that read them.
     pub(crate) fn from_result<R: Backward + 'static>(
         storage: Storage,
         shape: &[usize],

@@ -1,7 +1,7 @@
 //! Gradient reversal and user-defined ops with their own gradient rule.
 
 use crate::Tensor;
-use crate::backprop::{Backward, BackwardFn, Saved, saved};
+use crate::node::{Backward, BackwardFn, Saved, saved};
 
 impl Tensor {
     /// Identity forward; the gradient is multiplied by `-lambda` (the

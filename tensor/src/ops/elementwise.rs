@@ -4,9 +4,9 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::Float;
 use crate::layout::{Layout, broadcast_shape, walk};
+use crate::node::{Backward, Saved, saved};
 use crate::{Tensor, with_dtype};
 
 /// Below this many elements, kernels stay on the calling thread.

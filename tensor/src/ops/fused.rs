@@ -8,8 +8,8 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::Float;
+use crate::node::{Backward, Saved, saved};
 use crate::ops::elementwise::par_fill;
 use crate::ops::reduce::LANES;
 use crate::{Tensor, with_dtype};

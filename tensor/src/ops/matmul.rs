@@ -7,9 +7,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::{DType, Float};
 use crate::layout::{Layout, broadcast_shape};
+use crate::node::{Backward, Saved, saved};
 use crate::ops::packed;
 use crate::{Tensor, with_dtype};
 

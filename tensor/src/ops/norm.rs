@@ -5,8 +5,8 @@ use rayon::prelude::*;
 
 use std::sync::Arc;
 
-use crate::backprop::{Backward, Remake, Saved, saved};
 use crate::dtype::Float;
+use crate::node::{Backward, Remake, Saved, saved};
 use crate::ops::elementwise::{UnaryOp, par_fill, unary_backward};
 use crate::ops::reduce::{sum_and_dot_dev, sum_f64, sum_sq_dev};
 use crate::{Tensor, with_dtype};

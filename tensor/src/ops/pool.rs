@@ -3,8 +3,8 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::Backward;
 use crate::dtype::Float;
+use crate::node::Backward;
 use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

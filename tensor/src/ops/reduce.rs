@@ -3,8 +3,8 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::Backward;
 use crate::dtype::Float;
+use crate::node::Backward;
 use crate::{Tensor, with_dtype};
 
 /// The reduced dims sorted and deduplicated, the kept dims, and the output shape.

@@ -4,8 +4,8 @@
 
 use rayon::prelude::*;
 
-use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::Float;
+use crate::node::{Backward, Saved, saved};
 use crate::{Tensor, with_dtype};
 
 /// (outer, len, inner) around `dim`.

@@ -2,9 +2,9 @@
 //! squeeze/unsqueeze and split/chunk are views that share storage;
 //! index_select, cat/stack and contiguous copy.
 
-use crate::backprop::Backward;
 use crate::dtype::{DType, Float};
 use crate::layout::{Layout, walk};
+use crate::node::Backward;
 use crate::tensor::gather;
 use crate::{Tensor, with_dtype};
 

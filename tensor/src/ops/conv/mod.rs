@@ -10,8 +10,8 @@ mod direct;
 mod im2col;
 mod shifted;
 
-use crate::backprop::{Backward, Saved, saved};
 use crate::dtype::Float;
+use crate::node::{Backward, Saved, saved};
 use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
