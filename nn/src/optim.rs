@@ -82,19 +82,10 @@ impl Adam {
                 lr,
                 weight_decay: wd,
             } = self.groups[self.group_of[i]].clone();
-            let zeros = || p.zeros_like();
-            let m = self.exp_avg[i].clone().unwrap_or_else(zeros);
-            let v = self.exp_avg_sq[i].clone().unwrap_or_else(zeros);
-            let (np, nm, nv) = tensor::with_dtype!(p.dtype(), T, {
-                let (ps, gs, ms, vs) = (
-                    p.contig::<T>(),
-                    g.contig::<T>(),
-                    m.contig::<T>(),
-                    v.contig::<T>(),
-                );
-                let n = ps.len();
-                let (mut op, mut om, mut ov) =
-                    (vec![T::ZERO; n], vec![T::ZERO; n], vec![T::ZERO; n]);
+            let m = self.exp_avg[i].get_or_insert_with(|| p.zeros_like());
+            let v = self.exp_avg_sq[i].get_or_insert_with(|| p.zeros_like());
+            tensor::with_dtype!(p.dtype(), T, {
+                let gs = g.contig::<T>();
                 let (b1t, b2t, wdt) = (T::from_f64(b1), T::from_f64(b2), T::from_f64(wd));
                 let (one_b1, one_b2) = (T::from_f64(1.0 - b1), T::from_f64(1.0 - b2));
                 let (step, sbc2, epst) = (
@@ -102,41 +93,33 @@ impl Adam {
                     T::from_f64(1.0 / bc2.sqrt()),
                     T::from_f64(eps),
                 );
-                // elementwise, so the result does not depend on the split;
-                // memory-bound, so both cores' bandwidth counts
+                // in place; elementwise, so the result does not depend on
+                // the split; memory-bound, so both cores' bandwidth counts
                 const CHUNK: usize = 1 << 14;
-                op.par_chunks_mut(CHUNK)
-                    .zip(om.par_chunks_mut(CHUNK))
-                    .zip(ov.par_chunks_mut(CHUNK))
-                    .enumerate()
-                    .for_each(|(c, ((op, om), ov))| {
-                        let o = c * CHUNK;
-                        let r = o..o + op.len();
-                        let (ps, gs, ms, vs) =
-                            (&ps[r.clone()], &gs[r.clone()], &ms[r.clone()], &vs[r]);
-                        for k in 0..op.len() {
-                            // PyTorch: g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
-                            // p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
-                            let gk = gs[k] + wdt * ps[k];
-                            let mk = b1t * ms[k] + one_b1 * gk;
-                            let vk = b2t * vs[k] + one_b2 * gk * gk;
-                            op[k] = ps[k] - step * mk / (vk.sqrt() * sbc2 + epst);
-                            om[k] = mk;
-                            ov[k] = vk;
-                        }
-                    });
-                (
-                    Tensor::from_vec(op, p.shape()),
-                    Tensor::from_vec(om, p.shape()),
-                    Tensor::from_vec(ov, p.shape()),
-                )
+                p.update_data(|ps: &mut [T]| {
+                    m.update_data(|ms: &mut [T]| {
+                        v.update_data(|vs: &mut [T]| {
+                            ps.par_chunks_mut(CHUNK)
+                                .zip(ms.par_chunks_mut(CHUNK))
+                                .zip(vs.par_chunks_mut(CHUNK))
+                                .zip(gs.par_chunks(CHUNK))
+                                .for_each(|(((ps, ms), vs), gs)| {
+                                    adam_update(
+                                        ps,
+                                        ms,
+                                        vs,
+                                        gs,
+                                        [b1t, b2t, wdt, one_b1, one_b2, step, sbc2, epst],
+                                    );
+                                })
+                        })
+                    })
+                })
             });
-            p.set_data(&np);
-            self.exp_avg[i] = Some(nm);
-            self.exp_avg_sq[i] = Some(nv);
         }
     }
-    /// The optimizer state as named tensors (`<param>.exp_avg`, `.exp_avg_sq`, `step`).
+    /// The optimizer state as named tensors (`<param>.exp_avg`, `.exp_avg_sq`, `step`):
+    /// a snapshot (later steps do not change it).
     pub fn state(&self) -> BTreeMap<String, Tensor> {
         let mut s = BTreeMap::new();
         s.insert(
@@ -145,8 +128,8 @@ impl Adam {
         );
         for (i, (n, _)) in self.params.iter().enumerate() {
             if let (Some(m), Some(v)) = (&self.exp_avg[i], &self.exp_avg_sq[i]) {
-                s.insert(format!("{n}.exp_avg"), m.clone());
-                s.insert(format!("{n}.exp_avg_sq"), v.clone());
+                s.insert(format!("{n}.exp_avg"), m.detach());
+                s.insert(format!("{n}.exp_avg_sq"), v.detach());
             }
         }
         s
@@ -282,5 +265,21 @@ pub struct StepLr {
 impl StepLr {
     pub fn lr_at(&self, epoch: usize) -> f64 {
         self.base_lr * self.gamma.powi((epoch / self.step_size.max(1)) as i32)
+    }
+}
+
+/// One Adam update of a chunk, PyTorch's order of operations:
+/// `g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
+/// p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)`.
+/// `k` = [b1, b2, wd, 1-b1, 1-b2, lr/bc1, 1/sqrt(bc2), eps].
+fn adam_update<T: tensor::Float>(ps: &mut [T], ms: &mut [T], vs: &mut [T], gs: &[T], k: [T; 8]) {
+    let [b1, b2, wd, one_b1, one_b2, step, sbc2, eps] = k;
+    for (((p, m), v), &g) in ps.iter_mut().zip(ms.iter_mut()).zip(vs.iter_mut()).zip(gs) {
+        let gk = g + wd * *p;
+        let mk = b1 * *m + one_b1 * gk;
+        let vk = b2 * *v + one_b2 * gk * gk;
+        *p -= step * mk / (vk.sqrt() * sbc2 + eps);
+        *m = mk;
+        *v = vk;
     }
 }

@@ -308,6 +308,25 @@ impl Tensor {
     pub fn zero_grad(&self) {
         self.set_grad(None);
     }
+    /// Rewrites the values of a leaf through `f`, with what `set_data` of
+    /// the result would do: every handle on this tensor sees the new values,
+    /// other tensors sharing its buffer (views, detached copies) keep the
+    /// old ones (the buffer is copied first then). Without a copy when the
+    /// buffer is this tensor's alone: an optimizer step writes its state in
+    /// place instead of through three new buffers.
+    pub fn update_data<T: Float, R>(&self, f: impl FnOnce(&mut [T]) -> R) -> R {
+        assert!(self.is_leaf(), "update_data on a non-leaf tensor");
+        self.check_dtype::<T>();
+        let l = &self.0.layout;
+        if !(l.offset == 0 && l.is_contiguous() && self.storage().len() == l.numel()) {
+            let mut v = self.to_vec::<T>();
+            let r = f(&mut v);
+            self.set_data(&Tensor::from_vec(v, self.shape()));
+            return r;
+        }
+        let mut guard = self.0.storage.write().expect("storage lock poisoned");
+        f(T::slice_mut(Arc::make_mut(&mut guard)))
+    }
     /// Replaces the values of a leaf in place (optimizer steps, running
     /// statistics). `src` must have this tensor's shape and dtype.
     pub fn set_data(&self, src: &Tensor) {

@@ -318,3 +318,24 @@ fn in_place_accumulation_keeps_shared_gradients() {
     )
     .unwrap();
 }
+
+#[test]
+fn update_data_is_seen_by_every_handle_and_no_other_tensor() {
+    let p = Tensor::from_f64s(&[1.0, 2.0, 3.0, 4.0], &[2, 2], DType::F64).requires_grad_(true);
+    let same = p.clone();
+    let snapshot = p.detach();
+    p.update_data(|v: &mut [f64]| v.iter_mut().for_each(|x| *x *= 10.0));
+    assert_eq!(same.to_vec_f64(), vec![10.0, 20.0, 30.0, 40.0]);
+    assert_eq!(snapshot.to_vec_f64(), vec![1.0, 2.0, 3.0, 4.0]);
+    // alone, the buffer is written where it is
+    let before = std::sync::Arc::as_ptr(&p.storage());
+    drop(snapshot);
+    p.update_data(|v: &mut [f64]| v[0] = -1.0);
+    assert_eq!(std::sync::Arc::as_ptr(&p.storage()), before);
+    assert_eq!(p.to_vec_f64(), vec![-1.0, 20.0, 30.0, 40.0]);
+    // a strided leaf is rewritten through its layout
+    let t = p.detach().t();
+    t.update_data(|v: &mut [f64]| v[1] = 7.0);
+    assert_eq!(t.to_vec_f64(), vec![-1.0, 7.0, 20.0, 40.0]);
+    assert_eq!(p.to_vec_f64(), vec![-1.0, 20.0, 30.0, 40.0]);
+}
