@@ -457,7 +457,25 @@ fn pack_a(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f
                 let s = a.off + (i0 + i.min(h - 1)) * a.rs + pc;
                 &a.data[s..s + kc]
             });
-            for (p, col) in panel.chunks_exact_mut(MR).enumerate() {
+            // 16 columns at a time through the register transpose (into a
+            // 16-wide scratch: panel rows are MR = 12 wide), the rest one by one
+            let whole = kc / 16 * 16;
+            let mut t = [0f32; 16 * 16];
+            for p0 in (0..whole).step_by(16) {
+                let src: [&[f32; 16]; 16] = std::array::from_fn(|i| {
+                    rows[i.min(MR - 1)][p0..p0 + 16]
+                        .try_into()
+                        .expect("16 values")
+                });
+                transpose16(&src, MR, &mut t, 16);
+                for (j, col) in panel[p0 * MR..(p0 + 16) * MR]
+                    .chunks_exact_mut(MR)
+                    .enumerate()
+                {
+                    col.copy_from_slice(&t[j * 16..j * 16 + MR]);
+                }
+            }
+            for (p, col) in panel.chunks_exact_mut(MR).enumerate().skip(whole) {
                 for (i, d) in col.iter_mut().enumerate() {
                     *d = rows[i][p];
                 }
