@@ -212,7 +212,7 @@ pub fn cases() -> Vec<Case> {
             [Shifted, Batched, Batched],
         ),
         case(
-            "batch-wide: pointwise",
+            "batch-wide: pointwise (the forward batch-wide too on the packed kernel)",
             [3, 5, 4, 5],
             [6, 5, 1, 1],
             p(1, 0, 1, 1),

@@ -193,7 +193,9 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
                     }
                 }
                 let xb = LANES.min(geo.wo - x0);
-                for (b, a) in acc.iter().enumerate() {
+                // by value: a slice of `acc` would make it live in memory,
+                // and then LLVM left the tile loops scalar in some builds
+                for (b, a) in acc.into_iter().enumerate() {
                     let oc = ob * OB + b;
                     if oc < og {
                         let o = oc * plane + oy * geo.wo + x0;

@@ -2,15 +2,19 @@
 //! buffer stays small (and in cache) and tiles run in parallel. On small
 //! output maps the gradients are computed for the whole batch at once
 //! (`batched`): the images' columns side by side make one product of N x
-//! the width. (The forward stays per image: batch-wide it measured no
-//! faster, and its other rounding moved the ill-conditioned batch-norm
-//! parity gradients by 2x.)
+//! the width. The forward of a pointwise convolution on a small map is
+//! batch-wide too where our packed kernel runs it (each output the same
+//! sum in the same order as per image, so the same bits; the weights,
+//! transposed by the narrow route of a product this thin, are then
+//! transposed once instead of once per image). Elsewhere the forward stays
+//! per image: through faer, batch-wide measured no faster, and its other
+//! rounding moved the ill-conditioned batch-norm parity gradients by 2x.
 
 use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-use crate::ops::matmul::{gemm, mat_ref, par_among, par_for};
+use crate::ops::matmul::{gathered_available, gemm, mat_ref, par_among, par_for};
 
 /// Output columns per tile (whole output rows).
 pub(crate) const TILE_COLS: usize = 1024;
@@ -249,8 +253,48 @@ fn forward_pointwise<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     out
 }
 
+/// A pointwise convolution on a small map, per group one product of the
+/// weights with every image's planes side by side (see the module comment).
+fn forward_pointwise_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let (p, og, cg) = (geo.ho * geo.wo, geo.og, geo.cg);
+    let np = geo.n * p;
+    let per_group: Vec<Vec<T>> = (0..geo.g)
+        .into_par_iter()
+        .map(|g| {
+            let xc = batch_rows(x, geo.n, geo.c, g * cg, cg, p);
+            let wm = mat_ref(w, g * og * cg, og, cg, cg, 1);
+            let mut c = vec![T::ZERO; og * np];
+            let xm = mat_ref(&xc, 0, cg, np, np, 1);
+            gemm(
+                &mut c,
+                og,
+                np,
+                wm,
+                xm,
+                false,
+                par_among(geo.g, og * cg * np),
+            );
+            c
+        })
+        .collect();
+    let mut out = vec![T::ZERO; geo.n * geo.o * p];
+    out.par_chunks_mut(og * p)
+        .enumerate()
+        .for_each(|(ig, dst)| {
+            let (i, g) = (ig / geo.g, ig % geo.g);
+            for (r, d) in dst.chunks_exact_mut(p).enumerate() {
+                d.copy_from_slice(&per_group[g][r * np + i * p..r * np + (i + 1) * p]);
+            }
+        });
+    out
+}
+
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     if geo.is_pointwise() {
+        if batched(geo) && geo.ho * geo.wo < crate::ops::matmul::NARROW && gathered_available::<T>()
+        {
+            return forward_pointwise_batched(x, w, geo);
+        }
         return forward_pointwise(x, w, geo);
     }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
