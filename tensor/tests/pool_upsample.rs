@@ -135,7 +135,7 @@ proptest! {
     }
 
     #[test]
-    fn adaptive_avg_pool(h in 1usize..9, w in 1usize..9, oh in 1usize..5, ow in 1usize..5, seed in 0u64..1000) {
+    fn adaptive_avg_pool(h in 1usize..12, w in 1usize..12, oh in 1usize..5, ow in 1usize..5, seed in 0u64..1000) {
         let x = random(&[1, 3, h, w], seed);
         let v = x.to_vec_f64();
         let mut want = vec![];

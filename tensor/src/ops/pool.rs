@@ -5,6 +5,7 @@ use rayon::prelude::*;
 
 use crate::dtype::Float;
 use crate::node::Backward;
+use crate::ops::reduce::sum_f64;
 use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -222,13 +223,14 @@ impl Tensor {
                     let (y0, y1) = adaptive_range(oy, h, ho);
                     for ox in 0..wo {
                         let (x0, x1) = adaptive_range(ox, w, wo);
-                        let mut s = 0f64;
-                        for iy in y0..y1 {
-                            s += xp[iy * w + x0..iy * w + x1]
-                                .iter()
-                                .map(|v| v.to_f64())
-                                .sum::<f64>();
-                        }
+                        let s: f64 = if x0 == 0 && x1 == w {
+                            // whole rows (the SE squeeze: the whole plane) in one run
+                            sum_f64(&xp[y0 * w..y1 * w])
+                        } else {
+                            (y0..y1)
+                                .map(|iy| sum_f64(&xp[iy * w + x0..iy * w + x1]))
+                                .sum()
+                        };
                         o[oy * wo + ox] = T::from_f64(s / ((y1 - y0) * (x1 - x0)) as f64);
                     }
                 }
