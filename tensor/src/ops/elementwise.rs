@@ -18,15 +18,25 @@ pub(crate) const PAR_MIN: usize = 1 << 15;
 /// more pass over memory (measured: 8 % of the 448x448 training step in
 /// `memset`).
 ///
+/// With debug assertions on (the test builds) the buffer is first filled
+/// with NaN, so an element a kernel forgot to write shows in its results
+/// instead of passing as a stale value that happened to be right.
+///
 /// # Safety
 /// `fill` must write every element of each chunk it is given.
-pub(crate) unsafe fn par_fill<T: Send>(
+pub(crate) unsafe fn par_fill<T: Float>(
     n: usize,
     chunk: usize,
     fill: impl Fn(usize, &mut [MaybeUninit<T>]) + Sync,
 ) -> Vec<T> {
     let mut out = Vec::with_capacity(n);
-    out.spare_capacity_mut()[..n]
+    let spare = &mut out.spare_capacity_mut()[..n];
+    if cfg!(debug_assertions) {
+        spare.iter_mut().for_each(|v| {
+            v.write(T::from_f64(f64::NAN));
+        });
+    }
+    spare
         .par_chunks_mut(chunk.max(1))
         .enumerate()
         .for_each(|(q, d)| fill(q, d));

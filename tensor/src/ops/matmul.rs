@@ -2,6 +2,7 @@
 //! AVX-512, faer otherwise and for f64. Operands are strided views, so
 //! transposed arguments are never materialised.
 
+use std::mem::MaybeUninit;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use faer::{Accum, MatMut, MatRef, Par};
@@ -158,6 +159,43 @@ pub(crate) fn gemm<T: Float>(
         return;
     }
     gemm_ld(dst, n, a, b, accumulate, par);
+}
+
+/// `dst (m x n, row-major) = a * b` into a buffer not yet written (see
+/// `elementwise::par_fill`): writes every element. Straight into it on our
+/// packed kernel; elsewhere (faer, f64, the narrow route) it is zeroed first.
+pub(crate) fn gemm_overwrite<T: Float>(
+    dst: &mut [MaybeUninit<T>],
+    m: usize,
+    n: usize,
+    a: MatView<'_, T>,
+    b: MatView<'_, T>,
+    par: Par,
+) {
+    assert_eq!(
+        dst.len(),
+        m * n,
+        "internal: gemm_overwrite of {m}x{n} into {}",
+        dst.len()
+    );
+    let narrow = n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= NARROW_MIN_K;
+    if gathered_available::<T>()
+        && !narrow
+        && let (Some(pa), Some(pb)) = (a.packed(), b.packed())
+    {
+        // SAFETY: T is f32 (`packed` returned views only for f32), so the
+        // two slice types have the same layout and length.
+        let d = unsafe {
+            std::slice::from_raw_parts_mut(dst.as_mut_ptr().cast::<MaybeUninit<f32>>(), dst.len())
+        };
+        return packed::gemm_overwrite(d, pa, pb, matches!(par, Par::Rayon(_)));
+    }
+    for d in dst.iter_mut() {
+        d.write(T::ZERO);
+    }
+    // SAFETY: every element was just written.
+    let d = unsafe { std::slice::from_raw_parts_mut(dst.as_mut_ptr().cast::<T>(), dst.len()) };
+    gemm(d, m, n, a, b, false, par);
 }
 
 /// The tile and block sizes of our packed f32 kernel, so tests can derive

@@ -23,6 +23,7 @@
 //! any thread count.
 
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
@@ -128,6 +129,48 @@ pub(crate) fn gemm(
     accumulate: bool,
     parallel: bool,
 ) {
+    // SAFETY: `c` is valid for reads and writes of its length, and
+    // initialised, so reading it (when accumulating) is sound.
+    unsafe { gemm_raw(c.as_mut_ptr(), c.len(), ldc, a, b, accumulate, parallel) }
+}
+
+/// `c = a * b` into `m * n` elements not yet written (row stride `n`):
+/// nothing is read before it is written, and every element is written
+/// (the first `KC` block stores every tile), so no zero-fill is needed.
+pub(crate) fn gemm_overwrite(c: &mut [MaybeUninit<f32>], a: View<'_>, b: View<'_>, parallel: bool) {
+    assert_eq!(
+        c.len(),
+        a.rows * b.cols,
+        "internal: gemm_overwrite destination is not exactly m x n"
+    );
+    // SAFETY: `c` is valid for writes of its length; with `accumulate`
+    // false `gemm_raw` stores before it loads anything, and with row stride
+    // n it writes all m x n = c.len() elements (the k = 0 case fills zeros).
+    unsafe {
+        gemm_raw(
+            c.as_mut_ptr().cast(),
+            c.len(),
+            b.cols,
+            a,
+            b,
+            false,
+            parallel,
+        )
+    }
+}
+
+/// # Safety
+/// `c` valid for writes of `len` elements, and for reads of those the
+/// product reads: all of them when `accumulate`, none otherwise.
+unsafe fn gemm_raw(
+    c: *mut f32,
+    len: usize,
+    ldc: usize,
+    a: View<'_>,
+    b: View<'_>,
+    accumulate: bool,
+    parallel: bool,
+) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert!(
         b.rows == k
@@ -146,13 +189,18 @@ pub(crate) fn gemm(
         return;
     }
     assert!(
-        c.len() >= (m - 1) * ldc + n,
+        len >= (m - 1) * ldc + n,
         "internal: packed gemm destination too short"
     );
     assert!(available(), "internal: packed gemm without AVX-512");
     if k == 0 {
         if !accumulate {
-            c.chunks_mut(ldc).take(m).for_each(|r| r[..n].fill(0.0));
+            for i in 0..m {
+                for j in 0..n {
+                    // SAFETY: i*ldc + j < (m-1)*ldc + n <= len (asserted).
+                    unsafe { c.add(i * ldc + j).write(0.0) };
+                }
+            }
         }
         return;
     }
@@ -169,10 +217,7 @@ pub(crate) fn gemm(
     };
     let parts = threads.min(len.div_ceil(tile)).max(1);
     let per = len.div_ceil(tile).div_ceil(parts) * tile;
-    let out = Out {
-        ptr: c.as_mut_ptr(),
-        ldc,
-    };
+    let out = Out { ptr: c, ldc };
     let part = |p: usize| {
         let (lo, hi) = (p * per, ((p + 1) * per).min(len));
         if lo >= hi {
@@ -210,9 +255,9 @@ struct Out {
     ldc: usize,
 }
 
-// SAFETY: an `Out` only lives inside `gemm`, which holds the `&mut [f32]`
-// it points into for the whole parallel section; the parts write disjoint
-// elements (see `gemm`).
+// SAFETY: an `Out` only lives inside `gemm_raw`, whose caller holds the
+// buffer it points into for the whole parallel section; the parts write
+// disjoint elements (see `gemm_raw`).
 unsafe impl Sync for Out {}
 // SAFETY: as for Sync.
 unsafe impl Send for Out {}

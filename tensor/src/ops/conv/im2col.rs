@@ -14,7 +14,8 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-use crate::ops::matmul::{gathered_available, gemm, mat_ref, par_among, par_for};
+use crate::ops::elementwise::par_fill;
+use crate::ops::matmul::{gathered_available, gemm, gemm_overwrite, mat_ref, par_among, par_for};
 
 /// Output columns per tile (whole output rows).
 pub(crate) const TILE_COLS: usize = 1024;
@@ -241,16 +242,16 @@ pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) ->
 fn forward_pointwise<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (p, og, cg) = (geo.ho * geo.wo, geo.og, geo.cg);
     let jobs = geo.n * geo.g;
-    let mut out = vec![T::ZERO; geo.n * geo.o * p];
-    out.par_chunks_mut(og * p)
-        .enumerate()
-        .for_each(|(ng, dst)| {
+    // SAFETY: each chunk is one (image, group)'s og x p output, which
+    // `gemm_overwrite` writes whole.
+    unsafe {
+        par_fill(geo.n * geo.o * p, og * p, |ng, dst| {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let wm = mat_ref(w, g * og * cg, og, cg, cg, 1);
             let xm = mat_ref(x, (n * geo.c + g * cg) * p, cg, p, p, 1);
-            gemm(dst, og, p, wm, xm, false, par_among(jobs, og * cg * p));
-        });
-    out
+            gemm_overwrite(dst, og, p, wm, xm, par_among(jobs, og * cg * p));
+        })
+    }
 }
 
 /// A pointwise convolution on a small map, per group one product of the

@@ -12,6 +12,7 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
+use crate::ops::elementwise::par_fill;
 use crate::ops::matmul::{
     Gather, MatView, gathered_available, gemm, gemm_gathered, gemm_ld, mat_ref, par_among,
 };
@@ -105,10 +106,10 @@ fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane_o, k) = (geo.h * geo.w, geo.ho * geo.wo, geo.k());
     let rows_at = gr.tap_offsets(geo);
     let jobs = geo.n * geo.g;
-    let mut out = vec![T::ZERO; geo.n * geo.o * plane_o];
-    out.par_chunks_mut(geo.og * plane_o)
-        .enumerate()
-        .for_each(|(ng, dst)| {
+    // SAFETY: chunk ng is one (image, group)'s og x plane_o output; the
+    // compaction below writes each of its rows whole.
+    unsafe {
+        par_fill(geo.n * geo.o * plane_o, geo.og * plane_o, |ng, dst| {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
             let xp = pad(&gr, xg, geo.cg, geo);
@@ -124,11 +125,13 @@ fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             for (oc, row) in dst.chunks_exact_mut(plane_o).enumerate() {
                 for (oy, r) in row.chunks_exact_mut(geo.wo).enumerate() {
                     let s = oc * gr.pg + oy * gr.wp;
-                    r.copy_from_slice(&acc[s..s + geo.wo]);
+                    for (d, &v) in r.iter_mut().zip(&acc[s..s + geo.wo]) {
+                        d.write(v);
+                    }
                 }
             }
-        });
-    out
+        })
+    }
 }
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
