@@ -415,6 +415,18 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     let tr = tile_rows(geo);
     let tiles = geo.ho.div_ceil(tr);
     let jobs = geo.n * geo.g;
+    if geo.is_pointwise() {
+        // SAFETY: chunk ng is one (image, group)'s cg x p input gradient
+        // (p = hw), which `gemm_overwrite` writes whole.
+        return unsafe {
+            par_fill(geo.n * geo.c * hw, cg * hw, |ng, dst| {
+                let (n, g) = (ng / geo.g, ng % geo.g);
+                let wt = mat_ref(w, g * og * k, k, og, 1, k);
+                let gm = mat_ref(gy, (n * geo.o + g * og) * p, og, p, p, 1);
+                gemm_overwrite(dst, cg, p, wt, gm, par_among(jobs, og * k * p));
+            })
+        };
+    }
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
     gx.par_chunks_mut(cg * hw)
         .enumerate()
@@ -422,11 +434,6 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
             let (n, g) = (ng / geo.g, ng % geo.g);
             let wt = mat_ref(w, g * og * k, k, og, 1, k);
             let gbase = (n * geo.o + g * og) * p;
-            if geo.is_pointwise() {
-                let par = par_among(jobs, og * k * p);
-                gemm(dst, cg, p, wt, mat_ref(gy, gbase, og, p, p, 1), false, par);
-                return;
-            }
             let mut col = Vec::new();
             for t in 0..tiles {
                 let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
