@@ -176,7 +176,7 @@ proptest! {
     /// from the norm's input. Here the SE gate's product and a convolution
     /// read it; their gradients must be those of kept values.
     #[test]
-    fn remade_norm_outputs_read_by_later_rules(n in 1usize..3, groups in 1usize..3, cg in 1usize..3, seed in 0u64..1000, training in any::<bool>(), relu in any::<bool>()) {
+    fn remade_norm_outputs_read_by_later_rules(n in 1usize..3, groups in 1usize..3, cg in 1usize..3, seed in 0u64..1000, training in any::<bool>(), relu in any::<bool>(), group in any::<bool>()) {
         let c = groups * cg;
         let x = random(&[n, c, 3, 3], seed);
         let (w, b) = (random(&[c], seed + 1), random(&[c], seed + 2));
@@ -188,10 +188,11 @@ proptest! {
         let conv = Conv2dParams { padding: (1, 1), ..Default::default() };
         let tol = Tolerance { eps: 1e-6, atol: 1e-5, rtol: 1e-4 };
         let f = move |t: &[Tensor]| {
-            let y = if relu {
-                t[0].batch_norm_relu(Some(&rm), Some(&rv), Some(&t[1]), Some(&t[2]), p)
-            } else {
-                t[0].batch_norm(Some(&rm), Some(&rv), Some(&t[1]), Some(&t[2]), p)
+            let y = match (group, relu) {
+                (false, true) => t[0].batch_norm_relu(Some(&rm), Some(&rv), Some(&t[1]), Some(&t[2]), p),
+                (false, false) => t[0].batch_norm(Some(&rm), Some(&rv), Some(&t[1]), Some(&t[2]), p),
+                (true, true) => t[0].group_norm_relu(groups, Some(&t[1]), Some(&t[2]), 1e-5),
+                (true, false) => t[0].group_norm(groups, Some(&t[1]), Some(&t[2]), 1e-5),
             };
             y.mul(&t[3]).conv2d(&t[4], None, conv).add(&y.sqr().sum(&[1], true))
         };

@@ -174,14 +174,7 @@ impl Tensor {
                 .map(|ci| b[ci] - T::from_f64(mean[ci]) * scale[ci])
                 .collect();
             let out = affine_channels(&x, &scale, &shift, s, relu);
-            // the same loop again, for rules that read the output
-            let remake: Remake = {
-                let (x, shape) = (self.detach(), self.shape().to_vec());
-                Arc::new(move || {
-                    let y = x.with_contig(|xs: &[T]| affine_channels(xs, &scale, &shift, s, relu));
-                    Tensor::new_contig(T::wrap(y), &shape)
-                })
-            };
+            let remake = remake_affine(self, scale, shift, s, relu);
             let dt = self.dtype();
             (
                 T::wrap(out),
@@ -244,7 +237,7 @@ impl Tensor {
         );
         let cg = c / groups;
         let gsz = cg * s;
-        let (storage, mean_t, invstd_t) = with_dtype!(self.dtype(), T, {
+        let (storage, mean_t, invstd_t, remake) = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
             let w = opt_vec::<T>(weight, c, "group_norm", 1.0);
             let b = opt_vec::<T>(bias, c, "group_norm", 0.0);
@@ -256,49 +249,59 @@ impl Tensor {
                     (mean, 1.0 / (var + eps).sqrt())
                 })
                 .collect();
-            let mut out = vec![T::ZERO; x.len()];
-            out.par_chunks_mut(s.max(1))
-                .zip(x.par_chunks(s.max(1)))
-                .enumerate()
-                .for_each(|(i, (o, xi))| {
-                    let (ni, ci) = (i / c, i % c);
-                    let (mean, invstd) = stats[ni * groups + ci / cg];
+            // y = x * scale + shift per (image, channel) plane
+            let (scale, shift): (Vec<T>, Vec<T>) = (0..n * c)
+                .map(|i| {
+                    let ci = i % c;
+                    let (mean, invstd) = stats[(i / c) * groups + ci / cg];
                     let scale = T::from_f64(invstd) * w[ci];
-                    let shift = b[ci] - T::from_f64(mean) * scale;
-                    if relu {
-                        for (o, &v) in o.iter_mut().zip(xi) {
-                            *o = (v * scale + shift).max(T::ZERO);
-                        }
-                    } else {
-                        for (o, &v) in o.iter_mut().zip(xi) {
-                            *o = v * scale + shift;
-                        }
-                    }
-                });
+                    (scale, b[ci] - T::from_f64(mean) * scale)
+                })
+                .unzip();
+            let out = affine_channels(&x, &scale, &shift, s, relu);
+            let remake = remake_affine(self, scale, shift, s, relu);
             let dt = self.dtype();
             let (mean, invstd): (Vec<f64>, Vec<f64>) = stats.into_iter().unzip();
             (
                 T::wrap(out),
                 Tensor::from_f64s(&mean, &[n * groups], dt),
                 Tensor::from_f64s(&invstd, &[n * groups], dt),
+                remake,
             )
         });
         let mut inputs = vec![self];
         inputs.extend(weight);
         inputs.extend(bias);
-        Tensor::from_result(storage, self.shape(), &inputs, |y| Norm {
+        Tensor::from_result(storage, self.shape(), &inputs, |_| Norm {
             kind: NormKind::Group { groups },
             x: saved(self),
             w: weight.map(saved),
             has_bias: bias.is_some(),
             mean: mean_t,
             invstd: invstd_t,
-            relu_out: relu.then(|| saved(y)),
+            relu_out: relu.then(|| Saved::Remade(remake.clone())),
         })
+        .remade_by(remake)
     }
 }
 
-/// `x * scale + shift` per channel (then ReLU) over `[N, C, S]` planes of `s`.
+/// The same loop as the forward's, again, for rules that read the output.
+fn remake_affine<T: Float>(
+    x: &Tensor,
+    scale: Vec<T>,
+    shift: Vec<T>,
+    s: usize,
+    relu: bool,
+) -> Remake {
+    let (x, shape) = (x.detach(), x.shape().to_vec());
+    Arc::new(move || {
+        let y = x.with_contig(|xs: &[T]| affine_channels(xs, &scale, &shift, s, relu));
+        Tensor::new_contig(T::wrap(y), &shape)
+    })
+}
+
+/// `x * scale + shift` (then ReLU) over `[N, C, S]` planes of `s`, with
+/// one scale and shift per channel (`C` of them) or per plane (`N * C`).
 fn affine_channels<T: Float>(x: &[T], scale: &[T], shift: &[T], s: usize, relu: bool) -> Vec<T> {
     let c = scale.len();
     // SAFETY: chunk i of the output and of `x` have the same length (`s`,
