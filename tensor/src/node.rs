@@ -196,6 +196,6 @@ impl Drop for GradNode {
 }
 
 /// True when an op on `inputs` must be recorded.
-pub(crate) fn track(inputs: &[&Tensor]) -> bool {
+fn track(inputs: &[&Tensor]) -> bool {
     grad_enabled() && inputs.iter().any(|t| t.requires_grad())
 }

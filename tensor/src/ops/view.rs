@@ -302,7 +302,7 @@ pub(crate) fn add_into<T: Float>(src: &[T], ls: &Layout, dst: &mut [T], ld: &Lay
     );
 }
 
-pub(crate) fn narrow_backward(g: &Tensor, in_shape: &[usize], dim: usize, start: usize) -> Tensor {
+fn narrow_backward(g: &Tensor, in_shape: &[usize], dim: usize, start: usize) -> Tensor {
     let storage = with_dtype!(g.dtype(), T, {
         let mut out = vec![T::ZERO; in_shape.iter().product()];
         let mut dst = Layout::contiguous(in_shape);
@@ -314,12 +314,7 @@ pub(crate) fn narrow_backward(g: &Tensor, in_shape: &[usize], dim: usize, start:
     Tensor::new_contig(storage, in_shape)
 }
 
-pub(crate) fn index_select_backward(
-    g: &Tensor,
-    in_shape: &[usize],
-    dim: usize,
-    idx: &[usize],
-) -> Tensor {
+fn index_select_backward(g: &Tensor, in_shape: &[usize], dim: usize, idx: &[usize]) -> Tensor {
     let storage = with_dtype!(g.dtype(), T, {
         let mut out = vec![T::ZERO; in_shape.iter().product()];
         let full = Layout::contiguous(in_shape);

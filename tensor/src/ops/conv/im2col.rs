@@ -2,20 +2,23 @@
 //! buffer stays small (and in cache) and tiles run in parallel. On small
 //! output maps the gradients are computed for the whole batch at once
 //! (`batched`): the images' columns side by side make one product of N x
-//! the width. The forward of a pointwise convolution on a small map is
-//! batch-wide too where our packed kernel runs it (each output the same
-//! sum in the same order as per image, so the same bits; the weights,
-//! transposed by the narrow route of a product this thin, are then
-//! transposed once instead of once per image). Elsewhere the forward stays
-//! per image: through faer, batch-wide measured no faster, and its other
-//! rounding moved the ill-conditioned batch-norm parity gradients by 2x.
+//! the width. The forward of a pointwise convolution on a map of fewer
+//! than `NARROW` pixels is batch-wide too where our packed kernel runs it
+//! (each output the same sum in the same order as per image, so the same
+//! bits): per image it is a narrow product, which transposes the weights
+//! each time; batch-wide, once. On larger maps the per-image products in
+//! parallel measured faster. Elsewhere (faer) the forward stays per image:
+//! batch-wide measured no faster, and its other rounding moved the
+//! ill-conditioned batch-norm parity gradients by 2x.
 
 use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
 use crate::ops::elementwise::par_fill;
-use crate::ops::matmul::{gathered_available, gemm, gemm_overwrite, mat_ref, par_among, par_for};
+use crate::ops::matmul::{
+    NARROW, gathered_available, gemm, gemm_overwrite, mat_ref, par_among, par_for,
+};
 
 /// Output columns per tile (whole output rows).
 pub(crate) const TILE_COLS: usize = 1024;
@@ -181,6 +184,14 @@ fn batch_rows<T: Float>(y: &[T], n: usize, ch: usize, r0: usize, rows: usize, p:
     out
 }
 
+/// The inverse of `batch_rows` for one image: image `i`'s `p` columns of
+/// every row of `src` (`rows x np`, np = n*p) into its `[rows, p]` planes.
+fn unbatch_rows<T: Float>(src: &[T], np: usize, i: usize, p: usize, dst: &mut [T]) {
+    for (r, d) in dst.chunks_exact_mut(p.max(1)).enumerate() {
+        d.copy_from_slice(&src[r * np + i * p..r * np + (i + 1) * p]);
+    }
+}
+
 pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
     let np = geo.n * p;
@@ -225,10 +236,7 @@ pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) ->
             let (i, g) = (ig / geo.g, ig % geo.g);
             let cols = &per_group[g];
             if geo.is_pointwise() {
-                for r in 0..k {
-                    dst[r * hw..(r + 1) * hw]
-                        .copy_from_slice(&cols[r * np + i * p..r * np + (i + 1) * p]);
-                }
+                unbatch_rows(cols, np, i, p, dst);
             } else {
                 col2im(cols, geo, (0, geo.ho), dst, (np, i * p));
             }
@@ -281,19 +289,14 @@ fn forward_pointwise_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let mut out = vec![T::ZERO; geo.n * geo.o * p];
     out.par_chunks_mut(og * p)
         .enumerate()
-        .for_each(|(ig, dst)| {
-            let (i, g) = (ig / geo.g, ig % geo.g);
-            for (r, d) in dst.chunks_exact_mut(p).enumerate() {
-                d.copy_from_slice(&per_group[g][r * np + i * p..r * np + (i + 1) * p]);
-            }
-        });
+        .for_each(|(ig, dst)| unbatch_rows(&per_group[ig % geo.g], np, ig / geo.g, p, dst));
     out
 }
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     if geo.is_pointwise() {
-        if batched(geo) && geo.ho * geo.wo < crate::ops::matmul::NARROW && gathered_available::<T>()
-        {
+        // per image, a map this small is a narrow product (see the module comment)
+        if batched(geo) && geo.ho * geo.wo < NARROW && gathered_available::<T>() {
             return forward_pointwise_batched(x, w, geo);
         }
         return forward_pointwise(x, w, geo);
