@@ -2,13 +2,18 @@
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Io {
         path: String,
         source: std::io::Error,
     },
     #[error("{path}: {msg}")]
     Format { path: String, msg: String },
+    #[error("{path}")]
+    Pth {
+        path: String,
+        source: crate::pth::PthError,
+    },
     #[error("state dict: {0}")]
     StateDict(String),
 }

@@ -45,9 +45,11 @@ pub fn load(path: impl AsRef<Path>) -> Result<StateDict> {
                 .map_err(|m| Error::format(path, m))?
                 .tensors
         }
-        Some(WeightFormat::PthZip) | Some(WeightFormat::PthLegacy) => {
-            crate::pth::read(&bytes).map_err(|m| Error::format(path, m))?
-        }
+        Some(WeightFormat::PthZip) | Some(WeightFormat::PthLegacy) => crate::pth::read(&bytes)
+            .map_err(|source| Error::Pth {
+                path: path.display().to_string(),
+                source,
+            })?,
         None => {
             return Err(Error::format(
                 path,

@@ -12,6 +12,17 @@ fn data(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// An error and its causes, as the programs print them (`{:#}`).
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        s += &format!(": {c}");
+        cause = c.source();
+    }
+    s
+}
+
 /// `sin(i + k)` for key k of the sorted state dict, as the script fills.
 fn expected() -> nn::StateDict {
     safetensors_io::read(data("expected.safetensors"))
@@ -34,7 +45,7 @@ fn state_dict_zip_legacy_and_whole_module_agree_with_safetensors() {
         Some(WeightFormat::Safetensors)
     );
     for file in ["sd.pth", "sd_legacy.pth", "module.pth", "module_cuda.pth"] {
-        let got = weights::load(data(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        let got = weights::load(data(file)).unwrap_or_else(|e| panic!("{}", chain(&e)));
         assert_eq!(
             got.keys().collect::<Vec<_>>(),
             want.keys().collect::<Vec<_>>(),
@@ -138,4 +149,310 @@ fn bad_files_are_errors_naming_the_file() {
             .contains("missing.pth")
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Hostile pickles, each from a finding of the fuzz campaign (see
+/// TESTING.md): each must be refused with an error naming what is wrong,
+/// quickly and in little memory, and never crash.
+mod hostile {
+    use nn::pth::pickle::Op;
+    use nn::pth::{self, PthError};
+    use std::io::Write;
+
+    /// A pickle written opcode by opcode.
+    #[derive(Default)]
+    struct P(Vec<u8>);
+
+    impl P {
+        fn op(&mut self, op: Op) -> &mut Self {
+            self.0.push(op as u8);
+            self
+        }
+        fn raw(&mut self, b: &[u8]) -> &mut Self {
+            self.0.extend_from_slice(b);
+            self
+        }
+        fn str(&mut self, s: &str) -> &mut Self {
+            self.op(Op::BinUnicode)
+                .raw(&(s.len() as u32).to_le_bytes())
+                .raw(s.as_bytes())
+        }
+        fn int(&mut self, i: i32) -> &mut Self {
+            self.op(Op::BinInt).raw(&i.to_le_bytes())
+        }
+        fn long(&mut self, i: i64) -> &mut Self {
+            self.op(Op::Long1).raw(&[8]).raw(&i.to_le_bytes())
+        }
+        fn global(&mut self, m: &str, n: &str) -> &mut Self {
+            self.op(Op::Global).raw(format!("{m}\n{n}\n").as_bytes())
+        }
+        fn put(&mut self, i: u8) -> &mut Self {
+            self.op(Op::BinPut).raw(&[i])
+        }
+        fn get(&mut self, i: u8) -> &mut Self {
+            self.op(Op::BinGet).raw(&[i])
+        }
+        fn ints(&mut self, v: &[i64]) -> &mut Self {
+            self.op(Op::Mark);
+            for &x in v {
+                self.long(x);
+            }
+            self.op(Op::Tuple)
+        }
+        /// `_rebuild_tensor_v2(storage "0" of f32, offset, size, stride, ...)`
+        /// with `extra` further arguments (torch gives 3: requires_grad,
+        /// hooks, and metadata in newer versions).
+        fn tensor(&mut self, offset: i64, size: &[i64], stride: &[i64], extra: bool) -> &mut Self {
+            self.global("torch._utils", "_rebuild_tensor_v2")
+                .op(Op::Mark);
+            self.op(Op::Mark)
+                .str("storage")
+                .global("torch", "FloatStorage")
+                .str("0")
+                .str("cpu")
+                .int(4)
+                .op(Op::Tuple)
+                .op(Op::BinPersId);
+            self.long(offset).ints(size);
+            if !stride.is_empty() || extra {
+                self.ints(stride);
+            }
+            if extra {
+                self.op(Op::NewFalse)
+                    .global("collections", "OrderedDict")
+                    .op(Op::EmptyTuple)
+                    .op(Op::Reduce);
+            }
+            self.op(Op::Tuple).op(Op::Reduce)
+        }
+        /// `{name: tensor}` as a whole pickle.
+        fn state_dict(offset: i64, size: &[i64], stride: &[i64], extra: bool) -> P {
+            let mut p = P::default();
+            p.raw(&[Op::Proto as u8, 2]).op(Op::EmptyDict).str("w");
+            p.tensor(offset, size, stride, extra)
+                .op(Op::SetItem)
+                .op(Op::Stop);
+            p
+        }
+    }
+
+    /// A zip `.pth` with this pickle and a 4-float storage "0".
+    fn zip_pth(pkl: &[u8]) -> Vec<u8> {
+        let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+        let o = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        z.start_file("archive/data.pkl", o).unwrap();
+        z.write_all(pkl).unwrap();
+        z.start_file("archive/data/0", o).unwrap();
+        for v in [1.0f32, 2.0, 3.0, 4.0] {
+            z.write_all(&v.to_le_bytes()).unwrap();
+        }
+        z.finish().unwrap().into_inner()
+    }
+
+    fn refused(pkl: &P) -> String {
+        match pth::read(&zip_pth(&pkl.0)) {
+            Ok(d) => panic!("accepted with {} tensors", d.len()),
+            Err(e) => {
+                let s = e.to_string();
+                assert!(s.len() < 300, "a one-line message, not a dump: {s}");
+                s
+            }
+        }
+    }
+
+    #[test]
+    fn the_builder_makes_a_loadable_file() {
+        // the hostile cases below differ from this one in one respect each
+        let d = pth::read(&zip_pth(&P::state_dict(1, &[2], &[1], true).0)).unwrap();
+        assert_eq!(d["w"].to_vec_f64(), vec![2.0, 3.0]);
+        let d = pth::read(&zip_pth(&P::state_dict(0, &[2, 2], &[1, 2], true).0)).unwrap();
+        assert_eq!(d["w"].to_vec_f64(), vec![1.0, 3.0, 2.0, 4.0]);
+    }
+
+    #[test]
+    fn deep_nesting_is_data_not_recursion() {
+        // a million nested lists: the old reader overflowed its stack
+        // formatting, collecting or dropping them
+        let mut p = P::default();
+        for _ in 0..1_000_000 {
+            p.op(Op::EmptyList);
+        }
+        for _ in 0..999_999 {
+            p.op(Op::Append);
+        }
+        p.op(Op::Stop);
+        let e = refused(&p);
+        assert!(e.contains("not weights"), "{e}");
+        // nested tuples through MARK
+        let mut p = P::default();
+        for _ in 0..300_000 {
+            p.op(Op::Mark);
+        }
+        p.op(Op::None);
+        for _ in 0..300_000 {
+            p.op(Op::Tuple);
+        }
+        p.op(Op::Stop);
+        refused(&p);
+    }
+
+    #[test]
+    fn self_reference_is_detected() {
+        // a list appended to itself, then a dict whose state_dict is itself
+        let mut p = P::default();
+        p.op(Op::EmptyList)
+            .put(0)
+            .get(0)
+            .op(Op::Append)
+            .op(Op::Stop);
+        refused(&p);
+        let mut p = P::default();
+        p.op(Op::EmptyDict)
+            .put(0)
+            .str("state_dict")
+            .get(0)
+            .op(Op::SetItem)
+            .op(Op::Stop);
+        let e = refused(&p);
+        assert!(e.contains("contains itself"), "{e}");
+    }
+
+    #[test]
+    fn memo_and_dup_share_instead_of_copying() {
+        // L = [L_prev, L_prev], 64 times: 2^64 elements if copied
+        let mut p = P::default();
+        p.op(Op::EmptyList).put(0);
+        for _ in 0..64 {
+            p.op(Op::Mark).get(0).op(Op::Dup).op(Op::List).put(0);
+            p.op(Op::Pop);
+        }
+        p.get(0).op(Op::Stop);
+        refused(&p);
+        // a module tree shared at every level: 2^40 paths, 40 deep
+        let mut p = P::default();
+        p.global("m", "M").op(Op::EmptyTuple).op(Op::NewObj).put(0);
+        p.op(Op::EmptyDict).op(Op::Build).op(Op::Pop);
+        for _ in 0..40 {
+            p.global("m", "M").op(Op::EmptyTuple).op(Op::NewObj);
+            p.op(Op::EmptyDict).str("_modules").op(Op::EmptyDict);
+            p.str("a").get(0).op(Op::SetItem);
+            p.str("b").get(0).op(Op::SetItem);
+            p.op(Op::SetItem).op(Op::Build).put(0).op(Op::Pop);
+        }
+        p.get(0).op(Op::Stop);
+        let e = refused(&p);
+        assert!(e.contains("shared more often"), "{e}");
+    }
+
+    #[test]
+    fn calls_get_their_argument_counts_checked() {
+        let mut p = P::default();
+        p.op(Op::EmptyDict).str("w");
+        p.global("torch._utils", "_rebuild_tensor_v2")
+            .op(Op::Mark)
+            .op(Op::None)
+            .int(0)
+            .op(Op::Tuple)
+            .op(Op::Reduce)
+            .op(Op::SetItem)
+            .op(Op::Stop);
+        let e = refused(&p);
+        assert!(e.contains("at least 4 arguments"), "{e}");
+        let mut p = P::default();
+        p.op(Op::EmptyDict).str("w");
+        p.global("torch._utils", "_rebuild_parameter")
+            .op(Op::EmptyTuple)
+            .op(Op::Reduce)
+            .op(Op::SetItem)
+            .op(Op::Stop);
+        let e = refused(&p);
+        assert!(e.contains("without its data"), "{e}");
+    }
+
+    #[test]
+    fn an_odd_dict_is_refused() {
+        let mut p = P::default();
+        p.op(Op::Mark)
+            .str("a")
+            .int(1)
+            .str("b")
+            .op(Op::Dict)
+            .op(Op::Stop);
+        let e = refused(&p);
+        assert!(e.contains("Dict") && e.contains("key-value pairs"), "{e}");
+        let mut p = P::default();
+        p.op(Op::EmptyDict)
+            .op(Op::Mark)
+            .str("a")
+            .op(Op::SetItems)
+            .op(Op::Stop);
+        refused(&p);
+    }
+
+    #[test]
+    fn sizes_are_checked_against_the_storage() {
+        // a product that wraps around a 64-bit count
+        let e = refused(&P::state_dict(0, &[1 << 32, 1 << 32], &[0, 0], true));
+        assert!(e.contains("more elements than a usize"), "{e}");
+        // far larger than its 4-element storage: the old reader panicked
+        // with "capacity overflow"
+        let e = refused(&P::state_dict(0, &[1 << 40], &[1], true));
+        assert!(e.contains("storage holds 4"), "{e}");
+        // fits the storage's reach, but only by overlapping itself
+        let e = refused(&P::state_dict(0, &[1 << 40], &[0], true));
+        assert!(e.contains("expanded view"), "{e}");
+        // negative sizes and offsets, a stride missing, an offset past the end
+        let e = refused(&P::state_dict(0, &[-1], &[1], true));
+        assert!(e.contains("negative"), "{e}");
+        let e = refused(&P::state_dict(0, &[2, 2], &[1], true));
+        assert!(e.contains("2 sizes but 1 strides"), "{e}");
+        let e = refused(&P::state_dict(4, &[1], &[1], true));
+        assert!(e.contains("reaches element 4"), "{e}");
+        let e = refused(&P::state_dict(0, &[1, 2], &[i64::MAX, 1 << 62], true));
+        assert!(e.contains("strides past") || e.contains("reaches"), "{e}");
+    }
+
+    #[test]
+    fn declared_lengths_past_the_end_allocate_nothing() {
+        for op in [Op::BinUnicode8, Op::BinBytes8] {
+            let mut p = P::default();
+            p.op(op).raw(&u64::MAX.to_le_bytes()).op(Op::Stop);
+            let e = refused(&p);
+            assert!(e.contains("bytes of argument"), "{e}");
+        }
+        let mut p = P::default();
+        p.op(Op::Long4).raw(&u32::MAX.to_le_bytes());
+        refused(&p);
+    }
+
+    #[test]
+    fn nothing_is_executed() {
+        // os.system("touch FILE") as a pickle would call it
+        let mark = std::env::temp_dir().join(format!("pth-exec-{}", std::process::id()));
+        let mut p = P::default();
+        p.global("os", "system")
+            .op(Op::Mark)
+            .str(&format!("touch {}", mark.display()))
+            .op(Op::Tuple)
+            .op(Op::Reduce)
+            .op(Op::Stop);
+        let e = refused(&p);
+        assert!(e.contains("no module state"), "{e}");
+        assert!(!mark.exists());
+    }
+
+    #[test]
+    fn errors_name_the_opcode_and_offset() {
+        let mut p = P::default();
+        p.op(Op::None).op(Op::Append).op(Op::Stop);
+        match pth::read(&zip_pth(&p.0)) {
+            Err(PthError::Pickle(e)) => {
+                assert_eq!((e.offset, e.op.as_str()), (1, "Append"), "{e}");
+            }
+            other => panic!("{other:?}"),
+        }
+        let e = refused(P::default().raw(&[0xfe]));
+        assert!(e.contains("0xfe") && e.contains("byte 0"), "{e}");
+    }
 }
