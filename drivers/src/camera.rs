@@ -3,9 +3,10 @@
 //! undistortion with precomputed maps: `cv2.undistort(img, K, dist, None,
 //! K)` — new camera matrix = K, same size, bilinear, black outside.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::npy::{NpyError, npy_f64, npz_bytes, read_npz};
+use crate::npy::{Array, NpyError, npy_f64, npz_bytes, read_npz};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct CameraCalibration {
@@ -21,24 +22,24 @@ impl CameraCalibration {
     /// Reads `mtx` (3x3) and `dist` (1x5) from an `np.savez` file.
     pub fn from_npz(path: impl AsRef<Path>) -> Result<Self, NpyError> {
         let path = path.as_ref();
-        let a = read_npz(path)?;
-        let bad = |msg: String| NpyError {
+        Self::from_arrays(&read_npz(path)?).map_err(|msg| NpyError {
             path: path.display().to_string(),
             msg,
-        };
-        let mtx = a.get("mtx").ok_or_else(|| bad("no `mtx` array".into()))?;
-        let dist = a.get("dist").ok_or_else(|| bad("no `dist` array".into()))?;
+        })
+    }
+
+    /// From the arrays of a calibration file (`mtx` 3x3, `dist` 5 values).
+    pub fn from_arrays(a: &BTreeMap<String, Array>) -> Result<Self, String> {
+        let mtx = a.get("mtx").ok_or("no `mtx` array")?;
+        let dist = a.get("dist").ok_or("no `dist` array")?;
         if mtx.shape != [3, 3] {
-            return Err(bad(format!(
-                "`mtx` has shape {:?}, expected [3, 3]",
-                mtx.shape
-            )));
+            return Err(format!("`mtx` has shape {:?}, expected [3, 3]", mtx.shape));
         }
         if dist.data.len() != 5 {
-            return Err(bad(format!(
+            return Err(format!(
                 "`dist` has shape {:?}, expected 5 coefficients",
                 dist.shape
-            )));
+            ));
         }
         let m = &mtx.data;
         Ok(CameraCalibration {

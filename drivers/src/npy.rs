@@ -30,13 +30,35 @@ pub struct Array {
 
 /// Parses `.npy` bytes (float32/64, int32/64, uint8, bool).
 pub fn parse_npy(bytes: &[u8]) -> Result<Array, String> {
+    check_npy_header(bytes)?;
     let f = npyz::NpyFile::new(bytes).map_err(|e| format!("not a .npy file: {e}"))?;
     if f.order() != npyz::Order::C {
         return Err("Fortran-order arrays are not supported".into());
     }
-    let shape: Vec<usize> = f.shape().iter().map(|&d| d as usize).collect();
+    let shape: Vec<usize> = f
+        .shape()
+        .iter()
+        .map(|&d| usize::try_from(d).map_err(|_| format!("dimension {d} does not fit")))
+        .collect::<Result<_, _>>()?;
     let dtype = f.dtype();
     let descr = dtype.descr();
+    // the header's shape must be backed by data before anything is read
+    let elem = match descr.as_str() {
+        "'<f8'" | "'<i8'" => 8,
+        "'<f4'" | "'<i4'" => 4,
+        "'|u1'" | "'|b1'" => 1,
+        other => return Err(format!("dtype {} is not supported", clip(other))),
+    };
+    let need = shape
+        .iter()
+        .try_fold(elem, |n: usize, &d| n.checked_mul(d))
+        .ok_or_else(|| format!("shape {shape:?} has more elements than memory holds"))?;
+    if need > bytes.len() {
+        return Err(format!(
+            "shape {shape:?} needs {need} bytes of data, the file has {}",
+            bytes.len()
+        ));
+    }
     let data: Vec<f64> = match descr.as_str() {
         "'<f8'" => f.into_vec::<f64>().map_err(|e| e.to_string())?,
         "'<f4'" => f
@@ -69,13 +91,60 @@ pub fn parse_npy(bytes: &[u8]) -> Result<Array, String> {
             .into_iter()
             .map(|b| b as u8 as f64)
             .collect(),
-        other => return Err(format!("dtype {other} is not supported")),
+        _ => unreachable!("dtypes checked above"),
     };
     if data.len() != shape.iter().product::<usize>() {
         return Err(format!("{} values for shape {shape:?}", data.len()));
     }
     Ok(Array { shape, data })
 }
+
+/// The fixed part of an `.npy` header, checked before the parser sees it:
+/// it would allocate a header of whatever length the file declares.
+fn check_npy_header(b: &[u8]) -> Result<(), String> {
+    if !b.starts_with(b"\x93NUMPY") || b.len() < 10 {
+        return Err("not a .npy file: no \\x93NUMPY magic".into());
+    }
+    let (len, at) = match b[6] {
+        1 => (u16::from_le_bytes([b[8], b[9]]) as usize, 10),
+        2 | 3 if b.len() >= 12 => (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12),
+        v => return Err(format!("not a .npy file: format version {v}")),
+    };
+    if len > b.len() - at {
+        return Err(format!(
+            "not a .npy file: its header declares {len} bytes, {} follow",
+            b.len() - at
+        ));
+    }
+    // numpy's own limit (np.load's max_header_size); and a header is a
+    // flat dict with one shape tuple: deeper nesting sent the parser into
+    // exponential backtracking (a fuzz finding)
+    if len > MAX_HEADER {
+        return Err(format!(
+            "the .npy header has {len} bytes, more than numpy reads ({MAX_HEADER})"
+        ));
+    }
+    let (mut depth, mut quote) = (0usize, None);
+    for &c in &b[at..at + len] {
+        match (quote, c) {
+            (Some(q), _) if c == q => quote = None,
+            (Some(_), _) => {}
+            (None, b'\'' | b'"') => quote = Some(c),
+            (None, b'{' | b'(' | b'[') => {
+                depth += 1;
+                if depth > 2 {
+                    return Err("the .npy header nests deeper than a dict holding a shape".into());
+                }
+            }
+            (None, b'}' | b')' | b']') => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// The longest `.npy` header numpy reads by default.
+const MAX_HEADER: usize = 10_000;
 
 pub fn read_npy(path: impl AsRef<Path>) -> Result<Array, NpyError> {
     let path = path.as_ref();
@@ -86,31 +155,52 @@ pub fn read_npy(path: impl AsRef<Path>) -> Result<Array, NpyError> {
 /// Every array of an `.npz` archive, by key (the member name without `.npy`).
 pub fn read_npz(path: impl AsRef<Path>) -> Result<BTreeMap<String, Array>, NpyError> {
     let path = path.as_ref();
-    let file = std::fs::File::open(path).map_err(|e| err(path, e.to_string()))?;
-    let mut z = zip::ZipArchive::new(file)
-        .map_err(|e| err(path, format!("not an .npz (zip) archive: {e}")))?;
+    let bytes = std::fs::read(path).map_err(|e| err(path, e.to_string()))?;
+    parse_npz(&bytes).map_err(|m| err(path, m))
+}
+
+/// Parses `.npz` bytes: every member as an array. Members are stored, as
+/// `np.savez` writes them; a member is read only as far as its declared
+/// size, which must fit in the archive.
+pub fn parse_npz(bytes: &[u8]) -> Result<BTreeMap<String, Array>, String> {
+    let mut z = zip::ZipArchive::new(std::io::Cursor::new(bytes))
+        .map_err(|e| format!("not an .npz (zip) archive: {e}"))?;
     let mut out = BTreeMap::new();
     for i in 0..z.len() {
-        let mut m = z.by_index(i).map_err(|e| {
-            err(
-                path,
-                format!("member {i}: {e} (compressed .npz files are not supported)"),
-            )
-        })?;
+        let m = z
+            .by_index(i)
+            .map_err(|e| format!("member {i}: {e} (compressed .npz files are not supported)"))?;
         let name = m
             .name()
-            .map_err(|e| err(path, format!("member {i}: bad name: {e}")))?
+            .map_err(|e| format!("member {i}: bad name: {e}"))?
             .trim_end_matches(".npy")
             .to_string();
-        let mut bytes = Vec::new();
-        m.read_to_end(&mut bytes)
-            .map_err(|e| err(path, format!("member {name}: {e}")))?;
-        out.insert(
-            name.clone(),
-            parse_npy(&bytes).map_err(|e| err(path, format!("member {name}: {e}")))?,
-        );
+        let name = clip(&name);
+        if m.size() > bytes.len() as u64 {
+            return Err(format!(
+                "member {name} declares {} bytes, the archive has {}",
+                m.size(),
+                bytes.len()
+            ));
+        }
+        let mut data = Vec::new();
+        let size = m.size();
+        m.take(size)
+            .read_to_end(&mut data)
+            .map_err(|e| format!("member {name}: {e}"))?;
+        let a = parse_npy(&data).map_err(|e| format!("member {name}: {e}"))?;
+        out.insert(name, a);
     }
     Ok(out)
+}
+
+/// A name or value from a file as a message may show it: 60 characters.
+fn clip(s: &str) -> String {
+    if s.chars().count() <= 60 {
+        s.to_string()
+    } else {
+        format!("{}...", s.chars().take(60).collect::<String>())
+    }
 }
 
 /// `.npy` bytes (format 1.0) of f32 or f64 data.

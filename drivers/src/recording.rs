@@ -400,13 +400,17 @@ pub fn load_ft(ft: &Path) -> Result<[f64; 6], RecordingError> {
 /// that is not a finite float of magnitude <= 100 (integers included) is 0.
 pub fn load_state(path: &Path) -> Result<[f64; 14], RecordingError> {
     let text = std::fs::read_to_string(path).map_err(|e| ferr(path, e))?;
+    parse_state(&text).map_err(|e| ferr(path, e))
+}
+
+/// The 14-vector of a state file's text (see [`load_state`]).
+pub fn parse_state(text: &str) -> Result<[f64; 14], String> {
     // Python's json writes NaN/Infinity tokens, which JSON lacks
     let text = text
         .replace("-Infinity", "null")
         .replace("Infinity", "null")
         .replace("NaN", "null");
-    let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| ferr(path, format!("not JSON: {e}")))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("not JSON: {e}"))?;
     let mut out = [0.0; 14];
     if let serde_json::Value::Object(m) = v {
         for (i, k) in ROBOT_STATES.iter().enumerate() {

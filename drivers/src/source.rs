@@ -43,8 +43,53 @@ pub struct Frame {
 
 /// Reads an image file as interleaved BGR bytes (OpenCV's order), with its size.
 pub fn read_bgr(p: &Path) -> Result<(Vec<u8>, u32, u32), SourceError> {
-    let img = image::open(p)
-        .map_err(|e| ferr(p, format!("not a readable image: {e}")))?
+    let bytes = std::fs::read(p).map_err(|e| ferr(p, e))?;
+    decode_bgr(&bytes).map_err(|e| ferr(p, e))
+}
+
+/// More pixels per byte of file than any real PNG or JPEG holds.
+const PIXELS_PER_BYTE: u64 = 2048;
+
+/// The largest image side read (cameras here give 640 x 480 to 1920 x 1080).
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+
+/// Decodes PNG or JPEG bytes to interleaved BGR. A JPEG without its end
+/// marker is refused (the decoder would fill the missing part with grey);
+/// the decoder may allocate no more than the image's declared size, which
+/// is bounded by [`MAX_IMAGE_SIDE`].
+pub fn decode_bgr(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), String> {
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| format!("not a readable image: {e}"))
+    };
+    let (w, h) = reader()?
+        .into_dimensions()
+        .map_err(|e| format!("not a readable image: {e}"))?;
+    // neither PNG's deflate nor JPEG packs more than a few hundred pixels
+    // into a byte: a header claiming more is lying, and is refused before
+    // the decoder allocates for it
+    let most = PIXELS_PER_BYTE * bytes.len() as u64 + (1 << 20);
+    if w as u64 * h as u64 > most {
+        return Err(format!(
+            "the image declares {w}x{h} pixels, more than {} bytes can hold",
+            bytes.len()
+        ));
+    }
+    let mut r = reader()?;
+    if r.format() == Some(image::ImageFormat::Jpeg)
+        && !bytes.windows(2).rev().take(4096).any(|w| w == [0xFF, 0xD9])
+    {
+        return Err("truncated JPEG image (no end marker)".into());
+    }
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(4 * (MAX_IMAGE_SIDE as u64).pow(2));
+    r.limits(limits);
+    let img = r
+        .decode()
+        .map_err(|e| format!("not a readable image: {e}"))?
         .to_rgb8();
     let (width, height) = img.dimensions();
     let mut bgr = img.into_raw();

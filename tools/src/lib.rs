@@ -2,4 +2,5 @@
 
 pub mod calibrate;
 pub mod dataset;
+pub mod fuzz;
 pub mod record;

@@ -90,7 +90,26 @@ enum Cmd {
         #[command(subcommand)]
         cmd: DatasetCmd,
     },
+    /// Fuzz the readers of untrusted bytes (TESTING.md): mutated inputs until a panic, an oversized allocation or an abort
+    Fuzz {
+        /// targets to run (default: all); `--list` names them
+        targets: Vec<String>,
+        /// mutated inputs per target
+        #[arg(long, default_value_t = 100_000)]
+        inputs: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// where findings go (`findings/<target>/`) and the input in flight (`current-<target>.bin`)
+        #[arg(long, default_value = "fuzz-out")]
+        out: PathBuf,
+        /// list the targets and what they read
+        #[arg(long)]
+        list: bool,
+    },
 }
+
+#[global_allocator]
+static ALLOC: tools::fuzz::alloc::Counting = tools::fuzz::alloc::Counting;
 
 #[derive(Subcommand)]
 enum Device {
@@ -309,6 +328,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
+        Cmd::Fuzz {
+            targets,
+            inputs,
+            seed,
+            out,
+            list,
+        } => fuzz(&targets, inputs, seed, &out, list),
         Cmd::Dataset {
             cmd: DatasetCmd::Repair { recordings },
         } => {
@@ -337,4 +363,65 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             })
         }
     }
+}
+
+fn fuzz(
+    names: &[String],
+    inputs: u64,
+    seed: u64,
+    out: &std::path::Path,
+    list: bool,
+) -> anyhow::Result<ExitCode> {
+    let all = tools::fuzz::targets::all();
+    if list {
+        for t in &all {
+            println!("{:14} {} ({} seeds)", t.name, t.what, t.seeds.len());
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    for n in names {
+        anyhow::ensure!(
+            all.iter().any(|t| t.name == n),
+            "no fuzz target `{n}` (tools fuzz --list names them)"
+        );
+    }
+    std::fs::create_dir_all(out)?;
+    let mut findings = 0;
+    println!("target          inputs   inputs/s  accepted  outcomes  corpus  findings");
+    for t in all
+        .iter()
+        .filter(|t| names.is_empty() || names.iter().any(|n| n == t.name))
+    {
+        let bar = indicatif::ProgressBar::new(inputs).with_message(t.name);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg:14} {bar:30} {pos}/{len} {per_sec} eta {eta}",
+            )
+            .expect("a valid template"),
+        );
+        let current = out.join(format!("current-{}.bin", t.name));
+        let r = tools::fuzz::campaign(t, inputs, seed, Some(&current), |n| bar.set_position(n))?;
+        bar.finish_and_clear();
+        std::fs::remove_file(&current).ok();
+        println!(
+            "{:14} {:>7} {:>10.0} {:>9} {:>9} {:>7} {:>9}",
+            t.name,
+            r.inputs,
+            r.inputs as f64 / r.seconds,
+            r.accepted,
+            r.outcomes,
+            r.corpus,
+            r.findings.len()
+        );
+        for f in &r.findings {
+            let p = tools::fuzz::save(f, &out.join("findings"))?;
+            println!("  finding: {} ({})", f.what, p.display());
+        }
+        findings += r.findings.len();
+    }
+    Ok(if findings == 0 {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }

@@ -121,10 +121,13 @@ impl Config {
     pub fn from_file(path: &Path) -> Result<Config> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("{}: cannot read the config", path.display()))?;
-        let c: Config =
-            toml::from_str(&text).with_context(|| format!("{}: bad config", path.display()))?;
-        c.validate()
-            .with_context(|| format!("{}", path.display()))?;
+        Self::from_toml(&text).with_context(|| format!("{}", path.display()))
+    }
+
+    /// A config from TOML text, checked.
+    pub fn from_toml(text: &str) -> Result<Config> {
+        let c: Config = toml::from_str(text).context("bad config")?;
+        c.validate()?;
         Ok(c)
     }
 

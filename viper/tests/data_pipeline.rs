@@ -208,6 +208,11 @@ fn bad_inputs_name_the_file() {
         .unwrap();
     assert!(format!("{e:#}").contains("does not exist"), "{e:#}");
     let ps = pair_samples(std::slice::from_ref(&folder)).unwrap();
+    // a JPEG cut to a third: the decoder would fill the rest with grey
+    let whole = std::fs::read(&ps[0].cam).unwrap();
+    std::fs::write(&ps[0].cam, &whole[..whole.len() / 3]).unwrap();
+    let e = open().unwrap().load(0, 0).unwrap_err();
+    assert!(format!("{e:#}").contains("truncated JPEG"), "{e:#}");
     // corrupt JPEG
     std::fs::write(&ps[0].cam, b"\xff\xd8\xff\xe0 not really").unwrap();
     let e = open().unwrap().load(0, 0).unwrap_err();

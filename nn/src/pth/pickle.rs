@@ -44,18 +44,23 @@ pub enum Node {
     List(Vec<Value>),
     Dict(Vec<(Value, Value)>),
     /// `class(*args)` as `REDUCE`/`NEWOBJ` left it: nothing was called.
-    Object {
-        class: Value,
-        /// the argument tuple (a `Ref`), shared, not copied
-        args: Value,
-        state: Option<Value>,
-        /// `SETITEM(S)` on the object (a dict subclass, e.g. OrderedDict)
-        items: Vec<(Value, Value)>,
-        /// `APPEND(S)` on the object (a list subclass)
-        list: Vec<Value>,
-    },
+    /// Boxed: objects are few, and every node is as large as the largest.
+    Object(Box<Object>),
     /// a persistent id (`BINPERSID`), for the container to resolve
     Persistent(Value),
+}
+
+/// An object: its class, arguments and what the pickle set on it.
+#[derive(Debug)]
+pub struct Object {
+    pub class: Value,
+    /// the argument tuple (a `Ref`), shared, not copied
+    pub args: Value,
+    pub state: Option<Value>,
+    /// `SETITEM(S)` on the object (a dict subclass, e.g. OrderedDict)
+    pub items: Vec<(Value, Value)>,
+    /// `APPEND(S)` on the object (a list subclass)
+    pub list: Vec<Value>,
 }
 
 /// The opcodes this reader knows (protocols 0–5 less the text-mode
@@ -439,7 +444,7 @@ impl<'a> Machine<'a> {
     fn set_items(&mut self, kv: Vec<(Value, Value)>) -> Step<()> {
         match self.top_node()? {
             Node::Dict(d) => d.extend(kv),
-            Node::Object { items, .. } => items.extend(kv),
+            Node::Object(o) => o.items.extend(kv),
             other => return Err(format!("sets items on {}", node_kind(other))),
         }
         Ok(())
@@ -447,7 +452,7 @@ impl<'a> Machine<'a> {
     fn append(&mut self, vs: Vec<Value>) -> Step<()> {
         match self.top_node()? {
             Node::List(l) => l.extend(vs),
-            Node::Object { list, .. } => list.extend(vs),
+            Node::Object(o) => o.list.extend(vs),
             other => return Err(format!("appends to {}", node_kind(other))),
         }
         Ok(())
@@ -456,13 +461,13 @@ impl<'a> Machine<'a> {
         if !matches!(self.heap.node(&args), Some(Node::Tuple(_))) {
             return Err(format!("arguments are {}, not a tuple", kind(&args)));
         }
-        self.push_node(Node::Object {
+        self.push_node(Node::Object(Box::new(Object {
             class,
             args,
             state: None,
             items: vec![],
             list: vec![],
-        })
+        })))
     }
 
     /// One opcode; `Some` at `STOP`.
@@ -590,7 +595,7 @@ impl<'a> Machine<'a> {
             Op::Build => {
                 let s = self.pop()?;
                 match self.top_node()? {
-                    Node::Object { state, .. } => *state = Some(s),
+                    Node::Object(o) => o.state = Some(s),
                     other => return Err(format!("sets the state of {}", node_kind(other))),
                 }
             }
@@ -649,7 +654,7 @@ pub fn node_kind(n: &Node) -> &'static str {
         Node::Tuple(_) => "a tuple",
         Node::List(_) => "a list",
         Node::Dict(_) => "a dict",
-        Node::Object { .. } => "an object",
+        Node::Object(_) => "an object",
         Node::Persistent(_) => "a persistent id",
     }
 }

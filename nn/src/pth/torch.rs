@@ -188,9 +188,10 @@ fn indices(heap: &Heap, v: &Value, what: &str) -> Res<Vec<usize>> {
 
 /// The tensor a value stands for, if it is one (a parameter unwraps).
 pub fn view_of(heap: &Heap, v: &Value) -> Res<Option<View>> {
-    let Some(Node::Object { class, args, .. }) = heap.node(v) else {
+    let Some(Node::Object(o)) = heap.node(v) else {
         return Ok(None);
     };
+    let (class, args) = (&o.class, &o.args);
     let args = tuple(heap, args)?;
     match class_of(class) {
         ("torch._utils", n @ ("_rebuild_tensor_v2" | "_rebuild_tensor")) => {
@@ -227,9 +228,7 @@ pub fn view_of(heap: &Heap, v: &Value) -> Res<Option<View>> {
                 .ok_or(format!("{n} without its data argument"))?;
             // one level only: a parameter's data is a tensor, never a parameter
             match heap.node(data) {
-                Some(Node::Object { class, .. })
-                    if class_of(class).1.starts_with("_rebuild_tensor") =>
-                {
+                Some(Node::Object(o)) if class_of(&o.class).1.starts_with("_rebuild_tensor") => {
                     view_of(heap, data)
                 }
                 _ => Err(format!("{n}: its data is not a tensor")),
@@ -244,11 +243,9 @@ pub fn view_of(heap: &Heap, v: &Value) -> Res<Option<View>> {
 fn dict_items<'h>(heap: &'h Heap, v: &Value) -> Option<Vec<(&'h Value, &'h Value)>> {
     match heap.node(v)? {
         Node::Dict(d) => Some(d.iter().map(|(k, v)| (k, v)).collect()),
-        Node::Object {
-            class, args, items, ..
-        } if class_of(class) == ("collections", "OrderedDict") => {
+        Node::Object(o) if class_of(&o.class) == ("collections", "OrderedDict") => {
             let mut out = Vec::new();
-            let pairs = tuple(heap, args).ok().and_then(|a| a.first());
+            let pairs = tuple(heap, &o.args).ok().and_then(|a| a.first());
             if let Some(pairs) = pairs.and_then(|p| tuple(heap, p).ok()) {
                 for p in pairs {
                     if let Ok([k, v]) = tuple(heap, p) {
@@ -256,7 +253,7 @@ fn dict_items<'h>(heap: &'h Heap, v: &Value) -> Option<Vec<(&'h Value, &'h Value
                     }
                 }
             }
-            out.extend(items.iter().map(|(k, v)| (k, v)));
+            out.extend(o.items.iter().map(|(k, v)| (k, v)));
             Some(out)
         }
         _ => None,
@@ -265,8 +262,8 @@ fn dict_items<'h>(heap: &'h Heap, v: &Value) -> Option<Vec<(&'h Value, &'h Value
 
 /// Whether a value was made by one of torch's tensor rebuild calls.
 fn is_tensor(heap: &Heap, v: &Value) -> bool {
-    matches!(heap.node(v), Some(Node::Object { class, .. })
-        if class_of(class).0 == "torch._utils" && class_of(class).1.starts_with("_rebuild_"))
+    matches!(heap.node(v), Some(Node::Object(o))
+        if class_of(&o.class).0 == "torch._utils" && class_of(&o.class).1.starts_with("_rebuild_"))
 }
 
 fn get<'h>(items: &[(&'h Value, &'h Value)], key: &str) -> Option<&'h Value> {
@@ -378,12 +375,12 @@ impl Walk<'_> {
                 "the pickle holds a dict without tensors, a state_dict or a model entry".into(),
             );
         }
-        let Some(Node::Object { class, state, .. }) = heap.node(v) else {
+        let Some(Node::Object(o)) = heap.node(v) else {
             return Err(format!("the pickle holds {}, not weights", kind(v)));
         };
-        let state = state.as_ref().and_then(|s| dict_items(heap, s));
+        let state = o.state.as_ref().and_then(|s| dict_items(heap, s));
         let Some(state) = state else {
-            let (m, n) = class_of(class);
+            let (m, n) = class_of(&o.class);
             return Err(format!(
                 "object {}.{} has no module state",
                 clip(m),
@@ -400,7 +397,7 @@ impl Walk<'_> {
         }
         if let Some(mods) = get(&state, "_modules").and_then(|m| dict_items(heap, m)) {
             for (k, x) in mods {
-                if matches!(heap.node(x), Some(Node::Object { .. })) {
+                if matches!(heap.node(x), Some(Node::Object(_))) {
                     self.value(x, &format!("{prefix}{}.", name(k)?))?;
                 }
             }

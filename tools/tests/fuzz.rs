@@ -1,0 +1,113 @@
+//! The fuzz harness in the suite: a bounded campaign on every reader of
+//! untrusted bytes (the long one is in TESTING.md), the saved findings of
+//! past campaigns replayed, and proof that the harness can fail.
+
+use std::path::Path;
+
+use tools::fuzz::{self, alloc::Counting, targets};
+
+#[global_allocator]
+static ALLOC: Counting = Counting;
+
+/// The allocation count is the process's: one test at a time measures.
+static MEASURING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn measuring() -> std::sync::MutexGuard<'static, ()> {
+    MEASURING.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Inputs per target: about 30 s in all on 2 cores (the opcode-level
+/// pickle target rebuilds a zip per input, so it gets fewer).
+fn budget(name: &str) -> u64 {
+    match name {
+        "pth-pickle" => 100_000,
+        _ => 400_000,
+    }
+}
+
+#[test]
+fn a_bounded_campaign_finds_nothing() {
+    let _one = measuring();
+    assert!(
+        fuzz::alloc::counting(),
+        "the counting allocator is installed"
+    );
+    let mut problems = Vec::new();
+    for t in targets::all() {
+        let r = fuzz::campaign(&t, budget(t.name), 7, None, |_| {}).unwrap();
+        assert_eq!(r.inputs, budget(t.name));
+        // mutants reached both acceptance and refusal
+        assert!(r.accepted > 0 && r.outcomes >= 2, "{}: {r:?}", t.name);
+        for f in r.findings.iter().take(3) {
+            problems.push(format!(
+                "{}: {} ({:?})",
+                f.target,
+                f.what,
+                &f.input[..f.input.len().min(64)]
+            ));
+        }
+    }
+    assert!(problems.is_empty(), "{problems:#?}");
+}
+
+#[test]
+fn past_findings_stay_fixed() {
+    let _one = measuring();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz");
+    let mut replayed = 0;
+    for t in targets::all() {
+        let Ok(files) = std::fs::read_dir(dir.join(t.name)) else {
+            continue;
+        };
+        for f in files {
+            let p = f.unwrap().path();
+            let input = std::fs::read(&p).unwrap();
+            let verdict = fuzz::check(&t, &input);
+            assert!(verdict.is_ok(), "{}: {verdict:?}", p.display());
+            // each of these is a refusal: none is a valid file
+            assert!(verdict.unwrap().is_err(), "{} was accepted", p.display());
+            replayed += 1;
+        }
+    }
+    assert!(replayed >= 7, "{replayed} findings replayed");
+}
+
+fn panics_when_short(b: &[u8]) -> Result<(), String> {
+    assert!(b.len() >= 4, "planted: short input");
+    Ok(())
+}
+
+fn allocates_on_ff(b: &[u8]) -> Result<(), String> {
+    if b.contains(&0xff) {
+        let v = vec![0u8; 64 << 20]; // calloc: counted, never touched
+        std::hint::black_box(&v);
+    }
+    Err("refused".into())
+}
+
+#[test]
+fn the_harness_catches_planted_faults() {
+    let _one = measuring();
+    for (read, what) in [
+        (
+            panics_when_short as fn(&[u8]) -> Result<(), String>,
+            "panicked: planted",
+        ),
+        (allocates_on_ff, "allocated"),
+    ] {
+        let t = targets::Target {
+            name: "planted",
+            what: "a reader with a planted fault",
+            mutation: targets::Mutation::Bytes,
+            seeds: vec![b"hello world".to_vec()],
+            read,
+            allowance: |len| (1 << 20) + 64 * len,
+        };
+        let r = fuzz::campaign(&t, 20_000, 1, None, |_| {}).unwrap();
+        assert!(
+            r.findings.iter().any(|f| f.what.starts_with(what)),
+            "{what}: {:?}",
+            r.findings.first()
+        );
+    }
+}
