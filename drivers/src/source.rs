@@ -47,6 +47,16 @@ pub fn read_bgr(p: &Path) -> Result<(Vec<u8>, u32, u32), SourceError> {
     decode_bgr(&bytes).map_err(|e| ferr(p, e))
 }
 
+/// Whether a JPEG's last scan is followed by its end marker. In scan data
+/// a 0xFF byte is always stuffed, so after the last start-of-scan marker
+/// `FF D9` can only be the real end (in the tables before it, the same
+/// bytes may be plain values).
+fn jpeg_is_whole(b: &[u8]) -> bool {
+    let sos = b.windows(2).rposition(|w| w == [0xFF, 0xDA]);
+    let eoi = b.windows(2).rposition(|w| w == [0xFF, 0xD9]);
+    matches!((sos, eoi), (Some(s), Some(e)) if e > s)
+}
+
 /// More pixels per byte of file than any real PNG or JPEG holds.
 const PIXELS_PER_BYTE: u64 = 2048;
 
@@ -63,6 +73,9 @@ pub fn decode_bgr(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), String> {
             .with_guessed_format()
             .map_err(|e| format!("not a readable image: {e}"))
     };
+    if reader()?.format() == Some(image::ImageFormat::Jpeg) && !jpeg_is_whole(bytes) {
+        return Err("truncated JPEG image (no end marker after its scan)".into());
+    }
     let (w, h) = reader()?
         .into_dimensions()
         .map_err(|e| format!("not a readable image: {e}"))?;
@@ -77,11 +90,6 @@ pub fn decode_bgr(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), String> {
         ));
     }
     let mut r = reader()?;
-    if r.format() == Some(image::ImageFormat::Jpeg)
-        && !bytes.windows(2).rev().take(4096).any(|w| w == [0xFF, 0xD9])
-    {
-        return Err("truncated JPEG image (no end marker)".into());
-    }
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);

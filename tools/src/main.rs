@@ -156,8 +156,13 @@ fn run_for(seconds: Option<f64>) {
 
 #[derive(Subcommand)]
 enum DatasetCmd {
-    /// Check counts, names, dtypes, shapes and offsets as the loader will read them
-    Check { roots: Vec<PathBuf> },
+    /// Check counts, names, dtypes, shapes, offsets, images and the camera calibration as the loader will read them
+    Check {
+        roots: Vec<PathBuf>,
+        /// the camera's calibration_data.npz (default: the one in a root or a folder above)
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+    },
     /// Trim what an interrupted recording left (temp files, the frame in flight)
     Repair { recordings: Vec<PathBuf> },
 }
@@ -345,10 +350,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Dataset {
-            cmd: DatasetCmd::Check { roots },
+            cmd: DatasetCmd::Check { roots, calibration },
         } => {
             anyhow::ensure!(!roots.is_empty(), "name at least one dataset folder");
-            let r = tools::dataset::check(&roots);
+            let r = tools::dataset::check(&roots, calibration.as_deref());
             println!(
                 "{} samples, {} dropped by the marker filter of full-label stages, {} without a board pose",
                 r.samples, r.filtered_out, r.placeholders

@@ -43,6 +43,21 @@ fn dataset_check_reports_good_and_bad_recordings() {
             .output()
             .unwrap()
     };
+    // without the camera calibration training needs: a problem
+    let o = run();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        !o.status.success() && out.contains("no calibration_data.npz"),
+        "{out}"
+    );
+    let cal = drivers::camera::CameraCalibration {
+        fx: 30.0,
+        fy: 30.0,
+        cx: 16.0,
+        cy: 12.0,
+        dist: [0.0; 5],
+    };
+    std::fs::write(root.join("calibration_data.npz"), cal.to_npz()).unwrap();
     let o = run();
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{out}");
@@ -52,14 +67,32 @@ fn dataset_check_reports_good_and_bad_recordings() {
         ),
         "{out}"
     );
+    let mut cams: Vec<_> = std::fs::read_dir(w.dir.join("cam"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    cams.sort();
+    let whole = std::fs::read(&cams[1]).unwrap();
+    // a JPEG cut short, then one of another size: each named
+    std::fs::write(&cams[1], &whole[..whole.len() / 3]).unwrap();
+    let o = run();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        !o.status.success() && out.contains("truncated JPEG"),
+        "{out}"
+    );
+    let other = image::RgbImage::new(16, 24);
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    other
+        .write_to(&mut bytes, image::ImageFormat::Jpeg)
+        .unwrap();
+    std::fs::write(&cams[1], bytes.into_inner()).unwrap();
+    let o = run();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(!o.status.success() && out.contains("16x24, but"), "{out}");
+    std::fs::write(&cams[1], &whole).unwrap();
     // remove one camera frame: counts differ, the check fails and says so
-    let cam = std::fs::read_dir(w.dir.join("cam"))
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
-    std::fs::remove_file(cam).unwrap();
+    std::fs::remove_file(&cams[0]).unwrap();
     let o = run();
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(

@@ -111,3 +111,35 @@ fn the_harness_catches_planted_faults() {
         );
     }
 }
+
+/// Large hostile pickles (tens of MB): the unpickler's value limit stops
+/// them whatever their length, in bounded memory (a 200 MB file stays far
+/// from a 4 GB address-space limit: the bound does not grow with length).
+#[test]
+fn large_hostile_pickles_stay_in_bounded_memory() {
+    let _one = measuring();
+    let t = targets::all()
+        .into_iter()
+        .find(|t| t.name == "pth-pickle")
+        .unwrap();
+    let n = 24 << 20;
+    let cases: [(&str, Vec<u8>); 3] = [
+        ("empty lists", vec![b']'; n]),
+        ("marks", vec![b'('; n]),
+        ("memo gets", {
+            let mut p = b"]q\x00".to_vec();
+            p.extend(b"h\x00".repeat(n / 2));
+            p
+        }),
+    ];
+    for (what, pkl) in cases {
+        let base = fuzz::alloc::live();
+        fuzz::alloc::reset_peak();
+        let r = (t.read)(&pkl);
+        let used = fuzz::alloc::peak() - base;
+        let e = r.expect_err(what);
+        assert!(e.contains("more values than a pickle"), "{what}: {e}");
+        // the zip copy of the input (2 x 24 MB) plus the machine's bound
+        assert!(used < 600 << 20, "{what}: {} MB", used >> 20);
+    }
+}

@@ -113,6 +113,15 @@ fn a_killed_recording_is_readable_after_repair() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s = pair_samples(std::slice::from_ref(&out)).unwrap();
     assert!(s.len() >= 8);
+    let cal = out.join("calibration_data.npz");
+    let k = drivers::camera::CameraCalibration {
+        fx: 300.0,
+        fy: 300.0,
+        cx: 160.0,
+        cy: 120.0,
+        dist: [0.0; 5],
+    };
+    std::fs::write(&cal, k.to_npz()).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_tools"))
         .args(["dataset", "check", out.to_str().unwrap()])
         .output()

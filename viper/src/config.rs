@@ -166,7 +166,59 @@ impl Config {
         if self.train_folder.is_empty() {
             bail!("train_folder is empty");
         }
+        self.check_numbers()?;
         self.pad_pose.check()?;
+        Ok(())
+    }
+
+    /// Rates, weights and factors: a negative or non-finite one trains
+    /// into garbage without failing.
+    fn check_numbers(&self) -> Result<()> {
+        let positive = [
+            ("learning_rate_initial", self.learning_rate_initial),
+            ("lr_gamma", self.lr_gamma),
+            (
+                "force_classification_nonzero_weight",
+                self.force_classification_nonzero_weight,
+            ),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{name} = {v}: expected a positive number");
+            }
+        }
+        let j = &self.jitter;
+        let non_negative = [
+            ("lambda_pressure", self.lambda_pressure),
+            ("lambda_domain", self.lambda_domain),
+            ("lambda_weak_source", self.lambda_weak_source),
+            ("lambda_weak_target", self.lambda_weak_target),
+            ("loss_ratio", self.loss_ratio),
+            ("soft_cross_entropy_omega", self.soft_cross_entropy_omega),
+            ("jitter.brightness", j.brightness),
+            ("jitter.contrast", j.contrast),
+            ("jitter.saturation", j.saturation),
+            ("jitter.hue", j.hue),
+        ];
+        for (name, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("{name} = {v}: expected a number >= 0");
+            }
+        }
+        if j.hue > 0.5 {
+            bail!("jitter.hue = {}: expected at most 0.5", j.hue);
+        }
+        if self.val_samples == Some(0) {
+            bail!(
+                "val_samples = 0: expected at least 1 (leave it out to validate on the whole set)"
+            );
+        }
+        if !self.lr_milestones.windows(2).all(|w| w[0] < w[1]) {
+            bail!(
+                "lr_milestones = {:?}: expected increasing epochs",
+                self.lr_milestones
+            );
+        }
         Ok(())
     }
 
@@ -222,6 +274,43 @@ impl Config {
             data_root: root.to_path_buf(),
             train_folder: vec![crate::synth::LAB_TRAIN.into()],
             ..Config::default()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each bad number is refused with its key and value named.
+    #[test]
+    fn numbers_that_would_train_into_garbage_are_refused() {
+        let good = Config::for_synthetic(Path::new("/data"));
+        good.validate().unwrap();
+        let cases: [(&str, fn(&mut Config)); 8] = [
+            ("learning_rate_initial = -0.001", |c| {
+                c.learning_rate_initial = -1e-3
+            }),
+            ("learning_rate_initial = NaN", |c| {
+                c.learning_rate_initial = f64::NAN
+            }),
+            ("lr_gamma = 0", |c| c.lr_gamma = 0.0),
+            ("lambda_domain = -1", |c| c.lambda_domain = -1.0),
+            ("loss_ratio = inf", |c| c.loss_ratio = f64::INFINITY),
+            ("jitter.hue = 0.7", |c| c.jitter.hue = 0.7),
+            ("val_samples = 0", |c| c.val_samples = Some(0)),
+            ("lr_milestones = [10, 5]", |c| c.lr_milestones = vec![10, 5]),
+        ];
+        for (want, spoil) in cases {
+            let mut c = good.clone();
+            spoil(&mut c);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.starts_with(want), "{want}: {e}");
+            // and through the TOML a user writes
+            let e = Config::from_toml(&c.to_toml()).map(drop);
+            if !want.contains("NaN") && !want.contains("inf") {
+                assert!(format!("{:#}", e.unwrap_err()).contains(want), "{want}");
+            }
         }
     }
 }

@@ -77,6 +77,8 @@ pub struct Dataset {
     samples: Vec<SamplePaths>,
     calib: CameraCalibration,
     undist: Mutex<HashMap<(usize, usize), Arc<Undistorter>>>,
+    /// the image size of each recording, from its first frame read
+    frame_sizes: Mutex<HashMap<PathBuf, (usize, usize)>>,
     pub size: usize,
     pub jitter: Option<Jitter>,
     pad_pose: PadPose,
@@ -127,6 +129,7 @@ impl Dataset {
             samples,
             calib,
             undist: Mutex::new(HashMap::new()),
+            frame_sizes: Mutex::new(HashMap::new()),
             size,
             jitter: if stage == Stage::Train { jitter } else { None },
             pad_pose: PadPose::Saved,
@@ -157,11 +160,28 @@ impl Dataset {
             .clone()
     }
 
+    /// A recording's frames share one size (a frame of another camera or
+    /// mode would be undistorted with the wrong maps).
+    fn check_frame_size(&self, cam: &Path, w: usize, h: usize) -> Result<()> {
+        let recording = cam.parent().and_then(Path::parent).unwrap_or(cam);
+        let mut m = self.frame_sizes.lock().unwrap_or_else(|e| e.into_inner());
+        let &mut (w0, h0) = m.entry(recording.to_path_buf()).or_insert((w, h));
+        if (w, h) != (w0, h0) {
+            bail!(
+                "{}: the image is {w}x{h}, the other frames of {} are {w0}x{h0}",
+                cam.display(),
+                recording.display()
+            );
+        }
+        Ok(())
+    }
+
     /// Loads sample `i`; `seed` draws its colour jitter.
     pub fn load(&self, i: usize, seed: u64) -> Result<Sample> {
         let p = &self.samples[i];
         let ft = load_ft(&p.ft)?;
         let (bgr, w, h) = read_bgr(&p.cam)?;
+        self.check_frame_size(&p.cam, w, h)?;
         let s = self.size;
         let mut image = to_network_input(&self.undistorter(w, h).apply(&bgr, 3), w, h, s);
         if let Some(j) = &self.jitter {

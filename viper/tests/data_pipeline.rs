@@ -208,8 +208,17 @@ fn bad_inputs_name_the_file() {
         .unwrap();
     assert!(format!("{e:#}").contains("does not exist"), "{e:#}");
     let ps = pair_samples(std::slice::from_ref(&folder)).unwrap();
-    // a JPEG cut to a third: the decoder would fill the rest with grey
+    // a frame of another size than its recording's
     let whole = std::fs::read(&ps[0].cam).unwrap();
+    let other = image::RgbImage::new(40, 30);
+    let mut b = std::io::Cursor::new(Vec::new());
+    other.write_to(&mut b, image::ImageFormat::Jpeg).unwrap();
+    std::fs::write(&ps[0].cam, b.into_inner()).unwrap();
+    let ds = open().unwrap();
+    ds.load(2, 0).unwrap();
+    let e = ds.load(0, 0).unwrap_err();
+    assert!(format!("{e:#}").contains("the image is 40x30"), "{e:#}");
+    // a JPEG cut to a third: the decoder would fill the rest with grey
     std::fs::write(&ps[0].cam, &whole[..whole.len() / 3]).unwrap();
     let e = open().unwrap().load(0, 0).unwrap_err();
     assert!(format!("{e:#}").contains("truncated JPEG"), "{e:#}");
