@@ -287,7 +287,8 @@ mod tests {
     fn numbers_that_would_train_into_garbage_are_refused() {
         let good = Config::for_synthetic(Path::new("/data"));
         good.validate().unwrap();
-        let cases: [(&str, fn(&mut Config)); 8] = [
+        type Spoil = fn(&mut Config);
+        let cases: [(&str, Spoil); 8] = [
             ("learning_rate_initial = -0.001", |c| {
                 c.learning_rate_initial = -1e-3
             }),
