@@ -147,7 +147,31 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
         return Err(Error::io(path, e));
     }
+    remove_stale_temps(dir, &name.to_string_lossy());
     Ok(())
+}
+
+/// Removes what killed writers of `name` left in `dir`: temp files
+/// `.NAME.tmpPID` whose process is gone (a checkpoint's is ~460 MB, and
+/// nothing else would ever remove it). A live PID's file is another
+/// writer's, in flight: left alone.
+fn remove_stale_temps(dir: &Path, name: &str) {
+    let prefix = format!(".{name}.tmp");
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file = e.file_name();
+        let Some(pid) = file.to_str().and_then(|f| f.strip_prefix(&prefix)) else {
+            continue;
+        };
+        let alive = pid.parse::<u32>().is_ok_and(|p| {
+            p == std::process::id() || Path::new("/proc").join(p.to_string()).exists()
+        });
+        if pid.parse::<u32>().is_ok() && !alive {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
 }
 
 /// A module's state dict as `safetensors.torch.save_file` writes it.

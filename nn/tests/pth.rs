@@ -456,3 +456,26 @@ mod hostile {
         assert!(e.contains("0xfe") && e.contains("byte 0"), "{e}");
     }
 }
+
+/// A writer killed mid-write leaves `.NAME.tmpPID`; the next write of the
+/// same file removes it (the process is gone), not another live writer's.
+#[test]
+fn atomic_writes_remove_what_killed_writers_left() {
+    let dir = std::env::temp_dir().join(format!("nn-atomic-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // a PID above the kernel's maximum is never alive; PID 1 always is
+    let dead = dir.join(".w.safetensors.tmp4294967295");
+    let live = dir.join(".w.safetensors.tmp1");
+    let other = dir.join(".v.safetensors.tmp4294967295");
+    for p in [&dead, &live, &other] {
+        std::fs::write(p, b"torn").unwrap();
+    }
+    safetensors_io::write_atomic(dir.join("w.safetensors"), b"whole").unwrap();
+    assert_eq!(std::fs::read(dir.join("w.safetensors")).unwrap(), b"whole");
+    assert!(!dead.exists(), "a dead writer's temp file stays");
+    assert!(
+        live.exists() && other.exists(),
+        "only this file's dead temps go"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

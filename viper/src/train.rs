@@ -58,8 +58,16 @@ fn checkpoint_path(out: &Path, epoch: usize) -> PathBuf {
 
 /// The newest `epoch_NNN.safetensors` and its epoch number.
 pub fn latest_checkpoint(out: &Path) -> Option<(usize, PathBuf)> {
-    let rd = std::fs::read_dir(checkpoint_dir(out)).ok()?;
-    rd.filter_map(|e| e.ok())
+    checkpoints(out).into_iter().next()
+}
+
+/// Every checkpoint of a run, newest first.
+pub fn checkpoints(out: &Path) -> Vec<(usize, PathBuf)> {
+    let Ok(rd) = std::fs::read_dir(checkpoint_dir(out)) else {
+        return Vec::new();
+    };
+    let mut v: Vec<(usize, PathBuf)> = rd
+        .filter_map(|e| e.ok())
         .filter_map(|e| {
             let n = e.file_name().to_string_lossy().to_string();
             let k = n
@@ -69,7 +77,44 @@ pub fn latest_checkpoint(out: &Path) -> Option<(usize, PathBuf)> {
                 .ok()?;
             Some((k, e.path()))
         })
-        .max_by_key(|(k, _)| *k)
+        .collect();
+    v.sort_by_key(|c| std::cmp::Reverse(c.0));
+    v
+}
+
+/// Loads the newest intact checkpoint of `out` into the model and the
+/// optimiser and returns the epochs it has done (0 without checkpoints).
+/// An unreadable one (torn by a full disk or a crash of the filesystem) is
+/// skipped with a note for the next older one.
+fn resume(out: &Path, model: &Viper, opt: &mut Adam) -> Result<usize> {
+    let mut first_error = None;
+    for (_, path) in checkpoints(out) {
+        let loaded = (|| -> Result<usize> {
+            let ck = nn::checkpoint::load(&path, model)?;
+            opt.load_state(&ck.optim).context("optimizer state")?;
+            ck.extra
+                .get("epochs_done")
+                .map(|t| t.item() as usize)
+                .context("no `extra.epochs_done`")
+        })();
+        match loaded {
+            Ok(done) => return Ok(done),
+            Err(e) => {
+                eprintln!(
+                    "{}: cannot resume from it ({e:#}); trying an older checkpoint",
+                    path.display()
+                );
+                first_error.get_or_insert(e);
+            }
+        }
+    }
+    match first_error {
+        None => Ok(0),
+        Some(e) => Err(e.context(format!(
+            "{}: no intact checkpoint to resume from; train into a new folder, or remove its checkpoints/ to start this one over",
+            out.display()
+        ))),
+    }
 }
 
 /// Mixes a seed with counters (SplitMix64 finaliser).
@@ -159,8 +204,6 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
             out.display()
         );
     }
-    nn::safetensors_io::write_atomic(&cfg_path, cfg.to_toml().as_bytes())?;
-
     let cal = cfg.resolve(&cfg.camera_calibration);
     let full = Arc::new(
         Dataset::open(
@@ -200,20 +243,13 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
         milestones: cfg.lr_milestones.clone(),
         gamma: cfg.lr_gamma,
     };
-    let mut start = 0;
-    if opts.resume
-        && let Some((_, path)) = &latest
-    {
-        let ck = nn::checkpoint::load(path, &model)
-            .with_context(|| format!("{}: cannot resume", path.display()))?;
-        opt.load_state(&ck.optim)
-            .with_context(|| format!("{}: optimizer state", path.display()))?;
-        start = ck
-            .extra
-            .get("epochs_done")
-            .map(|t| t.item() as usize)
-            .with_context(|| format!("{}: no `extra.epochs_done`", path.display()))?;
-    }
+    let start = if opts.resume {
+        resume(out, &model, &mut opt)?
+    } else {
+        0
+    };
+    // only now: a failed resume leaves the run's config as it was
+    nn::safetensors_io::write_atomic(&cfg_path, cfg.to_toml().as_bytes())?;
     let train_log_path = out.join(TRAIN_LOG);
     let val_log_path = out.join(VAL_LOG);
     let mut train_log = truncate_log(&train_log_path, TRAIN_HEADER, start)?;

@@ -213,9 +213,33 @@ fn a_killed_run_resumes_to_the_same_weights() {
             .collect()
     };
     assert_eq!(losses(&la), losses(&lb), "the logs agree too");
+    resume_skips_a_torn_checkpoint(&cut);
     // ~1 GB of checkpoints each: not left behind on success
     let _ = std::fs::remove_dir_all(&whole);
     let _ = std::fs::remove_dir_all(&cut);
+}
+
+/// A newer checkpoint torn (cut in half): `--resume` says so and goes on
+/// from the older one; with none intact it stops, says what to do, and
+/// leaves the run's config as it was.
+fn resume_skips_a_torn_checkpoint(run: &Path) {
+    let dir = run.join("checkpoints");
+    let intact = dir.join("epoch_001.safetensors");
+    let bytes = std::fs::read(&intact).unwrap();
+    let torn = dir.join("epoch_002.safetensors");
+    std::fs::write(&torn, &bytes[..bytes.len() / 2]).unwrap();
+    let o = viper(&["train", "--out", s(run), "--resume", "--quiet"]);
+    ok(&o);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("epoch_002.safetensors: cannot resume from it") && e.contains("older"),
+        "{e}"
+    );
+    std::fs::write(&intact, &bytes[..bytes.len() / 3]).unwrap();
+    let config = std::fs::read(run.join("config.toml")).unwrap();
+    let e = fails(&viper(&["train", "--out", s(run), "--resume", "--quiet"]));
+    assert!(e.contains("no intact checkpoint"), "{e}");
+    assert_eq!(std::fs::read(run.join("config.toml")).unwrap(), config);
 }
 
 #[test]
