@@ -150,6 +150,8 @@ pub enum FtError {
     },
     #[error("F/T datagram of {len} bytes (expected a multiple of 36)")]
     Malformed { len: usize },
+    #[error("F/T calibration reply (READCALINFO): {0}")]
+    CalInfo(String),
     #[error("F/T sensor at {0} is unreachable (nothing listens on that port)")]
     Unreachable(SocketAddr),
     #[error("F/T sensor at {addr} silent for {count} consecutive reads: disconnected")]
@@ -303,19 +305,87 @@ impl ForceTorqueSensor for NetFtClient {
 /// What the streaming receiver has seen.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct StreamStats {
+    /// records received, duplicates included
     pub received: u64,
-    /// records missing between consecutive rdt sequence numbers
+    /// rdt sequence numbers up to the newest that never arrived (a late
+    /// record that fills a gap within [`LATE_WINDOW`] is not lost)
     pub lost: u64,
-    /// records older than the newest one (never delivered as newest)
+    /// records that arrived after a newer one (counted, never delivered as
+    /// newest)
     pub out_of_order: u64,
+    /// records whose sequence number had already arrived
+    pub duplicates: u64,
     pub malformed: u64,
     pub latched_status: u32,
+    /// the first record's rdt sequence number, and the newest one's
+    pub first_sequence: Option<u32>,
+    pub newest_sequence: Option<u32>,
+}
+
+/// How far behind the newest record a late one is still recognised (and
+/// its gap closed); older ones are counted late but their gap stays lost.
+pub const LATE_WINDOW: u32 = 64;
+
+/// Which recent sequence numbers arrived: bit `k` is `newest - k`. The
+/// sequence wraps at 2^32 (after about a week at 7 kHz): distances are
+/// taken modulo 2^32, newer meaning less than half the circle ahead.
+#[derive(Clone, Copy, Debug, Default)]
+struct SeqWindow {
+    newest: Option<u32>,
+    seen: u64,
+    /// how many of `seen`'s bits are since the first record
+    valid: u32,
+}
+
+/// What one record's sequence number means for the counts.
+#[derive(Debug, PartialEq, Eq)]
+enum Arrival {
+    /// the newest so far, after this many missing ones
+    Newest {
+        skipped: u32,
+    },
+    /// older than the newest; `filled` when it closes a counted gap
+    Late {
+        filled: bool,
+    },
+    Duplicate,
+}
+
+impl SeqWindow {
+    fn arrive(&mut self, seq: u32) -> Arrival {
+        let Some(newest) = self.newest else {
+            (self.newest, self.seen, self.valid) = (Some(seq), 1, 1);
+            return Arrival::Newest { skipped: 0 };
+        };
+        let ahead = seq.wrapping_sub(newest);
+        if ahead == 0 {
+            return Arrival::Duplicate;
+        }
+        if ahead < 1 << 31 {
+            self.seen = if ahead >= 64 { 0 } else { self.seen << ahead };
+            self.seen |= 1;
+            self.newest = Some(seq);
+            self.valid = self.valid.saturating_add(ahead).min(64);
+            return Arrival::Newest { skipped: ahead - 1 };
+        }
+        // older than the window, or than the first record: its gap was
+        // never counted
+        let behind = newest.wrapping_sub(seq);
+        if behind >= LATE_WINDOW.min(self.valid) {
+            return Arrival::Late { filled: false };
+        }
+        if self.seen >> behind & 1 == 1 {
+            return Arrival::Duplicate;
+        }
+        self.seen |= 1 << behind;
+        Arrival::Late { filled: true }
+    }
 }
 
 struct Shared {
     ring: VecDeque<FtSample>,
     stats: StreamStats,
-    newest_seq: Option<u32>,
+    window: SeqWindow,
 }
 
 /// Streaming mode: `{0x1234, 2, 0}`, a receiver thread, a ring of recent
@@ -339,7 +409,7 @@ impl NetFtStream {
         let shared = Arc::new(Mutex::new(Shared {
             ring: VecDeque::with_capacity(capacity),
             stats: StreamStats::default(),
-            newest_seq: None,
+            window: SeqWindow::default(),
         }));
         let stop = Arc::new(AtomicBool::new(false));
         let (rsock, rshared, rstop) = (sock.try_clone()?, shared.clone(), stop.clone());
@@ -356,16 +426,23 @@ impl NetFtStream {
                     Ok(recs) => {
                         for r in recs {
                             sh.stats.received += 1;
+                            sh.stats.first_sequence.get_or_insert(r.rdt_sequence);
                             sh.stats.latched_status |= r.status;
-                            match sh.newest_seq {
-                                Some(prev) if r.rdt_sequence <= prev => {
+                            match sh.window.arrive(r.rdt_sequence) {
+                                Arrival::Newest { skipped } => {
+                                    sh.stats.lost += skipped as u64;
+                                    sh.stats.newest_sequence = Some(r.rdt_sequence);
+                                }
+                                Arrival::Late { filled } => {
                                     sh.stats.out_of_order += 1;
+                                    sh.stats.lost -= filled as u64;
                                     continue;
                                 }
-                                Some(prev) => sh.stats.lost += (r.rdt_sequence - prev - 1) as u64,
-                                None => {}
+                                Arrival::Duplicate => {
+                                    sh.stats.duplicates += 1;
+                                    continue;
+                                }
                             }
-                            sh.newest_seq = Some(r.rdt_sequence);
                             if sh.ring.len() == capacity.max(1) {
                                 sh.ring.pop_front();
                             }
@@ -407,15 +484,23 @@ impl NetFtStream {
     pub fn stats(&self) -> StreamStats {
         self.shared.lock().expect("stream state").stats.clone()
     }
-}
-
-impl Drop for NetFtStream {
-    fn drop(&mut self) {
+    /// Stops the stream and returns what it saw, all of it.
+    pub fn stop(mut self) -> StreamStats {
+        self.halt();
+        self.stats()
+    }
+    fn halt(&mut self) {
         let _ = self.sock.send(&encode_request(Command::Stop as u16, 0));
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+impl Drop for NetFtStream {
+    fn drop(&mut self) {
+        self.halt();
     }
 }
 
@@ -458,9 +543,22 @@ pub fn read_calinfo(addr: SocketAddr, timeout: Duration) -> Result<FtCalibration
     cmd[0] = 0x01;
     s.write_all(&cmd)?;
     let mut r = [0u8; 24];
-    s.read_exact(&mut r)?;
-    if u16::from_be_bytes([r[0], r[1]]) != COMMAND_HEADER {
-        return Err(FtError::Malformed { len: 24 });
+    let mut got = 0;
+    while got < r.len() {
+        match s.read(&mut r[got..])? {
+            0 => {
+                return Err(FtError::CalInfo(format!(
+                    "the box closed the connection after {got} of 24 bytes"
+                )));
+            }
+            n => got += n,
+        }
+    }
+    let header = u16::from_be_bytes([r[0], r[1]]);
+    if header != COMMAND_HEADER {
+        return Err(FtError::CalInfo(format!(
+            "header 0x{header:04x}, expected 0x{COMMAND_HEADER:04x}"
+        )));
     }
     Ok(FtCalibration {
         counts_per_force: u32::from_be_bytes([r[4], r[5], r[6], r[7]]) as f64,
@@ -531,5 +629,43 @@ impl FtCalibration {
             ));
         }
         w
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Arrival, SeqWindow};
+
+    fn counts(seqs: &[u32]) -> (u64, u64, u64) {
+        let (mut w, mut lost, mut late, mut dup) = (SeqWindow::default(), 0u64, 0, 0);
+        for &s in seqs {
+            match w.arrive(s) {
+                Arrival::Newest { skipped } => lost += skipped as u64,
+                Arrival::Late { filled } => {
+                    late += 1;
+                    lost -= filled as u64;
+                }
+                Arrival::Duplicate => dup += 1,
+            }
+        }
+        (lost, late, dup)
+    }
+
+    #[test]
+    fn gaps_reordering_duplicates_and_the_wrap() {
+        assert_eq!(counts(&[1, 2, 3, 5, 6]), (1, 0, 0));
+        // swapped pairs: late, but nothing lost (the first pair's older
+        // record predates the stream as received: late, no gap)
+        assert_eq!(counts(&[2, 1, 4, 3, 6, 5]), (0, 3, 0));
+        assert_eq!(counts(&[1, 2, 2, 3, 1]), (0, 0, 2));
+        // across 2^32
+        let m = u32::MAX;
+        assert_eq!(counts(&[m - 1, m, 0, 1, 3]), (1, 0, 0));
+        assert_eq!(counts(&[m, 1, 0]), (0, 1, 0));
+        // a long gap, and a record too late to close its gap
+        assert_eq!(counts(&[10, 1010]), (999, 0, 0));
+        assert_eq!(counts(&[1, 3, 200, 2]), (197, 1, 0));
+        // older than the first record: late, and no gap to close
+        assert_eq!(counts(&[5, 4, 6]), (0, 1, 0));
     }
 }

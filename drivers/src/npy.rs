@@ -30,7 +30,7 @@ pub struct Array {
 
 /// Parses `.npy` bytes (float32/64, int32/64, uint8, bool).
 pub fn parse_npy(bytes: &[u8]) -> Result<Array, String> {
-    check_npy_header(bytes)?;
+    let data_at = check_npy_header(bytes)?;
     let f = npyz::NpyFile::new(bytes).map_err(|e| format!("not a .npy file: {e}"))?;
     if f.order() != npyz::Order::C {
         return Err("Fortran-order arrays are not supported".into());
@@ -53,10 +53,10 @@ pub fn parse_npy(bytes: &[u8]) -> Result<Array, String> {
         .iter()
         .try_fold(elem, |n: usize, &d| n.checked_mul(d))
         .ok_or_else(|| format!("shape {shape:?} has more elements than memory holds"))?;
-    if need > bytes.len() {
+    let present = bytes.len() - data_at;
+    if need > present {
         return Err(format!(
-            "shape {shape:?} needs {need} bytes of data, the file has {}",
-            bytes.len()
+            "shape {shape:?} needs {need} bytes of data, the file has {present} after its header (truncated?)"
         ));
     }
     let data: Vec<f64> = match descr.as_str() {
@@ -101,7 +101,8 @@ pub fn parse_npy(bytes: &[u8]) -> Result<Array, String> {
 
 /// The fixed part of an `.npy` header, checked before the parser sees it:
 /// it would allocate a header of whatever length the file declares.
-fn check_npy_header(b: &[u8]) -> Result<(), String> {
+/// Returns where the data start.
+fn check_npy_header(b: &[u8]) -> Result<usize, String> {
     if !b.starts_with(b"\x93NUMPY") || b.len() < 10 {
         return Err("not a .npy file: no \\x93NUMPY magic".into());
     }
@@ -139,6 +140,39 @@ fn check_npy_header(b: &[u8]) -> Result<(), String> {
             (None, b'}' | b')' | b']') => depth = depth.saturating_sub(1),
             _ => {}
         }
+    }
+    check_shape_text(&b[at..at + len])?;
+    Ok(at + len)
+}
+
+/// The header's `'shape': (a, b, ...)`, multiplied out in order with
+/// checks: the parser multiplies it unchecked (a debug build panics, a
+/// release build wraps around to a small count).
+fn check_shape_text(header: &[u8]) -> Result<(), String> {
+    let text = String::from_utf8_lossy(header);
+    let Some(at) = text.find("'shape'") else {
+        return Ok(()); // the parser reports the missing key
+    };
+    let rest = &text[at + "'shape'".len()..];
+    let (Some(open), Some(close)) = (rest.find('('), rest.find(')')) else {
+        return Ok(());
+    };
+    if close < open {
+        return Ok(());
+    }
+    let mut n = 1u64;
+    for d in rest[open + 1..close]
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+    {
+        let d: u64 = d
+            .parse()
+            .map_err(|_| format!("shape entry {} is not a size", clip(d)))?;
+        n = n
+            .checked_mul(d)
+            .filter(|&n| n <= u64::MAX >> 4)
+            .ok_or("the shape has more elements than memory holds")?;
     }
     Ok(())
 }

@@ -258,3 +258,92 @@ fn calibration_from_the_box() {
             .contains("cfgcpf")
     );
 }
+
+/// The UDP receive-buffer overflows of the whole machine (`/proc/net/snmp`):
+/// datagrams the kernel dropped, which no client can tell from loss.
+fn udp_rcvbuf_errors() -> Option<u64> {
+    let t = std::fs::read_to_string("/proc/net/snmp").ok()?;
+    let mut udp = t.lines().filter(|l| l.starts_with("Udp:"));
+    let (names, values) = (udp.next()?, udp.next()?);
+    let i = names.split_whitespace().position(|n| n == "RcvbufErrors")?;
+    values.split_whitespace().nth(i)?.parse().ok()
+}
+
+fn vm_rss_kb() -> u64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
+/// The stream at the sensor's full RDT rate (7 kHz) for a while, with a
+/// steady loss (every 97th datagram) and every pair swapped, across the
+/// 2^32 wrap of the sequence numbers: every gap is counted exactly and the
+/// memory stays flat. `NETFT_SOAK_SECONDS` sets the length (15 s here;
+/// TESTING.md has a 10-minute run).
+#[test]
+fn stream_soak_at_full_rate_with_loss_and_reordering() {
+    let secs: u64 = std::env::var("NETFT_SOAK_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(15);
+    let rate = 7000.0;
+    let sim = SimNetFt::start(SimConfig {
+        stream_rate_hz: rate,
+        first_rdt_sequence: u32::MAX - (rate as u32 * secs as u32) / 2,
+        ..SimConfig::constant([1.0, 2.0, 3.0, 0.1, 0.2, 0.3])
+    })
+    .unwrap();
+    sim.set_faults(FaultPlan {
+        drop_one_in: 97,
+        reorder: true,
+        ..FaultPlan::default()
+    });
+    let kernel_drops = udp_rcvbuf_errors();
+    let stream = NetFtStream::start(sim.addr(), FtCalibration::default(), 256).unwrap();
+    let t0 = Instant::now();
+    let mut rss = Vec::new();
+    while t0.elapsed() < Duration::from_secs(secs) {
+        std::thread::sleep(Duration::from_millis(500));
+        assert_eq!(stream.latest().unwrap().counts[2], 3_000_000);
+        if t0.elapsed() > Duration::from_secs(2) {
+            rss.push(vm_rss_kb());
+        }
+    }
+    let st = stream.stop();
+    let kernel_drops = kernel_drops.zip(udp_rcvbuf_errors()).map(|(a, b)| b - a);
+    let (first, newest) = (st.first_sequence.unwrap(), st.newest_sequence.unwrap());
+    let span = newest.wrapping_sub(first) as u64 + 1;
+    // the dropped records between the first and the newest received
+    let expected = sim
+        .dropped()
+        .iter()
+        .filter(|&&d| (d.wrapping_sub(first) as u64) < span)
+        .count() as u64;
+    eprintln!(
+        "soak {secs} s: {st:?}, span {span}, {expected} dropped by the simulator, kernel drops {kernel_drops:?}, RSS {:?}..{:?} kB",
+        rss.iter().min(),
+        rss.iter().max()
+    );
+    assert!(newest < first, "the sequence wrapped during the run");
+    assert!(
+        st.received as f64 > 0.9 * rate * secs as f64,
+        "full rate kept up: {st:?}"
+    );
+    assert!(
+        st.out_of_order > st.received / 3,
+        "every pair swapped: {st:?}"
+    );
+    match kernel_drops {
+        Some(0) => assert_eq!(st.lost, expected, "gaps counted exactly: {st:?}"),
+        // a loaded machine dropped datagrams too: those are real gaps
+        Some(k) => assert!(st.lost >= expected && st.lost <= expected + k, "{st:?}"),
+        None => assert!(st.lost >= expected, "{st:?}"),
+    }
+    assert_eq!(st.duplicates, 0);
+    assert_eq!(st.malformed, 0);
+    let (lo, hi) = (rss.iter().min().unwrap(), rss.iter().max().unwrap());
+    assert!(hi - lo < 2048, "memory grew from {lo} to {hi} kB");
+}

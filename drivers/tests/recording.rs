@@ -161,3 +161,100 @@ fn state_sanitation_and_bad_layouts() {
     assert!(!passes_id_filter(&cp).unwrap());
     std::fs::remove_dir_all(&d).ok();
 }
+
+/// Truncated or lying `.npy` files are refused with what is wrong (not
+/// "failed to fill whole buffer"), before anything is allocated for them.
+#[test]
+fn npy_files_that_lie_about_their_size() {
+    use drivers::npy::{npy_f64, parse_npy};
+    let whole = npy_f64(&[1.0; 6], &[6]);
+    assert_eq!(parse_npy(&whole).unwrap().data, vec![1.0; 6]);
+    let e = parse_npy(&whole[..whole.len() - 8]).unwrap_err();
+    assert!(
+        e.contains("needs 48 bytes of data, the file has 40 after its header"),
+        "{e}"
+    );
+    // a header length past the end, a shape past any memory, a deep header
+    let mut lying = whole.clone();
+    lying[8..10].copy_from_slice(&u16::MAX.to_le_bytes());
+    let e = parse_npy(&lying).unwrap_err();
+    assert!(e.contains("header declares 65535 bytes"), "{e}");
+    let header = |h: &str| {
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend((h.len() as u16).to_le_bytes());
+        b.extend(h.as_bytes());
+        b
+    };
+    let e = parse_npy(&header(
+        "{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296), }\n",
+    ))
+    .unwrap_err();
+    assert!(e.contains("more elements than memory holds"), "{e}");
+    let e = parse_npy(&header(&format!("{}\n", "{".repeat(40)))).unwrap_err();
+    assert!(e.contains("nests deeper"), "{e}");
+}
+
+/// `kill -9` at many points of a recording in progress: after `repair`,
+/// every recording pairs and every file of it reads back. The recorder is
+/// this test binary itself, started again with `RECORDING_WRITER`.
+#[test]
+fn recordings_survive_kill_at_many_points() {
+    let (w, h) = (64u32, 48u32);
+    if let Ok(stage) = std::env::var("RECORDING_WRITER") {
+        let mut rec = RecordingWriter::create(std::path::Path::new(&stage), "k", [0.0; 6]).unwrap();
+        let img = vec![77u8; (w * h * 3) as usize];
+        let sensel = vec![3.0; 105 * 185];
+        for k in 0u64.. {
+            let f = FrameRecord {
+                bgr: &img,
+                width: w,
+                height: h,
+                t_cam_ms: k * 10,
+                ft: [k as f32; 6],
+                t_ft_ms: k * 10,
+                state: Some(None),
+                sensel: &sensel,
+                t_sensel_ms: k * 10,
+                cam_params: None,
+                t_cam_params_ms: k * 10,
+            };
+            rec.write(&f).unwrap();
+        }
+        return;
+    }
+    let stage = tmpdir("kills").join("train");
+    for i in 0..24u64 {
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "recordings_survive_kill_at_many_points",
+                "--nocapture",
+            ])
+            .env("RECORDING_WRITER", &stage)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(2 + (i * 13) % 40));
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+    let mut frames = 0;
+    for e in std::fs::read_dir(&stage).unwrap() {
+        let dir = e.unwrap().path();
+        repair(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+        for s in pair_samples(std::slice::from_ref(&dir)).unwrap() {
+            load_ft(&s.ft).unwrap();
+            load_sensel(&s.sensel).unwrap();
+            load_state(&s.state).unwrap();
+            passes_id_filter(&s.cam_params).unwrap();
+            let (_, iw, ih) = drivers::source::read_bgr(&s.cam).unwrap();
+            assert_eq!((iw, ih), (w, h));
+            frames += 1;
+        }
+    }
+    assert!(
+        frames > 24,
+        "the kills left {frames} frames: too early to test much"
+    );
+    std::fs::remove_dir_all(stage.parent().unwrap()).ok();
+}

@@ -20,6 +20,8 @@ pub type Signal = Box<dyn Fn(u64) -> [f64; 6] + Send>;
 pub struct FaultPlan {
     /// datagram indices (0-based) never sent
     pub drop: Vec<u64>,
+    /// also never sent: every n-th datagram (0: none), as a steady loss rate
+    pub drop_one_in: u64,
     pub delay: Duration,
     /// send 35-byte datagrams
     pub truncate: bool,
@@ -45,6 +47,9 @@ pub struct SimConfig {
     pub stream_rate_hz: f64,
     /// records per datagram in buffered mode (the box's `comrdtbsiz`)
     pub buffer_size: usize,
+    /// the first record's rdt sequence number (the box starts at 1; near
+    /// 2^32 tests the wrap-around)
+    pub first_rdt_sequence: u32,
     pub faults: FaultPlan,
 }
 
@@ -57,6 +62,7 @@ impl SimConfig {
             counts_per_torque: 1e6,
             stream_rate_hz: 1000.0,
             buffer_size: 2,
+            first_rdt_sequence: 1,
             faults: FaultPlan::default(),
         }
     }
@@ -70,6 +76,8 @@ struct State {
     bias: [f64; 6],
     held: Option<Vec<u8>>,
     requests: Vec<(u16, u32)>,
+    /// records deliberately not sent, by rdt sequence number
+    dropped: Vec<u32>,
 }
 
 impl State {
@@ -98,10 +106,15 @@ impl State {
     fn send(&mut self, sock: &UdpSocket, to: SocketAddr, records: &[RdtRecord], streaming: bool) {
         let idx = self.sent;
         self.sent += 1;
-        let f = self.cfg.faults.clone();
-        if f.silent || f.drop.contains(&idx) {
+        let f = &self.cfg.faults;
+        let one_in = f.drop_one_in > 0 && (idx + 1).is_multiple_of(f.drop_one_in);
+        if f.silent || one_in || f.drop.contains(&idx) {
+            if !f.silent {
+                self.dropped.extend(records.iter().map(|r| r.rdt_sequence));
+            }
             return;
         }
+        let f = f.clone();
         let mut bytes: Vec<u8> = records.iter().flat_map(|r| r.encode()).collect();
         if f.truncate {
             bytes.pop();
@@ -150,13 +163,14 @@ impl SimNetFt {
         sock.set_read_timeout(Some(Duration::from_millis(2)))?;
         let addr = sock.local_addr()?;
         let state = Arc::new(Mutex::new(State {
+            rdt_seq: cfg.first_rdt_sequence,
             cfg,
-            rdt_seq: 1,
             ft_seq: 0,
             sent: 0,
             bias: [0.0; 6],
             held: None,
             requests: Vec::new(),
+            dropped: Vec::new(),
         }));
         let stop = Arc::new(AtomicBool::new(false));
         let (st, sp) = (state.clone(), stop.clone());
@@ -177,6 +191,10 @@ impl SimNetFt {
     }
     pub fn set_faults(&self, f: FaultPlan) {
         self.state.lock().expect("sim").cfg.faults = f;
+    }
+    /// The rdt sequence numbers of the records deliberately dropped.
+    pub fn dropped(&self) -> Vec<u32> {
+        self.state.lock().expect("sim").dropped.clone()
     }
     /// Datagrams sent or deliberately dropped so far.
     pub fn datagrams(&self) -> u64 {
