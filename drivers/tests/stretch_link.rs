@@ -274,3 +274,78 @@ fn a_slow_command_consumer_gets_every_command_in_order() {
         (0..15).collect::<Vec<u64>>()
     );
 }
+
+fn proc_status(field: &str) -> u64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find(|l| l.starts_with(field))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
+/// The link through many cycles of a robot that stalls (publishes nothing
+/// past the staleness limit) and whose publisher restarts on the same port:
+/// every stall refuses motion, every restart resumes status by itself,
+/// commands sent while fresh all arrive in order, and threads and memory
+/// stay flat. `STRETCH_SOAK_CYCLES` sets the count (8 here; TESTING.md has
+/// a longer run).
+#[test]
+fn the_link_survives_many_stalls_and_restarts() {
+    let cycles: usize = std::env::var("STRETCH_SOAK_CYCLES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(8);
+    let (mut c, mut sim) = pair();
+    let ep = sim.status_endpoint.clone();
+    let mut marks = Vec::new();
+    let mut sent = 0u64;
+    for cycle in 0..cycles {
+        // fresh: commands go through, in order
+        let first = sent;
+        for _ in 0..3 {
+            c.send(&Command {
+                z: Some(0.5 + 0.01 * (sent % 10) as f64),
+                ..Default::default()
+            })
+            .unwrap();
+            sent += 1;
+        }
+        let t0 = Instant::now();
+        while (sim.seen.lock().unwrap().len() as u64) < sent - first {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "cycle {cycle}: commands lost"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let seen = sim.seen.lock().unwrap().clone();
+        assert_eq!(seen, (first..sent).collect::<Vec<_>>(), "cycle {cycle}");
+        // a stall: motion refused
+        sim.faults.lock().unwrap().silent = true;
+        std::thread::sleep(Duration::from_millis(300));
+        match c.send(&Command {
+            z: Some(0.5),
+            ..Default::default()
+        }) {
+            Err(LinkError::Robot(StretchError::Stale { .. })) => {}
+            other => panic!("cycle {cycle}: expected a stale refusal, got {other:?}"),
+        }
+        sim.faults.lock().unwrap().silent = false;
+        c.wait_status(Duration::from_secs(5)).unwrap();
+        // a restart on the same port
+        drop(sim);
+        std::thread::sleep(Duration::from_millis(100));
+        sim = SimStretchServer::start(c.cmd_endpoint(), &ep, Duration::from_millis(20)).unwrap();
+        c.wait_subscribed(Duration::from_secs(10)).unwrap();
+        c.wait_status(Duration::from_secs(10))
+            .unwrap_or_else(|e| panic!("cycle {cycle}: no status after the restart: {e}"));
+        marks.push((proc_status("Threads:"), proc_status("VmRSS:")));
+    }
+    eprintln!("{cycles} cycles: (threads, RSS kB) per cycle {marks:?}");
+    let later = &marks[marks.len().min(2)..];
+    if let (Some(a), Some(b)) = (later.first(), later.last()) {
+        assert!(b.0 <= a.0 + 1, "threads grew: {marks:?}");
+        assert!(b.1 < a.1 + 4096, "memory grew: {marks:?}");
+    }
+}

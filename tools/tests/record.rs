@@ -229,3 +229,95 @@ fn recording_registers_the_board_in_every_frame() {
         assert_eq!(ids, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
     }
 }
+
+/// A camera that stops after some frames: the recording ends with an error
+/// that names the camera, and what was recorded reads back whole.
+#[test]
+fn a_camera_that_stops_leaves_a_readable_recording() {
+    struct Stops(drivers::source::SyntheticCamera, u32);
+    impl drivers::source::CameraSource for Stops {
+        fn grab(&mut self) -> Result<drivers::source::Frame, drivers::source::SourceError> {
+            if self.1 == 0 {
+                return Err(drivers::source::SourceError::Device {
+                    device: "/dev/video0".into(),
+                    msg: "no frame within 2 s (unplugged?)".into(),
+                });
+            }
+            self.1 -= 1;
+            self.0.grab()
+        }
+    }
+    let ftsim = SimNetFt::start(SimConfig::constant([0.0; 6])).unwrap();
+    let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
+    let mut cam = Stops(drivers::source::SyntheticCamera::new(64, 48), 5);
+    let mut pad = drivers::source::NoSensel;
+    let mut rec = tools::record::Recorder {
+        camera: &mut cam,
+        ft: &mut ft,
+        robot: None,
+        sensel: &mut pad,
+        registration: None,
+    };
+    let out = tmp("stops");
+    let e = tools::record::record(&mut rec, &out, "seq", 0, 200.0, &|_| {}).unwrap_err();
+    assert!(format!("{e:#}").contains("/dev/video0"), "{e:#}");
+    let s = pair_samples(std::slice::from_ref(&out)).unwrap();
+    assert_eq!(s.len(), 5);
+    for p in &s {
+        load_ft(&p.ft).unwrap();
+        drivers::source::read_bgr(&p.cam).unwrap();
+    }
+}
+
+/// A disk that fills during a recording (a 3 MB tmpfs, mounted in a
+/// private mount namespace by `unshare`): `tools record` stops with an
+/// error that says so, and after `dataset repair` every frame reads back.
+#[test]
+fn a_full_disk_leaves_a_readable_recording() {
+    let ftsim = SimNetFt::start(SimConfig::constant([0.0; 6])).unwrap();
+    let work = tmp("full");
+    let (disk, copy) = (work.join("disk"), work.join("copy"));
+    std::fs::create_dir_all(&disk).unwrap();
+    let tools = env!("CARGO_BIN_EXE_tools");
+    // the mount lives only as long as the namespace: repair and copy out
+    // inside it
+    let script = format!(
+        "mount -t tmpfs -o size=3m none '{d}' || exit 90\n\
+         '{tools}' record --out '{d}' --folder f --netft {addr} --rate 500 --camera synthetic 2> '{w}/err'\n\
+         echo $? > '{w}/rc'\n\
+         '{tools}' dataset repair '{d}/f_0' > '{w}/repair' 2>&1 || exit 91\n\
+         cp -r '{d}/f_0' '{c}'\n",
+        d = disk.display(),
+        w = work.display(),
+        c = copy.display(),
+        addr = ftsim.addr()
+    );
+    let o = Command::new("unshare")
+        .args(["-rm", "sh", "-c", &script])
+        .output()
+        .expect("unshare (util-linux) runs");
+    let read = |f: &str| std::fs::read_to_string(work.join(f)).unwrap_or_default();
+    assert!(
+        o.status.success(),
+        "the namespace script failed ({:?}): {} {}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr),
+        read("repair")
+    );
+    let err = read("err");
+    assert_ne!(read("rc").trim(), "0", "the recording stopped: {err}");
+    assert!(err.contains("No space left"), "{err}");
+    let samples = pair_samples(std::slice::from_ref(&copy)).unwrap();
+    assert!(
+        samples.len() >= 5,
+        "{} frames before the disk filled",
+        samples.len()
+    );
+    for p in samples {
+        load_ft(&p.ft).unwrap();
+        load_state(&p.state).unwrap();
+        drivers::recording::load_sensel(&p.sensel).unwrap();
+        drivers::source::read_bgr(&p.cam).unwrap();
+    }
+    std::fs::remove_dir_all(&work).ok();
+}
