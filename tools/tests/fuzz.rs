@@ -143,3 +143,56 @@ fn large_hostile_pickles_stay_in_bounded_memory() {
         assert!(used < 600 << 20, "{what}: {} MB", used >> 20);
     }
 }
+
+/// Files just under 200 MB, the worst each reader can be handed: none may
+/// make it allocate more than a 4 GB address space allows (the input
+/// itself included).
+#[test]
+fn files_under_200_mb_stay_within_4_gb() {
+    let _one = measuring();
+    const MB: usize = 1 << 20;
+    let n = 160 * MB;
+    let all = targets::all();
+    let target = |name: &str| all.iter().find(|t| t.name == name).unwrap();
+    let seed = |name: &str| target(name).seeds[0].clone();
+    let grown = |mut v: Vec<u8>, fill: &[u8]| {
+        v.extend(fill.iter().copied().cycle().take(n));
+        v
+    };
+    let npy_header = |shape: &str| {
+        let h = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({shape},), }}\n");
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend((h.len() as u16).to_le_bytes());
+        b.extend(h.as_bytes());
+        b
+    };
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        ("pth-pickle", vec![b']'; n]),
+        ("pth-pickle", grown(b"(".to_vec(), b"\x8c\x01a")),
+        ("pth", targets::wrap_pickle(&vec![b'('; n])),
+        ("pth", grown(seed("pth"), b"\0")),
+        // a whole 160 MB array, and a header promising 4x more than follows
+        ("npy", grown(npy_header(&(n / 8).to_string()), &[0x3f])),
+        ("npy", grown(npy_header(&(n / 2).to_string()), &[0x3f])),
+        ("cam-params", grown(seed("cam-params"), b"PK\x03\x04")),
+        ("image", grown(seed("image"), &[0xff, 0xd8, 0x00])),
+        ("safetensors", grown(seed("safetensors"), b"\0")),
+        ("state", grown(b"[".to_vec(), b"[")),
+        ("config", grown(b"data_root = \"".to_vec(), b"a")),
+        ("robot-status", grown(b"{\"a\": \"".to_vec(), b"x")),
+    ];
+    for (name, input) in cases {
+        let base = fuzz::alloc::live();
+        fuzz::alloc::reset_peak();
+        let r = (target(name).read)(&input);
+        let used = fuzz::alloc::peak() - base;
+        eprintln!(
+            "{name}: {} MB in, {} MB at most: {}",
+            input.len() / MB,
+            used / MB,
+            r.as_ref()
+                .map_or_else(|e| &e[..e.len().min(80)], |_| "read")
+        );
+        assert!(input.len() + used < 4000 * MB, "{name}: {} MB", used / MB);
+    }
+}

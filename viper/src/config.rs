@@ -126,7 +126,9 @@ impl Config {
 
     /// A config from TOML text, checked.
     pub fn from_toml(text: &str) -> Result<Config> {
-        let c: Config = toml::from_str(text).context("bad config")?;
+        let c: Config = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{}", clip_lines(&e.to_string())))
+            .context("bad config")?;
         c.validate()?;
         Ok(c)
     }
@@ -278,9 +280,35 @@ impl Config {
     }
 }
 
+/// A parser's message with each line cut to 200 characters: it quotes
+/// the offending line of the file, which may be any length.
+fn clip_lines(msg: &str) -> String {
+    msg.lines()
+        .map(|l| {
+            if l.chars().count() > 200 {
+                format!("{}...", l.chars().take(200).collect::<String>())
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_huge_line_is_not_quoted_whole() {
+        let text = format!("data_root = \"{}", "a".repeat(1 << 20));
+        let e = format!("{:#}", Config::from_toml(&text).unwrap_err());
+        assert!(
+            e.len() < 2000 && e.contains("column"),
+            "{}",
+            &e[..200.min(e.len())]
+        );
+    }
 
     /// Each bad number is refused with its key and value named.
     #[test]
