@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use viper::config::{Ablation, Config};
 use viper::synth;
@@ -353,8 +353,8 @@ fn run(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Import { pth, output } => {
-            let (model, _) = viper::forward::load_model(&pth, tensor::DType::F32)
-                .with_context(|| format!("importing {}", pth.display()))?;
+            // its errors name the file already
+            let (model, _) = viper::forward::load_model(&pth, tensor::DType::F32)?;
             nn::safetensors_io::save_module(&model, &output, None)?;
             println!("{} → {}", pth.display(), output.display());
             Ok(())
