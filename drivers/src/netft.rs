@@ -590,6 +590,9 @@ pub fn parse_netftapi2_xml(xml: &str) -> Result<FtCalibration, String> {
     })
 }
 
+/// The longest `/netftapi2.xml` reply read.
+const MAX_XML_REPLY: u64 = 1 << 20;
+
 /// Fetches `/netftapi2.xml` over plain HTTP from `addr` (the box's web server).
 pub fn fetch_xml_calibration(
     addr: SocketAddr,
@@ -599,8 +602,9 @@ pub fn fetch_xml_calibration(
     let mut s = std::net::TcpStream::connect_timeout(&addr, timeout)?;
     s.set_read_timeout(Some(timeout))?;
     s.write_all(format!("GET /netftapi2.xml HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes())?;
+    // the box's file is a few kB: a server that sends more is not one
     let mut body = String::new();
-    s.read_to_string(&mut body)?;
+    s.take(MAX_XML_REPLY).read_to_string(&mut body)?;
     let xml = body
         .split_once("\r\n\r\n")
         .map_or(body.as_str(), |(_, b)| b);

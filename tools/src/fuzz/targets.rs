@@ -139,9 +139,17 @@ fn robot_status(b: &[u8]) -> Result<(), String> {
     let text = std::str::from_utf8(b).map_err(|e| e.to_string())?;
     let v = drivers::stretch::parse_python_json(text).map_err(|e| e.to_string())?;
     let _ = drivers::stretch::Command::from_json(text);
+    let _ = drivers::stretch_link::RemoteMove::from_json(&v);
     drivers::stretch::PosDict::from_status(&v)
         .map(drop)
         .map_err(|e| e.to_string())
+}
+
+fn netft_xml(b: &[u8]) -> Result<(), String> {
+    let text = std::str::from_utf8(b).map_err(|e| e.to_string())?;
+    let cal = drivers::netft::parse_netftapi2_xml(text)?;
+    let _ = cal.warnings();
+    Ok(())
 }
 
 fn rdt(b: &[u8]) -> Result<(), String> {
@@ -295,6 +303,17 @@ pub fn all() -> Vec<Target> {
                 serde_json::to_vec(&sim.compact_status()).expect("json"),
             ],
             robot_status,
+            proportional,
+        ),
+        t(
+            "netft-xml",
+            "the Net F/T box's calibration page (netftapi2.xml)",
+            Mutation::Bytes,
+            vec![
+                b"<netft><cfgcpf>1000000</cfgcpf><cfgcpt>1000000</cfgcpt><scfgfu>N</scfgfu><scfgtu>N-m</scfgtu></netft>".to_vec(),
+                b"<netft><cfgcpf>1000000</cfgcpf><cfgcpt>1000000000</cfgcpt><scfgfu>lbf</scfgfu><scfgtu>N-mm</scfgtu></netft>".to_vec(),
+            ],
+            netft_xml,
             proportional,
         ),
         t(
