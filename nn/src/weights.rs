@@ -3,7 +3,9 @@
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::module::StateDict;
+use tensor::Tensor;
+
+use crate::module::{Kind, Module, ModuleExt, StateDict};
 use crate::viper::from_reference_name;
 
 /// The file kinds weights come in.
@@ -75,4 +77,50 @@ pub fn canonicalise(dict: StateDict) -> std::result::Result<StateDict, String> {
         out.insert(c, v);
     }
     Ok(out)
+}
+
+/// What loading an ImageNet encoder did.
+#[derive(Debug)]
+pub struct EncoderStart {
+    /// tensors loaded into the encoder
+    pub loaded: usize,
+    /// the classifier's tensors (`last_linear.*`), which the network lacks
+    pub dropped: Vec<String>,
+}
+
+/// Loads an ImageNet-trained SE-ResNeXt-50 encoder, as the authors start
+/// every run: Cadene's `se_resnext50_32x4d-a260b3a4.pth` (or the same
+/// tensors as safetensors), keys without prefix (an `encoder.` prefix is
+/// also accepted). The classifier `last_linear.*` is dropped (and named in
+/// the result); BatchNorm counters absent from the file start at 0; any
+/// other missing, mis-shaped or unknown key is an error and nothing is
+/// changed.
+pub fn load_imagenet_encoder(path: impl AsRef<Path>, encoder: &dyn Module) -> Result<EncoderStart> {
+    let path = path.as_ref();
+    let file = load(path)?;
+    let mut dict = StateDict::new();
+    let mut dropped = Vec::new();
+    for (k, v) in file {
+        let k = k.strip_prefix("encoder.").map(str::to_string).unwrap_or(k);
+        if k.starts_with("last_linear.") {
+            dropped.push(k);
+        } else {
+            dict.insert(k, v);
+        }
+    }
+    let mut counters = Vec::new();
+    encoder.visit(&mut |n, t, kind| {
+        if kind == Kind::Counter && !dict.contains_key(n) {
+            counters.push((n.to_string(), Tensor::zeros(t.shape(), t.dtype())));
+        }
+    });
+    let loaded = dict.len();
+    dict.extend(counters);
+    encoder.load_state_dict(&dict).map_err(|e| {
+        Error::format(
+            path,
+            format!("not an SE-ResNeXt-50 (32x4d) ImageNet encoder: {e}"),
+        )
+    })?;
+    Ok(EncoderStart { loaded, dropped })
 }

@@ -530,3 +530,60 @@ fn atomic_writes_survive_kill_at_many_points() {
     assert_eq!(left, ["weights.safetensors"], "temp files left behind");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The ImageNet start: a file in the exact format of Cadene's
+/// `se_resnext50_32x4d` weights (legacy `torch.save`, no prefix, with the
+/// classifier; closed-form values, see the fixture's README) loads into
+/// the encoder: every tensor's sum matches the fixture's table, the
+/// classifier is dropped and named, counters start at 0, and the rest of
+/// the network is untouched.
+#[test]
+fn an_imagenet_encoder_loads_into_the_encoder_only() {
+    let dir = nn::fixtures::fixtures_dir().join("imagenet-like");
+    let model = nn::viper::Viper::new(tensor::DType::F32, 0);
+    use nn::module::ModuleExt;
+    let before = model.state_dict();
+    let start = weights::load_imagenet_encoder(
+        dir.join("se_resnext50_32x4d_imagenet_like.pth"),
+        &model.encoder,
+    )
+    .unwrap_or_else(|e| panic!("{}", chain(&e)));
+    assert_eq!(start.dropped, ["last_linear.bias", "last_linear.weight"]);
+    let table =
+        std::fs::read_to_string(dir.join("se_resnext50_32x4d_imagenet_like.keys.txt")).unwrap();
+    let after = model.state_dict();
+    let mut checked = 0;
+    for line in table.lines() {
+        let f: Vec<&str> = line.split('\t').collect();
+        let (key, sum): (&str, f64) = (f[0], f[2].parse().unwrap());
+        if key.starts_with("last_linear.") {
+            continue;
+        }
+        let got: f64 = after[&format!("encoder.{key}")].to_vec_f64().iter().sum();
+        assert!(
+            (got - sum).abs() <= 1e-6 * sum.abs().max(1.0),
+            "{key}: {got} vs {sum}"
+        );
+        checked += 1;
+    }
+    assert_eq!(checked, start.loaded);
+    for (k, v) in &after {
+        if k.ends_with("num_batches_tracked") {
+            assert_eq!(v.item(), 0.0, "{k}");
+        } else if !k.starts_with("encoder.") {
+            assert_eq!(v.to_vec_f64(), before[k].to_vec_f64(), "{k} changed");
+        }
+    }
+    // a file of another network is refused whole, naming what is wrong
+    let e = weights::load_imagenet_encoder(data("sd.pth"), &model.encoder).unwrap_err();
+    let e = chain(&e);
+    assert!(
+        e.contains("sd.pth") && e.contains("not an SE-ResNeXt-50"),
+        "{e}"
+    );
+    assert_eq!(
+        model.state_dict()["encoder.layer0.conv1.weight"].to_vec_f64(),
+        after["encoder.layer0.conv1.weight"].to_vec_f64(),
+        "nothing changed"
+    );
+}

@@ -41,6 +41,13 @@ pub struct Config {
     /// re-detected per image as the reference's loader (`redetect`, needs
     /// the `opencv` feature)
     pub pad_pose: PadPose,
+    /// start the encoder from ImageNet weights, as the authors always do:
+    /// Cadene's `se_resnext50_32x4d-a260b3a4.pth` (or the same tensors as
+    /// safetensors); a relative path is taken from the working directory
+    pub encoder_weights: Option<PathBuf>,
+    /// start the whole network from a ViPER run folder (its final weights,
+    /// else its newest checkpoint) or weights file: fine-tuning
+    pub init_from: Option<PathBuf>,
 
     pub image_size: usize,
     pub batch_size: usize,
@@ -90,6 +97,8 @@ impl Default for Config {
             camera_calibration: "calibration_data.npz".into(),
             skip_bad_samples: false,
             pad_pose: PadPose::Saved,
+            encoder_weights: None,
+            init_from: None,
             image_size: 448,
             batch_size: 14,
             num_epochs: 30,
@@ -167,6 +176,9 @@ impl Config {
         }
         if self.train_folder.is_empty() {
             bail!("train_folder is empty");
+        }
+        if self.encoder_weights.is_some() && self.init_from.is_some() {
+            bail!("encoder_weights and init_from both set: a run starts from one of them");
         }
         self.check_numbers()?;
         self.pad_pose.check()?;

@@ -13,6 +13,16 @@ use tensor::{DType, no_grad};
 /// dict or whole module), in either naming. Returns the image size the
 /// weights were trained at when the file records it.
 pub fn load_model(weights: &Path, dt: DType) -> Result<(Viper, Option<usize>)> {
+    let mut model = Viper::new(dt, 0);
+    let size = load_weights_into(&model, weights)?;
+    // dropout is off in eval mode either way; the authors' heads have it
+    model.set_trailing_dropout(true);
+    Ok((model, size))
+}
+
+/// Loads whole-network `weights` (any of [`load_model`]'s formats) into
+/// `model`, strictly; returns the image size the file records, if any.
+pub fn load_weights_into(model: &Viper, weights: &Path) -> Result<Option<usize>> {
     let mut dict = nn::weights::load(weights)?;
     let mut size = None;
     let mut head = [0u8; 16];
@@ -30,16 +40,13 @@ pub fn load_model(weights: &Path, dt: DType) -> Result<(Viper, Option<usize>)> {
                 .collect();
         }
     }
-    let mut model = Viper::new(dt, 0);
     model.load_state_dict(&dict).with_context(|| {
         format!(
             "{}: weights do not fit the ViPER network",
             weights.display()
         )
     })?;
-    // dropout is off in eval mode either way; the authors' heads have it
-    model.set_trailing_dropout(true);
-    Ok((model, size))
+    Ok(size)
 }
 
 /// Reads float32 `input` (N x 3 x H x W, H and W multiples of 32), runs the

@@ -93,6 +93,12 @@ enum Cmd {
         /// override the config's ablation
         #[arg(long, value_enum)]
         ablation: Option<AblationArg>,
+        /// start the encoder from ImageNet weights (Cadene's se_resnext50_32x4d .pth, or safetensors)
+        #[arg(long, conflicts_with = "init_from")]
+        encoder_weights: Option<PathBuf>,
+        /// start the whole network from a run folder or weights file (fine-tuning)
+        #[arg(long)]
+        init_from: Option<PathBuf>,
         #[arg(long)]
         quiet: bool,
     },
@@ -248,6 +254,8 @@ fn run(cmd: Cmd) -> Result<()> {
             out,
             resume,
             ablation,
+            encoder_weights,
+            init_from,
             quiet,
         } => {
             let mut cfg = match (&config, &data, resume) {
@@ -268,6 +276,12 @@ fn run(cmd: Cmd) -> Result<()> {
                     AblationArg::FtOnly => Ablation::FtOnly,
                     AblationArg::Neither => Ablation::Neither,
                 };
+            }
+            if encoder_weights.is_some() {
+                (cfg.encoder_weights, cfg.init_from) = (encoder_weights, None);
+            }
+            if init_from.is_some() {
+                (cfg.init_from, cfg.encoder_weights) = (init_from, None);
             }
             viper::train::train(&cfg, &viper::train::TrainOptions { out, resume, quiet })?;
             Ok(())

@@ -61,6 +61,44 @@ pub fn latest_checkpoint(out: &Path) -> Option<(usize, PathBuf)> {
     checkpoints(out).into_iter().next()
 }
 
+/// The weights a fresh run starts from: an ImageNet encoder, a whole
+/// network (fine-tuning), or neither (the seeded initialisation).
+fn start_weights(cfg: &Config, model: &Viper) -> Result<()> {
+    if let Some(from) = &cfg.init_from {
+        let file = if from.is_dir() {
+            let last = from.join(FINAL_WEIGHTS);
+            if last.is_file() {
+                last
+            } else {
+                latest_checkpoint(from).map(|(_, p)| p).with_context(|| {
+                    format!(
+                        "init_from = {}: a run folder without final weights or checkpoints",
+                        from.display()
+                    )
+                })?
+            }
+        } else {
+            from.clone()
+        };
+        crate::forward::load_weights_into(model, &file).context("init_from")?;
+        eprintln!("init_from: the network starts from {}", file.display());
+    } else if let Some(path) = &cfg.encoder_weights {
+        let s =
+            nn::weights::load_imagenet_encoder(path, &model.encoder).context("encoder_weights")?;
+        eprintln!(
+            "encoder_weights: {} encoder tensors from {}; dropped {} (the ImageNet classifier)",
+            s.loaded,
+            path.display(),
+            if s.dropped.is_empty() {
+                "nothing".to_string()
+            } else {
+                s.dropped.join(", ")
+            }
+        );
+    }
+    Ok(())
+}
+
 /// Every checkpoint of a run, newest first.
 pub fn checkpoints(out: &Path) -> Vec<(usize, PathBuf)> {
     let Ok(rd) = std::fs::read_dir(checkpoint_dir(out)) else {
@@ -248,6 +286,9 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
     } else {
         0
     };
+    if start == 0 {
+        start_weights(cfg, &model)?;
+    }
     // only now: a failed resume leaves the run's config as it was
     nn::safetensors_io::write_atomic(&cfg_path, cfg.to_toml().as_bytes())?;
     let train_log_path = out.join(TRAIN_LOG);

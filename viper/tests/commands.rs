@@ -599,3 +599,81 @@ fn quickstart_runs_end_to_end_small() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// A run that starts from an ImageNet encoder (a file in the exact format
+/// of Cadene's weights, from the shared fixtures) says so and trains from
+/// it; a run started from that run (`--init-from`) starts from its
+/// weights; a file of another network is refused before training.
+#[test]
+fn runs_start_from_imagenet_weights_or_another_run() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/fixtures/imagenet-like/se_resnext50_32x4d_imagenet_like.pth");
+    // a step too small to move the weights: what the run starts from shows
+    let extra = "validate = false\nkeep_checkpoints = 1\nlearning_rate_initial = 1e-12\n";
+    let a = tmp("imagenet");
+    let cfg = config(&tmp("imagenet-cfg"), extra);
+    let o = viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&a),
+        "--quiet",
+        "--encoder-weights",
+        s(&fixture),
+    ]);
+    ok(&o);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("encoder_weights: 329 encoder tensors from")
+            && e.contains("dropped last_linear.bias, last_linear.weight"),
+        "{e}"
+    );
+    let map =
+        |v: Vec<(String, Vec<f32>)>| v.into_iter().collect::<std::collections::BTreeMap<_, _>>();
+    let wa = map(weights_of(&a.join("model.safetensors")));
+    // layer0.conv1.weight's sum in the fixture's table
+    let sum: f64 = wa["encoder.layer0.conv1.weight"]
+        .iter()
+        .map(|&v| v as f64)
+        .sum();
+    assert!((sum - (-3.199999905e-03)).abs() < 1e-5, "{sum}");
+    let b = tmp("finetune");
+    let o = viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&b),
+        "--quiet",
+        "--init-from",
+        s(&a),
+    ]);
+    ok(&o);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("init_from: the network starts from"));
+    let wb = map(weights_of(&b.join("model.safetensors")));
+    let close = |k: &str| {
+        wa[k]
+            .iter()
+            .zip(&wb[k])
+            .all(|(x, y)| (x - y).abs() <= 1e-6 * x.abs().max(1.0))
+    };
+    assert!(close("encoder.layer0.conv1.weight") && close("segmentation_head.0.weight"));
+    let small = Path::new(env!("CARGO_MANIFEST_DIR")).join("../nn/tests/data/sd.pth");
+    let e = fails(&viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&tmp("wrong")),
+        "--quiet",
+        "--encoder-weights",
+        s(&small),
+    ]));
+    assert!(
+        e.contains("sd.pth") && e.contains("not an SE-ResNeXt-50"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&a);
+    let _ = std::fs::remove_dir_all(&b);
+}
