@@ -574,6 +574,24 @@ fn an_imagenet_encoder_loads_into_the_encoder_only() {
             assert_eq!(v.to_vec_f64(), before[k].to_vec_f64(), "{k} changed");
         }
     }
+    // the same tensors as safetensors (as newer releases ship them) load alike
+    let raw =
+        nn::pth::read(&std::fs::read(dir.join("se_resnext50_32x4d_imagenet_like.pth")).unwrap())
+            .unwrap();
+    let st = std::env::temp_dir().join(format!("imagenet-{}.safetensors", std::process::id()));
+    let tensors: Vec<_> = raw
+        .iter()
+        .map(|(k, t)| (k.clone(), t.clone(), StoreAs::Native))
+        .collect();
+    std::fs::write(&st, safetensors_io::serialize(&tensors, None).unwrap()).unwrap();
+    let other = nn::viper::Viper::new(tensor::DType::F32, 1);
+    let s2 = weights::load_imagenet_encoder(&st, &other.encoder).unwrap();
+    assert_eq!(s2.loaded, start.loaded);
+    assert_eq!(
+        other.state_dict()["encoder.layer4.2.se_module.fc2.bias"].to_vec_f64(),
+        after["encoder.layer4.2.se_module.fc2.bias"].to_vec_f64()
+    );
+    std::fs::remove_file(&st).ok();
     // a file of another network is refused whole, naming what is wrong
     let e = weights::load_imagenet_encoder(data("sd.pth"), &model.encoder).unwrap_err();
     let e = chain(&e);
