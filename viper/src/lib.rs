@@ -5,6 +5,7 @@
 pub mod config;
 pub mod data;
 pub mod eval;
+pub mod export;
 pub mod forward;
 pub mod imageops;
 pub mod infer;

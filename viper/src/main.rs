@@ -102,6 +102,25 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Export what the network sees and is trained against (and, with weights, predicts) as .npy files with an index
+    Export {
+        /// data root in the reference's layout
+        #[arg(long, required_unless_present = "config")]
+        data: Option<PathBuf>,
+        /// take data_root, folders, calibration and pad pose from a config
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// network input size
+        #[arg(long, default_value_t = 448)]
+        size: usize,
+        /// also export the predictions of these weights
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Evaluate weights and write a report with pictures
     Eval {
         #[arg(long)]
@@ -284,6 +303,58 @@ fn run(cmd: Cmd) -> Result<()> {
                 (cfg.init_from, cfg.encoder_weights) = (init_from, None);
             }
             viper::train::train(&cfg, &viper::train::TrainOptions { out, resume, quiet })?;
+            Ok(())
+        }
+        Cmd::Export {
+            data,
+            config,
+            out,
+            size,
+            weights,
+            quiet,
+        } => {
+            let mut cfg = match &config {
+                Some(c) => Config::from_file(c)?,
+                None => Config::default(),
+            };
+            if let Some(d) = data {
+                cfg.data_root = d;
+            }
+            let sets: Vec<(String, Vec<PathBuf>)> = [
+                ("train", &cfg.train_folder),
+                ("weak_train", &cfg.weak_train_folder),
+                ("test", &cfg.test_folder),
+                ("weak_test", &cfg.weak_test_folder),
+            ]
+            .into_iter()
+            .map(|(n, f)| {
+                // the folders of a split that are there (a note for the rest)
+                let (there, missing): (Vec<PathBuf>, Vec<PathBuf>) =
+                    cfg.resolve_all(f).into_iter().partition(|p| p.is_dir());
+                if !there.is_empty() && !missing.is_empty() && !quiet {
+                    eprintln!("{n}: not found, not exported: {missing:?}");
+                }
+                (n.to_string(), there)
+            })
+            .filter(|(_, f)| !f.is_empty())
+            .collect();
+            if sets.is_empty() {
+                bail!(
+                    "{}: has none of the configured data folders",
+                    cfg.data_root.display()
+                );
+            }
+            let n = viper::export::run(&viper::export::ExportOptions {
+                sets,
+                calibration: cfg.resolve(&cfg.camera_calibration),
+                size,
+                weights,
+                pad_pose: cfg.pad_pose,
+                out: out.clone(),
+                quiet,
+            })?
+            .len();
+            println!("{n} samples; {}", out.join("index.jsonl").display());
             Ok(())
         }
         Cmd::Eval {

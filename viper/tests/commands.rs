@@ -677,3 +677,138 @@ fn runs_start_from_imagenet_weights_or_another_run() {
     let _ = std::fs::remove_dir_all(&a);
     let _ = std::fs::remove_dir_all(&b);
 }
+
+/// `viper export` round-trips against the dataset reader bit for bit, and
+/// the metrics of `viper eval` recomputed from the exported `.npy` files
+/// alone (volumetric IoU, contact accuracy, F/T RMSE, written out here
+/// from their definitions) agree with what the report prints.
+#[test]
+fn export_round_trips_and_its_files_give_evals_metrics() {
+    use drivers::npy::parse_npy;
+    use viper::metrics::{BIN_VALUES_KPA, CONTACT_KPA};
+    let run = trained();
+    let out = tmp("export");
+    let weights = run.join("model.safetensors");
+    ok(&viper(&[
+        "export",
+        "--data",
+        s(data()),
+        "--out",
+        s(&out),
+        "--size",
+        "32",
+        "--weights",
+        s(&weights),
+        "--quiet",
+    ]));
+    let index: Vec<viper::export::IndexEntry> = std::fs::read_to_string(out.join("index.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let read = |e: &viper::export::IndexEntry, kind: &str| {
+        parse_npy(&std::fs::read(out.join(&e.files[kind])).unwrap()).unwrap()
+    };
+    // the round trip, for the test split
+    let cal = data().join("calibration_data.npz");
+    let folders = vec![data().join("final_test_DONT_TOUCH")];
+    let ds = viper::data::Dataset::open("test", &folders, &cal, viper::data::Stage::Test, 32, None)
+        .unwrap();
+    let test: Vec<_> = index.iter().filter(|e| e.split == "test").collect();
+    assert_eq!(test.len(), ds.len());
+    for e in &test {
+        let want = ds.load(e.index, 0).unwrap();
+        assert_eq!(e.sample, want.cam);
+        let input = read(e, "input");
+        assert_eq!(input.shape, [3, 32, 32]);
+        assert!(
+            input
+                .data
+                .iter()
+                .zip(&want.image)
+                .all(|(a, &b)| *a == b as f64)
+        );
+        assert!(
+            read(e, "ft")
+                .data
+                .iter()
+                .zip(&want.ft)
+                .all(|(a, &b)| *a == b as f64)
+        );
+        assert_eq!(e.has_pose, want.has_pose);
+        if want.has_pose {
+            assert!(
+                read(e, "bins")
+                    .data
+                    .iter()
+                    .zip(&want.bins)
+                    .all(|(a, &b)| *a == b as f64)
+            );
+            assert!(
+                read(e, "kpa")
+                    .data
+                    .iter()
+                    .zip(&want.kpa)
+                    .all(|(a, &b)| *a == b as f64)
+            );
+        }
+    }
+    // the metrics, from the files alone
+    let (mut inter, mut union, mut agree, mut images) = (0.0, 0.0, 0, 0);
+    let (mut se_f, mut n_f) = (0.0, 0);
+    for e in &test {
+        let (pred, gft) = (read(e, "pred_ft").data, read(e, "ft").data);
+        for i in 0..3 {
+            se_f += (pred[i] - gft[i]).powi(2);
+            n_f += 1;
+        }
+        if !e.has_pose {
+            continue;
+        }
+        let pb = read(e, "pred_bins").data;
+        let gt = read(e, "kpa").data;
+        let p: Vec<f64> = pb.iter().map(|&b| BIN_VALUES_KPA[b as usize]).collect();
+        inter += p.iter().zip(&gt).map(|(a, b)| a.min(*b)).sum::<f64>();
+        union += p.iter().zip(&gt).map(|(a, b)| a.max(*b)).sum::<f64>();
+        let contact = |v: &[f64]| v.iter().any(|&x| x > CONTACT_KPA);
+        agree += (contact(&p) == contact(&gt)) as usize;
+        images += 1;
+    }
+    let o = viper::eval::EvalOptions {
+        weights,
+        sets: vec![("test".into(), folders)],
+        calibration: cal,
+        size: Some(32),
+        out: tmp("export-eval"),
+        paper_compatible: false,
+        examples: 0,
+        batch: 4,
+        skip_bad: false,
+        quiet: true,
+        seed: 0,
+        pad_pose: viper::data::PadPose::Saved,
+    };
+    let sets = viper::eval::run(&o, "t", "t").unwrap();
+    let r = &sets[0];
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-3);
+    assert_eq!(r.correct.images(), images as u64);
+    let iou = if union == 0.0 { 1.0 } else { inter / union };
+    assert!(
+        close(r.correct.volumetric_iou(), iou),
+        "{} vs {iou}",
+        r.correct.volumetric_iou()
+    );
+    assert!(close(
+        r.correct.contact_accuracy(),
+        agree as f64 / images as f64
+    ));
+    let rmse_f = (se_f / n_f as f64).sqrt();
+    assert!(
+        close(r.force.rmse_force(), rmse_f),
+        "{} vs {rmse_f}",
+        r.force.rmse_force()
+    );
+    let md = std::fs::read_to_string(o.out.join("report.md")).unwrap();
+    // the report prints these very numbers
+    assert!(md.contains(&format!("{rmse_f:.3}")), "{md}");
+}
