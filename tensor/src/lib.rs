@@ -38,15 +38,37 @@ pub use tensor::Contig;
 /// Sets the number of worker threads of the global pool (kernels and
 /// faer). Must be called before any parallel work; otherwise the count
 /// comes from `RAYON_NUM_THREADS` or the number of CPUs. Results are
-/// deterministic for a given thread count.
-pub fn set_num_threads(n: usize) -> Result<(), String> {
+/// deterministic for a given thread count. Fails (keeping rayon's error
+/// as the source) when the pool has already started.
+pub fn set_num_threads(n: usize) -> Result<(), ThreadCountError> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .stack_size(WORKER_STACK)
         .build_global()
-        .map_err(|e| {
-            format!("cannot set the thread count to {n}: {e} (the pool was already started)")
-        })
+        .map_err(|source| ThreadCountError { n, source })
+}
+
+/// The thread count could not be set.
+#[derive(Debug)]
+pub struct ThreadCountError {
+    pub n: usize,
+    pub source: rayon::ThreadPoolBuildError,
+}
+
+impl std::fmt::Display for ThreadCountError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "cannot set the thread count to {} (the pool was already started)",
+            self.n
+        )
+    }
+}
+
+impl std::error::Error for ThreadCountError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(&self.source)
+    }
 }
 
 /// Runs `f` on a worker thread of the global pool and returns its result.
