@@ -313,13 +313,7 @@ fn run(cmd: Cmd) -> Result<()> {
             weights,
             quiet,
         } => {
-            let mut cfg = match &config {
-                Some(c) => Config::from_file(c)?,
-                None => Config::default(),
-            };
-            if let Some(d) = data {
-                cfg.data_root = d;
-            }
+            let cfg = config_or_defaults(config.as_deref(), data)?;
             let sets: Vec<(String, Vec<PathBuf>)> = [
                 ("train", &cfg.train_folder),
                 ("weak_train", &cfg.weak_train_folder),
@@ -370,13 +364,7 @@ fn run(cmd: Cmd) -> Result<()> {
             skip_bad,
             quiet,
         } => {
-            let mut cfg = match &config {
-                Some(c) => Config::from_file(c)?,
-                None => Config::default(),
-            };
-            if let Some(d) = data {
-                cfg.data_root = d;
-            }
+            let cfg = config_or_defaults(config.as_deref(), data)?;
             let mut sets = Vec::new();
             for (name, f) in [
                 ("test", &cfg.test_folder),
@@ -457,6 +445,18 @@ fn run(cmd: Cmd) -> Result<()> {
             viper::forward::run(&weights, &input, &output, dt)
         }
     }
+}
+
+/// A config file's settings, or the defaults, with `--data` over its root.
+fn config_or_defaults(config: Option<&std::path::Path>, data: Option<PathBuf>) -> Result<Config> {
+    let mut cfg = match config {
+        Some(c) => Config::from_file(c)?,
+        None => Config::default(),
+    };
+    if let Some(d) = data {
+        cfg.data_root = d;
+    }
+    Ok(cfg)
 }
 
 fn main() -> ExitCode {
