@@ -51,7 +51,7 @@ pub fn read_bgr(p: &Path) -> Result<(Vec<u8>, u32, u32), SourceError> {
 /// a 0xFF byte is always stuffed, so after the last start-of-scan marker
 /// `FF D9` can only be the real end (in the tables before it, the same
 /// bytes may be plain values).
-fn jpeg_is_whole(b: &[u8]) -> bool {
+pub(crate) fn jpeg_is_whole(b: &[u8]) -> bool {
     let sos = b.windows(2).rposition(|w| w == [0xFF, 0xDA]);
     let eoi = b.windows(2).rposition(|w| w == [0xFF, 0xD9]);
     matches!((sos, eoi), (Some(s), Some(e)) if e > s)

@@ -20,7 +20,7 @@ use v4l::prelude::*;
 use v4l::video::Capture;
 use v4l::{Format, FourCC};
 
-use crate::source::{CameraSource, Frame, SourceError, now_ms};
+use crate::source::{CameraSource, Frame, SourceError, jpeg_is_whole, now_ms};
 
 /// The size the calibration was made at.
 pub const WIDTH: u32 = 640;
@@ -161,8 +161,8 @@ pub fn mjpg_to_bgr(data: &[u8], width: u32, height: u32) -> Result<Vec<u8>, Stri
     if !data.starts_with(&[0xFF, 0xD8]) {
         return Err("corrupt MJPG frame: no JPEG start marker".into());
     }
-    if !data.windows(2).rev().take(4096).any(|w| w == [0xFF, 0xD9]) {
-        return Err("corrupt MJPG frame: truncated (no JPEG end marker)".into());
+    if !jpeg_is_whole(data) {
+        return Err("corrupt MJPG frame: truncated (no JPEG end marker after its scan)".into());
     }
     let img = image::load_from_memory_with_format(data, image::ImageFormat::Jpeg)
         .map_err(|e| format!("corrupt MJPG frame: {e}"))?

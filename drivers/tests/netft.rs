@@ -3,6 +3,8 @@
 //! retries, malformed datagrams, buffered mode, streaming order and gaps,
 //! status words.
 
+mod proc;
+
 use std::time::{Duration, Instant};
 
 use drivers::netft::{
@@ -269,15 +271,6 @@ fn udp_rcvbuf_errors() -> Option<u64> {
     values.split_whitespace().nth(i)?.parse().ok()
 }
 
-fn vm_rss_kb() -> u64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0)
-}
-
 /// The stream at the sensor's full RDT rate (7 kHz) for a while, with a
 /// steady loss (every 97th datagram) and every pair swapped, across the
 /// 2^32 wrap of the sequence numbers: every gap is counted exactly and the
@@ -309,7 +302,7 @@ fn stream_soak_at_full_rate_with_loss_and_reordering() {
         std::thread::sleep(Duration::from_millis(500));
         assert_eq!(stream.latest().unwrap().counts[2], 3_000_000);
         if t0.elapsed() > Duration::from_secs(2) {
-            rss.push(vm_rss_kb());
+            rss.push(proc::status("VmRSS:"));
         }
     }
     let st = stream.stop();

@@ -4,6 +4,8 @@
 //! leveling, a late robot subscriber, the REQ/REP timeout and a status
 //! publisher restart. Test 10, interop with pyzmq, is in `pyzmq_interop.rs`.
 
+mod proc;
+
 use std::time::{Duration, Instant};
 
 use drivers::sim::stretch::SimStretchServer;
@@ -275,15 +277,6 @@ fn a_slow_command_consumer_gets_every_command_in_order() {
     );
 }
 
-fn proc_status(field: &str) -> u64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines()
-        .find(|l| l.starts_with(field))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0)
-}
-
 /// The link through many cycles of a robot that stalls (publishes nothing
 /// past the staleness limit) and whose publisher restarts on the same port:
 /// every stall refuses motion, every restart resumes status by itself,
@@ -340,7 +333,7 @@ fn the_link_survives_many_stalls_and_restarts() {
         c.wait_subscribed(Duration::from_secs(10)).unwrap();
         c.wait_status(Duration::from_secs(10))
             .unwrap_or_else(|e| panic!("cycle {cycle}: no status after the restart: {e}"));
-        marks.push((proc_status("Threads:"), proc_status("VmRSS:")));
+        marks.push((proc::status("Threads:"), proc::status("VmRSS:")));
     }
     eprintln!("{cycles} cycles: (threads, RSS kB) per cycle {marks:?}");
     let later = &marks[marks.len().min(2)..];

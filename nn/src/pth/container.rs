@@ -6,16 +6,16 @@ use std::borrow::Cow;
 use std::collections::HashMap;
 use std::io::Read;
 
+use super::Weights;
 use super::error::PthError;
 use super::pickle::{self, Heap, Value};
 use super::torch::{self, Storage, clip};
-use crate::module::StateDict;
 
 fn layout(msg: String) -> PthError {
     PthError::Layout(msg)
 }
 
-pub fn read_zip(bytes: &[u8]) -> Result<StateDict, PthError> {
+pub fn read_zip(bytes: &[u8]) -> Result<Weights, PthError> {
     let mut z = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(PthError::Zip)?;
     let pkl = (0..z.len())
         .filter_map(|i| {
@@ -74,7 +74,7 @@ const LEGACY_MAGIC: [u8; 10] = [0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 
 
 /// The pre-1.6 format: magic, protocol, sys info, the object, the storage
 /// keys, then each storage as `numel (u64)` + raw little-endian data.
-pub fn read_legacy(bytes: &[u8]) -> Result<StateDict, PthError> {
+pub fn read_legacy(bytes: &[u8]) -> Result<Weights, PthError> {
     let mut heap = Heap::default();
     let (magic, pos) = pickle::run(bytes, 0, &mut heap)
         .map_err(|e| layout(format!("not a PyTorch file ({e})")))?;
@@ -105,7 +105,7 @@ pub fn read_legacy(bytes: &[u8]) -> Result<StateDict, PthError> {
             )));
         }
     };
-    let elems = torch::storages(&heap, 0..heap.len()).map_err(PthError::Torch)?;
+    let elems = torch::storages(&heap).map_err(PthError::Torch)?;
     let found = torch::collect(&heap, &top, heap.len()).map_err(PthError::Torch)?;
     // where each storage's bytes lie (not copied)
     let mut spans: HashMap<String, (usize, usize)> = HashMap::new();

@@ -16,13 +16,19 @@ mod error;
 pub mod pickle;
 mod torch;
 
-use crate::module::StateDict;
+use std::collections::BTreeMap;
+
+use tensor::Tensor;
 
 pub use error::PthError;
+
+/// The weights of a file by name (the same map as `nn::StateDict`; named
+/// here so that this reader depends on nothing else in the crate).
+pub type Weights = BTreeMap<String, Tensor>;
 pub use pickle::PickleError;
 
 /// Reads the weights of a `.pth` file (zip or legacy format).
-pub fn read(bytes: &[u8]) -> Result<StateDict, PthError> {
+pub fn read(bytes: &[u8]) -> Result<Weights, PthError> {
     if bytes.starts_with(b"PK\x03\x04") {
         container::read_zip(bytes)
     } else {

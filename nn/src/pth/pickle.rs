@@ -180,7 +180,7 @@ impl Op {
     ];
 
     pub fn from_byte(b: u8) -> Option<Op> {
-        Op::ALL.iter().copied().find(|op| *op as u8 == b)
+        OP_OF_BYTE[b as usize]
     }
 
     /// Bytes of argument that follow the opcode: fixed, a length prefix of
@@ -201,6 +201,17 @@ impl Op {
         }
     }
 }
+
+/// `Op::from_byte` as a table: the machine looks up every opcode byte.
+const OP_OF_BYTE: [Option<Op>; 256] = {
+    let mut t = [None; 256];
+    let mut i = 0;
+    while i < Op::ALL.len() {
+        t[Op::ALL[i] as u8 as usize] = Some(Op::ALL[i]);
+        i += 1;
+    }
+    t
+};
 
 /// How an opcode's argument is laid out in the stream.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -470,7 +481,8 @@ impl<'a> Machine<'a> {
         })))
     }
 
-    /// One opcode; `Some` at `STOP`.
+    /// One opcode; `Some` at `STOP`. Long by nature: one short arm per
+    /// opcode of [`Op`], the table of what each does, kept in one place.
     fn step(&mut self, op: Op) -> Step<Option<Value>> {
         match op {
             Op::Proto => {

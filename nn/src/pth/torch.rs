@@ -8,9 +8,9 @@ use std::collections::{BTreeMap, HashMap};
 
 use tensor::Tensor;
 
+use super::Weights;
 use super::error::PthError;
 use super::pickle::{Heap, Node, Value, kind};
-use crate::module::StateDict;
 
 type Res<T> = Result<T, String>;
 
@@ -150,9 +150,9 @@ pub fn storage_of(heap: &Heap, pid: &Value) -> Res<Storage> {
 }
 
 /// Every storage the heap's persistent ids name, by key.
-pub fn storages(heap: &Heap, ids: impl Iterator<Item = usize>) -> Res<HashMap<String, Elem>> {
+pub fn storages(heap: &Heap) -> Res<HashMap<String, Elem>> {
     let mut out = HashMap::new();
-    for id in ids {
+    for id in 0..heap.len() {
         if let Node::Persistent(pid) = heap.get(id) {
             let s = storage_of(heap, pid)?;
             out.insert(s.key, s.elem);
@@ -413,7 +413,7 @@ impl Walk<'_> {
 pub fn materialise<'b>(
     found: Found,
     read: &mut dyn FnMut(&Storage) -> Result<Bytes<'b>, PthError>,
-) -> Result<StateDict, PthError> {
+) -> Result<Weights, PthError> {
     let mut by_storage: BTreeMap<String, Vec<(usize, &View)>> = BTreeMap::new();
     for (id, v) in &found.views {
         by_storage
@@ -447,7 +447,7 @@ pub fn materialise<'b>(
             tensors.insert(*id, gather(v, &bytes, numel));
         }
     }
-    let mut out = StateDict::new();
+    let mut out = Weights::new();
     for (name, id) in found.names {
         out.insert(name, tensors[&id].clone());
     }

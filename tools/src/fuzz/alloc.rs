@@ -25,13 +25,17 @@ pub fn peak() -> usize {
     PEAK.load(Ordering::Relaxed)
 }
 
-/// Whether this binary counts (a binary without `Counting` reads zeros).
+/// Whether this binary counts (a binary without `Counting` reads zeros);
+/// probed once.
 pub fn counting() -> bool {
-    let before = live();
-    let v = std::hint::black_box(vec![0u8; 4096]);
-    let counted = live() >= before + 4096;
-    drop(v);
-    counted
+    static COUNTING: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *COUNTING.get_or_init(|| {
+        let before = live();
+        let v = std::hint::black_box(vec![0u8; 4096]);
+        let counted = live() >= before + 4096;
+        drop(v);
+        counted
+    })
 }
 
 fn grew(by: usize) {

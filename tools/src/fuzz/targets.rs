@@ -176,7 +176,8 @@ fn png_seed() -> Vec<u8> {
     out.into_inner()
 }
 
-/// Every target, seeded.
+/// Every target, seeded. Long by nature: the table of targets, one entry
+/// each with its seeds, in one place.
 pub fn all() -> Vec<Target> {
     use drivers::npy::{npy, npy_f32, npy_f64, npz_bytes};
     let zips = ["sd.pth", "module.pth", "module_cuda.pth", "views.pth"]
