@@ -125,27 +125,10 @@ pub fn viper_objective(
     ft_weak: Option<&Tensor>,
     w: &LossWeights,
 ) -> LossTerms {
-    let zero = || Tensor::scalar(0.0, full.seg.dtype());
-    let term = |weight: f64, f: &dyn Fn() -> Tensor| {
-        if weight == 0.0 {
-            zero()
-        } else {
-            f().mul_scalar(weight)
-        }
-    };
-    let pressure = term(w.pressure, &|| {
-        soft_cross_entropy(&full.seg, bins_full, w.omega, w.class_weights.as_deref())
-    });
-    let ftf = term(w.weak_source, &|| {
-        weighted_ft_mse(&full.ft, ft_full, w.torque_ratio)
-    });
-    let domain_full = term(w.domain, &|| domain_cross_entropy(&full.dom, 0));
-    let (ft_weak_t, domain_weak) = match (weak, ft_weak) {
-        (Some(o), Some(t)) => (
-            term(w.weak_target, &|| weighted_ft_mse(&o.ft, t, w.torque_ratio)),
-            term(w.domain, &|| domain_cross_entropy(&o.dom, 1)),
-        ),
-        _ => (zero(), zero()),
+    let [pressure, ftf, domain_full] = full_terms(full, bins_full, ft_full, w);
+    let [ft_weak_t, domain_weak] = match (weak, ft_weak) {
+        (Some(o), Some(t)) => weak_terms(o, t, w),
+        _ => [0, 1].map(|_| zero(full)),
     };
     let total = pressure
         .add(&ftf)
@@ -160,4 +143,47 @@ pub fn viper_objective(
         domain_full,
         domain_weak,
     }
+}
+
+fn zero(like: &crate::ViperOutput) -> Tensor {
+    Tensor::scalar(0.0, like.seg.dtype())
+}
+
+/// `weight * f()`, or a constant zero (no graph) when the weight is zero.
+fn weighted_term(like: &crate::ViperOutput, weight: f64, f: impl FnOnce() -> Tensor) -> Tensor {
+    if weight == 0.0 {
+        zero(like)
+    } else {
+        f().mul_scalar(weight)
+    }
+}
+
+/// The fully labelled batch's terms, weighted: pressure CE, F/T, domain
+/// (label 0). Means over the batch, so a batch cut into pieces gives the
+/// whole batch's terms as the pieces' terms weighted by their share.
+pub fn full_terms(
+    out: &crate::ViperOutput,
+    bins: &[usize],
+    ft: &Tensor,
+    w: &LossWeights,
+) -> [Tensor; 3] {
+    [
+        weighted_term(out, w.pressure, || {
+            soft_cross_entropy(&out.seg, bins, w.omega, w.class_weights.as_deref())
+        }),
+        weighted_term(out, w.weak_source, || {
+            weighted_ft_mse(&out.ft, ft, w.torque_ratio)
+        }),
+        weighted_term(out, w.domain, || domain_cross_entropy(&out.dom, 0)),
+    ]
+}
+
+/// The weakly labelled batch's terms, weighted: F/T, domain (label 1).
+pub fn weak_terms(out: &crate::ViperOutput, ft: &Tensor, w: &LossWeights) -> [Tensor; 2] {
+    [
+        weighted_term(out, w.weak_target, || {
+            weighted_ft_mse(&out.ft, ft, w.torque_ratio)
+        }),
+        weighted_term(out, w.domain, || domain_cross_entropy(&out.dom, 1)),
+    ]
 }

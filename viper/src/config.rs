@@ -50,7 +50,15 @@ pub struct Config {
     pub init_from: Option<PathBuf>,
 
     pub image_size: usize,
+    /// samples per step (fully and weakly labelled batches alike), over
+    /// all ranks of a data-parallel run
     pub batch_size: usize,
+    /// gradient accumulation: each rank's share of a step in this many
+    /// forward/backward passes, one optimiser update (less memory; BatchNorm
+    /// statistics per pass, as PyTorch's per device)
+    pub accumulate: usize,
+    /// a data-parallel run stops when a rank waits this long for the others
+    pub rank_timeout_s: f64,
     pub num_epochs: usize,
     /// epoch length in fully labelled samples
     pub train_iters_per_epoch: usize,
@@ -101,6 +109,8 @@ impl Default for Config {
             init_from: None,
             image_size: 448,
             batch_size: 14,
+            accumulate: 1,
+            rank_timeout_s: crate::dist::DEFAULT_TIMEOUT.as_secs_f64(),
             num_epochs: 30,
             train_iters_per_epoch: 10000,
             learning_rate_initial: 1e-3,
@@ -160,6 +170,10 @@ impl Config {
                 self.batch_size
             );
         }
+        if self.accumulate == 0 {
+            bail!("accumulate = 0: expected at least 1 (passes per step)");
+        }
+        crate::dist::check_batch_split(self.batch_size, 1, self.accumulate)?;
         if self.num_epochs == 0 || self.train_iters_per_epoch == 0 {
             bail!("num_epochs and train_iters_per_epoch must be positive");
         }
@@ -191,6 +205,7 @@ impl Config {
         let positive = [
             ("learning_rate_initial", self.learning_rate_initial),
             ("lr_gamma", self.lr_gamma),
+            ("rank_timeout_s", self.rank_timeout_s),
             (
                 "force_classification_nonzero_weight",
                 self.force_classification_nonzero_weight,

@@ -327,6 +327,13 @@ impl Batch {
             samples,
         }
     }
+    /// Samples in the batch.
+    pub fn len(&self) -> usize {
+        self.images.dim(0)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
     pub fn to_dtype(&self, dt: DType) -> (Tensor, Tensor) {
         (self.images.to_dtype(dt), self.ft.to_dtype(dt))
     }
@@ -355,21 +362,84 @@ pub fn load_many(
     Ok(out)
 }
 
+/// How each step's batch is cut: into `ranks × accumulate` pieces, the
+/// same way whatever the rank count, so that 2 ranks × 1 piece and 1 rank ×
+/// 2 pieces see the same samples with the same jitter. Rank `r` owns pieces
+/// `r·accumulate ..`; each piece is one forward and backward pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Split {
+    pub rank: usize,
+    pub ranks: usize,
+    pub accumulate: usize,
+}
+
+impl Split {
+    /// One piece on one rank: the whole batch at once.
+    pub const WHOLE: Split = Split {
+        rank: 0,
+        ranks: 1,
+        accumulate: 1,
+    };
+
+    /// The global piece numbers of this rank, in order.
+    pub fn piece_numbers(&self) -> std::ops::Range<usize> {
+        self.rank * self.accumulate..(self.rank + 1) * self.accumulate
+    }
+
+    /// The sample range of global piece `p` of an `n`-sample batch. Pieces
+    /// get at least two samples where the batch has them (BatchNorm over
+    /// one sample of the heads' `[N, C]` features is undefined), so a
+    /// short batch (the end of a pass) fills fewer pieces; the others are
+    /// empty.
+    pub fn piece(&self, p: usize, n: usize) -> std::ops::Range<usize> {
+        let total = self.ranks * self.accumulate;
+        let filled = if n < 2 { n } else { total.min(n / 2) };
+        if p < filled {
+            p * n / filled..(p + 1) * n / filled
+        } else {
+            0..0
+        }
+    }
+}
+
+/// One step's share of one rank: its pieces (`None` where a piece is
+/// empty), and how many samples the whole step's batch has on all ranks.
+pub struct StepBatch {
+    pub pieces: Vec<Option<Batch>>,
+    pub drawn: usize,
+}
+
 /// An endless stream of shuffled batches over one dataset (a new shuffle
 /// each time it runs out, like re-creating a PyTorch DataLoader iterator;
-/// no `drop_last`), loaded two batches ahead on a background thread.
+/// no `drop_last`), loaded two steps ahead on a background thread. Every
+/// rank draws the same order and jitter; each loads only its own pieces.
 pub struct BatchStream {
-    rx: Receiver<Result<Batch>>,
+    rx: Receiver<Result<StepBatch>>,
     pub skipped: Arc<Mutex<Vec<String>>>,
 }
 
 impl BatchStream {
     /// `seed` fixes the order and the jitter of every batch.
-    pub fn new(ds: Arc<Dataset>, batch: usize, seed: u64, skip_bad: bool) -> Self {
+    pub fn new(ds: Arc<Dataset>, batch: usize, seed: u64, skip_bad: bool, split: Split) -> Self {
         let (tx, rx) = sync_channel(2);
         let skipped = Arc::new(Mutex::new(Vec::new()));
         let sk = skipped.clone();
+        // its own threads: a step waiting for its batch on the one worker of
+        // a one-thread pool would otherwise hold the thread the loading needs
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(rayon::current_num_threads())
+            .thread_name(|i| format!("loader-{i}"))
+            .build();
         std::thread::spawn(move || {
+            let pool = match pool {
+                Ok(p) => p,
+                Err(e) => {
+                    let _ = tx.send(Err(anyhow::anyhow!(
+                        "cannot start the data loader's threads: {e}"
+                    )));
+                    return;
+                }
+            };
             let mut rng = Rng::new(seed);
             let n = ds.len();
             loop {
@@ -380,12 +450,7 @@ impl BatchStream {
                 for chunk in order.chunks(batch) {
                     let idx: Vec<(usize, u64)> =
                         chunk.iter().map(|&i| (i, rng.next_u64())).collect();
-                    let r = load_many(&ds, &idx, skip_bad, &sk).and_then(|s| {
-                        if s.is_empty() {
-                            bail!("{}: every sample of a batch failed to load", ds.name)
-                        }
-                        Ok(Batch::from_samples(s, ds.size))
-                    });
+                    let r = pool.install(|| load_pieces(&ds, &idx, split, skip_bad, &sk));
                     let stop = r.is_err();
                     if tx.send(r).is_err() || stop {
                         return;
@@ -396,7 +461,34 @@ impl BatchStream {
         BatchStream { rx, skipped }
     }
 
-    pub fn next_batch(&self) -> Result<Batch> {
+    pub fn next_step(&self) -> Result<StepBatch> {
         self.rx.recv().context("the data loader thread stopped")?
     }
+}
+
+/// Loads this rank's pieces of one step's drawn `(index, seed)` list.
+fn load_pieces(
+    ds: &Dataset,
+    idx: &[(usize, u64)],
+    split: Split,
+    skip_bad: bool,
+    skipped: &Mutex<Vec<String>>,
+) -> Result<StepBatch> {
+    let mut pieces = Vec::with_capacity(split.accumulate);
+    for p in split.piece_numbers() {
+        let range = split.piece(p, idx.len());
+        if range.is_empty() {
+            pieces.push(None);
+            continue;
+        }
+        let s = load_many(ds, &idx[range], skip_bad, skipped)?;
+        if s.is_empty() {
+            bail!("{}: every sample of a batch failed to load", ds.name)
+        }
+        pieces.push(Some(Batch::from_samples(s, ds.size)));
+    }
+    Ok(StepBatch {
+        pieces,
+        drawn: idx.len(),
+    })
 }

@@ -40,6 +40,34 @@ pub struct EvalSet {
     pub size: usize,
 }
 
+impl EvalSet {
+    /// Adds the metrics of every rank's shard into every rank's set (the
+    /// examples and skipped lists stay each rank's own).
+    pub fn sum_over(&mut self, ranks: &crate::dist::Ranks) -> Result<()> {
+        if ranks.size() == 1 {
+            return Ok(());
+        }
+        let pressure = [
+            &self.correct,
+            &self.paper,
+            &self.zero_correct,
+            &self.zero_paper,
+        ];
+        let mut v: Vec<f64> = pressure.iter().flat_map(|m| m.to_sums()).collect();
+        v.extend(self.force.to_sums());
+        v.extend(self.zero_force.to_sums());
+        v.push(self.images as f64);
+        ranks.sum_f64("the validation metrics", &mut v)?;
+        let p =
+            |k: usize| PressureMetrics::from_sums(v[k * 13..(k + 1) * 13].try_into().expect("13"));
+        let f = |at: usize| ForceMetrics::from_sums(v[at..at + 10].try_into().expect("10"));
+        (self.correct, self.paper, self.zero_correct, self.zero_paper) = (p(0), p(1), p(2), p(3));
+        (self.force, self.zero_force) = (f(52), f(62));
+        self.images = v[72] as usize;
+        Ok(())
+    }
+}
+
 /// Per-pixel arg-max of `B x 9 x S x S` logits.
 pub fn argmax_bins(seg: &tensor::Tensor) -> Vec<usize> {
     let s = seg.shape().to_vec();

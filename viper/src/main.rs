@@ -302,7 +302,22 @@ fn run(cmd: Cmd) -> Result<()> {
             if init_from.is_some() {
                 (cfg.init_from, cfg.encoder_weights) = (init_from, None);
             }
-            viper::train::train(&cfg, &viper::train::TrainOptions { out, resume, quiet })?;
+            let ranks = viper::dist::Ranks::from_launcher()?;
+            let size = ranks.size();
+            let opts = viper::train::TrainOptions {
+                out,
+                resume,
+                quiet,
+                ranks,
+            };
+            if let Err(e) = viper::train::train(&cfg, &opts) {
+                if size > 1 {
+                    // the other ranks would wait for this one until their watchdogs fire
+                    eprintln!("viper: rank {}: {e:#}", opts.ranks.rank());
+                    opts.ranks.abort_others(1);
+                }
+                return Err(e);
+            }
             Ok(())
         }
         Cmd::Export {

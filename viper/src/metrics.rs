@@ -111,6 +111,43 @@ impl PressureMetrics {
     pub fn images(&self) -> u64 {
         self.images
     }
+    /// The sums, as numbers that add over the ranks of a sharded
+    /// evaluation (counts are exact in f64 up to 2^53).
+    pub fn to_sums(&self) -> [f64; 13] {
+        [
+            self.inter,
+            self.union,
+            self.log_inter,
+            self.log_union,
+            self.se,
+            self.ae,
+            self.pixels as f64,
+            self.images as f64,
+            self.contact_correct as f64,
+            self.tp as f64,
+            self.fp as f64,
+            self.fn_ as f64,
+            self.tn as f64,
+        ]
+    }
+    /// The metrics of [`PressureMetrics::to_sums`] (or a sum of them).
+    pub fn from_sums(s: &[f64; 13]) -> PressureMetrics {
+        PressureMetrics {
+            inter: s[0],
+            union: s[1],
+            log_inter: s[2],
+            log_union: s[3],
+            se: s[4],
+            ae: s[5],
+            pixels: s[6] as u64,
+            images: s[7] as u64,
+            contact_correct: s[8] as u64,
+            tp: s[9] as u64,
+            fp: s[10] as u64,
+            fn_: s[11] as u64,
+            tn: s[12] as u64,
+        }
+    }
 }
 
 /// Accumulates the F/T metrics and the weak contact accuracy.
@@ -156,6 +193,31 @@ impl ForceMetrics {
     /// Weak contact accuracy: ‖F‖ > 3 N against predicted contact.
     pub fn weak_contact_accuracy(&self) -> f64 {
         self.contact_correct as f64 / self.n.max(1) as f64
+    }
+    /// The sums, as [`PressureMetrics::to_sums`].
+    pub fn to_sums(&self) -> [f64; 10] {
+        let s = &self.se;
+        [
+            s[0],
+            s[1],
+            s[2],
+            s[3],
+            s[4],
+            s[5],
+            self.mag_se_f,
+            self.mag_se_t,
+            self.n as f64,
+            self.contact_correct as f64,
+        ]
+    }
+    pub fn from_sums(s: &[f64; 10]) -> ForceMetrics {
+        ForceMetrics {
+            se: [s[0], s[1], s[2], s[3], s[4], s[5]],
+            mag_se_f: s[6],
+            mag_se_t: s[7],
+            n: s[8] as u64,
+            contact_correct: s[9] as u64,
+        }
     }
 }
 

@@ -104,6 +104,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
             out: run_dir.clone(),
             resume,
             quiet: q.quiet,
+            ranks: crate::dist::Ranks::single(),
         },
     )?;
     if !q.quiet {
