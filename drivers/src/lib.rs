@@ -3,7 +3,7 @@
 //! The ATI Net F/T over RDT/UDP ([`netft`], [`sim::netft`]); the Stretch
 //! link over ZeroMQ ([`stretch`], [`stretch_link`], [`sim::stretch`]);
 //! camera intrinsics and undistortion ([`camera`]), frame sources
-//! ([`source`], and live V4L2 capture in `v4l2` with the `v4l` feature);
+//! ([`source`], and live V4L2 capture in `source::v4l2` with the `v4l` feature);
 //! Sensel units and bins ([`pressure`]) and the live pad (`sensel_ffi`,
 //! feature `sensel-ffi`); ChArUco geometry ([`board`]) and, with the
 //! `opencv` feature, detection and calibration (`vision`); the grasp and
@@ -25,7 +25,5 @@ pub mod sim;
 pub mod source;
 pub mod stretch;
 pub mod stretch_link;
-#[cfg(feature = "v4l")]
-pub mod v4l2;
 #[cfg(feature = "opencv")]
 pub mod vision;

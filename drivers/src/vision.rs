@@ -12,8 +12,9 @@
 //!   an even row count one square off (drivers.md §4.4);
 //! - `cv::undistort(img, K, dist, None, K)`, for parity tests of
 //!   [`crate::camera::Undistorter`];
-//! - [`VideoReplay`], a camera source replaying a video file through
-//!   OpenCV's `VideoCapture` (its own MJPEG/AVI reader, FFmpeg for the rest);
+//! - [`VideoReplay`], the frames of a video file through OpenCV's
+//!   `VideoCapture` (its own MJPEG/AVI reader, FFmpeg for the rest), which
+//!   `crate::source::video` offers as a camera;
 //! - [`render_board_view`], a synthetic raw view of a board at a known pose,
 //!   for registration tests.
 
@@ -485,39 +486,33 @@ impl VideoReplay {
         let mut m = Mat::default();
         Ok((self.cap.read(&mut m)? && !m.empty()).then_some(m))
     }
-}
 
-impl crate::source::CameraSource for VideoReplay {
-    fn grab(&mut self) -> Result<crate::source::Frame, crate::source::SourceError> {
-        let name = self.path.display().to_string();
-        let err = |e: VisionError| crate::source::SourceError::File {
-            path: name.clone(),
-            msg: e.to_string(),
-        };
-        let mut m = self.read().map_err(err)?;
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The next frame, BGR, and its width and height; `None` at the end
+    /// (where a looping replay starts over instead).
+    pub fn next_bgr(&mut self) -> Result<Option<(Vec<u8>, u32, u32)>, VisionError> {
+        let mut m = self.read()?;
         if m.is_none() && self.looping && self.frames > 0 {
-            self.cap
-                .set(videoio::CAP_PROP_POS_FRAMES, 0.0)
-                .map_err(|e| err(e.into()))?;
-            m = self.read().map_err(err)?;
+            self.cap.set(videoio::CAP_PROP_POS_FRAMES, 0.0)?;
+            m = self.read()?;
         }
-        let m = m.ok_or_else(|| crate::source::SourceError::Exhausted(name.clone()))?;
+        let Some(m) = m else {
+            return Ok(None);
+        };
         if m.typ() != core::CV_8UC3 {
-            return Err(err(VisionError::Input(format!(
+            return Err(VisionError::Input(format!(
                 "frame {} is not 8-bit BGR (OpenCV type {})",
                 self.frames,
                 m.typ()
-            ))));
+            )));
         }
-        let size = m.size().map_err(|e| err(e.into()))?;
-        let bgr = mat_bytes(&m).map_err(err)?;
+        let size = m.size()?;
+        let bgr = mat_bytes(&m)?;
         self.frames += 1;
-        Ok(crate::source::Frame {
-            bgr,
-            width: size.width as u32,
-            height: size.height as u32,
-            t_ms: crate::source::now_ms(),
-        })
+        Ok(Some((bgr, size.width as u32, size.height as u32)))
     }
 }
 

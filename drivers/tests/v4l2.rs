@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use drivers::source::CameraSource;
-use drivers::v4l2::{V4l2Camera, mjpg_to_bgr, yuyv_to_bgr};
+use drivers::source::v4l2::{V4l2Camera, mjpg_to_bgr, yuyv_to_bgr};
 
 #[test]
 fn yuyv_known_colours() {

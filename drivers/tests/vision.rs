@@ -154,7 +154,7 @@ fn the_board_is_found_at_its_rendered_pose() {
 #[test]
 fn a_video_file_replays_as_a_camera() {
     use drivers::source::CameraSource;
-    use drivers::vision::VideoReplay;
+    use drivers::source::video::VideoCamera;
     use opencv::prelude::*;
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("video-replay");
     std::fs::create_dir_all(&dir).unwrap();
@@ -185,7 +185,7 @@ fn a_video_file_replays_as_a_camera() {
     let mean = |f: &drivers::source::Frame| {
         f.bgr.iter().map(|&v| v as f64).sum::<f64>() / f.bgr.len() as f64
     };
-    let mut once = VideoReplay::open(&path, false).unwrap();
+    let mut once = VideoCamera::open(&path, false).unwrap();
     for k in 0..10 {
         let f = once.grab().unwrap();
         assert_eq!((f.width, f.height), (640, 480));
@@ -197,7 +197,7 @@ fn a_video_file_replays_as_a_camera() {
     }
     let e = once.grab().unwrap_err().to_string();
     assert!(e.contains("no more frames"), "{e}");
-    let mut looped = VideoReplay::open(&path, true).unwrap();
+    let mut looped = VideoCamera::open(&path, true).unwrap();
     for _ in 0..10 {
         looped.grab().unwrap();
     }
@@ -207,12 +207,12 @@ fn a_video_file_replays_as_a_camera() {
     );
     // not a video / not there: errors naming the file
     std::fs::write(dir.join("junk.avi"), b"RIFF junk").unwrap();
-    let e = VideoReplay::open(&dir.join("junk.avi"), false)
+    let e = VideoCamera::open(&dir.join("junk.avi"), false)
         .err()
         .unwrap()
         .to_string();
     assert!(e.contains("junk.avi"), "{e}");
-    let e = VideoReplay::open(&dir.join("none.avi"), false)
+    let e = VideoCamera::open(&dir.join("none.avi"), false)
         .err()
         .unwrap()
         .to_string();

@@ -241,7 +241,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 Some(c) => Some(tools::record::board_registration(c)?),
                 None => None,
             };
-            let mut cam = drivers::source::open_camera(&camera)?;
+            let mut cam = drivers::source::open::open_camera(&camera)?;
             let mut ft = drivers::netft::NetFtClient::connect(netft.as_str())
                 .map_err(|e| anyhow::anyhow!("Net F/T at {netft}: {e}"))?;
             let mut pad = tools::record::open_sensel(sensel.as_deref())?;

@@ -191,8 +191,14 @@ pub struct EvalOptions {
     pub pad_pose: crate::data::PadPose,
 }
 
-/// Evaluates weights on the sets and writes the report; returns the sets.
-pub fn run(o: &EvalOptions, title: &str, intro: &str) -> Result<Vec<EvalSet>> {
+/// The sets of an evaluation and the network input size it ran at.
+pub struct Evaluation {
+    pub sets: Vec<EvalSet>,
+    pub size: usize,
+}
+
+/// Evaluates weights on the sets of `o` (the caller writes the report).
+pub fn run(o: &EvalOptions) -> Result<Evaluation> {
     let (model, trained) = crate::forward::load_model(&o.weights, DType::F32)?;
     let size = o.size.or(trained).unwrap_or(448);
     let mut sets = Vec::new();
@@ -227,25 +233,5 @@ pub fn run(o: &EvalOptions, title: &str, intro: &str) -> Result<Vec<EvalSet>> {
         )?);
         bar.finish_and_clear();
     }
-    std::fs::create_dir_all(&o.out)
-        .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", o.out.display()))?;
-    let sample = if o.paper_compatible {
-        "Sample: 1000 images per set drawn with replacement (seeded), as the released stand-alone evaluator."
-    } else {
-        "Sample: every image of each set."
-    };
-    let intro = format!(
-        "{intro}\n\nWeights: `{}`; network input {size}x{size}. {sample}\n\n\
-         Metrics (reference.md §6): volumetric IoU = Σ min / Σ max over all pixels of the set; \
-         contact = any pixel above 1 kPa; weak contact = ‖F‖ > 3 N; RMSEs pooled over components. \
-         \"kPa vs kPa\" rows compare predicted bin values with the true kPa map; \
-         \"paper-compatible\" rows reproduce the released evaluator, whose ground truth is the bin \
-         index (0-8) compared with predicted kPa. The zero guesser predicts no pressure and zero F/T.",
-        o.weights.display()
-    );
-    let path = crate::report::write_report(&o.out, title, &intro, &sets, o.paper_compatible)?;
-    if !o.quiet {
-        eprintln!("report: {}", path.display());
-    }
-    Ok(sets)
+    Ok(Evaluation { sets, size })
 }

@@ -207,7 +207,7 @@ pub fn run(o: &InferOptions) -> Result<usize> {
     if let Some(spec) = o.input.to_str().and_then(|t| t.strip_prefix("camera:")) {
         // live: one frame at a time, newest overlay in overlays/live.png
         let mut cam =
-            drivers::source::open_camera(spec).with_context(|| format!("camera:{spec}"))?;
+            drivers::source::open::open_camera(spec).with_context(|| format!("camera:{spec}"))?;
         let mut k = 0u64;
         while o.frames == 0 || k < o.frames {
             let f = cam.grab()?;

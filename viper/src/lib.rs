@@ -13,6 +13,7 @@ pub mod infer;
 pub mod metrics;
 pub mod quickstart;
 pub mod report;
+pub mod run_dir;
 pub mod synth;
 pub mod train;
 pub mod view;

@@ -279,8 +279,8 @@ fn run(cmd: Cmd) -> Result<()> {
         } => {
             let mut cfg = match (&config, &data, resume) {
                 (Some(c), _, _) => Config::from_file(c)?,
-                (None, _, true) if out.join(viper::train::CONFIG_FILE).exists() => {
-                    Config::from_file(&out.join(viper::train::CONFIG_FILE))?
+                (None, _, true) if viper::run_dir::RunDir::new(&out).config().exists() => {
+                    Config::from_file(&viper::run_dir::RunDir::new(&out).config())?
                 }
                 (None, Some(d), _) => Config::for_synthetic(d),
                 (None, None, _) => bail!("give --config FILE or --data DIR"),
@@ -412,7 +412,8 @@ fn run(cmd: Cmd) -> Result<()> {
                 seed: 0,
                 pad_pose: cfg.pad_pose,
             };
-            viper::eval::run(&o, "ViPER evaluation report", "`viper eval`")?;
+            let ev = viper::eval::run(&o)?;
+            viper::report::write_evaluation(&o, &ev, "ViPER evaluation report", "`viper eval`")?;
             Ok(())
         }
         Cmd::Infer {

@@ -97,7 +97,9 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
             run_dir.display()
         );
     }
-    let resume = crate::train::latest_checkpoint(&run_dir).is_some();
+    let resume = crate::run_dir::RunDir::new(&run_dir)
+        .latest_checkpoint()
+        .is_some();
     train(
         &cfg,
         &TrainOptions {
@@ -111,7 +113,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         eprintln!("3/3 evaluating on the wild-domain test set");
     }
     let eo = EvalOptions {
-        weights: run_dir.join(crate::train::FINAL_WEIGHTS),
+        weights: crate::run_dir::RunDir::new(&run_dir).final_weights(),
         sets: vec![("wild_test".to_string(), vec![data.join(synth::WILD_TEST)])],
         calibration: data.join(synth::CALIBRATION),
         size: Some(q.image_size),
@@ -133,6 +135,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
          not the paper's accuracy.",
         q.image_size, q.epochs, q.samples_per_epoch, q.batch_size, q.learning_rate
     );
-    let mut sets = crate::eval::run(&eo, "ViPER quickstart report", &intro)?;
-    Ok(sets.remove(0))
+    let mut ev = crate::eval::run(&eo)?;
+    crate::report::write_evaluation(&eo, &ev, "ViPER quickstart report", &intro)?;
+    Ok(ev.sets.remove(0))
 }

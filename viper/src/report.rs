@@ -11,6 +11,7 @@ use image::{Rgb, RgbImage};
 use plotters::prelude::*;
 
 use crate::eval::{EvalSet, Example};
+use crate::run_dir::RunDir;
 
 static FONT: Once = Once::new();
 
@@ -203,10 +204,10 @@ fn read_csv(path: &Path) -> Vec<Vec<String>> {
 
 /// `training_curves.png` from the run's CSV logs: loss terms per step and
 /// the validation metrics per epoch.
-pub fn plot_training(out: &Path) -> Result<PathBuf> {
+pub fn plot_training(run: &RunDir) -> Result<PathBuf> {
     ensure_font();
-    let rows = read_csv(&out.join(crate::train::TRAIN_LOG));
-    let val = read_csv(&out.join(crate::train::VAL_LOG));
+    let rows = read_csv(&run.train_log());
+    let val = read_csv(&run.val_log());
     let (w, h) = (1100u32, 450u32);
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {
@@ -325,7 +326,7 @@ pub fn plot_training(out: &Path) -> Result<PathBuf> {
         root.present()
             .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
     }
-    let path = out.join("training_curves.png");
+    let path = run.curves();
     save_png(
         &RgbImage::from_raw(w, h, buf).context("canvas size")?,
         &path,
@@ -470,5 +471,37 @@ pub fn write_report(
     }
     let path = dir.join("report.md");
     drivers::recording::write_atomic(&path, md.as_bytes())?;
+    Ok(path)
+}
+
+/// Writes the report of an evaluation into `o.out` (`report.md` and its
+/// pictures) and returns its path.
+pub fn write_evaluation(
+    o: &crate::eval::EvalOptions,
+    ev: &crate::eval::Evaluation,
+    title: &str,
+    intro: &str,
+) -> Result<PathBuf> {
+    let (sets, size) = (&ev.sets, ev.size);
+    std::fs::create_dir_all(&o.out)
+        .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", o.out.display()))?;
+    let sample = if o.paper_compatible {
+        "Sample: 1000 images per set drawn with replacement (seeded), as the released stand-alone evaluator."
+    } else {
+        "Sample: every image of each set."
+    };
+    let intro = format!(
+        "{intro}\n\nWeights: `{}`; network input {size}x{size}. {sample}\n\n\
+         Metrics: volumetric IoU = Σ min / Σ max over all pixels of the set; \
+         contact = any pixel above 1 kPa; weak contact = ‖F‖ > 3 N; RMSEs pooled over components. \
+         \"kPa vs kPa\" rows compare predicted bin values with the true kPa map; \
+         \"paper-compatible\" rows reproduce the released evaluator, whose ground truth is the bin \
+         index (0-8) compared with predicted kPa. The zero guesser predicts no pressure and zero F/T.",
+        o.weights.display()
+    );
+    let path = write_report(&o.out, title, &intro, sets, o.paper_compatible)?;
+    if !o.quiet {
+        eprintln!("report: {}", path.display());
+    }
     Ok(path)
 }

@@ -788,7 +788,9 @@ fn export_round_trips_and_its_files_give_evals_metrics() {
         seed: 0,
         pad_pose: viper::data::PadPose::Saved,
     };
-    let sets = viper::eval::run(&o, "t", "t").unwrap();
+    let ev = viper::eval::run(&o).unwrap();
+    viper::report::write_evaluation(&o, &ev, "t", "t").unwrap();
+    let sets = ev.sets;
     let r = &sets[0];
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-3);
     assert_eq!(r.correct.images(), images as u64);

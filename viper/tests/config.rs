@@ -82,3 +82,32 @@ fn pad_pose_parses_and_redetection_needs_opencv() {
     }
     assert!(toml::from_str::<Config>("pad_pose = \"guess\"").is_err());
 }
+
+#[test]
+fn accumulation_and_rank_timeout_are_checked() {
+    let c = Config::from_toml("accumulate = 7\nrank_timeout_s = 30\n").unwrap();
+    assert_eq!((c.accumulate, c.rank_timeout_s), (7, 30.0));
+    assert_eq!(
+        Config::default().accumulate,
+        1,
+        "one pass per step by default"
+    );
+    for (text, says) in [
+        ("accumulate = 0", "accumulate = 0: expected at least 1"),
+        (
+            "batch_size = 4\naccumulate = 3",
+            "each piece needs at least 2 samples (BatchNorm needs a batch); use batch_size >= 6",
+        ),
+        (
+            "rank_timeout_s = 0",
+            "rank_timeout_s = 0: expected a positive number",
+        ),
+        (
+            "rank_timeout_s = nan",
+            "rank_timeout_s = NaN: expected a positive number",
+        ),
+    ] {
+        let e = format!("{:#}", Config::from_toml(text).unwrap_err());
+        assert!(e.contains(says), "{text}: {e}");
+    }
+}

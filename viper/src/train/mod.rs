@@ -22,14 +22,10 @@ use crate::config::Config;
 use crate::data::{BatchStream, Dataset, Split, Stage};
 use crate::dist::Ranks;
 use crate::eval::{EvalSet, evaluate};
+use crate::run_dir::RunDir;
 use step::StepSetup;
 
 pub mod step;
-
-pub const CONFIG_FILE: &str = "config.toml";
-pub const TRAIN_LOG: &str = "train_log.csv";
-pub const VAL_LOG: &str = "val_log.csv";
-pub const FINAL_WEIGHTS: &str = "model.safetensors";
 
 const TRAIN_HEADER: &str = "epoch,step,full_samples,lr,alpha,loss,pressure,ft_full,ft_weak,domain_full,domain_weak,samples_per_s";
 const VAL_HEADER: &str =
@@ -43,29 +39,17 @@ pub struct TrainOptions {
     pub ranks: Ranks,
 }
 
-pub fn checkpoint_dir(out: &Path) -> PathBuf {
-    out.join("checkpoints")
-}
-
-fn checkpoint_path(out: &Path, epoch: usize) -> PathBuf {
-    checkpoint_dir(out).join(format!("epoch_{epoch:03}.safetensors"))
-}
-
-/// The newest `epoch_NNN.safetensors` and its epoch number.
-pub fn latest_checkpoint(out: &Path) -> Option<(usize, PathBuf)> {
-    checkpoints(out).into_iter().next()
-}
-
 /// The weights a fresh run starts from: an ImageNet encoder, a whole
 /// network (fine-tuning), or neither (the seeded initialisation).
 fn start_weights(cfg: &Config, model: &Viper) -> Result<()> {
     if let Some(from) = &cfg.init_from {
         let file = if from.is_dir() {
-            let last = from.join(FINAL_WEIGHTS);
+            let run = RunDir::new(from);
+            let last = run.final_weights();
             if last.is_file() {
                 last
             } else {
-                latest_checkpoint(from).map(|(_, p)| p).with_context(|| {
+                run.latest_checkpoint().map(|(_, p)| p).with_context(|| {
                     format!(
                         "init_from = {}: a run folder without final weights or checkpoints",
                         from.display()
@@ -94,34 +78,13 @@ fn start_weights(cfg: &Config, model: &Viper) -> Result<()> {
     Ok(())
 }
 
-/// Every checkpoint of a run, newest first.
-pub fn checkpoints(out: &Path) -> Vec<(usize, PathBuf)> {
-    let Ok(rd) = std::fs::read_dir(checkpoint_dir(out)) else {
-        return Vec::new();
-    };
-    let mut v: Vec<(usize, PathBuf)> = rd
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let n = e.file_name().to_string_lossy().to_string();
-            let k = n
-                .strip_prefix("epoch_")?
-                .strip_suffix(".safetensors")?
-                .parse::<usize>()
-                .ok()?;
-            Some((k, e.path()))
-        })
-        .collect();
-    v.sort_by_key(|c| std::cmp::Reverse(c.0));
-    v
-}
-
 /// Loads the newest intact checkpoint of `out` into the model and the
 /// optimiser and returns the epochs it has done (0 without checkpoints).
 /// An unreadable one (torn by a full disk or a crash of the filesystem) is
 /// skipped with a note for the next older one.
-fn resume(out: &Path, model: &Viper, opt: &mut Adam) -> Result<usize> {
+fn resume(run: &RunDir, model: &Viper, opt: &mut Adam) -> Result<usize> {
     let mut first_error = None;
-    for (_, path) in checkpoints(out) {
+    for (_, path) in run.checkpoints() {
         let loaded = (|| -> Result<usize> {
             let ck = nn::checkpoint::load(&path, model)?;
             opt.load_state(&ck.optim).context("optimizer state")?;
@@ -145,7 +108,7 @@ fn resume(out: &Path, model: &Viper, opt: &mut Adam) -> Result<usize> {
         None => Ok(0),
         Some(e) => Err(e.context(format!(
             "{}: no intact checkpoint to resume from; train into a new folder, or remove its checkpoints/ to start this one over",
-            out.display()
+            run.path().display()
         ))),
     }
 }
@@ -294,13 +257,13 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
     let ranks = &opts.ranks;
     crate::dist::check_batch_split(cfg.batch_size, ranks.size(), cfg.accumulate)?;
     ranks.set_timeout(Duration::from_secs_f64(cfg.rank_timeout_s));
-    let out = &opts.out;
-    std::fs::create_dir_all(checkpoint_dir(out))
-        .with_context(|| format!("{}: cannot create", out.display()))?;
-    if !opts.resume && latest_checkpoint(out).is_some() {
+    let run = RunDir::new(&opts.out);
+    std::fs::create_dir_all(run.checkpoint_dir())
+        .with_context(|| format!("{}: cannot create", run.path().display()))?;
+    if !opts.resume && run.latest_checkpoint().is_some() {
         bail!(
             "{}: holds checkpoints of an earlier run; pass --resume to continue it or choose a new output folder",
-            out.display()
+            run.path().display()
         );
     }
     let data = open_data(cfg)?;
@@ -309,7 +272,7 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
     model.decoder.dropout = cfg.decoder_dropout;
     let mut opt = Adam::new(model.named_parameters(), cfg.learning_rate_initial);
     let start = if opts.resume {
-        resume(out, &model, &mut opt)?
+        resume(&run, &model, &mut opt)?
     } else {
         0
     };
@@ -322,10 +285,10 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
     let root = ranks.is_root();
     if root {
         // only now: a failed resume leaves the run's config as it was
-        nn::safetensors_io::write_atomic(out.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
+        nn::safetensors_io::write_atomic(run.config(), cfg.to_toml().as_bytes())?;
     }
-    let mut train_log = truncate_log(&out.join(TRAIN_LOG), TRAIN_HEADER, start)?;
-    let mut val_log = truncate_log(&out.join(VAL_LOG), VAL_HEADER, start)?;
+    let mut train_log = truncate_log(&run.train_log(), TRAIN_HEADER, start)?;
+    let mut val_log = truncate_log(&run.val_log(), VAL_HEADER, start)?;
     let show = root && !opts.quiet;
     for epoch in start..cfg.num_epochs {
         let t_epoch = Instant::now();
@@ -345,7 +308,7 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
             eprintln!("{}", epoch_line(cfg, epoch, t_epoch, &sets));
         }
         if root {
-            save_epoch(cfg, out, epoch, &model, &opt, &train_log, &val_log)?;
+            save_epoch(cfg, &run, epoch, &model, &opt, &train_log, &val_log)?;
         }
     }
     if root {
@@ -353,8 +316,8 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
             [("image_size".to_string(), cfg.image_size.to_string())]
                 .into_iter()
                 .collect();
-        nn::safetensors_io::save_module(&model, out.join(FINAL_WEIGHTS), Some(meta))?;
-        crate::report::plot_training(out)?;
+        nn::safetensors_io::save_module(&model, run.final_weights(), Some(meta))?;
+        crate::report::plot_training(&run)?;
     }
     Ok(model)
 }
@@ -520,15 +483,15 @@ fn epoch_line(cfg: &Config, epoch: usize, t_epoch: Instant, sets: &[EvalSet]) ->
 /// checkpoints past `keep_checkpoints`.
 fn save_epoch(
     cfg: &Config,
-    out: &Path,
+    run: &RunDir,
     epoch: usize,
     model: &Viper,
     opt: &Adam,
     train_log: &str,
     val_log: &str,
 ) -> Result<()> {
-    nn::safetensors_io::write_atomic(out.join(TRAIN_LOG), train_log.as_bytes())?;
-    nn::safetensors_io::write_atomic(out.join(VAL_LOG), val_log.as_bytes())?;
+    nn::safetensors_io::write_atomic(run.train_log(), train_log.as_bytes())?;
+    nn::safetensors_io::write_atomic(run.val_log(), val_log.as_bytes())?;
     let mut extra = BTreeMap::new();
     extra.insert(
         "epochs_done".to_string(),
@@ -541,17 +504,11 @@ fn save_epoch(
     ]
     .into_iter()
     .collect();
-    nn::checkpoint::save(
-        checkpoint_path(out, epoch),
-        model,
-        &opt.state(),
-        &extra,
-        meta,
-    )?;
+    nn::checkpoint::save(run.checkpoint(epoch), model, &opt.state(), &extra, meta)?;
     if cfg.keep_checkpoints > 0 {
         // the new one is whole on disk before older ones go
         for e in 0..(epoch + 1).saturating_sub(cfg.keep_checkpoints) {
-            let p = checkpoint_path(out, e);
+            let p = run.checkpoint(e);
             if p.exists() {
                 std::fs::remove_file(&p)
                     .with_context(|| format!("{}: cannot remove", p.display()))?;

@@ -20,7 +20,7 @@ use v4l::prelude::*;
 use v4l::video::Capture;
 use v4l::{Format, FourCC};
 
-use crate::source::{CameraSource, Frame, SourceError, jpeg_is_whole, now_ms};
+use super::{CameraSource, Frame, SourceError, jpeg_is_whole, now_ms};
 
 /// The size the calibration was made at.
 pub const WIDTH: u32 = 640;

@@ -1,8 +1,15 @@
-//! Frame sources for capture: cameras (a replayed folder of images, a
-//! synthetic pattern) and Sensel frames (replayed recordings, or none). The
-//! live devices implement the same traits behind features: V4L2 capture
-//! (`v4l2`, feature `v4l`) and the Sensel pad (`sensel_ffi`, feature
-//! `sensel-ffi`).
+//! Frame sources for capture: the camera and Sensel traits, and the
+//! sources that need nothing (a replayed folder of images, a synthetic
+//! pattern; replayed Sensel frames, or none). The others implement the same
+//! traits behind features: V4L2 capture (`v4l2`, feature `v4l`), a video
+//! file (`video`, feature `opencv`) and the Sensel pad (`crate::sensel_ffi`,
+//! feature `sensel-ffi`); `open` picks a camera from a command-line spec.
+
+pub mod open;
+#[cfg(feature = "v4l")]
+pub mod v4l2;
+#[cfg(feature = "opencv")]
+pub mod video;
 
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
@@ -107,52 +114,6 @@ pub fn decode_bgr(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), String> {
 
 pub trait CameraSource: Send {
     fn grab(&mut self) -> Result<Frame, SourceError>;
-}
-
-/// A camera from a command-line spec: `synthetic`, a V4L2 device
-/// (`/dev/video*`, feature `v4l`), a video file (feature `opencv`) or a
-/// folder of images; replays loop.
-pub fn open_camera(spec: &str) -> Result<Box<dyn CameraSource>, SourceError> {
-    if spec == "synthetic" {
-        return Ok(Box::new(SyntheticCamera::new(640, 480)));
-    }
-    if spec.starts_with("/dev/video") {
-        #[cfg(feature = "v4l")]
-        return Ok(Box::new(crate::v4l2::V4l2Camera::open(
-            spec.as_ref(),
-            std::time::Duration::from_secs(2),
-        )?));
-        #[cfg(not(feature = "v4l"))]
-        return Err(unsupported(
-            spec,
-            "v4l",
-            "live V4L2 capture (it needs libclang-dev to build)",
-        ));
-    }
-    if Path::new(spec).is_file() {
-        #[cfg(feature = "opencv")]
-        return crate::vision::VideoReplay::open(spec.as_ref(), true)
-            .map(|v| Box::new(v) as Box<dyn CameraSource>)
-            .map_err(|e| SourceError::Device {
-                device: spec.to_string(),
-                msg: e.to_string(),
-            });
-        #[cfg(not(feature = "opencv"))]
-        return Err(unsupported(
-            spec,
-            "opencv",
-            "replaying a video file (a folder of images replays without it)",
-        ));
-    }
-    Ok(Box::new(ReplayCamera::open(spec.as_ref(), true)?))
-}
-
-#[cfg_attr(all(feature = "v4l", feature = "opencv"), allow(dead_code))]
-fn unsupported(spec: &str, feature: &str, what: &str) -> SourceError {
-    SourceError::Device {
-        device: spec.to_string(),
-        msg: format!("{what} needs the `{feature}` feature (rebuild with `--features {feature}`)"),
-    }
 }
 
 /// Replays the images of a folder (sorted by name), once or in a loop.
