@@ -1,4 +1,4 @@
-//! The reference's ChArUco boards (drivers.md §4.4, reference.md §9.6) and
+//! The reference's ChArUco boards (docs/data.md) and
 //! the pure-Rust part of the registration: marker object points in the
 //! legacy (OpenCV < 4.6) layout, the Sensel rectangle in the board frame,
 //! and the pad → undistorted-image homography from a board pose. Marker

@@ -1,9 +1,9 @@
-//! The reference's grasp-from-clutter controller (reference.md §8.1,
-//! drivers.md §5.3) on top of a robot link and a pressure / F/T estimator
+//! The reference's grasp-from-clutter controller (docs/devices.md) on top
+//! of a robot link and a pressure / F/T estimator
 //! (the ViPER model, or a test double), with the reference's defects fixed:
 //! * image axes are explicit: the peaks' mean **column** is compared with
 //!   the target's column (base x), the mean **row** with its row (arm y);
-//!   the reference's 3-D array made them swap (drivers.md §5.2). The
+//!   the reference's 3-D array made them swap (docs/devices.md). The
 //!   `legacy_axis_semantics` flag reproduces the swap (and its one-axis
 //!   blur) for parity; the closed-loop test shows where each one grasps;
 //! * the hover step uses the parameterised vertical loop it meant to call
@@ -40,7 +40,7 @@ pub struct GraspConfig {
     pub close_target: f64,
     pub max_force_n: f64,
     pub lift_z: f64,
-    /// reproduce the reference's swapped image axes (drivers.md §5.2)
+    /// reproduce the reference's swapped image axes (docs/devices.md)
     pub legacy_axis_semantics: bool,
 }
 

@@ -1,4 +1,4 @@
-//! ATI Net F/T over RDT (UDP, big-endian), spec `drivers.md` §1: one-shot
+//! ATI Net F/T over RDT (UDP, big-endian), docs/devices.md: one-shot
 //! reads with a timeout and retries (the reference blocks forever on a lost
 //! reply), and a streaming mode with a receiver thread that tracks sequence
 //! gaps and reordering. Status words are never dropped: every sample carries

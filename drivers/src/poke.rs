@@ -1,4 +1,4 @@
-//! The reference's poke controller (`demo/poke_demo.py`, drivers.md §5.4):
+//! The reference's poke controller (`demo/poke_demo.py`, docs/devices.md):
 //! turn the arm until the tracked target is centred, drive the base forward
 //! until the fingertips touch, centre the contact on the target, then press
 //! the gripper against it. On the same [`Robot`] and [`Estimator`] as the

@@ -1,5 +1,4 @@
-//! Sensel units and the reference's pressure binning (reference.md §3,
-//! drivers.md §4.3).
+//! Sensel units and the reference's pressure binning (docs/data.md).
 
 /// Sensel counts per newton (`SENSEL_COUNTS_TO_NEWTON`).
 pub const COUNTS_PER_NEWTON: f64 = 1736.0;

@@ -1,4 +1,4 @@
-//! The reference's recording layout (drivers.md §6): a writer that keeps
+//! The reference's recording layout (docs/data.md): a writer that keeps
 //! per-modality names unique and writes every file atomically (a kill -9
 //! loses at most the frame in flight), and a reader with the reference
 //! loader's pairing (sorted by time key, paired by rank), sample filter,

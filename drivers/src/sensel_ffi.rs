@@ -1,6 +1,6 @@
 //! The live Sensel Morph through Sensel's own LibSensel (feature
 //! `sensel-ffi`). The pad's pressure decompression exists only inside the
-//! vendor's binary library (drivers.md §4.2), so this loads `libsensel.so` at
+//! vendor's binary library (docs/devices.md), so this loads `libsensel.so` at
 //! run time with `libloading`: builds and CI never need it, and these
 //! machines do not have it (Sensel ships it as `senselliblinux0.8.2.deb`).
 //!

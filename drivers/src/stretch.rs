@@ -1,4 +1,4 @@
-//! The Stretch link's message layer (drivers.md §2): commands as the
+//! The Stretch link's message layer (docs/devices.md): commands as the
 //! reference's JSON dictionaries (ViPER: `x`/`theta` relative, the rest
 //! absolute), status as the 14-key `pos_dict`, Python-JSON reading (bare
 //! `NaN`/`Infinity` tokens), and the 0.2 s staleness rule. The ZeroMQ

@@ -1,6 +1,5 @@
-//! ViPER's Stretch link over ZeroMQ (pure Rust, no libzmq; drivers.md §2,
-//! reference.md §9.1): the desktop publishes JSON commands on its bound
-//! PUB socket (5556), the robot publishes its status at ~50 Hz on its bound
+//! ViPER's Stretch link over ZeroMQ (pure Rust, no libzmq; docs/devices.md):
+//! the desktop publishes JSON commands on its bound PUB socket (5556), the robot publishes its status at ~50 Hz on its bound
 //! PUB socket (5557), each side subscribes to the other with the empty
 //! topic. A background thread keeps the newest status; motion is refused
 //! while it is older than 0.2 s or malformed.
@@ -308,7 +307,7 @@ pub fn to_json_indent4(v: &serde_json::Value) -> String {
     String::from_utf8(buf).expect("serde_json writes UTF-8")
 }
 
-/// A `stretch_remote` move (reference.md §9.2): unlike ViPER's protocol,
+/// A `stretch_remote` move (docs/devices.md): unlike ViPER's protocol,
 /// `x` is absolute; `delta_x` / `delta_rz` are relative base motions.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RemoteMove {

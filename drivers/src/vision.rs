@@ -9,7 +9,7 @@
 //!   `refineDetectedMarkers`, `estimatePoseBoard` over marker corners). The
 //!   board is built from our legacy-layout object points ([`Board::markers`]),
 //!   because OpenCV 4.6's own `CharucoBoard` puts every marker of a board with
-//!   an even row count one square off (drivers.md §4.4);
+//!   an even row count one square off (docs/data.md);
 //! - `cv::undistort(img, K, dist, None, K)`, for parity tests of
 //!   [`crate::camera::Undistorter`];
 //! - [`VideoReplay`], the frames of a video file through OpenCV's

@@ -1,4 +1,4 @@
-//! The board geometry against the spec's verified tables, and the pad
+//! The board geometry against tables computed from the authors' board code, and the pad
 //! homography against direct pinhole projection on random poses.
 
 use drivers::board::{Board, homography_4, pad_homography, project};

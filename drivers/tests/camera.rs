@@ -14,8 +14,8 @@ fn calib(cam: &str) -> PathBuf {
 }
 
 #[test]
-fn both_calibration_files_parse_to_the_spec_values() {
-    // the spec's table, digit for digit (it prints a few fisheye values rounded)
+fn both_calibration_files_parse_to_the_released_values() {
+    // the released files' values, digit for digit (a few fisheye values rounded)
     let close = |a: &[f64], b: &[f64]| {
         a.iter()
             .zip(b)

@@ -146,7 +146,7 @@ fn grasp_is_deterministic_and_matches_its_golden_log() {
     golden("grasp_commands.jsonl", &a.log);
 }
 
-/// What the reference's swapped axes do (drivers.md §5.2): the peaks' mean
+/// What the reference's swapped axes do (docs/devices.md): the peaks' mean
 /// row is steered onto the target's column and the mean column onto its
 /// row, so the grasp begins with the object off the fingertips' centre by
 /// the blobs' (row - col) offset in both axes — here 14 px — instead of
@@ -284,7 +284,8 @@ fn poke_stops_on_over_force_and_lost_sensor() {
 /// reference's axis swap and arm sign, in the same world: it keeps
 /// bouncing between navigate and aim_gripper and never presses (measured:
 /// 319 aim_gripper visits in 2000 steps), where the fixed version presses
-/// after 9. Evidence for drivers.md §5.2's question, to confirm on the robot.
+/// after 9. Evidence for which axis mapping is right (docs/devices.md), to
+/// confirm on the robot.
 #[test]
 fn poke_with_the_reference_semantics() {
     let run = run_poke(

@@ -1,5 +1,5 @@
-//! The Net F/T client against the loopback simulator (drivers.md §1.7,
-//! tests 1-7): request bytes, conversion, timeouts instead of hangs,
+//! The Net F/T client against the loopback simulator (protocol:
+//! docs/devices.md): request bytes, conversion, timeouts instead of hangs,
 //! retries, malformed datagrams, buffered mode, streaming order and gaps,
 //! status words.
 
@@ -222,7 +222,7 @@ fn bias_command_and_unreachable_port() {
     }
 }
 
-/// drivers.md §1.7 test 9: the box's own calibration, by READCALINFO and
+/// The box's own calibration, by READCALINFO and
 /// by its XML page; an N-mm box is reported.
 #[test]
 fn calibration_from_the_box() {

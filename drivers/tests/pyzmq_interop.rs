@@ -1,5 +1,5 @@
-//! Wire compatibility with the reference's own stack (drivers.md §2.7 test
-//! 10): pyzmq (libzmq) on the other end, both directions. Python plays the
+//! Wire compatibility with the reference's own stack (docs/devices.md):
+//! pyzmq (libzmq) on the other end, both directions. Python plays the
 //! robot against our desktop client, then the desktop against our robot
 //! simulator, exchanging the same JSON (Python's `json.dumps`, `NaN` tokens
 //! included). Needs python3 with pyzmq (`.ci/deps` installs it); without it

@@ -1,5 +1,5 @@
 //! The ZeroMQ Stretch link against the simulated robot on loopback
-//! (drivers.md §2.7 tests 1-9): round trip, relative base moves, ordered
+//! (protocol: docs/devices.md): round trip, relative base moves, ordered
 //! message ids, stale status blocking motion, NaN and malformed status,
 //! leveling, a late robot subscriber, the REQ/REP timeout and a status
 //! publisher restart. Test 10, interop with pyzmq, is in `pyzmq_interop.rs`.

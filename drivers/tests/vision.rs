@@ -43,8 +43,7 @@ fn chessboard_calibration_reproduces_the_shipped_fisheye_file() {
 }
 
 /// Our precomputed-map undistortion against `cv::undistort(img, K, dist,
-/// None, K)` on the real views. The spec allows ±1 grey level for a float
-/// map; ours emulates OpenCV's 1/32-px fixed point, so it must be identical.
+/// None, K)` on the real views. A float map would be off by ±1 grey level; ours emulates OpenCV's 1/32-px fixed point, so it must be identical.
 #[test]
 fn undistortion_matches_opencv_on_the_real_views() {
     use drivers::camera::Undistorter;
@@ -101,7 +100,7 @@ const POSES: [([f64; 3], [f64; 3]); 3] = [
 /// corners reproject within 0.18-0.29 px of the truth and the pad's within
 /// 0.9-3.0 px; with the reference's unrefined corners (about half a pixel
 /// inside each marker) 0.47-0.69 px and 2.7-6.3 px — a bias in the
-/// reference's labels. The spec's 0.5 px at the pad is not reachable from six
+/// reference's labels. A 0.5 px bound at the pad is not reachable from six
 /// markers of ~35 px; it holds at the markers themselves.
 #[test]
 fn the_board_is_found_at_its_rendered_pose() {

@@ -1,7 +1,7 @@
 //! The whole network: eval forward at 448x448 (batch 1), and one training
 //! step of the reference objective with 2 full + 2 weak images (two forward
 //! passes, one backward, one Adam step). Prints wall time, GFLOP/s (from
-//! the 26.07 G multiply-adds per 448x448 image of spec §1.10) and peak RSS.
+//! the 26.07 G multiply-adds per 448x448 image of docs/network.md) and peak RSS.
 //! Run one mode per process so peak RSS is that mode's:
 //!   cargo bench -p nn --bench network -- infer
 //!   cargo bench -p nn --bench network -- train
@@ -17,7 +17,7 @@ use nn::optim::Adam;
 use nn::{Ctx, ModuleExt, Viper};
 use tensor::{DType, Tensor, no_grad};
 
-/// Forward multiply-adds per 448x448 image (spec §1.10), scaled by area.
+/// Forward multiply-adds per 448x448 image (docs/network.md), scaled by area.
 fn gmacs(size: usize) -> f64 {
     26.07 * (size as f64 / 448.0).powi(2)
 }

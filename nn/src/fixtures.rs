@@ -1,7 +1,8 @@
-//! The closed-form weights and inputs of the PyTorch parity fixtures
-//! (`../shared/torch-reference/make_fixtures.py`, whose docstring is the
-//! specification), so tests and tools can rebuild the fixture network
-//! without any weight file.
+//! The closed-form weights and inputs of the PyTorch parity fixtures (the
+//! fixtures' generator fills every tensor from its name and shape by a
+//! formula, reproduced here), so tests and tools can rebuild the fixture
+//! network without any weight file. The fixtures themselves are test data
+//! kept beside the repository (`fixtures_dir`).
 
 use std::path::{Path, PathBuf};
 

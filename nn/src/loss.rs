@@ -1,4 +1,4 @@
-//! The reference's loss terms (spec §2): structure-aware soft cross-entropy
+//! The reference's loss terms (docs/training.md): structure-aware soft cross-entropy
 //! on the pressure bins, weighted F/T MSE, domain cross-entropy, and the
 //! full ViPER objective over one full and one weak batch.
 
@@ -114,7 +114,7 @@ pub struct LossTerms {
     pub domain_weak: Tensor,
 }
 
-/// The reference objective (spec §2.4): pressure CE on the full batch, F/T
+/// The reference objective (docs/training.md): pressure CE on the full batch, F/T
 /// on both batches, domain CE on both (full = 0, weak = 1). A zero weight
 /// drops its term from the graph (the ablations).
 pub fn viper_objective(

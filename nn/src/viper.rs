@@ -4,7 +4,8 @@
 //! those of the authors' checkpoint (`encoder.*`, `decoder.*`,
 //! `segmentation_head.*`, `bottleneck_logits_model.*`,
 //! `domain_classifier_model.*`); [`from_reference_name`] maps the names of
-//! `../shared/torch-reference/viper_model.py` one-to-one.
+//! the PyTorch port the parity fixtures were made with one-to-one. The
+//! architecture: docs/network.md.
 
 use tensor::{DType, Rng, Tensor};
 

@@ -16,7 +16,7 @@ fn soft_cross_entropy_uses_unnormalised_targets() {
             .map(|c| (-((c as f64 - g as f64).abs())).exp())
             .sum::<f64>()
     };
-    // the spec's target sums for bins 0 and 4
+    // the unnormalised targets' sums for bins 0 and 4 (docs/training.md)
     assert!((mass(0) - 1.5818).abs() < 1e-4 && (mass(4) - 2.1426).abs() < 1e-4);
     let want = 9f64.ln() * (mass(0) + mass(4) + mass(8)) / 3.0;
     assert!((soft_cross_entropy(&logits, &bins, 1.0, None).item() - want).abs() < 1e-12);

@@ -1,5 +1,5 @@
 //! `tools record`: synchronised capture of camera, F/T, robot state and
-//! Sensel into the reference's recording layout (drivers.md §6). The F/T
+//! Sensel into the reference's recording layout (docs/data.md). The F/T
 //! offset (`ft_calibration.npy`) is the first reading; every file is
 //! written atomically, the camera image last, so a killed run leaves
 //! complete frames plus at most the one in flight, which

@@ -1,6 +1,6 @@
-//! Datasets in the reference's recording layout (reference.md §4,
-//! drivers.md §6), with its pairing, sample selection and per-sample
-//! pipeline, and a prefetching batch stream.
+//! Datasets in the reference's recording layout (docs/data.md), with its
+//! pairing, sample selection and per-sample pipeline, and a prefetching
+//! batch stream.
 //!
 //! The pressure ground truth is warped by default with the homography saved
 //! in `cam_params/*.npz` (the capture tool's estimate from the same image);

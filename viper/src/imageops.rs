@@ -40,7 +40,7 @@ pub fn resize_planes(src: &[f32], c: usize, h: usize, w: usize, oh: usize, ow: u
 
 /// The reference's resize of an integer class map: cast to float,
 /// interpolate bilinearly, round back (half to even, as `torch.round`), so
-/// boundary pixels can take intermediate bins (reference.md §4.4).
+/// boundary pixels can take intermediate bins (docs/data.md).
 pub fn resize_bins(bins: &[u8], h: usize, w: usize, oh: usize, ow: usize) -> Vec<u8> {
     let f: Vec<f32> = bins.iter().map(|&b| b as f32).collect();
     resize_planes(&f, 1, h, w, oh, ow)

@@ -1,4 +1,4 @@
-//! The paper's metrics (reference.md §6), two ways:
+//! The paper's metrics (docs/metrics.md), two ways:
 //! * `Mode::Correct` compares predicted kPa with ground-truth kPa;
 //! * `Mode::PaperCompatible` reproduces the released evaluator, whose
 //!   ground truth is the *bin index* (0-8) compared with predicted kPa

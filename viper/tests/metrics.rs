@@ -28,7 +28,7 @@ fn volumetric_iou_both_ways() {
 
 #[test]
 fn a_perfect_classifier_scores_below_one_in_paper_mode() {
-    // spec §6: per pixel of true bin c, min(c, v_c) / max(c, v_c)
+    // docs/metrics.md: per pixel of true bin c, min(c, v_c) / max(c, v_c)
     let want = [
         0.75,
         0.75,

@@ -1,4 +1,4 @@
-//! The reference's training loop (reference.md §2.4, §5): per step one
+//! The reference's training loop (docs/training.md): per step one
 //! fully and one weakly labelled batch in two forward passes, the soft CE,
 //! F/T and domain losses, Adam with MultiStepLR per epoch, α per epoch;
 //! epochs counted in fully labelled samples. A checkpoint after every epoch
