@@ -254,12 +254,29 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     c.connect_status(ep)?;
                     c.wait_status(Duration::from_secs(5))
                         .map_err(|e| anyhow::anyhow!("robot at {ep}: {e}"))?;
-                    Some(c)
+                    Some(std::cell::RefCell::new(c))
                 }
-                None => None,
+                None => {
+                    eprintln!(
+                        "tools record: no --robot, so the F/T offset is taken without levelling the gripper"
+                    );
+                    None
+                }
             };
             let status = || -> anyhow::Result<drivers::stretch::PosDict> {
-                Ok(link.as_ref().expect("only called with a robot").status()?)
+                Ok(link
+                    .as_ref()
+                    .expect("only called with a robot")
+                    .borrow()
+                    .status()?)
+            };
+            // as the capture tool: wrist and gripper to zero, checked
+            let level = || -> anyhow::Result<()> {
+                let mut l = link
+                    .as_ref()
+                    .expect("only called with a robot")
+                    .borrow_mut();
+                Ok(l.level(0.1, 0.5).map(|_| ())?)
             };
             let bar = if frames > 0 {
                 indicatif::ProgressBar::new(frames)
@@ -272,6 +289,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 robot: link
                     .as_ref()
                     .map(|_| &status as &dyn Fn() -> anyhow::Result<_>),
+                level: link
+                    .as_ref()
+                    .map(|_| &level as &dyn Fn() -> anyhow::Result<()>),
                 sensel: pad.as_mut(),
                 registration: reg.as_deref(),
             };

@@ -1,6 +1,8 @@
 //! `tools record`: synchronised capture of camera, F/T, robot state and
 //! Sensel into the reference's recording layout (docs/data.md). The F/T
-//! offset (`ft_calibration.npy`) is the first reading; every file is
+//! offset (`ft_calibration.npy`) is the first reading, taken after the
+//! gripper is levelled (with a robot) and refused when the sensor does not
+//! answer; every file is
 //! written atomically, the camera image last, so a killed run leaves
 //! complete frames plus at most the one in flight, which
 //! [`drivers::recording::repair`] trims.
@@ -20,6 +22,9 @@ pub struct Recorder<'a> {
     pub ft: &'a mut dyn ForceTorqueSensor,
     /// the robot's newest fresh status, or `None` without a robot
     pub robot: Option<&'a dyn Fn() -> Result<PosDict>>,
+    /// levels the gripper (wrist and gripper to zero, checked), before the
+    /// F/T offset is taken; `None` without a robot
+    pub level: Option<&'a dyn Fn() -> Result<()>>,
     pub sensel: &'a mut dyn SenselSource,
     /// the board pose of a frame (`None` without registration: placeholders,
     /// as for weakly labelled data)
@@ -75,8 +80,14 @@ pub fn record(
     rate_hz: f64,
     progress: &dyn Fn(u64),
 ) -> Result<PathBuf> {
-    let first = r.ft.read().context("first F/T reading (the offset)")?;
+    if let Some(level) = r.level {
+        level().context("cannot level the gripper before taking the F/T offset; not recording")?;
+    }
+    let first = r.ft.read().context(
+        "the F/T sensor does not answer (its first reading is the offset); not recording",
+    )?;
     let offset = first.wrench.map(|v| v as f32);
+    check_offset(&first.wrench)?;
     let mut w = RecordingWriter::create(stage_dir, folder, offset)?;
     let period = Duration::from_secs_f64(1.0 / rate_hz.max(1e-3));
     let mut k = 0u64;
@@ -127,6 +138,19 @@ pub fn record(
         }
     }
     Ok(w.dir)
+}
+
+/// Refuses an offset that reads as no sensor at all: the capture tool of the
+/// reference stops when the first reading's mean is below 1e-3 in magnitude
+/// (a box without its transducer reads all zeros).
+fn check_offset(w: &[f64; 6]) -> Result<()> {
+    let mean = w.iter().sum::<f64>() / 6.0;
+    if !w.iter().all(|v| v.is_finite()) || mean.abs() < 1e-3 {
+        anyhow::bail!(
+            "the F/T sensor's first reading is {w:?} (mean {mean:.1e}): no transducer answers behind the box; not recording"
+        );
+    }
+    Ok(())
 }
 
 /// The `--sensel` argument: none (no pad: zero frames), `device` (the live

@@ -41,6 +41,7 @@ fn records_against_the_simulators() {
         camera: &mut cam,
         ft: &mut ft,
         robot: Some(&status),
+        level: None,
         sensel: &mut pad,
         registration: None,
     };
@@ -133,7 +134,7 @@ fn a_killed_recording_is_readable_after_repair() {
 fn repair_trims_the_frame_in_flight_only() {
     let ftsim = SimNetFt::start_on(
         "127.0.0.1:0".parse().unwrap(),
-        SimConfig::constant([0.0; 6]),
+        SimConfig::constant([0.0, 0.0, 5.0, 0.0, 0.0, 0.0]),
     )
     .unwrap();
     let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
@@ -143,6 +144,7 @@ fn repair_trims_the_frame_in_flight_only() {
         camera: &mut cam,
         ft: &mut ft,
         robot: None,
+        level: None,
         sensel: &mut pad,
         registration: None,
     };
@@ -191,7 +193,7 @@ fn recording_registers_the_board_in_every_frame() {
         .unwrap();
     let ftsim = SimNetFt::start_on(
         "127.0.0.1:0".parse().unwrap(),
-        SimConfig::constant([0.0; 6]),
+        SimConfig::constant([0.0, 0.0, 5.0, 0.0, 0.0, 0.0]),
     )
     .unwrap();
     let out = tmp("board-rec");
@@ -247,7 +249,7 @@ fn a_camera_that_stops_leaves_a_readable_recording() {
             self.0.grab()
         }
     }
-    let ftsim = SimNetFt::start(SimConfig::constant([0.0; 6])).unwrap();
+    let ftsim = SimNetFt::start(SimConfig::constant([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])).unwrap();
     let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
     let mut cam = Stops(drivers::source::SyntheticCamera::new(64, 48), 5);
     let mut pad = drivers::source::NoSensel;
@@ -255,6 +257,7 @@ fn a_camera_that_stops_leaves_a_readable_recording() {
         camera: &mut cam,
         ft: &mut ft,
         robot: None,
+        level: None,
         sensel: &mut pad,
         registration: None,
     };
@@ -274,7 +277,7 @@ fn a_camera_that_stops_leaves_a_readable_recording() {
 /// error that says so, and after `dataset repair` every frame reads back.
 #[test]
 fn a_full_disk_leaves_a_readable_recording() {
-    let ftsim = SimNetFt::start(SimConfig::constant([0.0; 6])).unwrap();
+    let ftsim = SimNetFt::start(SimConfig::constant([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])).unwrap();
     let work = tmp("full");
     let (disk, copy) = (work.join("disk"), work.join("copy"));
     std::fs::create_dir_all(&disk).unwrap();
@@ -320,4 +323,110 @@ fn a_full_disk_leaves_a_readable_recording() {
         drivers::source::read_bgr(&p.cam).unwrap();
     }
     std::fs::remove_dir_all(&work).ok();
+}
+
+/// The offset is taken after levelling, and not at all when the robot
+/// cannot level or the sensor does not answer: then nothing is written.
+#[test]
+fn the_offset_waits_for_a_level_gripper_and_a_sensor_that_answers() {
+    let ftsim = SimNetFt::start(SimConfig::constant([1.0, -2.0, 3.0, 0.1, 0.2, 0.3])).unwrap();
+    let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
+    let link =
+        drivers::stretch_link::PubSubClient::bind("tcp://127.0.0.1:0", Duration::from_millis(200))
+            .unwrap();
+    let robot = drivers::sim::stretch::SimStretchServer::start(
+        link.cmd_endpoint(),
+        "tcp://127.0.0.1:0",
+        Duration::from_millis(20),
+    )
+    .unwrap();
+    let link = std::cell::RefCell::new(link);
+    link.borrow_mut()
+        .connect_status(&robot.status_endpoint)
+        .unwrap();
+    link.borrow().wait_status(Duration::from_secs(5)).unwrap();
+    let status = || -> anyhow::Result<drivers::stretch::PosDict> { Ok(link.borrow().status()?) };
+    let level = || -> anyhow::Result<()> { Ok(link.borrow_mut().level(0.1, 0.5).map(|_| ())?) };
+    let mut cam = drivers::source::SyntheticCamera::new(64, 48);
+    let mut pad = drivers::source::NoSensel;
+    // a stuck wrist: refused, nothing written
+    robot.faults.lock().unwrap().stuck_roll = Some(0.5);
+    let out = tmp("level");
+    let mut rec = tools::record::Recorder {
+        camera: &mut cam,
+        ft: &mut ft,
+        robot: Some(&status),
+        level: Some(&level),
+        sensel: &mut pad,
+        registration: None,
+    };
+    let e = format!(
+        "{:#}",
+        tools::record::record(&mut rec, &out, "seq", 3, 100.0, &|_| {}).unwrap_err()
+    );
+    assert!(
+        e.contains("cannot level the gripper before taking the F/T offset; not recording")
+            && e.contains("roll is 0.500 rad (limit 0.1)"),
+        "{e}"
+    );
+    assert!(!out.join("seq_0").exists(), "a recording was started");
+    // free again: levelled first, so every frame shows wrist and gripper at zero
+    robot.faults.lock().unwrap().stuck_roll = None;
+    let dir = tools::record::record(&mut rec, &out, "seq", 3, 100.0, &|_| {}).unwrap();
+    let s = pair_samples(std::slice::from_ref(&dir)).unwrap();
+    assert_eq!(s.len(), 3);
+    for p in &s {
+        let st = load_state(&p.state).unwrap();
+        assert!(
+            st[13].abs() <= 0.5 && st[10].abs() <= 0.1,
+            "not level: {st:?}"
+        );
+    }
+    // a box without its transducer reads zeros: refused
+    let zeros = SimNetFt::start(SimConfig::constant([0.0; 6])).unwrap();
+    let mut ft0 = drivers::netft::NetFtClient::connect(zeros.addr()).unwrap();
+    let mut rec = tools::record::Recorder {
+        camera: &mut cam,
+        ft: &mut ft0,
+        robot: None,
+        level: None,
+        sensel: &mut pad,
+        registration: None,
+    };
+    let out0 = tmp("no-transducer");
+    let e = format!(
+        "{:#}",
+        tools::record::record(&mut rec, &out0, "seq", 3, 100.0, &|_| {}).unwrap_err()
+    );
+    assert!(
+        e.contains("no transducer answers behind the box; not recording"),
+        "{e}"
+    );
+    assert!(!out0.join("seq_0").exists());
+    // no box at all: the command line says so
+    let silent = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_tools"))
+        .args([
+            "record",
+            "--out",
+            tmp("no-box").to_str().unwrap(),
+            "--folder",
+            "k",
+        ])
+        .args([
+            "--netft",
+            &silent.local_addr().unwrap().to_string(),
+            "--frames",
+            "2",
+        ])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        e.contains(
+            "the F/T sensor does not answer (its first reading is the offset); not recording"
+        ) && e.contains("without levelling the gripper"),
+        "{e}"
+    );
 }

@@ -190,6 +190,11 @@ pub fn run(o: &InferOptions) -> Result<usize> {
         .as_ref()
         .map(CameraCalibration::from_npz)
         .transpose()?;
+    if calib.is_none() {
+        eprintln!(
+            "viper infer: warning: no --calibration, so frames reach the network distorted; it was trained on undistorted ones (pass the camera's calibration_data.npz)"
+        );
+    }
     std::fs::create_dir_all(o.out.join("overlays"))
         .with_context(|| format!("{}: cannot create", o.out.display()))?;
     let jpath = o.out.join("predictions.jsonl");

@@ -305,7 +305,7 @@ fn infer_on_a_folder_and_on_a_stream() {
     let r = trained();
     let rec = data().join("final_weak_test_DONT_TOUCH");
     let out = tmp("infer");
-    ok(&viper(&[
+    let o = viper(&[
         "infer",
         "--weights",
         s(&r.join("checkpoints/epoch_001.safetensors")),
@@ -318,7 +318,10 @@ fn infer_on_a_folder_and_on_a_stream() {
         "--batch",
         "3",
         "--quiet",
-    ]));
+    ]);
+    ok(&o);
+    let no_calibration = "warning: no --calibration, so frames reach the network distorted";
+    assert!(!String::from_utf8_lossy(&o.stderr).contains(no_calibration));
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(out.join("predictions.jsonl"))
         .unwrap()
         .lines()
@@ -372,7 +375,7 @@ fn infer_on_a_folder_and_on_a_stream() {
     assert_eq!(img.width(), 32, "the size recorded at training");
     // live: frames from a camera, the newest overlay kept in overlays/live.png
     let out3 = tmp("infer-live");
-    ok(&viper(&[
+    let o = viper(&[
         "infer",
         "--weights",
         s(&r.join("model.safetensors")),
@@ -383,7 +386,11 @@ fn infer_on_a_folder_and_on_a_stream() {
         "--out",
         s(&out3),
         "--quiet",
-    ]));
+    ]);
+    ok(&o);
+    // without a calibration it runs, and says what that costs, even when quiet
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains(no_calibration), "{e}");
     let live: Vec<serde_json::Value> = std::fs::read_to_string(out3.join("predictions.jsonl"))
         .unwrap()
         .lines()
