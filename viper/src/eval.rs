@@ -16,6 +16,9 @@ use crate::metrics::{BIN_VALUES_KPA, CONTACT_KPA, ForceMetrics, Mode, PressureMe
 #[derive(Clone, Debug)]
 pub struct Example {
     pub name: String,
+    /// why the report shows it (largest true pressure or force, worst
+    /// error, or evenly spaced through the set)
+    pub why: &'static str,
     /// `3 x S x S` BGR in [0, 1]
     pub image: Vec<f32>,
     pub pred_kpa: Vec<f32>,
@@ -38,6 +41,64 @@ pub struct EvalSet {
     pub examples: Vec<Example>,
     pub skipped: Vec<String>,
     pub size: usize,
+}
+
+/// The report's examples of a set, chosen while it is evaluated: a third
+/// with the largest true pressure (F/T-only sets: force), a third with the
+/// worst errors, the rest evenly spaced; each image at most once.
+struct Picks {
+    per_kind: usize,
+    largest: Vec<(f64, Example)>,
+    worst: Vec<(f64, Example)>,
+    spread: Vec<Example>,
+}
+
+impl Picks {
+    fn new(total: usize) -> Picks {
+        Picks {
+            per_kind: total / 3,
+            largest: Vec::new(),
+            worst: Vec::new(),
+            spread: Vec::new(),
+        }
+    }
+
+    /// Keeps `ex` among the `per_kind` highest scores of `list`.
+    fn offer(list: &mut Vec<(f64, Example)>, keep: usize, score: f64, ex: &dyn Fn() -> Example) {
+        if keep == 0 || !score.is_finite() {
+            return;
+        }
+        if list.len() == keep && list.last().is_some_and(|l| l.0 >= score) {
+            return;
+        }
+        let at = list.partition_point(|l| l.0 >= score);
+        list.insert(at, (score, ex()));
+        list.truncate(keep);
+    }
+
+    /// The picks, each image once: the worst errors are kept twice over,
+    /// because the largest loads are often among them.
+    fn into_examples(self) -> Vec<Example> {
+        let mut out: Vec<Example> = Vec::new();
+        let mut add = |list: Vec<Example>, limit: usize| {
+            let mut added = 0;
+            for e in list {
+                if added < limit && !out.iter().any(|o| o.name == e.name) {
+                    out.push(e);
+                    added += 1;
+                }
+            }
+        };
+        let tagged = |l: Vec<(f64, Example)>, why| {
+            l.into_iter()
+                .map(|(_, e)| Example { why, ..e })
+                .collect::<Vec<_>>()
+        };
+        add(tagged(self.largest, "largest true load"), self.per_kind);
+        add(tagged(self.worst, "worst error"), self.per_kind);
+        add(self.spread, usize::MAX);
+        out
+    }
 }
 
 impl EvalSet {
@@ -89,7 +150,7 @@ pub fn argmax_bins(seg: &tensor::Tensor) -> Vec<usize> {
 }
 
 /// Evaluates `model` (eval mode, α = 0) on `indices` of `ds`, keeping
-/// `keep_examples` evenly spaced examples.
+/// `keep_examples` examples for the report (see `Picks`).
 pub fn evaluate(
     model: &Viper,
     ds: &Dataset,
@@ -105,8 +166,10 @@ pub fn evaluate(
         size,
         ..Default::default()
     };
-    let keep: Vec<usize> = (0..keep_examples.min(indices.len()))
-        .map(|k| k * indices.len() / keep_examples.min(indices.len()).max(1))
+    let mut picks = Picks::new(keep_examples);
+    let n_spread = keep_examples - 2 * picks.per_kind;
+    let keep: Vec<usize> = (0..n_spread.min(indices.len()))
+        .map(|k| k * indices.len() / n_spread.min(indices.len()).max(1))
         .collect();
     let skipped = Mutex::new(Vec::new());
     let mut pos = 0usize;
@@ -138,21 +201,27 @@ pub fn evaluate(
                 r.paper.add(pb, &gb, Mode::Correct);
                 r.zero_paper.add(&zeros, &gb, Mode::Correct);
             }
+            let example = |why| Example {
+                name: s
+                    .cam
+                    .strip_prefix(ds_root_hint(&s.cam))
+                    .unwrap_or(&s.cam)
+                    .display()
+                    .to_string(),
+                why,
+                image: s.image.clone(),
+                pred_kpa: pb.iter().map(|&b| BIN_VALUES_KPA[b] as f32).collect(),
+                gt_kpa: s.has_pose.then(|| s.kpa.clone()),
+                pred_ft: pft,
+                gt_ft: gft,
+            };
             if keep.contains(&pos) {
-                r.examples.push(Example {
-                    name: s
-                        .cam
-                        .strip_prefix(ds_root_hint(&s.cam))
-                        .unwrap_or(&s.cam)
-                        .display()
-                        .to_string(),
-                    image: s.image.clone(),
-                    pred_kpa: pb.iter().map(|&b| BIN_VALUES_KPA[b] as f32).collect(),
-                    gt_kpa: s.has_pose.then(|| s.kpa.clone()),
-                    pred_ft: pft,
-                    gt_ft: gft,
-                });
+                picks.spread.push(example("evenly spaced"));
             }
+            let (load, error) = example_scores(s.has_pose.then_some(&s.kpa[..]), pb, &pft, &gft);
+            let k = picks.per_kind;
+            Picks::offer(&mut picks.largest, k, load, &|| example(""));
+            Picks::offer(&mut picks.worst, 2 * k, error, &|| example(""));
             pos += 1;
             r.images += 1;
         }
@@ -161,7 +230,40 @@ pub fn evaluate(
         }
     }
     r.skipped = skipped.into_inner().unwrap_or_else(|e| e.into_inner());
+    r.examples = picks.into_examples();
     Ok(r)
+}
+
+/// How much an image shows and how wrong the prediction is: with a
+/// pressure label, the summed true kPa and the summed absolute kPa error;
+/// without, the true force magnitude (N) and the F/T error's norm.
+fn example_scores(
+    gt_kpa: Option<&[f32]>,
+    pred_bins: &[usize],
+    pred_ft: &[f64; 6],
+    gt_ft: &[f64; 6],
+) -> (f64, f64) {
+    match gt_kpa {
+        Some(g) => {
+            let load = g.iter().map(|&v| v as f64).sum();
+            let err = g
+                .iter()
+                .zip(pred_bins)
+                .map(|(&t, &b)| (BIN_VALUES_KPA[b] - t as f64).abs())
+                .sum();
+            (load, err)
+        }
+        None => {
+            let force = gt_ft[..3].iter().map(|v| v * v).sum::<f64>().sqrt();
+            let err = pred_ft
+                .iter()
+                .zip(gt_ft)
+                .map(|(p, t)| (p - t).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            (force, err)
+        }
+    }
 }
 
 /// `<recording>/cam/<stamp>.jpg` is named from its recording folder on.

@@ -90,104 +90,167 @@ pub(crate) fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// One example: input, predicted overlay, true overlay, F/T bars.
+/// Side of an image panel of an example picture.
+const PANEL: u32 = 224;
+
+fn draw_err<E: std::fmt::Display>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("drawing: {e}")
+}
+
+/// One example: the input, the predicted and the true pressure over it with
+/// the colour scale, and the true against the predicted F/T (forces and
+/// torques on their own axes, values printed).
 pub fn example_png(ex: &Example, size: usize, path: &Path) -> Result<()> {
     ensure_font();
-    let side = 224u32;
-    let (w, h) = (side * 4 + 50, side + 40);
+    let (w, h) = (3 * PANEL + 40, 36 + PANEL + 52 + 250);
     let mut canvas = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
-    let input = to_rgb(&ex.image, size);
-    blit(&mut canvas, &upscale(&input, side), 10, 30);
+    let top = 36;
+    blit(
+        &mut canvas,
+        &upscale(&to_rgb(&ex.image, size), PANEL),
+        10,
+        top,
+    );
     let pred = overlay(&ex.image, &ex.pred_kpa, size);
-    blit(&mut canvas, &upscale(&pred, side), side + 20, 30);
+    blit(&mut canvas, &upscale(&pred, PANEL), PANEL + 20, top);
     if let Some(gt) = &ex.gt_kpa {
-        blit(
-            &mut canvas,
-            &upscale(&overlay(&ex.image, gt, size), side),
-            2 * side + 30,
-            30,
-        );
+        let truth = overlay(&ex.image, gt, size);
+        blit(&mut canvas, &upscale(&truth, PANEL), 2 * PANEL + 30, top);
     }
+    colour_scale(&mut canvas, PANEL + 20, top + PANEL + 8, 2 * PANEL + 10);
     let mut buf = canvas.into_raw();
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        let font = ("sans-serif", 15).into_font();
+        let title = ("sans-serif", 14).into_font().color(&BLACK);
+        root.draw_text(&format!("{} ({})", ex.name, ex.why), &title, (10, 2))
+            .map_err(draw_err)?;
         let gt_title = if ex.gt_kpa.is_some() {
             "true pressure"
         } else {
-            "true pressure: none (F/T only)"
+            "no pressure label (F/T only)"
         };
         for (i, t) in ["input", "predicted pressure", gt_title].iter().enumerate() {
-            root.draw_text(
-                t,
-                &font.color(&BLACK),
-                (10 + i as i32 * (side as i32 + 10), 8),
-            )
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+            let x = 10 + i as i32 * (PANEL as i32 + 10);
+            root.draw_text(t, &title, (x, 18)).map_err(draw_err)?;
         }
-        let area = root.margin(5, 5, 3 * side + 40, 5);
-        ft_bars(&area, &ex.pred_ft, &ex.gt_ft)?;
-        root.present()
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        let scale_y = (top + PANEL + 26) as i32;
+        let small = ("sans-serif", 12).into_font().color(&BLACK);
+        for (kpa, label) in [
+            (0.0, "0"),
+            (5.0, "5"),
+            (10.0, "10"),
+            (15.0, "15"),
+            (20.0, "20+ kPa"),
+        ] {
+            let x = (PANEL + 20) as f32 + kpa / VIS_MAX_KPA * (2 * PANEL + 10) as f32;
+            // the last label ends at the strip's end
+            let shift = if kpa == VIS_MAX_KPA { 56 } else { 4 };
+            root.draw_text(label, &small, (x as i32 - shift, scale_y))
+                .map_err(draw_err)?;
+        }
+        let charts = root.margin(top + PANEL + 52, 6, 6, 6);
+        let (left, right) = charts.split_horizontally(w / 2);
+        ft_chart(
+            &left,
+            "force (N)",
+            ["Fx", "Fy", "Fz"],
+            &ex.gt_ft[..3],
+            &ex.pred_ft[..3],
+        )?;
+        ft_chart(
+            &right,
+            "torque (N·m)",
+            ["Tx", "Ty", "Tz"],
+            &ex.gt_ft[3..],
+            &ex.pred_ft[3..],
+        )?;
+        root.present().map_err(draw_err)?;
     }
     let img = RgbImage::from_raw(w, h, buf).context("canvas size")?;
     save_png(&img, path)
 }
 
-fn ft_bars<DB: DrawingBackend>(
+/// The overlay's colours from 0 to `VIS_MAX_KPA` as a strip.
+fn colour_scale(img: &mut RgbImage, x0: u32, y0: u32, width: u32) {
+    for x in 0..width {
+        let c = Rgb(inferno(x as f32 / (width - 1) as f32));
+        for y in 0..14 {
+            img.put_pixel(x0 + x, y0 + y, c);
+        }
+    }
+}
+
+/// `v`, with values that print as zero printed without a minus sign.
+fn no_negative_zero(v: f64) -> f64 {
+    if v.abs() < 5e-3 { 0.0 } else { v }
+}
+
+/// Three components, true beside predicted, each value printed on its bar.
+fn ft_chart<DB: DrawingBackend>(
     area: &DrawingArea<DB, plotters::coord::Shift>,
-    pred: &[f64; 6],
-    gt: &[f64; 6],
+    title: &str,
+    names: [&str; 3],
+    gt: &[f64],
+    pred: &[f64],
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
-    let m = pred
-        .iter()
-        .chain(gt.iter())
-        .fold(1.0f64, |a, v| a.max(v.abs()))
-        * 1.1;
+    let m = pred.iter().chain(gt).fold(1e-3f64, |a, v| a.max(v.abs())) * 1.25;
     let mut chart = ChartBuilder::on(area)
-        .caption("F/T: true (dark) vs predicted (light)", ("sans-serif", 13))
-        .x_label_area_size(20)
-        .y_label_area_size(35)
-        .build_cartesian_2d(0f64..6.0, -m..m)
-        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        .caption(title, ("sans-serif", 15))
+        .x_label_area_size(24)
+        .y_label_area_size(52)
+        // headroom above for the legend
+        .build_cartesian_2d(0f64..3.0, -m..1.7 * m)
+        .map_err(draw_err)?;
     chart
         .configure_mesh()
         .disable_x_mesh()
-        .x_labels(13)
+        .x_labels(7)
+        .y_labels(7)
         .x_label_formatter(&|x| {
-            // labels at the bar centres (i + 0.5)
+            // labels at the group centres (i + 0.5)
             if (x.fract() - 0.5).abs() > 1e-6 {
                 return String::new();
             }
-            ["Fx", "Fy", "Fz", "Tx", "Ty", "Tz"]
+            names
                 .get(*x as usize)
                 .map(|s| s.to_string())
                 .unwrap_or_default()
         })
-        .label_style(("sans-serif", 11))
+        .y_label_formatter(&|v| format!("{:.1}", no_negative_zero(*v)))
+        .label_style(("sans-serif", 13))
         .draw()
-        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-    let gt_c = RGBColor(0, 102, 153);
-    let pr_c = RGBColor(128, 217, 255);
+        .map_err(draw_err)?;
+    let gt_c = RGBColor(0, 90, 140);
+    let pr_c = RGBColor(230, 120, 20);
+    for (series, values, colour, dx) in [("true", gt, gt_c, 0.12), ("predicted", pred, pr_c, 0.5)] {
+        chart
+            .draw_series((0..3).map(|i| {
+                let x = i as f64 + dx;
+                Rectangle::new([(x, 0.0), (x + 0.38, values[i])], colour.filled())
+            }))
+            .map_err(draw_err)?
+            .label(series)
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled()));
+        chart
+            .draw_series((0..3).map(|i| {
+                let v = values[i];
+                let y = if v >= 0.0 { v + 0.06 * m } else { v - 0.02 * m };
+                let label = format!("{:.2}", no_negative_zero(v));
+                Text::new(label, (i as f64 + dx, y), ("sans-serif", 11))
+            }))
+            .map_err(draw_err)?;
+    }
     chart
-        .draw_series((0..6).map(|i| {
-            Rectangle::new(
-                [(i as f64 + 0.1, 0.0), (i as f64 + 0.5, gt[i])],
-                gt_c.filled(),
-            )
-        }))
-        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-    chart
-        .draw_series((0..6).map(|i| {
-            Rectangle::new(
-                [(i as f64 + 0.5, 0.0), (i as f64 + 0.9, pred[i])],
-                pr_c.filled(),
-            )
-        }))
-        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 12))
+        .draw()
+        .map_err(draw_err)?;
     Ok(())
 }
 
@@ -466,7 +529,7 @@ pub fn write_report(
         for (k, ex) in s.examples.iter().enumerate() {
             let name = format!("{}_{k}.png", s.name);
             example_png(ex, s.size, &pics.join(&name))?;
-            let _ = writeln!(md, "![{}](report_images/{name})\n", ex.name);
+            let _ = writeln!(md, "![{} ({})](report_images/{name})\n", ex.name, ex.why);
         }
     }
     let path = dir.join("report.md");

@@ -255,7 +255,7 @@ fn eval_writes_a_report_with_pictures() {
         "--out",
         s(&out),
         "--examples",
-        "2",
+        "3",
         "--quiet",
     ]));
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
@@ -272,10 +272,39 @@ fn eval_writes_a_report_with_pictures() {
     let pics: Vec<_> = std::fs::read_dir(out.join("report_images"))
         .unwrap()
         .collect();
-    assert_eq!(pics.len(), 4, "2 examples x 2 sets");
+    assert_eq!(pics.len(), 6, "3 examples x 2 sets");
     for p in pics {
         let img = image::open(p.unwrap().path()).unwrap();
-        assert!(img.width() > 800);
+        assert!(img.width() >= 700 && img.height() >= 500);
+    }
+    // the first lab example is the frame with the most true pressure, found
+    // here from the labels themselves
+    let ds = viper::data::Dataset::open(
+        "test",
+        &[data().join("final_test_DONT_TOUCH")],
+        &data().join("calibration_data.npz"),
+        viper::data::Stage::Test,
+        32,
+        None,
+    )
+    .unwrap();
+    let load = |i: usize| -> f64 { ds.load(i, 0).unwrap().kpa.iter().map(|&v| v as f64).sum() };
+    let most = (0..ds.len())
+        .max_by(|&a, &b| load(a).total_cmp(&load(b)))
+        .unwrap();
+    assert!(load(most) > 0.0, "the lab test set has contact");
+    let cam = ds.load(most, 0).unwrap().cam;
+    let file = cam.file_name().unwrap().to_str().unwrap();
+    let first = md
+        .lines()
+        .find(|l| l.starts_with("![") && l.contains("report_images/test_"))
+        .unwrap();
+    assert!(
+        first.contains(&format!("{file} (largest true load)")),
+        "{first} should show {file}"
+    );
+    for why in ["(worst error)", "(evenly spaced)"] {
+        assert!(md.contains(why), "no example {why}:\n{md}");
     }
     // the released evaluator's sample
     let out2 = tmp("eval-paper");
