@@ -20,7 +20,7 @@ const LAUNCHER_SIZE_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(600);
 
 /// The world size a launcher announced, if any.
-fn launcher_size() -> Option<usize> {
+pub fn launcher_size() -> Option<usize> {
     LAUNCHER_SIZE_VARS
         .iter()
         .find_map(|v| std::env::var(v).ok()?.trim().parse().ok())

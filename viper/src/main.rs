@@ -207,6 +207,14 @@ fn four(v: &[usize]) -> Result<[usize; 4]> {
 }
 
 fn run(cmd: Cmd) -> Result<()> {
+    if !matches!(cmd, Cmd::Train { .. })
+        && let Some(n) = viper::dist::launcher_size().filter(|&n| n > 1)
+    {
+        // N copies would each write the same outputs
+        bail!(
+            "started as one of {n} MPI ranks: only `viper train` runs over ranks; run this as one process"
+        );
+    }
     match cmd {
         Cmd::Quickstart {
             out,

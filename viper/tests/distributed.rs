@@ -465,6 +465,17 @@ mod over_mpi {
         let _ = std::fs::remove_dir_all(&one);
     }
 
+    #[test]
+    fn other_commands_refuse_to_run_as_many_ranks() {
+        let o = mpirun(2)
+            .args(["synth", "--out", s(&tmp("synth-ranks")), "--frames", "2"])
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{e}");
+        assert!(e.contains("only `viper train` runs over ranks"), "{e}");
+    }
+
     /// The pid of the `viper` process of `rank` that trains into `out`.
     fn pid_of_rank(rank: usize, out: &Path) -> Option<u32> {
         let want = format!("OMPI_COMM_WORLD_RANK={rank}");
