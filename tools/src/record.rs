@@ -170,3 +170,118 @@ pub fn open_sensel(spec: Option<&Path>) -> anyhow::Result<Box<dyn SenselSource>>
         Some(p) => Ok(Box::new(drivers::source::ReplaySensel::open(p)?)),
     }
 }
+
+/// The options of `tools record`.
+#[derive(clap::Args)]
+pub struct RecordArgs {
+    /// stage folder (e.g. data/weak_train); the recording is <out>/<folder>_<k>
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value = "rec")]
+    pub folder: String,
+    /// `synthetic`, a folder of images or a video file (feature `opencv`) to replay, or a V4L2 device such as /dev/video0 (feature `v4l`)
+    #[arg(long, default_value = "synthetic")]
+    pub camera: String,
+    /// the Net F/T box (host:port)
+    #[arg(long)]
+    pub netft: String,
+    /// the robot's status publisher (ViPER: tcp://<robot>:5557); none: no robot state
+    #[arg(long)]
+    pub robot: Option<String>,
+    /// where to bind the command publisher the robot subscribes to
+    #[arg(long, default_value = "tcp://127.0.0.1:0")]
+    pub robot_cmd_bind: String,
+    /// a recording's sensel/ folder to replay, or `device` for the live pad (feature `sensel-ffi`); none: zero frames (no pad)
+    #[arg(long)]
+    pub sensel: Option<PathBuf>,
+    /// the camera's calibration_data.npz: register the ChArUco board in
+    /// every frame and save its pose (feature `opencv`); without it no
+    /// pose is saved (weakly labelled data)
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// frames to record (0: until stopped)
+    #[arg(long, default_value_t = 0)]
+    pub frames: u64,
+    #[arg(long, default_value_t = 25.0)]
+    pub rate: f64,
+}
+
+/// `tools record`: opens the devices the options name, levels the robot's
+/// gripper, and records; returns the recording's folder.
+pub fn from_args(a: RecordArgs) -> Result<PathBuf> {
+    let RecordArgs {
+        out,
+        folder,
+        camera,
+        netft,
+        robot,
+        robot_cmd_bind,
+        sensel,
+        calibration,
+        frames,
+        rate,
+    } = a;
+    let reg = match &calibration {
+        Some(c) => Some(board_registration(c)?),
+        None => None,
+    };
+    let mut cam = drivers::source::open::open_camera(&camera)?;
+    let mut ft = drivers::netft::NetFtClient::connect(netft.as_str())
+        .map_err(|e| anyhow::anyhow!("Net F/T at {netft}: {e}"))?;
+    let mut pad = open_sensel(sensel.as_deref())?;
+    let link = match &robot {
+        Some(ep) => {
+            let mut c = drivers::stretch_link::PubSubClient::bind(
+                &robot_cmd_bind,
+                std::time::Duration::from_millis(200),
+            )?;
+            c.connect_status(ep)?;
+            c.wait_status(std::time::Duration::from_secs(5))
+                .map_err(|e| anyhow::anyhow!("robot at {ep}: {e}"))?;
+            Some(std::cell::RefCell::new(c))
+        }
+        None => {
+            eprintln!(
+                "tools record: no --robot, so the F/T offset is taken without levelling the gripper"
+            );
+            None
+        }
+    };
+    let status = || -> anyhow::Result<drivers::stretch::PosDict> {
+        Ok(link
+            .as_ref()
+            .expect("only called with a robot")
+            .borrow()
+            .status()?)
+    };
+    // as the capture tool: wrist and gripper to zero, checked
+    let level = || -> anyhow::Result<()> {
+        let mut l = link
+            .as_ref()
+            .expect("only called with a robot")
+            .borrow_mut();
+        Ok(l.level(0.1, 0.5).map(|_| ())?)
+    };
+    let bar = if frames > 0 {
+        indicatif::ProgressBar::new(frames)
+    } else {
+        indicatif::ProgressBar::new_spinner()
+    };
+    let mut rec = Recorder {
+        camera: cam.as_mut(),
+        ft: &mut ft,
+        robot: link
+            .as_ref()
+            .map(|_| &status as &dyn Fn() -> anyhow::Result<_>),
+        level: link
+            .as_ref()
+            .map(|_| &level as &dyn Fn() -> anyhow::Result<()>),
+        sensel: pad.as_mut(),
+        registration: reg.as_deref(),
+    };
+    let dir = record(&mut rec, &out, &folder, frames, rate, &|k| {
+        bar.set_position(k)
+    })?;
+    bar.finish_and_clear();
+    Ok(dir)
+}

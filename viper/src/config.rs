@@ -11,7 +11,7 @@ pub use crate::data::PadPose;
 use crate::imageops::Jitter;
 
 /// The loss ablations of the paper's Table II.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Ablation {
     /// the final model: pressure + F/T (both batches) + domain losses

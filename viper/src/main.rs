@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Result, bail};
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use viper::config::{Ablation, Config};
 use viper::synth;
 
@@ -17,6 +17,9 @@ use viper::synth;
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
+    /// no progress bars or notes (warnings and errors still show)
+    #[arg(long, global = true)]
+    quiet: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -25,177 +28,183 @@ enum Precision {
     F64,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum AblationArg {
-    Both,
-    DomainOnly,
-    FtOnly,
-    Neither,
-}
-
 #[derive(Subcommand)]
 enum Cmd {
     /// Generate synthetic data, train at reduced resolution, evaluate on the wild test set, write a report
-    Quickstart {
-        /// output folder (data, checkpoints, report)
-        #[arg(long, default_value = "quickstart")]
-        out: PathBuf,
-        #[arg(long, default_value_t = 64)]
-        size: usize,
-        #[arg(long, default_value_t = 10)]
-        epochs: usize,
-        /// fully labelled samples per epoch
-        #[arg(long, default_value_t = 128)]
-        samples_per_epoch: usize,
-        #[arg(long, default_value_t = 4)]
-        batch: usize,
-        /// Adam's learning rate
-        #[arg(long, default_value_t = 3e-4)]
-        lr: f64,
-        #[arg(long, default_value_t = 40)]
-        frames: usize,
-        /// recordings per split: lab train, wild train, lab test, wild test
-        #[arg(long, value_delimiter = ',', default_value = "10,10,2,4")]
-        recordings: Vec<usize>,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Quickstart(QuickstartArgs),
     /// Write the built-in synthetic data set (the reference's recording layout)
-    Synth {
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long, default_value_t = 640)]
-        width: usize,
-        #[arg(long, default_value_t = 480)]
-        height: usize,
-        #[arg(long, default_value_t = 50)]
-        frames: usize,
-        /// recordings per split: lab train, wild train, lab test, wild test
-        #[arg(long, value_delimiter = ',', default_value = "16,16,4,8")]
-        recordings: Vec<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    Synth(SynthArgs),
     /// Train (config keys mirror the reference's ViPER_final_model)
-    Train {
-        /// TOML config; without it, the defaults on the synthetic layout of --data
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// data root (overrides the config's data_root)
-        #[arg(long)]
-        data: Option<PathBuf>,
-        /// run folder: config, checkpoints, logs, curves, final weights
-        #[arg(long)]
-        out: PathBuf,
-        /// continue the run in --out from its last checkpoint
-        #[arg(long)]
-        resume: bool,
-        /// override the config's ablation
-        #[arg(long, value_enum)]
-        ablation: Option<AblationArg>,
-        /// start the encoder from ImageNet weights (Cadene's se_resnext50_32x4d .pth, or safetensors)
-        #[arg(long, conflicts_with = "init_from")]
-        encoder_weights: Option<PathBuf>,
-        /// start the whole network from a run folder or weights file (fine-tuning)
-        #[arg(long)]
-        init_from: Option<PathBuf>,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Train(TrainArgs),
     /// Export what the network sees and is trained against (and, with weights, predicts) as .npy files with an index
-    Export {
-        /// data root in the reference's layout
-        #[arg(long, required_unless_present = "config")]
-        data: Option<PathBuf>,
-        /// take data_root, folders, calibration and pad pose from a config
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long)]
-        out: PathBuf,
-        /// network input size
-        #[arg(long, default_value_t = 448)]
-        size: usize,
-        /// also export the predictions of these weights
-        #[arg(long)]
-        weights: Option<PathBuf>,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Export(ExportArgs),
     /// Evaluate weights and write a report with pictures
-    Eval {
-        #[arg(long)]
-        weights: PathBuf,
-        /// data root with the reference's test folders (and calibration_data.npz)
-        #[arg(long, required_unless_present = "config")]
-        data: Option<PathBuf>,
-        /// take data_root, test folders and calibration from a config
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long)]
-        calibration: Option<PathBuf>,
-        #[arg(long)]
-        out: PathBuf,
-        /// network input size (default: the one recorded in the weights, else 448)
-        #[arg(long)]
-        size: Option<usize>,
-        /// the released evaluator's sample: 1000 images with replacement
-        #[arg(long)]
-        paper_compatible: bool,
-        #[arg(long, default_value_t = 6)]
-        examples: usize,
-        #[arg(long, default_value_t = 14)]
-        batch: usize,
-        /// skip unreadable samples (counted in the report) instead of stopping
-        #[arg(long)]
-        skip_bad: bool,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Eval(EvalArgs),
     /// Run the network on an image, a folder, a recording, or paths on stdin (`-`)
-    Infer {
-        #[arg(long)]
-        weights: PathBuf,
-        /// an image, a folder or recording, `-` (paths on stdin), or
-        /// camera:synthetic / camera:/dev/videoN (live; feature `v4l` for devices)
-        #[arg(long)]
-        input: PathBuf,
-        /// live frames to process (0: until stopped)
-        #[arg(long, default_value_t = 0)]
-        frames: u64,
-        #[arg(long)]
-        out: PathBuf,
-        /// undistort with this calibration_data.npz first
-        #[arg(long)]
-        calibration: Option<PathBuf>,
-        #[arg(long)]
-        size: Option<usize>,
-        #[arg(long, default_value_t = 8)]
-        batch: usize,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Infer(InferArgs),
     /// Convert PyTorch .pth weights (state dict or whole module) to safetensors
-    Import {
-        #[arg(long)]
-        pth: PathBuf,
-        #[arg(long)]
-        output: PathBuf,
-    },
+    Import(ImportArgs),
     /// Run the network in eval mode on a tensor file (PyTorch parity check)
-    Forward {
-        /// weights: safetensors or PyTorch .pth (state dict or whole module), either naming
-        #[arg(long)]
-        weights: PathBuf,
-        /// safetensors file with a float32 tensor `input`, N x 3 x H x W
-        #[arg(long)]
-        input: PathBuf,
-        /// where to write `seg_logits`, `ft` and `dom` (float32 safetensors)
-        #[arg(long)]
-        output: PathBuf,
-        /// arithmetic precision
-        #[arg(long, value_enum, default_value = "f32")]
-        precision: Precision,
-    },
+    Forward(ForwardArgs),
+}
+
+#[derive(Args)]
+struct QuickstartArgs {
+    /// output folder (data, checkpoints, report)
+    #[arg(long, default_value = "quickstart")]
+    out: PathBuf,
+    #[arg(long, default_value_t = 64)]
+    size: usize,
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    /// fully labelled samples per epoch
+    #[arg(long, default_value_t = 128)]
+    samples_per_epoch: usize,
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Adam's learning rate
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// recordings per split: lab train, wild train, lab test, wild test
+    #[arg(long, value_delimiter = ',', default_value = "10,10,2,4")]
+    recordings: Vec<usize>,
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    #[arg(long, default_value_t = 480)]
+    height: usize,
+    #[arg(long, default_value_t = 50)]
+    frames: usize,
+    /// recordings per split: lab train, wild train, lab test, wild test
+    #[arg(long, value_delimiter = ',', default_value = "16,16,4,8")]
+    recordings: Vec<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// TOML config; without it, the defaults on the synthetic layout of --data
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// data root (overrides the config's data_root)
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// run folder: config, checkpoints, logs, curves, final weights
+    #[arg(long)]
+    out: PathBuf,
+    /// continue the run in --out from its last checkpoint
+    #[arg(long)]
+    resume: bool,
+    /// override the config's ablation
+    #[arg(long, value_enum)]
+    ablation: Option<Ablation>,
+    /// start the encoder from ImageNet weights (Cadene's se_resnext50_32x4d .pth, or safetensors)
+    #[arg(long, conflicts_with = "init_from")]
+    encoder_weights: Option<PathBuf>,
+    /// start the whole network from a run folder or weights file (fine-tuning)
+    #[arg(long)]
+    init_from: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// data root in the reference's layout
+    #[arg(long, required_unless_present = "config")]
+    data: Option<PathBuf>,
+    /// take data_root, folders, calibration and pad pose from a config
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+    /// network input size
+    #[arg(long, default_value_t = 448)]
+    size: usize,
+    /// also export the predictions of these weights
+    #[arg(long)]
+    weights: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[arg(long)]
+    weights: PathBuf,
+    /// data root with the reference's test folders (and calibration_data.npz)
+    #[arg(long, required_unless_present = "config")]
+    data: Option<PathBuf>,
+    /// take data_root, test folders and calibration from a config
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+    /// network input size (default: the one recorded in the weights, else 448)
+    #[arg(long)]
+    size: Option<usize>,
+    /// the released evaluator's sample: 1000 images with replacement
+    #[arg(long)]
+    paper_compatible: bool,
+    #[arg(long, default_value_t = 6)]
+    examples: usize,
+    #[arg(long, default_value_t = 14)]
+    batch: usize,
+    /// skip unreadable samples (counted in the report) instead of stopping
+    #[arg(long)]
+    skip_bad: bool,
+}
+
+#[derive(Args)]
+struct InferArgs {
+    #[arg(long)]
+    weights: PathBuf,
+    /// an image, a folder or recording, `-` (paths on stdin), or
+    /// camera:synthetic / camera:/dev/videoN (live; feature `v4l` for devices)
+    #[arg(long)]
+    input: PathBuf,
+    /// live frames to process (0: until stopped)
+    #[arg(long, default_value_t = 0)]
+    frames: u64,
+    #[arg(long)]
+    out: PathBuf,
+    /// undistort with this calibration_data.npz first
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    #[arg(long)]
+    size: Option<usize>,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+}
+
+#[derive(Args)]
+struct ImportArgs {
+    #[arg(long)]
+    pth: PathBuf,
+    #[arg(long)]
+    output: PathBuf,
+}
+
+#[derive(Args)]
+struct ForwardArgs {
+    /// weights: safetensors or PyTorch .pth (state dict or whole module), either naming
+    #[arg(long)]
+    weights: PathBuf,
+    /// safetensors file with a float32 tensor `input`, N x 3 x H x W
+    #[arg(long)]
+    input: PathBuf,
+    /// where to write `seg_logits`, `ft` and `dom` (float32 safetensors)
+    #[arg(long)]
+    output: PathBuf,
+    /// arithmetic precision
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
 }
 
 fn four(v: &[usize]) -> Result<[usize; 4]> {
@@ -206,8 +215,8 @@ fn four(v: &[usize]) -> Result<[usize; 4]> {
     })
 }
 
-fn run(cmd: Cmd) -> Result<()> {
-    if !matches!(cmd, Cmd::Train { .. })
+fn run(cmd: Cmd, quiet: bool) -> Result<()> {
+    if !matches!(cmd, Cmd::Train(_))
         && let Some(n) = viper::dist::launcher_size().filter(|&n| n > 1)
     {
         // N copies would each write the same outputs
@@ -216,259 +225,273 @@ fn run(cmd: Cmd) -> Result<()> {
         );
     }
     match cmd {
-        Cmd::Quickstart {
-            out,
-            size,
-            epochs,
-            samples_per_epoch,
-            batch,
-            lr,
-            frames,
-            recordings,
-            quiet,
-        } => {
-            let q = viper::quickstart::QuickOptions {
-                learning_rate: lr,
-                image_size: size,
-                epochs,
-                samples_per_epoch,
-                batch_size: batch,
-                frames_per_recording: frames,
-                recordings: four(&recordings)?,
-                quiet,
-                ..viper::quickstart::QuickOptions::new(&out)
-            };
-            let s = viper::quickstart::run(&q)?;
-            println!(
-                "wild test: contact accuracy {:.1}% (zero guesser {:.1}%), volumetric IoU {:.1}% (zero guesser {:.1}%)",
-                100.0 * s.correct.contact_accuracy(),
-                100.0 * s.zero_correct.contact_accuracy(),
-                100.0 * s.correct.volumetric_iou(),
-                100.0 * s.zero_correct.volumetric_iou()
-            );
-            println!("report: {}", out.join("run").join("report.md").display());
-            Ok(())
+        Cmd::Quickstart(a) => quickstart_cmd(a, quiet),
+        Cmd::Synth(a) => synth_cmd(a),
+        Cmd::Train(a) => train_cmd(a, quiet),
+        Cmd::Export(a) => export_cmd(a, quiet),
+        Cmd::Eval(a) => eval_cmd(a, quiet),
+        Cmd::Infer(a) => infer_cmd(a, quiet),
+        Cmd::Import(a) => import_cmd(a),
+        Cmd::Forward(a) => forward_cmd(a),
+    }
+}
+
+fn quickstart_cmd(a: QuickstartArgs, quiet: bool) -> Result<()> {
+    let QuickstartArgs {
+        out,
+        size,
+        epochs,
+        samples_per_epoch,
+        batch,
+        lr,
+        frames,
+        recordings,
+    } = a;
+    let q = viper::quickstart::QuickOptions {
+        learning_rate: lr,
+        image_size: size,
+        epochs,
+        samples_per_epoch,
+        batch_size: batch,
+        frames_per_recording: frames,
+        recordings: four(&recordings)?,
+        quiet,
+        ..viper::quickstart::QuickOptions::new(&out)
+    };
+    let s = viper::quickstart::run(&q)?;
+    println!(
+        "wild test: contact accuracy {:.1}% (zero guesser {:.1}%), volumetric IoU {:.1}% (zero guesser {:.1}%)",
+        100.0 * s.correct.contact_accuracy(),
+        100.0 * s.zero_correct.contact_accuracy(),
+        100.0 * s.correct.volumetric_iou(),
+        100.0 * s.zero_correct.volumetric_iou()
+    );
+    println!("report: {}", out.join("run").join("report.md").display());
+    Ok(())
+}
+
+fn synth_cmd(a: SynthArgs) -> Result<()> {
+    let SynthArgs {
+        out,
+        width,
+        height,
+        frames,
+        recordings,
+        seed,
+    } = a;
+    let opts = synth::SynthOptions {
+        width,
+        height,
+        frames_per_recording: frames,
+        recordings: four(&recordings)?,
+        seed,
+    };
+    let bar = indicatif::ProgressBar::new(opts.recordings.iter().sum::<usize>() as u64);
+    let s = synth::generate(&out, &opts, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    for x in s {
+        println!(
+            "{}: {} recordings, {} frames, {} in contact",
+            x.folder, x.recordings, x.frames, x.contact_frames
+        );
+    }
+    Ok(())
+}
+
+fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
+    let TrainArgs {
+        config,
+        data,
+        out,
+        resume,
+        ablation,
+        encoder_weights,
+        init_from,
+    } = a;
+    let mut cfg = match (&config, &data, resume) {
+        (Some(c), _, _) => Config::from_file(c)?,
+        (None, _, true) if viper::run_dir::RunDir::new(&out).config().exists() => {
+            Config::from_file(&viper::run_dir::RunDir::new(&out).config())?
         }
-        Cmd::Synth {
-            out,
-            width,
-            height,
-            frames,
-            recordings,
-            seed,
-        } => {
-            let opts = synth::SynthOptions {
-                width,
-                height,
-                frames_per_recording: frames,
-                recordings: four(&recordings)?,
-                seed,
-            };
-            let bar = indicatif::ProgressBar::new(opts.recordings.iter().sum::<usize>() as u64);
-            let s = synth::generate(&out, &opts, &|| bar.inc(1))?;
-            bar.finish_and_clear();
-            for x in s {
-                println!(
-                    "{}: {} recordings, {} frames, {} in contact",
-                    x.folder, x.recordings, x.frames, x.contact_frames
-                );
-            }
-            Ok(())
+        (None, Some(d), _) => Config::for_synthetic(d),
+        (None, None, _) => bail!("give --config FILE or --data DIR"),
+    };
+    if let Some(d) = data {
+        cfg.data_root = d;
+    }
+    if let Some(a) = ablation {
+        cfg.ablation = a;
+    }
+    if encoder_weights.is_some() {
+        (cfg.encoder_weights, cfg.init_from) = (encoder_weights, None);
+    }
+    if init_from.is_some() {
+        (cfg.init_from, cfg.encoder_weights) = (init_from, None);
+    }
+    let ranks = viper::dist::Ranks::from_launcher()?;
+    let size = ranks.size();
+    let opts = viper::train::TrainOptions {
+        out,
+        resume,
+        quiet,
+        ranks,
+    };
+    if let Err(e) = viper::train::train(&cfg, &opts) {
+        if size > 1 {
+            // the other ranks would wait for this one until their watchdogs fire
+            eprintln!("viper: rank {}: {e:#}", opts.ranks.rank());
+            opts.ranks.abort_others(1);
         }
-        Cmd::Train {
-            config,
-            data,
-            out,
-            resume,
-            ablation,
-            encoder_weights,
-            init_from,
-            quiet,
-        } => {
-            let mut cfg = match (&config, &data, resume) {
-                (Some(c), _, _) => Config::from_file(c)?,
-                (None, _, true) if viper::run_dir::RunDir::new(&out).config().exists() => {
-                    Config::from_file(&viper::run_dir::RunDir::new(&out).config())?
-                }
-                (None, Some(d), _) => Config::for_synthetic(d),
-                (None, None, _) => bail!("give --config FILE or --data DIR"),
-            };
-            if let Some(d) = data {
-                cfg.data_root = d;
-            }
-            if let Some(a) = ablation {
-                cfg.ablation = match a {
-                    AblationArg::Both => Ablation::Both,
-                    AblationArg::DomainOnly => Ablation::DomainOnly,
-                    AblationArg::FtOnly => Ablation::FtOnly,
-                    AblationArg::Neither => Ablation::Neither,
-                };
-            }
-            if encoder_weights.is_some() {
-                (cfg.encoder_weights, cfg.init_from) = (encoder_weights, None);
-            }
-            if init_from.is_some() {
-                (cfg.init_from, cfg.encoder_weights) = (init_from, None);
-            }
-            let ranks = viper::dist::Ranks::from_launcher()?;
-            let size = ranks.size();
-            let opts = viper::train::TrainOptions {
-                out,
-                resume,
-                quiet,
-                ranks,
-            };
-            if let Err(e) = viper::train::train(&cfg, &opts) {
-                if size > 1 {
-                    // the other ranks would wait for this one until their watchdogs fire
-                    eprintln!("viper: rank {}: {e:#}", opts.ranks.rank());
-                    opts.ranks.abort_others(1);
-                }
-                return Err(e);
-            }
-            Ok(())
+        return Err(e);
+    }
+    Ok(())
+}
+
+fn export_cmd(a: ExportArgs, quiet: bool) -> Result<()> {
+    let ExportArgs {
+        data,
+        config,
+        out,
+        size,
+        weights,
+    } = a;
+    let cfg = config_or_defaults(config.as_deref(), data)?;
+    let sets: Vec<(String, Vec<PathBuf>)> = [
+        ("train", &cfg.train_folder),
+        ("weak_train", &cfg.weak_train_folder),
+        ("test", &cfg.test_folder),
+        ("weak_test", &cfg.weak_test_folder),
+    ]
+    .into_iter()
+    .map(|(n, f)| {
+        // the folders of a split that are there (a note for the rest)
+        let (there, missing): (Vec<PathBuf>, Vec<PathBuf>) =
+            cfg.resolve_all(f).into_iter().partition(|p| p.is_dir());
+        if !there.is_empty() && !missing.is_empty() && !quiet {
+            eprintln!("{n}: not found, not exported: {missing:?}");
         }
-        Cmd::Export {
-            data,
-            config,
-            out,
-            size,
-            weights,
-            quiet,
-        } => {
-            let cfg = config_or_defaults(config.as_deref(), data)?;
-            let sets: Vec<(String, Vec<PathBuf>)> = [
-                ("train", &cfg.train_folder),
-                ("weak_train", &cfg.weak_train_folder),
-                ("test", &cfg.test_folder),
-                ("weak_test", &cfg.weak_test_folder),
-            ]
-            .into_iter()
-            .map(|(n, f)| {
-                // the folders of a split that are there (a note for the rest)
-                let (there, missing): (Vec<PathBuf>, Vec<PathBuf>) =
-                    cfg.resolve_all(f).into_iter().partition(|p| p.is_dir());
-                if !there.is_empty() && !missing.is_empty() && !quiet {
-                    eprintln!("{n}: not found, not exported: {missing:?}");
-                }
-                (n.to_string(), there)
-            })
-            .filter(|(_, f)| !f.is_empty())
-            .collect();
-            if sets.is_empty() {
-                bail!(
-                    "{}: has none of the configured data folders",
-                    cfg.data_root.display()
-                );
-            }
-            let n = viper::export::run(&viper::export::ExportOptions {
-                sets,
-                calibration: cfg.resolve(&cfg.camera_calibration),
-                size,
-                weights,
-                pad_pose: cfg.pad_pose,
-                out: out.clone(),
-                quiet,
-            })?
-            .len();
-            println!("{n} samples; {}", out.join("index.jsonl").display());
-            Ok(())
-        }
-        Cmd::Eval {
-            weights,
-            data,
-            config,
-            calibration,
-            out,
-            size,
-            paper_compatible,
-            examples,
-            batch,
-            skip_bad,
-            quiet,
-        } => {
-            let cfg = config_or_defaults(config.as_deref(), data)?;
-            let mut sets = Vec::new();
-            for (name, f) in [
-                ("test", &cfg.test_folder),
-                ("weak_test", &cfg.weak_test_folder),
-            ] {
-                let folders = cfg.resolve_all(f);
-                if !folders.is_empty() && folders.iter().all(|p| p.is_dir()) {
-                    sets.push((name.to_string(), folders));
-                }
-            }
-            if sets.is_empty() {
-                bail!(
-                    "{}: has none of the test folders {:?} / {:?}",
-                    cfg.data_root.display(),
-                    cfg.test_folder,
-                    cfg.weak_test_folder
-                );
-            }
-            let o = viper::eval::EvalOptions {
-                weights,
-                sets,
-                calibration: calibration.unwrap_or_else(|| cfg.resolve(&cfg.camera_calibration)),
-                size,
-                out,
-                paper_compatible,
-                examples,
-                batch,
-                skip_bad,
-                quiet,
-                seed: 0,
-                pad_pose: cfg.pad_pose,
-            };
-            let ev = viper::eval::run(&o)?;
-            viper::report::write_evaluation(&o, &ev, "ViPER evaluation report", "`viper eval`")?;
-            Ok(())
-        }
-        Cmd::Infer {
-            weights,
-            input,
-            frames,
-            out,
-            calibration,
-            size,
-            batch,
-            quiet,
-        } => {
-            let n = viper::infer::run(&viper::infer::InferOptions {
-                weights,
-                input,
-                frames,
-                out: out.clone(),
-                calibration,
-                size,
-                batch,
-                quiet,
-            })?;
-            if !quiet {
-                eprintln!("{n} images; {}", out.join("predictions.jsonl").display());
-            }
-            Ok(())
-        }
-        Cmd::Import { pth, output } => {
-            // its errors name the file already
-            let (model, _) = viper::forward::load_model(&pth, tensor::DType::F32)?;
-            nn::safetensors_io::save_module(&model, &output, None)?;
-            println!("{} → {}", pth.display(), output.display());
-            Ok(())
-        }
-        Cmd::Forward {
-            weights,
-            input,
-            output,
-            precision,
-        } => {
-            let dt = match precision {
-                Precision::F32 => tensor::DType::F32,
-                Precision::F64 => tensor::DType::F64,
-            };
-            viper::forward::run(&weights, &input, &output, dt)
+        (n.to_string(), there)
+    })
+    .filter(|(_, f)| !f.is_empty())
+    .collect();
+    if sets.is_empty() {
+        bail!(
+            "{}: has none of the configured data folders",
+            cfg.data_root.display()
+        );
+    }
+    let n = viper::export::run(&viper::export::ExportOptions {
+        sets,
+        calibration: cfg.resolve(&cfg.camera_calibration),
+        size,
+        weights,
+        pad_pose: cfg.pad_pose,
+        out: out.clone(),
+        quiet,
+    })?
+    .len();
+    println!("{n} samples; {}", out.join("index.jsonl").display());
+    Ok(())
+}
+
+fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
+    let EvalArgs {
+        weights,
+        data,
+        config,
+        calibration,
+        out,
+        size,
+        paper_compatible,
+        examples,
+        batch,
+        skip_bad,
+    } = a;
+    let cfg = config_or_defaults(config.as_deref(), data)?;
+    let mut sets = Vec::new();
+    for (name, f) in [
+        ("test", &cfg.test_folder),
+        ("weak_test", &cfg.weak_test_folder),
+    ] {
+        let folders = cfg.resolve_all(f);
+        if !folders.is_empty() && folders.iter().all(|p| p.is_dir()) {
+            sets.push((name.to_string(), folders));
         }
     }
+    if sets.is_empty() {
+        bail!(
+            "{}: has none of the test folders {:?} / {:?}",
+            cfg.data_root.display(),
+            cfg.test_folder,
+            cfg.weak_test_folder
+        );
+    }
+    let o = viper::eval::EvalOptions {
+        weights,
+        sets,
+        calibration: calibration.unwrap_or_else(|| cfg.resolve(&cfg.camera_calibration)),
+        size,
+        out,
+        paper_compatible,
+        examples,
+        batch,
+        skip_bad,
+        quiet,
+        seed: 0,
+        pad_pose: cfg.pad_pose,
+    };
+    let ev = viper::eval::run(&o)?;
+    viper::report::write_evaluation(&o, &ev, "ViPER evaluation report", "`viper eval`")?;
+    Ok(())
+}
+
+fn infer_cmd(a: InferArgs, quiet: bool) -> Result<()> {
+    let InferArgs {
+        weights,
+        input,
+        frames,
+        out,
+        calibration,
+        size,
+        batch,
+    } = a;
+    let n = viper::infer::run(&viper::infer::InferOptions {
+        weights,
+        input,
+        frames,
+        out: out.clone(),
+        calibration,
+        size,
+        batch,
+        quiet,
+    })?;
+    if !quiet {
+        eprintln!("{n} images; {}", out.join("predictions.jsonl").display());
+    }
+    Ok(())
+}
+
+fn import_cmd(a: ImportArgs) -> Result<()> {
+    let ImportArgs { pth, output } = a;
+    // its errors name the file already
+    let (model, _) = viper::forward::load_model(&pth, tensor::DType::F32)?;
+    nn::safetensors_io::save_module(&model, &output, None)?;
+    println!("{} → {}", pth.display(), output.display());
+    Ok(())
+}
+
+fn forward_cmd(a: ForwardArgs) -> Result<()> {
+    let ForwardArgs {
+        weights,
+        input,
+        output,
+        precision,
+    } = a;
+    let dt = match precision {
+        Precision::F32 => tensor::DType::F32,
+        Precision::F64 => tensor::DType::F64,
+    };
+    viper::forward::run(&weights, &input, &output, dt)
 }
 
 /// A config file's settings, or the defaults, with `--data` over its root.
@@ -486,7 +509,7 @@ fn config_or_defaults(config: Option<&std::path::Path>, data: Option<PathBuf>) -
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // on a pool worker, so the kernels' parallel parts start where they run
-    match tensor::on_pool(|| run(cli.cmd)) {
+    match tensor::on_pool(|| run(cli.cmd, cli.quiet)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("viper: {e:#}");
