@@ -148,52 +148,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
-        Cmd::Sim {
-            device:
-                Device::Netft {
-                    port,
-                    wrench,
-                    seconds,
-                },
-        } => {
-            let w: [f64; 6] = std::array::from_fn(|i| wrench[i]);
-            let addr = format!("127.0.0.1:{port}").parse()?;
-            let sim = drivers::sim::netft::SimNetFt::start_on(
-                addr,
-                drivers::sim::netft::SimConfig::constant(w),
-            )?;
-            println!("netft simulator on {}", sim.addr());
-            run_for(seconds);
-            Ok(ExitCode::SUCCESS)
-        }
-        Cmd::Sim {
-            device:
-                Device::Stretch {
-                    cmd,
-                    status,
-                    seconds,
-                },
-        } => {
-            let sim = drivers::sim::stretch::SimStretchServer::start(
-                &cmd,
-                &status,
-                Duration::from_millis(20),
-            )?;
-            println!(
-                "stretch simulator: status on {}, commands from {cmd}",
-                sim.status_endpoint
-            );
-            run_for(seconds);
-            Ok(ExitCode::SUCCESS)
-        }
-        Cmd::Sim {
-            device: Device::StretchRemote { bind, seconds },
-        } => {
-            let sim = drivers::sim::stretch::SimRemoteServer::start(&bind)?;
-            println!("stretch_remote simulator on {}", sim.endpoint);
-            run_for(seconds);
-            Ok(ExitCode::SUCCESS)
-        }
+        Cmd::Sim { device } => sim(device),
         Cmd::Record(a) => {
             let dir = tools::record::from_args(a)?;
             println!("recorded {}", dir.display());
@@ -346,4 +301,48 @@ fn fuzz(
     } else {
         ExitCode::FAILURE
     })
+}
+
+/// `tools sim DEVICE`: a simulator on loopback until the time is up.
+fn sim(device: Device) -> anyhow::Result<ExitCode> {
+    match device {
+        Device::Netft {
+            port,
+            wrench,
+            seconds,
+        } => {
+            let w: [f64; 6] = std::array::from_fn(|i| wrench[i]);
+            let addr = format!("127.0.0.1:{port}").parse()?;
+            let sim = drivers::sim::netft::SimNetFt::start_on(
+                addr,
+                drivers::sim::netft::SimConfig::constant(w),
+            )?;
+            println!("netft simulator on {}", sim.addr());
+            run_for(seconds);
+            Ok(ExitCode::SUCCESS)
+        }
+        Device::Stretch {
+            cmd,
+            status,
+            seconds,
+        } => {
+            let sim = drivers::sim::stretch::SimStretchServer::start(
+                &cmd,
+                &status,
+                Duration::from_millis(20),
+            )?;
+            println!(
+                "stretch simulator: status on {}, commands from {cmd}",
+                sim.status_endpoint
+            );
+            run_for(seconds);
+            Ok(ExitCode::SUCCESS)
+        }
+        Device::StretchRemote { bind, seconds } => {
+            let sim = drivers::sim::stretch::SimRemoteServer::start(&bind)?;
+            println!("stretch_remote simulator on {}", sim.endpoint);
+            run_for(seconds);
+            Ok(ExitCode::SUCCESS)
+        }
+    }
 }
