@@ -176,3 +176,11 @@ impl Undistorter {
         out
     }
 }
+
+/// Whether a path names an image the readers take (by extension, any case:
+/// .jpg, .jpeg, .png).
+pub fn is_image_file(p: &std::path::Path) -> bool {
+    p.extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .is_some_and(|e| matches!(e.as_str(), "jpg" | "jpeg" | "png"))
+}

@@ -63,11 +63,7 @@ pub fn calibration_images(dir: &Path) -> Result<Vec<PathBuf>, VisionError> {
     let rd = std::fs::read_dir(dir).map_err(|e| file_err(dir, e.to_string()))?;
     let mut out: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension()
-                .and_then(|e| e.to_str())
-                .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
-        })
+        .filter(|p| crate::camera::is_image_file(p))
         .collect();
     out.sort();
     if out.is_empty() {

@@ -29,12 +29,6 @@ pub struct InferOptions {
     pub quiet: bool,
 }
 
-fn is_image(p: &Path) -> bool {
-    p.extension()
-        .map(|e| e.to_string_lossy().to_ascii_lowercase())
-        .is_some_and(|e| ["jpg", "jpeg", "png"].contains(&e.as_str()))
-}
-
 /// Images under `dir`: its `cam/` frames (a recording or a tree of them)
 /// when it has any, else its own image files; sorted.
 pub fn collect_images(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -43,7 +37,7 @@ pub fn collect_images(dir: &Path) -> Result<Vec<PathBuf>> {
             let p = e?.path();
             if p.is_dir() {
                 walk(&p, cams)?;
-            } else if is_image(&p)
+            } else if drivers::camera::is_image_file(&p)
                 && p.parent()
                     .and_then(|q| q.file_name())
                     .is_some_and(|n| n == "cam")
@@ -60,7 +54,7 @@ pub fn collect_images(dir: &Path) -> Result<Vec<PathBuf>> {
             std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))?
         {
             let p = e?.path();
-            if p.is_file() && is_image(&p) {
+            if p.is_file() && drivers::camera::is_image_file(&p) {
                 cams.push(p);
             }
         }

@@ -129,11 +129,7 @@ impl ReplayCamera {
         let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
             .map_err(|e| ferr(dir, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.extension()
-                    .map(|e| e.to_string_lossy().to_ascii_lowercase())
-                    .is_some_and(|e| e == "jpg" || e == "jpeg" || e == "png")
-            })
+            .filter(|p| crate::camera::is_image_file(p))
             .collect();
         files.sort();
         if files.is_empty() {
