@@ -9,6 +9,9 @@ pub struct Counting;
 
 static LIVE: AtomicUsize = AtomicUsize::new(0);
 static PEAK: AtomicUsize = AtomicUsize::new(0);
+/// Allocation calls: only ever grows, so the probe below holds while other
+/// threads allocate and free (the live count can fall meanwhile).
+static CALLS: AtomicUsize = AtomicUsize::new(0);
 
 /// Bytes live now.
 pub fn live() -> usize {
@@ -30,15 +33,16 @@ pub fn peak() -> usize {
 pub fn counting() -> bool {
     static COUNTING: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *COUNTING.get_or_init(|| {
-        let before = live();
+        let before = CALLS.load(Ordering::SeqCst);
         let v = std::hint::black_box(vec![0u8; 4096]);
-        let counted = live() >= before + 4096;
+        let counted = CALLS.load(Ordering::SeqCst) > before;
         drop(v);
         counted
     })
 }
 
 fn grew(by: usize) {
+    CALLS.fetch_add(1, Ordering::Relaxed);
     let now = LIVE.fetch_add(by, Ordering::Relaxed) + by;
     PEAK.fetch_max(now, Ordering::Relaxed);
 }
