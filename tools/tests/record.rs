@@ -15,14 +15,11 @@ fn tmp(name: &str) -> std::path::PathBuf {
     d
 }
 
-#[test]
-fn records_against_the_simulators() {
-    let ftsim = SimNetFt::start_on(
-        "127.0.0.1:0".parse().unwrap(),
-        SimConfig::constant([1.0, -2.0, 3.0, 0.1, 0.2, 0.3]),
-    )
-    .unwrap();
-    let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
+/// The simulated robot and a desktop link to it with a fresh status.
+fn robot_link() -> (
+    drivers::stretch_link::PubSubClient,
+    drivers::sim::stretch::SimStretchServer,
+) {
     let mut link =
         drivers::stretch_link::PubSubClient::bind("tcp://127.0.0.1:0", Duration::from_millis(200))
             .unwrap();
@@ -34,6 +31,18 @@ fn records_against_the_simulators() {
     .unwrap();
     link.connect_status(&robot.status_endpoint).unwrap();
     link.wait_status(Duration::from_secs(5)).unwrap();
+    (link, robot)
+}
+
+#[test]
+fn records_against_the_simulators() {
+    let ftsim = SimNetFt::start_on(
+        "127.0.0.1:0".parse().unwrap(),
+        SimConfig::constant([1.0, -2.0, 3.0, 0.1, 0.2, 0.3]),
+    )
+    .unwrap();
+    let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
+    let (link, _robot) = robot_link();
     let status = || -> anyhow::Result<drivers::stretch::PosDict> { Ok(link.status()?) };
     let mut cam = drivers::source::SyntheticCamera::new(64, 48);
     let mut pad = drivers::source::NoSensel;
@@ -331,20 +340,8 @@ fn a_full_disk_leaves_a_readable_recording() {
 fn the_offset_waits_for_a_level_gripper_and_a_sensor_that_answers() {
     let ftsim = SimNetFt::start(SimConfig::constant([1.0, -2.0, 3.0, 0.1, 0.2, 0.3])).unwrap();
     let mut ft = drivers::netft::NetFtClient::connect(ftsim.addr()).unwrap();
-    let link =
-        drivers::stretch_link::PubSubClient::bind("tcp://127.0.0.1:0", Duration::from_millis(200))
-            .unwrap();
-    let robot = drivers::sim::stretch::SimStretchServer::start(
-        link.cmd_endpoint(),
-        "tcp://127.0.0.1:0",
-        Duration::from_millis(20),
-    )
-    .unwrap();
+    let (link, robot) = robot_link();
     let link = std::cell::RefCell::new(link);
-    link.borrow_mut()
-        .connect_status(&robot.status_endpoint)
-        .unwrap();
-    link.borrow().wait_status(Duration::from_secs(5)).unwrap();
     let status = || -> anyhow::Result<drivers::stretch::PosDict> { Ok(link.borrow().status()?) };
     let level = || -> anyhow::Result<()> { Ok(link.borrow_mut().level(0.1, 0.5).map(|_| ())?) };
     let mut cam = drivers::source::SyntheticCamera::new(64, 48);

@@ -403,10 +403,9 @@ impl Split {
 }
 
 /// One step's share of one rank: its pieces (`None` where a piece is
-/// empty), and how many samples the whole step's batch has on all ranks.
+/// empty).
 pub struct StepBatch {
     pub pieces: Vec<Option<Batch>>,
-    pub drawn: usize,
 }
 
 /// An endless stream of shuffled batches over one dataset (a new shuffle
@@ -487,8 +486,5 @@ fn load_pieces(
         }
         pieces.push(Some(Batch::from_samples(s, ds.size)));
     }
-    Ok(StepBatch {
-        pieces,
-        drawn: idx.len(),
-    })
+    Ok(StepBatch { pieces })
 }

@@ -99,7 +99,7 @@ fn in_pieces(b: &Batch, cuts: &[usize]) -> StepBatch {
         pieces.push(Some(slice(b, at, n)));
         at += n;
     }
-    StepBatch { pieces, drawn: at }
+    StepBatch { pieces }
 }
 
 fn grads(m: &Viper) -> Vec<(String, Vec<f64>)> {
@@ -348,6 +348,18 @@ mod over_mpi {
         ["train", "--config", s(cfg), "--out", s(out), "--quiet"]
     }
 
+    fn resume_args<'a>(cfg: &'a Path, out: &'a Path) -> [&'a str; 7] {
+        [
+            "train",
+            "--config",
+            s(cfg),
+            "--out",
+            s(out),
+            "--resume",
+            "--quiet",
+        ]
+    }
+
     fn weights(run: &Path) -> Vec<(String, Vec<f64>)> {
         let f = nn::safetensors_io::read(run.join("model.safetensors")).unwrap();
         f.tensors
@@ -546,18 +558,7 @@ mod over_mpi {
         );
         // resumed by one process accumulating the two ranks' pieces
         let cfg = config("killed-resume", "accumulate = 2\n");
-        ok(&viper_cmd()
-            .args([
-                "train",
-                "--config",
-                s(&cfg),
-                "--out",
-                s(&out),
-                "--resume",
-                "--quiet",
-            ])
-            .output()
-            .unwrap());
+        ok(&viper_cmd().args(resume_args(&cfg, &out)).output().unwrap());
         let d = weight_difference(two_ranks(), &out);
         assert!(d <= SAME_WEIGHTS, "the resumed run differs by {d:e}");
         let _ = std::fs::remove_dir_all(&out);
@@ -580,18 +581,7 @@ mod over_mpi {
             "stopped before the timeout: {took:?}"
         );
         // the run resumes on two ranks from its last checkpoint
-        ok(&mpirun(2)
-            .args([
-                "train",
-                "--config",
-                s(&cfg),
-                "--out",
-                s(&out),
-                "--resume",
-                "--quiet",
-            ])
-            .output()
-            .unwrap());
+        ok(&mpirun(2).args(resume_args(&cfg, &out)).output().unwrap());
         assert!(out.join("model.safetensors").is_file());
         let _ = std::fs::remove_dir_all(&out);
     }
