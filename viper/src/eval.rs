@@ -1,6 +1,8 @@
 //! Evaluation of a network on a dataset: the paper's metrics both ways
 //! (kPa against kPa, and the released evaluator's bin-index ground truth),
-//! the zero guesser beside them, and example predictions for the report.
+//! frames without a board pose scored as the released evaluator scores
+//! them (an empty map) and, beside, left out; the zero guesser beside all
+//! of them, and example predictions for the report.
 
 use std::sync::Mutex;
 
@@ -10,7 +12,7 @@ use nn::{Ctx, Viper};
 use tensor::{DType, no_grad};
 
 use crate::data::{Batch, Dataset, load_many};
-use crate::metrics::{BIN_VALUES_KPA, CONTACT_KPA, ForceMetrics, Mode, PressureMetrics};
+use crate::metrics::{BIN_VALUES_KPA, CONTACT_KPA, ForceMetrics, PressureMetrics};
 
 /// One example for the report.
 #[derive(Clone, Debug)]
@@ -27,15 +29,59 @@ pub struct Example {
     pub gt_ft: [f64; 6],
 }
 
+/// The pressure metrics of one predictor on a set, every way the report
+/// shows them (docs/metrics.md).
+#[derive(Clone, Debug, Default)]
+pub struct PressureScores {
+    /// kPa against kPa over every frame; a frame without a board pose has
+    /// an empty true map, as in the released evaluator
+    pub kpa: PressureMetrics,
+    /// the released evaluator: the (resized) bin index as the true "kPa",
+    /// frames without a pose as empty maps
+    pub released: PressureMetrics,
+    /// kPa against kPa over the frames with a board pose only
+    pub kpa_posed: PressureMetrics,
+}
+
+impl PressureScores {
+    /// One frame: predicted bins; true kPa and bins, or `None` without a
+    /// board pose.
+    fn add(&mut self, pred_bins: &[usize], truth: Option<(&[f32], &[u8])>) {
+        match truth {
+            Some((kpa, bins)) => {
+                let kpa: Vec<f64> = kpa.iter().map(|&v| v as f64).collect();
+                let bins: Vec<f64> = bins.iter().map(|&v| v as f64).collect();
+                self.kpa.add(pred_bins, &kpa);
+                self.released.add(pred_bins, &bins);
+                self.kpa_posed.add(pred_bins, &kpa);
+            }
+            None => {
+                let empty = vec![0.0; pred_bins.len()];
+                self.kpa.add(pred_bins, &empty);
+                self.released.add(pred_bins, &empty);
+            }
+        }
+    }
+
+    /// Whether the set has pressure labels at all (some frame has a pose);
+    /// without, it is scored on F/T only.
+    pub fn labelled(&self) -> bool {
+        self.kpa_posed.images() > 0
+    }
+
+    fn all(&mut self) -> [&mut PressureMetrics; 3] {
+        [&mut self.kpa, &mut self.released, &mut self.kpa_posed]
+    }
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct EvalSet {
     pub name: String,
-    /// images evaluated (with pressure labels: `correct.images()`)
+    /// images evaluated (with a board pose: `pressure.kpa_posed.images()`)
     pub images: usize,
-    pub correct: PressureMetrics,
-    pub paper: PressureMetrics,
-    pub zero_correct: PressureMetrics,
-    pub zero_paper: PressureMetrics,
+    pub pressure: PressureScores,
+    /// the zero guesser's (no pressure anywhere)
+    pub zero_pressure: PressureScores,
     pub force: ForceMetrics,
     pub zero_force: ForceMetrics,
     pub examples: Vec<Example>,
@@ -108,23 +154,21 @@ impl EvalSet {
         if ranks.size() == 1 {
             return Ok(());
         }
-        let pressure = [
-            &self.correct,
-            &self.paper,
-            &self.zero_correct,
-            &self.zero_paper,
-        ];
+        let mut pressure: Vec<&mut PressureMetrics> = self.pressure.all().into_iter().collect();
+        pressure.extend(self.zero_pressure.all());
         let mut v: Vec<f64> = pressure.iter().flat_map(|m| m.to_sums()).collect();
         v.extend(self.force.to_sums());
         v.extend(self.zero_force.to_sums());
         v.push(self.images as f64);
         ranks.sum_f64("the validation metrics", &mut v)?;
-        let p =
-            |k: usize| PressureMetrics::from_sums(v[k * 13..(k + 1) * 13].try_into().expect("13"));
+        let mut sums = v.chunks_exact(13);
+        for m in pressure {
+            *m = PressureMetrics::from_sums(sums.next().expect("13 each").try_into().expect("13"));
+        }
+        let at = 6 * 13;
         let f = |at: usize| ForceMetrics::from_sums(v[at..at + 10].try_into().expect("10"));
-        (self.correct, self.paper, self.zero_correct, self.zero_paper) = (p(0), p(1), p(2), p(3));
-        (self.force, self.zero_force) = (f(52), f(62));
-        self.images = v[72] as usize;
+        (self.force, self.zero_force) = (f(at), f(at + 10));
+        self.images = v[at + 20] as usize;
         Ok(())
     }
 }
@@ -191,16 +235,9 @@ pub fn evaluate(
             let pred_contact = pb.iter().any(|&b| BIN_VALUES_KPA[b] > CONTACT_KPA);
             r.force.add(&pft, &gft, pred_contact);
             r.zero_force.add(&[0.0; 6], &gft, false);
-            if s.has_pose {
-                let g: Vec<f64> = s.kpa.iter().map(|&v| v as f64).collect();
-                let gb: Vec<f64> = s.bins.iter().map(|&v| v as f64).collect();
-                let zeros = vec![0usize; hw];
-                r.correct.add(pb, &g, Mode::Correct);
-                r.zero_correct.add(&zeros, &g, Mode::Correct);
-                // the released evaluator: the (resized) bin index is the "kPa"
-                r.paper.add(pb, &gb, Mode::Correct);
-                r.zero_paper.add(&zeros, &gb, Mode::Correct);
-            }
+            let truth = s.has_pose.then_some((&s.kpa[..], &s.bins[..]));
+            r.pressure.add(pb, truth);
+            r.zero_pressure.add(&vec![0usize; hw], truth);
             let example = |why| Example {
                 name: s
                     .cam

@@ -261,10 +261,10 @@ fn quickstart_cmd(a: QuickstartArgs, quiet: bool) -> Result<()> {
     let s = viper::quickstart::run(&q)?;
     println!(
         "wild test: contact accuracy {:.1}% (zero guesser {:.1}%), volumetric IoU {:.1}% (zero guesser {:.1}%)",
-        100.0 * s.correct.contact_accuracy(),
-        100.0 * s.zero_correct.contact_accuracy(),
-        100.0 * s.correct.volumetric_iou(),
-        100.0 * s.zero_correct.volumetric_iou()
+        100.0 * s.pressure.kpa.contact_accuracy(),
+        100.0 * s.zero_pressure.kpa.contact_accuracy(),
+        100.0 * s.pressure.kpa.volumetric_iou(),
+        100.0 * s.zero_pressure.kpa.volumetric_iou()
     );
     println!("report: {}", out.join("run").join("report.md").display());
     Ok(())

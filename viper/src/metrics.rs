@@ -1,8 +1,7 @@
-//! The paper's metrics (docs/metrics.md), two ways:
-//! * `Mode::Correct` compares predicted kPa with ground-truth kPa;
-//! * `Mode::PaperCompatible` reproduces the released evaluator, whose
-//!   ground truth is the *bin index* (0-8) compared with predicted kPa
-//!   (the reference's bug, which its published volumetric IoUs contain).
+//! The paper's metrics (docs/metrics.md). One implementation of each; the
+//! caller chooses the ground truth it is scored against: the true map in
+//! kPa, or the bin indices (0-8) that the released evaluator compares with
+//! predicted kPa (`viper::eval` keeps both).
 //!
 //! Sums are dataset-level (not per-image means), as the reference's.
 
@@ -10,12 +9,6 @@ pub use drivers::pressure::{BIN_VALUES_KPA, CONTACT_KPA, THRESHOLDS_KPA, bin_of}
 
 /// Weak-label contact: force magnitude above this (N).
 pub const WEAK_CONTACT_N: f64 = 3.0;
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Mode {
-    Correct,
-    PaperCompatible,
-}
 
 /// Accumulates the pressure metrics of fully labelled images.
 #[derive(Clone, Debug, Default)]
@@ -37,21 +30,18 @@ pub struct PressureMetrics {
 }
 
 impl PressureMetrics {
-    /// One image: predicted bins, and the ground truth in kPa.
-    pub fn add(&mut self, pred_bins: &[usize], gt_kpa: &[f64], mode: Mode) {
+    /// One image: predicted bins (scored as their values in kPa) and the
+    /// ground truth map it is compared with, as numbers in kPa (or the bin
+    /// indices that the released evaluator puts there).
+    pub fn add(&mut self, pred_bins: &[usize], gt: &[f64]) {
         assert_eq!(
             pred_bins.len(),
-            gt_kpa.len(),
+            gt.len(),
             "prediction and ground truth differ in size"
         );
         let (mut any_p, mut any_g) = (false, false);
-        for (&b, &g) in pred_bins.iter().zip(gt_kpa) {
+        for (&b, &g) in pred_bins.iter().zip(gt) {
             let p = BIN_VALUES_KPA[b.min(8)];
-            // the released evaluator sees the bin index where the kPa should be
-            let g = match mode {
-                Mode::Correct => g,
-                Mode::PaperCompatible => bin_of(g) as f64,
-            };
             self.inter += p.min(g);
             self.union += p.max(g);
             self.log_inter += p.ln_1p().min(g.ln_1p());

@@ -401,62 +401,93 @@ fn pct(v: f64) -> String {
     format!("{:.1}", 100.0 * v)
 }
 
-/// The Markdown table of one evaluated set, model beside the zero guesser.
+/// The Markdown tables of one evaluated set (pressure, when it has labels,
+/// then F/T), the model beside the zero guesser.
 pub fn metrics_table(s: &EvalSet, paper_sample: bool) -> String {
     let mut t = String::new();
-    let _ = writeln!(t, "| metric | model | zero guesser |\n|---|---|---|");
+    if s.pressure.labelled() {
+        t.push_str(&pressure_table(s, paper_sample));
+        t.push('\n');
+    }
+    t.push_str(&force_table(s));
+    t
+}
+
+/// The pressure metrics: kPa against kPa and as the released evaluator
+/// (both scoring frames without a board pose as empty maps), and, when
+/// there are such frames, kPa against kPa over the posed frames only.
+fn pressure_table(s: &EvalSet, paper_sample: bool) -> String {
+    let (m, z) = (&s.pressure, &s.zero_pressure);
+    let unposed = m.kpa.images() - m.kpa_posed.images();
+    let mut cols = vec![
+        ("kPa vs kPa", &m.kpa, &z.kpa),
+        ("released evaluator", &m.released, &z.released),
+    ];
+    if unposed > 0 {
+        cols.push(("kPa vs kPa, posed frames only", &m.kpa_posed, &z.kpa_posed));
+    }
+    let mut t = String::new();
+    let sample = if paper_sample {
+        "the released evaluator's sample"
+    } else {
+        "every frame"
+    };
+    let _ = writeln!(
+        t,
+        "Pressure ({sample}; {} of {} frames have no board pose{}):\n",
+        unposed,
+        m.kpa.images(),
+        if unposed > 0 {
+            ", scored as empty true maps as the released evaluator does, and left out in the last column"
+        } else {
+            ""
+        }
+    );
+    let head: Vec<String> = cols.iter().map(|c| c.0.to_string()).collect();
+    let zero: Vec<String> = cols
+        .iter()
+        .map(|c| format!("zero guesser, {}", c.0))
+        .collect();
+    let _ = writeln!(
+        t,
+        "| metric | {} | {} |\n|---|{}",
+        head.join(" | "),
+        zero.join(" | "),
+        "---|".repeat(2 * cols.len())
+    );
+    type Metric = fn(&crate::metrics::PressureMetrics) -> String;
+    let rows: [(&str, Metric); 6] = [
+        ("contact accuracy, % (any pixel > 1 kPa)", |p| {
+            pct(p.contact_accuracy())
+        }),
+        ("volumetric IoU, %", |p| pct(p.volumetric_iou())),
+        ("log volumetric IoU, %", |p| pct(p.log_volumetric_iou())),
+        ("contact IoU, % (mean of contact / no-contact)", |p| {
+            pct(p.contact_iou())
+        }),
+        ("MSE, kPa²", |p| format!("{:.3}", p.mse())),
+        ("MAE, kPa", |p| format!("{:.3}", p.mae())),
+    ];
+    for (name, f) in rows {
+        let model: Vec<String> = cols.iter().map(|c| f(c.1)).collect();
+        let zero: Vec<String> = cols.iter().map(|c| f(c.2)).collect();
+        let _ = writeln!(
+            t,
+            "| {name} | {} | {} |",
+            model.join(" | "),
+            zero.join(" | ")
+        );
+    }
+    t
+}
+
+/// The F/T metrics (every frame), the model beside the zero guesser.
+fn force_table(s: &EvalSet) -> String {
+    let mut t = String::new();
+    let _ = writeln!(t, "| F/T metric | model | zero guesser |\n|---|---|---|");
     let mut row = |name: &str, a: String, b: String| {
         let _ = writeln!(t, "| {name} | {a} | {b} |");
     };
-    let (c, z) = (&s.correct, &s.zero_correct);
-    if c.images() > 0 {
-        row(
-            "contact accuracy, % (any pixel > 1 kPa)",
-            pct(c.contact_accuracy()),
-            pct(z.contact_accuracy()),
-        );
-        row(
-            "volumetric IoU, % (kPa vs kPa)",
-            pct(c.volumetric_iou()),
-            pct(z.volumetric_iou()),
-        );
-        row(
-            "log volumetric IoU, %",
-            pct(c.log_volumetric_iou()),
-            pct(z.log_volumetric_iou()),
-        );
-        row(
-            "contact IoU, % (mean of contact / no-contact)",
-            pct(c.contact_iou()),
-            pct(z.contact_iou()),
-        );
-        row(
-            "MSE, kPa²",
-            format!("{:.3}", c.mse()),
-            format!("{:.3}", z.mse()),
-        );
-        row(
-            "MAE, kPa",
-            format!("{:.3}", c.mae()),
-            format!("{:.3}", z.mae()),
-        );
-        let (p, pz) = (&s.paper, &s.zero_paper);
-        let tag = if paper_sample {
-            "paper-compatible"
-        } else {
-            "paper-compatible metric, full set"
-        };
-        row(
-            &format!("volumetric IoU, % ({tag}: bin index as GT)"),
-            pct(p.volumetric_iou()),
-            pct(pz.volumetric_iou()),
-        );
-        row(
-            &format!("MSE / MAE ({tag})"),
-            format!("{:.3} / {:.3}", p.mse(), p.mae()),
-            format!("{:.3} / {:.3}", pz.mse(), pz.mae()),
-        );
-    }
     let (f, fz) = (&s.force, &s.zero_force);
     row(
         "weak contact accuracy, % (‖F‖ > 3 N)",
@@ -511,10 +542,10 @@ pub fn write_report(
     for s in sets {
         let _ = writeln!(
             md,
-            "## {} ({} images, {} with pressure labels)\n",
+            "## {} ({} images, {} with a board pose)\n",
             s.name,
             s.images,
-            s.correct.images()
+            s.pressure.kpa_posed.images()
         );
         if !s.skipped.is_empty() {
             let _ = writeln!(
@@ -557,9 +588,11 @@ pub fn write_evaluation(
         "{intro}\n\nWeights: `{}`; network input {size}x{size}. {sample}\n\n\
          Metrics: volumetric IoU = Σ min / Σ max over all pixels of the set; \
          contact = any pixel above 1 kPa; weak contact = ‖F‖ > 3 N; RMSEs pooled over components. \
-         \"kPa vs kPa\" rows compare predicted bin values with the true kPa map; \
-         \"paper-compatible\" rows reproduce the released evaluator, whose ground truth is the bin \
-         index (0-8) compared with predicted kPa. The zero guesser predicts no pressure and zero F/T.",
+         \"kPa vs kPa\" compares predicted bin values with the true kPa map; \
+         \"released evaluator\" reproduces the authors' evaluator, whose ground truth is the bin \
+         index (0-8) compared with predicted kPa (which is how the paper's volumetric IoUs were very \
+         likely computed); both score a frame without a board pose against an empty map, as that \
+         evaluator does. The zero guesser predicts no pressure and zero F/T.",
         o.weights.display()
     );
     let path = write_report(&o.out, title, &intro, sets, o.paper_compatible)?;

@@ -139,6 +139,20 @@ fn train_writes_checkpoints_logs_and_curves() {
     );
     let val = std::fs::read_to_string(r.join("val_log.csv")).unwrap();
     assert_eq!(val.lines().count(), 5, "2 epochs x 2 sets: {val}");
+    // validation logs the metrics both ways: kPa vs kPa and as released
+    let head: Vec<&str> = val.lines().next().unwrap().split(',').collect();
+    for col in [
+        "vol_iou",
+        "contact_acc",
+        "vol_iou_released",
+        "contact_acc_released",
+    ] {
+        let k = head.iter().position(|h| *h == col).expect(col);
+        for row in val.lines().skip(1) {
+            let v: f64 = row.split(',').nth(k).unwrap().parse().expect(row);
+            assert!((0.0..=1.0).contains(&v), "{col} in {row}");
+        }
+    }
     assert!(image::open(r.join("training_curves.png")).unwrap().width() > 500);
     // a second run into the same folder must not overwrite it silently
     let cfg = config(&tmp("again-cfg"), "");
@@ -265,7 +279,7 @@ fn eval_writes_a_report_with_pictures() {
         "volumetric IoU",
         "zero guesser",
         "RMSE force",
-        "paper-compatible",
+        "released evaluator",
     ] {
         assert!(md.contains(want), "report lacks {want}:\n{md}");
     }
@@ -829,15 +843,15 @@ fn export_round_trips_and_its_files_give_evals_metrics() {
     let sets = ev.sets;
     let r = &sets[0];
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-3);
-    assert_eq!(r.correct.images(), images as u64);
+    assert_eq!(r.pressure.kpa_posed.images(), images as u64);
     let iou = if union == 0.0 { 1.0 } else { inter / union };
     assert!(
-        close(r.correct.volumetric_iou(), iou),
+        close(r.pressure.kpa_posed.volumetric_iou(), iou),
         "{} vs {iou}",
-        r.correct.volumetric_iou()
+        r.pressure.kpa_posed.volumetric_iou()
     );
     assert!(close(
-        r.correct.contact_accuracy(),
+        r.pressure.kpa_posed.contact_accuracy(),
         agree as f64 / images as f64
     ));
     let rmse_f = (se_f / n_f as f64).sqrt();
@@ -849,4 +863,167 @@ fn export_round_trips_and_its_files_give_evals_metrics() {
     let md = std::fs::read_to_string(o.out.join("report.md")).unwrap();
     // the report prints these very numbers
     assert!(md.contains(&format!("{rmse_f:.3}")), "{md}");
+}
+
+/// The cells of the report's table row that starts with `name`.
+fn table_row(md: &str, name: &str) -> Vec<String> {
+    let line = md
+        .lines()
+        .find(|l| l.starts_with(&format!("| {name}")))
+        .unwrap_or_else(|| panic!("no row {name}:\n{md}"));
+    line.trim_matches('|')
+        .split('|')
+        .skip(1)
+        .map(|c| c.trim().to_string())
+        .collect()
+}
+
+#[test]
+fn eval_scores_frames_without_a_pose_as_the_released_evaluator_and_beside() {
+    use drivers::npy::parse_npy;
+    use viper::metrics::{BIN_VALUES_KPA, CONTACT_KPA};
+    // the lab test set with pressure put on its first five frames (20 kPa
+    // on one half of the pad, 3 kPa on the other; the synthetic presses are
+    // too light at 32 x 32), then the board pose taken from frames 1 and 3
+    // (with contact) and 6 (without)
+    let root = tmp("unposed");
+    copy_dir(data(), &root);
+    for weak in ["train", "weak_train", "final_weak_test_DONT_TOUCH"] {
+        std::fs::remove_dir_all(root.join(weak)).unwrap();
+    }
+    let rec = std::fs::read_dir(root.join("final_test_DONT_TOUCH"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    // the modalities of a frame are paired by rank, not by name
+    let sorted = |m: &str| {
+        let mut v: Vec<_> = std::fs::read_dir(rec.join(m))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        v.sort();
+        v
+    };
+    let (cam_params, sensel) = (sorted("cam_params"), sorted("sensel"));
+    assert_eq!(cam_params.len(), 8);
+    use drivers::pressure::{COUNTS_PER_NEWTON, SENSEL_SHAPE, cell_force_n};
+    let (rows, cols) = SENSEL_SHAPE;
+    let counts = |kpa: f64| (cell_force_n(kpa) * COUNTS_PER_NEWTON) as f32;
+    let press: Vec<f32> = (0..rows * cols)
+        .map(|i| counts(if i % cols < cols / 2 { 20.0 } else { 3.0 }))
+        .collect();
+    for f in &sensel[..5] {
+        std::fs::write(
+            f,
+            drivers::npy::npy_f32(&press, &[rows as u64, cols as u64]),
+        )
+        .unwrap();
+    }
+    for k in [1, 3, 6] {
+        std::fs::write(&cam_params[k], drivers::recording::cam_params_npz(None)).unwrap();
+    }
+    let weights = trained().join("model.safetensors");
+    let (exported, report) = (tmp("unposed-export"), tmp("unposed-eval"));
+    let common = [
+        "--data",
+        s(&root),
+        "--size",
+        "32",
+        "--weights",
+        s(&weights),
+        "--quiet",
+    ];
+    ok(&viper(
+        &[&["export", "--out", s(&exported)][..], &common].concat(),
+    ));
+    ok(&viper(
+        &[
+            &["eval", "--out", s(&report), "--examples", "0"][..],
+            &common,
+        ]
+        .concat(),
+    ));
+    // the metrics by hand from the exported files: truth in kPa, as bin
+    // indices, and over the posed frames only
+    let index: Vec<viper::export::IndexEntry> =
+        std::fs::read_to_string(exported.join("index.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+    let read = |e: &viper::export::IndexEntry, kind: &str| {
+        parse_npy(&std::fs::read(exported.join(&e.files[kind])).unwrap())
+            .unwrap()
+            .data
+    };
+    #[derive(Default)]
+    struct Hand {
+        inter: f64,
+        union: f64,
+        agree: usize,
+        images: usize,
+    }
+    let mut hand: [Hand; 3] = Default::default();
+    let unposed = index.iter().filter(|e| !e.has_pose).count();
+    assert_eq!(unposed, 3);
+    for e in &index {
+        let p: Vec<f64> = read(e, "pred_bins")
+            .iter()
+            .map(|&b| BIN_VALUES_KPA[b as usize])
+            .collect();
+        let empty = vec![0.0; p.len()];
+        let truths = if e.has_pose {
+            [
+                Some(read(e, "kpa")),
+                Some(read(e, "bins")),
+                Some(read(e, "kpa")),
+            ]
+        } else {
+            [Some(empty.clone()), Some(empty), None]
+        };
+        for (h, g) in hand.iter_mut().zip(truths) {
+            let Some(g) = g else { continue };
+            h.inter += p.iter().zip(&g).map(|(a, b)| a.min(*b)).sum::<f64>();
+            h.union += p.iter().zip(&g).map(|(a, b)| a.max(*b)).sum::<f64>();
+            let contact = |v: &[f64]| v.iter().any(|&x| x > CONTACT_KPA);
+            h.agree += (contact(&p) == contact(&g)) as usize;
+            h.images += 1;
+        }
+    }
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(
+        md.contains(&format!(
+            "{unposed} of {} frames have no board pose",
+            index.len()
+        )),
+        "{md}"
+    );
+    let pct = |v: f64| format!("{:.1}", 100.0 * v);
+    let iou = table_row(&md, "volumetric IoU, %");
+    let acc = table_row(&md, "contact accuracy, %");
+    assert_eq!(iou.len(), 6, "three ways, model and zero guesser: {iou:?}");
+    for (k, h) in hand.iter().enumerate() {
+        let v = if h.union == 0.0 {
+            1.0
+        } else {
+            h.inter / h.union
+        };
+        assert_eq!(iou[k], pct(v), "volumetric IoU, column {k}");
+        assert_eq!(
+            acc[k],
+            pct(h.agree as f64 / h.images as f64),
+            "contact accuracy, column {k}"
+        );
+    }
+    // the zero guesser, over the posed frames: right where there is no contact
+    let no_contact = index
+        .iter()
+        .filter(|e| e.has_pose && !read(e, "kpa").iter().any(|&x| x > CONTACT_KPA))
+        .count();
+    assert_eq!(
+        acc[5],
+        pct(no_contact as f64 / (index.len() - unposed) as f64)
+    );
 }

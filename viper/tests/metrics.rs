@@ -1,4 +1,5 @@
-//! The metrics on small hand-computed cases, both modes.
+//! The metrics on small hand-computed cases, against kPa and against the
+//! released evaluator's bin-index ground truth.
 
 use viper::metrics::*;
 
@@ -7,14 +8,15 @@ fn volumetric_iou_both_ways() {
     // predicted bins 0, 2, 4 -> 0, 1.5, 6 kPa; truth 0, 1.0, 8.0 kPa (bins 0, 2, 5)
     let (pred, gt) = ([0usize, 2, 4], [0.0, 1.0, 8.0]);
     let mut c = PressureMetrics::default();
-    c.add(&pred, &gt, Mode::Correct);
+    c.add(&pred, &gt);
     assert!(
         (c.volumetric_iou() - 7.0 / 9.5).abs() < 1e-12,
         "{}",
         c.volumetric_iou()
     );
     let mut p = PressureMetrics::default();
-    p.add(&pred, &gt, Mode::PaperCompatible);
+    let gt_bins = gt.map(|g| bin_of(g) as f64);
+    p.add(&pred, &gt_bins);
     // the evaluator sees truth 0, 2, 5: min 0 + 1.5 + 5, max 0 + 2 + 6
     assert!(
         (p.volumetric_iou() - 6.5 / 8.0).abs() < 1e-12,
@@ -27,7 +29,7 @@ fn volumetric_iou_both_ways() {
 }
 
 #[test]
-fn a_perfect_classifier_scores_below_one_in_paper_mode() {
+fn a_perfect_classifier_scores_below_one_against_bin_indices() {
     // docs/metrics.md: per pixel of true bin c, min(c, v_c) / max(c, v_c)
     let want = [
         0.75,
@@ -42,14 +44,14 @@ fn a_perfect_classifier_scores_below_one_in_paper_mode() {
     for c in 1..=8 {
         let gt_kpa = THRESHOLDS_KPA[c] + 1e-9;
         let mut m = PressureMetrics::default();
-        m.add(&[c], &[gt_kpa], Mode::PaperCompatible);
+        m.add(&[c], &[bin_of(gt_kpa) as f64]);
         assert!(
             (m.volumetric_iou() - want[c - 1]).abs() < 1e-3,
             "bin {c}: {}",
             m.volumetric_iou()
         );
         let mut ok = PressureMetrics::default();
-        ok.add(&[c], &[BIN_VALUES_KPA[c]], Mode::Correct);
+        ok.add(&[c], &[BIN_VALUES_KPA[c]]);
         assert_eq!(ok.volumetric_iou(), 1.0);
     }
 }
@@ -58,9 +60,9 @@ fn a_perfect_classifier_scores_below_one_in_paper_mode() {
 fn dataset_level_sums_and_contact() {
     let mut m = PressureMetrics::default();
     // image 1: contact in both; image 2: predicted contact, none true; image 3: both empty
-    m.add(&[3, 0], &[3.0, 0.0], Mode::Correct);
-    m.add(&[2, 0], &[0.0, 0.0], Mode::Correct);
-    m.add(&[0, 0], &[0.0, 0.0], Mode::Correct);
+    m.add(&[3, 0], &[3.0, 0.0]);
+    m.add(&[2, 0], &[0.0, 0.0]);
+    m.add(&[0, 0], &[0.0, 0.0]);
     // Σ min = 3 + 0, Σ max = 3 + 1.5: not a mean of per-image IoUs
     assert!((m.volumetric_iou() - 3.0 / 4.5).abs() < 1e-12);
     assert!((m.contact_accuracy() - 2.0 / 3.0).abs() < 1e-12);

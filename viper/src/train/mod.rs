@@ -28,8 +28,10 @@ use step::StepSetup;
 pub mod step;
 
 const TRAIN_HEADER: &str = "epoch,step,full_samples,lr,alpha,loss,pressure,ft_full,ft_weak,domain_full,domain_weak,samples_per_s";
-const VAL_HEADER: &str =
-    "epoch,set,images,vol_iou,contact_acc,contact_iou,weak_contact_acc,rmse_force,rmse_torque";
+/// Pressure columns are empty for a set without pressure labels; the
+/// `_released` ones score as the authors' evaluator (docs/metrics.md).
+const VAL_HEADER: &str = "epoch,set,images,vol_iou,contact_acc,contact_iou,\
+     vol_iou_released,contact_acc_released,weak_contact_acc,rmse_force,rmse_torque";
 
 pub struct TrainOptions {
     pub out: PathBuf,
@@ -140,14 +142,25 @@ fn truncate_log(path: &Path, header: &str, epoch: usize) -> Result<String> {
 fn val_rows(epoch: usize, sets: &[EvalSet]) -> String {
     let mut s = String::new();
     for v in sets {
+        let (k, r) = (&v.pressure.kpa, &v.pressure.released);
+        let pressure = if v.pressure.labelled() {
+            [
+                k.volumetric_iou(),
+                k.contact_accuracy(),
+                k.contact_iou(),
+                r.volumetric_iou(),
+                r.contact_accuracy(),
+            ]
+            .map(|x| format!("{x:.6}"))
+            .join(",")
+        } else {
+            ",,,,".to_string()
+        };
         let _ = writeln!(
             s,
-            "{epoch},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
+            "{epoch},{},{},{pressure},{:.6},{:.6},{:.6}",
             v.name,
             v.images,
-            v.correct.volumetric_iou(),
-            v.correct.contact_accuracy(),
-            v.correct.contact_iou(),
             v.force.weak_contact_accuracy(),
             v.force.rmse_force(),
             v.force.rmse_torque()
@@ -467,14 +480,19 @@ fn epoch_line(cfg: &Config, epoch: usize, t_epoch: Instant, sets: &[EvalSet]) ->
         t_epoch.elapsed().as_secs_f64()
     );
     for s in sets {
-        let _ = write!(
-            line,
-            "; {}: vol IoU {:.3}, contact acc {:.3}, RMSE F {:.2} N",
-            s.name,
-            s.correct.volumetric_iou(),
-            s.correct.contact_accuracy(),
-            s.force.rmse_force()
-        );
+        let _ = write!(line, "; {}:", s.name);
+        let (k, r) = (&s.pressure.kpa, &s.pressure.released);
+        if s.pressure.labelled() {
+            let _ = write!(
+                line,
+                " vol IoU {:.3} (released {:.3}), contact acc {:.3} (released {:.3}),",
+                k.volumetric_iou(),
+                r.volumetric_iou(),
+                k.contact_accuracy(),
+                r.contact_accuracy()
+            );
+        }
+        let _ = write!(line, " RMSE F {:.2} N", s.force.rmse_force());
     }
     line
 }
