@@ -12,6 +12,7 @@ pub mod loss;
 pub mod module;
 pub mod optim;
 pub mod pth;
+pub mod resnet;
 pub mod safetensors_io;
 pub mod senet;
 pub mod sequential;

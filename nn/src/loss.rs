@@ -52,6 +52,36 @@ pub fn soft_cross_entropy(
     logits.cross_entropy_soft(&Tensor::from_f64s(&t, logits.shape(), logits.dtype()))
 }
 
+/// `nn.CrossEntropyLoss()` on class-index targets per pixel (class weights
+/// 1, mean over the N*H*W pixels): the soft form with one-hot targets, so
+/// it shares that op's proven gradient.
+pub fn pixel_cross_entropy(logits: &Tensor, bins: &[usize]) -> Tensor {
+    assert_eq!(
+        logits.rank(),
+        4,
+        "pixel_cross_entropy: logits must be N x C x H x W, got {:?}",
+        logits.shape()
+    );
+    let (n, c, h, w) = (logits.dim(0), logits.dim(1), logits.dim(2), logits.dim(3));
+    assert_eq!(
+        bins.len(),
+        n * h * w,
+        "pixel_cross_entropy: {} bins for logits {:?}",
+        bins.len(),
+        logits.shape()
+    );
+    let plane = h * w;
+    let mut t = vec![0f64; n * c * plane];
+    for (pos, &g) in bins.iter().enumerate() {
+        assert!(
+            g < c,
+            "pixel_cross_entropy: bin {g} out of range for {c} classes"
+        );
+        t[((pos / plane) * c + g) * plane + pos % plane] = 1.0;
+    }
+    logits.cross_entropy_soft(&Tensor::from_f64s(&t, logits.shape(), logits.dtype()))
+}
+
 /// `WeightedMSE`: `MSE(force) + torque_weight * MSE(torque)` over `[N, 6]`
 /// (means over the batch and the 3 components).
 pub fn weighted_ft_mse(pred: &Tensor, target: &Tensor, torque_weight: f64) -> Tensor {
@@ -88,6 +118,9 @@ pub struct LossWeights {
     pub torque_ratio: f64,
     pub omega: f64,
     pub class_weights: Option<Vec<f64>>,
+    /// the structure-aware soft targets (ViPER), or standard cross-entropy
+    /// on class indices (the VPEC baseline; `class_weights` unused)
+    pub soft_targets: bool,
 }
 
 impl Default for LossWeights {
@@ -100,6 +133,7 @@ impl Default for LossWeights {
             torque_ratio: 5.6,
             omega: 1.0,
             class_weights: None,
+            soft_targets: true,
         }
     }
 }
@@ -169,7 +203,11 @@ pub fn full_terms(
 ) -> [Tensor; 3] {
     [
         weighted_term(out, w.pressure, || {
-            soft_cross_entropy(&out.seg, bins, w.omega, w.class_weights.as_deref())
+            if w.soft_targets {
+                soft_cross_entropy(&out.seg, bins, w.omega, w.class_weights.as_deref())
+            } else {
+                pixel_cross_entropy(&out.seg, bins)
+            }
         }),
         weighted_term(out, w.weak_source, || {
             weighted_ft_mse(&out.ft, ft, w.torque_ratio)

@@ -96,31 +96,59 @@ pub struct EncoderStart {
 /// other missing, mis-shaped or unknown key is an error and nothing is
 /// changed.
 pub fn load_imagenet_encoder(path: impl AsRef<Path>, encoder: &dyn Module) -> Result<EncoderStart> {
-    let path = path.as_ref();
+    load_imagenet(
+        path.as_ref(),
+        encoder,
+        "last_linear.",
+        "an SE-ResNeXt-50 (32x4d) ImageNet encoder",
+    )
+}
+
+/// Loads torchvision's ImageNet ResNet-18 (`resnet18-f37072fd.pth`, keys
+/// `conv1.weight` … `fc.bias`, or the same tensors as safetensors) into
+/// the VFTS backbone, as [`load_imagenet_encoder`]; the classifier
+/// (`fc.*`) is dropped (VFTS has its own 512 → 6 layer).
+pub fn load_imagenet_resnet18(
+    path: impl AsRef<Path>,
+    resnet: &crate::resnet::ResNet18,
+) -> Result<EncoderStart> {
+    load_imagenet(
+        path.as_ref(),
+        resnet,
+        "fc.",
+        "torchvision's ImageNet ResNet-18",
+    )
+}
+
+/// A backbone from an ImageNet classifier's file: a leading `encoder.` is
+/// stripped, the classifier's keys (`classifier` prefix) dropped.
+fn load_imagenet(
+    path: &Path,
+    backbone: &dyn Module,
+    classifier: &str,
+    what: &str,
+) -> Result<EncoderStart> {
     let file = load(path)?;
     let mut dict = StateDict::new();
     let mut dropped = Vec::new();
     for (k, v) in file {
         let k = k.strip_prefix("encoder.").map(str::to_string).unwrap_or(k);
-        if k.starts_with("last_linear.") {
+        if k.starts_with(classifier) {
             dropped.push(k);
         } else {
             dict.insert(k, v);
         }
     }
     let mut counters = Vec::new();
-    encoder.visit(&mut |n, t, kind| {
+    backbone.visit(&mut |n, t, kind| {
         if kind == Kind::Counter && !dict.contains_key(n) {
             counters.push((n.to_string(), Tensor::zeros(t.shape(), t.dtype())));
         }
     });
     let loaded = dict.len();
     dict.extend(counters);
-    encoder.load_state_dict(&dict).map_err(|e| {
-        Error::format(
-            path,
-            format!("not an SE-ResNeXt-50 (32x4d) ImageNet encoder: {e}"),
-        )
-    })?;
+    backbone
+        .load_state_dict(&dict)
+        .map_err(|e| Error::format(path, format!("not {what}: {e}")))?;
     Ok(EncoderStart { loaded, dropped })
 }

@@ -1,7 +1,7 @@
 //! Loss terms on hand-computed cases; Adam, SGD and the schedules against
 //! values printed by PyTorch 2.15 (snippet in each test).
 
-use nn::loss::{domain_cross_entropy, soft_cross_entropy, weighted_ft_mse};
+use nn::loss::{domain_cross_entropy, pixel_cross_entropy, soft_cross_entropy, weighted_ft_mse};
 use nn::optim::{Adam, Group, MultiStepLr, Sgd, StepLr};
 use tensor::{DType, Tensor};
 
@@ -51,6 +51,29 @@ fn soft_cross_entropy_uses_unnormalised_targets() {
         soft_cross_entropy(&good, &[4], 1.0, None).item()
             < soft_cross_entropy(&good, &[0], 1.0, None).item()
     );
+}
+
+#[test]
+fn pixel_cross_entropy_is_torchs_on_class_indices() {
+    // 2 images x 2 pixels: per pixel -log softmax(logits)[bin], mean over 4
+    let v: Vec<f64> = (0..2 * 9 * 2)
+        .map(|i| ((i * 7) % 11) as f64 * 0.3 - 1.0)
+        .collect();
+    let logits = Tensor::from_f64s(&v, &[2, 9, 1, 2], DType::F64);
+    let bins = [3usize, 0, 8, 5];
+    let mut want = 0.0;
+    for (pos, &g) in bins.iter().enumerate() {
+        let (n, p) = (pos / 2, pos % 2);
+        let z: Vec<f64> = (0..9).map(|c| v[(n * 9 + c) * 2 + p]).collect();
+        let lse = z.iter().map(|x| x.exp()).sum::<f64>().ln();
+        want += lse - z[g];
+    }
+    want /= 4.0;
+    let got = pixel_cross_entropy(&logits, &bins).item();
+    assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+    // torch: F.cross_entropy(torch.zeros(1, 9, 1, 1), torch.tensor([[[4]]])) = ln 9
+    let zero = pixel_cross_entropy(&Tensor::zeros(&[1, 9, 1, 1], DType::F64), &[4]).item();
+    assert!((zero - 9f64.ln()).abs() < 1e-12);
 }
 
 #[test]

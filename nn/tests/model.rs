@@ -194,3 +194,96 @@ fn training_steps_reduce_the_loss() {
     assert!(losses.iter().all(|l| l.is_finite()));
     assert!(losses[5] < 0.8 * losses[0], "loss did not fall: {losses:?}");
 }
+
+/// torchvision's ResNet-18 state dict, as `name dtype shape` lines.
+fn torchvision_resnet18_keys() -> Vec<(String, Vec<usize>)> {
+    include_str!("data/torchvision_resnet18_keys.txt")
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let f: Vec<&str> = l.split(' ').collect();
+            let shape = match f[2] {
+                "scalar" => vec![],
+                s => s.split('x').map(|d| d.parse().unwrap()).collect(),
+            };
+            (f[0].to_string(), shape)
+        })
+        .collect()
+}
+
+#[test]
+fn vfts_has_torchvisions_resnet18_and_loads_its_file() {
+    use nn::resnet::Vfts;
+    let net = Vfts::new(DType::F32, 3);
+    let ours: Vec<(String, Vec<usize>)> = net
+        .resnet
+        .state_dict()
+        .into_iter()
+        .map(|(n, t)| (n, t.shape().to_vec()))
+        .collect();
+    let mut theirs = torchvision_resnet18_keys();
+    let fc: Vec<_> = theirs
+        .iter()
+        .filter(|k| k.0.starts_with("fc."))
+        .cloned()
+        .collect();
+    theirs.retain(|k| !k.0.starts_with("fc."));
+    theirs.sort();
+    // BatchNorm's counter is a 0-d int64 in PyTorch, a one-element tensor here
+    let ours: Vec<_> = ours
+        .into_iter()
+        .map(|(n, s)| {
+            if n.ends_with("num_batches_tracked") {
+                (n, vec![])
+            } else {
+                (n, s)
+            }
+        })
+        .collect();
+    assert_eq!(ours, theirs, "torchvision's names and shapes");
+    assert_eq!(
+        fc,
+        [
+            ("fc.weight".into(), vec![1000, 512]),
+            ("fc.bias".into(), vec![1000])
+        ]
+    );
+    // 11,176,512 in the backbone (torchvision's 11,689,512 less its 1000-way
+    // classifier) + 512 x 6 + 6
+    assert_eq!(net.num_parameters(), 11_176_512 + 3078);
+    // an ImageNet file in torchvision's names: the backbone loads, fc is dropped
+    let src = nn::resnet::ResNet18::new(DType::F32, &mut tensor::Rng::new(9));
+    let mut tensors: Vec<(String, Tensor, safetensors_io::StoreAs)> = src
+        .state_dict()
+        .into_iter()
+        .map(|(n, t)| (n, t, safetensors_io::StoreAs::Native))
+        .collect();
+    for (n, s) in [("fc.weight", vec![1000, 512]), ("fc.bias", vec![1000])] {
+        tensors.push((
+            n.into(),
+            Tensor::ones(&s, DType::F32),
+            safetensors_io::StoreAs::Native,
+        ));
+    }
+    let dir = std::env::temp_dir().join(format!("vfts-load-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("resnet18.safetensors");
+    std::fs::write(&file, safetensors_io::serialize(&tensors, None).unwrap()).unwrap();
+    let got = nn::weights::load_imagenet_resnet18(&file, &net.resnet).unwrap();
+    assert_eq!(got.dropped, ["fc.bias", "fc.weight"]);
+    for ((n, a), (_, b)) in src.state_dict().iter().zip(net.resnet.state_dict().iter()) {
+        assert_eq!(a.to_vec_f64(), b.to_vec_f64(), "{n}");
+    }
+    // the other backbone's file is refused by name
+    let viper = dir.join("viper.safetensors");
+    safetensors_io::save_module(&Viper::new(DType::F32, 0).encoder, &viper, None).unwrap();
+    let e = nn::weights::load_imagenet_resnet18(&viper, &net.resnet)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not torchvision's ImageNet ResNet-18"), "{e}");
+    // and the network gives 6 values per image
+    let x = Tensor::ones(&[2, 3, 64, 64], DType::F32);
+    let y = no_grad(|| net.forward(&x, &mut Ctx::eval()));
+    assert_eq!(y.shape(), [2, 6]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::data::PadPose;
 use crate::imageops::Jitter;
+pub use crate::network::NetworkKind;
 
 /// The loss ablations of the paper's Table II.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -49,6 +50,11 @@ pub struct Config {
     /// else its newest checkpoint) or weights file: fine-tuning
     pub init_from: Option<PathBuf>,
 
+    /// `viper` (ViPER; also the VPEC baseline with `soft_cross_entropy =
+    /// false` and `ablation = "neither"`) or `vfts` (the VFTS baseline:
+    /// ResNet-18 on a bottom-centre crop, F/T only; `image_size` is then its
+    /// crop, 224 in the paper)
+    pub network: NetworkKind,
     pub image_size: usize,
     /// samples per step (fully and weakly labelled batches alike), over
     /// all ranks of a data-parallel run
@@ -73,6 +79,9 @@ pub struct Config {
     pub lambda_weak_target: f64,
     /// torque weight of the F/T MSE
     pub loss_ratio: f64,
+    /// the structure-aware soft targets (ViPER); `false`: standard
+    /// cross-entropy on the bin indices (VPEC)
+    pub soft_cross_entropy: bool,
     pub soft_cross_entropy_omega: f64,
     pub force_classification_nonzero_weight: f64,
     /// the heads' trailing dropout of torchvision's MLP (the authors' model)
@@ -107,6 +116,7 @@ impl Default for Config {
             pad_pose: PadPose::Saved,
             encoder_weights: None,
             init_from: None,
+            network: NetworkKind::Viper,
             image_size: 448,
             batch_size: 14,
             accumulate: 1,
@@ -122,6 +132,7 @@ impl Default for Config {
             lambda_weak_source: 0.005,
             lambda_weak_target: 0.005,
             loss_ratio: 5.6,
+            soft_cross_entropy: true,
             soft_cross_entropy_omega: 1.0,
             force_classification_nonzero_weight: 1.0,
             trailing_dropout: true,
@@ -190,6 +201,13 @@ impl Config {
         }
         if self.train_folder.is_empty() {
             bail!("train_folder is empty");
+        }
+        if !self.soft_cross_entropy && self.force_classification_nonzero_weight != 1.0 {
+            bail!(
+                "force_classification_nonzero_weight = {} needs soft_cross_entropy = true \
+                 (the standard cross-entropy here has class weights 1, as VPEC's)",
+                self.force_classification_nonzero_weight
+            );
         }
         if self.encoder_weights.is_some() && self.init_from.is_some() {
             bail!("encoder_weights and init_from both set: a run starts from one of them");
@@ -274,6 +292,7 @@ impl Config {
             omega: self.soft_cross_entropy_omega,
             class_weights: (nz != 1.0)
                 .then(|| (0..9).map(|c| if c == 0 { 1.0 } else { nz }).collect()),
+            soft_targets: self.soft_cross_entropy,
         }
     }
 

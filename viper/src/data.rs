@@ -56,6 +56,19 @@ impl PadPose {
     }
 }
 
+/// How a frame becomes the network's input.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Framing {
+    /// undistorted, the whole frame resized to S x S (ViPER, VPEC)
+    #[default]
+    Square,
+    /// VFTS's: the raw frame resized so its short side is S·275/224, then
+    /// the S x S crop at its bottom, S·12/224 left of centre (at S = 224:
+    /// 640x480 → 366x275, crop at top 51, left 59); no undistortion, as
+    /// published (docs/data.md)
+    VftsCrop,
+}
+
 /// One sample at network resolution.
 #[derive(Clone, Debug)]
 pub struct Sample {
@@ -82,6 +95,7 @@ pub struct Dataset {
     pub size: usize,
     pub jitter: Option<Jitter>,
     pad_pose: PadPose,
+    framing: Framing,
 }
 
 impl Dataset {
@@ -133,7 +147,15 @@ impl Dataset {
             size,
             jitter: if stage == Stage::Train { jitter } else { None },
             pad_pose: PadPose::Saved,
+            framing: Framing::Square,
         })
+    }
+
+    /// The network input of another framing (the labels stay S x S maps
+    /// of the whole undistorted frame).
+    pub fn with_framing(mut self, f: Framing) -> Self {
+        self.framing = f;
+        self
     }
 
     /// Labels from the saved homography or a re-detected board.
@@ -183,7 +205,10 @@ impl Dataset {
         let (bgr, w, h) = read_bgr(&p.cam)?;
         self.check_frame_size(&p.cam, w, h)?;
         let s = self.size;
-        let mut image = to_network_input(&self.undistorter(w, h).apply(&bgr, 3), w, h, s);
+        let mut image = match self.framing {
+            Framing::Square => to_network_input(&self.undistorter(w, h).apply(&bgr, 3), w, h, s),
+            Framing::VftsCrop => vfts_input(&bgr, w, h, s),
+        };
         if let Some(j) = &self.jitter {
             j.apply(&mut image, &mut Rng::new(seed));
         }
@@ -290,13 +315,40 @@ pub fn read_bgr(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
 /// Interleaved BGR bytes → `3 x S x S` planes in [0, 1] (the test-stage
 /// transform: `/255`, bilinear resize).
 pub fn to_network_input(bgr: &[u8], w: usize, h: usize, size: usize) -> Vec<f32> {
+    resize_planes(&bgr_planes(bgr, w, h), 3, h, w, size, size)
+}
+
+/// Interleaved BGR bytes → `3 x h x w` planes in [0, 1].
+fn bgr_planes(bgr: &[u8], w: usize, h: usize) -> Vec<f32> {
     let mut planes = vec![0f32; 3 * w * h];
     for (k, px) in bgr.chunks_exact(3).enumerate() {
         for c in 0..3 {
             planes[c * w * h + k] = px[c] as f32 / 255.0;
         }
     }
-    resize_planes(&planes, 3, h, w, size, size)
+    planes
+}
+
+/// Interleaved BGR bytes → VFTS's `3 x S x S` input ([`Framing::VftsCrop`]).
+pub fn vfts_input(bgr: &[u8], w: usize, h: usize, size: usize) -> Vec<f32> {
+    let short = (size * 275).div_ceil(224).max(size);
+    // torchvision's Resize(int): the long side is int(short * long / short_in)
+    let (rh, rw) = if h <= w {
+        (short, (short * w / h).max(size))
+    } else {
+        ((short * h / w).max(size), short)
+    };
+    let big = resize_planes(&bgr_planes(bgr, w, h), 3, h, w, rh, rw);
+    let top = rh - size;
+    let left = (rw / 2).saturating_sub(size * 124 / 224).min(rw - size);
+    let mut out = Vec::with_capacity(3 * size * size);
+    for c in 0..3 {
+        for y in top..top + size {
+            let row = (c * rh + y) * rw + left;
+            out.extend_from_slice(&big[row..row + size]);
+        }
+    }
+    out
 }
 
 /// A batch of samples as tensors.

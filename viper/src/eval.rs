@@ -8,11 +8,11 @@ use std::sync::Mutex;
 
 use anyhow::Result;
 use indicatif::ProgressBar;
-use nn::{Ctx, Viper};
-use tensor::{DType, no_grad};
+use tensor::DType;
 
 use crate::data::{Batch, Dataset, load_many};
 use crate::metrics::{BIN_VALUES_KPA, CONTACT_KPA, ForceMetrics, PressureMetrics};
+use crate::network::{Network, NetworkKind};
 
 /// One example for the report.
 #[derive(Clone, Debug)]
@@ -23,7 +23,8 @@ pub struct Example {
     pub why: &'static str,
     /// `3 x S x S` BGR in [0, 1]
     pub image: Vec<f32>,
-    pub pred_kpa: Vec<f32>,
+    /// the predicted pressure (none from an F/T-only network)
+    pub pred_kpa: Option<Vec<f32>>,
     pub gt_kpa: Option<Vec<f32>>,
     pub pred_ft: [f64; 6],
     pub gt_ft: [f64; 6],
@@ -77,6 +78,9 @@ impl PressureScores {
 #[derive(Clone, Debug, Default)]
 pub struct EvalSet {
     pub name: String,
+    /// the network evaluated, and which of its outputs were trained
+    pub network: NetworkKind,
+    pub trained: Option<crate::forward::WeightsInfo>,
     /// images evaluated (with a board pose: `pressure.kpa_posed.images()`)
     pub images: usize,
     pub pressure: PressureScores,
@@ -148,6 +152,16 @@ impl Picks {
 }
 
 impl EvalSet {
+    /// Whether the pressure output was trained (by what the weights say;
+    /// during training: yes).
+    pub fn pressure_trained(&self) -> bool {
+        self.network == NetworkKind::Viper && self.trained.is_none_or(|t| t.pressure)
+    }
+    /// Whether the F/T output was trained.
+    pub fn ft_trained(&self) -> bool {
+        self.trained.is_none_or(|t| t.ft)
+    }
+
     /// Adds the metrics of every rank's shard into every rank's set (the
     /// examples and skipped lists stay each rank's own).
     pub fn sum_over(&mut self, ranks: &crate::dist::Ranks) -> Result<()> {
@@ -166,9 +180,9 @@ impl EvalSet {
             *m = PressureMetrics::from_sums(sums.next().expect("13 each").try_into().expect("13"));
         }
         let at = 6 * 13;
-        let f = |at: usize| ForceMetrics::from_sums(v[at..at + 10].try_into().expect("10"));
-        (self.force, self.zero_force) = (f(at), f(at + 10));
-        self.images = v[at + 20] as usize;
+        let f = |at: usize| ForceMetrics::from_sums(v[at..at + 11].try_into().expect("11"));
+        (self.force, self.zero_force) = (f(at), f(at + 11));
+        self.images = v[at + 22] as usize;
         Ok(())
     }
 }
@@ -196,7 +210,7 @@ pub fn argmax_bins(seg: &tensor::Tensor) -> Vec<usize> {
 /// Evaluates `model` (eval mode, α = 0) on `indices` of `ds`, keeping
 /// `keep_examples` examples for the report (see `Picks`).
 pub fn evaluate(
-    model: &Viper,
+    model: &Network,
     ds: &Dataset,
     indices: &[usize],
     batch: usize,
@@ -207,6 +221,7 @@ pub fn evaluate(
     let size = ds.size;
     let mut r = EvalSet {
         name: ds.name.clone(),
+        network: model.kind(),
         size,
         ..Default::default()
     };
@@ -224,20 +239,22 @@ pub fn evaluate(
             continue;
         }
         let b = Batch::from_samples(samples, size);
-        let out = no_grad(|| model.forward(&b.images.to_dtype(DType::F32), 0.0, &mut Ctx::eval()));
-        let bins = argmax_bins(&out.seg);
+        let out = model.predict(&b.images.to_dtype(DType::F32));
+        let bins = out.seg.as_ref().map(argmax_bins);
         let ft = out.ft.to_vec_f64();
         let hw = size * size;
         for (k, s) in b.samples.iter().enumerate() {
-            let pb = &bins[k * hw..(k + 1) * hw];
+            let pb = bins.as_ref().map(|v| &v[k * hw..(k + 1) * hw]);
             let pft: [f64; 6] = std::array::from_fn(|i| ft[k * 6 + i]);
             let gft: [f64; 6] = s.ft.map(|v| v as f64);
-            let pred_contact = pb.iter().any(|&b| BIN_VALUES_KPA[b] > CONTACT_KPA);
+            let pred_contact = pb.map(|pb| pb.iter().any(|&b| BIN_VALUES_KPA[b] > CONTACT_KPA));
             r.force.add(&pft, &gft, pred_contact);
-            r.zero_force.add(&[0.0; 6], &gft, false);
-            let truth = s.has_pose.then_some((&s.kpa[..], &s.bins[..]));
-            r.pressure.add(pb, truth);
-            r.zero_pressure.add(&vec![0usize; hw], truth);
+            r.zero_force.add(&[0.0; 6], &gft, Some(false));
+            if let Some(pb) = pb {
+                let truth = s.has_pose.then_some((&s.kpa[..], &s.bins[..]));
+                r.pressure.add(pb, truth);
+                r.zero_pressure.add(&vec![0usize; hw], truth);
+            }
             let example = |why| Example {
                 name: s
                     .cam
@@ -247,15 +264,17 @@ pub fn evaluate(
                     .to_string(),
                 why,
                 image: s.image.clone(),
-                pred_kpa: pb.iter().map(|&b| BIN_VALUES_KPA[b] as f32).collect(),
-                gt_kpa: s.has_pose.then(|| s.kpa.clone()),
+                pred_kpa: pb.map(|pb| pb.iter().map(|&b| BIN_VALUES_KPA[b] as f32).collect()),
+                // the labels are maps of the whole frame, not of VFTS's crop
+                gt_kpa: (s.has_pose && pb.is_some()).then(|| s.kpa.clone()),
                 pred_ft: pft,
                 gt_ft: gft,
             };
             if keep.contains(&pos) {
                 picks.spread.push(example("evenly spaced"));
             }
-            let (load, error) = example_scores(s.has_pose.then_some(&s.kpa[..]), pb, &pft, &gft);
+            let pressure = s.has_pose.then_some(&s.kpa[..]).zip(pb);
+            let (load, error) = example_scores(pressure, &pft, &gft);
             let k = picks.per_kind;
             Picks::offer(&mut picks.largest, k, load, &|| example(""));
             Picks::offer(&mut picks.worst, 2 * k, error, &|| example(""));
@@ -272,16 +291,16 @@ pub fn evaluate(
 }
 
 /// How much an image shows and how wrong the prediction is: with a
-/// pressure label, the summed true kPa and the summed absolute kPa error;
-/// without, the true force magnitude (N) and the F/T error's norm.
+/// pressure label and prediction, the summed true kPa and the summed
+/// absolute kPa error; without, the true force magnitude (N) and the F/T
+/// error's norm.
 fn example_scores(
-    gt_kpa: Option<&[f32]>,
-    pred_bins: &[usize],
+    pressure: Option<(&[f32], &[usize])>,
     pred_ft: &[f64; 6],
     gt_ft: &[f64; 6],
 ) -> (f64, f64) {
-    match gt_kpa {
-        Some(g) => {
+    match pressure {
+        Some((g, pred_bins)) => {
             let load = g.iter().map(|&v| v as f64).sum();
             let err = g
                 .iter()
@@ -338,8 +357,13 @@ pub struct Evaluation {
 
 /// Evaluates weights on the sets of `o` (the caller writes the report).
 pub fn run(o: &EvalOptions) -> Result<Evaluation> {
-    let (model, trained) = crate::forward::load_model(&o.weights, DType::F32)?;
-    let size = o.size.or(trained).unwrap_or(448);
+    let (model, info) = crate::forward::load_network(&o.weights, DType::F32)?;
+    let trained = info.image_size;
+    let default = match model.kind() {
+        NetworkKind::Viper => 448,
+        NetworkKind::Vfts => nn::resnet::VFTS_INPUT,
+    };
+    let size = o.size.or(trained).unwrap_or(default);
     let mut sets = Vec::new();
     for (name, folders) in &o.sets {
         let ds = Dataset::open(
@@ -350,7 +374,8 @@ pub fn run(o: &EvalOptions) -> Result<Evaluation> {
             size,
             None,
         )?
-        .with_pad_pose(o.pad_pose)?;
+        .with_pad_pose(o.pad_pose)?
+        .with_framing(model.kind().framing());
         let idx = if o.paper_compatible {
             crate::metrics::resample_with_replacement(ds.len(), 1000, o.seed)
         } else {
@@ -361,7 +386,7 @@ pub fn run(o: &EvalOptions) -> Result<Evaluation> {
         } else {
             ProgressBar::new(idx.len() as u64).with_prefix(format!("evaluate {name}"))
         };
-        sets.push(evaluate(
+        let mut set = evaluate(
             &model,
             &ds,
             &idx,
@@ -369,7 +394,9 @@ pub fn run(o: &EvalOptions) -> Result<Evaluation> {
             o.examples,
             o.skip_bad,
             Some(&bar),
-        )?);
+        )?;
+        set.trained = Some(info);
+        sets.push(set);
         bar.finish_and_clear();
     }
     Ok(Evaluation { sets, size })

@@ -6,25 +6,86 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use nn::safetensors_io::{self, StoreAs};
 use nn::{Ctx, ModuleExt, Viper};
+
+use crate::network::{Network, NetworkKind};
 use tensor::{DType, no_grad};
 
-/// Loads `weights` into a network in `dt`: a safetensors state dict, one of
-/// our training checkpoints (`model.*` tensors), or a PyTorch `.pth` (state
-/// dict or whole module), in either naming. Returns the image size the
-/// weights were trained at when the file records it.
+/// Loads `weights` into a ViPER network in `dt`: a safetensors state
+/// dict, one of our training checkpoints (`model.*` tensors), or a PyTorch
+/// `.pth` (state dict or whole module), in either naming. Returns the
+/// image size the weights were trained at when the file records it.
 pub fn load_model(weights: &Path, dt: DType) -> Result<(Viper, Option<usize>)> {
-    let mut model = Viper::new(dt, 0);
-    let size = load_weights_into(&model, weights)?;
-    // dropout is off in eval mode either way; the authors' heads have it
-    model.set_trailing_dropout(true);
-    Ok((model, size))
+    match load_network(weights, dt)? {
+        (Network::Viper(m), info) => Ok((m, info.image_size)),
+        (Network::Vfts(_), _) => bail!(
+            "{}: weights of the VFTS baseline (F/T only); this command runs the ViPER network \
+             (`viper eval` scores VFTS)",
+            weights.display()
+        ),
+    }
+}
+
+/// What a run's weights file says of itself (its metadata; a file without
+/// says nothing, and every output of its network counts as trained).
+#[derive(Clone, Copy, Debug)]
+pub struct WeightsInfo {
+    /// the image size it was trained at
+    pub image_size: Option<usize>,
+    /// whether its pressure output was trained (not VPEC's F/T head, say)
+    pub pressure: bool,
+    pub ft: bool,
+}
+
+/// The metadata key of [`WeightsInfo`]'s trained outputs.
+pub const TRAINED_OUTPUTS: &str = "trained_outputs";
+
+/// Loads `weights` (any of [`load_model`]'s formats) into the network they
+/// are for (ViPER or VFTS, told by their tensor names).
+pub fn load_network(weights: &Path, dt: DType) -> Result<(Network, WeightsInfo)> {
+    let (dict, meta) = read_weights(weights)?;
+    let size = meta.get("image_size").and_then(|v| v.parse().ok());
+    let outputs = meta
+        .get(TRAINED_OUTPUTS)
+        .map(|v| v.split(',').map(str::to_string).collect::<Vec<_>>());
+    let trained = |o: &str| outputs.as_ref().is_none_or(|v| v.iter().any(|x| x == o));
+    let mut net = Network::new(NetworkKind::of_keys(dict.keys()), dt, 0);
+    if let Network::Viper(m) = &mut net {
+        // dropout is off in eval mode either way; the authors' heads have it
+        m.set_trailing_dropout(true);
+    }
+    fit(&net, &dict, weights)?;
+    let info = WeightsInfo {
+        image_size: size,
+        pressure: net.kind() == NetworkKind::Viper && trained("pressure"),
+        ft: trained("ft"),
+    };
+    Ok((net, info))
 }
 
 /// Loads whole-network `weights` (any of [`load_model`]'s formats) into
 /// `model`, strictly; returns the image size the file records, if any.
-pub fn load_weights_into(model: &Viper, weights: &Path) -> Result<Option<usize>> {
+pub fn load_weights_into(model: &Network, weights: &Path) -> Result<()> {
+    let (dict, _) = read_weights(weights)?;
+    fit(model, &dict, weights)
+}
+
+fn fit(model: &Network, dict: &nn::StateDict, weights: &Path) -> Result<()> {
+    model.load_state_dict(dict).with_context(|| {
+        format!(
+            "{}: weights do not fit the {} network",
+            weights.display(),
+            model.kind().title()
+        )
+    })
+}
+
+/// A weights file's tensors (a checkpoint's `model.*` prefix taken off)
+/// and its metadata (safetensors only).
+fn read_weights(
+    weights: &Path,
+) -> Result<(nn::StateDict, std::collections::HashMap<String, String>)> {
     let mut dict = nn::weights::load(weights)?;
-    let mut size = None;
+    let mut meta = std::collections::HashMap::new();
     let mut head = [0u8; 16];
     let n = std::fs::File::open(weights)
         .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
@@ -32,7 +93,7 @@ pub fn load_weights_into(model: &Viper, weights: &Path) -> Result<Option<usize>>
     // safetensors: an 8-byte header length, then the JSON header
     if n > 8 && head[8] == b'{' {
         let f = safetensors_io::read(weights)?;
-        size = f.metadata.get("image_size").and_then(|v| v.parse().ok());
+        meta = f.metadata;
         if dict.keys().any(|k| k.starts_with("model.")) {
             dict = dict
                 .into_iter()
@@ -40,13 +101,7 @@ pub fn load_weights_into(model: &Viper, weights: &Path) -> Result<Option<usize>>
                 .collect();
         }
     }
-    model.load_state_dict(&dict).with_context(|| {
-        format!(
-            "{}: weights do not fit the ViPER network",
-            weights.display()
-        )
-    })?;
-    Ok(size)
+    Ok((dict, meta))
 }
 
 /// Reads float32 `input` (N x 3 x H x W, H and W multiples of 32), runs the

@@ -11,6 +11,7 @@ pub mod forward;
 pub mod imageops;
 pub mod infer;
 pub mod metrics;
+pub mod network;
 pub mod quickstart;
 pub mod report;
 pub mod run_dir;

@@ -70,6 +70,10 @@ struct QuickstartArgs {
     /// recordings per split: lab train, wild train, lab test, wild test
     #[arg(long, value_delimiter = ',', default_value = "10,10,2,4")]
     recordings: Vec<usize>,
+    /// also train the paper's baselines (VPEC, VFTS) at the same budget and
+    /// open the report with their Table I beside ViPER's
+    #[arg(long)]
+    baselines: bool,
 }
 
 #[derive(Args)]
@@ -134,8 +138,10 @@ struct ExportArgs {
 
 #[derive(Args)]
 struct EvalArgs {
-    #[arg(long)]
-    weights: PathBuf,
+    /// weights file or run folder, `LABEL=PATH` to name it; several give
+    /// the paper's Table I over them, each network's report in OUT/LABEL/
+    #[arg(long, required = true)]
+    weights: Vec<String>,
     /// data root with the reference's test folders (and calibration_data.npz)
     #[arg(long, required_unless_present = "config")]
     data: Option<PathBuf>,
@@ -246,8 +252,10 @@ fn quickstart_cmd(a: QuickstartArgs, quiet: bool) -> Result<()> {
         lr,
         frames,
         recordings,
+        baselines,
     } = a;
     let q = viper::quickstart::QuickOptions {
+        baselines,
         learning_rate: lr,
         image_size: size,
         epochs,
@@ -426,23 +434,92 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
             cfg.weak_test_folder
         );
     }
-    let o = viper::eval::EvalOptions {
-        weights,
-        sets,
-        calibration: calibration.unwrap_or_else(|| cfg.resolve(&cfg.camera_calibration)),
-        size,
-        out,
-        paper_compatible,
-        examples,
-        batch,
-        skip_bad,
-        quiet,
-        seed: 0,
-        pad_pose: cfg.pad_pose,
-    };
-    let ev = viper::eval::run(&o)?;
-    viper::report::write_evaluation(&o, &ev, "ViPER evaluation report", "`viper eval`")?;
+    let named = weights
+        .iter()
+        .map(|w| labelled_weights(w))
+        .collect::<Vec<_>>();
+    let several = named.len() > 1;
+    let mut rows = Vec::new();
+    for (label, file) in named {
+        if several && rows.iter().any(|(l, _)| l == &label) {
+            bail!("--weights {label}=…: two networks with one label; name them LABEL=PATH");
+        }
+        let o = viper::eval::EvalOptions {
+            weights: file,
+            sets: sets.clone(),
+            calibration: calibration
+                .clone()
+                .unwrap_or_else(|| cfg.resolve(&cfg.camera_calibration)),
+            size,
+            out: if several {
+                out.join(&label)
+            } else {
+                out.clone()
+            },
+            paper_compatible,
+            examples,
+            batch,
+            skip_bad,
+            quiet,
+            seed: 0,
+            pad_pose: cfg.pad_pose,
+        };
+        let ev = viper::eval::run(&o)?;
+        viper::report::write_evaluation(&o, &ev, "ViPER evaluation report", "`viper eval`")?;
+        rows.push((label, ev.sets));
+    }
+    if several {
+        let table: Vec<(String, &[viper::eval::EvalSet])> =
+            rows.iter().map(|(l, s)| (l.clone(), &s[..])).collect();
+        let mut md = String::from(
+            "# Evaluation: the paper's Table I\n\n`viper eval` over several networks. Per network: \
+             its report in `LABEL/report.md`. Metrics as there (the released evaluator's volumetric IoU \
+             takes the bin index as ground truth); \"–\": the network does not estimate it.\n\n",
+        );
+        md.push_str(&viper::report::table_one(&table, "test", "weak_test"));
+        md.push('\n');
+        for (label, _) in &rows {
+            md.push_str(&format!("- [{label}]({label}/report.md)\n"));
+        }
+        let path = out.join("report.md");
+        drivers::recording::write_atomic(&path, md.as_bytes())?;
+        if !quiet {
+            eprintln!("Table I: {}", path.display());
+        }
+    }
     Ok(())
+}
+
+/// `LABEL=PATH` or `PATH`, labelled by its run folder (a folder, or the
+/// folder of a run's `model.safetensors`) or else its file name; a run
+/// folder means its final weights.
+fn labelled_weights(arg: &str) -> (String, PathBuf) {
+    let (label, path) = match arg.split_once('=') {
+        Some((l, p)) if !l.is_empty() && !l.contains('/') => {
+            (Some(l.to_string()), PathBuf::from(p))
+        }
+        _ => (None, PathBuf::from(arg)),
+    };
+    let run = viper::run_dir::RunDir::new(&path);
+    let (file, named) = if path.is_dir() {
+        (run.final_weights(), path.clone())
+    } else if path.file_name() == run.final_weights().file_name() {
+        (
+            path.clone(),
+            path.parent()
+                .map(std::path::Path::to_path_buf)
+                .unwrap_or_default(),
+        )
+    } else {
+        (path.clone(), path.with_extension(""))
+    };
+    let label = label.unwrap_or_else(|| {
+        named.file_name().map_or_else(
+            || "weights".to_string(),
+            |n| n.to_string_lossy().to_string(),
+        )
+    });
+    (label, file)
 }
 
 fn infer_cmd(a: InferArgs, quiet: bool) -> Result<()> {

@@ -148,12 +148,15 @@ pub struct ForceMetrics {
     mag_se_t: f64,
     n: u64,
     contact_correct: u64,
+    /// images with a contact decision (none from an F/T-only network)
+    contact_n: u64,
 }
 
 impl ForceMetrics {
     /// One image: predicted and true (offset-corrected) F/T, and whether the
-    /// predicted pressure map shows contact (any pixel above 1 kPa).
-    pub fn add(&mut self, pred: &[f64; 6], gt: &[f64; 6], pred_contact: bool) {
+    /// predicted pressure map shows contact (any pixel above 1 kPa; `None`
+    /// from a network without pressure maps).
+    pub fn add(&mut self, pred: &[f64; 6], gt: &[f64; 6], pred_contact: Option<bool>) {
         for i in 0..6 {
             self.se[i] += (pred[i] - gt[i]).powi(2);
         }
@@ -161,8 +164,11 @@ impl ForceMetrics {
         self.mag_se_f += (mag(&pred[..3]) - mag(&gt[..3])).powi(2);
         self.mag_se_t += (mag(&pred[3..]) - mag(&gt[3..])).powi(2);
         self.n += 1;
-        let gt_contact = mag(&gt[..3]) > WEAK_CONTACT_N;
-        self.contact_correct += (gt_contact == pred_contact) as u64;
+        if let Some(p) = pred_contact {
+            let gt_contact = mag(&gt[..3]) > WEAK_CONTACT_N;
+            self.contact_correct += (gt_contact == p) as u64;
+            self.contact_n += 1;
+        }
     }
     /// The paper's RMSE_F: pooled over images and the 3 components.
     pub fn rmse_force(&self) -> f64 {
@@ -180,12 +186,13 @@ impl ForceMetrics {
         let n = self.n.max(1) as f64;
         ((self.mag_se_f / n).sqrt(), (self.mag_se_t / n).sqrt())
     }
-    /// Weak contact accuracy: ‖F‖ > 3 N against predicted contact.
-    pub fn weak_contact_accuracy(&self) -> f64 {
-        self.contact_correct as f64 / self.n.max(1) as f64
+    /// Weak contact accuracy: ‖F‖ > 3 N against predicted contact (`None`
+    /// when no image had a contact decision).
+    pub fn weak_contact_accuracy(&self) -> Option<f64> {
+        (self.contact_n > 0).then(|| self.contact_correct as f64 / self.contact_n as f64)
     }
     /// The sums, as [`PressureMetrics::to_sums`].
-    pub fn to_sums(&self) -> [f64; 10] {
+    pub fn to_sums(&self) -> [f64; 11] {
         let s = &self.se;
         [
             s[0],
@@ -198,15 +205,17 @@ impl ForceMetrics {
             self.mag_se_t,
             self.n as f64,
             self.contact_correct as f64,
+            self.contact_n as f64,
         ]
     }
-    pub fn from_sums(s: &[f64; 10]) -> ForceMetrics {
+    pub fn from_sums(s: &[f64; 11]) -> ForceMetrics {
         ForceMetrics {
             se: [s[0], s[1], s[2], s[3], s[4], s[5]],
             mag_se_f: s[6],
             mag_se_t: s[7],
             n: s[8] as u64,
             contact_correct: s[9] as u64,
+            contact_n: s[10] as u64,
         }
     }
 }

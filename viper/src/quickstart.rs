@@ -2,13 +2,15 @@
 //! synthetic data set, trains the full ViPER network at reduced resolution
 //! for a few minutes, evaluates it on the held-out wild-domain test set
 //! and writes the report (metrics beside the zero guesser, pictures).
+//! With `baselines`, the paper's VPEC and VFTS are trained at the same
+//! budget too and the report opens with their Table I beside ViPER's.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use indicatif::ProgressBar;
 
-use crate::config::Config;
+use crate::config::{Ablation, Config, NetworkKind};
 use crate::eval::{EvalOptions, EvalSet};
 use crate::synth::{self, SynthOptions};
 use crate::train::{TrainOptions, train};
@@ -28,6 +30,8 @@ pub struct QuickOptions {
     pub recordings: [usize; 4],
     pub seed: u64,
     pub quiet: bool,
+    /// also train VPEC and VFTS and compare them in the paper's Table I
+    pub baselines: bool,
 }
 
 impl QuickOptions {
@@ -43,6 +47,7 @@ impl QuickOptions {
             recordings: [10, 10, 2, 4],
             seed: 0,
             quiet: false,
+            baselines: false,
         }
     }
 }
@@ -97,18 +102,12 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
             run_dir.display()
         );
     }
-    let resume = crate::run_dir::RunDir::new(&run_dir)
-        .latest_checkpoint()
-        .is_some();
-    train(
-        &cfg,
-        &TrainOptions {
-            out: run_dir.clone(),
-            resume,
-            quiet: q.quiet,
-            ranks: crate::dist::Ranks::single(),
-        },
-    )?;
+    train_into(&cfg, &run_dir, q.quiet)?;
+    let table = if q.baselines {
+        Some(baselines(q, &cfg, &data)?)
+    } else {
+        None
+    };
     if !q.quiet {
         eprintln!("3/3 evaluating on the wild-domain test set");
     }
@@ -135,7 +134,88 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
          not the paper's accuracy.",
         q.image_size, q.epochs, q.samples_per_epoch, q.batch_size, q.learning_rate
     );
+    let intro = match table {
+        Some(t) => format!("{intro}\n\n{t}"),
+        None => intro,
+    };
     let mut ev = crate::eval::run(&eo)?;
     crate::report::write_evaluation(&eo, &ev, "ViPER quickstart report", &intro)?;
     Ok(ev.sets.remove(0))
+}
+
+/// Trains `cfg` into `dir`, resuming what an interrupted quickstart left.
+fn train_into(cfg: &Config, dir: &Path, quiet: bool) -> Result<()> {
+    let resume = crate::run_dir::RunDir::new(dir)
+        .latest_checkpoint()
+        .is_some();
+    train(
+        cfg,
+        &TrainOptions {
+            out: dir.to_path_buf(),
+            resume,
+            quiet,
+            ranks: crate::dist::Ranks::single(),
+        },
+    )?;
+    Ok(())
+}
+
+/// Trains VPEC and VFTS at ViPER's budget (`OUT/vpec`, `OUT/vfts`),
+/// evaluates the three on the lab and the wild test sets and returns the
+/// Table I section of the report.
+fn baselines(q: &QuickOptions, viper: &Config, data: &Path) -> Result<String> {
+    let vpec = Config {
+        ablation: Ablation::Neither,
+        soft_cross_entropy: false,
+        ..viper.clone()
+    };
+    let vfts = Config {
+        network: NetworkKind::Vfts,
+        ablation: Ablation::FtOnly,
+        lambda_pressure: 0.0,
+        lambda_domain: 0.0,
+        lambda_weak_source: 1.0,
+        lambda_weak_target: 1.0,
+        ..viper.clone()
+    };
+    let mut rows = Vec::new();
+    for (label, cfg, dir) in [
+        ("ViPER", viper, q.out.join("run")),
+        ("VPEC", &vpec, q.out.join("vpec")),
+        ("VFTS", &vfts, q.out.join("vfts")),
+    ] {
+        if label != "ViPER" {
+            if !q.quiet {
+                eprintln!("   baseline {label} → {}", dir.display());
+            }
+            train_into(cfg, &dir, q.quiet)?;
+        }
+        let eo = EvalOptions {
+            weights: crate::run_dir::RunDir::new(&dir).final_weights(),
+            sets: vec![
+                ("lab_test".to_string(), vec![data.join(synth::LAB_TEST)]),
+                ("wild_test".to_string(), vec![data.join(synth::WILD_TEST)]),
+            ],
+            calibration: data.join(synth::CALIBRATION),
+            size: Some(q.image_size),
+            out: dir.clone(),
+            paper_compatible: false,
+            examples: 0,
+            batch: 16,
+            skip_bad: false,
+            quiet: true,
+            seed: 0,
+            pad_pose: crate::data::PadPose::Saved,
+        };
+        rows.push((label.to_string(), crate::eval::run(&eo)?.sets));
+    }
+    let table: Vec<(String, &[EvalSet])> = rows.iter().map(|(l, s)| (l.clone(), &s[..])).collect();
+    Ok(format!(
+        "## The paper's Table I, at this budget\n\n\
+         VPEC: the same network on the lab data alone with the standard cross-entropy; VFTS: \
+         ResNet-18 on a bottom-centre crop to F/T, on the F/T labels of both domains; both trained \
+         as ViPER here (size, epochs, batch, learning rate). \"full\" is the lab test set, \
+         \"weak\" the wild one (its contact accuracy from ‖F‖ > 3 N).\n\n{}",
+        crate::report::table_one(&table, "lab_test", "wild_test")
+    ))
 }

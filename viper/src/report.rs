@@ -111,8 +111,10 @@ pub fn example_png(ex: &Example, size: usize, path: &Path) -> Result<()> {
         10,
         top,
     );
-    let pred = overlay(&ex.image, &ex.pred_kpa, size);
-    blit(&mut canvas, &upscale(&pred, PANEL), PANEL + 20, top);
+    if let Some(p) = &ex.pred_kpa {
+        let pred = overlay(&ex.image, p, size);
+        blit(&mut canvas, &upscale(&pred, PANEL), PANEL + 20, top);
+    }
     if let Some(gt) = &ex.gt_kpa {
         let truth = overlay(&ex.image, gt, size);
         blit(&mut canvas, &upscale(&truth, PANEL), 2 * PANEL + 30, top);
@@ -129,7 +131,12 @@ pub fn example_png(ex: &Example, size: usize, path: &Path) -> Result<()> {
         } else {
             "no pressure label (F/T only)"
         };
-        for (i, t) in ["input", "predicted pressure", gt_title].iter().enumerate() {
+        let pred_title = if ex.pred_kpa.is_some() {
+            "predicted pressure"
+        } else {
+            "no pressure estimate (F/T network)"
+        };
+        for (i, t) in ["input", pred_title, gt_title].iter().enumerate() {
             let x = 10 + i as i32 * (PANEL as i32 + 10);
             root.draw_text(t, &title, (x, 18)).map_err(draw_err)?;
         }
@@ -484,6 +491,12 @@ fn pressure_table(s: &EvalSet, paper_sample: bool) -> String {
 /// The F/T metrics (every frame), the model beside the zero guesser.
 fn force_table(s: &EvalSet) -> String {
     let mut t = String::new();
+    if !s.ft_trained() {
+        t.push_str(
+            "These weights' F/T head was not trained (its loss weights were 0, as VPEC's): \
+             the F/T figures are those of its initialisation.\n\n",
+        );
+    }
     let _ = writeln!(t, "| F/T metric | model | zero guesser |\n|---|---|---|");
     let mut row = |name: &str, a: String, b: String| {
         let _ = writeln!(t, "| {name} | {a} | {b} |");
@@ -491,8 +504,8 @@ fn force_table(s: &EvalSet) -> String {
     let (f, fz) = (&s.force, &s.zero_force);
     row(
         "weak contact accuracy, % (‖F‖ > 3 N)",
-        pct(f.weak_contact_accuracy()),
-        pct(fz.weak_contact_accuracy()),
+        f.weak_contact_accuracy().map_or("–".into(), pct),
+        fz.weak_contact_accuracy().map_or("–".into(), pct),
     );
     row(
         "RMSE force, N (pooled over Fx, Fy, Fz)",
@@ -523,6 +536,70 @@ fn force_table(s: &EvalSet) -> String {
         comp(fz.rmse_components()),
     );
     t
+}
+
+/// The paper's Table I: per network, on the fully labelled test set
+/// (`full`) contact accuracy and volumetric IoU (kPa vs kPa, and as the
+/// released evaluator), on the weakly labelled one (`weak`) the contact
+/// accuracy (‖F‖ > 3 N against the predicted pressure) and the F/T RMSEs;
+/// "–" where a network does not estimate it (or its weights did not train
+/// it: VPEC's F/T head) or the set is missing. The zero guesser closes it.
+pub fn table_one(rows: &[(String, &[EvalSet])], full: &str, weak: &str) -> String {
+    let mut t = format!(
+        "| method | {full}: contact acc. % | {full}: vol. IoU % (kPa vs kPa) | {full}: vol. IoU % (released evaluator) \
+         | {weak}: contact acc. % (‖F‖ > 3 N) | {weak}: RMSE_F (N) | {weak}: RMSE_T (N·m) |\n|---|---|---|---|---|---|---|\n"
+    );
+    fn find<'a>(sets: &'a [EvalSet], name: &str) -> Option<&'a EvalSet> {
+        sets.iter().find(|s| s.name == name)
+    }
+    for (label, sets) in rows {
+        let (f, w) = (find(sets, full), find(sets, weak));
+        let pressure = f.filter(|s| s.pressure_trained()).map(|s| &s.pressure);
+        let contact = w.filter(|s| s.pressure_trained()).map(|s| &s.force);
+        let ft = w.filter(|s| s.ft_trained()).map(|s| &s.force);
+        t.push_str(&table_one_row(label, pressure, contact, ft));
+    }
+    if let Some((_, sets)) = rows.first() {
+        let (f, w) = (find(sets, full), find(sets, weak));
+        let zf = w.map(|s| &s.zero_force);
+        t.push_str(&table_one_row(
+            "zero guesser",
+            f.map(|s| &s.zero_pressure),
+            zf,
+            zf,
+        ));
+    }
+    t
+}
+
+fn table_one_row(
+    label: &str,
+    pressure: Option<&crate::eval::PressureScores>,
+    contact: Option<&crate::metrics::ForceMetrics>,
+    ft: Option<&crate::metrics::ForceMetrics>,
+) -> String {
+    let dash = || "–".to_string();
+    let (acc, iou, rel) = match pressure.filter(|p| p.labelled()) {
+        Some(p) => (
+            pct(p.kpa.contact_accuracy()),
+            pct(p.kpa.volumetric_iou()),
+            pct(p.released.volumetric_iou()),
+        ),
+        None => (dash(), dash(), dash()),
+    };
+    let wacc = contact
+        .and_then(|m| m.weak_contact_accuracy())
+        .map_or_else(dash, pct);
+    let (rf, rt) = ft.map_or_else(
+        || (dash(), dash()),
+        |m| {
+            (
+                format!("{:.3}", m.rmse_force()),
+                format!("{:.4}", m.rmse_torque()),
+            )
+        },
+    );
+    format!("| {label} | {acc} | {iou} | {rel} | {wacc} | {rf} | {rt} |\n")
 }
 
 /// Writes `report.md` and its pictures under `dir`.

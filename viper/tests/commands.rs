@@ -1027,3 +1027,156 @@ fn eval_scores_frames_without_a_pose_as_the_released_evaluator_and_beside() {
         pct(no_contact as f64 / (index.len() - unposed) as f64)
     );
 }
+
+fn own_report(out: &Path, label: &str) -> String {
+    std::fs::read_to_string(out.join(label).join("report.md")).unwrap()
+}
+
+/// A small run of `extra` config keys into `tmp(name)`.
+fn train_small(name: &str, extra: &str) -> PathBuf {
+    let dir = tmp(name);
+    let cfg = config(&tmp(&format!("{name}-cfg")), extra);
+    ok(&viper(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&dir),
+        "--quiet",
+    ]));
+    dir
+}
+
+#[test]
+fn the_baselines_train_and_evaluate_in_the_papers_table_one() {
+    let vpec = train_small(
+        "vpec",
+        "keep_checkpoints = 1\nsoft_cross_entropy = false\nablation = \"neither\"\n",
+    );
+    let vfts = train_small(
+        "vfts",
+        "keep_checkpoints = 1\nnetwork = \"vfts\"\nablation = \"ft_only\"\nlambda_pressure = 0.0\n\
+         lambda_domain = 0.0\nlambda_weak_source = 1.0\nlambda_weak_target = 1.0\n",
+    );
+    // VPEC: pressure alone, no weak batch; VFTS: F/T alone, both batches
+    let col = |run: &Path, file: &str, name: &str| -> Vec<String> {
+        let t = std::fs::read_to_string(run.join(file)).unwrap();
+        let head: Vec<&str> = t.lines().next().unwrap().split(',').collect();
+        let k = head.iter().position(|h| *h == name).unwrap();
+        t.lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(k).unwrap().to_string())
+            .collect()
+    };
+    let num = |v: &[String]| -> Vec<f64> { v.iter().map(|x| x.parse().unwrap()).collect() };
+    assert!(
+        num(&col(&vpec, "train_log.csv", "pressure"))
+            .iter()
+            .all(|&v| v > 0.0)
+    );
+    for t in ["ft_full", "ft_weak", "domain_full", "domain_weak"] {
+        assert!(
+            num(&col(&vpec, "train_log.csv", t))
+                .iter()
+                .all(|&v| v == 0.0),
+            "VPEC {t}"
+        );
+    }
+    assert!(
+        num(&col(&vfts, "train_log.csv", "pressure"))
+            .iter()
+            .all(|&v| v == 0.0)
+    );
+    for t in ["ft_full", "ft_weak"] {
+        assert!(
+            num(&col(&vfts, "train_log.csv", t))
+                .iter()
+                .all(|&v| v > 0.0),
+            "VFTS {t}"
+        );
+    }
+    // VFTS estimates no pressure: its validation leaves those columns empty
+    for c in ["vol_iou", "contact_acc_released", "weak_contact_acc"] {
+        assert!(
+            col(&vfts, "val_log.csv", c).iter().all(String::is_empty),
+            "{c}"
+        );
+    }
+    assert!(
+        num(&col(&vfts, "val_log.csv", "rmse_force"))
+            .iter()
+            .all(|&v| v > 0.0)
+    );
+    // the three in one evaluation
+    let out = tmp("table-one");
+    ok(&viper(&[
+        "eval",
+        "--weights",
+        &format!("ViPER={}", s(trained())),
+        "--weights",
+        &format!("VPEC={}", s(&vpec)),
+        "--weights",
+        &format!("VFTS={}", s(&vfts.join("model.safetensors"))),
+        "--data",
+        s(data()),
+        "--out",
+        s(&out),
+        "--examples",
+        "1",
+        "--quiet",
+    ]));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let row = |name: &str| table_row(&md, name);
+    let (viper_row, vfts_row) = (row("ViPER"), row("VFTS"));
+    assert_eq!(vfts_row[..4], ["–", "–", "–", "–"], "VFTS: F/T only");
+    // VPEC's F/T head is not trained: no F/T figures in the table, a note in its report
+    assert_eq!(row("VPEC")[4..], ["–", "–"], "VPEC: pressure only");
+    assert!(row("VPEC")[0] != "–");
+    assert!(own_report(&out, "VPEC").contains("F/T head was not trained"));
+    assert_eq!(row("zero guesser").len(), 6);
+    // each row is what the network's own report says
+    let viper_md = own_report(&out, "ViPER");
+    let lab = &viper_md[viper_md.find("## test").unwrap()..viper_md.find("## weak_test").unwrap()];
+    assert_eq!(viper_row[0], table_row(lab, "contact accuracy, %")[0]);
+    assert_eq!(viper_row[1], table_row(lab, "volumetric IoU, %")[0]);
+    assert_eq!(viper_row[2], table_row(lab, "volumetric IoU, %")[1]);
+    // VFTS's force RMSE by hand: its crop of every weak test frame through
+    // the network
+    let (net, _) =
+        viper::forward::load_network(&vfts.join("model.safetensors"), tensor::DType::F32).unwrap();
+    assert_eq!(net.kind(), viper::network::NetworkKind::Vfts);
+    let ds = viper::data::Dataset::open(
+        "weak_test",
+        &[data().join("final_weak_test_DONT_TOUCH")],
+        &data().join("calibration_data.npz"),
+        viper::data::Stage::Test,
+        32,
+        None,
+    )
+    .unwrap();
+    let (mut se, mut n) = (0.0, 0);
+    for i in 0..ds.len() {
+        let raw = ds.paths(i).cam.clone();
+        let (bgr, w, h) = viper::data::read_bgr(&raw).unwrap();
+        let x = tensor::Tensor::from_vec(viper::data::vfts_input(&bgr, w, h, 32), &[1, 3, 32, 32]);
+        let p = net.predict(&x).ft.to_vec_f64();
+        let gt = ds.load(i, 0).unwrap().ft;
+        for k in 0..3 {
+            se += (p[k] - gt[k] as f64).powi(2);
+            n += 1;
+        }
+    }
+    assert_eq!(vfts_row[4], format!("{:.3}", (se / n as f64).sqrt()));
+    // the ViPER-only commands refuse VFTS weights by name
+    let e = fails(&viper(&[
+        "infer",
+        "--weights",
+        s(&vfts.join("model.safetensors")),
+        "--input",
+        s(&data().join("final_weak_test_DONT_TOUCH")),
+        "--out",
+        s(&tmp("vfts-infer")),
+        "--quiet",
+    ]));
+    assert!(e.contains("VFTS") && e.contains("viper eval"), "{e}");
+}

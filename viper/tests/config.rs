@@ -111,3 +111,54 @@ fn accumulation_and_rank_timeout_are_checked() {
         assert!(e.contains(says), "{text}: {e}");
     }
 }
+
+fn shipped(name: &str) -> Config {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("configs")
+        .join(name);
+    Config::from_file(&p).unwrap()
+}
+
+#[test]
+fn the_shipped_configs_are_the_papers_runs() {
+    use viper::config::NetworkKind;
+    assert_eq!(shipped("viper_final_model.toml"), Config::default());
+    let vpec = shipped("vpec_baseline.toml");
+    assert_eq!(vpec.network, NetworkKind::Viper);
+    assert!(!vpec.soft_cross_entropy);
+    assert_eq!((vpec.batch_size, vpec.num_epochs), (8, 60));
+    assert_eq!((vpec.lr_milestones.clone(), vpec.lr_gamma), (vec![10], 0.1));
+    assert!(!vpec.uses_weak_data());
+    let w = vpec.loss_weights();
+    assert_eq!(
+        (w.pressure, w.domain, w.weak_source, w.weak_target),
+        (1.0, 0.0, 0.0, 0.0)
+    );
+    assert!(!w.soft_targets);
+    assert_eq!((vpec.jitter.saturation, vpec.jitter.hue), (0.5, 0.0));
+    let vfts = shipped("vfts_baseline.toml");
+    assert_eq!(vfts.network, NetworkKind::Vfts);
+    assert_eq!(vfts.image_size, nn::resnet::VFTS_INPUT);
+    assert_eq!((vfts.learning_rate_initial, vfts.num_epochs), (1e-4, 20));
+    assert!(vfts.lr_milestones.is_empty());
+    let w = vfts.loss_weights();
+    assert_eq!(
+        (w.pressure, w.domain, w.weak_source, w.weak_target),
+        (0.0, 0.0, 1.0, 1.0)
+    );
+    assert!((w.torque_ratio - 5.600968717041305).abs() < 1e-15);
+}
+
+#[test]
+fn the_standard_cross_entropy_refuses_class_weights() {
+    let e = Config::from_toml(
+        "soft_cross_entropy = false\nforce_classification_nonzero_weight = 2.0\n",
+    )
+    .unwrap_err();
+    assert!(
+        format!("{e:#}").contains("needs soft_cross_entropy = true"),
+        "{e:#}"
+    );
+    let e = Config::from_toml("network = \"resnet\"\n").unwrap_err();
+    assert!(format!("{e:#}").contains("network"), "{e:#}");
+}

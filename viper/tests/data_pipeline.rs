@@ -343,3 +343,40 @@ fn jitter_identity_and_ranges() {
     Jitter::reference().apply(&mut d, &mut Rng::new(4));
     assert!(d.iter().all(|v| (0.0..=1.0).contains(v)));
 }
+
+#[test]
+fn vfts_input_is_the_bottom_crop_left_of_centre() {
+    use viper::data::vfts_input;
+    // a frame already at the resized size (366 x 275: 640 x 480 with its
+    // short side at 275) is cropped, not resampled: rows 51.., columns 59..
+    let (w, h) = (366, 275);
+    let px = |x: usize, y: usize| [(x % 251) as u8, (y % 241) as u8, ((x + 2 * y) % 239) as u8];
+    let bgr: Vec<u8> = (0..w * h).flat_map(|k| px(k % w, k / w)).collect();
+    let got = vfts_input(&bgr, w, h, 224);
+    assert_eq!(got.len(), 3 * 224 * 224);
+    for c in 0..3 {
+        for y in 0..224 {
+            for x in 0..224 {
+                let want = px(59 + x, 51 + y)[c] as f32 / 255.0;
+                assert_eq!(
+                    got[(c * 224 + y) * 224 + x],
+                    want,
+                    "channel {c} at {x}, {y}"
+                );
+            }
+        }
+    }
+    // from 640 x 480 the crop keeps the frame's bottom rows: a frame dark
+    // above row 400 and bright below gives a crop bright in its last rows
+    let (w, h) = (640, 480);
+    let bgr: Vec<u8> = (0..w * h)
+        .flat_map(|k| [if k / w >= 400 { 255u8 } else { 0 }; 3])
+        .collect();
+    let got = vfts_input(&bgr, w, h, 224);
+    let row_mean = |y: usize| got[y * 224..(y + 1) * 224].iter().sum::<f32>() / 224.0;
+    // 400 of 480 rows is row 229 of 275, row 178 of the crop
+    assert_eq!(row_mean(223), 1.0);
+    assert_eq!(row_mean(180), 1.0);
+    assert_eq!(row_mean(176), 0.0);
+    assert_eq!(row_mean(0), 0.0);
+}

@@ -16,6 +16,7 @@ use nn::{Ctx, Kind, Module, ModuleExt, Viper};
 use tensor::{DType, Rng, Tensor};
 use viper::data::{Batch, Split, StepBatch};
 use viper::dist::Ranks;
+use viper::network::Network;
 use viper::train::step::{StepSetup, forward_backward};
 
 #[test]
@@ -102,14 +103,14 @@ fn in_pieces(b: &Batch, cuts: &[usize]) -> StepBatch {
     StepBatch { pieces }
 }
 
-fn grads(m: &Viper) -> Vec<(String, Vec<f64>)> {
+fn grads(m: &Network) -> Vec<(String, Vec<f64>)> {
     m.named_parameters()
         .into_iter()
         .filter_map(|(n, t)| Some((n, t.grad()?.to_vec_f64())))
         .collect()
 }
 
-fn buffers(m: &Viper) -> Vec<Vec<f64>> {
+fn buffers(m: &Network) -> Vec<Vec<f64>> {
     let mut v = Vec::new();
     m.visit(&mut |_, t, k| {
         if k != Kind::Param {
@@ -119,7 +120,7 @@ fn buffers(m: &Viper) -> Vec<Vec<f64>> {
     v
 }
 
-fn set_buffers(m: &Viper, vals: &[Vec<f64>]) {
+fn set_buffers(m: &Network, vals: &[Vec<f64>]) {
     let mut i = 0;
     m.visit(&mut |_, t, k| {
         if k != Kind::Param {
@@ -129,7 +130,7 @@ fn set_buffers(m: &Viper, vals: &[Vec<f64>]) {
     });
 }
 
-fn step(m: &Viper, full: &StepBatch, weak: &StepBatch, bn_train: bool) -> [f64; 5] {
+fn step(m: &Network, full: &StepBatch, weak: &StepBatch, bn_train: bool) -> [f64; 5] {
     let w = LossWeights::default();
     let ctx = move |p: usize| Ctx {
         bn_train,
@@ -150,10 +151,18 @@ fn step(m: &Viper, full: &StepBatch, weak: &StepBatch, bn_train: bool) -> [f64; 
 fn a_step_in_pieces_gives_the_whole_batchs_gradients() {
     // in float64, so that the sums' other order shows as 1e-16, not as the
     // cancellations of float32 in the small gradients of the domain head
-    let m = Viper::new(DType::F64, 5);
+    let net = Network::Viper(Viper::new(DType::F64, 5));
+    let Network::Viper(m) = &net else {
+        unreachable!()
+    };
     let (full, weak) = (batch(6, 32, 1, DType::F64), batch(4, 32, 2, DType::F64));
-    let whole = step(&m, &in_pieces(&full, &[6]), &in_pieces(&weak, &[4]), false);
-    let g_whole = grads(&m);
+    let whole = step(
+        &net,
+        &in_pieces(&full, &[6]),
+        &in_pieces(&weak, &[4]),
+        false,
+    );
+    let g_whole = grads(&net);
     // the whole batch in one piece is the objective as it stands
     let mut ctx = Ctx {
         bn_train: false,
@@ -179,17 +188,17 @@ fn a_step_in_pieces_gives_the_whole_batchs_gradients() {
     assert_eq!(whole, want, "the step's terms are the objective's");
     assert_eq!(
         g_whole,
-        grads(&m),
+        grads(&net),
         "the step's gradients are the objective's"
     );
     // uneven pieces: the shares weigh them
     let cut = step(
-        &m,
+        &net,
         &in_pieces(&full, &[2, 4]),
         &in_pieces(&weak, &[2, 2]),
         false,
     );
-    let g_cut = grads(&m);
+    let g_cut = grads(&net);
     for (a, b) in whole.iter().zip(&cut) {
         assert!(
             (a - b).abs() <= 1e-12 * a.abs().max(1e-3),
@@ -217,7 +226,7 @@ fn a_step_in_pieces_gives_the_whole_batchs_gradients() {
 
 #[test]
 fn running_statistics_are_the_mean_over_the_pieces() {
-    let m = Viper::new(DType::F32, 6);
+    let m = Network::Viper(Viper::new(DType::F32, 6));
     let (full, weak) = (batch(4, 32, 3, DType::F32), batch(4, 32, 4, DType::F32));
     let before = buffers(&m);
     let one = |f: &Batch, w: &Batch| {

@@ -80,12 +80,12 @@ fn force_metrics() {
     f.add(
         &[1.0, 0.0, 4.0, 0.1, 0.0, 0.0],
         &[0.0, 0.0, 4.0, 0.0, 0.0, 0.0],
-        true,
+        Some(true),
     );
     f.add(
         &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         &[0.0, 2.0, 0.0, 0.0, 0.0, 0.2],
-        false,
+        Some(false),
     );
     // pooled over 2 images x 3 components
     assert!((f.rmse_force() - ((1.0 + 4.0) / 6.0f64).sqrt()).abs() < 1e-12);
@@ -96,7 +96,12 @@ fn force_metrics() {
     let (mf, _) = f.rmse_magnitudes();
     assert!((mf - (((17f64.sqrt() - 4.0).powi(2) + 4.0) / 2.0).sqrt()).abs() < 1e-12);
     // weak contact: image 1 (4 N > 3 N, predicted contact) right; image 2 (2 N, none) right
-    assert_eq!(f.weak_contact_accuracy(), 1.0);
+    assert_eq!(f.weak_contact_accuracy(), Some(1.0));
+    // an F/T-only network has no contact decision: no accuracy, same RMSE
+    let mut g = ForceMetrics::default();
+    g.add(&[1.0; 6], &[0.0; 6], None);
+    assert_eq!(g.weak_contact_accuracy(), None);
+    assert_eq!(g.rmse_force(), 1.0);
     let s = resample_with_replacement(10, 1000, 3);
     assert_eq!(s.len(), 1000);
     assert!(s.iter().all(|&i| i < 10));

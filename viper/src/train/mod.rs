@@ -15,13 +15,14 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use nn::optim::{Adam, MultiStepLr};
-use nn::{Ctx, ModuleExt, Viper};
+use nn::{Ctx, ModuleExt};
 use tensor::{DType, Tensor};
 
 use crate::config::Config;
 use crate::data::{BatchStream, Dataset, Split, Stage};
 use crate::dist::Ranks;
 use crate::eval::{EvalSet, evaluate};
+use crate::network::Network;
 use crate::run_dir::RunDir;
 use step::StepSetup;
 
@@ -43,7 +44,7 @@ pub struct TrainOptions {
 
 /// The weights a fresh run starts from: an ImageNet encoder, a whole
 /// network (fine-tuning), or neither (the seeded initialisation).
-fn start_weights(cfg: &Config, model: &Viper) -> Result<()> {
+fn start_weights(cfg: &Config, model: &Network) -> Result<()> {
     if let Some(from) = &cfg.init_from {
         let file = if from.is_dir() {
             let run = RunDir::new(from);
@@ -64,8 +65,11 @@ fn start_weights(cfg: &Config, model: &Viper) -> Result<()> {
         crate::forward::load_weights_into(model, &file).context("init_from")?;
         eprintln!("init_from: the network starts from {}", file.display());
     } else if let Some(path) = &cfg.encoder_weights {
-        let s =
-            nn::weights::load_imagenet_encoder(path, &model.encoder).context("encoder_weights")?;
+        let s = match model {
+            Network::Viper(m) => nn::weights::load_imagenet_encoder(path, &m.encoder),
+            Network::Vfts(m) => nn::weights::load_imagenet_resnet18(path, &m.resnet),
+        }
+        .context("encoder_weights")?;
         eprintln!(
             "encoder_weights: {} encoder tensors from {}; dropped {} (the ImageNet classifier)",
             s.loaded,
@@ -84,7 +88,7 @@ fn start_weights(cfg: &Config, model: &Viper) -> Result<()> {
 /// optimiser and returns the epochs it has done (0 without checkpoints).
 /// An unreadable one (torn by a full disk or a crash of the filesystem) is
 /// skipped with a note for the next older one.
-fn resume(run: &RunDir, model: &Viper, opt: &mut Adam) -> Result<usize> {
+fn resume(run: &RunDir, model: &Network, opt: &mut Adam) -> Result<usize> {
     let mut first_error = None;
     for (_, path) in run.checkpoints() {
         let loaded = (|| -> Result<usize> {
@@ -158,10 +162,12 @@ fn val_rows(epoch: usize, sets: &[EvalSet]) -> String {
         };
         let _ = writeln!(
             s,
-            "{epoch},{},{},{pressure},{:.6},{:.6},{:.6}",
+            "{epoch},{},{},{pressure},{},{:.6},{:.6}",
             v.name,
             v.images,
-            v.force.weak_contact_accuracy(),
+            v.force
+                .weak_contact_accuracy()
+                .map_or(String::new(), |a| format!("{a:.6}")),
             v.force.rmse_force(),
             v.force.rmse_torque()
         );
@@ -194,7 +200,10 @@ pub fn validation_sets(cfg: &Config) -> Result<Vec<Dataset>> {
             cfg.image_size,
             None,
         )?;
-        v.push(ds.with_pad_pose(cfg.pad_pose)?);
+        v.push(
+            ds.with_pad_pose(cfg.pad_pose)?
+                .with_framing(cfg.network.framing()),
+        );
     }
     Ok(v)
 }
@@ -217,16 +226,20 @@ fn open_data(cfg: &Config) -> Result<TrainData> {
         cfg.image_size,
         cfg.jitter(),
     )?
-    .with_pad_pose(cfg.pad_pose)?;
+    .with_pad_pose(cfg.pad_pose)?
+    .with_framing(cfg.network.framing());
     let weak = if cfg.uses_weak_data() {
-        Some(Arc::new(Dataset::open(
-            "weak_train",
-            &cfg.resolve_all(&cfg.weak_train_folder),
-            &cal,
-            Stage::Train,
-            cfg.image_size,
-            cfg.jitter(),
-        )?))
+        Some(Arc::new(
+            Dataset::open(
+                "weak_train",
+                &cfg.resolve_all(&cfg.weak_train_folder),
+                &cal,
+                Stage::Train,
+                cfg.image_size,
+                cfg.jitter(),
+            )?
+            .with_framing(cfg.network.framing()),
+        ))
     } else {
         None
     };
@@ -244,7 +257,7 @@ fn open_data(cfg: &Config) -> Result<TrainData> {
 
 /// Gives every rank rank 0's parameters and buffers (they start equal by
 /// seed or file already; this makes it so when a file differs between nodes).
-fn same_start(model: &Viper, ranks: &Ranks) -> Result<()> {
+fn same_start(model: &Network, ranks: &Ranks) -> Result<()> {
     for (_, t) in model.state_dict() {
         let mut v = t.to_vec::<f32>();
         ranks.broadcast_f32("the starting weights", &mut v)?;
@@ -265,7 +278,7 @@ fn progress(show: bool, len: usize, template: &str) -> ProgressBar {
 }
 
 /// Trains (or resumes) a run in `opts.out`; returns the model.
-pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
+pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Network> {
     cfg.validate()?;
     let ranks = &opts.ranks;
     crate::dist::check_batch_split(cfg.batch_size, ranks.size(), cfg.accumulate)?;
@@ -280,9 +293,11 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
         );
     }
     let data = open_data(cfg)?;
-    let mut model = Viper::new(DType::F32, cfg.seed);
-    model.set_trailing_dropout(cfg.trailing_dropout);
-    model.decoder.dropout = cfg.decoder_dropout;
+    let mut model = Network::new(cfg.network, DType::F32, cfg.seed);
+    if let Network::Viper(m) = &mut model {
+        m.set_trailing_dropout(cfg.trailing_dropout);
+        m.decoder.dropout = cfg.decoder_dropout;
+    }
     let mut opt = Adam::new(model.named_parameters(), cfg.learning_rate_initial);
     let start = if opts.resume {
         resume(&run, &model, &mut opt)?
@@ -325,21 +340,41 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Viper> {
         }
     }
     if root {
-        let meta: HashMap<String, String> =
-            [("image_size".to_string(), cfg.image_size.to_string())]
-                .into_iter()
-                .collect();
+        let meta: HashMap<String, String> = [
+            ("image_size".to_string(), cfg.image_size.to_string()),
+            ("network".to_string(), cfg.network.name().to_string()),
+            (
+                crate::forward::TRAINED_OUTPUTS.to_string(),
+                trained_outputs(cfg),
+            ),
+        ]
+        .into_iter()
+        .collect();
         nn::safetensors_io::save_module(&model, run.final_weights(), Some(meta))?;
         crate::report::plot_training(&run)?;
     }
     Ok(model)
 }
 
+/// The outputs a run's losses train: `pressure` and/or `ft` (VPEC's F/T
+/// head and VFTS's missing pressure are not).
+fn trained_outputs(cfg: &Config) -> String {
+    let w = cfg.loss_weights();
+    let mut v = Vec::new();
+    if w.pressure > 0.0 && cfg.network == crate::network::NetworkKind::Viper {
+        v.push("pressure");
+    }
+    if w.weak_source > 0.0 || w.weak_target > 0.0 {
+        v.push("ft");
+    }
+    v.join(",")
+}
+
 /// One epoch of steps; appends a row per step to `log`.
 #[allow(clippy::too_many_arguments)]
 fn train_epoch(
     cfg: &Config,
-    model: &Viper,
+    model: &Network,
     opt: &mut Adam,
     data: &TrainData,
     epoch: usize,
@@ -444,7 +479,7 @@ fn train_epoch(
 /// evaluates its share of the images and the metrics are summed.
 fn validate_epoch(
     cfg: &Config,
-    model: &Viper,
+    model: &Network,
     val: &[Dataset],
     ranks: &Ranks,
     show: bool,
@@ -503,7 +538,7 @@ fn save_epoch(
     cfg: &Config,
     run: &RunDir,
     epoch: usize,
-    model: &Viper,
+    model: &Network,
     opt: &Adam,
     train_log: &str,
     val_log: &str,

@@ -7,12 +7,13 @@
 //! identical weights and buffers and 1 rank × K pieces equals K ranks × 1.
 
 use anyhow::Result;
-use nn::loss::{LossWeights, full_terms, weak_terms};
-use nn::{Ctx, Kind, Module, ModuleExt, Viper};
+use nn::loss::LossWeights;
+use nn::{Ctx, Kind, Module, ModuleExt};
 use tensor::Tensor;
 
 use crate::data::{Batch, StepBatch};
 use crate::dist::Ranks;
+use crate::network::Network;
 
 /// Gradient elements per all-reduce call: big enough to run at the link's
 /// bandwidth, small enough that the packing buffer stays small.
@@ -45,7 +46,7 @@ pub struct StepSetup<'a> {
 /// Runs the forward and backward passes of one step and leaves the summed
 /// gradients in the parameters (the caller steps the optimiser).
 pub fn forward_backward(
-    model: &Viper,
+    model: &Network,
     ranks: &Ranks,
     full: &StepBatch,
     weak: Option<&StepBatch>,
@@ -98,7 +99,7 @@ pub fn forward_backward(
 /// The loss of one piece, weighted by its shares of the step's batches;
 /// adds its terms' values to `terms`.
 fn piece_loss(
-    model: &Viper,
+    model: &Network,
     full: Option<&Batch>,
     weak: Option<&Batch>,
     (n_full, n_weak): (f64, f64),
@@ -108,15 +109,13 @@ fn piece_loss(
 ) -> Tensor {
     let mut parts: Vec<(usize, Tensor, f64)> = Vec::with_capacity(5);
     if let Some(b) = full {
-        let out = model.forward(&b.images, s.alpha, ctx);
         let share = b.len() as f64 / n_full;
-        let [p, f, d] = full_terms(&out, &b.bins, &b.ft, s.weights);
+        let [p, f, d] = model.full_terms(b, s.alpha, s.weights, ctx);
         parts.extend([(0, p, share), (1, f, share), (3, d, share)]);
     }
     if let Some(b) = weak {
-        let out = model.forward(&b.images, s.alpha, ctx);
         let share = b.len() as f64 / n_weak;
-        let [f, d] = weak_terms(&out, &b.ft, s.weights);
+        let [f, d] = model.weak_terms(b, s.alpha, s.weights, ctx);
         parts.extend([(2, f, share), (4, d, share)]);
     }
     parts.sort_by_key(|p| p.0);
@@ -143,7 +142,7 @@ struct RunningStats {
 }
 
 impl RunningStats {
-    fn snapshot(model: &Viper) -> RunningStats {
+    fn snapshot(model: &Network) -> RunningStats {
         let mut tensors = Vec::new();
         model.visit(&mut |_, t, k| {
             if k != Kind::Param {
@@ -196,7 +195,7 @@ impl RunningStats {
 /// Sums every trainable parameter's gradient over the ranks, in buckets,
 /// and the step's loss terms with them. A gradient that no rank has stays
 /// absent (the optimiser skips it, as on one rank).
-fn sum_gradients(model: &Viper, ranks: &Ranks, terms: &mut [f64; 5]) -> Result<()> {
+fn sum_gradients(model: &Network, ranks: &Ranks, terms: &mut [f64; 5]) -> Result<()> {
     let params = model.trainable_parameters();
     let grads: Vec<Option<Tensor>> = params.iter().map(Tensor::grad).collect();
     let mut small: Vec<f64> = grads.iter().map(|g| g.is_some() as u8 as f64).collect();
