@@ -59,45 +59,23 @@ pub fn find_peaks(
     threshold: f32,
     rows_only: bool,
 ) -> Vec<Peak> {
-    let r = 5isize;
+    let r = 5usize;
     let rx = if rows_only { 0 } else { r };
-    let mut blur = vec![0f32; w * h];
-    for y in 0..h as isize {
-        for x in 0..w as isize {
-            let mut s = 0.0;
-            for dy in -r..=r {
-                for dx in -rx..=rx {
-                    // border: reflect-101, as OpenCV's default
-                    let refl = |v: isize, n: isize| {
-                        let v = if v < 0 { -v } else { v };
-                        if v >= n { 2 * (n - 1) - v } else { v }
-                    };
-                    let (yy, xx) = (refl(y + dy, h as isize), refl(x + dx, w as isize));
-                    s += kpa[(yy.clamp(0, h as isize - 1) * w as isize
-                        + xx.clamp(0, w as isize - 1)) as usize];
-                }
-            }
-            blur[(y * w as isize + x) as usize] = s / ((2 * r + 1) * (2 * rx + 1)) as f32;
-        }
-    }
+    // the box sum, separably: along each row, then down each column
+    let along_rows = box_sum(kpa, w, h, rx, 1, w);
+    let sums = box_sum(&along_rows, h, w, r, w, 1);
+    let n = ((2 * r + 1) * (2 * rx + 1)) as f32;
+    let blur: Vec<f32> = sums.iter().map(|s| s / n).collect();
+    // a pixel is a peak candidate when nothing within `min_distance` (a
+    // square window) is higher: the window maximum, separably
+    let d = min_distance;
+    let row_max = window_max(&blur, w, h, d, 1, w);
+    let win_max = window_max(&row_max, h, w, d, w, 1);
     let mut cand: Vec<Peak> = Vec::new();
-    let d = min_distance as isize;
     for y in 0..h {
         for x in 0..w {
             let v = blur[y * w + x];
-            if v <= threshold {
-                continue;
-            }
-            let mut is_max = true;
-            'win: for yy in (y as isize - d).max(0)..=(y as isize + d).min(h as isize - 1) {
-                for xx in (x as isize - d).max(0)..=(x as isize + d).min(w as isize - 1) {
-                    if blur[yy as usize * w + xx as usize] > v {
-                        is_max = false;
-                        break 'win;
-                    }
-                }
-            }
-            if is_max {
+            if v > threshold && v >= win_max[y * w + x] {
                 cand.push(Peak {
                     row: y,
                     col: x,
@@ -109,12 +87,66 @@ pub fn find_peaks(
     cand.sort_by(|a, b| b.kpa.total_cmp(&a.kpa));
     let mut out: Vec<Peak> = Vec::new();
     for p in cand {
-        let far = out.iter().all(|q| {
-            (p.row as isize - q.row as isize).abs() > d
-                || (p.col as isize - q.col as isize).abs() > d
-        });
+        let far = out
+            .iter()
+            .all(|q| p.row.abs_diff(q.row) > d || p.col.abs_diff(q.col) > d);
         if far {
             out.push(p);
+        }
+    }
+    out
+}
+
+/// OpenCV's default border (reflect-101) of index `v` in `0..n`.
+fn reflect_101(v: isize, n: usize) -> usize {
+    let n = n as isize;
+    let v = if v < 0 { -v } else { v };
+    let v = if v >= n { 2 * (n - 1) - v } else { v };
+    v.clamp(0, n - 1) as usize
+}
+
+/// Sums of `2r + 1` taps along one axis of an image: `lines` lines of
+/// `len` values, `step` apart within a line and `stride` between lines;
+/// borders reflect-101.
+fn box_sum(
+    src: &[f32],
+    len: usize,
+    lines: usize,
+    r: usize,
+    step: usize,
+    stride: usize,
+) -> Vec<f32> {
+    let mut out = vec![0f32; src.len()];
+    let r = r as isize;
+    for line in 0..lines {
+        for i in 0..len {
+            let mut s = 0.0;
+            for k in -r..=r {
+                s += src[line * stride + reflect_101(i as isize + k, len) * step];
+            }
+            out[line * stride + i * step] = s;
+        }
+    }
+    out
+}
+
+/// The maximum over `2d + 1` values along one axis (clipped at the
+/// borders), laid out as [`box_sum`]'s.
+fn window_max(
+    src: &[f32],
+    len: usize,
+    lines: usize,
+    d: usize,
+    step: usize,
+    stride: usize,
+) -> Vec<f32> {
+    let mut out = vec![0f32; src.len()];
+    for line in 0..lines {
+        for i in 0..len {
+            let (lo, hi) = (i.saturating_sub(d), (i + d).min(len - 1));
+            out[line * stride + i * step] = (lo..=hi)
+                .map(|j| src[line * stride + j * step])
+                .fold(f32::NEG_INFINITY, f32::max);
         }
     }
     out

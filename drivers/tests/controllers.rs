@@ -308,3 +308,105 @@ fn poke_with_the_reference_semantics() {
     assert!(!run.visited.contains(&PokeState::Press));
     assert_sane(&run.log);
 }
+
+/// `find_peaks` as first written: the box blur and the window test pixel
+/// by pixel over the whole 2-D windows (the reference's definitions).
+fn naive_peaks(
+    kpa: &[f32],
+    w: usize,
+    h: usize,
+    d: usize,
+    thr: f32,
+    rows_only: bool,
+) -> Vec<(usize, usize)> {
+    let r = 5isize;
+    let rx = if rows_only { 0 } else { r };
+    let refl = |v: isize, n: isize| {
+        let v = if v < 0 { -v } else { v };
+        (if v >= n { 2 * (n - 1) - v } else { v }).clamp(0, n - 1)
+    };
+    let mut blur = vec![0f32; w * h];
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            let mut s = 0f64;
+            for dy in -r..=r {
+                for dx in -rx..=rx {
+                    let (yy, xx) = (refl(y + dy, h as isize), refl(x + dx, w as isize));
+                    s += kpa[(yy * w as isize + xx) as usize] as f64;
+                }
+            }
+            blur[(y * w as isize + x) as usize] = (s / ((2 * r + 1) * (2 * rx + 1)) as f64) as f32;
+        }
+    }
+    let mut cand = Vec::new();
+    let di = d as isize;
+    for y in 0..h {
+        for x in 0..w {
+            let v = blur[y * w + x];
+            let higher =
+                ((y as isize - di).max(0)..=(y as isize + di).min(h as isize - 1)).any(|yy| {
+                    ((x as isize - di).max(0)..=(x as isize + di).min(w as isize - 1))
+                        .any(|xx| blur[yy as usize * w + xx as usize] > v)
+                });
+            if v > thr && !higher {
+                cand.push((v, y, x));
+            }
+        }
+    }
+    cand.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut out: Vec<(usize, usize)> = Vec::new();
+    for (_, y, x) in cand {
+        if out
+            .iter()
+            .all(|&(qy, qx)| y.abs_diff(qy) > d || x.abs_diff(qx) > d)
+        {
+            out.push((y, x));
+        }
+    }
+    out
+}
+
+#[test]
+fn peaks_match_the_whole_window_definition() {
+    // bin-valued maps (plateaus, as the network's), random blobs, both blurs
+    let mut rng = tensor_free_rng(7);
+    for case in 0..40 {
+        let (w, h) = (20 + case % 7 * 9, 16 + case % 5 * 11);
+        let mut kpa = vec![0f32; w * h];
+        for _ in 0..1 + case % 4 {
+            let (cx, cy, amp) = (rng() * w as f64, rng() * h as f64, 2.0 + 30.0 * rng());
+            for y in 0..h {
+                for x in 0..w {
+                    let d2 = (x as f64 - cx).powi(2) + (y as f64 - cy).powi(2);
+                    let p = amp * (-d2 / 20.0).exp();
+                    kpa[y * w + x] +=
+                        drivers::pressure::BIN_VALUES_KPA[drivers::pressure::bin_of(p)] as f32;
+                }
+            }
+        }
+        for rows_only in [false, true] {
+            let got: Vec<(usize, usize)> =
+                drivers::control::find_peaks(&kpa, w, h, 6, 2.0, rows_only)
+                    .iter()
+                    .map(|p| (p.row, p.col))
+                    .collect();
+            assert_eq!(
+                got,
+                naive_peaks(&kpa, w, h, 6, 2.0, rows_only),
+                "case {case}, rows_only {rows_only}"
+            );
+        }
+    }
+}
+
+/// A small SplitMix64 in [0, 1) (drivers does not depend on tensor).
+fn tensor_free_rng(seed: u64) -> impl FnMut() -> f64 {
+    let mut z = seed;
+    move || {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut x = z;
+        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((x ^ (x >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}

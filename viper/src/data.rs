@@ -462,7 +462,8 @@ pub struct StepBatch {
 
 /// An endless stream of shuffled batches over one dataset (a new shuffle
 /// each time it runs out, like re-creating a PyTorch DataLoader iterator;
-/// no `drop_last`), loaded two steps ahead on a background thread. Every
+/// no `drop_last`, but a last batch of one sample is skipped), loaded two
+/// steps ahead on a background thread. Every
 /// rank draws the same order and jitter; each loads only its own pieces.
 pub struct BatchStream {
     rx: Receiver<Result<StepBatch>>,
@@ -498,7 +499,9 @@ impl BatchStream {
                 for i in (1..n).rev() {
                     order.swap(i, rng.below(i as u64 + 1) as usize);
                 }
-                for chunk in order.chunks(batch) {
+                // a last chunk of one sample is left out: BatchNorm cannot
+                // train on it (the reference's loader would raise there)
+                for chunk in order.chunks(batch).filter(|c| c.len() >= 2) {
                     let idx: Vec<(usize, u64)> =
                         chunk.iter().map(|&i| (i, rng.next_u64())).collect();
                     let r = pool.install(|| load_pieces(&ds, &idx, split, skip_bad, &sk));

@@ -46,6 +46,49 @@ enum Cmd {
     Import(ImportArgs),
     /// Run the network in eval mode on a tensor file (PyTorch parity check)
     Forward(ForwardArgs),
+    /// Run the grasp or poke controller on the network's estimates against the robot (or its simulator)
+    Demo(DemoArgs),
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// grasp or poke
+    #[arg(value_enum)]
+    task: viper::demo::Task,
+    #[arg(long)]
+    weights: PathBuf,
+    /// no hardware: the robot simulator on loopback and a rendered lab scene of this seed
+    #[arg(long, conflicts_with_all = ["camera", "robot"])]
+    simulate: Option<u64>,
+    /// the simulated camera's frame size
+    #[arg(long, default_value_t = 128)]
+    sim_width: usize,
+    #[arg(long, default_value_t = 96)]
+    sim_height: usize,
+    /// camera spec: synthetic, a folder of images, a video file (feature opencv), /dev/videoN (feature v4l)
+    #[arg(long, required_unless_present = "simulate")]
+    camera: Option<String>,
+    /// the robot's status publisher (tcp://<robot>:5557)
+    #[arg(long, required_unless_present = "simulate")]
+    robot: Option<String>,
+    /// where to bind the command publisher the robot subscribes to
+    #[arg(long, default_value = "tcp://0.0.0.0:5555")]
+    robot_cmd_bind: String,
+    /// the camera's calibration_data.npz (frames are undistorted as in training)
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    /// the tracked target on the 448 x 448 control grid: COLUMN,ROW
+    #[arg(long, value_delimiter = ',', default_value = "224,300")]
+    target: Vec<f64>,
+    /// control steps at most
+    #[arg(long, default_value_t = 200)]
+    steps: usize,
+    /// the camera's frame rate (a step waits for the next frame time)
+    #[arg(long, default_value_t = 15.0)]
+    rate: f64,
+    /// write demo_log.csv (per step: state, pose, latency) here
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -91,6 +134,10 @@ struct SynthArgs {
     recordings: Vec<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// instead: the simulated demo's scene of this seed (`viper demo --simulate SEED`),
+    /// --frames labelled frames from 6 mm above the surface to 6 mm into it
+    #[arg(long)]
+    live_scene: Option<u64>,
 }
 
 #[derive(Args)]
@@ -239,7 +286,65 @@ fn run(cmd: Cmd, quiet: bool) -> Result<()> {
         Cmd::Infer(a) => infer_cmd(a, quiet),
         Cmd::Import(a) => import_cmd(a),
         Cmd::Forward(a) => forward_cmd(a),
+        Cmd::Demo(a) => demo_cmd(a, quiet),
     }
+}
+
+fn demo_cmd(a: DemoArgs, quiet: bool) -> Result<()> {
+    let [col, row] = a.target[..] else {
+        bail!("--target {:?}: expected COLUMN,ROW", a.target);
+    };
+    let setup = match a.simulate {
+        Some(seed) => viper::demo::Setup::Simulate {
+            seed,
+            width: a.sim_width,
+            height: a.sim_height,
+        },
+        None => viper::demo::Setup::Robot {
+            camera: a.camera.unwrap_or_default(),
+            status: a.robot.unwrap_or_default(),
+            cmd_bind: a.robot_cmd_bind,
+            calibration: a.calibration,
+        },
+    };
+    let sim = matches!(setup, viper::demo::Setup::Simulate { .. });
+    let r = viper::demo::run(&viper::demo::DemoOptions {
+        task: a.task,
+        weights: a.weights,
+        setup,
+        target: (col, row),
+        max_steps: a.steps,
+        rate_hz: a.rate,
+        out: a.out,
+    })?;
+    let mut states: Vec<&str> = Vec::new();
+    for s in &r.steps {
+        if states.last() != Some(&s.state.as_str()) {
+            states.push(&s.state);
+        }
+    }
+    println!("states: {}", states.join(" → "));
+    if sim {
+        // the first step out of the approach phase: where the network saw contact
+        let first = match a.task {
+            viper::demo::Task::Grasp => "Approach",
+            viper::demo::Task::Poke => "AimGripper",
+        };
+        match r.first_in(first).and_then(|s| s.true_depth_mm) {
+            Some(d) => println!("contact seen at a true indentation of {d:.2} mm"),
+            None => println!("contact never seen"),
+        }
+    }
+    match &r.stopped {
+        Some(why) => println!("stopped: {why}"),
+        None if r.done => println!("done"),
+        None => println!("step limit reached"),
+    }
+    println!("{}", r.latency_summary());
+    if !quiet {
+        eprintln!("{} control steps", r.steps.len());
+    }
+    Ok(())
 }
 
 fn quickstart_cmd(a: QuickstartArgs, quiet: bool) -> Result<()> {
@@ -286,7 +391,16 @@ fn synth_cmd(a: SynthArgs) -> Result<()> {
         frames,
         recordings,
         seed,
+        live_scene,
     } = a;
+    if let Some(scene) = live_scene {
+        synth::generate_live(&out, width, height, frames, scene)?;
+        println!(
+            "live scene {scene}: {frames} training frames, {} test frames",
+            frames - 1
+        );
+        return Ok(());
+    }
     let opts = synth::SynthOptions {
         width,
         height,

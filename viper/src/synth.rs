@@ -407,6 +407,10 @@ impl Contact {
     }
 }
 
+/// A fingertip's rubber pad in the image: centre x, y, radii x, y, and
+/// how far its far edge is flattened.
+type Pad = (f64, f64, f64, f64, f64);
+
 /// One rendered frame with its labels.
 struct Frame {
     bgr: Vec<u8>,
@@ -430,9 +434,34 @@ fn noise(x: f64, y: f64) -> f64 {
 
 impl Scene {
     fn render(&self, t: usize, distort: &[(f32, f32)]) -> Frame {
-        let (w, h) = (self.w as f64, self.h as f64);
         let (delta, press) = self.indentation(t);
-        let mut rng = Rng::new(self.noise_seed ^ (t as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        self.render_pressed(delta, press, t as u64, distort)
+    }
+
+    /// The frame with the fingertips `delta` mm into the surface (negative:
+    /// above it); `noise_key` seeds the sensor noise.
+    fn render_pressed(
+        &self,
+        delta: [f64; 2],
+        press: Press,
+        noise_key: u64,
+        distort: &[(f32, f32)],
+    ) -> Frame {
+        let (contacts, pads) = self.contacts(delta, press);
+        let (sensel, wrench) = self.sensel_and_wrench(&contacts, press);
+        let ideal = self.ideal_image(&contacts, &pads, delta);
+        let mut rng = Rng::new(self.noise_seed ^ noise_key.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        Frame {
+            bgr: self.through_lens(&ideal, distort, &mut rng),
+            sensel,
+            wrench,
+        }
+    }
+
+    /// The fingertips' contact patches and their pads in the image
+    /// (centre x, y, radii x, y, flattening).
+    fn contacts(&self, delta: [f64; 2], press: Press) -> (Vec<Contact>, [Pad; 2]) {
+        let (w, h) = (self.w as f64, self.h as f64);
         let mut contacts = Vec::new();
         let mut pads = [(0.0, 0.0, 0.0, 0.0, 0.0); 2];
         for f in 0..2 {
@@ -459,13 +488,17 @@ impl Scene {
                 });
             }
         }
-        let pressure = |x: f64, y: f64| contacts.iter().map(|c| c.pressure(x, y)).sum::<f64>();
-        // the pad's cells sample the pressure: the Sensel frame
+        (contacts, pads)
+    }
+
+    /// The pad's cells sample the pressure: the Sensel frame (counts) and
+    /// the offset-free wrench of the patches.
+    fn sensel_and_wrench(&self, contacts: &[Contact], press: Press) -> (Vec<f64>, [f64; 6]) {
         let (rows, cols) = SENSEL_SHAPE;
         let mut sensel = vec![0.0; rows * cols];
         let mut wrench = [0.0; 6];
         let origin = [0.0, 0.0, 0.05];
-        for c in &contacts {
+        for c in contacts {
             let mut normal = 0.0;
             let (mut mx, mut my, mut mw) = (0.0, 0.0, 0.0);
             for r in 0..rows {
@@ -501,7 +534,14 @@ impl Scene {
                 wrench[3 + i] += torque[i];
             }
         }
-        // the ideal (undistorted) image, RGB in [0, 1]
+        (sensel, wrench)
+    }
+
+    /// The ideal (undistorted) image, RGB in [0, 1].
+    fn ideal_image(&self, contacts: &[Contact], pads: &[Pad; 2], delta: [f64; 2]) -> Vec<[f64; 3]> {
+        let (w, h) = (self.w as f64, self.h as f64);
+        let (rows, cols) = SENSEL_SHAPE;
+        let pressure = |x: f64, y: f64| contacts.iter().map(|c| c.pressure(x, y)).sum::<f64>();
         let lab = self.domain == Domain::Lab;
         let pad_quad = [
             apply_h(&self.hmat, 0.0, 0.0),
@@ -564,7 +604,7 @@ impl Scene {
                 // indentation: darker with pressure, a bright bulging rim
                 let p = pressure(x, y);
                 let mut rim = 0.0f64;
-                for ct in &contacts {
+                for ct in contacts {
                     let r2 = ((x - ct.cx) / (ct.a * 1.25)).powi(2)
                         + ((y - ct.cy) / (ct.b * 1.25)).powi(2);
                     if r2 < 1.0 {
@@ -589,7 +629,7 @@ impl Scene {
                     * (1.0 + self.gradient.0 * (x / w - 0.5) + self.gradient.1 * (y / h - 0.5));
                 c = std::array::from_fn(|i| c[i] * g * self.cast[i]);
                 // finger bodies (from the bottom edge up to the tips) and rubber pads
-                for &(px, py, rx, ry, flat) in &pads {
+                for &(px, py, rx, ry, flat) in pads {
                     let fy = y / h;
                     let body_half =
                         0.5 * rx * (0.7 + 0.6 * ((fy - py / h) / (1.0 - py / h)).max(0.0));
@@ -606,7 +646,14 @@ impl Scene {
                 *out = c;
             }
         });
-        // the camera's distortion: each raw pixel sees the ideal image at its undistorted position
+        ideal
+    }
+
+    /// The camera's distortion and sensor noise: each raw pixel sees the
+    /// ideal image at its undistorted position; BGR bytes.
+    fn through_lens(&self, ideal: &[[f64; 3]], distort: &[(f32, f32)], rng: &mut Rng) -> Vec<u8> {
+        let (w, h) = (self.w as f64, self.h as f64);
+        let (iw, ih) = (self.w, self.h);
         let mut bgr = vec![0u8; iw * ih * 3];
         for (i, &(ux, uy)) in distort.iter().enumerate() {
             let (x, y) = (ux as f64 - 0.5, uy as f64 - 0.5);
@@ -628,11 +675,7 @@ impl Scene {
                 bgr[i * 3 + 2 - ch] = (v * 255.0).round().clamp(0.0, 255.0) as u8;
             }
         }
-        Frame {
-            bgr,
-            sensel,
-            wrench,
-        }
+        bgr
     }
 
     fn cam_params(&self) -> CamParams {
@@ -660,6 +703,102 @@ impl Scene {
 }
 
 /// The raw-pixel → ideal-pixel map of the camera's distortion.
+/// A lab scene rendered at any indentation of its fingertips: the camera
+/// of the simulated robot demo (`viper demo --simulate`), and the
+/// recording a network for it is trained on.
+pub struct LiveScene {
+    scene: Scene,
+    distort: Vec<(f32, f32)>,
+}
+
+impl LiveScene {
+    /// The scene of `seed` (a lab scene as the generator's) at `width x height`.
+    pub fn new(width: usize, height: usize, seed: u64) -> LiveScene {
+        let mut rng = Rng::new(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ 0x4C49_5645);
+        let scene = Scene::new(Domain::Lab, width, height, 1, &mut rng);
+        let distort = distortion_map(&calibration(width, height), width, height);
+        LiveScene { scene, distort }
+    }
+
+    pub fn calibration(&self) -> CameraCalibration {
+        calibration(self.scene.w, self.scene.h)
+    }
+
+    pub fn size(&self) -> (usize, usize) {
+        (self.scene.w, self.scene.h)
+    }
+
+    /// The raw (distorted) BGR frame and the offset-free wrench with both
+    /// fingertips `depth_mm` into the surface (negative: above it);
+    /// `noise_key` seeds the sensor noise.
+    pub fn frame(&self, depth_mm: f64, noise_key: u64) -> (Vec<u8>, [f64; 6]) {
+        let fr = self.pressed(depth_mm, noise_key);
+        (fr.bgr, fr.wrench)
+    }
+
+    fn pressed(&self, depth_mm: f64, noise_key: u64) -> Frame {
+        let press = self.scene.presses[0];
+        self.scene
+            .render_pressed([depth_mm; 2], press, noise_key, &self.distort)
+    }
+
+    /// A fully labelled recording under `dir`, a frame per depth (mm).
+    pub fn write_recording(&self, dir: &Path, depths: &[f64]) -> Result<()> {
+        let mut writer = RecordingWriter::create(dir, "live", self.scene.offset)?;
+        let params = self.scene.cam_params();
+        for (t, &d) in depths.iter().enumerate() {
+            let fr = self.pressed(d, t as u64);
+            let ms = 1_700_000_000_000 + 40 * t as u64;
+            write_frame(&mut writer, &self.scene, &fr, t, ms, Some(&params))?;
+        }
+        Ok(())
+    }
+}
+
+/// Writes one rendered frame: the image, the F/T reading (the wrench plus
+/// sensor noise and the recording's offset), the robot state, and with
+/// `params` (labelled frames) the Sensel frame and the board pose; without,
+/// an empty pad and no pose.
+fn write_frame(
+    writer: &mut RecordingWriter,
+    scene: &Scene,
+    fr: &Frame,
+    t: usize,
+    ms: u64,
+    params: Option<&CamParams>,
+) -> Result<()> {
+    let zeros = vec![0.0; SENSEL_SHAPE.0 * SENSEL_SHAPE.1];
+    let mut nrng = Rng::new(scene.noise_seed.wrapping_add(t as u64 * 7919));
+    let ft: [f32; 6] = std::array::from_fn(|i| {
+        let sd = if i < 3 { 0.05 } else { 0.002 };
+        (fr.wrench[i] + sd * nrng.normal()) as f32 + scene.offset[i]
+    });
+    let state: std::collections::BTreeMap<String, f64> = [
+        (
+            "gripper".to_string(),
+            100.0 * (scene.tips[1] - scene.tips[0]),
+        ),
+        ("x".to_string(), 0.0),
+        ("lift_effort".to_string(), 0.0),
+    ]
+    .into_iter()
+    .collect();
+    writer.write(&FrameRecord {
+        bgr: &fr.bgr,
+        width: scene.w as u32,
+        height: scene.h as u32,
+        t_cam_ms: ms,
+        ft,
+        t_ft_ms: ms + 3,
+        state: Some(Some(state)),
+        sensel: if params.is_some() { &fr.sensel } else { &zeros },
+        t_sensel_ms: ms + 5,
+        cam_params: params,
+        t_cam_params_ms: ms + 8,
+    })?;
+    Ok(())
+}
+
 fn distortion_map(cal: &CameraCalibration, w: usize, h: usize) -> Vec<(f32, f32)> {
     (0..w * h)
         .into_par_iter()
@@ -668,6 +807,46 @@ fn distortion_map(cal: &CameraCalibration, w: usize, h: usize) -> Vec<(f32, f32)
             (u as f32 + 0.5, v as f32 + 0.5)
         })
         .collect()
+}
+
+/// Creates `root`, which must be empty or absent.
+fn new_root(root: &Path) -> Result<()> {
+    if root.exists()
+        && std::fs::read_dir(root)
+            .with_context(|| format!("{}: cannot list", root.display()))?
+            .next()
+            .is_some()
+    {
+        bail!(
+            "{}: exists and is not empty; choose a new folder for the synthetic data",
+            root.display()
+        );
+    }
+    std::fs::create_dir_all(root).with_context(|| format!("{}: cannot create", root.display()))
+}
+
+/// The training data of the simulated demo's scene (`LiveScene` of `seed`):
+/// `frames` labelled frames with the fingertips from 6 mm above the surface
+/// to 6 mm into it, in the lab train folder, and as many between them in
+/// the lab test folder, with the camera's calibration.
+pub fn generate_live(
+    root: &Path,
+    width: usize,
+    height: usize,
+    frames: usize,
+    seed: u64,
+) -> Result<()> {
+    if width < 32 || height < 32 || frames < 2 {
+        bail!("live scene {width}x{height}, {frames} frames: expected at least 32x32 and 2 frames");
+    }
+    new_root(root)?;
+    let scene = LiveScene::new(width, height, seed);
+    drivers::recording::write_atomic(&root.join(CALIBRATION), &scene.calibration().to_npz())?;
+    let step = 12.0 / (frames - 1) as f64;
+    let depths: Vec<f64> = (0..frames).map(|k| -6.0 + step * k as f64).collect();
+    scene.write_recording(&root.join(LAB_TRAIN), &depths)?;
+    let between: Vec<f64> = depths[1..].iter().map(|d| d - step / 2.0).collect();
+    scene.write_recording(&root.join(LAB_TEST), &between)
 }
 
 /// Writes the synthetic data set under `root` (which must be empty or
@@ -687,18 +866,7 @@ pub fn generate(
     if opts.frames_per_recording == 0 {
         bail!("frames per recording: expected at least 1");
     }
-    if root.exists()
-        && std::fs::read_dir(root)
-            .with_context(|| format!("{}: cannot list", root.display()))?
-            .next()
-            .is_some()
-    {
-        bail!(
-            "{}: exists and is not empty; choose a new folder for the synthetic data",
-            root.display()
-        );
-    }
-    std::fs::create_dir_all(root).with_context(|| format!("{}: cannot create", root.display()))?;
+    new_root(root)?;
     let cal = calibration(opts.width, opts.height);
     drivers::recording::write_atomic(&root.join(CALIBRATION), &cal.to_npz())?;
     let distort = distortion_map(&cal, opts.width, opts.height);
@@ -734,40 +902,12 @@ pub fn generate(
                 let mut contact = 0;
                 let t0 = 1_700_000_000_000u64 + (si as u64 * 1000 + k as u64) * 10_000_000;
                 let params = scene.cam_params();
-                let zeros = vec![0.0; SENSEL_SHAPE.0 * SENSEL_SHAPE.1];
                 for t in 0..scene.frames {
                     let fr = scene.render(t, &distort);
-                    let mut nrng = Rng::new(scene.noise_seed.wrapping_add(t as u64 * 7919));
-                    let ft: [f32; 6] = std::array::from_fn(|i| {
-                        let sd = if i < 3 { 0.05 } else { 0.002 };
-                        (fr.wrench[i] + sd * nrng.normal()) as f32 + scene.offset[i]
-                    });
                     let fmag = fr.wrench[..3].iter().map(|v| v * v).sum::<f64>().sqrt();
                     contact += (fmag > 0.0) as usize;
-                    let state: std::collections::BTreeMap<String, f64> = [
-                        (
-                            "gripper".to_string(),
-                            100.0 * (scene.tips[1] - scene.tips[0]),
-                        ),
-                        ("x".to_string(), 0.0),
-                        ("lift_effort".to_string(), 0.0),
-                    ]
-                    .into_iter()
-                    .collect();
                     let ms = t0 + 40 * t as u64;
-                    writer.write(&FrameRecord {
-                        bgr: &fr.bgr,
-                        width: opts.width as u32,
-                        height: opts.height as u32,
-                        t_cam_ms: ms,
-                        ft,
-                        t_ft_ms: ms + 3,
-                        state: Some(Some(state)),
-                        sensel: if labelled { &fr.sensel } else { &zeros },
-                        t_sensel_ms: ms + 5,
-                        cam_params: labelled.then_some(&params),
-                        t_cam_params_ms: ms + 8,
-                    })?;
+                    write_frame(&mut writer, &scene, &fr, t, ms, labelled.then_some(&params))?;
                 }
                 progress();
                 Ok((scene.frames, contact))

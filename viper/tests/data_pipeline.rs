@@ -380,3 +380,34 @@ fn vfts_input_is_the_bottom_crop_left_of_centre() {
     assert_eq!(row_mean(176), 0.0);
     assert_eq!(row_mean(0), 0.0);
 }
+
+#[test]
+fn a_last_batch_of_one_sample_is_skipped() {
+    use std::sync::Arc;
+    use viper::data::{BatchStream, Split};
+    let d = data();
+    let ds = Dataset::open(
+        "train",
+        &[d.join(synth::LAB_TRAIN)],
+        &d.join(synth::CALIBRATION),
+        Stage::Train,
+        32,
+        None,
+    )
+    .unwrap();
+    let n = ds.len();
+    assert!(n > 3);
+    // batches of n - 1 leave one sample over each pass: BatchNorm cannot
+    // train on it, so the stream goes on with the next shuffle
+    let split = Split {
+        rank: 0,
+        ranks: 1,
+        accumulate: 1,
+    };
+    let stream = BatchStream::new(Arc::new(ds), n - 1, 5, false, split);
+    for _ in 0..4 {
+        let step = stream.next_step().unwrap();
+        let sizes: Vec<usize> = step.pieces.iter().flatten().map(|b| b.len()).collect();
+        assert_eq!(sizes, [n - 1]);
+    }
+}

@@ -243,6 +243,15 @@ fn open_data(cfg: &Config) -> Result<TrainData> {
     } else {
         None
     };
+    for ds in [Some(&full), weak.as_deref()].into_iter().flatten() {
+        if ds.len() < 2 {
+            bail!(
+                "{}: {} sample(s); training needs at least 2 (BatchNorm needs a batch)",
+                ds.name,
+                ds.len()
+            );
+        }
+    }
     let val = if cfg.validate {
         validation_sets(cfg)?
     } else {
