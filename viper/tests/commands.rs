@@ -1053,10 +1053,38 @@ fn the_baselines_train_and_evaluate_in_the_papers_table_one() {
         "vpec",
         "keep_checkpoints = 1\nsoft_cross_entropy = false\nablation = \"neither\"\n",
     );
-    let vfts = train_small(
-        "vfts",
-        "keep_checkpoints = 1\nnetwork = \"vfts\"\nablation = \"ft_only\"\nlambda_pressure = 0.0\n\
-         lambda_domain = 0.0\nlambda_weak_source = 1.0\nlambda_weak_target = 1.0\n",
+    // VFTS from an ImageNet file in torchvision's names (with its 1000-way fc)
+    let imagenet = tmp("resnet18-imagenet.safetensors");
+    let src = nn::resnet::ResNet18::new(tensor::DType::F32, &mut tensor::Rng::new(4));
+    let mut tensors: Vec<_> = nn::ModuleExt::state_dict(&src)
+        .into_iter()
+        .map(|(n, t)| (n, t, nn::safetensors_io::StoreAs::Native))
+        .collect();
+    for (n, sh) in [("fc.weight", vec![1000, 512]), ("fc.bias", vec![1000])] {
+        let t = tensor::Tensor::zeros(&sh, tensor::DType::F32);
+        tensors.push((n.to_string(), t, nn::safetensors_io::StoreAs::Native));
+    }
+    std::fs::write(
+        &imagenet,
+        nn::safetensors_io::serialize(&tensors, None).unwrap(),
+    )
+    .unwrap();
+    let vfts = tmp("vfts");
+    let cfg = config(
+        &tmp("vfts-cfg"),
+        &format!(
+            "keep_checkpoints = 1\nnetwork = \"vfts\"\nablation = \"ft_only\"\nlambda_pressure = 0.0\n\
+             lambda_domain = 0.0\nlambda_weak_source = 1.0\nlambda_weak_target = 1.0\n\
+             encoder_weights = \"{}\"\n",
+            s(&imagenet)
+        ),
+    );
+    let o = viper(&["train", "--config", s(&cfg), "--out", s(&vfts), "--quiet"]);
+    ok(&o);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("encoder tensors from") && e.contains("dropped fc.bias, fc.weight"),
+        "{e}"
     );
     // VPEC: pressure alone, no weak batch; VFTS: F/T alone, both batches
     let col = |run: &Path, file: &str, name: &str| -> Vec<String> {
