@@ -126,6 +126,125 @@ impl PokeController {
         Ok(err)
     }
 
+    /// Back off, regulate the pressure by the base, centre the contact on
+    /// the target, balance the fingertips; press once centred.
+    fn aim_gripper(
+        &mut self,
+        robot: &mut dyn Robot,
+        c: &Contact,
+        (tc, tr): (f64, f64),
+    ) -> Result<(), Stop> {
+        self.send(
+            robot,
+            Command {
+                x: Some(-0.02),
+                ..Command::default()
+            },
+        )?;
+        robot.pause(Duration::from_secs(1));
+        let (lo, hi) = self.cfg.aim_band;
+        let dx = if c.sum <= 0.0 || c.sum < lo || c.peaks.len() < 2 {
+            0.001
+        } else if c.sum > hi {
+            -0.001
+        } else {
+            0.0
+        };
+        if dx != 0.0 {
+            self.send(
+                robot,
+                Command {
+                    x: Some(dx),
+                    ..Command::default()
+                },
+            )?;
+        }
+        let Some((mc, mr)) = c.mean else {
+            // the reference's NaN error: back to driving in
+            self.state = PokeState::Navigate;
+            return Ok(());
+        };
+        // (mc, mr) are compared with the target's (col, row); under the
+        // legacy semantics they are the swapped means, as the reference
+        let (err_col, err_row) = (mc - tc, mr - tr);
+        let eps = self.cfg.aim_eps;
+        let s = robot.status()?;
+        // the reference's `y += err * k_p` turns the arm away from the
+        // target, against angle_robot's own sign; the fixed version
+        // turns toward it (the toy world converges only this way)
+        let y_gain = if self.cfg.legacy_axis_semantics {
+            self.cfg.k_p
+        } else {
+            -self.cfg.k_p
+        };
+        let mut m = Command::default();
+        if err_col.abs() > eps {
+            m.y = Some(s.y + err_col * y_gain);
+        }
+        if err_row.abs() > eps {
+            m.z = Some(s.z + err_row * self.cfg.k_p);
+        }
+        if m != Command::default() {
+            self.send(robot, m)?;
+        }
+        // balance the two fingertips
+        if c.left != c.right {
+            let sign = if c.left > c.right { 1.0 } else { -1.0 };
+            self.send(
+                robot,
+                Command {
+                    theta: Some(0.005 * sign),
+                    ..Command::default()
+                },
+            )?;
+            self.send(
+                robot,
+                Command {
+                    yaw: Some(s.yaw - 0.03 * sign),
+                    ..Command::default()
+                },
+            )?;
+        }
+        self.state = if err_row.abs() < 8.0 && err_col.abs() < 8.0 {
+            PokeState::Press
+        } else {
+            PokeState::Navigate
+        };
+        Ok(())
+    }
+
+    /// Back off, close the gripper, drive through the target.
+    fn press(&mut self, robot: &mut dyn Robot) -> Result<(), Stop> {
+        for (c, wait) in [
+            (
+                Command {
+                    x: Some(-0.05),
+                    ..Command::default()
+                },
+                1.0,
+            ),
+            (
+                Command {
+                    gripper: Some(-50.0),
+                    ..Command::default()
+                },
+                1.0,
+            ),
+            (
+                Command {
+                    x: Some(0.1),
+                    ..Command::default()
+                },
+                2.0,
+            ),
+        ] {
+            self.send(robot, c)?;
+            robot.pause(Duration::from_secs_f64(wait));
+        }
+        self.state = PokeState::Done;
+        Ok(())
+    }
+
     /// One control step toward the target at image `(col, row)`.
     pub fn step(
         &mut self,
@@ -137,7 +256,7 @@ impl PokeController {
         let e = est.estimate().map_err(Stop::SensorLost)?;
         check_force(&e, self.cfg.max_force_n)?;
         let c = Contact::of(&e, self.cfg.legacy_axis_semantics);
-        let (tc, tr) = target;
+        let tc = target.0;
         match self.state {
             PokeState::AimRobot => {
                 let err = self.angle_robot(robot, s.y, tc)?;
@@ -159,113 +278,8 @@ impl PokeController {
                     )?;
                 }
             }
-            PokeState::AimGripper => {
-                self.send(
-                    robot,
-                    Command {
-                        x: Some(-0.02),
-                        ..Command::default()
-                    },
-                )?;
-                robot.pause(Duration::from_secs(1));
-                let (lo, hi) = self.cfg.aim_band;
-                let dx = if c.sum <= 0.0 || c.sum < lo || c.peaks.len() < 2 {
-                    0.001
-                } else if c.sum > hi {
-                    -0.001
-                } else {
-                    0.0
-                };
-                if dx != 0.0 {
-                    self.send(
-                        robot,
-                        Command {
-                            x: Some(dx),
-                            ..Command::default()
-                        },
-                    )?;
-                }
-                let Some((mc, mr)) = c.mean else {
-                    // the reference's NaN error: back to driving in
-                    self.state = PokeState::Navigate;
-                    return Ok(self.state);
-                };
-                // (mc, mr) are compared with the target's (col, row); under the
-                // legacy semantics they are the swapped means, as the reference
-                let (err_col, err_row) = (mc - tc, mr - tr);
-                let eps = self.cfg.aim_eps;
-                let s = robot.status()?;
-                // the reference's `y += err * k_p` turns the arm away from the
-                // target, against angle_robot's own sign; the fixed version
-                // turns toward it (the toy world converges only this way)
-                let y_gain = if self.cfg.legacy_axis_semantics {
-                    self.cfg.k_p
-                } else {
-                    -self.cfg.k_p
-                };
-                let mut m = Command::default();
-                if err_col.abs() > eps {
-                    m.y = Some(s.y + err_col * y_gain);
-                }
-                if err_row.abs() > eps {
-                    m.z = Some(s.z + err_row * self.cfg.k_p);
-                }
-                if m != Command::default() {
-                    self.send(robot, m)?;
-                }
-                // balance the two fingertips
-                if c.left != c.right {
-                    let sign = if c.left > c.right { 1.0 } else { -1.0 };
-                    self.send(
-                        robot,
-                        Command {
-                            theta: Some(0.005 * sign),
-                            ..Command::default()
-                        },
-                    )?;
-                    self.send(
-                        robot,
-                        Command {
-                            yaw: Some(s.yaw - 0.03 * sign),
-                            ..Command::default()
-                        },
-                    )?;
-                }
-                self.state = if err_row.abs() < 8.0 && err_col.abs() < 8.0 {
-                    PokeState::Press
-                } else {
-                    PokeState::Navigate
-                };
-            }
-            PokeState::Press => {
-                for (c, wait) in [
-                    (
-                        Command {
-                            x: Some(-0.05),
-                            ..Command::default()
-                        },
-                        1.0,
-                    ),
-                    (
-                        Command {
-                            gripper: Some(-50.0),
-                            ..Command::default()
-                        },
-                        1.0,
-                    ),
-                    (
-                        Command {
-                            x: Some(0.1),
-                            ..Command::default()
-                        },
-                        2.0,
-                    ),
-                ] {
-                    self.send(robot, c)?;
-                    robot.pause(Duration::from_secs_f64(wait));
-                }
-                self.state = PokeState::Done;
-            }
+            PokeState::AimGripper => self.aim_gripper(robot, &c, target)?,
+            PokeState::Press => self.press(robot)?,
             PokeState::Done => {}
         }
         Ok(self.state)

@@ -283,116 +283,8 @@ pub fn plot_training(run: &RunDir) -> Result<PathBuf> {
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         let (left, right) = root.split_horizontally(600);
-        let f = |r: &Vec<String>, i: usize| r.get(i).and_then(|v| v.parse::<f64>().ok());
-        let series: Vec<(&str, usize, RGBColor)> = vec![
-            ("total", 5, RGBColor(0, 0, 0)),
-            ("pressure", 6, RGBColor(200, 50, 50)),
-            ("F/T (full)", 7, RGBColor(50, 120, 200)),
-            ("F/T (weak)", 8, RGBColor(50, 180, 120)),
-            ("domain", 9, RGBColor(160, 80, 200)),
-        ];
-        let all: Vec<f64> = rows
-            .iter()
-            .flat_map(|r| series.iter().filter_map(|s| f(r, s.1)))
-            .filter(|v| *v > 0.0)
-            .collect();
-        let (lo, hi) = all
-            .iter()
-            .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
-        let (lo, hi) = if all.is_empty() {
-            (1e-3, 1.0)
-        } else {
-            (lo * 0.8, hi * 1.25)
-        };
-        let mut chart = ChartBuilder::on(&left)
-            .caption("training loss terms (weighted)", ("sans-serif", 16))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(60)
-            .build_cartesian_2d(0f64..rows.len().max(1) as f64, (lo..hi).log_scale())
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .label_style(("sans-serif", 12))
-            .draw()
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-        for (name, col, colour) in &series {
-            let pts: Vec<(f64, f64)> = rows
-                .iter()
-                .enumerate()
-                .filter_map(|(i, r)| f(r, *col).filter(|v| *v > 0.0).map(|v| (i as f64, v)))
-                .collect();
-            if pts.is_empty() {
-                continue;
-            }
-            let c = *colour;
-            chart
-                .draw_series(LineSeries::new(pts, c.stroke_width(1)))
-                .map_err(|e| anyhow::anyhow!("drawing: {e}"))?
-                .label(*name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], c));
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 12))
-            .draw()
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-
-        let epochs = val.iter().filter_map(|r| f(r, 0)).fold(0f64, f64::max) + 1.0;
-        let mut chart = ChartBuilder::on(&right)
-            .caption("validation", ("sans-serif", 16))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(40)
-            .build_cartesian_2d(-0.5f64..epochs - 0.5, 0f64..1.0)
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-        chart
-            .configure_mesh()
-            .x_desc("epoch")
-            .label_style(("sans-serif", 12))
-            .draw()
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-        let sets: Vec<String> = {
-            let mut s: Vec<String> = val.iter().filter_map(|r| r.get(1).cloned()).collect();
-            s.dedup();
-            s.sort();
-            s.dedup();
-            s
-        };
-        let palette = [RGBColor(200, 50, 50), RGBColor(50, 120, 200)];
-        for (si, set) in sets.iter().enumerate() {
-            for (metric, col, dashed) in [("vol IoU", 3, false), ("contact acc", 4, true)] {
-                let pts: Vec<(f64, f64)> = val
-                    .iter()
-                    .filter(|r| r.get(1) == Some(set))
-                    .filter_map(|r| Some((f(r, 0)?, f(r, col)?)))
-                    .collect();
-                let c = palette[si % 2];
-                let style = if dashed {
-                    c.mix(0.5).stroke_width(2)
-                } else {
-                    c.stroke_width(2)
-                };
-                chart
-                    .draw_series(LineSeries::new(pts.clone(), style))
-                    .map_err(|e| anyhow::anyhow!("drawing: {e}"))?
-                    .label(format!("{set}: {metric}"))
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], style));
-                chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                    .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
-            }
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 12))
-            .draw()
-            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        loss_chart(&left, &rows)?;
+        validation_chart(&right, &val)?;
         root.present()
             .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
     }
@@ -402,6 +294,134 @@ pub fn plot_training(run: &RunDir) -> Result<PathBuf> {
         &path,
     )?;
     Ok(path)
+}
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// A CSV field as a number.
+fn field(r: &[String], i: usize) -> Option<f64> {
+    r.get(i).and_then(|v| v.parse::<f64>().ok())
+}
+
+/// The weighted loss terms per step, on a log scale.
+fn loss_chart(left: &Area, rows: &[Vec<String>]) -> Result<()> {
+    let f = |r: &Vec<String>, i: usize| field(r, i);
+    let series: Vec<(&str, usize, RGBColor)> = vec![
+        ("total", 5, RGBColor(0, 0, 0)),
+        ("pressure", 6, RGBColor(200, 50, 50)),
+        ("F/T (full)", 7, RGBColor(50, 120, 200)),
+        ("F/T (weak)", 8, RGBColor(50, 180, 120)),
+        ("domain", 9, RGBColor(160, 80, 200)),
+    ];
+    let all: Vec<f64> = rows
+        .iter()
+        .flat_map(|r| series.iter().filter_map(|s| f(r, s.1)))
+        .filter(|v| *v > 0.0)
+        .collect();
+    let (lo, hi) = all
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    let (lo, hi) = if all.is_empty() {
+        (1e-3, 1.0)
+    } else {
+        (lo * 0.8, hi * 1.25)
+    };
+    let mut chart = ChartBuilder::on(left)
+        .caption("training loss terms (weighted)", ("sans-serif", 16))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..rows.len().max(1) as f64, (lo..hi).log_scale())
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    for (name, col, colour) in &series {
+        let pts: Vec<(f64, f64)> = rows
+            .iter()
+            .enumerate()
+            .filter_map(|(i, r)| f(r, *col).filter(|v| *v > 0.0).map(|v| (i as f64, v)))
+            .collect();
+        if pts.is_empty() {
+            continue;
+        }
+        let c = *colour;
+        chart
+            .draw_series(LineSeries::new(pts, c.stroke_width(1)))
+            .map_err(|e| anyhow::anyhow!("drawing: {e}"))?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], c));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 12))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+
+    Ok(())
+}
+
+/// The validation metrics per epoch, a colour per set.
+fn validation_chart(right: &Area, val: &[Vec<String>]) -> Result<()> {
+    let f = |r: &Vec<String>, i: usize| field(r, i);
+    let epochs = val.iter().filter_map(|r| f(r, 0)).fold(0f64, f64::max) + 1.0;
+    let mut chart = ChartBuilder::on(right)
+        .caption("validation", ("sans-serif", 16))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(-0.5f64..epochs - 0.5, 0f64..1.0)
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("epoch")
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    let sets: Vec<String> = {
+        let mut s: Vec<String> = val.iter().filter_map(|r| r.get(1).cloned()).collect();
+        s.dedup();
+        s.sort();
+        s.dedup();
+        s
+    };
+    let palette = [RGBColor(200, 50, 50), RGBColor(50, 120, 200)];
+    for (si, set) in sets.iter().enumerate() {
+        for (metric, col, dashed) in [("vol IoU", 3, false), ("contact acc", 4, true)] {
+            let pts: Vec<(f64, f64)> = val
+                .iter()
+                .filter(|r| r.get(1) == Some(set))
+                .filter_map(|r| Some((f(r, 0)?, f(r, col)?)))
+                .collect();
+            let c = palette[si % 2];
+            let style = if dashed {
+                c.mix(0.5).stroke_width(2)
+            } else {
+                c.stroke_width(2)
+            };
+            chart
+                .draw_series(LineSeries::new(pts.clone(), style))
+                .map_err(|e| anyhow::anyhow!("drawing: {e}"))?
+                .label(format!("{set}: {metric}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], style));
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
+                .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 12))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("drawing: {e}"))?;
+    Ok(())
 }
 
 fn pct(v: f64) -> String {
