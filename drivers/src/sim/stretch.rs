@@ -222,7 +222,7 @@ impl SimStretchServer {
     ) -> Result<Self, crate::stretch_link::LinkError> {
         use std::sync::atomic::Ordering;
         use std::sync::{Arc, Mutex};
-        use zeromq::{Socket, SocketRecv, SocketSend};
+        use zeromq::Socket;
         let err = |what, ep: &str, e: zeromq::ZmqError| crate::stretch_link::LinkError::Socket {
             what,
             endpoint: ep.to_string(),
@@ -273,58 +273,11 @@ impl SimStretchServer {
                         }
                         subscribed = true;
                     }
-                    // commands that arrived meanwhile (one per period when slow)
-                    let slow = f.lock().unwrap_or_else(|e| e.into_inner()).command_delay;
-                    let mut taken = 0;
-                    while slow.is_none() || taken == 0 {
-                        let Ok(Ok(m)) =
-                            tokio::time::timeout(std::time::Duration::from_millis(1), sub.recv())
-                                .await
-                        else {
-                            break;
-                        };
-                        taken += 1;
-                        if let Some(d) = slow {
-                            tokio::time::sleep(d).await;
-                        }
-                        let text = crate::stretch_link::message_text(&m).unwrap_or_default();
-                        if let Ok(c) = Command::from_json(&text) {
-                            r.lock().unwrap_or_else(|e| e.into_inner()).apply(&c);
-                            if let Some(i) = crate::stretch::parse_python_json(&text)
-                                .ok()
-                                .and_then(|v| v.get("message_id").and_then(|i| i.as_u64()))
-                            {
-                                s.lock().unwrap_or_else(|e| e.into_inner()).push(i);
-                            }
-                        }
-                    }
+                    take_commands(&mut sub, &r, &f, &s).await;
                     let now = std::time::Instant::now();
                     let dt = now.duration_since(last).as_secs_f64();
                     last = now;
-                    let fl = f.lock().unwrap_or_else(|e| e.into_inner()).clone();
-                    let mut status = {
-                        let mut rb = r.lock().unwrap_or_else(|e| e.into_inner());
-                        rb.step(dt);
-                        if let Some(v) = fl.stuck_roll {
-                            rb.roll.pos = v;
-                            rb.roll.target = v;
-                        }
-                        rb.status()
-                    };
-                    if !fl.silent {
-                        status["message_id"] = json!(id);
-                        let mut text = crate::stretch_link::to_json_indent4(&status);
-                        if fl.nan_lift {
-                            let pos = status["lift"]["pos"].to_string();
-                            text = text.replacen(&format!("\"pos\": {pos}"), "\"pos\": NaN", 1);
-                        }
-                        if fl.malformed > 0 {
-                            text = format!("{{\"base\": {{\"x\": {}", &text[..text.len() / 3]);
-                            f.lock().unwrap_or_else(|e| e.into_inner()).malformed -= 1;
-                        }
-                        let _ = publ.send(zeromq::ZmqMessage::from(text)).await;
-                        id += 1;
-                    }
+                    publish_status(&mut publ, &r, &f, dt, &mut id).await;
                     tokio::time::sleep(period).await;
                 }
             })
@@ -337,6 +290,75 @@ impl SimStretchServer {
             stop,
             thread: Some(thread),
         })
+    }
+}
+
+/// Applies the commands that arrived meanwhile (one per period when the
+/// `command_delay` fault slows the robot), noting their `message_id`s.
+async fn take_commands(
+    sub: &mut zeromq::SubSocket,
+    r: &std::sync::Mutex<SimStretch>,
+    f: &std::sync::Mutex<Faults>,
+    s: &std::sync::Mutex<Vec<u64>>,
+) {
+    use zeromq::SocketRecv;
+    let slow = f.lock().unwrap_or_else(|e| e.into_inner()).command_delay;
+    let mut taken = 0;
+    while slow.is_none() || taken == 0 {
+        let Ok(Ok(m)) = tokio::time::timeout(std::time::Duration::from_millis(1), sub.recv()).await
+        else {
+            break;
+        };
+        taken += 1;
+        if let Some(d) = slow {
+            tokio::time::sleep(d).await;
+        }
+        let text = crate::stretch_link::message_text(&m).unwrap_or_default();
+        if let Ok(c) = Command::from_json(&text) {
+            r.lock().unwrap_or_else(|e| e.into_inner()).apply(&c);
+            if let Some(i) = crate::stretch::parse_python_json(&text)
+                .ok()
+                .and_then(|v| v.get("message_id").and_then(|i| i.as_u64()))
+            {
+                s.lock().unwrap_or_else(|e| e.into_inner()).push(i);
+            }
+        }
+    }
+}
+
+/// Advances the joints by `dt` and publishes the status (unless the
+/// `silent` fault holds it), with the faults that corrupt it.
+async fn publish_status(
+    publ: &mut zeromq::PubSocket,
+    r: &std::sync::Mutex<SimStretch>,
+    f: &std::sync::Mutex<Faults>,
+    dt: f64,
+    id: &mut u64,
+) {
+    use zeromq::SocketSend;
+    let fl = f.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    let mut status = {
+        let mut rb = r.lock().unwrap_or_else(|e| e.into_inner());
+        rb.step(dt);
+        if let Some(v) = fl.stuck_roll {
+            rb.roll.pos = v;
+            rb.roll.target = v;
+        }
+        rb.status()
+    };
+    if !fl.silent {
+        status["message_id"] = json!(*id);
+        let mut text = crate::stretch_link::to_json_indent4(&status);
+        if fl.nan_lift {
+            let pos = status["lift"]["pos"].to_string();
+            text = text.replacen(&format!("\"pos\": {pos}"), "\"pos\": NaN", 1);
+        }
+        if fl.malformed > 0 {
+            text = format!("{{\"base\": {{\"x\": {}", &text[..text.len() / 3]);
+            f.lock().unwrap_or_else(|e| e.into_inner()).malformed -= 1;
+        }
+        let _ = publ.send(zeromq::ZmqMessage::from(text)).await;
+        *id += 1;
     }
 }
 
