@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::npy::{Array, NpyError, npy_f64, npz_bytes, read_npz};
+use crate::npy::{Array, FormatError, NpyError, npy_f64, npz_bytes, read_npz};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct CameraCalibration {
@@ -22,24 +22,26 @@ impl CameraCalibration {
     /// Reads `mtx` (3x3) and `dist` (1x5) from an `np.savez` file.
     pub fn from_npz(path: impl AsRef<Path>) -> Result<Self, NpyError> {
         let path = path.as_ref();
-        Self::from_arrays(&read_npz(path)?).map_err(|msg| NpyError {
-            path: path.display().to_string(),
-            msg,
-        })
+        Self::from_arrays(&read_npz(path)?).map_err(|e| NpyError::format(path, e))
     }
 
     /// From the arrays of a calibration file (`mtx` 3x3, `dist` 5 values).
-    pub fn from_arrays(a: &BTreeMap<String, Array>) -> Result<Self, String> {
-        let mtx = a.get("mtx").ok_or("no `mtx` array")?;
-        let dist = a.get("dist").ok_or("no `dist` array")?;
+    pub fn from_arrays(a: &BTreeMap<String, Array>) -> Result<Self, FormatError> {
+        let mtx = a.get("mtx").ok_or(FormatError::Missing("mtx"))?;
+        let dist = a.get("dist").ok_or(FormatError::Missing("dist"))?;
         if mtx.shape != [3, 3] {
-            return Err(format!("`mtx` has shape {:?}, expected [3, 3]", mtx.shape));
+            return Err(FormatError::Shape {
+                name: "mtx",
+                shape: mtx.shape.clone(),
+                expected: "[3, 3]",
+            });
         }
         if dist.data.len() != 5 {
-            return Err(format!(
-                "`dist` has shape {:?}, expected 5 coefficients",
-                dist.shape
-            ));
+            return Err(FormatError::Shape {
+                name: "dist",
+                shape: dist.shape.clone(),
+                expected: "5 coefficients",
+            });
         }
         let m = &mtx.data;
         Ok(CameraCalibration {

@@ -17,7 +17,7 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use crate::npy::{Array, npy_f32, npy_f64, npz_bytes, parse_npy, read_npy, read_npz};
+use crate::npy::{Array, npy_f32, npy_f64, npz_bytes, read_npy, read_npz};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
@@ -439,11 +439,6 @@ pub fn load_sensel(path: &Path) -> Result<Array, RecordingError> {
         ));
     }
     Ok(a)
-}
-
-/// Parses raw `.npy` bytes (re-exported for tools).
-pub fn npy_from_bytes(b: &[u8]) -> Result<Array, String> {
-    parse_npy(b)
 }
 
 /// Trims what a killed [`RecordingWriter`] can leave in one recording

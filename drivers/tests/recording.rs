@@ -166,19 +166,31 @@ fn state_sanitation_and_bad_layouts() {
 /// "failed to fill whole buffer"), before anything is allocated for them.
 #[test]
 fn npy_files_that_lie_about_their_size() {
-    use drivers::npy::{npy_f64, parse_npy};
+    use drivers::npy::{FormatError, npy_f64, parse_npy};
     let whole = npy_f64(&[1.0; 6], &[6]);
     assert_eq!(parse_npy(&whole).unwrap().data, vec![1.0; 6]);
     let e = parse_npy(&whole[..whole.len() - 8]).unwrap_err();
     assert!(
-        e.contains("needs 48 bytes of data, the file has 40 after its header"),
+        matches!(
+            e,
+            FormatError::Truncated {
+                need: 48,
+                present: 40,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(
+        e.to_string()
+            .contains("needs 48 bytes of data, the file has 40 after its header"),
         "{e}"
     );
     // a header length past the end, a shape past any memory, a deep header
     let mut lying = whole.clone();
     lying[8..10].copy_from_slice(&u16::MAX.to_le_bytes());
     let e = parse_npy(&lying).unwrap_err();
-    assert!(e.contains("header declares 65535 bytes"), "{e}");
+    assert!(e.to_string().contains("header declares 65535 bytes"), "{e}");
     let header = |h: &str| {
         let mut b = b"\x93NUMPY\x01\x00".to_vec();
         b.extend((h.len() as u16).to_le_bytes());
@@ -189,9 +201,14 @@ fn npy_files_that_lie_about_their_size() {
         "{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296), }\n",
     ))
     .unwrap_err();
-    assert!(e.contains("more elements than memory holds"), "{e}");
+    assert!(matches!(e, FormatError::TooLarge(_)), "{e:?}");
+    assert!(
+        e.to_string().contains("more elements than memory holds"),
+        "{e}"
+    );
     let e = parse_npy(&header(&format!("{}\n", "{".repeat(40)))).unwrap_err();
-    assert!(e.contains("nests deeper"), "{e}");
+    assert!(matches!(e, FormatError::Header(_)), "{e:?}");
+    assert!(e.to_string().contains("nests deeper"), "{e}");
 }
 
 /// `kill -9` at many points of a recording in progress: after `repair`,
@@ -223,7 +240,20 @@ fn recordings_survive_kill_at_many_points() {
         return;
     }
     let stage = tmpdir("kills").join("train");
-    for i in 0..24u64 {
+    // frames on disk so far (a loaded machine starts the writers slowly:
+    // more kills then, until there is enough to test)
+    let cams = |stage: &std::path::Path| -> usize {
+        std::fs::read_dir(stage)
+            .map(|d| {
+                d.flatten()
+                    .filter_map(|e| std::fs::read_dir(e.path().join("cam")).ok())
+                    .map(|c| c.count())
+                    .sum()
+            })
+            .unwrap_or(0)
+    };
+    let mut i = 0u64;
+    while i < 24 || (cams(&stage) < 40 && i < 400) {
         let mut child = std::process::Command::new(std::env::current_exe().unwrap())
             .args([
                 "--exact",
@@ -237,6 +267,7 @@ fn recordings_survive_kill_at_many_points() {
         std::thread::sleep(Duration::from_millis(2 + (i * 13) % 40));
         child.kill().unwrap();
         child.wait().unwrap();
+        i += 1;
     }
     let mut frames = 0;
     for e in std::fs::read_dir(&stage).unwrap() {

@@ -108,11 +108,13 @@ fn safetensors(b: &[u8]) -> Result<(), String> {
 }
 
 fn npy_file(b: &[u8]) -> Result<(), String> {
-    drivers::npy::parse_npy(b).map(drop)
+    drivers::npy::parse_npy(b)
+        .map(drop)
+        .map_err(|e| e.to_string())
 }
 
 fn cam_params(b: &[u8]) -> Result<(), String> {
-    let a = drivers::npy::parse_npz(b)?;
+    let a = drivers::npy::parse_npz(b).map_err(|e| e.to_string())?;
     // the readers of both npz files of a recording
     let _ = drivers::camera::CameraCalibration::from_arrays(&a);
     a.get("ids").map(|ids| ids.shape.first()).ok_or("no ids")?;
