@@ -10,6 +10,11 @@ pub enum Error {
     #[error("{path}: {msg}")]
     Format { path: String, msg: String },
     #[error("{path}")]
+    Safetensors {
+        path: String,
+        source: crate::safetensors_io::SafetensorsError,
+    },
+    #[error("{path}")]
     Pth {
         path: String,
         source: crate::pth::PthError,

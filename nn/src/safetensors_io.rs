@@ -19,17 +19,28 @@ pub struct SafetensorsFile {
     pub metadata: HashMap<String, String>,
 }
 
+/// Why bytes are not a safetensors file this reader takes.
+#[derive(Debug, thiserror::Error)]
+pub enum SafetensorsError {
+    #[error("not a valid safetensors file")]
+    Invalid(#[source] safetensors::SafeTensorError),
+    #[error("tensor {name}: dtype {dtype} is not supported (F32, F64, I64, I32 are)")]
+    Dtype { name: String, dtype: String },
+}
+
 pub fn read(path: impl AsRef<Path>) -> Result<SafetensorsFile> {
     let path = path.as_ref();
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    parse(&bytes).map_err(|m| Error::format(path, m))
+    parse(&bytes).map_err(|source| Error::Safetensors {
+        path: path.display().to_string(),
+        source,
+    })
 }
 
 /// Parses safetensors bytes.
-pub fn parse(bytes: &[u8]) -> std::result::Result<SafetensorsFile, String> {
-    let st = SafeTensors::deserialize(bytes)
-        .map_err(|e| format!("not a valid safetensors file: {e}"))?;
-    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| format!("bad header: {e}"))?;
+pub fn parse(bytes: &[u8]) -> std::result::Result<SafetensorsFile, SafetensorsError> {
+    let st = SafeTensors::deserialize(bytes).map_err(SafetensorsError::Invalid)?;
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(SafetensorsError::Invalid)?;
     let mut tensors = BTreeMap::new();
     let mut integer = BTreeMap::new();
     for (name, view) in st.tensors() {
@@ -59,9 +70,10 @@ pub fn parse(bytes: &[u8]) -> std::result::Result<SafetensorsFile, String> {
                 )
             }
             other => {
-                return Err(format!(
-                    "tensor {name}: dtype {other:?} is not supported (F32, F64, I64, I32 are)"
-                ));
+                return Err(SafetensorsError::Dtype {
+                    name,
+                    dtype: format!("{other:?}"),
+                });
             }
         };
         integer.insert(name.clone(), is_int);

@@ -44,7 +44,10 @@ pub fn load(path: impl AsRef<Path>) -> Result<StateDict> {
     let dict = match sniff(&bytes) {
         Some(WeightFormat::Safetensors) => {
             crate::safetensors_io::parse(&bytes)
-                .map_err(|m| Error::format(path, m))?
+                .map_err(|source| Error::Safetensors {
+                    path: path.display().to_string(),
+                    source,
+                })?
                 .tensors
         }
         Some(WeightFormat::PthZip) | Some(WeightFormat::PthLegacy) => crate::pth::read(&bytes)

@@ -287,3 +287,34 @@ fn vfts_has_torchvisions_resnet18_and_loads_its_file() {
     assert_eq!(y.shape(), [2, 6]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_bad_safetensors_file_keeps_its_causes() {
+    use std::error::Error as _;
+    let dir = std::env::temp_dir().join(format!("nn-bad-st-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("torn.safetensors");
+    // a header length past the end of the file
+    std::fs::write(&bad, [200u8, 0, 0, 0, 0, 0, 0, 0, b'{']).unwrap();
+    let e = safetensors_io::read(&bad).err().expect("refused");
+    assert!(matches!(e, nn::Error::Safetensors { .. }), "{e:?}");
+    assert_eq!(e.to_string(), bad.display().to_string());
+    let why = e.source().expect("the reader's error");
+    assert_eq!(why.to_string(), "not a valid safetensors file");
+    assert!(why.source().is_some(), "the safetensors crate's own error");
+    // the chain as the programs print it (anyhow's `{:#}`)
+    let mut shown = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        shown = format!("{shown}: {c}");
+        cause = c.source();
+    }
+    assert!(
+        shown.starts_with(&format!(
+            "{}: not a valid safetensors file: ",
+            bad.display()
+        )),
+        "{shown}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

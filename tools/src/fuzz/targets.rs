@@ -104,7 +104,9 @@ fn pth_pickle(b: &[u8]) -> Result<(), String> {
 }
 
 fn safetensors(b: &[u8]) -> Result<(), String> {
-    nn::safetensors_io::parse(b).map(drop)
+    nn::safetensors_io::parse(b)
+        .map(drop)
+        .map_err(|e| format!("{:#}", anyhow::Error::from(e)))
 }
 
 fn npy_file(b: &[u8]) -> Result<(), String> {
