@@ -443,14 +443,21 @@ pub fn load_sensel(path: &Path) -> Result<Array, RecordingError> {
 
 /// Trims what a killed [`RecordingWriter`] can leave in one recording
 /// folder: temp files of interrupted writes, and the files of the frame in
-/// flight (written before its camera image, which comes last). Returns the
-/// files removed; an error if the folder is short of something else.
+/// flight (written before its camera image, which comes last), and the
+/// modality folders a writer killed while creating the recording did not
+/// make yet. Returns the files removed; an error if the folder is short of
+/// something else.
 pub fn repair(dir: &Path) -> Result<Vec<PathBuf>, RecordingError> {
     let mut removed = Vec::new();
     let mut lists: BTreeMap<&str, Vec<(u64, PathBuf)>> = BTreeMap::new();
     for m in MODALITIES {
         let d = dir.join(m);
         let mut l = Vec::new();
+        if !d.exists() {
+            // killed while the recording was being created: no frame was
+            // written yet; the folder is made so the layout is whole
+            std::fs::create_dir_all(&d).map_err(|e| ferr(&d, e))?;
+        }
         for e in std::fs::read_dir(&d).map_err(|e| ferr(&d, e))? {
             let p = e.map_err(|e| ferr(&d, e))?.path();
             let name = p

@@ -211,6 +211,22 @@ fn npy_files_that_lie_about_their_size() {
     assert!(e.to_string().contains("nests deeper"), "{e}");
 }
 
+/// A writer killed while creating a recording leaves some modality
+/// folders unmade (a kill test found it on a loaded machine): repair makes
+/// them, and the recording pairs, with no frames.
+#[test]
+fn repair_completes_a_recording_killed_while_created() {
+    let dir = tmpdir("half-made").join("train").join("k_0");
+    std::fs::create_dir_all(dir.join("cam")).unwrap();
+    std::fs::create_dir_all(dir.join("ft")).unwrap();
+    assert_eq!(repair(&dir).unwrap(), Vec::<std::path::PathBuf>::new());
+    for m in ["cam", "ft", "sensel", "state", "cam_params"] {
+        assert!(dir.join(m).is_dir(), "{m}");
+    }
+    assert!(pair_samples(std::slice::from_ref(&dir)).unwrap().is_empty());
+    std::fs::remove_dir_all(dir.parent().unwrap().parent().unwrap()).ok();
+}
+
 /// `kill -9` at many points of a recording in progress: after `repair`,
 /// every recording pairs and every file of it reads back. The recorder is
 /// this test binary itself, started again with `RECORDING_WRITER`.
