@@ -518,7 +518,7 @@ mod over_mpi {
     fn started(name: &str, extra: &str) -> (Child, PathBuf, PathBuf) {
         let out = tmp(name);
         let cfg = config(name, extra);
-        let child = mpirun(2)
+        let mut child = mpirun(2)
             .args(train_args(&cfg, &out))
             .stderr(Stdio::piped())
             .spawn()
@@ -526,6 +526,11 @@ mod over_mpi {
         let first = out.join("checkpoints/epoch_000.safetensors");
         let t0 = Instant::now();
         while !first.exists() {
+            if let Some(st) = child.try_wait().unwrap() {
+                let mut err = String::new();
+                let _ = std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err);
+                panic!("the run ended ({st}) before its first checkpoint:\n{err}");
+            }
             assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint");
             std::thread::sleep(Duration::from_millis(5));
         }

@@ -347,6 +347,7 @@ pub fn train(cfg: &Config, opts: &TrainOptions) -> Result<Network> {
         if root {
             save_epoch(cfg, &run, epoch, &model, &opt, &train_log, &val_log)?;
         }
+        checkpoint_barrier(cfg, ranks)?;
     }
     if root {
         let meta: HashMap<String, String> = [
@@ -540,6 +541,23 @@ fn epoch_line(cfg: &Config, epoch: usize, t_epoch: Instant, sets: &[EvalSet]) ->
     }
     line
 }
+
+/// The other ranks wait here while rank 0 writes the epoch's checkpoint
+/// (~460 MB: seconds on a slow disk), under a timeout of its own, so that
+/// a short `rank_timeout_s` watches the ranks, not the disk.
+fn checkpoint_barrier(cfg: &Config, ranks: &Ranks) -> Result<()> {
+    if ranks.size() == 1 {
+        return Ok(());
+    }
+    let step = Duration::from_secs_f64(cfg.rank_timeout_s);
+    ranks.set_timeout(step.max(CHECKPOINT_TIMEOUT));
+    let r = ranks.sum_f64("rank 0 to write its checkpoint", &mut [0.0]);
+    ranks.set_timeout(step);
+    r
+}
+
+/// How long the ranks wait for rank 0's checkpoint at most.
+const CHECKPOINT_TIMEOUT: Duration = Duration::from_secs(600);
 
 /// Writes the logs, then the checkpoint that makes them count, then drops
 /// checkpoints past `keep_checkpoints`.
