@@ -12,7 +12,7 @@ pub enum Error {
     #[error("{path}")]
     Safetensors {
         path: String,
-        source: crate::safetensors_io::SafetensorsError,
+        source: SafetensorsError,
     },
     #[error("{path}")]
     Pth {
@@ -24,6 +24,16 @@ pub enum Error {
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// Why bytes are not a safetensors file this reader takes
+/// (what `safetensors_io::parse` refuses).
+#[derive(Debug, thiserror::Error)]
+pub enum SafetensorsError {
+    #[error("not a valid safetensors file")]
+    Invalid(#[source] safetensors::SafeTensorError),
+    #[error("tensor {name}: dtype {dtype} is not supported (F32, F64, I64, I32 are)")]
+    Dtype { name: String, dtype: String },
+}
 
 impl Error {
     pub fn format(path: impl AsRef<std::path::Path>, msg: impl Into<String>) -> Error {

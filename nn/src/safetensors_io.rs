@@ -8,6 +8,7 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use tensor::{DType, Tensor};
 
+pub use crate::error::SafetensorsError;
 use crate::error::{Error, Result};
 use crate::module::{Kind, Module};
 
@@ -17,15 +18,6 @@ pub struct SafetensorsFile {
     /// which tensors were stored as integers
     pub integer: BTreeMap<String, bool>,
     pub metadata: HashMap<String, String>,
-}
-
-/// Why bytes are not a safetensors file this reader takes.
-#[derive(Debug, thiserror::Error)]
-pub enum SafetensorsError {
-    #[error("not a valid safetensors file")]
-    Invalid(#[source] safetensors::SafeTensorError),
-    #[error("tensor {name}: dtype {dtype} is not supported (F32, F64, I64, I32 are)")]
-    Dtype { name: String, dtype: String },
 }
 
 pub fn read(path: impl AsRef<Path>) -> Result<SafetensorsFile> {

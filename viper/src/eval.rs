@@ -243,6 +243,7 @@ pub fn evaluate(
         let bins = out.seg.as_ref().map(argmax_bins);
         let ft = out.ft.to_vec_f64();
         let hw = size * size;
+        let zero_guess = vec![0usize; hw];
         for (k, s) in b.samples.iter().enumerate() {
             let pb = bins.as_ref().map(|v| &v[k * hw..(k + 1) * hw]);
             let pft: [f64; 6] = std::array::from_fn(|i| ft[k * 6 + i]);
@@ -253,7 +254,7 @@ pub fn evaluate(
             if let Some(pb) = pb {
                 let truth = s.has_pose.then_some((&s.kpa[..], &s.bins[..]));
                 r.pressure.add(pb, truth);
-                r.zero_pressure.add(&vec![0usize; hw], truth);
+                r.zero_pressure.add(&zero_guess, truth);
             }
             let example = |why| Example {
                 name: s

@@ -91,20 +91,8 @@ fn config(dir: &Path, extra: &str) -> PathBuf {
 /// A trained run shared by the eval / infer tests.
 fn trained() -> &'static Path {
     static R: OnceLock<PathBuf> = OnceLock::new();
-    R.get_or_init(|| {
-        let dir = tmp("trained");
-        // each checkpoint holds the Adam moments too (~460 MB): keep one
-        let cfg = config(&tmp("trained-cfg"), "keep_checkpoints = 1\n");
-        ok(&viper(&[
-            "train",
-            "--config",
-            s(&cfg),
-            "--out",
-            s(&dir),
-            "--quiet",
-        ]));
-        dir
-    })
+    // each checkpoint holds the Adam moments too (~460 MB): keep one
+    R.get_or_init(|| train_small("trained", "keep_checkpoints = 1\n"))
 }
 
 #[test]
