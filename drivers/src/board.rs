@@ -4,11 +4,23 @@
 //! and the pad → undistorted-image homography from a board pose. Marker
 //! detection and pose estimation are in `vision` (feature `opencv`).
 
+use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
+
 use crate::pressure::SENSEL_SHAPE;
 
 /// Sensel active area (m).
 pub const SENSEL_W: f64 = 0.235;
 pub const SENSEL_H: f64 = 0.135;
+
+/// White paper around a printed board's squares (m).
+pub const PAPER_MARGIN: f64 = 0.008;
+
+/// The first markers of OpenCV's `DICT_4X4_1000` in their first rotation:
+/// the 4 x 4 bits row by row, most significant first, 1 white (enough for
+/// the boards here: at most 7 markers).
+pub const DICT_4X4_CODES: [u16; 10] = [
+    0xB532, 0x0F9A, 0x332D, 0x9946, 0x549E, 0x79CD, 0x9E2E, 0xC4F2, 0xFEDA, 0xCF56,
+];
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Board {
@@ -104,6 +116,44 @@ impl Board {
         ])
     }
 
+    /// The printed sheet's reflectance at board point (x, y) (m, board
+    /// frame): 0 black, 1 white. Legacy layout: black squares where
+    /// `y % 2 == x % 2`, a DICT_4X4_1000 marker centred in each white one
+    /// (one black border cell around its 4 x 4 bits), white paper
+    /// [`PAPER_MARGIN`] wide around the squares; `None` beyond the sheet.
+    pub fn reflectance(&self, bx: f64, by: f64) -> Option<f64> {
+        let (s, m) = (self.square, self.marker);
+        let (w, h) = (self.squares_x as f64 * s, self.squares_y as f64 * s);
+        let mg = PAPER_MARGIN;
+        if bx < -mg || by < -mg || bx >= w + mg || by >= h + mg {
+            return None;
+        }
+        if bx < 0.0 || by < 0.0 || bx >= w || by >= h {
+            return Some(1.0);
+        }
+        let (x, y) = ((bx / s) as usize, (by / s) as usize);
+        if y % 2 == x % 2 {
+            return Some(0.0);
+        }
+        // the marker's id: white squares numbered from the top row, left to right
+        let whites_above: usize = (y + 1..self.squares_y)
+            .map(|yy| (0..self.squares_x).filter(|&xx| yy % 2 != xx % 2).count())
+            .sum();
+        let id = whites_above + (0..x).filter(|&xx| y % 2 != xx % 2).count();
+        let d = (s - m) / 2.0;
+        let (lx, top) = (bx - (x as f64 * s + d), (y as f64 * s + d + m) - by);
+        if lx < 0.0 || top < 0.0 || lx >= m || top >= m {
+            return Some(1.0);
+        }
+        let (col, row) = ((lx / m * 6.0) as usize, (top / m * 6.0) as usize);
+        if col == 0 || row == 0 || col >= 5 || row >= 5 {
+            return Some(0.0); // the marker's black border
+        }
+        let code = DICT_4X4_CODES.get(id).copied()?;
+        let bit = 15 - ((row - 1) * 4 + (col - 1));
+        Some(((code >> bit) & 1) as f64)
+    }
+
     /// The row vector times `R_x(phi)`: `(x, y c + z s, -y s + z c)`.
     fn tilt(&self, q: [f64; 3]) -> [f64; 3] {
         let (s, c) = self.phi_deg.to_radians().sin_cos();
@@ -111,65 +161,42 @@ impl Board {
     }
 }
 
-/// Rotation matrix (row-major) of a Rodrigues vector.
-pub fn rodrigues(r: [f64; 3]) -> [[f64; 3]; 3] {
-    let th = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-    if th < 1e-12 {
-        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    }
-    let k = r.map(|v| v / th);
-    let (s, c) = th.sin_cos();
-    let kx = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]];
-    std::array::from_fn(|i| {
-        std::array::from_fn(|j| {
-            let id = if i == j { 1.0 } else { 0.0 };
-            c * id + s * kx[i][j] + (1.0 - c) * k[i] * k[j]
-        })
-    })
-}
-
 /// Pinhole projection without distortion (`projectPoints` with zero
 /// coefficients): into the undistorted image, which keeps `K`.
 pub fn project(k: &[f64; 9], rvec: [f64; 3], tvec: [f64; 3], p: [f64; 3]) -> Option<(f64, f64)> {
-    let r = rodrigues(rvec);
-    let x: [f64; 3] =
-        std::array::from_fn(|i| r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] + tvec[i]);
-    if x[2] <= 0.0 {
+    let x =
+        Rotation3::from_scaled_axis(Vector3::from(rvec)) * Vector3::from(p) + Vector3::from(tvec);
+    if x.z <= 0.0 {
         return None; // behind the camera
     }
-    Some((
-        k[0] * x[0] / x[2] + k[1] * x[1] / x[2] + k[2],
-        k[4] * x[1] / x[2] + k[5],
-    ))
+    let h = Matrix3::from_row_slice(k) * x;
+    Some((h.x / h.z, h.y / h.z))
 }
 
 /// The homography (row-major, `h33 = 1`) taking 4 source points to 4
-/// destination points (the exact DLT `findHomography` gives for 4 points).
+/// destination points (the exact DLT `findHomography` gives for 4 points);
+/// `None` when three of either set are collinear.
 pub fn homography_4(src: [(f64, f64); 4], dst: [(f64, f64); 4]) -> Option<[f64; 9]> {
     // unknowns h11..h32; two equations per correspondence
-    let mut a = [[0f64; 9]; 8];
+    let mut a = SMatrix::<f64, 8, 8>::zeros();
+    let mut b = SVector::<f64, 8>::zeros();
     for (i, (&(x, y), &(u, v))) in src.iter().zip(&dst).enumerate() {
-        a[2 * i] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
-        a[2 * i + 1] = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, v];
-    }
-    // Gaussian elimination with partial pivoting on the 8 x 8 system
-    for col in 0..8 {
-        let piv = (col..8).max_by(|&p, &q| a[p][col].abs().total_cmp(&a[q][col].abs()))?;
-        if a[piv][col].abs() < 1e-12 {
-            return None; // three collinear points
-        }
-        a.swap(col, piv);
-        for row in 0..8 {
-            if row != col {
-                let f = a[row][col] / a[col][col];
-                let pivot_row = a[col];
-                for (x, p) in a[row][col..].iter_mut().zip(&pivot_row[col..]) {
-                    *x -= f * p;
-                }
-            }
+        let rows = [
+            ([x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y], u),
+            ([0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y], v),
+        ];
+        for (k, (row, rhs)) in rows.into_iter().enumerate() {
+            a.row_mut(2 * i + k).copy_from_slice(&row);
+            b[2 * i + k] = rhs;
         }
     }
-    let h: Vec<f64> = (0..8).map(|i| a[i][8] / a[i][i]).collect();
+    let lu = a.full_piv_lu();
+    // a collinear triple leaves a (numerically) zero pivot
+    let pivots = lu.u().diagonal().abs();
+    if pivots.min() <= 1e-12 * pivots.max() {
+        return None;
+    }
+    let h = lu.solve(&b)?;
     Some([h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0])
 }
 

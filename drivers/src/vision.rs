@@ -514,9 +514,8 @@ impl VideoReplay {
 
 /// A raw (distorted) BGR view of a board at a known pose, for tests of
 /// the registration: every pixel is traced back through the lens model to
-/// the board plane and shaded from the legacy layout (black squares,
-/// DICT_4X4_1000 markers in the white ones, white paper around), 4x4
-/// supersampled.
+/// the board plane and shaded from the legacy layout ([`Board::reflectance`]),
+/// 4x4 supersampled.
 pub fn render_board_view(
     cal: &CameraCalibration,
     board: &Board,
@@ -525,46 +524,12 @@ pub fn render_board_view(
     width: u32,
     height: u32,
 ) -> Result<Vec<u8>, VisionError> {
-    const SIDE: usize = 60; // marker image: 6 cells of 10 px
-    let n_markers = board.markers().len() as i32;
-    let markers: Vec<Vec<u8>> = (0..n_markers)
-        .map(|id| marker_image(id, SIDE as i32))
-        .collect::<Result<_, _>>()?;
-    let r = crate::board::rodrigues(rvec);
-    let (s, m) = (board.square, board.marker);
-    let d = (s - m) / 2.0;
-    // legacy ids per square: rows from the top, white squares (y % 2 != x % 2)
-    let mut id_at = vec![0usize; board.squares_x * board.squares_y];
-    let mut next = 0;
-    for yy in (0..board.squares_y).rev() {
-        for xx in 0..board.squares_x {
-            if yy % 2 != xx % 2 {
-                id_at[yy * board.squares_x + xx] = next;
-                next += 1;
-            }
-        }
-    }
-    let shade = |bx: f64, by: f64| -> f64 {
-        let (w, h) = (board.squares_x as f64 * s, board.squares_y as f64 * s);
-        if bx < 0.0 || by < 0.0 || bx >= w || by >= h {
-            return 255.0;
-        }
-        let (x, y) = ((bx / s) as usize, (by / s) as usize);
-        if y % 2 == x % 2 {
-            return 0.0;
-        }
-        let (lx, top) = (bx - (x as f64 * s + d), (y as f64 * s + d + m) - by);
-        if lx < 0.0 || top < 0.0 || lx >= m || top >= m {
-            return 255.0;
-        }
-        let (col, row) = (
-            (lx / m * SIDE as f64) as usize,
-            (top / m * SIDE as f64) as usize,
-        );
-        markers[id_at[y * board.squares_x + x]][row * SIDE + col] as f64
-    };
-    let n = [r[0][2], r[1][2], r[2][2]]; // board normal in the camera frame
-    let nt = n[0] * tvec[0] + n[1] * tvec[1] + n[2] * tvec[2];
+    let r = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(rvec));
+    let t = nalgebra::Vector3::from(tvec);
+    // white paper beyond the sheet, as on a printed board on a white desk
+    let shade = |bx: f64, by: f64| 255.0 * board.reflectance(bx, by).unwrap_or(1.0);
+    let n = r * nalgebra::Vector3::z(); // board normal in the camera frame
+    let nt = n.dot(&t);
     let (w, h) = (width as usize, height as usize);
     let mut out = vec![0u8; w * h * 3];
     for v in 0..h {
@@ -577,17 +542,11 @@ pub fn render_board_view(
                         v as f64 + (sy as f64 - 1.5) / 4.0,
                     );
                     let (uu, vv) = cal.undistort_pixel(pu, pv);
-                    let ray = [(uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, 1.0];
-                    let t = nt / (n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2]);
-                    let p = [
-                        ray[0] * t - tvec[0],
-                        ray[1] * t - tvec[1],
-                        ray[2] * t - tvec[2],
-                    ];
-                    // board coordinates: R^T (P - t)
-                    let bx = r[0][0] * p[0] + r[1][0] * p[1] + r[2][0] * p[2];
-                    let by = r[0][1] * p[0] + r[1][1] * p[1] + r[2][1] * p[2];
-                    acc += shade(bx, by);
+                    let ray =
+                        nalgebra::Vector3::new((uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, 1.0);
+                    // board coordinates of the ray's hit: R^T (P - t)
+                    let q = r.inverse() * (ray * (nt / n.dot(&ray)) - t);
+                    acc += shade(q.x, q.y);
                 }
             }
             let g = (acc / 16.0).round() as u8;

@@ -243,3 +243,38 @@ fn the_calibration_preview_matches_the_shipped_calibresult() {
         .unwrap();
     assert_eq!(worst, 0, "{}", last.display());
 }
+
+/// The printed sheet of `Board::reflectance` (which the synthetic lab frames
+/// draw without OpenCV) carries OpenCV's own DICT_4X4_1000 markers: each
+/// marker cell's centre against `drawMarker`'s image of the same id.
+#[test]
+fn board_reflectance_draws_opencvs_markers() {
+    use drivers::board::Board;
+    for board in [Board::angled_6x2(), Board::default_5x3()] {
+        for (id, c) in board.markers() {
+            let img = drivers::vision::marker_image(id as i32, 6).unwrap();
+            // corners TL, TR, BR, BL; rows run from TL towards BL
+            let (tl, tr, bl) = (c[0], c[1], c[3]);
+            for row in 0..6 {
+                for col in 0..6 {
+                    let (fx, fy) = ((col as f64 + 0.5) / 6.0, (row as f64 + 0.5) / 6.0);
+                    let x = tl[0] + fx * (tr[0] - tl[0]) + fy * (bl[0] - tl[0]);
+                    let y = tl[1] + fx * (tr[1] - tl[1]) + fy * (bl[1] - tl[1]);
+                    let want = if img[row * 6 + col] > 127 { 1.0 } else { 0.0 };
+                    assert_eq!(
+                        board.reflectance(x, y),
+                        Some(want),
+                        "board {board:?}, marker {id}, cell ({row}, {col})"
+                    );
+                }
+            }
+        }
+        // the black squares, the paper margin, beyond the sheet
+        assert_eq!(
+            board.reflectance(board.square / 2.0, board.square / 2.0),
+            Some(0.0)
+        );
+        assert_eq!(board.reflectance(-0.004, 0.01), Some(1.0));
+        assert_eq!(board.reflectance(-0.02, 0.01), None);
+    }
+}

@@ -6,7 +6,7 @@
 //! in `cam_params/*.npz` (the capture tool's estimate from the same image);
 //! the reference's loader re-detects the ChArUco board in every image
 //! instead, which `pad_pose = "redetect"` does (with the `opencv` feature;
-//! the synthetic data has no board in its images, so it stays on `saved`).
+//! the synthetic lab frames show the board as the real ones do).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -51,24 +51,11 @@ pub fn resize_bins(bins: &[u8], h: usize, w: usize, oh: usize, ow: usize) -> Vec
 
 /// Inverse of a 3x3 row-major matrix (`None` when singular).
 pub fn invert3(m: &[f64; 9]) -> Option<[f64; 9]> {
-    let [a, b, c, d, e, f, g, h, i] = *m;
-    let (co0, co1, co2) = (e * i - f * h, f * g - d * i, d * h - e * g);
-    let det = a * co0 + b * co1 + c * co2;
-    if det.abs() < 1e-300 || !det.is_finite() {
-        return None;
-    }
-    let r = 1.0 / det;
-    Some([
-        co0 * r,
-        (c * h - b * i) * r,
-        (b * f - c * e) * r,
-        co1 * r,
-        (a * i - c * g) * r,
-        (c * d - a * f) * r,
-        co2 * r,
-        (b * g - a * h) * r,
-        (a * e - b * d) * r,
-    ])
+    let inv = nalgebra::Matrix3::from_row_slice(m).try_inverse()?;
+    inv.iter().all(|v| v.is_finite()).then(|| {
+        // nalgebra stores columns: its transpose's storage is row-major
+        inv.transpose().as_slice().try_into().expect("9 entries")
+    })
 }
 
 /// Applies a homography to a point.

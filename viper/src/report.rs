@@ -26,23 +26,13 @@ pub(crate) fn ensure_font() {
 /// Kept as the reference's visualisation: 20 kPa saturates.
 pub const VIS_MAX_KPA: f32 = 20.0;
 
-/// Matplotlib's inferno, piecewise linear through 9 of its samples.
+/// Matplotlib's inferno at `t` in [0, 1] (clamped), at its 256 levels as
+/// an 8-bit colour map (OpenCV's `COLORMAP_INFERNO`) has them: colorous
+/// evaluates a spline through matplotlib's 256 samples, which meets every
+/// one of them within 1 of 255 (measured over all 256).
 pub fn inferno(t: f32) -> [u8; 3] {
-    const P: [[f32; 3]; 9] = [
-        [0.0, 0.0, 4.0],
-        [31.0, 12.0, 72.0],
-        [85.0, 15.0, 109.0],
-        [136.0, 34.0, 106.0],
-        [186.0, 54.0, 85.0],
-        [227.0, 89.0, 51.0],
-        [249.0, 140.0, 10.0],
-        [249.0, 201.0, 50.0],
-        [252.0, 255.0, 164.0],
-    ];
-    let x = t.clamp(0.0, 1.0) * 8.0;
-    let i = (x.floor() as usize).min(7);
-    let f = x - i as f32;
-    std::array::from_fn(|c| (P[i][c] * (1.0 - f) + P[i + 1][c] * f).round() as u8)
+    let level = (t.clamp(0.0, 1.0) * 255.0).round() as usize;
+    colorous::INFERNO.eval_rational(level, 256).into_array()
 }
 
 /// A `3 x S x S` BGR [0, 1] image as RGB.
@@ -697,4 +687,31 @@ pub fn write_evaluation(
         eprintln!("report: {}", path.display());
     }
     Ok(path)
+}
+
+#[cfg(test)]
+mod tests {
+    /// Matplotlib's own inferno table at levels 0, 64, 128, 192 and 255,
+    /// within one level, and clamping outside [0, 1].
+    #[test]
+    fn inferno_is_matplotlibs() {
+        let table = [
+            (0, [0x00, 0x00, 0x04]),
+            (64, [0x57, 0x10, 0x6e]),
+            (128, [0xbc, 0x37, 0x54]),
+            (192, [0xf9, 0x8e, 0x09]),
+            (255, [0xfc, 0xff, 0xa4]),
+        ];
+        for (level, want) in table {
+            let got = super::inferno(level as f32 / 255.0);
+            for (g, w) in got.iter().zip(want) {
+                assert!(
+                    g.abs_diff(w) <= 1,
+                    "level {level}: {got:?}, matplotlib {want:?}"
+                );
+            }
+        }
+        assert_eq!(super::inferno(-3.0), super::inferno(0.0));
+        assert_eq!(super::inferno(7.0), super::inferno(1.0));
+    }
 }

@@ -8,6 +8,7 @@ use std::sync::OnceLock;
 use drivers::npy::{read_npy, read_npz};
 use drivers::pressure::{cell_force_n, counts_to_kpa};
 use drivers::recording::{load_ft, pair_samples};
+use nalgebra::{Rotation3, Vector3};
 use tensor::Rng;
 use viper::data::{Dataset, Stage};
 use viper::imageops::{Jitter, apply_h, resize_bins, resize_planes, warp_perspective};
@@ -65,12 +66,6 @@ fn layout_pairs_and_domains() {
     assert!(r.join(synth::CALIBRATION).is_file());
 }
 
-/// Rodrigues vector → rotation matrix columns (the board code's rotation, transposed).
-fn rotation(r: &[f64]) -> [[f64; 3]; 3] {
-    let m = drivers::board::rodrigues([r[0], r[1], r[2]]);
-    std::array::from_fn(|j| std::array::from_fn(|i| m[i][j]))
-}
-
 #[test]
 fn force_is_the_integral_of_pressure_along_the_normal() {
     let r = data();
@@ -84,10 +79,18 @@ fn force_is_the_integral_of_pressure_along_the_normal() {
             .map(|&c| cell_force_n(counts_to_kpa(c)))
             .sum();
         let pose = read_npz(&p.cam_params).unwrap();
-        // the board's z axis points away from the camera; the contact force pushes back
-        let rot = rotation(&pose["rvec"].data);
-        let n = rot[2].map(|v| -v);
-        let normal = ft[0] * n[0] + ft[1] * n[1] + ft[2] * n[2];
+        // the saved pose is the board's; the pad's normal (towards the
+        // camera) is a2 x a1 of its column and row axes
+        let board = drivers::board::Board::angled_6x2();
+        let v3 = |d: &[f64]| Vector3::new(d[0], d[1], d[2]);
+        let rot = Rotation3::from_scaled_axis(v3(&pose["rvec"].data));
+        let t = v3(&pose["tvec"].data);
+        let to_cam = |b: [f64; 3]| rot * Vector3::from(b) + t;
+        let at = |c: f64, r: f64| Vector3::from(board.sensel_point(c, r));
+        let (a1, a2) = (at(1.0, 0.0) - at(0.0, 0.0), at(0.0, 1.0) - at(0.0, 0.0));
+        let n = rot * a2.cross(&a1).normalize();
+        // the contact force pushes back against the camera-facing normal
+        let normal = ft[0] * n.x + ft[1] * n.y + ft[2] * n.z;
         assert!(
             (normal - total).abs() < 0.3,
             "{}: F·n = {normal:.3} N but the pad integrates to {total:.3} N",
@@ -95,17 +98,15 @@ fn force_is_the_integral_of_pressure_along_the_normal() {
         );
         if total > 1.0 {
             pressed += 1;
-            // the homography is the pose: H ∝ K [r1 r2 t] diag(pitch, pitch, 1)
+            // the homography is the board pose's: cell (10, 20) where the
+            // pinhole projects the board point under it
             let cal = synth::calibration(96, 72);
             let h: Vec<f64> = pose["homography"].data.clone();
-            let t = &pose["tvec"].data;
             let (u, v) = apply_h(&h.clone().try_into().unwrap(), 10.0, 20.0);
-            let x: Vec<f64> = (0..3)
-                .map(|i| t[i] + 0.00125 * (10.0 * rot[0][i] + 20.0 * rot[1][i]))
-                .collect();
+            let x = to_cam(board.sensel_point(10.0, 20.0));
             assert!(
                 (u - (cal.fx * x[0] / x[2] + cal.cx)).abs() < 1e-6,
-                "{u} {x:?} {rot:?} {t:?} {h:?}"
+                "{u} {x:?} {h:?}"
             );
             assert!((v - (cal.fy * x[1] / x[2] + cal.cy)).abs() < 1e-6);
         }
@@ -409,5 +410,58 @@ fn a_last_batch_of_one_sample_is_skipped() {
         let step = stream.next_step().unwrap();
         let sizes: Vec<usize> = step.pieces.iter().flatten().map(|b| b.len()).collect();
         assert_eq!(sizes, [n - 1]);
+    }
+}
+
+/// Lab frames show the ChArUco board where its saved pose puts it: the
+/// centres of its black squares are dark and the white paper beside them
+/// bright in the raw (distorted) image (OpenCV's detection on such frames
+/// is tested in `pad_pose`, feature `opencv`).
+#[test]
+fn lab_frames_show_the_board_at_its_saved_pose() {
+    let root = root_for("board");
+    let _ = std::fs::remove_dir_all(&root);
+    let opts = SynthOptions {
+        width: 320,
+        height: 240,
+        frames_per_recording: 2,
+        recordings: [3, 0, 0, 0],
+        seed: 5,
+    };
+    synth::generate(&root, &opts, &|| {}).unwrap();
+    let cal = synth::calibration(320, 240);
+    let board = drivers::board::Board::angled_6x2();
+    let s = board.square;
+    for p in pair_samples(&[root.join(synth::LAB_TRAIN)]).unwrap() {
+        let pose = read_npz(&p.cam_params).unwrap();
+        let v3 = |d: &[f64]| Vector3::new(d[0], d[1], d[2]);
+        let rot = Rotation3::from_scaled_axis(v3(&pose["rvec"].data));
+        let t = v3(&pose["tvec"].data);
+        let (bgr, w, _) = viper::data::read_bgr(&p.cam).unwrap();
+        // grey level in the raw image at board point (x, y)
+        let grey = |x: f64, y: f64| {
+            let c = rot * Vector3::new(x, y, 0.0) + t;
+            let (u, v) =
+                cal.distort_pixel(cal.fx * c.x / c.z + cal.cx, cal.fy * c.y / c.z + cal.cy);
+            let i = (v.round() as usize * w + u.round() as usize) * 3;
+            bgr[i..i + 3].iter().map(|&b| b as f64).sum::<f64>() / 3.0
+        };
+        let black: Vec<f64> = (0..board.squares_y)
+            .flat_map(|y| (0..board.squares_x).map(move |x| (x, y)))
+            .filter(|(x, y)| x % 2 == y % 2)
+            .map(|(x, y)| grey((x as f64 + 0.5) * s, (y as f64 + 0.5) * s))
+            .collect();
+        // the paper along the board's edge next to the pad
+        let edge = board.squares_y as f64 * s + drivers::board::PAPER_MARGIN / 2.0;
+        let paper: Vec<f64> = (0..board.squares_x)
+            .map(|x| grey((x as f64 + 0.5) * s, edge))
+            .collect();
+        let darkest_paper = paper.iter().copied().fold(f64::MAX, f64::min);
+        let lightest_black = black.iter().copied().fold(0.0, f64::max);
+        assert!(
+            darkest_paper - lightest_black > 80.0,
+            "{}: black squares up to {lightest_black:.0}, paper from {darkest_paper:.0}",
+            p.cam.display()
+        );
     }
 }

@@ -7,11 +7,20 @@
 //! nearly fixed image positions and the world moves. Camera frame: x right,
 //! y down, z forward; pinhole intrinsics of the authors' `uc684` camera
 //! (scaled to the image size) and its Brown–Conrady distortion.
-//! * **Surface**: a plane carrying the pressure pad (185 x 105 cells of
-//!   1.25 mm), tilted 25-40° towards the camera, placed per recording so
-//!   the pad lies under the fingertips. Its image is a true perspective
-//!   view: the pad→image homography is `K [p·e1, p·e2, O]`, saved in
-//!   `cam_params/*.npz` with the pose (rvec, tvec) and projected corners.
+//! * **Surface**: a plane carrying the pressure pad (185 x 105 cells over
+//!   the Sensel's 235 x 135 mm), tilted 25-40° towards the camera, placed
+//!   per recording so the pad lies under the fingertips. The pad is mounted
+//!   on the authors' `angled_6x2` ChArUco board (`drivers::board`), which
+//!   stands beyond the pad's row 0 at the mount's 45°; the board's pose
+//!   follows from the pad's. `cam_params/*.npz` holds what the capture tool
+//!   saves: the board's rvec, tvec, its marker ids, and the pad→image
+//!   homography and corners that pose gives (`pad_homography`).
+//! * **Board**: drawn in lab frames only, as the real data: each ideal
+//!   pixel's ray meets the board plane; where that is nearer than the
+//!   surface the printed sheet (black squares, DICT_4X4_1000 markers, white
+//!   margin; 3 x 3 samples per pixel) replaces the surface, lit by the
+//!   same light (Lambert shading relative to the surface's), darkened by
+//!   the fingertips' shadows, hidden by the fingers, then through the lens.
 //! * **Contact**: each fingertip's indentation δ (mm) follows a press
 //!   trajectory per recording (approach, press, release; per-press tilt
 //!   between the fingers). A pressed tip makes a Hertz-like patch in the
@@ -47,7 +56,6 @@ use drivers::recording::{CamParams, FrameRecord, RecordingWriter};
 use rayon::prelude::*;
 use tensor::Rng;
 
-mod geometry;
 mod live;
 mod render;
 mod scene;

@@ -1,12 +1,12 @@
 //! One frame of a scene: the fingertips' contact patches, the Sensel frame
 //! and the wrench they make, the ideal image, then the lens and the noise.
 
-use drivers::pressure::{PIXEL_PITCH_M, SENSEL_SHAPE, cell_force_n, counts_to_kpa};
+use drivers::pressure::{SENSEL_SHAPE, cell_force_n, counts_to_kpa};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 use tensor::Rng;
 
 use super::Domain;
-use super::geometry::{add, cross, scale, sub};
 use super::scene::{Press, Scene, Texture};
 use crate::imageops::apply_h;
 
@@ -46,6 +46,25 @@ pub(super) struct Frame {
 fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
     let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
     t * t * (3.0 - 2.0 * t)
+}
+
+impl Texture {
+    /// The mix between the surface's two colours at plane point (mm).
+    fn value(self, mx: f64, my: f64) -> f64 {
+        match self {
+            Texture::Stripes { freq, angle } => {
+                0.5 + 0.5 * ((mx * angle.cos() + my * angle.sin()) * freq).sin()
+            }
+            Texture::Checks { size } => {
+                (((mx / size).floor() + (my / size).floor()) as i64).rem_euclid(2) as f64
+            }
+            Texture::Marble { freq } => 0.5 + 0.5 * ((mx + 40.0 * noise(mx, my)) * freq).sin(),
+            Texture::Wood { freq, cx, cy } => {
+                let r = (mx - cx).hypot(my - cy);
+                0.5 + 0.5 * ((r + 6.0 * noise(mx, my)) * freq).sin()
+            }
+        }
+    }
 }
 
 /// Cheap smooth value noise for the marble and wood textures.
@@ -120,7 +139,7 @@ impl Scene {
         let (rows, cols) = SENSEL_SHAPE;
         let mut sensel = vec![0.0; rows * cols];
         let mut wrench = [0.0; 6];
-        let origin = [0.0, 0.0, 0.05];
+        let origin = Vector3::new(0.0, 0.0, 0.05);
         for c in contacts {
             let mut normal = 0.0;
             let (mut mx, mut my, mut mw) = (0.0, 0.0, 0.0);
@@ -141,17 +160,10 @@ impl Scene {
             if mw == 0.0 {
                 continue; // the patch fell outside the pad
             }
-            let p = PIXEL_PITCH_M;
-            let point = add(
-                self.o,
-                add(scale(self.e1, p * mx / mw), scale(self.e2, p * my / mw)),
-            );
-            let shear = scale(
-                add(scale(self.e1, press.shear.0), scale(self.e2, press.shear.1)),
-                press.mu * normal,
-            );
-            let force = add(scale(self.n, normal), shear);
-            let torque = cross(sub(point, origin), force);
+            let point = self.pad_point(mx / mw, my / mw);
+            let shear = (self.e1 * press.shear.0 + self.e2 * press.shear.1) * (press.mu * normal);
+            let force = self.n * normal + shear;
+            let torque = (point - origin).cross(&force);
             for i in 0..3 {
                 wrench[i] += force[i];
                 wrench[3 + i] += torque[i];
@@ -163,79 +175,21 @@ impl Scene {
     /// The ideal (undistorted) image, RGB in [0, 1].
     fn ideal_image(&self, contacts: &[Contact], pads: &[Pad; 2], delta: [f64; 2]) -> Vec<[f64; 3]> {
         let (w, h) = (self.w as f64, self.h as f64);
-        let (rows, cols) = SENSEL_SHAPE;
-        let pressure = |x: f64, y: f64| contacts.iter().map(|c| c.pressure(x, y)).sum::<f64>();
-        let lab = self.domain == Domain::Lab;
-        let pad_quad = [
-            apply_h(&self.hmat, 0.0, 0.0),
-            apply_h(&self.hmat, cols as f64, 0.0),
-            apply_h(&self.hmat, cols as f64, rows as f64),
-            apply_h(&self.hmat, 0.0, rows as f64),
-        ];
-        let inside_quad = |x: f64, y: f64| {
-            (0..4).all(|i| {
-                let (a, b) = (pad_quad[i], pad_quad[(i + 1) % 4]);
-                (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0) >= 0.0
-            })
-        };
         let (iw, ih) = (self.w, self.h);
         let mut ideal = vec![[0f64; 3]; iw * ih];
         ideal.par_chunks_mut(iw).enumerate().for_each(|(v, row)| {
             for (u, out) in row.iter_mut().enumerate() {
-                let (x, y) = (u as f64 + 0.5, v as f64 + 0.5);
-                let hw = self.hinv[6] * x + self.hinv[7] * y + self.hinv[8];
-                let mut c = if hw <= 0.0 {
-                    [0.55, 0.55, 0.6] // beyond the horizon: a wall
-                } else {
-                    let (sx, sy) = apply_h(&self.hinv, x, y);
-                    let (mx, my) = (sx * 1.25, sy * 1.25); // plane mm
-                    let mut c = match self.texture {
-                        None => self.colour,
-                        Some(tex) => {
-                            let t = match tex {
-                                Texture::Stripes { freq, angle } => {
-                                    0.5 + 0.5 * ((mx * angle.cos() + my * angle.sin()) * freq).sin()
-                                }
-                                Texture::Checks { size } => {
-                                    (((mx / size).floor() + (my / size).floor()) as i64)
-                                        .rem_euclid(2) as f64
-                                }
-                                Texture::Marble { freq } => {
-                                    0.5 + 0.5 * ((mx + 40.0 * noise(mx, my)) * freq).sin()
-                                }
-                                Texture::Wood { freq, cx, cy } => {
-                                    let r = ((mx - cx).powi(2) + (my - cy).powi(2)).sqrt();
-                                    0.5 + 0.5 * ((r + 6.0 * noise(mx, my)) * freq).sin()
-                                }
-                            };
-                            std::array::from_fn(|i| {
-                                self.colour[i] * (1.0 - t) + self.colour2[i] * t
-                            })
-                        }
-                    };
-                    if lab && inside_quad(x, y) {
-                        c = c.map(|v| v * 0.93);
-                    }
-                    for &(cxm, cym, r, col) in &self.clutter {
-                        let d = ((mx - cxm).powi(2) + (my - cym).powi(2)).sqrt();
-                        if d < r {
-                            c = col;
-                        }
-                    }
-                    c
+                // OpenCV's convention, as `K`'s: pixel (u, v) is centred on (u, v)
+                let (x, y) = (u as f64, v as f64);
+                let surface = self.surface_t(x, y);
+                let (board, cover) = self.board_coverage(x, y);
+                let mut c = match surface {
+                    None => [0.55, 0.55, 0.6], // beyond the horizon: a wall
+                    Some(_) => self.indented(self.surface_colour(x, y), contacts, x, y),
                 };
-                // indentation: darker with pressure, a bright bulging rim
-                let p = pressure(x, y);
-                let mut rim = 0.0f64;
-                for ct in contacts {
-                    let r2 = ((x - ct.cx) / (ct.a * 1.25)).powi(2)
-                        + ((y - ct.cy) / (ct.b * 1.25)).powi(2);
-                    if r2 < 1.0 {
-                        rim = rim.max(smoothstep(0.6, 0.8, r2) * (1.0 - smoothstep(0.9, 1.0, r2)));
-                    }
-                }
-                let shade = 1.0 - self.shade_gain * (p / 30.0).min(1.0).sqrt();
-                c = c.map(|v| (v * shade + 0.25 * self.shade_gain * rim).min(1.0));
+                // the board, where it stands in front of the surface
+                let paper = 0.06 + 0.86 * board;
+                c = c.map(|v| v * (1.0 - cover) + paper * self.board_light * cover);
                 // shadows of the fingertips, offset by their height above the surface
                 for (f, &(px, py, rx, ry, _)) in pads.iter().enumerate() {
                     let gap = (-delta[f]).max(0.0) + 2.0;
@@ -251,25 +205,93 @@ impl Scene {
                 let g = self.brightness
                     * (1.0 + self.gradient.0 * (x / w - 0.5) + self.gradient.1 * (y / h - 0.5));
                 c = std::array::from_fn(|i| c[i] * g * self.cast[i]);
-                // finger bodies (from the bottom edge up to the tips) and rubber pads
-                for &(px, py, rx, ry, flat) in pads {
-                    let fy = y / h;
-                    let body_half =
-                        0.5 * rx * (0.7 + 0.6 * ((fy - py / h) / (1.0 - py / h)).max(0.0));
-                    if y > py && (x - px).abs() < body_half {
-                        let edge = 1.0 - ((x - px).abs() / body_half).powi(2);
-                        c = [0.32 + 0.15 * edge; 3].map(|v| v * (0.8 + 0.2 * self.brightness));
-                    }
-                    let r2 = ((x - px) / rx).powi(2) + ((y - py) / ry).powi(2);
-                    if r2 < 1.0 && y > py - ry + flat {
-                        let hl = (1.0 - r2).sqrt();
-                        c = [0.1 + 0.12 * hl, 0.1 + 0.12 * hl, 0.12 + 0.14 * hl];
-                    }
-                }
-                *out = c;
+                *out = self.fingers(c, pads, x, y);
             }
         });
         ideal
+    }
+
+    /// The board's mean reflectance over a 3 x 3 grid inside the ideal pixel
+    /// (x, y) and the share of the grid where the board is in front of the
+    /// surface: its printed edges come out anti-aliased.
+    fn board_coverage(&self, x: f64, y: f64) -> (f64, f64) {
+        if !self.show_board {
+            return (0.0, 0.0);
+        }
+        let (mut sum, mut hits) = (0.0, 0);
+        for k in 0..9 {
+            let (sx, sy) = (
+                x + (k % 3) as f64 / 3.0 - 1.0 / 3.0,
+                y + (k / 3) as f64 / 3.0 - 1.0 / 3.0,
+            );
+            if let Some(r) = self.board_at(sx, sy, self.surface_t(sx, sy)) {
+                sum += r;
+                hits += 1;
+            }
+        }
+        if hits == 0 {
+            (0.0, 0.0)
+        } else {
+            (sum / hits as f64, hits as f64 / 9.0)
+        }
+    }
+
+    /// The surface's own colour at ideal pixel (x, y) in front of the
+    /// horizon: its texture, the pad's faint outline (lab), the distractors.
+    fn surface_colour(&self, x: f64, y: f64) -> [f64; 3] {
+        let (sx, sy) = apply_h(&self.hinv, x, y);
+        let (mx, my) = (sx * 1.25, sy * 1.25); // plane mm
+        let mut c = match self.texture {
+            None => self.colour,
+            Some(tex) => {
+                let t = tex.value(mx, my);
+                std::array::from_fn(|i| self.colour[i] * (1.0 - t) + self.colour2[i] * t)
+            }
+        };
+        let (rows, cols) = (SENSEL_SHAPE.0 as f64, SENSEL_SHAPE.1 as f64);
+        if self.domain == Domain::Lab && (0.0..cols).contains(&sx) && (0.0..rows).contains(&sy) {
+            c = c.map(|v| v * 0.93);
+        }
+        for &(cxm, cym, r, col) in &self.clutter {
+            if (mx - cxm).hypot(my - cym) < r {
+                c = col;
+            }
+        }
+        c
+    }
+
+    /// The indentation: darker with pressure, a bright bulging rim.
+    fn indented(&self, c: [f64; 3], contacts: &[Contact], x: f64, y: f64) -> [f64; 3] {
+        let p = contacts.iter().map(|c| c.pressure(x, y)).sum::<f64>();
+        let mut rim = 0.0f64;
+        for ct in contacts {
+            let r2 = ((x - ct.cx) / (ct.a * 1.25)).powi(2) + ((y - ct.cy) / (ct.b * 1.25)).powi(2);
+            if r2 < 1.0 {
+                rim = rim.max(smoothstep(0.6, 0.8, r2) * (1.0 - smoothstep(0.9, 1.0, r2)));
+            }
+        }
+        let shade = 1.0 - self.shade_gain * (p / 30.0).min(1.0).sqrt();
+        c.map(|v| (v * shade + 0.25 * self.shade_gain * rim).min(1.0))
+    }
+
+    /// The finger bodies (from the bottom edge up to the tips) and their
+    /// rubber pads, over everything else.
+    fn fingers(&self, mut c: [f64; 3], pads: &[Pad; 2], x: f64, y: f64) -> [f64; 3] {
+        let h = self.h as f64;
+        for &(px, py, rx, ry, flat) in pads {
+            let fy = y / h;
+            let body_half = 0.5 * rx * (0.7 + 0.6 * ((fy - py / h) / (1.0 - py / h)).max(0.0));
+            if y > py && (x - px).abs() < body_half {
+                let edge = 1.0 - ((x - px).abs() / body_half).powi(2);
+                c = [0.32 + 0.15 * edge; 3].map(|v| v * (0.8 + 0.2 * self.brightness));
+            }
+            let r2 = ((x - px) / rx).powi(2) + ((y - py) / ry).powi(2);
+            if r2 < 1.0 && y > py - ry + flat {
+                let hl = (1.0 - r2).sqrt();
+                c = [0.1 + 0.12 * hl, 0.1 + 0.12 * hl, 0.12 + 0.14 * hl];
+            }
+        }
+        c
     }
 
     /// The camera's distortion and sensor noise: each raw pixel sees the

@@ -2,13 +2,13 @@
 //! appearance, the light, the fingertips and their presses, drawn from the
 //! recording's seed.
 
-use drivers::pressure::{PIXEL_PITCH_M, SENSEL_SHAPE};
+use drivers::board::{Board, pad_homography};
+use drivers::pressure::SENSEL_SHAPE;
 use drivers::recording::CamParams;
+use nalgebra::{Matrix3, Rotation3, Vector3};
 use tensor::Rng;
 
-use super::geometry::{V3, add, cross, dot, rodrigues, scale, sub};
 use super::{Domain, calibration};
-use crate::imageops::apply_h;
 
 #[derive(Clone, Copy)]
 pub(super) enum Texture {
@@ -23,14 +23,22 @@ pub(super) struct Scene {
     pub(super) domain: Domain,
     pub(super) w: usize,
     pub(super) h: usize,
-    /// pad plane: origin (cell 0,0), in-plane axes, normal towards the camera
-    pub(super) o: V3,
-    pub(super) e1: V3,
-    pub(super) e2: V3,
-    pub(super) n: V3,
-    /// pad cells → ideal image pixels
+    /// the ChArUco board the pad is mounted on, its pose (board → camera),
+    /// and whether the frames show it (lab only, as the real data)
+    pub(super) board: Board,
+    pub(super) pose: BoardPose,
+    pub(super) show_board: bool,
+    /// the pad's unit column and row axes and its normal towards the camera
+    pub(super) e1: Vector3<f64>,
+    pub(super) e2: Vector3<f64>,
+    pub(super) n: Vector3<f64>,
+    /// pad cells → ideal image pixels, as the capture tool computes it from
+    /// the board pose, and the 4 projected pad corners
     pub(super) hmat: [f64; 9],
     pub(super) hinv: [f64; 9],
+    pub(super) imgpts: [(f64, f64); 4],
+    /// the board's brightness relative to the surface's under the light
+    pub(super) board_light: f64,
     pub(super) colour: [f64; 3],
     pub(super) colour2: [f64; 3],
     pub(super) texture: Option<Texture>,
@@ -52,6 +60,13 @@ pub(super) struct Scene {
     pub(super) noise_seed: u64,
 }
 
+/// A board pose: camera point = `r` · board point + `t`.
+#[derive(Clone, Copy)]
+pub(super) struct BoardPose {
+    pub(super) r: Matrix3<f64>,
+    pub(super) t: Vector3<f64>,
+}
+
 #[derive(Clone, Copy)]
 pub(super) struct Press {
     pub(super) depth: f64,
@@ -70,14 +85,16 @@ impl Scene {
         let aperture = u(rng, 0.16, 0.21);
         let tip_y = u(rng, 0.6, 0.66);
         let tips = [0.5 - aperture, 0.5 + aperture];
+        let board = Board::angled_6x2();
         let PadPlane {
-            o,
+            pose,
             e1,
             e2,
             n,
             hmat,
             hinv,
-        } = PadPlane::place(w, h, tip_y, rng);
+            imgpts,
+        } = PadPlane::place(&board, w, h, tip_y, rng);
         let lab = domain == Domain::Lab;
         let colour = if lab {
             rand_colour(rng, 0.25, 0.95)
@@ -123,16 +140,21 @@ impl Scene {
             }) as f32
         });
         let presses = Press::draw_some(rng);
+        let board_light = relative_light(pose.r * Vector3::z(), n);
         Scene {
             domain,
             w,
             h,
-            o,
+            board,
+            pose,
+            show_board: lab,
             e1,
             e2,
             n,
             hmat,
             hinv,
+            imgpts,
+            board_light,
             colour,
             colour2,
             texture,
@@ -165,92 +187,119 @@ impl Scene {
         ([centre + pr.tilt * s, centre - pr.tilt * s], pr)
     }
 
+    /// The board pose as the capture tool saves it: the pad homography,
+    /// Rodrigues rvec and tvec of the board, the projected pad corners and
+    /// the board's marker ids.
     pub(super) fn cam_params(&self) -> CamParams {
-        let (rows, cols) = SENSEL_SHAPE;
-        let corners = [
-            (0.0, 0.0),
-            (cols as f64, 0.0),
-            (cols as f64, rows as f64),
-            (0.0, rows as f64),
-        ];
-        let mut imgpts = [0.0; 8];
-        for (k, &(a, b)) in corners.iter().enumerate() {
-            let (x, y) = apply_h(&self.hmat, a, b);
-            imgpts[2 * k] = x;
-            imgpts[2 * k + 1] = y;
-        }
+        let rvec = Rotation3::from_matrix_unchecked(self.pose.r).scaled_axis();
         CamParams {
             homography: self.hmat,
-            rvec: rodrigues([self.e1, self.e2, scale(self.n, -1.0)]),
-            tvec: self.o,
-            imgpts,
-            ids: (0..6).collect(),
+            rvec: rvec.into(),
+            tvec: self.pose.t.into(),
+            imgpts: std::array::from_fn(|i| {
+                let p = self.imgpts[i / 2];
+                if i % 2 == 0 { p.0 } else { p.1 }
+            }),
+            ids: (0..self.board.markers().len() as i32).collect(),
         }
+    }
+
+    /// The camera-frame point under pad cell coordinates (column, row).
+    pub(super) fn pad_point(&self, col: f64, row: f64) -> Vector3<f64> {
+        self.pose.r * Vector3::from(self.board.sensel_point(col, row)) + self.pose.t
+    }
+
+    /// The board's reflectance seen along the ideal pixel (x, y), if the
+    /// board is nearer than the surface there (`surface_t`: the surface's
+    /// distance along the same ray, `None` beyond its horizon).
+    pub(super) fn board_at(&self, x: f64, y: f64, surface_t: Option<f64>) -> Option<f64> {
+        if !self.show_board {
+            return None;
+        }
+        let cal = calibration(self.w, self.h);
+        let ray = Vector3::new((x - cal.cx) / cal.fx, (y - cal.cy) / cal.fy, 1.0);
+        let nb = self.pose.r * Vector3::z();
+        let t = nb.dot(&self.pose.t) / nb.dot(&ray);
+        if t <= 0.0 || surface_t.is_some_and(|ts| ts < t) {
+            return None;
+        }
+        let q = self.pose.r.transpose() * (ray * t - self.pose.t);
+        self.board.reflectance(q.x, q.y)
+    }
+
+    /// The surface's distance along the ray of ideal pixel (x, y), `None`
+    /// beyond its horizon.
+    pub(super) fn surface_t(&self, x: f64, y: f64) -> Option<f64> {
+        let cal = calibration(self.w, self.h);
+        let ray = Vector3::new((x - cal.cx) / cal.fx, (y - cal.cy) / cal.fy, 1.0);
+        let t = self.n.dot(&self.pad_point(0.0, 0.0)) / self.n.dot(&ray);
+        (t > 0.0).then_some(t)
     }
 }
 
-/// The pad's plane in the camera frame, and its homography.
+/// Lambert shading of a plane with normal `nb` relative to the surface's
+/// (`n`) under the lab's overhead light (from above the camera, ahead).
+fn relative_light(nb: Vector3<f64>, n: Vector3<f64>) -> f64 {
+    let light = Vector3::new(0.0, -1.0, -0.6).normalize();
+    let lambert = |v: Vector3<f64>| 0.4 + 0.6 * v.dot(&light).abs();
+    lambert(nb) / lambert(n)
+}
+
+/// The pad's pose in the camera frame, from the board's, and its homography.
 struct PadPlane {
-    o: V3,
-    e1: V3,
-    e2: V3,
-    n: V3,
+    pose: BoardPose,
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+    n: Vector3<f64>,
     hmat: [f64; 9],
     hinv: [f64; 9],
+    imgpts: [(f64, f64); 4],
 }
 
 impl PadPlane {
     /// Tilted by 25-40° about x, a little yaw, 13-16 cm away, the pad's
-    /// centre under the fingertips (at image row fraction `tip_y`).
-    fn place(w: usize, h: usize, tip_y: f64, rng: &mut Rng) -> PadPlane {
+    /// centre under the fingertips (at image row fraction `tip_y`); the
+    /// board where its mount puts it, beyond the pad's row 0.
+    fn place(board: &Board, w: usize, h: usize, tip_y: f64, rng: &mut Rng) -> PadPlane {
         let cal = calibration(w, h);
         let u = |rng: &mut Rng, a: f64, b: f64| a + (b - a) * rng.uniform();
         let beta = u(rng, 25f64, 40.0).to_radians();
         let yaw = u(rng, -8f64, 8.0).to_radians();
-        let e1 = [yaw.cos(), 0.0, yaw.sin()];
-        let e2 = [0.0, beta.sin(), -beta.cos()];
-        let e2 = sub(e2, scale(e1, dot(e1, e2)));
-        let e2 = scale(e2, 1.0 / dot(e2, e2).sqrt());
-        let mut n = cross(e1, e2);
-        if n[2] > 0.0 {
-            n = scale(n, -1.0); // towards the camera
-        }
+        let e1 = Vector3::new(yaw.cos(), 0.0, yaw.sin());
+        let e2 = Vector3::new(0.0, beta.sin(), -beta.cos());
+        let e2 = (e2 - e1 * e1.dot(&e2)).normalize();
+        let e3 = e1.cross(&e2);
+        // the pad's axes in the board frame; the rotation takes them onto e1, e2
+        let (rows, cols) = (SENSEL_SHAPE.0 as f64, SENSEL_SHAPE.1 as f64);
+        let p0 = Vector3::from(board.sensel_point(0.0, 0.0));
+        let a1 = (Vector3::from(board.sensel_point(1.0, 0.0)) - p0).normalize();
+        let a2 = (Vector3::from(board.sensel_point(0.0, 1.0)) - p0).normalize();
+        let r = Matrix3::from_columns(&[e1, e2, e3])
+            * Matrix3::from_columns(&[a1, a2, a1.cross(&a2)]).transpose();
         let zc = u(rng, 0.13, 0.16);
         // the contact row (just below the tips) on the pad's centre line
         let (uc, vc) = (
             (0.5 + u(rng, -0.03, 0.03)) * w as f64,
             (tip_y - 0.1) * h as f64,
         );
-        let ray = [(uc - cal.cx) / cal.fx, (vc - cal.cy) / cal.fy, 1.0];
-        let centre = scale(ray, zc);
-        let (rows, cols) = SENSEL_SHAPE;
-        let p = PIXEL_PITCH_M;
-        let o = sub(
-            centre,
-            add(
-                scale(e1, p * cols as f64 / 2.0),
-                scale(e2, p * rows as f64 / 2.0 - p * u(rng, -10.0, 10.0)),
-            ),
-        );
-        let kmul = |v: V3| {
-            [
-                cal.fx * v[0] + cal.cx * v[2],
-                cal.fy * v[1] + cal.cy * v[2],
-                v[2],
-            ]
-        };
-        let (c1, c2, c3) = (kmul(scale(e1, p)), kmul(scale(e2, p)), kmul(o));
-        let hmat = [
-            c1[0], c2[0], c3[0], c1[1], c2[1], c3[1], c1[2], c2[2], c3[2],
-        ];
+        let centre = Vector3::new((uc - cal.cx) / cal.fx, (vc - cal.cy) / cal.fy, 1.0) * zc;
+        let pad_centre = board.sensel_point(cols / 2.0, rows / 2.0 - u(rng, -10.0, 10.0));
+        let t = centre - r * Vector3::from(pad_centre);
+        let k = [cal.fx, 0.0, cal.cx, 0.0, cal.fy, cal.cy, 0.0, 0.0, 1.0];
+        let rvec = Rotation3::from_matrix_unchecked(r).scaled_axis();
+        let (hmat, imgpts) =
+            pad_homography(&k, board, rvec.into(), t.into()).expect("a pad in front of the camera");
         let hinv = crate::imageops::invert3(&hmat).expect("a plane in front of the camera");
+        // towards the camera: against the rays that see it
+        let n = if e3.z > 0.0 { -e3 } else { e3 };
         PadPlane {
-            o,
+            pose: BoardPose { r, t },
             e1,
             e2,
             n,
             hmat,
             hinv,
+            imgpts,
         }
     }
 }
