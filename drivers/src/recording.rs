@@ -14,15 +14,28 @@
 //! ```
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use crate::npy::{Array, npy_f32, npy_f64, npz_bytes, read_npy, read_npz};
+use crate::npy::{Array, NpyError, npy_f32, npy_f64, npz_bytes, read_npy, read_npz};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
     #[error("{path}: {msg}")]
     File { path: String, msg: String },
+    #[error("{path}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Npy(#[from] NpyError),
+    #[error("{path}: JPEG encoding")]
+    Jpeg {
+        path: String,
+        #[source]
+        source: image::ImageError,
+    },
     #[error("{root}: {msg}")]
     Layout { root: String, msg: String },
 }
@@ -31,6 +44,13 @@ fn ferr(path: &Path, msg: impl std::fmt::Display) -> RecordingError {
     RecordingError::File {
         path: path.display().to_string(),
         msg: msg.to_string(),
+    }
+}
+
+fn ioerr(path: &Path, source: std::io::Error) -> RecordingError {
+    RecordingError::Io {
+        path: path.display().to_string(),
+        source,
     }
 }
 
@@ -68,27 +88,10 @@ pub fn parse_stamp(stem: &str) -> Option<u64> {
     digits.parse().ok()
 }
 
-/// Writes bytes atomically: temp file in the same directory, fsync, rename.
+/// Writes bytes atomically (the project's one rule, `atomic_file`: temp
+/// beside it, sync, rename; killed writers' temps go).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RecordingError> {
-    let dir = path
-        .parent()
-        .ok_or_else(|| ferr(path, "no parent directory"))?;
-    let tmp = dir.join(format!(
-        ".{}.part",
-        path.file_name()
-            .map(|n| n.to_string_lossy())
-            .unwrap_or_default()
-    ));
-    let res = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    res.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        ferr(path, e)
-    })
+    atomic_file::write_atomic(path, bytes).map_err(|e| ioerr(path, e))
 }
 
 /// The board pose saved with each frame (`None`: no pose, placeholders of -1).
@@ -186,15 +189,15 @@ impl RecordingWriter {
         folder: &str,
         ft_offset: [f32; 6],
     ) -> Result<Self, RecordingError> {
-        std::fs::create_dir_all(stage_dir).map_err(|e| ferr(stage_dir, e))?;
+        std::fs::create_dir_all(stage_dir).map_err(|e| ioerr(stage_dir, e))?;
         let n = std::fs::read_dir(stage_dir)
-            .map_err(|e| ferr(stage_dir, e))?
+            .map_err(|e| ioerr(stage_dir, e))?
             .filter_map(|e| e.ok())
             .filter(|e| e.file_name().to_string_lossy().starts_with(folder))
             .count();
         let dir = stage_dir.join(format!("{folder}_{n}"));
         for m in MODALITIES {
-            std::fs::create_dir_all(dir.join(m)).map_err(|e| ferr(&dir, e))?;
+            std::fs::create_dir_all(dir.join(m)).map_err(|e| ioerr(&dir, e))?;
         }
         write_atomic(&dir.join("ft_calibration.npy"), &npy_f32(&ft_offset, &[6]))?;
         Ok(RecordingWriter {
@@ -277,7 +280,10 @@ impl RecordingWriter {
         let mut jpg = Vec::new();
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 95)
             .encode(&rgb, f.width, f.height, image::ExtendedColorType::Rgb8)
-            .map_err(|e| ferr(&self.dir, format!("JPEG encoding: {e}")))?;
+            .map_err(|source| RecordingError::Jpeg {
+                path: self.dir.display().to_string(),
+                source,
+            })?;
         write_atomic(
             &self
                 .dir
@@ -308,8 +314,8 @@ pub fn pair_samples(roots: &[PathBuf]) -> Result<Vec<SamplePaths>, RecordingErro
         dir: &Path,
         lists: &mut BTreeMap<&str, Vec<(u64, PathBuf)>>,
     ) -> Result<(), RecordingError> {
-        for e in std::fs::read_dir(dir).map_err(|e| ferr(dir, e))? {
-            let p = e.map_err(|e| ferr(dir, e))?.path();
+        for e in std::fs::read_dir(dir).map_err(|e| ioerr(dir, e))? {
+            let p = e.map_err(|e| ioerr(dir, e))?.path();
             if p.is_dir() {
                 walk(&p, lists)?;
                 continue;
@@ -372,7 +378,7 @@ pub fn pair_samples(roots: &[PathBuf]) -> Result<Vec<SamplePaths>, RecordingErro
 
 /// The reference's sample filter for full-label stages: more than 3 id rows.
 pub fn passes_id_filter(cam_params: &Path) -> Result<bool, RecordingError> {
-    let a = read_npz(cam_params).map_err(|e| ferr(cam_params, e))?;
+    let a = read_npz(cam_params)?;
     let ids = a
         .get("ids")
         .ok_or_else(|| ferr(cam_params, "no `ids` array"))?;
@@ -381,13 +387,13 @@ pub fn passes_id_filter(cam_params: &Path) -> Result<bool, RecordingError> {
 
 /// Raw F/T minus the folder's `ft_calibration.npy` (from `ft/`'s parent).
 pub fn load_ft(ft: &Path) -> Result<[f64; 6], RecordingError> {
-    let raw = read_npy(ft).map_err(|e| ferr(ft, e))?;
+    let raw = read_npy(ft)?;
     let cal_path = ft
         .parent()
         .and_then(|d| d.parent())
         .map(|d| d.join("ft_calibration.npy"))
         .ok_or_else(|| ferr(ft, "no recording folder"))?;
-    let off = read_npy(&cal_path).map_err(|e| ferr(&cal_path, e))?;
+    let off = read_npy(&cal_path)?;
     for (a, p) in [(&raw, ft), (&off, cal_path.as_path())] {
         if a.data.len() != 6 {
             return Err(ferr(p, format!("{} values, expected 6", a.data.len())));
@@ -399,7 +405,7 @@ pub fn load_ft(ft: &Path) -> Result<[f64; 6], RecordingError> {
 /// The 14-vector of a state file with the loader's sanitation: anything
 /// that is not a finite float of magnitude <= 100 (integers included) is 0.
 pub fn load_state(path: &Path) -> Result<[f64; 14], RecordingError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ferr(path, e))?;
+    let text = std::fs::read_to_string(path).map_err(|e| ioerr(path, e))?;
     parse_state(&text).map_err(|e| ferr(path, e))
 }
 
@@ -431,7 +437,7 @@ pub fn parse_state(text: &str) -> Result<[f64; 14], String> {
 
 /// A Sensel frame (105 x 185 counts).
 pub fn load_sensel(path: &Path) -> Result<Array, RecordingError> {
-    let a = read_npy(path).map_err(|e| ferr(path, e))?;
+    let a = read_npy(path)?;
     if a.shape != [105, 185] {
         return Err(ferr(
             path,
@@ -456,16 +462,16 @@ pub fn repair(dir: &Path) -> Result<Vec<PathBuf>, RecordingError> {
         if !d.exists() {
             // killed while the recording was being created: no frame was
             // written yet; the folder is made so the layout is whole
-            std::fs::create_dir_all(&d).map_err(|e| ferr(&d, e))?;
+            std::fs::create_dir_all(&d).map_err(|e| ioerr(&d, e))?;
         }
-        for e in std::fs::read_dir(&d).map_err(|e| ferr(&d, e))? {
-            let p = e.map_err(|e| ferr(&d, e))?.path();
+        for e in std::fs::read_dir(&d).map_err(|e| ioerr(&d, e))? {
+            let p = e.map_err(|e| ioerr(&d, e))?.path();
             let name = p
                 .file_name()
                 .map(|n| n.to_string_lossy().to_string())
                 .unwrap_or_default();
             if name.starts_with('.') {
-                std::fs::remove_file(&p).map_err(|e| ferr(&p, e))?;
+                std::fs::remove_file(&p).map_err(|e| ioerr(&p, e))?;
                 removed.push(p);
                 continue;
             }
@@ -501,7 +507,7 @@ pub fn repair(dir: &Path) -> Result<Vec<PathBuf>, RecordingError> {
             });
         }
         for (_, p) in &l[frames..] {
-            std::fs::remove_file(p).map_err(|e| ferr(p, e))?;
+            std::fs::remove_file(p).map_err(|e| ioerr(p, e))?;
             removed.push(p.clone());
         }
     }

@@ -125,57 +125,11 @@ pub fn serialize(
         .map_err(|e| Error::StateDict(format!("cannot serialise: {e}")))
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file beside it, then rename.
+/// Writes `bytes` to `path` atomically (the project's one rule,
+/// `atomic_file`: temp beside it, sync, rename; killed writers' temps go).
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     let path = path.as_ref();
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::format(path, "not a file path"))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let res = (|| -> std::io::Result<()> {
-        use std::io::Write;
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = res {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    remove_stale_temps(dir, &name.to_string_lossy());
-    Ok(())
-}
-
-/// Removes what killed writers of `name` left in `dir`: temp files
-/// `.NAME.tmpPID` whose process is gone (a checkpoint's is ~460 MB, and
-/// nothing else would ever remove it). A live PID's file is another
-/// writer's, in flight: left alone.
-fn remove_stale_temps(dir: &Path, name: &str) {
-    let prefix = format!(".{name}.tmp");
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in entries.flatten() {
-        let file = e.file_name();
-        let Some(pid) = file.to_str().and_then(|f| f.strip_prefix(&prefix)) else {
-            continue;
-        };
-        let alive = pid.parse::<u32>().is_ok_and(|p| {
-            p == std::process::id() || Path::new("/proc").join(p.to_string()).exists()
-        });
-        if pid.parse::<u32>().is_ok() && !alive {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
+    atomic_file::write_atomic(path, bytes).map_err(|e| Error::io(path, e))
 }
 
 /// A module's state dict as `safetensors.torch.save_file` writes it.

@@ -18,6 +18,22 @@ use std::time::{SystemTime, UNIX_EPOCH};
 pub enum SourceError {
     #[error("{path}: {msg}")]
     File { path: String, msg: String },
+    #[error("{path}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Recording(#[from] crate::recording::RecordingError),
+    /// a video file OpenCV cannot open or read on
+    #[cfg(feature = "opencv")]
+    #[error("{path}")]
+    Video {
+        path: String,
+        #[source]
+        source: crate::vision::VisionError,
+    },
     #[error("{0}: no more frames")]
     Exhausted(String),
     #[error("{device}: {msg}")]
@@ -28,6 +44,13 @@ fn ferr(p: &Path, msg: impl std::fmt::Display) -> SourceError {
     SourceError::File {
         path: p.display().to_string(),
         msg: msg.to_string(),
+    }
+}
+
+fn ioerr(p: &Path, source: std::io::Error) -> SourceError {
+    SourceError::Io {
+        path: p.display().to_string(),
+        source,
     }
 }
 
@@ -50,7 +73,7 @@ pub struct Frame {
 
 /// Reads an image file as interleaved BGR bytes (OpenCV's order), with its size.
 pub fn read_bgr(p: &Path) -> Result<(Vec<u8>, u32, u32), SourceError> {
-    let bytes = std::fs::read(p).map_err(|e| ferr(p, e))?;
+    let bytes = std::fs::read(p).map_err(|e| ioerr(p, e))?;
     decode_bgr(&bytes).map_err(|e| ferr(p, e))
 }
 
@@ -127,7 +150,7 @@ pub struct ReplayCamera {
 impl ReplayCamera {
     pub fn open(dir: &Path, looping: bool) -> Result<Self, SourceError> {
         let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| ferr(dir, e))?
+            .map_err(|e| ioerr(dir, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| crate::camera::is_image_file(p))
             .collect();
@@ -226,7 +249,7 @@ pub struct ReplaySensel {
 impl ReplaySensel {
     pub fn open(dir: &Path) -> Result<Self, SourceError> {
         let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| ferr(dir, e))?
+            .map_err(|e| ioerr(dir, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().is_some_and(|e| e == "npy"))
             .collect();
@@ -242,7 +265,7 @@ impl SenselSource for ReplaySensel {
     fn frame(&mut self) -> Result<Vec<f64>, SourceError> {
         let p = &self.files[self.next % self.files.len()];
         self.next += 1;
-        let a = crate::recording::load_sensel(p).map_err(|e| ferr(p, e))?;
+        let a = crate::recording::load_sensel(p)?;
         Ok(a.data)
     }
 }

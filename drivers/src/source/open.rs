@@ -28,9 +28,9 @@ pub fn open_camera(spec: &str) -> Result<Box<dyn CameraSource>, SourceError> {
         #[cfg(feature = "opencv")]
         return super::video::VideoCamera::open(spec.as_ref(), true)
             .map(|v| Box::new(v) as Box<dyn CameraSource>)
-            .map_err(|e| SourceError::Device {
-                device: spec.to_string(),
-                msg: e.to_string(),
+            .map_err(|source| SourceError::Video {
+                path: spec.to_string(),
+                source,
             });
         #[cfg(not(feature = "opencv"))]
         return Err(unsupported(

@@ -26,9 +26,9 @@ impl CameraSource for VideoCamera {
                 t_ms: now_ms(),
             }),
             Ok(None) => Err(SourceError::Exhausted(name())),
-            Err(e) => Err(SourceError::File {
+            Err(source) => Err(SourceError::Video {
                 path: name(),
-                msg: e.to_string(),
+                source,
             }),
         }
     }
