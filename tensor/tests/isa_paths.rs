@@ -4,11 +4,11 @@
 //! dispatched kernels, and faer where our packed kernel does not run. Alone
 //! in its test binary: the cap is process-wide.
 
-#[path = "common/conv_branches.rs"]
+#[path = "it/common/conv_branches.rs"]
 mod branches;
-#[path = "common/conv_ref.rs"]
+#[path = "it/common/conv_ref.rs"]
 mod conv_ref;
-#[path = "common/gemm_cases.rs"]
+#[path = "it/common/gemm_cases.rs"]
 mod gemm_cases;
 
 use tensor::isa::{self, Isa};

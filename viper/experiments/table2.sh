@@ -26,7 +26,7 @@ DATA="$OUT/data"
 [ -f "$DATA/calibration_data.npz" ] || "$VIPER" synth --out "$DATA" --width $((SIZE * 2)) --height $((SIZE * 3 / 2)) \
     --frames 40 --recordings 10,10,2,6 --seed 100
 {
-  echo "| variant | seed | wild vol IoU % (kPa) | wild vol IoU % (paper-compatible) | wild contact acc % | weak contact acc % | RMSE F (N) | RMSE T (N·m) | lab vol IoU % | lab contact acc % |"
+  echo "| variant | seed | wild vol IoU % (kPa) | wild vol IoU % (released evaluator) | wild contact acc % | weak contact acc % | RMSE F (N) | RMSE T (N·m) | lab vol IoU % | lab contact acc % |"
   echo "|---|---|---|---|---|---|---|---|---|---|"
 } > "$OUT/table2.md"
 for seed in $SEEDS; do
@@ -50,16 +50,15 @@ TOML
     [ -d "$RUN/checkpoints" ] && RESUME="--resume"
     "$VIPER" train --config "$OUT/$v-$seed.toml" --out "$RUN" --ablation "$v" $RESUME --quiet
     "$VIPER" eval --weights "$RUN/model.safetensors" --data "$DATA" --out "$RUN/eval" --examples 2 --quiet
-    # pull the wild-test rows out of the report
+    # pull the wild-test rows out of the report (its tables: metric | kPa vs kPa | released evaluator | ...)
     awk -v v="$v" -v s="$seed" '
       /^## weak_test/ {w=1; l=0} /^## test/ {w=0; l=1}
-      w && /volumetric IoU, % \(kPa/ {split($0,a,"|"); iou=a[3]}
-      w && /volumetric IoU, % \(paper/ {split($0,a,"|"); piou=a[3]}
+      w && /^\| volumetric IoU, % \|/ {split($0,a,"|"); iou=a[3]; piou=a[4]}
       w && /^\| contact accuracy/ {split($0,a,"|"); acc=a[3]}
       w && /weak contact accuracy/ {split($0,a,"|"); wacc=a[3]}
       w && /RMSE force/ {split($0,a,"|"); rf=a[3]}
       w && /RMSE torque/ {split($0,a,"|"); rt=a[3]}
-      l && /volumetric IoU, % \(kPa/ {split($0,a,"|"); liou=a[3]}
+      l && /^\| volumetric IoU, % \|/ {split($0,a,"|"); liou=a[3]}
       l && /^\| contact accuracy/ {split($0,a,"|"); lacc=a[3]}
       END {printf "| %s | %s |%s|%s|%s|%s|%s|%s|%s|%s|\n", v, s, iou, piou, acc, wacc, rf, rt, liou, lacc}
     ' "$RUN/eval/report.md" >> "$OUT/table2.md"

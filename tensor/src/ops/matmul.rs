@@ -199,7 +199,7 @@ pub(crate) fn gemm_overwrite<T: Float>(
 }
 
 /// The tile and block sizes of our packed f32 kernel, so tests can derive
-/// shapes that reach every branch (see `tests/common/gemm_cases.rs`).
+/// shapes that reach every branch (see `tests/it/common/gemm_cases.rs`).
 pub mod packed_tiles {
     /// rows of C per register tile
     pub const MR: usize = crate::ops::packed::MR;

@@ -7,9 +7,9 @@ use drivers::camera::CameraCalibration;
 use drivers::recording::RecordingWriter;
 use tensor::Rng;
 
-use super::render::Frame;
-use super::scene::Scene;
-use super::{Domain, calibration, distortion_map, write_frame};
+use super::lens::{calibration, distortion_map};
+use super::render::{Frame, write_frame};
+use super::scene::{Domain, Scene};
 
 /// A lab scene rendered at any indentation of its fingertips: the camera
 /// of the simulated robot demo (`viper demo --simulate`), and the

@@ -50,34 +50,21 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use drivers::camera::CameraCalibration;
-use drivers::pressure::SENSEL_SHAPE;
-use drivers::recording::{CamParams, FrameRecord, RecordingWriter};
+use drivers::recording::RecordingWriter;
 use rayon::prelude::*;
 use tensor::Rng;
 
+mod lens;
 mod live;
 mod render;
 mod scene;
 
+use lens::distortion_map;
+pub use lens::{UC684, calibration};
 pub use live::LiveScene;
-use render::Frame;
+use render::write_frame;
+pub use scene::Domain;
 use scene::Scene;
-
-/// The authors' `uc684` intrinsics at 640 x 480 (`calibration_data.npz`).
-pub const UC684: CameraCalibration = CameraCalibration {
-    fx: 347.360511624918,
-    fy: 348.1418915919132,
-    cx: 332.31182030160704,
-    cy: 244.31440154749117,
-    dist: [
-        -0.31871189763716096,
-        0.118669107218875,
-        -0.0006858728630953806,
-        0.00012234360828688803,
-        -0.021080262697008238,
-    ],
-};
 
 /// Folders of the reference's `data/` tree that the generator fills.
 pub const LAB_TRAIN: &str = "train/solid";
@@ -108,12 +95,6 @@ impl Default for SynthOptions {
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Domain {
-    Lab,
-    Wild,
-}
-
 /// What one split holds.
 #[derive(Clone, Debug)]
 pub struct SplitSummary {
@@ -121,73 +102,6 @@ pub struct SplitSummary {
     pub recordings: usize,
     pub frames: usize,
     pub contact_frames: usize,
-}
-
-/// The camera of the synthetic data at `width x height`.
-pub fn calibration(width: usize, height: usize) -> CameraCalibration {
-    let (sx, sy) = (width as f64 / 640.0, height as f64 / 480.0);
-    CameraCalibration {
-        fx: UC684.fx * sx,
-        fy: UC684.fy * sy,
-        cx: UC684.cx * sx,
-        cy: UC684.cy * sy,
-        dist: UC684.dist,
-    }
-}
-
-/// Writes one rendered frame: the image, the F/T reading (the wrench plus
-/// sensor noise and the recording's offset), the robot state, and with
-/// `params` (labelled frames) the Sensel frame and the board pose; without,
-/// an empty pad and no pose.
-fn write_frame(
-    writer: &mut RecordingWriter,
-    scene: &Scene,
-    fr: &Frame,
-    t: usize,
-    ms: u64,
-    params: Option<&CamParams>,
-) -> Result<()> {
-    let zeros = vec![0.0; SENSEL_SHAPE.0 * SENSEL_SHAPE.1];
-    let mut nrng = Rng::new(scene.noise_seed.wrapping_add(t as u64 * 7919));
-    let ft: [f32; 6] = std::array::from_fn(|i| {
-        let sd = if i < 3 { 0.05 } else { 0.002 };
-        (fr.wrench[i] + sd * nrng.normal()) as f32 + scene.offset[i]
-    });
-    let state: std::collections::BTreeMap<String, f64> = [
-        (
-            "gripper".to_string(),
-            100.0 * (scene.tips[1] - scene.tips[0]),
-        ),
-        ("x".to_string(), 0.0),
-        ("lift_effort".to_string(), 0.0),
-    ]
-    .into_iter()
-    .collect();
-    writer.write(&FrameRecord {
-        bgr: &fr.bgr,
-        width: scene.w as u32,
-        height: scene.h as u32,
-        t_cam_ms: ms,
-        ft,
-        t_ft_ms: ms + 3,
-        state: Some(Some(state)),
-        sensel: if params.is_some() { &fr.sensel } else { &zeros },
-        t_sensel_ms: ms + 5,
-        cam_params: params,
-        t_cam_params_ms: ms + 8,
-    })?;
-    Ok(())
-}
-
-/// The raw-pixel → ideal-pixel map of the camera's distortion.
-fn distortion_map(cal: &CameraCalibration, w: usize, h: usize) -> Vec<(f32, f32)> {
-    (0..w * h)
-        .into_par_iter()
-        .map(|i| {
-            let (u, v) = cal.undistort_pixel((i % w) as f64, (i / w) as f64);
-            (u as f32 + 0.5, v as f32 + 0.5)
-        })
-        .collect()
 }
 
 /// Creates `root`, which must be empty or absent.

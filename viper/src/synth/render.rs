@@ -1,13 +1,15 @@
 //! One frame of a scene: the fingertips' contact patches, the Sensel frame
-//! and the wrench they make, the ideal image, then the lens and the noise.
+//! and the wrench they make, the ideal image, then the lens and the noise;
+//! and a frame's files in a recording.
 
+use anyhow::Result;
 use drivers::pressure::{SENSEL_SHAPE, cell_force_n, counts_to_kpa};
+use drivers::recording::{CamParams, FrameRecord, RecordingWriter};
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use tensor::Rng;
 
-use super::Domain;
-use super::scene::{Press, Scene, Texture};
+use super::scene::{Domain, Press, Scene, Texture};
 use crate::imageops::apply_h;
 
 /// A fingertip's contact at one frame (image pixels).
@@ -322,4 +324,48 @@ impl Scene {
         }
         bgr
     }
+}
+
+/// Writes one rendered frame: the image, the F/T reading (the wrench plus
+/// sensor noise and the recording's offset), the robot state, and with
+/// `params` (labelled frames) the Sensel frame and the board pose; without,
+/// an empty pad and no pose.
+pub(super) fn write_frame(
+    writer: &mut RecordingWriter,
+    scene: &Scene,
+    fr: &Frame,
+    t: usize,
+    ms: u64,
+    params: Option<&CamParams>,
+) -> Result<()> {
+    let zeros = vec![0.0; SENSEL_SHAPE.0 * SENSEL_SHAPE.1];
+    let mut nrng = Rng::new(scene.noise_seed.wrapping_add(t as u64 * 7919));
+    let ft: [f32; 6] = std::array::from_fn(|i| {
+        let sd = if i < 3 { 0.05 } else { 0.002 };
+        (fr.wrench[i] + sd * nrng.normal()) as f32 + scene.offset[i]
+    });
+    let state: std::collections::BTreeMap<String, f64> = [
+        (
+            "gripper".to_string(),
+            100.0 * (scene.tips[1] - scene.tips[0]),
+        ),
+        ("x".to_string(), 0.0),
+        ("lift_effort".to_string(), 0.0),
+    ]
+    .into_iter()
+    .collect();
+    writer.write(&FrameRecord {
+        bgr: &fr.bgr,
+        width: scene.w as u32,
+        height: scene.h as u32,
+        t_cam_ms: ms,
+        ft,
+        t_ft_ms: ms + 3,
+        state: Some(Some(state)),
+        sensel: if params.is_some() { &fr.sensel } else { &zeros },
+        t_sensel_ms: ms + 5,
+        cam_params: params,
+        t_cam_params_ms: ms + 8,
+    })?;
+    Ok(())
 }

@@ -8,7 +8,15 @@ use drivers::recording::CamParams;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use tensor::Rng;
 
-use super::{Domain, calibration};
+use super::lens::calibration;
+
+/// Lab (solid surfaces, the board, full labels) or wild (textures, light,
+/// clutter; F/T only for training).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Domain {
+    Lab,
+    Wild,
+}
 
 #[derive(Clone, Copy)]
 pub(super) enum Texture {

@@ -3,11 +3,9 @@
 //! true train mode (`viper_train_bn.safetensors`, loose by necessity), and
 //! the well-conditioned train-mode parts (`parts_train_bn.safetensors`).
 
-mod common;
-
 use std::sync::{Arc, Mutex};
 
-use common::*;
+use crate::common::*;
 use nn::{Ctx, ModuleExt};
 use tensor::{DType, Rng, Tensor};
 

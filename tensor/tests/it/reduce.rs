@@ -1,8 +1,6 @@
 //! Reductions over random dim sets: forward against naive loops, gradients
 //! against finite differences.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random, random_distinct};
 use tensor::{DType, Tensor};
@@ -47,7 +45,7 @@ fn case() -> impl Strategy<Value = (Vec<usize>, Vec<usize>, bool, u64)> {
 }
 
 proptest! {
-    #![proptest_config(common::config(128))]
+    #![proptest_config(crate::common::config(128))]
 
     #[test]
     fn sum_mean_var_logsumexp((shape, dims, keepdim, seed) in case()) {

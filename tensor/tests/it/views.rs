@@ -1,8 +1,6 @@
 //! View and copy ops: values against index arithmetic, storage sharing,
 //! and gradients through every view.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, check_gradients, random};
 use tensor::{DType, Tensor};
@@ -80,7 +78,7 @@ fn view_values() {
 }
 
 proptest! {
-    #![proptest_config(common::config(96))]
+    #![proptest_config(crate::common::config(96))]
 
     #[test]
     fn view_gradients(a in 1usize..4, b in 1usize..4, c in 2usize..5, seed in 0u64..1000) {

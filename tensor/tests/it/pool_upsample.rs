@@ -1,8 +1,6 @@
 //! Pooling and upsampling against naive PyTorch-rule loops (f32 and f64),
 //! with gradients, over random kernels, strides, paddings and ceil_mode.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random, random_distinct};
 use tensor::ops::pool::pool_out_size;
@@ -111,7 +109,7 @@ fn naive_avg(
 }
 
 proptest! {
-    #![proptest_config(common::config(192))]
+    #![proptest_config(crate::common::config(192))]
 
     #[test]
     fn max_pool((p, h, w) in params(), n in 1usize..3, c in 1usize..3, seed in 0u64..1000) {

@@ -273,14 +273,35 @@ fn recordings_survive_kill_at_many_points() {
         let mut child = std::process::Command::new(std::env::current_exe().unwrap())
             .args([
                 "--exact",
-                "recordings_survive_kill_at_many_points",
+                "recording::recordings_survive_kill_at_many_points",
                 "--nocapture",
             ])
             .env("RECORDING_WRITER", &stage)
             .stdout(std::process::Stdio::null())
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_millis(2 + (i * 13) % 40));
+        // once it has begun (this binary links OpenCV: it can take longer to
+        // start than the kill delays), kill it at a varying point: every
+        // third time as its recording folder appears (while the modality
+        // folders are being made), else while it writes frames
+        let made = |stage: &std::path::Path| std::fs::read_dir(stage).map_or(0, |d| d.count());
+        let (dirs, frames, t0) = (made(&stage), cams(&stage), std::time::Instant::now());
+        let begun = || {
+            if i.is_multiple_of(3) {
+                made(&stage) > dirs
+            } else {
+                cams(&stage) > frames
+            }
+        };
+        while !begun() && t0.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        let delay = if i.is_multiple_of(3) {
+            0
+        } else {
+            2 + (i * 13) % 40
+        };
+        std::thread::sleep(Duration::from_millis(delay));
         child.kill().unwrap();
         child.wait().unwrap();
         i += 1;

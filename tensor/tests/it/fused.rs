@@ -6,15 +6,13 @@
 //! each gradient is made only when asked for, so inputs take turns not
 //! requiring one.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::ops::reduce::LANES;
 use tensor::{DType, Tensor};
 
 proptest! {
-    #![proptest_config(common::config(48))]
+    #![proptest_config(crate::common::config(48))]
 
     #[test]
     fn gate_add_relu(n in 1usize..3, c in 1usize..4, blocks in 0usize..3, tail in 0usize..LANES, seed in 0u64..1000, frozen in 0usize..4) {

@@ -2,9 +2,7 @@
 //! the fill, every stored output, in float32 (within a small multiple of the
 //! recorded float32 error) and float64 (near-exact); other input sizes.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use nn::{Ctx, ModuleExt};
 use tensor::{DType, Tensor, no_grad};
 
@@ -46,7 +44,7 @@ fn fill_matches_the_parameter_checksums() {
     assert_eq!(m.num_parameters(), 38_625_153);
 }
 
-fn run_eval(dt: DType) -> (nn::ViperOutput, common::FixtureSet) {
+fn run_eval(dt: DType) -> (nn::ViperOutput, crate::common::FixtureSet) {
     let f = load("viper_eval.safetensors");
     let m = fixture_model(dt);
     let x = f.tensors["input"].to_dtype(dt);

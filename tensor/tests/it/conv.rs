@@ -2,8 +2,6 @@
 //! gradients to input, weight and bias, over random shapes, strides,
 //! paddings, dilations and groups, on strided inputs too.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{Conv2dParams, DType, Tensor};
@@ -167,7 +165,7 @@ fn run(c: &Case, seed: u64, grads: bool) -> Result<(), TestCaseError> {
 }
 
 proptest! {
-    #![proptest_config(common::config(192))]
+    #![proptest_config(crate::common::config(192))]
 
     #[test]
     fn conv2d_forward_and_gradients(c in case(5), seed in 0u64..1000) {

@@ -1,8 +1,6 @@
 //! Matrix products: every transposition case and broadcast batches, against
 //! a naive triple loop, with gradients.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{DType, Tensor};
@@ -61,7 +59,7 @@ fn product_case(
 }
 
 proptest! {
-    #![proptest_config(common::config(128))]
+    #![proptest_config(crate::common::config(128))]
 
     #[test]
     fn all_transposition_cases(m in 1usize..9, k in 1usize..9, n in 1usize..9, ta in any::<bool>(), tb in any::<bool>(), seed in 0u64..1000) {

@@ -1,8 +1,6 @@
 //! batch_norm, group_norm, softmax/log_softmax and the losses: forward
 //! against naive loops (f32 and f64), gradients by finite differences.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{BatchNormParams, Conv2dParams, DType, Tensor};
@@ -68,7 +66,7 @@ fn norm_sums_cover_their_lanes() {
 }
 
 proptest! {
-    #![proptest_config(common::config(128))]
+    #![proptest_config(crate::common::config(128))]
 
     #[test]
     fn batch_norm_train_and_eval(n in 1usize..4, c in 1usize..4, spatial in prop::collection::vec(1usize..4, 0..3), affine in any::<bool>(), seed in 0u64..1000) {

@@ -197,7 +197,7 @@ fn training_steps_reduce_the_loss() {
 
 /// torchvision's ResNet-18 state dict, as `name dtype shape` lines.
 fn torchvision_resnet18_keys() -> Vec<(String, Vec<usize>)> {
-    include_str!("data/torchvision_resnet18_keys.txt")
+    include_str!("../data/torchvision_resnet18_keys.txt")
         .lines()
         .filter(|l| !l.starts_with('#'))
         .map(|l| {

@@ -85,7 +85,9 @@ fn compile_fake() -> PathBuf {
 // the tests that set them run in child processes of this test binary.
 fn run_child(test: &str, env: &[(&str, &str)]) -> String {
     let mut c = Command::new(std::env::current_exe().unwrap());
-    c.args([test, "--exact", "--nocapture", "--include-ignored"]);
+    // the test's name in this binary carries its module's
+    let test = format!("sensel_ffi::{test}");
+    c.args([test.as_str(), "--exact", "--nocapture", "--include-ignored"]);
     for (k, v) in env {
         c.env(k, v);
     }

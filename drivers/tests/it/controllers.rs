@@ -6,9 +6,7 @@
 
 use std::path::PathBuf;
 
-mod common;
-
-use common::{blobs, grasp_world};
+use crate::common::{blobs, grasp_world};
 use drivers::control::{Estimate, Estimator, Robot};
 use drivers::grasp::{GraspConfig, GraspController, State};
 use drivers::poke::{PokeConfig, PokeController, PokeState};

@@ -6,9 +6,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-mod common;
-
-use common::grasp_world;
+use crate::common::grasp_world;
 use drivers::control::{Estimate, Estimator, Stop};
 use drivers::grasp::{GraspConfig, GraspController, State};
 use drivers::sim::stretch::{SimStretch, SimStretchServer};

@@ -1,8 +1,6 @@
 //! Unary and broadcasting binary ops: forward against scalar f64 formulas,
 //! backward against finite differences, on strided inputs too.
 
-mod common;
-
 use proptest::prelude::*;
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::{DType, Tensor};
@@ -74,7 +72,7 @@ fn unaries() -> Vec<Unary> {
 }
 
 proptest! {
-    #![proptest_config(common::config(96))]
+    #![proptest_config(crate::common::config(96))]
 
     #[test]
     fn unary_forward_and_grad(shape in shape_strategy(), seed in 0u64..1000, strided in any::<bool>()) {
