@@ -15,8 +15,6 @@
 //! - [`VideoReplay`], the frames of a video file through OpenCV's
 //!   `VideoCapture` (its own MJPEG/AVI reader, FFmpeg for the rest), which
 //!   `crate::source::video` offers as a camera;
-//! - [`render_board_view`], a synthetic raw view of a board at a known pose,
-//!   for registration tests.
 
 use std::path::{Path, PathBuf};
 
@@ -510,48 +508,4 @@ impl VideoReplay {
         self.frames += 1;
         Ok(Some((bgr, size.width as u32, size.height as u32)))
     }
-}
-
-/// A raw (distorted) BGR view of a board at a known pose, for tests of
-/// the registration: every pixel is traced back through the lens model to
-/// the board plane and shaded from the legacy layout ([`Board::reflectance`]),
-/// 4x4 supersampled.
-pub fn render_board_view(
-    cal: &CameraCalibration,
-    board: &Board,
-    rvec: [f64; 3],
-    tvec: [f64; 3],
-    width: u32,
-    height: u32,
-) -> Result<Vec<u8>, VisionError> {
-    let r = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(rvec));
-    let t = nalgebra::Vector3::from(tvec);
-    // white paper beyond the sheet, as on a printed board on a white desk
-    let shade = |bx: f64, by: f64| 255.0 * board.reflectance(bx, by).unwrap_or(1.0);
-    let n = r * nalgebra::Vector3::z(); // board normal in the camera frame
-    let nt = n.dot(&t);
-    let (w, h) = (width as usize, height as usize);
-    let mut out = vec![0u8; w * h * 3];
-    for v in 0..h {
-        for u in 0..w {
-            let mut acc = 0.0;
-            for sy in 0..4 {
-                for sx in 0..4 {
-                    let (pu, pv) = (
-                        u as f64 + (sx as f64 - 1.5) / 4.0,
-                        v as f64 + (sy as f64 - 1.5) / 4.0,
-                    );
-                    let (uu, vv) = cal.undistort_pixel(pu, pv);
-                    let ray =
-                        nalgebra::Vector3::new((uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, 1.0);
-                    // board coordinates of the ray's hit: R^T (P - t)
-                    let q = r.inverse() * (ray * (nt / n.dot(&ray)) - t);
-                    acc += shade(q.x, q.y);
-                }
-            }
-            let g = (acc / 16.0).round() as u8;
-            out[(v * w + u) * 3..][..3].fill(g);
-        }
-    }
-    Ok(out)
 }

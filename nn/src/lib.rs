@@ -3,6 +3,7 @@
 
 pub mod checkpoint;
 pub mod error;
+#[cfg(feature = "test-support")]
 pub mod fixtures;
 pub mod fpn;
 pub mod heads;
@@ -15,6 +16,7 @@ pub mod pth;
 pub mod resnet;
 pub mod safetensors_io;
 pub mod senet;
+#[cfg(feature = "test-support")]
 pub mod sequential;
 pub mod viper;
 pub mod weights;

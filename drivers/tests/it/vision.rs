@@ -118,7 +118,7 @@ fn the_board_is_found_at_its_rendered_pose() {
     let sub = BoardDetector::new(&board, &cal, CornerRefinement::Subpixel).unwrap();
     let reference = BoardDetector::new(&board, &cal, CornerRefinement::Reference).unwrap();
     for (rvec, tvec) in POSES {
-        let img = drivers::vision::render_board_view(&cal, &board, rvec, tvec, 640, 480).unwrap();
+        let img = drivers::board::render_board_view(&cal, &board, rvec, tvec, 640, 480);
         for (det, marker_tol, pad_tol) in [(&sub, 0.4, 4.0), (&reference, 1.0, 8.0)] {
             let (pose, (_, corners)) = det
                 .register(&img, 640, 480)

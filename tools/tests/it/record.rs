@@ -189,7 +189,7 @@ fn recording_registers_the_board_in_every_frame() {
     let cal = drivers::camera::CameraCalibration::from_npz(&cal_path).unwrap();
     let board = Board::angled_6x2();
     let (rvec, tvec) = ([2.8, -0.25, 0.1], [-0.1, 0.05, 0.3]);
-    let view = drivers::vision::render_board_view(&cal, &board, rvec, tvec, 640, 480).unwrap();
+    let view = drivers::board::render_board_view(&cal, &board, rvec, tvec, 640, 480);
     let cams = tmp("board-cam");
     std::fs::create_dir_all(&cams).unwrap();
     let rgb: Vec<u8> = view

@@ -35,7 +35,7 @@ fn redetected_labels_follow_the_board_in_the_image() {
     let k = [cal.fx, 0.0, cal.cx, 0.0, cal.fy, cal.cy, 0.0, 0.0, 1.0];
     let board = Board::angled_6x2();
     let (rvec, tvec) = ([3.0, 0.1, 0.05], [-0.12, 0.02, 0.25]);
-    let img = drivers::vision::render_board_view(&cal, &board, rvec, tvec, 640, 480).unwrap();
+    let img = drivers::board::render_board_view(&cal, &board, rvec, tvec, 640, 480);
     // a square press in the middle of the pad
     let mut sensel = vec![0.0; 105 * 185];
     for r in 40..65 {
