@@ -112,7 +112,8 @@ fn redetected_labels_follow_the_board_in_the_image() {
 /// within `MAX_CELL_PX` pixels of where the saved one (the true pose) puts
 /// it, and the pressure labels made the two ways agree on at least
 /// `MIN_AGREE` of the contact pixels (those either label presses) and
-/// `MIN_AGREE_ALL` of all pixels at the network's 224 x 224.
+/// `MIN_AGREE_ALL` of all pixels at the network's 224 x 224; no board is
+/// found in the wild frames.
 ///
 /// Measured on these 18 frames: 5.1 px at worst (the pad's near edge, up to
 /// 0.19 m beyond the markers, where the reference's unrefined marker corners
@@ -169,6 +170,16 @@ fn synthetic_lab_frames_redetect_the_saved_pad() {
         worst = worst.max(fw);
     }
     assert!(worst < MAX_CELL_PX, "worst pad cell {worst:.3} px apart");
+    // wild frames, as the real ones, show no board
+    for p in drivers::recording::pair_samples(&[root.join(viper::synth::WILD_TRAIN)]).unwrap() {
+        let (bgr, w, h) = viper::data::read_bgr(&p.cam).unwrap();
+        let found = det.detect(&bgr, w as u32, h as u32).unwrap();
+        assert!(
+            found.is_none(),
+            "{}: a board in a wild frame",
+            p.cam.display()
+        );
+    }
 
     let cal_path = root.join(viper::synth::CALIBRATION);
     let open = |pose| {
