@@ -200,6 +200,24 @@ pub fn homography_4(src: [(f64, f64); 4], dst: [(f64, f64); 4]) -> Option<[f64; 
     Some([h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0])
 }
 
+/// Where the camera ray through the origin with direction `ray` meets the
+/// plane of a board at pose (`r`, `t`: camera point = r · board point + t):
+/// the distance along the ray (in units of `ray`) and the board-frame
+/// point (x, y). `None` when the plane is behind the camera or edge-on.
+pub fn ray_to_board(
+    r: &Rotation3<f64>,
+    t: &Vector3<f64>,
+    ray: &Vector3<f64>,
+) -> Option<(f64, f64, f64)> {
+    let n = r * Vector3::z(); // the board's normal in the camera frame
+    let d = n.dot(t) / n.dot(ray);
+    if !(d > 0.0 && d.is_finite()) {
+        return None;
+    }
+    let q = r.inverse() * (ray * d - t);
+    Some((d, q.x, q.y))
+}
+
 /// A homography (row-major) and the 4 projected pad corners.
 pub type PadProjection = ([f64; 9], [(f64, f64); 4]);
 
@@ -236,12 +254,15 @@ pub fn render_board_view(
     width: u32,
     height: u32,
 ) -> Vec<u8> {
-    let r = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(rvec));
-    let t = nalgebra::Vector3::from(tvec);
+    let (r, t) = (
+        Rotation3::from_scaled_axis(Vector3::from(rvec)),
+        Vector3::from(tvec),
+    );
     // white paper beyond the sheet, as on a printed board on a white desk
-    let shade = |bx: f64, by: f64| 255.0 * board.reflectance(bx, by).unwrap_or(1.0);
-    let n = r * nalgebra::Vector3::z(); // board normal in the camera frame
-    let nt = n.dot(&t);
+    let shade = |ray: Vector3<f64>| {
+        let (bx, by) = ray_to_board(&r, &t, &ray).map_or((-1.0, -1.0), |(_, x, y)| (x, y));
+        255.0 * board.reflectance(bx, by).unwrap_or(1.0)
+    };
     let (w, h) = (width as usize, height as usize);
     let mut out = vec![0u8; w * h * 3];
     for v in 0..h {
@@ -254,11 +275,11 @@ pub fn render_board_view(
                         v as f64 + (sy as f64 - 1.5) / 4.0,
                     );
                     let (uu, vv) = cal.undistort_pixel(pu, pv);
-                    let ray =
-                        nalgebra::Vector3::new((uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, 1.0);
-                    // board coordinates of the ray's hit: R^T (P - t)
-                    let q = r.inverse() * (ray * (nt / n.dot(&ray)) - t);
-                    acc += shade(q.x, q.y);
+                    acc += shade(Vector3::new(
+                        (uu - cal.cx) / cal.fx,
+                        (vv - cal.cy) / cal.fy,
+                        1.0,
+                    ));
                 }
             }
             let g = (acc / 16.0).round() as u8;

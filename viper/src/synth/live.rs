@@ -7,7 +7,7 @@ use drivers::camera::CameraCalibration;
 use drivers::recording::RecordingWriter;
 use tensor::Rng;
 
-use super::lens::{calibration, distortion_map};
+use super::lens::distortion_map;
 use super::render::{Frame, write_frame};
 use super::scene::{Domain, Scene};
 
@@ -24,12 +24,12 @@ impl LiveScene {
     pub fn new(width: usize, height: usize, seed: u64) -> LiveScene {
         let mut rng = Rng::new(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ 0x4C49_5645);
         let scene = Scene::new(Domain::Lab, width, height, 1, &mut rng);
-        let distort = distortion_map(&calibration(width, height), width, height);
+        let distort = distortion_map(&scene.cal, width, height);
         LiveScene { scene, distort }
     }
 
     pub fn calibration(&self) -> CameraCalibration {
-        calibration(self.scene.w, self.scene.h)
+        self.scene.cal.clone()
     }
 
     pub fn size(&self) -> (usize, usize) {

@@ -183,15 +183,18 @@ impl Scene {
             for (u, out) in row.iter_mut().enumerate() {
                 // OpenCV's convention, as `K`'s: pixel (u, v) is centred on (u, v)
                 let (x, y) = (u as f64, v as f64);
-                let surface = self.surface_t(x, y);
                 let (board, cover) = self.board_coverage(x, y);
-                let mut c = match surface {
-                    None => [0.55, 0.55, 0.6], // beyond the horizon: a wall
-                    Some(_) => self.indented(self.surface_colour(x, y), contacts, x, y),
-                };
                 // the board, where it stands in front of the surface
-                let paper = 0.06 + 0.86 * board;
-                c = c.map(|v| v * (1.0 - cover) + paper * self.board_light * cover);
+                let paper = (0.06 + 0.86 * board) * self.board_light;
+                let mut c = if cover == 1.0 {
+                    [paper; 3] // nothing of the surface shows
+                } else {
+                    let behind = match self.surface_t(x, y) {
+                        None => [0.55, 0.55, 0.6], // beyond the horizon: a wall
+                        Some(_) => self.indented(self.surface_colour(x, y), contacts, x, y),
+                    };
+                    behind.map(|v| v * (1.0 - cover) + paper * cover)
+                };
                 // shadows of the fingertips, offset by their height above the surface
                 for (f, &(px, py, rx, ry, _)) in pads.iter().enumerate() {
                     let gap = (-delta[f]).max(0.0) + 2.0;

@@ -2,7 +2,8 @@
 //! appearance, the light, the fingertips and their presses, drawn from the
 //! recording's seed.
 
-use drivers::board::{Board, pad_homography};
+use drivers::board::{Board, pad_homography, ray_to_board};
+use drivers::camera::CameraCalibration;
 use drivers::pressure::SENSEL_SHAPE;
 use drivers::recording::CamParams;
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -31,6 +32,8 @@ pub(super) struct Scene {
     pub(super) domain: Domain,
     pub(super) w: usize,
     pub(super) h: usize,
+    /// the camera at `w x h`
+    pub(super) cal: CameraCalibration,
     /// the ChArUco board the pad is mounted on, its pose (board → camera),
     /// and whether the frames show it (lab only, as the real data)
     pub(super) board: Board,
@@ -71,7 +74,7 @@ pub(super) struct Scene {
 /// A board pose: camera point = `r` · board point + `t`.
 #[derive(Clone, Copy)]
 pub(super) struct BoardPose {
-    pub(super) r: Matrix3<f64>,
+    pub(super) r: Rotation3<f64>,
     pub(super) t: Vector3<f64>,
 }
 
@@ -153,6 +156,7 @@ impl Scene {
             domain,
             w,
             h,
+            cal: calibration(w, h),
             board,
             pose,
             show_board: lab,
@@ -199,10 +203,9 @@ impl Scene {
     /// Rodrigues rvec and tvec of the board, the projected pad corners and
     /// the board's marker ids.
     pub(super) fn cam_params(&self) -> CamParams {
-        let rvec = Rotation3::from_matrix_unchecked(self.pose.r).scaled_axis();
         CamParams {
             homography: self.hmat,
-            rvec: rvec.into(),
+            rvec: self.pose.r.scaled_axis().into(),
             tvec: self.pose.t.into(),
             imgpts: std::array::from_fn(|i| {
                 let p = self.imgpts[i / 2];
@@ -224,24 +227,24 @@ impl Scene {
         if !self.show_board {
             return None;
         }
-        let cal = calibration(self.w, self.h);
-        let ray = Vector3::new((x - cal.cx) / cal.fx, (y - cal.cy) / cal.fy, 1.0);
-        let nb = self.pose.r * Vector3::z();
-        let t = nb.dot(&self.pose.t) / nb.dot(&ray);
-        if t <= 0.0 || surface_t.is_some_and(|ts| ts < t) {
+        let (t, bx, by) = ray_to_board(&self.pose.r, &self.pose.t, &self.ray(x, y))?;
+        if surface_t.is_some_and(|ts| ts < t) {
             return None;
         }
-        let q = self.pose.r.transpose() * (ray * t - self.pose.t);
-        self.board.reflectance(q.x, q.y)
+        self.board.reflectance(bx, by)
     }
 
     /// The surface's distance along the ray of ideal pixel (x, y), `None`
     /// beyond its horizon.
     pub(super) fn surface_t(&self, x: f64, y: f64) -> Option<f64> {
-        let cal = calibration(self.w, self.h);
-        let ray = Vector3::new((x - cal.cx) / cal.fx, (y - cal.cy) / cal.fy, 1.0);
-        let t = self.n.dot(&self.pad_point(0.0, 0.0)) / self.n.dot(&ray);
+        let t = self.n.dot(&self.pad_point(0.0, 0.0)) / self.n.dot(&self.ray(x, y));
         (t > 0.0).then_some(t)
+    }
+
+    /// The viewing ray of ideal pixel (x, y), at unit depth.
+    fn ray(&self, x: f64, y: f64) -> Vector3<f64> {
+        let c = &self.cal;
+        Vector3::new((x - c.cx) / c.fx, (y - c.cy) / c.fy, 1.0)
     }
 }
 
@@ -282,8 +285,10 @@ impl PadPlane {
         let p0 = Vector3::from(board.sensel_point(0.0, 0.0));
         let a1 = (Vector3::from(board.sensel_point(1.0, 0.0)) - p0).normalize();
         let a2 = (Vector3::from(board.sensel_point(0.0, 1.0)) - p0).normalize();
-        let r = Matrix3::from_columns(&[e1, e2, e3])
-            * Matrix3::from_columns(&[a1, a2, a1.cross(&a2)]).transpose();
+        let r = Rotation3::from_matrix_unchecked(
+            Matrix3::from_columns(&[e1, e2, e3])
+                * Matrix3::from_columns(&[a1, a2, a1.cross(&a2)]).transpose(),
+        );
         let zc = u(rng, 0.13, 0.16);
         // the contact row (just below the tips) on the pad's centre line
         let (uc, vc) = (
@@ -294,9 +299,8 @@ impl PadPlane {
         let pad_centre = board.sensel_point(cols / 2.0, rows / 2.0 - u(rng, -10.0, 10.0));
         let t = centre - r * Vector3::from(pad_centre);
         let k = [cal.fx, 0.0, cal.cx, 0.0, cal.fy, cal.cy, 0.0, 0.0, 1.0];
-        let rvec = Rotation3::from_matrix_unchecked(r).scaled_axis();
-        let (hmat, imgpts) =
-            pad_homography(&k, board, rvec.into(), t.into()).expect("a pad in front of the camera");
+        let (hmat, imgpts) = pad_homography(&k, board, r.scaled_axis().into(), t.into())
+            .expect("a pad in front of the camera");
         let hinv = crate::imageops::invert3(&hmat).expect("a plane in front of the camera");
         // towards the camera: against the rays that see it
         let n = if e3.z > 0.0 { -e3 } else { e3 };

@@ -66,6 +66,16 @@ fn layout_pairs_and_domains() {
     assert!(r.join(synth::CALIBRATION).is_file());
 }
 
+/// The board pose a `cam_params` file saves (board → camera).
+fn saved_board_pose(cam_params: &Path) -> (Rotation3<f64>, Vector3<f64>) {
+    let npz = read_npz(cam_params).unwrap();
+    let v3 = |d: &[f64]| Vector3::new(d[0], d[1], d[2]);
+    (
+        Rotation3::from_scaled_axis(v3(&npz["rvec"].data)),
+        v3(&npz["tvec"].data),
+    )
+}
+
 #[test]
 fn force_is_the_integral_of_pressure_along_the_normal() {
     let r = data();
@@ -82,9 +92,7 @@ fn force_is_the_integral_of_pressure_along_the_normal() {
         // the saved pose is the board's; the pad's normal (towards the
         // camera) is a2 x a1 of its column and row axes
         let board = drivers::board::Board::angled_6x2();
-        let v3 = |d: &[f64]| Vector3::new(d[0], d[1], d[2]);
-        let rot = Rotation3::from_scaled_axis(v3(&pose["rvec"].data));
-        let t = v3(&pose["tvec"].data);
+        let (rot, t) = saved_board_pose(&p.cam_params);
         let to_cam = |b: [f64; 3]| rot * Vector3::from(b) + t;
         let at = |c: f64, r: f64| Vector3::from(board.sensel_point(c, r));
         let (a1, a2) = (at(1.0, 0.0) - at(0.0, 0.0), at(0.0, 1.0) - at(0.0, 0.0));
@@ -433,10 +441,7 @@ fn lab_frames_show_the_board_at_its_saved_pose() {
     let board = drivers::board::Board::angled_6x2();
     let s = board.square;
     for p in pair_samples(&[root.join(synth::LAB_TRAIN)]).unwrap() {
-        let pose = read_npz(&p.cam_params).unwrap();
-        let v3 = |d: &[f64]| Vector3::new(d[0], d[1], d[2]);
-        let rot = Rotation3::from_scaled_axis(v3(&pose["rvec"].data));
-        let t = v3(&pose["tvec"].data);
+        let (rot, t) = saved_board_pose(&p.cam_params);
         let (bgr, w, _) = viper::data::read_bgr(&p.cam).unwrap();
         // grey level in the raw image at board point (x, y)
         let grey = |x: f64, y: f64| {
