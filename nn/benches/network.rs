@@ -6,7 +6,8 @@
 //!   cargo bench -p nn --bench network -- infer
 //!   cargo bench -p nn --bench network -- train
 //! `--size S` scales the images, `--full N --weak M` the training batches
-//! (the quickstart's step: `train --size 64 --full 4 --weak 4`).
+//! (the quickstart's step: `train --size 64 --full 4 --weak 4`); `--faer`
+//! runs every product on faer instead of our packed kernel.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -99,9 +100,13 @@ fn run() {
     let reps = flag("--reps", if mode == "infer" { 7 } else { 3 });
     let (nfull, nweak) = (flag("--full", 2), flag("--weak", 2));
     let size = flag("--size", 448);
+    // --faer: every product through faer instead of our packed kernel
+    let faer = args.iter().any(|a| a == "--faer");
+    tensor::ops::matmul::force_faer(faer);
     println!(
-        "threads: {}, size {size}, mode {mode}",
-        tensor::num_threads()
+        "threads: {}, size {size}, mode {mode}{}",
+        tensor::num_threads(),
+        if faer { ", products on faer" } else { "" }
     );
     let base = peak_rss_mb();
     if mode == "infer" {

@@ -1,5 +1,5 @@
 //! `tensor`: n-dimensional f32/f64 arrays with reverse-mode autograd and
-//! fast CPU kernels (our packed f32 GEMM on AVX-512, faer elsewhere;
+//! fast CPU kernels (our packed f32 GEMM on AVX2 or AVX-512, faer elsewhere;
 //! convolutions and elementwise kernels parallel with rayon).
 //!
 //! Layout: `dtype` (element types and storage), `layout` (shape/strides),

@@ -12,6 +12,7 @@ mod conv_ref;
 mod gemm_cases;
 
 use tensor::isa::{self, Isa};
+use tensor::ops::matmul::PackedTiles;
 
 #[test]
 fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
@@ -19,6 +20,8 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     for i in Isa::ALL.into_iter().filter(|i| i.supported()) {
         isa::set_max_isa(i);
         assert_eq!(isa::active(), i);
+        // the packed kernel of this instruction set runs the products (faer on Scalar)
+        assert_eq!(PackedTiles::active(), PackedTiles::of(i));
         branches::check_all(false);
         let fails = gemm_cases::check_all();
         assert!(fails.is_empty(), "{i:?}: {}", fails.join("\n"));

@@ -1,5 +1,5 @@
-//! Matrix products: our packed f32 kernel (`packed.rs`) where the CPU has
-//! AVX-512, faer otherwise and for f64. Operands are strided views, so
+//! Matrix products: our packed f32 kernel (`packed/`) where the CPU has
+//! AVX2 + FMA or AVX-512, faer otherwise and for f64. Operands are strided views, so
 //! transposed arguments are never materialised.
 
 use std::mem::MaybeUninit;
@@ -198,19 +198,48 @@ pub(crate) fn gemm_overwrite<T: Float>(
     gemm(d, m, n, a, b, false, par);
 }
 
-/// The tile and block sizes of our packed f32 kernel, so tests can derive
-/// shapes that reach every branch (see `tests/it/common/gemm_cases.rs`).
-pub mod packed_tiles {
+/// The tile and block sizes of our packed f32 kernel on one instruction
+/// set, so tests can derive shapes that reach every branch (see
+/// `tests/it/common/gemm_cases.rs`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PackedTiles {
     /// rows of C per register tile
-    pub const MR: usize = crate::ops::packed::MR;
-    /// columns of C per register tile
-    pub const NR: usize = crate::ops::packed::NR;
-    /// depth of one packed block
-    pub const KC: usize = crate::ops::packed::KC;
+    pub mr: usize,
+    /// columns of C per register tile (two vectors)
+    pub nr: usize,
+    /// depth of one packed block (the same on every instruction set)
+    pub kc: usize,
     /// rows of A per packed block
-    pub const MC: usize = crate::ops::packed::MC;
+    pub mc: usize,
     /// columns of B per packed block
-    pub const NC: usize = crate::ops::packed::NC;
+    pub nc: usize,
+    /// f32 lanes per vector (the packing transposes this square)
+    pub lanes: usize,
+}
+
+impl PackedTiles {
+    /// The kernel compiled for `isa`, whether or not this CPU has it;
+    /// none for `Isa::Scalar` (faer's products).
+    pub fn of(isa: crate::isa::Isa) -> Option<PackedTiles> {
+        packed::tiles_for(isa).map(|[mr, nr, kc, mc, nc, lanes]| PackedTiles {
+            mr,
+            nr,
+            kc,
+            mc,
+            nc,
+            lanes,
+        })
+    }
+
+    /// The kernel f32 products run on now; none where they run on faer
+    /// (no AVX2, the cap, or `force_faer`).
+    pub fn active() -> Option<PackedTiles> {
+        if gathered_available::<f32>() {
+            Self::of(crate::isa::active())
+        } else {
+            None
+        }
+    }
 }
 
 static FAER_ONLY: AtomicBool = AtomicBool::new(false);
@@ -254,7 +283,7 @@ pub(crate) fn gemm_ld<T: Float>(
 }
 
 /// Whether our packed kernel runs products of `T` (and so `gemm_gathered`
-/// is available): f32 on AVX-512, unless `force_faer`.
+/// is available): f32 on AVX2 or AVX-512, unless `force_faer`.
 pub(crate) fn gathered_available<T: Float>() -> bool {
     T::DTYPE == DType::F32 && packed::available() && !FAER_ONLY.load(Ordering::Relaxed)
 }

@@ -5,7 +5,6 @@
 #[path = "common/gemm_cases.rs"]
 mod gemm_cases;
 
-use tensor::ops::matmul::packed_tiles::{KC, MC, NC};
 use tensor::{DType, Tensor};
 
 #[test]
@@ -23,7 +22,8 @@ fn every_packed_gemm_branch() {
 /// sum in the same order whatever the split.
 #[test]
 fn bit_identical_on_one_and_two_threads() {
-    for (m, n, k) in [(37, NC + 70, KC + 5), (MC + 50, 45, 2 * KC + 1)] {
+    let t = gemm_cases::tiles();
+    for (m, n, k) in [(37, t.nc + 70, t.kc + 5), (t.mc + 50, 45, 2 * t.kc + 1)] {
         let a = Tensor::randn(&[m, k], DType::F32, 1);
         let b = Tensor::randn(&[k, n], DType::F32, 2);
         let on = |threads: usize| {

@@ -1,13 +1,18 @@
 //! Products that reach every branch of our packed f32 GEMM
 //! (`ops/packed.rs`), through `Tensor::matmul`, with shapes derived from
-//! its tile constants (`tensor::ops::matmul::packed_tiles`):
+//! the tile constants of the kernel that runs now
+//! (`tensor::ops::matmul::PackedTiles::active`, the widest kernel's where
+//! products run on faer), so that every instruction set's kernel is
+//! covered by its own shapes (`isa_paths.rs` runs these under each):
 //! * rows: fewer than one `MR` panel; a remainder below `MR / 2` (merged
 //!   with the last whole panel and split in two); a remainder of at least
 //!   `MR / 2` (its own panel); exactly `MR`; more than one `MC` block;
-//! * columns: one vector (16), 17 (the second vector masked), exactly `NR`,
-//!   a last panel of at most 16 columns (the one-vector tile), more than
-//!   one `NC` block;
-//! * depth: below, at and above the transpose's 16-row block, exactly `KC`,
+//! * columns: one vector (`LANES`), `LANES + 1` (the second vector
+//!   masked), exactly `NR`, a last panel of at most `LANES` columns (the
+//!   one-vector tile), last panels of `NR - 1` and `LANES - 1` columns
+//!   (a full store there would write past the row), more than one `NC`
+//!   block;
+//! * depth: below, at and above the transpose's `LANES`-row block, exactly `KC`,
 //!   two and three `KC` blocks (the later ones added to C);
 //! * operand layouts: row-major, column-major (the transposing packs) and
 //!   both strides > 1 (the element-wise packs), for A and B;
@@ -16,8 +21,9 @@
 //! * the narrow product (fewer than `NARROW` columns, computed transposed).
 
 use tensor::gradcheck::assert_close;
+use tensor::isa::Isa;
 use tensor::ops::conv::tiles::{NARROW, NARROW_MIN_K};
-use tensor::ops::matmul::packed_tiles::{KC, MC, MR, NC, NR};
+use tensor::ops::matmul::PackedTiles;
 use tensor::{DType, Tensor};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -64,42 +70,64 @@ pub fn check(m: usize, n: usize, k: usize, la: Layout, lb: Layout) -> Result<(),
         .map_err(|e| format!("{m}x{n}x{k} {la:?} x {lb:?}: {e}"))
 }
 
+/// The tiles the products run on now, or the widest kernel's.
+pub fn tiles() -> PackedTiles {
+    PackedTiles::active()
+        .or(PackedTiles::of(Isa::Avx512))
+        .expect("the AVX-512 kernel's tiles")
+}
+
 /// Row counts: one short panel, a merged small remainder, a remainder panel
 /// of its own, exactly MR, and two MC blocks (the second with a merged
 /// remainder).
-pub fn rows() -> [usize; 5] {
+pub fn rows(t: PackedTiles) -> [usize; 5] {
+    let mr = t.mr;
     [
-        MR / 2 - 1,
-        2 * MR + MR / 2 - 1,
-        MR + MR / 2 + 1,
-        MR,
-        MC + 2 * MR + 3,
+        mr / 2 - 1,
+        2 * mr + mr / 2 - 1,
+        mr + mr / 2 + 1,
+        mr,
+        t.mc + 2 * mr + mr / 2 - 1,
     ]
 }
 
 /// Column counts (all >= NARROW or with m < 2n, so not the narrow route
 /// unless meant): one vector, a masked second vector, exactly NR, a
-/// one-vector last panel, two NC blocks.
-pub fn cols() -> [usize; 5] {
-    [16, 17, NR, 3 * NR + NR / 2 - 3, NC + NR + 5]
+/// one-vector last panel, last panels one column short of two vectors and
+/// of one (every lane but the last stored), two NC blocks.
+pub fn cols(t: PackedTiles) -> [usize; 7] {
+    let (l, nr) = (t.lanes, t.nr);
+    [
+        l,
+        l + 1,
+        nr,
+        3 * nr + nr / 2 - 3,
+        2 * nr - 1,
+        2 * nr + l - 1,
+        t.nc + nr + 5,
+    ]
 }
 
-/// Depths: 1, below / above the 16-row transpose block, KC, KC + 17 (two
-/// blocks, the second with a transpose remainder), 2 KC + 33.
-pub fn depths() -> [usize; 7] {
-    [1, 15, 17, KC, KC + 17, 2 * KC + 33, 16]
+/// Depths: 1, below / at / above the transpose's `LANES`-row block, KC,
+/// KC + LANES + 1 (two blocks, the second with a transpose remainder),
+/// 2 KC + 2 LANES + 1.
+pub fn depths(t: PackedTiles) -> [usize; 7] {
+    let (l, kc) = (t.lanes, t.kc);
+    [1, l - 1, l + 1, kc, kc + l + 1, 2 * kc + 2 * l + 1, l]
 }
 
 /// Every case, its failures collected.
 pub fn check_all() -> Vec<String> {
+    let t = tiles();
+    let (mr, nr, kc, nc) = (t.mr, t.nr, t.kc, t.nc);
     let mut fails = Vec::new();
     let mut run = |r: Result<(), String>| fails.extend(r.err());
     for la in LAYOUTS {
         for lb in LAYOUTS {
             // rows x columns at a depth of two blocks (columns past NC only row-major)
-            for m in rows() {
-                for n in cols() {
-                    if n > NC && (la, lb) != (Layout::Row, Layout::Row) {
+            for m in rows(t) {
+                for n in cols(t) {
+                    if n > nc && (la, lb) != (Layout::Row, Layout::Row) {
                         continue;
                     }
                     // keep these off the narrow route
@@ -108,15 +136,15 @@ pub fn check_all() -> Vec<String> {
                     } else {
                         n
                     };
-                    run(check(m, n, KC + 17, la, lb));
+                    run(check(m, n, kc + t.lanes + 1, la, lb));
                 }
             }
             // depths at one shape with remainders on both sides
-            for k in depths() {
-                run(check(MR + MR / 2 + 1, NR + NR / 2, k, la, lb));
+            for k in depths(t) {
+                run(check(mr + mr / 2 + 1, nr + nr / 2, k, la, lb));
             }
             // the narrow route: n < NARROW, m >= 2n, k >= NARROW_MIN_K
-            run(check(2 * MR + 5, 5, NARROW_MIN_K + 3, la, lb));
+            run(check(2 * mr + 5, 5, NARROW_MIN_K + 3, la, lb));
         }
     }
     fails

@@ -1,0 +1,182 @@
+//! The packed GEMM's AVX-512 half: a 12 x 32 register tile (12 rows x two
+//! zmm = 24 of the 32 vector registers as accumulators) and a 16 x 16
+//! register transpose for the packing.
+
+use super::{KC, Kernel, MAX_LANES};
+
+/// AVX-512 F (`Isa::Avx512`).
+pub(crate) struct Avx512;
+
+impl Kernel for Avx512 {
+    const MR: usize = 12;
+    const NR: usize = 32;
+    const LANES: usize = 16;
+    const MC: usize = 8 * Self::MR;
+    const NC: usize = 32 * Self::NR;
+
+    unsafe fn tile(
+        mr: usize,
+        nr: usize,
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        add: bool,
+    ) {
+        let (m0, m1) = masks(nr);
+        // a last panel of at most 16 columns needs only one vector per row
+        let one = nr <= Self::LANES;
+        macro_rules! run {
+            ($($r:literal)*) => {
+                match (mr, one) {
+                    // SAFETY: the caller's contract (`Kernel::tile`).
+                    $(($r, false) => unsafe { micro::<$r, 2>(kc, a, b, c, ldc, add, [m0, m1]) },
+                      // SAFETY: as above, with one vector of columns.
+                      ($r, true) => unsafe { micro::<$r, 1>(kc, a, b, c, ldc, add, [m0, m1]) },)*
+                    _ => unreachable!("internal: tile of {mr} rows"),
+                }
+            };
+        }
+        run!(1 2 3 4 5 6 7 8 9 10 11 12);
+    }
+
+    unsafe fn transpose(src: &[&[f32]; MAX_LANES], valid: usize, dst: *mut f32, ld: usize) {
+        // SAFETY: the caller's contract (`Kernel::transpose`).
+        unsafe { transpose16(src, valid, dst, ld) }
+    }
+}
+
+// the B panel of one KC block fills a 32 KiB L1
+const _: () = assert!(KC * Avx512::NR * 4 <= 32 * 1024 && Avx512::LANES == MAX_LANES);
+
+/// Lane masks of the two column vectors for `nr` valid columns.
+fn masks(nr: usize) -> (u16, u16) {
+    let bits = |n: usize| if n >= 16 { u16::MAX } else { (1u16 << n) - 1 };
+    (bits(nr), bits(nr.saturating_sub(16)))
+}
+
+/// The register tile: `M` rows x `V` vectors of 16 columns, summed over
+/// `kc` from zero, then stored into (or, with `add`, added to) C through
+/// the column masks.
+///
+/// # Safety
+/// AVX-512F must be available; `a` must be valid for `kc*MR` reads, `b`
+/// for `kc*NR`, and `c` for reads and writes of rows `0..M` (stride
+/// `ldc`) at the columns the masks select.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn micro<const M: usize, const V: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+    masks: [u16; 2],
+) {
+    use std::arch::x86_64::*;
+    const MR: usize = Avx512::MR;
+    const NR: usize = Avx512::NR;
+    let mut acc = [[_mm512_setzero_ps(); V]; M];
+    for p in 0..kc {
+        // SAFETY: p < kc and V <= 2, so these reads stay inside the panels (caller).
+        let bv: [__m512; V] =
+            std::array::from_fn(|v| unsafe { _mm512_loadu_ps(b.add(p * NR + 16 * v)) });
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: i < M <= MR, inside the A panel (caller).
+            let av = _mm512_set1_ps(unsafe { *a.add(p * MR + i) });
+            for v in 0..V {
+                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        for (v, &x) in row.iter().enumerate() {
+            // SAFETY: row i < M of C, columns limited by the masks (caller).
+            unsafe {
+                let r = c.add(i * ldc + 16 * v);
+                let x = if add {
+                    _mm512_add_ps(x, _mm512_maskz_loadu_ps(masks[v], r))
+                } else {
+                    x
+                };
+                _mm512_mask_storeu_ps(r, masks[v], x);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn micro<const M: usize, const V: usize>(
+    _: usize,
+    _: *const f32,
+    _: *const f32,
+    _: *mut f32,
+    _: usize,
+    _: bool,
+    _: [u16; 2],
+) {
+    unreachable!("the packed kernel runs only where `available` says so")
+}
+
+/// `dst[j*ld + i] = src[i][j]` for i, j < 16, with rows `i >= valid`
+/// taken as zeros.
+///
+/// # Safety
+/// AVX-512F available; `src[i]` holds 16 floats for `i < valid`; `dst`
+/// valid for writes at `j*ld .. j*ld + 16`, j < 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose16(src: &[&[f32]; 16], valid: usize, dst: *mut f32, ld: usize) {
+    use std::arch::x86_64::*;
+    let r: [__m512; 16] = std::array::from_fn(|i| {
+        if i < valid {
+            // SAFETY: source i holds 16 floats (caller).
+            unsafe { _mm512_loadu_ps(src[i].as_ptr()) }
+        } else {
+            _mm512_setzero_ps()
+        }
+    });
+    // per 128-bit lane L: t[2q] = rows 2q, 2q+1 at columns 4L, 4L+1
+    // interleaved, t[2q+1] the same at 4L+2, 4L+3
+    let t: [__m512; 16] = std::array::from_fn(|i| {
+        let (a, b) = (r[i & !1], r[i | 1]);
+        if i % 2 == 0 {
+            _mm512_unpacklo_ps(a, b)
+        } else {
+            _mm512_unpackhi_ps(a, b)
+        }
+    });
+    // u[4g + c], lane L: rows 4g..4g+4 of column 4L + c
+    let u: [__m512; 16] = std::array::from_fn(|i| {
+        let (g, c) = (i / 4, i % 4);
+        let (a, b) = (t[4 * g + (c / 2)], t[4 * g + 2 + (c / 2)]);
+        if c % 2 == 0 {
+            _mm512_shuffle_ps::<0x44>(a, b)
+        } else {
+            _mm512_shuffle_ps::<0xEE>(a, b)
+        }
+    });
+    for c in 0..4 {
+        let v = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
+        let w = _mm512_shuffle_f32x4::<0xDD>(u[c], u[4 + c]);
+        let v2 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
+        let w2 = _mm512_shuffle_f32x4::<0xDD>(u[8 + c], u[12 + c]);
+        let out = [
+            (c, _mm512_shuffle_f32x4::<0x88>(v, v2)),
+            (4 + c, _mm512_shuffle_f32x4::<0x88>(w, w2)),
+            (8 + c, _mm512_shuffle_f32x4::<0xDD>(v, v2)),
+            (12 + c, _mm512_shuffle_f32x4::<0xDD>(w, w2)),
+        ];
+        for (j, x) in out {
+            // SAFETY: j < 16: inside dst (caller).
+            unsafe { _mm512_storeu_ps(dst.add(j * ld), x) };
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn transpose16(_: &[&[f32]; 16], _: usize, _: *mut f32, _: usize) {
+    unreachable!("the packed kernel runs only where `available` says so")
+}

@@ -1,0 +1,606 @@
+//! Our packed f32 GEMM: `C (m x n, row-major, row stride ldc) (+)= A (m x
+//! k) * B (k x n)`, A and B strided views, on AVX-512 (`avx512.rs`) or
+//! AVX2 + FMA (`avx2.rs`) by runtime dispatch (`crate::isa`).
+//!
+//! The classic five loops (Goto / BLIS), shared by both: B is packed in
+//! blocks of `KC` x `NC` into `NR`-column panels, A in blocks of `MC` x
+//! `KC` into `MR`-row panels, and an `MR` x `NR` register tile runs over a
+//! whole `KC` panel before it touches C. The B panel (`KC x NR` floats)
+//! stays in L1 while the tile walks down the A block, the A block (96 KiB)
+//! in L2 while the tile walks across the B block. What differs by
+//! instruction set (the tile, its block sizes, the packing transpose) is a
+//! [`Kernel`].
+//!
+//! Edges: rows past the last whole `MR` take a micro-kernel compiled for
+//! their count (no wasted FMAs; a remainder under `MR / 2` is merged with
+//! the last whole panel and split evenly), columns past the last whole
+//! `NR` are zero-padded in the B panel and stored with masks (a last panel
+//! of at most one vector's columns with a one-vector tile). Column-major
+//! operands are packed through a `LANES x LANES` register transpose. A
+//! view's rows (or columns) may come from an offset table
+//! (`View::rows_at`), which is how stride-1 convolutions run as one product
+//! without im2col.
+//!
+//! Every element of C is the same sum in the same order (the `KC` blocks
+//! in order, each summed in registers from zero and added to C) however
+//! the work is split between threads, and on either instruction set, so
+//! results are bit-identical for any thread count and either path.
+
+mod avx2;
+mod avx512;
+
+use std::cell::RefCell;
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use crate::isa::{self, Isa};
+use avx2::Avx2;
+use avx512::Avx512;
+
+/// Inner-dimension block, the same on every instruction set (so the sums,
+/// and results, are too).
+pub(crate) const KC: usize = 256;
+/// The widest register tile's rows (arrays sized for any kernel).
+const MAX_MR: usize = 12;
+/// The widest vector's f32 lanes (arrays sized for any transpose).
+const MAX_LANES: usize = 16;
+/// Most row panels of one A block, on any kernel.
+const MAX_PANELS: usize = 17;
+
+const _: () = assert!(
+    Avx512::MR <= MAX_MR
+        && Avx2::MR <= MAX_MR
+        && Avx512::MC / Avx512::MR < MAX_PANELS
+        && Avx2::MC / Avx2::MR < MAX_PANELS
+        && Avx512::NR == 2 * Avx512::LANES
+        && Avx2::NR == 2 * Avx2::LANES
+        && Avx512::MR < Avx512::LANES
+        && Avx2::MR < Avx2::LANES
+);
+
+/// One instruction set's part of the product: its register tile, the
+/// transpose the packing uses, and the block sizes that suit its registers
+/// and caches. The loops and the packing around them are shared.
+pub(crate) trait Kernel {
+    /// Rows of C per register tile (below `LANES`, at most `MAX_MR`).
+    const MR: usize;
+    /// Columns of C per register tile: two vectors.
+    const NR: usize;
+    /// f32 lanes per vector; the packing transposes `LANES x LANES` blocks.
+    const LANES: usize;
+    /// Rows of A per packed block (a multiple of `MR`).
+    const MC: usize;
+    /// Columns of B per packed block (a multiple of `NR`).
+    const NC: usize;
+
+    /// `c (mr x nr at row stride ldc) = a * b`, or `+=` with `add`, from
+    /// packed panels `a` (`kc x MR`) and `b` (`kc x NR`).
+    ///
+    /// # Safety
+    /// The instruction set available; `1 <= mr <= MR`, `1 <= nr <= NR`;
+    /// `a` valid for `kc*MR` reads, `b` for `kc*NR`, `c` for reads and
+    /// writes of `mr` rows of `nr` elements at stride `ldc`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile(
+        mr: usize,
+        nr: usize,
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        add: bool,
+    );
+
+    /// `dst[j*ld + i] = src[i][j]` for i, j < `LANES`, rows `i >= valid`
+    /// taken as zeros.
+    ///
+    /// # Safety
+    /// The instruction set available; `src[i]` holds `LANES` floats for
+    /// `i < valid`; `dst` valid for writes at `j*ld .. j*ld + LANES`,
+    /// `j < LANES`.
+    unsafe fn transpose(src: &[&[f32]; MAX_LANES], valid: usize, dst: *mut f32, ld: usize);
+}
+
+/// The tile and block sizes of the kernel for `isa` (none for `Scalar`:
+/// products run on faer there).
+pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 6]> {
+    fn of<K: Kernel>() -> [usize; 6] {
+        [K::MR, K::NR, KC, K::MC, K::NC, K::LANES]
+    }
+    match isa {
+        Isa::Scalar => None,
+        Isa::Avx2 => Some(of::<Avx2>()),
+        Isa::Avx512 => Some(of::<Avx512>()),
+    }
+}
+
+/// A strided, read-only `rows x cols` view: element (i, j) at
+/// `data[off + i*rs + j*cs]`; with `rows_at`, row i starts at
+/// `off + rows_at[i]`, with `cols_at`, column j at `off + cols_at[j]`
+/// (rows or columns gathered from anywhere: a convolution's kernel taps as
+/// shifted views of one padded input).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct View<'a> {
+    pub data: &'a [f32],
+    pub off: usize,
+    pub rows: usize,
+    pub cols: usize,
+    pub rs: usize,
+    pub cs: usize,
+    pub rows_at: Option<&'a [usize]>,
+    pub cols_at: Option<&'a [usize]>,
+}
+
+impl<'a> View<'a> {
+    #[inline(always)]
+    fn row_part(&self, i: usize) -> usize {
+        self.rows_at.map_or(i * self.rs, |r| r[i])
+    }
+    #[inline(always)]
+    fn col_part(&self, j: usize) -> usize {
+        self.cols_at.map_or(j * self.cs, |c| c[j])
+    }
+    /// Where row `i` starts.
+    #[inline(always)]
+    fn row(&self, i: usize) -> usize {
+        self.off + self.row_part(i)
+    }
+    /// Where column `j` starts.
+    #[inline(always)]
+    fn col(&self, j: usize) -> usize {
+        self.off + self.col_part(j)
+    }
+    /// Whether every element lies inside `data`.
+    fn in_bounds(&self) -> bool {
+        if self.rows == 0 || self.cols == 0 {
+            return true;
+        }
+        let last = |t: Option<&[usize]>, n: usize, stride: usize| match t {
+            Some(t) if t.len() < n => None,
+            Some(t) => t[..n].iter().copied().max(),
+            None => Some((n - 1) * stride),
+        };
+        match (
+            last(self.rows_at, self.rows, self.rs),
+            last(self.cols_at, self.cols, self.cs),
+        ) {
+            (Some(r), Some(c)) => self.off + r + c < self.data.len(),
+            _ => false,
+        }
+    }
+    #[inline(always)]
+    fn at(&self, i: usize, j: usize) -> f32 {
+        self.data[self.off + self.row_part(i) + self.col_part(j)]
+    }
+    /// Columns `[lo, hi)`.
+    fn cols_range(self, lo: usize, hi: usize) -> View<'a> {
+        match self.cols_at {
+            Some(c) => View {
+                cols_at: Some(&c[lo..hi]),
+                cols: hi - lo,
+                ..self
+            },
+            None => View {
+                off: self.off + lo * self.cs,
+                cols: hi - lo,
+                ..self
+            },
+        }
+    }
+}
+
+/// Whether this CPU can run the packed kernel (and the cap allows it).
+pub(crate) fn available() -> bool {
+    isa::active() >= Isa::Avx2
+}
+
+/// `c (m x n at row stride ldc) = a * b`, or `+=` when `accumulate`;
+/// `parallel` splits the work over the pool. Call only when
+/// [`available`].
+pub(crate) fn gemm(
+    c: &mut [f32],
+    ldc: usize,
+    a: View<'_>,
+    b: View<'_>,
+    accumulate: bool,
+    parallel: bool,
+) {
+    // SAFETY: `c` is valid for reads and writes of its length, and
+    // initialised, so reading it (when accumulating) is sound.
+    unsafe { gemm_raw(c.as_mut_ptr(), c.len(), ldc, a, b, accumulate, parallel) }
+}
+
+/// `c = a * b` into `m * n` elements not yet written (row stride `n`):
+/// nothing is read before it is written, and every element is written
+/// (the first `KC` block stores every tile), so no zero-fill is needed.
+pub(crate) fn gemm_overwrite(c: &mut [MaybeUninit<f32>], a: View<'_>, b: View<'_>, parallel: bool) {
+    assert_eq!(
+        c.len(),
+        a.rows * b.cols,
+        "internal: gemm_overwrite destination is not exactly m x n"
+    );
+    // SAFETY: `c` is valid for writes of its length; with `accumulate`
+    // false `gemm_raw` stores before it loads anything, and with row stride
+    // n it writes all m x n = c.len() elements (the k = 0 case fills zeros).
+    unsafe {
+        gemm_raw(
+            c.as_mut_ptr().cast(),
+            c.len(),
+            b.cols,
+            a,
+            b,
+            false,
+            parallel,
+        )
+    }
+}
+
+/// # Safety
+/// `c` valid for writes of `len` elements, and for reads of those the
+/// product reads: all of them when `accumulate`, none otherwise.
+unsafe fn gemm_raw(
+    c: *mut f32,
+    len: usize,
+    ldc: usize,
+    a: View<'_>,
+    b: View<'_>,
+    accumulate: bool,
+    parallel: bool,
+) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    assert!(
+        b.rows == k
+            && a.in_bounds()
+            && b.in_bounds()
+            && a.rows_at.is_none()
+            && a.cols_at.is_none()
+            && ldc >= n,
+        "internal: packed gemm operands {}x{} * {}x{}",
+        a.rows,
+        a.cols,
+        b.rows,
+        b.cols
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        len >= (m - 1) * ldc + n,
+        "internal: packed gemm destination too short"
+    );
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                for j in 0..n {
+                    // SAFETY: i*ldc + j < (m-1)*ldc + n <= len (asserted).
+                    unsafe { c.add(i * ldc + j).write(0.0) };
+                }
+            }
+        }
+        return;
+    }
+    let out = Out { ptr: c, ldc };
+    // C holds (m-1)*ldc + n elements (asserted above), readable where
+    // `accumulate` (the caller's contract); each kernel runs only on the
+    // instruction set `isa::active` found on this CPU.
+    match isa::active() {
+        // SAFETY: as above.
+        Isa::Avx512 => unsafe { split::<Avx512>(out, a, b, accumulate, parallel) },
+        // SAFETY: as above.
+        Isa::Avx2 => unsafe { split::<Avx2>(out, a, b, accumulate, parallel) },
+        Isa::Scalar => panic!("internal: packed gemm without AVX2 or AVX-512"),
+    }
+}
+
+/// The product split over threads: the larger side of C into whole
+/// tiles, one range per thread.
+///
+/// # Safety
+/// `c` valid for reads (where `accumulate`) and writes of `a.rows` rows of
+/// `b.cols` elements at stride `c.ldc`; `K`'s instruction set available.
+unsafe fn split<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, parallel: bool) {
+    let (m, n) = (a.rows, b.cols);
+    let threads = if parallel {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    let (by_cols, tile, len) = if n >= m {
+        (true, K::NR, n)
+    } else {
+        (false, K::MR, m)
+    };
+    let parts = threads.min(len.div_ceil(tile)).max(1);
+    let per = len.div_ceil(tile).div_ceil(parts) * tile;
+    let part = |p: usize| {
+        let (lo, hi) = (p * per, ((p + 1) * per).min(len));
+        if lo >= hi {
+            return;
+        }
+        let (a, b, at) = if by_cols {
+            let b = b.cols_range(lo, hi);
+            (a, b, lo)
+        } else {
+            let a = View {
+                off: a.off + lo * a.rs,
+                rows: hi - lo,
+                ..a
+            };
+            (a, b, lo * c.ldc)
+        };
+        // SAFETY: this part writes rows/columns [lo, hi) of the other
+        // side's full range only, which lie inside C (the caller's
+        // contract), and the parts' ranges are disjoint, so no element is
+        // written by two threads.
+        with_buffers(|bufs| unsafe { block::<K>(c.at(at), a, b, accumulate, bufs) });
+    };
+    if parts == 1 {
+        part(0);
+    } else {
+        (0..parts).into_par_iter().for_each(part);
+    }
+}
+
+/// C as a raw pointer and row stride, so threads can own disjoint column
+/// ranges of the same rows (which no `&mut` slice split can express).
+#[derive(Clone, Copy)]
+struct Out {
+    ptr: *mut f32,
+    ldc: usize,
+}
+
+// SAFETY: an `Out` only lives inside `gemm_raw`, whose caller holds the
+// buffer it points into for the whole parallel section; the parts write
+// disjoint elements (see `split`).
+unsafe impl Sync for Out {}
+// SAFETY: as for Sync.
+unsafe impl Send for Out {}
+
+impl Out {
+    /// The window starting `off` elements in (inside C: see `split`).
+    fn at(self, off: usize) -> Out {
+        Out {
+            ptr: self.ptr.wrapping_add(off),
+            ldc: self.ldc,
+        }
+    }
+}
+
+/// Packing buffers, one pair per thread, kept across calls.
+struct Buffers {
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+thread_local! {
+    static BUFFERS: RefCell<Buffers> = const { RefCell::new(Buffers { a: Vec::new(), b: Vec::new() }) };
+}
+
+fn with_buffers<R>(f: impl FnOnce(&mut Buffers) -> R) -> R {
+    BUFFERS.with(|b| f(&mut b.borrow_mut()))
+}
+
+/// The sequential five loops over one part of C.
+///
+/// # Safety
+/// `c` must be valid for reads and writes of `a.rows` rows of `b.cols`
+/// elements at stride `c.ldc`, not accessed by anyone else meanwhile, and
+/// `K`'s instruction set available.
+unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, bufs: &mut Buffers) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    let bl = KC * K::NC.min(n.div_ceil(K::NR) * K::NR);
+    let al = KC * K::MR * MAX_PANELS;
+    if bufs.b.len() < bl {
+        bufs.b.resize(bl, 0.0);
+    }
+    if bufs.a.len() < al {
+        bufs.a.resize(al, 0.0);
+    }
+    for jc in (0..n).step_by(K::NC) {
+        let nc = K::NC.min(n - jc);
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            pack_b::<K>(&b, pc, kc, jc, nc, &mut bufs.b);
+            let add = accumulate || pc > 0;
+            for ic in (0..m).step_by(K::MC) {
+                let mc = K::MC.min(m - ic);
+                pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a);
+                for jr in (0..nc).step_by(K::NR) {
+                    let nr = K::NR.min(nc - jr);
+                    let bp = &bufs.b[(jr / K::NR) * kc * K::NR..(jr / K::NR + 1) * kc * K::NR];
+                    let (panels, count) = row_panels::<K>(mc);
+                    for (ip, &(ir, mr)) in panels[..count].iter().enumerate() {
+                        let ap = &bufs.a[ip * kc * K::MR..(ip + 1) * kc * K::MR];
+                        // SAFETY: rows ic+ir.. < m and columns jc+jr.. < n
+                        // of C (the caller's contract).
+                        unsafe {
+                            tile::<K>(mr, nr, kc, ap, bp, c.at((ic + ir) * c.ldc + jc + jr), add)
+                        };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Rows `[pc, pc+kc)`, columns `[jc, jc+nc)` of B as `NR`-column panels
+/// `[panel][p][NR]`, the last panel zero-padded.
+fn pack_b<K: Kernel>(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f32]) {
+    for (jp, panel) in out[..nc.div_ceil(K::NR) * kc * K::NR]
+        .chunks_exact_mut(kc * K::NR)
+        .enumerate()
+    {
+        let j0 = jc + jp * K::NR;
+        let w = K::NR.min(jc + nc - j0);
+        if b.rs == 1 && (b.cs != 1 || b.cols_at.is_some()) && b.rows_at.is_none() {
+            // column-major B (transposed operands): transpose NR columns of kc values
+            pack_b_transposed::<K>(b, pc, kc, j0, w, panel);
+            continue;
+        }
+        for (p, row) in panel.chunks_exact_mut(K::NR).enumerate() {
+            let (head, tail) = row.split_at_mut(w);
+            if b.cs == 1 && b.cols_at.is_none() {
+                let s = b.row(pc + p) + j0;
+                head.copy_from_slice(&b.data[s..s + w]);
+            } else {
+                for (j, d) in head.iter_mut().enumerate() {
+                    *d = b.at(pc + p, j0 + j);
+                }
+            }
+            tail.fill(0.0);
+        }
+    }
+}
+
+/// `pack_b`'s panel from a column-major B (each column's values are
+/// contiguous along k, as for a transposed operand): `LANES` columns x
+/// `LANES` rows at a time through a register transpose, the rows past the
+/// last whole `LANES` one by one. Columns from `w` on are zero.
+fn pack_b_transposed<K: Kernel>(
+    b: &View<'_>,
+    pc: usize,
+    kc: usize,
+    j0: usize,
+    w: usize,
+    panel: &mut [f32],
+) {
+    let (l, nr) = (K::LANES, K::NR);
+    for half in 0..nr / l {
+        let cols: [&[f32]; MAX_LANES] = std::array::from_fn(|j| {
+            let s = b.col(j0 + (half * l + j.min(l - 1)).min(w - 1)) + pc;
+            &b.data[s..s + kc]
+        });
+        let valid = w.saturating_sub(half * l).min(l);
+        let whole = kc / l * l;
+        for p0 in (0..whole).step_by(l) {
+            let src: [&[f32]; MAX_LANES] = std::array::from_fn(|j| &cols[j][p0..p0 + l]);
+            let dst = &mut panel[p0 * nr + half * l..(p0 + l - 1) * nr + half * l + l];
+            transpose::<K>(&src, valid, dst, nr);
+        }
+        for p in whole..kc {
+            let row = &mut panel[p * nr + half * l..p * nr + half * l + l];
+            for (j, d) in row.iter_mut().enumerate() {
+                *d = if j < valid { cols[j][p] } else { 0.0 };
+            }
+        }
+    }
+}
+
+/// `dst[j*ld + i] = src[i][j]` for i, j < `K::LANES`, rows `i >= valid`
+/// taken as zeros.
+#[inline(always)]
+fn transpose<K: Kernel>(src: &[&[f32]; MAX_LANES], valid: usize, dst: &mut [f32], ld: usize) {
+    let l = K::LANES;
+    assert!(valid <= l && dst.len() >= (l - 1) * ld + l);
+    assert!(src[..valid].iter().all(|s| s.len() >= l));
+    // SAFETY: `gemm_raw` chose `K` for the instruction set this CPU has,
+    // before any packing; the loads read the first `valid` sources, `l`
+    // floats each, the stores write dst[j*ld..j*ld+l] for j < l, inside
+    // `dst` (both asserted).
+    unsafe { K::transpose(src, valid, dst.as_mut_ptr(), ld) }
+}
+
+/// How the `mc` rows of an A block are cut into panels: (first row,
+/// rows) each, and how many. Whole `MR` panels, except that a remainder
+/// below `MR / 2` is merged with the last whole panel and the two split
+/// evenly (64 rows on a 12-row tile: 4 x 12 + 2 x 8), since a register tile
+/// of few rows has too few accumulators to hide the FMA latency.
+fn row_panels<K: Kernel>(mc: usize) -> ([(usize, usize); MAX_PANELS], usize) {
+    let mr = K::MR;
+    let (q, r) = (mc / mr, mc % mr);
+    let mut out = [(0, 0); MAX_PANELS];
+    let mut heights = [mr; MAX_PANELS];
+    let count = if r == 0 {
+        q
+    } else if q >= 1 && r < mr / 2 {
+        heights[q - 1] = (mr + r).div_ceil(2);
+        heights[q] = (mr + r) / 2;
+        q + 1
+    } else {
+        heights[q] = r;
+        q + 1
+    };
+    let mut start = 0;
+    for (o, &h) in out.iter_mut().zip(&heights).take(count) {
+        *o = (start, h);
+        start += h;
+    }
+    debug_assert_eq!(start, mc);
+    (out, count)
+}
+
+/// Rows `[ic, ic+mc)`, columns `[pc, pc+kc)` of A as `MR`-row panels
+/// `[panel][p][MR]` cut by `row_panels`. The slots of a short panel past
+/// its rows are left as they are: its tile reads only its own rows.
+fn pack_a<K: Kernel>(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f32]) {
+    let (mr, l) = (K::MR, K::LANES);
+    let (panels, count) = row_panels::<K>(mc);
+    for (&(r0, h), panel) in panels[..count].iter().zip(out.chunks_exact_mut(kc * mr)) {
+        let i0 = ic + r0;
+        if a.rs == 1 {
+            // column-major A: each column's MR values are contiguous
+            for (p, col) in panel.chunks_exact_mut(mr).enumerate() {
+                let s = a.off + (pc + p) * a.cs + i0;
+                col[..h].copy_from_slice(&a.data[s..s + h]);
+            }
+        } else if a.cs == 1 {
+            // row-major A (weights): transpose MR rows of kc values (a short
+            // panel repeats its last row into the unread slots)
+            let rows: [&[f32]; MAX_MR] = std::array::from_fn(|i| {
+                let s = a.off + (i0 + i.min(h - 1)) * a.rs + pc;
+                &a.data[s..s + kc]
+            });
+            // LANES columns at a time through the register transpose (into
+            // a LANES-wide scratch: panel rows are MR < LANES wide), the
+            // rest one by one
+            let whole = kc / l * l;
+            let mut t = [0f32; MAX_LANES * MAX_LANES];
+            for p0 in (0..whole).step_by(l) {
+                let src: [&[f32]; MAX_LANES] =
+                    std::array::from_fn(|i| &rows[i.min(mr - 1)][p0..p0 + l]);
+                transpose::<K>(&src, mr, &mut t, l);
+                for (j, col) in panel[p0 * mr..(p0 + l) * mr]
+                    .chunks_exact_mut(mr)
+                    .enumerate()
+                {
+                    col.copy_from_slice(&t[j * l..j * l + mr]);
+                }
+            }
+            for (p, col) in panel.chunks_exact_mut(mr).enumerate().skip(whole) {
+                for (i, d) in col.iter_mut().enumerate() {
+                    *d = rows[i][p];
+                }
+            }
+        } else {
+            for (p, col) in panel.chunks_exact_mut(mr).enumerate() {
+                for (i, d) in col[..h].iter_mut().enumerate() {
+                    *d = a.at(i0 + i, pc + p);
+                }
+            }
+        }
+    }
+}
+
+/// One `mr x nr` tile of C from packed panels `ap` (kc x MR) and `bp` (kc x NR).
+///
+/// # Safety
+/// `c` valid for reads and writes of `mr` rows of `nr` elements at stride
+/// `c.ldc`; `K`'s instruction set available.
+#[inline(always)]
+unsafe fn tile<K: Kernel>(
+    mr: usize,
+    nr: usize,
+    kc: usize,
+    ap: &[f32],
+    bp: &[f32],
+    c: Out,
+    add: bool,
+) {
+    assert!(ap.len() >= kc * K::MR && bp.len() >= kc * K::NR);
+    assert!((1..=K::MR).contains(&mr) && (1..=K::NR).contains(&nr));
+    // SAFETY: the panels hold kc*MR and kc*NR floats and mr, nr are in
+    // range (asserted); C's rows and columns are the caller's contract.
+    unsafe { K::tile(mr, nr, kc, ap.as_ptr(), bp.as_ptr(), c.ptr, c.ldc, add) }
+}
