@@ -1,7 +1,8 @@
 //! The branch cases of the convolution kernels (`conv_branches.rs`) and of
 //! the packed GEMM (`gemm_branches.rs`) under every instruction set this
 //! CPU supports (`tensor::isa::set_max_isa`): each compiled version of the
-//! dispatched kernels, and faer where our packed kernel does not run. Alone
+//! dispatched kernels, and faer where our packed kernel does not run; the
+//! packed kernels of the instruction sets give the same bits. Alone
 //! in its test binary: the cap is process-wide.
 
 #[path = "it/common/conv_branches.rs"]
@@ -17,6 +18,16 @@ use tensor::ops::matmul::PackedTiles;
 #[test]
 fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     let mut ran = Vec::new();
+    // one product with row and column remainders on both kernels' tiles and
+    // three KC blocks, to compare the packed kernels bit for bit
+    let (a, b) = (
+        tensor::Tensor::randn(&[77, 600], tensor::DType::F32, 5),
+        tensor::Tensor::randn(&[600, 301], tensor::DType::F32, 6)
+            .t()
+            .contiguous()
+            .t(),
+    );
+    let mut packed_results: Vec<(Isa, Vec<u32>)> = Vec::new();
     for i in Isa::ALL.into_iter().filter(|i| i.supported()) {
         isa::set_max_isa(i);
         assert_eq!(isa::active(), i);
@@ -25,7 +36,25 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
         branches::check_all(false);
         let fails = gemm_cases::check_all();
         assert!(fails.is_empty(), "{i:?}: {}", fails.join("\n"));
+        if PackedTiles::active().is_some() {
+            let bits = a
+                .matmul(&b)
+                .to_vec::<f32>()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect();
+            packed_results.push((i, bits));
+        }
         ran.push(i);
+    }
+    // the same sums in the same order on every packed kernel
+    for w in packed_results.windows(2) {
+        assert!(
+            w[0].1 == w[1].1,
+            "{:?} and {:?} products differ",
+            w[0].0,
+            w[1].0
+        );
     }
     isa::set_max_isa(Isa::Avx512);
     // and at the widest cap with every product through faer instead
