@@ -6,11 +6,9 @@ cd "$(dirname "$0")/../.."
 VENV=${1:-$HOME/.venvs/viper-torch}
 T=${THREADS:-2}
 tmp=$(mktemp -d)
-gcc -O2 -mavx512f -fopenmp ../shared/torch-reference/fma_peak.c -o "$tmp/fma_peak"
-OMP_NUM_THREADS=$T "$tmp/fma_peak" | tee "$tmp/peak.txt"
-# the median of the all-thread peaks
-peak=$(grep -o '[0-9.]* GFLOP/s *$' "$tmp/peak.txt" | awk '{print $1}' | sort -n | awk '{a[NR]=$1} END {print a[int((NR+1)/2)]}')
-echo "fp32 FMA peak, $T threads: $peak GFLOP/s"
+# the FMA peak on the widest vectors this CPU has (AVX-512 or AVX2)
+RAYON_NUM_THREADS=$T cargo run -q --release -p tensor --example fma_peak | tee "$tmp/peak.txt"
+peak=$(sed -n 's/^median, .* threads: \([0-9.]*\) GFLOP\/s$/\1/p' "$tmp/peak.txt")
 # BENCH_COMPARE_FAER: each figure also with faer's products in place of our packed kernel
 BENCH_COMPARE_FAER=1 RAYON_NUM_THREADS=$T FMA_PEAK_GFLOPS=$peak cargo bench -p tensor --bench kernels
 "$VENV/bin/python" tools/bench/torch_kernels.py "$T"

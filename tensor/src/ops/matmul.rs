@@ -215,19 +215,23 @@ pub struct PackedTiles {
     pub nc: usize,
     /// f32 lanes per vector (the packing transposes this square)
     pub lanes: usize,
+    /// most floats of A (rounded up to whole blocks) packed once for a
+    /// product of several `nc` blocks; a larger A is packed per block
+    pub a_once_max: usize,
 }
 
 impl PackedTiles {
     /// The kernel compiled for `isa`, whether or not this CPU has it;
     /// none for `Isa::Scalar` (faer's products).
     pub fn of(isa: crate::isa::Isa) -> Option<PackedTiles> {
-        packed::tiles_for(isa).map(|[mr, nr, kc, mc, nc, lanes]| PackedTiles {
+        packed::tiles_for(isa).map(|[mr, nr, kc, mc, nc, lanes, a_once_max]| PackedTiles {
             mr,
             nr,
             kc,
             mc,
             nc,
             lanes,
+            a_once_max,
         })
     }
 

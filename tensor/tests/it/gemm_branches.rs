@@ -42,3 +42,39 @@ fn bit_identical_on_one_and_two_threads() {
         );
     }
 }
+
+/// Products over several `nc` blocks of B pack A once when it is small,
+/// and again for every block when it is not: one product of each, on one
+/// thread (so that no split between threads shortens the blocks), A just
+/// under and just over the limit; checked against the f64 loop at every
+/// row and every column (the full loop would be billions of multiply-adds).
+#[test]
+fn a_packed_once_or_per_block() {
+    let t = gemm_cases::tiles();
+    let kb = 8;
+    let (k, n) = ((kb - 1) * t.kc + 3, t.nc + t.nr + 3);
+    // A's blocks: mb row blocks of kb slots of mc x kc floats each
+    let limit_blocks = t.a_once_max / (kb * t.mc * t.kc);
+    for mb in [limit_blocks, limit_blocks + 1] {
+        let m = (mb - 1) * t.mc + 5;
+        let a = Tensor::rand_uniform(&[m, k], -1.0, 1.0, DType::F32, 3);
+        let b = Tensor::rand_uniform(&[k, n], -1.0, 1.0, DType::F32, 4);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let got = pool.install(|| a.matmul(&b).to_vec_f64());
+        let (av, bv) = (a.to_vec_f64(), b.to_vec_f64());
+        let want = |i: usize, j: usize| (0..k).map(|p| av[i * k + p] * bv[p * n + j]).sum::<f64>();
+        // each row at a column that moves through every block and tile
+        // position, and each column likewise
+        let rows = (0..m).map(|i| (i, (i * 7919) % n));
+        for (i, j) in rows.chain((0..n).map(|j| ((j * 104_729) % m, j))) {
+            let (g, w) = (got[i * n + j], want(i, j));
+            assert!(
+                (g - w).abs() <= 1e-5 * k as f64,
+                "{m}x{n}x{k} at ({i}, {j}): {g} against {w}"
+            );
+        }
+    }
+}

@@ -105,9 +105,9 @@ pub(crate) trait Kernel {
 
 /// The tile and block sizes of the kernel for `isa` (none for `Scalar`:
 /// products run on faer there).
-pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 6]> {
-    fn of<K: Kernel>() -> [usize; 6] {
-        [K::MR, K::NR, KC, K::MC, K::NC, K::LANES]
+pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 7]> {
+    fn of<K: Kernel>() -> [usize; 7] {
+        [K::MR, K::NR, KC, K::MC, K::NC, K::LANES, A_ALL_MAX]
     }
     match isa {
         Isa::Scalar => None,
@@ -368,21 +368,34 @@ impl Out {
     }
 }
 
-/// Packing buffers, one pair per thread, kept across calls.
+/// Packing buffers, one set per thread, kept across calls: one A block,
+/// one B block, and all of A when it is packed once for several B blocks.
 struct Buffers {
     a: Vec<f32>,
     b: Vec<f32>,
+    a_all: Vec<f32>,
 }
 
 thread_local! {
-    static BUFFERS: RefCell<Buffers> = const { RefCell::new(Buffers { a: Vec::new(), b: Vec::new() }) };
+    static BUFFERS: RefCell<Buffers> = const {
+        RefCell::new(Buffers { a: Vec::new(), b: Vec::new(), a_all: Vec::new() })
+    };
 }
 
 fn with_buffers<R>(f: impl FnOnce(&mut Buffers) -> R) -> R {
     BUFFERS.with(|b| f(&mut b.borrow_mut()))
 }
 
+/// Most floats of A packed once for the whole product (16 MiB per thread);
+/// a larger A is packed again for each `NC` block of B.
+pub(crate) const A_ALL_MAX: usize = 4 << 20;
+
 /// The sequential five loops over one part of C.
+///
+/// Where B has several `NC` blocks, A would be packed again for each; if
+/// it is small enough it is packed once up front instead (each (`MC`,
+/// `KC`) block in a slot of `MC * KC` floats, which holds any block's
+/// panels). The packed values are the same either way.
 ///
 /// # Safety
 /// `c` must be valid for reads and writes of `a.rows` rows of `b.cols`
@@ -391,28 +404,48 @@ fn with_buffers<R>(f: impl FnOnce(&mut Buffers) -> R) -> R {
 unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, bufs: &mut Buffers) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     let bl = KC * K::NC.min(n.div_ceil(K::NR) * K::NR);
-    let al = KC * K::MR * MAX_PANELS;
+    let slot = K::MC * KC;
+    let (mb, kb) = (m.div_ceil(K::MC), k.div_ceil(KC));
+    let once = n > K::NC && mb * kb * slot <= A_ALL_MAX;
     if bufs.b.len() < bl {
         bufs.b.resize(bl, 0.0);
     }
-    if bufs.a.len() < al {
-        bufs.a.resize(al, 0.0);
+    if bufs.a.len() < slot {
+        bufs.a.resize(slot, 0.0);
+    }
+    if once {
+        if bufs.a_all.len() < mb * kb * slot {
+            bufs.a_all.resize(mb * kb * slot, 0.0);
+        }
+        for (i, ic) in (0..m).step_by(K::MC).enumerate() {
+            for (p, pc) in (0..k).step_by(KC).enumerate() {
+                let at = (i * kb + p) * slot;
+                let (mc, kc) = (K::MC.min(m - ic), KC.min(k - pc));
+                pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a_all[at..at + slot]);
+            }
+        }
     }
     for jc in (0..n).step_by(K::NC) {
         let nc = K::NC.min(n - jc);
-        for pc in (0..k).step_by(KC) {
+        for (p, pc) in (0..k).step_by(KC).enumerate() {
             let kc = KC.min(k - pc);
             pack_b::<K>(&b, pc, kc, jc, nc, &mut bufs.b);
             let add = accumulate || pc > 0;
-            for ic in (0..m).step_by(K::MC) {
+            for (i, ic) in (0..m).step_by(K::MC).enumerate() {
                 let mc = K::MC.min(m - ic);
-                pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a);
+                let ablock = if once {
+                    let at = (i * kb + p) * slot;
+                    &bufs.a_all[at..at + slot]
+                } else {
+                    pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a);
+                    &bufs.a[..]
+                };
                 for jr in (0..nc).step_by(K::NR) {
                     let nr = K::NR.min(nc - jr);
                     let bp = &bufs.b[(jr / K::NR) * kc * K::NR..(jr / K::NR + 1) * kc * K::NR];
                     let (panels, count) = row_panels::<K>(mc);
                     for (ip, &(ir, mr)) in panels[..count].iter().enumerate() {
-                        let ap = &bufs.a[ip * kc * K::MR..(ip + 1) * kc * K::MR];
+                        let ap = &ablock[ip * kc * K::MR..(ip + 1) * kc * K::MR];
                         // SAFETY: rows ic+ir.. < m and columns jc+jr.. < n
                         // of C (the caller's contract).
                         unsafe {
@@ -537,6 +570,11 @@ fn row_panels<K: Kernel>(mc: usize) -> ([(usize, usize); MAX_PANELS], usize) {
 fn pack_a<K: Kernel>(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f32]) {
     let (mr, l) = (K::MR, K::LANES);
     let (panels, count) = row_panels::<K>(mc);
+    assert!(
+        count * kc * mr <= out.len(),
+        "internal: A block of {mc} x {kc} in {} floats",
+        out.len()
+    );
     for (&(r0, h), panel) in panels[..count].iter().zip(out.chunks_exact_mut(kc * mr)) {
         let i0 = ic + r0;
         if a.rs == 1 {
