@@ -169,3 +169,30 @@ fn other_input_sizes() {
         }
     }
 }
+
+/// The fixtures' 64x64 image keeps every decoder map below the size the
+/// Winograd kernel runs at; at 128x128 the finest decoder convolution
+/// (256 -> 128 at 32x32) takes it, forward and input gradient. There the
+/// float32 network must still match its float64 self within the float32
+/// error bound of the fixture comparison.
+#[test]
+fn float32_matches_float64_where_winograd_runs() {
+    let p = tensor::Conv2dParams::new(1, 1, 1, 1);
+    let plan = tensor::conv2d_plan(&[1, 256, 32, 32], &[128, 256, 3, 3], p);
+    assert_eq!(plan.forward, tensor::ConvKernel::Winograd);
+    let x = image(&[1, 3, 128, 128], 0.0);
+    let run = |dt: DType| {
+        let m = fixture_model(dt);
+        no_grad(|| m.forward(&x.to_dtype(dt), 1.0, &mut Ctx::eval()))
+    };
+    let (o32, o64) = (run(DType::F32), run(DType::F64));
+    let eval = &meta()["eval"];
+    check(
+        "seg logits at 128x128",
+        &o32.seg,
+        &o64.seg,
+        meta_err(eval, "seg_logits"),
+        K32,
+        0.0,
+    );
+}

@@ -1,14 +1,17 @@
 //! 2-D convolution (NCHW input, OIHW weight) with stride, padding, dilation
 //! and groups; forward and backward to input, weight and bias.
 //!
-//! Two kernels: im2col + faer GEMM over tiles of output rows (dense and 1x1
-//! convolutions), and a direct kernel for grouped convolutions with few
-//! channels per group (ResNeXt's 3x3 g32), where a GEMM with M = 4 would
-//! waste the micro-kernel.
+//! Kernels (`conv2d_plan` chooses): a direct kernel for grouped
+//! convolutions with few channels per group (ResNeXt's 3x3 g32), where a
+//! GEMM with M = 4 would waste the micro-kernel; Winograd's F(2x2, 3x3)
+//! for dense 3x3 convolutions at stride 1, padding 1; products over
+//! shifted views of the padded input for other stride-1 convolutions; and
+//! im2col over tiles of output rows for the rest.
 
 mod direct;
 mod im2col;
 mod shifted;
+mod winograd;
 
 use crate::dtype::Float;
 use crate::node::{Backward, Saved, saved};
@@ -52,6 +55,8 @@ pub enum ConvKernel {
     Direct,
     /// `shifted.rs`: stride 1, products over the input shifted by each tap.
     Shifted,
+    /// `winograd.rs`: 3x3, stride 1, padding 1, one group, by F(2x2, 3x3).
+    Winograd,
     /// `im2col.rs`, per image and tile of output rows.
     Im2col,
     /// `im2col.rs`, the whole batch in one product (small maps, gradients only).
@@ -97,6 +102,12 @@ pub mod tiles {
     pub const SMALL_MAP: usize = super::im2col::SMALL_MAP;
     /// shifted: padded-grid columns per tile
     pub const SHIFTED_TILE: usize = super::shifted::TILE;
+    /// winograd: 2x2 output tiles per job (jobs run over the whole batch)
+    pub const WINOGRAD_JOB: usize = super::winograd::JOB;
+    /// winograd: fewest input and output channels it runs for
+    pub const WINOGRAD_MIN_CHANNELS: usize = super::winograd::MIN_CHANNELS;
+    /// winograd: fewest output pixels per image it runs for
+    pub const WINOGRAD_MIN_MAP: usize = super::winograd::MIN_MAP;
     /// products with fewer output columns than this (and at least twice
     /// as many rows, inner dimension >= `NARROW_MIN_K`) run transposed
     pub const NARROW: usize = crate::ops::matmul::NARROW;
@@ -183,6 +194,8 @@ impl Geom {
         if self.g > 1 && self.og <= direct::MAX_OG {
             // a GEMM with M = og would waste the micro-kernel
             ConvKernel::Direct
+        } else if winograd::applies(self) {
+            ConvKernel::Winograd
         } else if self.p.stride == (1, 1) && !self.is_pointwise() {
             ConvKernel::Shifted
         } else {
@@ -196,7 +209,9 @@ impl Geom {
         let (input_grad, weight_grad) = match forward {
             Direct if small && self.ho * self.wo <= DIRECT_SMALL_WGRAD => (Direct, Im2colBatched),
             Direct => (Direct, Direct),
-            Shifted | Im2col if small => (Im2colBatched, Im2colBatched),
+            Shifted | Im2col | Winograd if small => (Im2colBatched, Im2colBatched),
+            // the weight gradient is no convolution of the same shape
+            Winograd => (Winograd, Shifted),
             other => (other, other),
         };
         ConvPlan {
@@ -226,6 +241,7 @@ impl Tensor {
                 w.with_contig(|ws: &[T]| match geo.forward_kernel() {
                     ConvKernel::Direct => direct::forward(xs, ws, &geo),
                     ConvKernel::Shifted => shifted::forward(xs, ws, &geo),
+                    ConvKernel::Winograd => winograd::forward(xs, ws, &geo),
                     ConvKernel::Im2col | ConvKernel::Im2colBatched => im2col::forward(xs, ws, &geo),
                 })
             });
@@ -302,6 +318,7 @@ fn input_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
     match geo.plan().input_grad {
         ConvKernel::Direct => direct::backward_input,
         ConvKernel::Shifted => shifted::backward_input,
+        ConvKernel::Winograd => winograd::backward_input,
         ConvKernel::Im2col => im2col::backward_input,
         ConvKernel::Im2colBatched => im2col::backward_input_batched,
     }
@@ -311,6 +328,7 @@ fn weight_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
     match geo.plan().weight_grad {
         ConvKernel::Direct => direct::backward_weight,
         ConvKernel::Shifted => shifted::backward_weight,
+        ConvKernel::Winograd => unreachable!("internal: no Winograd weight gradient"),
         ConvKernel::Im2col => im2col::backward_weight,
         ConvKernel::Im2colBatched => im2col::backward_weight_batched,
     }

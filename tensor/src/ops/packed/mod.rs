@@ -476,7 +476,7 @@ fn pack_b<K: Kernel>(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, o
             let (head, tail) = row.split_at_mut(w);
             if b.cs == 1 && b.cols_at.is_none() {
                 let s = b.row(pc + p) + j0;
-                head.copy_from_slice(&b.data[s..s + w]);
+                copy_row(head, &b.data[s..s + w]);
             } else {
                 for (j, d) in head.iter_mut().enumerate() {
                     *d = b.at(pc + p, j0 + j);
@@ -484,6 +484,22 @@ fn pack_b<K: Kernel>(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, o
             }
             tail.fill(0.0);
         }
+    }
+}
+
+/// `dst = src`: a whole panel row (16 or 32 floats) as a fixed-size copy,
+/// which compiles to a few vector moves; a slice copy of unknown length is
+/// a call to `memmove`, 12 % of the 64² training step's time when it was.
+#[inline(always)]
+fn copy_row(dst: &mut [f32], src: &[f32]) {
+    fn fixed<const N: usize>(dst: &mut [f32], src: &[f32]) {
+        let d: &mut [f32; N] = dst.try_into().expect("N floats");
+        *d = *<&[f32; N]>::try_from(src).expect("N floats");
+    }
+    match dst.len() {
+        16 => fixed::<16>(dst, src),
+        32 => fixed::<32>(dst, src),
+        _ => dst.copy_from_slice(src),
     }
 }
 

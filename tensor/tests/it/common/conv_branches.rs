@@ -22,6 +22,15 @@
 //!   `dilation*(k-1)`, the scatter path in both its sequential-jobs and
 //!   parallel-product modes; grouped convolutions with more than `MAX_OG`
 //!   channels per group.
+//! * winograd (`ops/conv/winograd.rs`): odd heights and widths (the last
+//!   tile row and column clipped) and even ones, more than one `WINOGRAD_JOB` of tiles
+//!   with a job spanning two images and a partial last job; input and
+//!   output channel counts at and just above `WINOGRAD_MIN_CHANNELS`, and
+//!   one below it and a map just under `WINOGRAD_MIN_MAP` (both routed to
+//!   shifted). Its maps are too large for element-by-element central
+//!   differences in reasonable time: its gradients are checked against the
+//!   f64 loops of `conv_ref` (whose formulas the other cases check against
+//!   central differences).
 //! * im2col (`ops/conv/im2col.rs`): more than `IM2COL_TILE_COLS` output
 //!   columns (several row tiles, the last partial) for the column path and
 //!   the pointwise one (one product per image forward, tiles in its weight
@@ -40,12 +49,22 @@ use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::ops::conv::tiles::*;
 use tensor::{Conv2dParams, ConvKernel, ConvPlan, DType, conv2d_plan};
 
-use ConvKernel::{Direct, Im2col, Im2colBatched as Batched, Shifted};
+use ConvKernel::{Direct, Im2col, Im2colBatched as Batched, Shifted, Winograd};
 
 pub struct Case {
     pub name: &'static str,
     pub s: Shapes,
     pub plan: [ConvKernel; 3],
+    /// checked against central differences too (not for cases so large
+    /// that the element-by-element differences take minutes: those are
+    /// checked against the f64 loops only)
+    pub fd: bool,
+}
+
+impl Case {
+    fn loops_only(self) -> Case {
+        Case { fd: false, ..self }
+    }
 }
 
 fn p(stride: usize, padding: usize, dilation: usize, groups: usize) -> Conv2dParams {
@@ -63,6 +82,7 @@ fn case(
         name,
         s: Shapes { x, w, p },
         plan,
+        fd: true,
     }
 }
 
@@ -81,6 +101,11 @@ pub fn cases() -> Vec<Case> {
     let s_h = SHIFTED_TILE / 42 + 3;
     // the smallest square map above SMALL_MAP, so n > 1 stays per image
     let big = side(SMALL_MAP) + 1;
+    // winograd: an odd side whose maps are large enough (and above
+    // SMALL_MAP), with more than one job of tiles per image and not a whole
+    // number of jobs in two; and a map one row short of the smallest
+    let wg_h = (big.max(side(WINOGRAD_MIN_MAP)).max(side(WINOGRAD_JOB) * 2) + 1) | 1;
+    let wg_small = WINOGRAD_MIN_MAP.div_ceil(side(WINOGRAD_MIN_MAP) + 1) - 1;
     vec![
         case(
             "direct: column tiles with remainder, og = OB+1, 27 taps, stride 1",
@@ -124,6 +149,43 @@ pub fn cases() -> Vec<Case> {
             p(1, 1, 1, 2),
             [Direct, Direct, Batched],
         ),
+        case(
+            "winograd: jobs spanning two images, the last partial; odd sides (clipped tiles)",
+            [2, WINOGRAD_MIN_CHANNELS, wg_h, wg_h + 2],
+            [WINOGRAD_MIN_CHANNELS + 3, WINOGRAD_MIN_CHANNELS, 3, 3],
+            p(1, 1, 1, 1),
+            [Winograd, Winograd, Shifted],
+        )
+        .loops_only(),
+        case(
+            "winograd: even sides (the last tiles read the last input column and row)",
+            [1, WINOGRAD_MIN_CHANNELS + 1, wg_h - 1, wg_h + 1],
+            [WINOGRAD_MIN_CHANNELS, WINOGRAD_MIN_CHANNELS + 1, 3, 3],
+            p(1, 1, 1, 1),
+            [Winograd, Winograd, Shifted],
+        )
+        .loops_only(),
+        case(
+            "shifted: a dense 3x3 map one row too small for Winograd",
+            [1, WINOGRAD_MIN_CHANNELS, wg_small, wg_small + 1],
+            [WINOGRAD_MIN_CHANNELS, WINOGRAD_MIN_CHANNELS, 3, 3],
+            p(1, 1, 1, 1),
+            [Shifted; 3],
+        )
+        .loops_only(),
+        case(
+            "shifted: a dense 3x3 with one channel too few for Winograd",
+            [
+                1,
+                WINOGRAD_MIN_CHANNELS - 1,
+                side(WINOGRAD_MIN_MAP),
+                side(WINOGRAD_MIN_MAP),
+            ],
+            [WINOGRAD_MIN_CHANNELS, WINOGRAD_MIN_CHANNELS - 1, 3, 3],
+            p(1, 1, 1, 1),
+            [Shifted; 3],
+        )
+        .loops_only(),
         case(
             "shifted: two grid tiles (second partial), weight-gradient splits",
             [1, 2, s_h, 40],
@@ -299,7 +361,7 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
                 .map_err(err(c, &format!("{dt:?} {name} gradient")))?;
         }
     }
-    if finite_differences {
+    if finite_differences && c.fd {
         let p = s.p;
         check_gradients(
             |t| t[0].conv2d(&t[1], Some(&t[2]), p),

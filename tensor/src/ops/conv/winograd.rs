@@ -1,0 +1,277 @@
+//! 3x3 convolutions at stride 1, padding 1, one group (the FPN decoder's)
+//! by Winograd's F(2x2, 3x3): every 2x2 block of outputs from its 4x4
+//! input patch with 16 multiplies per (input, output channel) pair instead
+//! of 36. The patches are transformed (`V = Bᵀ d B`), the weights once per
+//! call (`U = G g Gᵀ`), each of the 16 transform positions is one product
+//! `M = U V` over channels, and `Aᵀ M A` gives the 2x2 outputs.
+//!
+//! The work is cut into jobs of `JOB` tiles (2x2 output blocks) over the
+//! whole batch, image after image, so small maps are batched and large
+//! ones split; each job transforms, multiplies and transforms back inside
+//! its own buffers (a job's `V` is 16·c·JOB floats, cache-sized), so the
+//! result does not depend on the thread count. The input gradient of the
+//! same convolution is the same computation on the output gradient with
+//! the weights flipped and transposed.
+//!
+//! The transforms only add, subtract and halve, so the rounding is close
+//! to the direct sum's (the branch tests bound it against the f64 loop).
+
+use faer::Par;
+use rayon::prelude::*;
+
+use super::Geom;
+use crate::dtype::Float;
+use crate::ops::matmul::{gemm, mat_ref};
+
+/// 2x2 output tiles per job.
+pub(crate) const JOB: usize = 128;
+/// Fewest input and output channels worth transforming for (below it the
+/// products are too short to pay for the transforms).
+pub(crate) const MIN_CHANNELS: usize = 16;
+/// Fewest output pixels per image: on smaller maps the transforms cost
+/// more than the multiplies they save (measured on the FPN's convolutions:
+/// slower at 28x28 and below, faster from 56x56 on).
+pub(crate) const MIN_MAP: usize = 32 * 32;
+
+/// Whether `geo` is a convolution this kernel computes.
+pub(crate) fn applies(geo: &Geom) -> bool {
+    geo.kh == 3
+        && geo.kw == 3
+        && geo.p.stride == (1, 1)
+        && geo.p.dilation == (1, 1)
+        && geo.p.padding == (1, 1)
+        && geo.g == 1
+        && geo.c >= MIN_CHANNELS
+        && geo.o >= MIN_CHANNELS
+        && geo.ho * geo.wo >= MIN_MAP
+}
+
+pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let u = transform_weights(w, geo.o, geo.c, false);
+    run(x, &u, [geo.n, geo.c, geo.h, geo.w], geo.o)
+}
+
+/// The input gradient: the forward of `gy` with the kernel flipped and its
+/// channel axes swapped (stride 1, padding 1 = kernel - 1 - padding).
+pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let u = transform_weights(w, geo.o, geo.c, true);
+    run(gy, &u, [geo.n, geo.o, geo.ho, geo.wo], geo.c)
+}
+
+/// `U[ξ][r][s] = (G g Gᵀ)[ξ]` for each 3x3 kernel `g`, `ξ = 4i + j`: `r`
+/// the output channel and `s` the input channel; with `flip`, the kernel
+/// of (output s, input r) turned by 180° (for the input gradient). In
+/// parallel over `r`, each row's 16 planes gathered and then scattered.
+fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T> {
+    let (rows, cols) = if flip { (c, o) } else { (o, c) };
+    let half = T::from_f64(0.5);
+    // G g or g Gᵀ on three values
+    let g3 = |a: T, b: T, c: T| [a, (a + b + c) * half, (a - b + c) * half, c];
+    let per_row: Vec<Vec<T>> = (0..rows)
+        .into_par_iter()
+        .map(|r| {
+            let mut out = vec![T::ZERO; 16 * cols];
+            for s in 0..cols {
+                let (oc, ic) = if flip { (s, r) } else { (r, s) };
+                let k: &[T; 9] = w[(oc * c + ic) * 9..][..9].try_into().expect("9 taps");
+                let mut g = *k;
+                if flip {
+                    g.reverse();
+                }
+                // G g: columns x of g to 4 rows
+                let gg: [[T; 4]; 3] = std::array::from_fn(|x| g3(g[x], g[3 + x], g[6 + x]));
+                for i in 0..4 {
+                    let t = g3(gg[0][i], gg[1][i], gg[2][i]);
+                    for (j, v) in t.into_iter().enumerate() {
+                        out[(4 * i + j) * cols + s] = v;
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let mut u = vec![T::ZERO; 16 * rows * cols];
+    for (r, row) in per_row.iter().enumerate() {
+        for (xi, plane) in row.chunks_exact(cols).enumerate() {
+            u[(xi * rows + r) * cols..][..cols].copy_from_slice(plane);
+        }
+    }
+    u
+}
+
+/// `y (n x o x h x w) = conv3x3(x (n x c x h x w))` with transformed
+/// weights `u` (16 x o x c).
+fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize) -> Vec<T> {
+    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let per_image = th * tw;
+    let total = n * per_image;
+    let jobs = total.div_ceil(JOB);
+    // each job: its tiles' 2x2 outputs as four planes, [2a + b][o][tile]
+    let parts: Vec<Vec<T>> = (0..jobs)
+        .into_par_iter()
+        .map(|j| {
+            let qs = j * JOB..((j + 1) * JOB).min(total);
+            job(x, u, [c, h, w], o, tw, per_image, qs)
+        })
+        .collect();
+    let mut y = vec![T::ZERO; n * o * h * w];
+    y.par_chunks_mut(h * w)
+        .enumerate()
+        .for_each(|(plane, dst)| {
+            let (img, oc) = (plane / o, plane % o);
+            let runs = tile_runs(img * per_image..(img + 1) * per_image, per_image, tw, JOB);
+            for r in runs {
+                let part = &parts[r.job];
+                let tl = part.len() / (4 * o);
+                for a in 0..2 {
+                    let yy = 2 * r.ty + a;
+                    if yy >= h {
+                        break;
+                    }
+                    let row = &mut dst[yy * w..(yy + 1) * w];
+                    for b in 0..2 {
+                        let src = &part[((2 * a + b) * o + oc) * tl + r.t0..][..r.len];
+                        for (k, &v) in src.iter().enumerate() {
+                            if let Some(d) = row.get_mut(2 * (r.tx0 + k) + b) {
+                                *d = v;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    y
+}
+
+/// A run of tiles along one tile row inside one job: image, tile row,
+/// first tile column, count, the first tile's index in its job, the job.
+struct Run {
+    img: usize,
+    ty: usize,
+    tx0: usize,
+    len: usize,
+    t0: usize,
+    job: usize,
+}
+
+/// The tiles `qs` (numbered over the batch) cut into runs along tile rows
+/// and at job boundaries (jobs of `job` tiles).
+fn tile_runs(qs: std::ops::Range<usize>, per_image: usize, tw: usize, job: usize) -> Vec<Run> {
+    let mut runs = Vec::new();
+    let mut q = qs.start;
+    while q < qs.end {
+        let (img, p) = (q / per_image, q % per_image);
+        let (ty, tx0) = (p / tw, p % tw);
+        let len = (tw - tx0).min(qs.end - q).min(job - q % job);
+        runs.push(Run {
+            img,
+            ty,
+            tx0,
+            len,
+            t0: q % job,
+            job: q / job,
+        });
+        q += len;
+    }
+    runs
+}
+
+/// Tiles `qs` (numbered over the batch) of one job: input transform, the
+/// 16 products, output transform.
+fn job<T: Float>(
+    x: &[T],
+    u: &[T],
+    [c, h, w]: [usize; 3],
+    o: usize,
+    tw: usize,
+    per_image: usize,
+    qs: std::ops::Range<usize>,
+) -> Vec<T> {
+    let tl = qs.len();
+    // qs is one job: its runs' t0 are indices in it
+    let runs = tile_runs(qs, per_image, tw, JOB);
+    // V[ξ][ci][t]
+    let mut v = vec![T::ZERO; 16 * c * tl];
+    // the run's four input rows, even and odd columns of the padded row,
+    // then combined down the rows (Bᵀ d)
+    let mut eo = vec![T::ZERO; 8 * (tw + 1)];
+    for ci in 0..c {
+        for r in &runs {
+            let plane = &x[(r.img * c + ci) * h * w..][..h * w];
+            let l1 = r.len + 1;
+            for i in 0..4 {
+                let (e, od) = eo[2 * i * l1..(2 * i + 2) * l1].split_at_mut(l1);
+                // padded row 2ty + i is input row 2ty + i - 1
+                let yy = (2 * r.ty + i).wrapping_sub(1);
+                if yy >= h {
+                    e.fill(T::ZERO);
+                    od.fill(T::ZERO);
+                    continue;
+                }
+                let row = &plane[yy * w..(yy + 1) * w];
+                // padded column 2(tx0 + k) is input column 2(tx0 + k) - 1
+                for k in 0..l1 {
+                    let col = 2 * (r.tx0 + k);
+                    e[k] = if col >= 1 && col <= w {
+                        row[col - 1]
+                    } else {
+                        T::ZERO
+                    };
+                    od[k] = row.get(col).copied().unwrap_or(T::ZERO);
+                }
+            }
+            let (d0, rest) = eo.split_at_mut(2 * l1);
+            let (d1, rest) = rest.split_at_mut(2 * l1);
+            let (d2, d3) = rest.split_at_mut(2 * l1);
+            // Bᵀ d down the rows, in place: d0 - d2, d1 + d2, d2 - d1, d1 - d3
+            for k in 0..2 * l1 {
+                let (a, b, cc, dd) = (d0[k], d1[k], d2[k], d3[k]);
+                d0[k] = a - cc;
+                d1[k] = b + cc;
+                d2[k] = cc - b;
+                d3[k] = b - dd;
+            }
+            // (Bᵀ d) B along each row: e[k] - e[k+1], o[k] + e[k+1],
+            // e[k+1] - o[k], o[k] - o[k+1]
+            for (q, d) in [&*d0, &*d1, &*d2, &*d3].into_iter().enumerate() {
+                let (e, od) = d.split_at(l1);
+                let at = |j: usize| ((4 * q + j) * c + ci) * tl + r.t0;
+                let (v0, rest) = v[at(0)..].split_at_mut(c * tl);
+                let (v1, rest) = rest.split_at_mut(c * tl);
+                let (v2, rest) = rest.split_at_mut(c * tl);
+                let v3 = &mut rest[..r.len];
+                for k in 0..r.len {
+                    v0[k] = e[k] - e[k + 1];
+                    v1[k] = od[k] + e[k + 1];
+                    v2[k] = e[k + 1] - od[k];
+                    v3[k] = od[k] - od[k + 1];
+                }
+            }
+        }
+    }
+    // M[ξ] = U[ξ] (o x c) * V[ξ] (c x tl)
+    let mut m = vec![T::ZERO; 16 * o * tl];
+    for (xi, mx) in m.chunks_exact_mut(o * tl).enumerate() {
+        let a = mat_ref(u, xi * o * c, o, c, c, 1);
+        let b = mat_ref(&v, xi * c * tl, c, tl, tl, 1);
+        gemm(mx, o, tl, a, b, false, Par::Seq);
+    }
+    // Aᵀ M A per (channel, tile): s(0, j) = m0j + m1j + m2j, s(1, j) =
+    // m1j - m2j - m3j; y(a, 0) = s(a,0) + s(a,1) + s(a,2), y(a, 1) =
+    // s(a,1) - s(a,2) - s(a,3)
+    let mut out = vec![T::ZERO; 4 * o * tl];
+    let (y00, rest) = out.split_at_mut(o * tl);
+    let (y01, rest) = rest.split_at_mut(o * tl);
+    let (y10, y11) = rest.split_at_mut(o * tl);
+    let mm: [&[T]; 16] = std::array::from_fn(|xi| &m[xi * o * tl..(xi + 1) * o * tl]);
+    for t in 0..o * tl {
+        let g = |i: usize, j: usize| mm[4 * i + j][t];
+        let s0: [T; 4] = std::array::from_fn(|j| g(0, j) + g(1, j) + g(2, j));
+        let s1: [T; 4] = std::array::from_fn(|j| g(1, j) - g(2, j) - g(3, j));
+        y00[t] = s0[0] + s0[1] + s0[2];
+        y01[t] = s0[1] - s0[2] - s0[3];
+        y10[t] = s1[0] + s1[1] + s1[2];
+        y11[t] = s1[1] - s1[2] - s1[3];
+    }
+    out
+}
