@@ -21,6 +21,7 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
+use crate::ops::elementwise::par_fill;
 use crate::ops::matmul::{gemm, mat_ref};
 
 /// 2x2 output tiles per job.
@@ -114,10 +115,11 @@ fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize) -> Vec<T>
             job(x, u, [c, h, w], o, tw, per_image, qs)
         })
         .collect();
-    let mut y = vec![T::ZERO; n * o * h * w];
-    y.par_chunks_mut(h * w)
-        .enumerate()
-        .for_each(|(plane, dst)| {
+    // SAFETY: every pixel of a plane lies in exactly one tile, every tile
+    // of the plane's image is in one of its runs, and a run writes both
+    // rows and columns of its tiles (skipping only those past the edge).
+    unsafe {
+        par_fill(n * o * h * w, h * w, |plane, dst| {
             let (img, oc) = (plane / o, plane % o);
             let runs = tile_runs(img * per_image..(img + 1) * per_image, per_image, tw, JOB);
             for r in runs {
@@ -133,14 +135,14 @@ fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize) -> Vec<T>
                         let src = &part[((2 * a + b) * o + oc) * tl + r.t0..][..r.len];
                         for (k, &v) in src.iter().enumerate() {
                             if let Some(d) = row.get_mut(2 * (r.tx0 + k) + b) {
-                                *d = v;
+                                d.write(v);
                             }
                         }
                     }
                 }
             }
-        });
-    y
+        })
+    }
 }
 
 /// A run of tiles along one tile row inside one job: image, tile row,
