@@ -192,13 +192,26 @@ fn job<T: Float>(
     let tl = qs.len();
     // qs is one job: its runs' t0 are indices in it
     let runs = tile_runs(qs, per_image, tw, JOB);
-    // V[ξ][ci][t]
+    let v = transform_input(x, [c, h, w], tw, tl, &runs);
+    let m = products(u, &v, o, c, tl);
+    transform_output(&m, o, tl)
+}
+
+/// `V[ξ][ci][t] = (Bᵀ d B)[ξ]` for the 4x4 input patch `d` of each tile
+/// `t` of `runs` (`tl` tiles in all), every input channel.
+fn transform_input<T: Float>(
+    x: &[T],
+    [c, h, w]: [usize; 3],
+    tw: usize,
+    tl: usize,
+    runs: &[Run],
+) -> Vec<T> {
     let mut v = vec![T::ZERO; 16 * c * tl];
     // the run's four input rows, even and odd columns of the padded row,
     // then combined down the rows (Bᵀ d)
     let mut eo = vec![T::ZERO; 8 * (tw + 1)];
     for ci in 0..c {
-        for r in &runs {
+        for r in runs {
             let plane = &x[(r.img * c + ci) * h * w..][..h * w];
             let l1 = r.len + 1;
             for i in 0..4 {
@@ -251,13 +264,23 @@ fn job<T: Float>(
             }
         }
     }
-    // M[ξ] = U[ξ] (o x c) * V[ξ] (c x tl)
+    v
+}
+
+/// `M[ξ] = U[ξ] (o x c) * V[ξ] (c x tl)`, one product per ξ on this thread.
+fn products<T: Float>(u: &[T], v: &[T], o: usize, c: usize, tl: usize) -> Vec<T> {
     let mut m = vec![T::ZERO; 16 * o * tl];
     for (xi, mx) in m.chunks_exact_mut(o * tl).enumerate() {
         let a = mat_ref(u, xi * o * c, o, c, c, 1);
-        let b = mat_ref(&v, xi * c * tl, c, tl, tl, 1);
+        let b = mat_ref(v, xi * c * tl, c, tl, tl, 1);
         gemm(mx, o, tl, a, b, false, Par::Seq);
     }
+    m
+}
+
+/// The 2x2 outputs `Aᵀ M A` of every (channel, tile), as four planes
+/// `[2a + b][o][tl]`.
+fn transform_output<T: Float>(m: &[T], o: usize, tl: usize) -> Vec<T> {
     // Aᵀ M A per (channel, tile): s(0, j) = m0j + m1j + m2j, s(1, j) =
     // m1j - m2j - m3j; y(a, 0) = s(a,0) + s(a,1) + s(a,2), y(a, 1) =
     // s(a,1) - s(a,2) - s(a,3)
