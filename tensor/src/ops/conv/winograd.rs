@@ -59,19 +59,20 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     run(gy, &u, [geo.n, geo.o, geo.ho, geo.wo], geo.c)
 }
 
-/// `U[ξ][r][s] = (G g Gᵀ)[ξ]` for each 3x3 kernel `g`, `ξ = 4i + j`: `r`
+/// `U[r][ξ][s] = (G g Gᵀ)[ξ]` for each 3x3 kernel `g`, `ξ = 4i + j`: `r`
 /// the output channel and `s` the input channel; with `flip`, the kernel
-/// of (output s, input r) turned by 180° (for the input gradient). In
-/// parallel over `r`, each row's 16 planes gathered and then scattered.
+/// of (output s, input r) turned by 180° (for the input gradient). Row `r`
+/// holds its 16 planes side by side, so each row is made in place in
+/// parallel and `U[ξ]` is a view of row stride `16 * cols`.
 fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T> {
     let (rows, cols) = if flip { (c, o) } else { (o, c) };
     let half = T::from_f64(0.5);
     // G g or g Gᵀ on three values
     let g3 = |a: T, b: T, c: T| [a, (a + b + c) * half, (a - b + c) * half, c];
-    let per_row: Vec<Vec<T>> = (0..rows)
-        .into_par_iter()
-        .map(|r| {
-            let mut out = vec![T::ZERO; 16 * cols];
+    let mut u = vec![T::ZERO; 16 * rows * cols];
+    u.par_chunks_mut(16 * cols)
+        .enumerate()
+        .for_each(|(r, out)| {
             for s in 0..cols {
                 let (oc, ic) = if flip { (s, r) } else { (r, s) };
                 let k: &[T; 9] = w[(oc * c + ic) * 9..][..9].try_into().expect("9 taps");
@@ -88,20 +89,12 @@ fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T
                     }
                 }
             }
-            out
-        })
-        .collect();
-    let mut u = vec![T::ZERO; 16 * rows * cols];
-    for (r, row) in per_row.iter().enumerate() {
-        for (xi, plane) in row.chunks_exact(cols).enumerate() {
-            u[(xi * rows + r) * cols..][..cols].copy_from_slice(plane);
-        }
-    }
+        });
     u
 }
 
 /// `y (n x o x h x w) = conv3x3(x (n x c x h x w))` with transformed
-/// weights `u` (16 x o x c).
+/// weights `u` (o x 16 x c).
 fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize) -> Vec<T> {
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     let per_image = th * tw;
@@ -267,11 +260,12 @@ fn transform_input<T: Float>(
     v
 }
 
-/// `M[ξ] = U[ξ] (o x c) * V[ξ] (c x tl)`, one product per ξ on this thread.
+/// `M[ξ] = U[ξ] (o x c, rows 16 c apart) * V[ξ] (c x tl)`, one product per
+/// ξ on this thread.
 fn products<T: Float>(u: &[T], v: &[T], o: usize, c: usize, tl: usize) -> Vec<T> {
     let mut m = vec![T::ZERO; 16 * o * tl];
     for (xi, mx) in m.chunks_exact_mut(o * tl).enumerate() {
-        let a = mat_ref(u, xi * o * c, o, c, c, 1);
+        let a = mat_ref(u, xi * c, o, c, 16 * c, 1);
         let b = mat_ref(v, xi * c * tl, c, tl, tl, 1);
         gemm(mx, o, tl, a, b, false, Par::Seq);
     }
