@@ -7,7 +7,8 @@
 //!   cargo bench -p nn --bench network -- train
 //! `--size S` scales the images, `--full N --weak M` the training batches
 //! (the quickstart's step: `train --size 64 --full 4 --weak 4`); `--faer`
-//! runs every product on faer instead of our packed kernel.
+//! runs every product on faer instead of our packed kernel; `--bf16` runs
+//! the forwards under bf16 autocast (the step's: one scope per step).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -103,10 +104,19 @@ fn run() {
     // --faer: every product through faer instead of our packed kernel
     let faer = args.iter().any(|a| a == "--faer");
     tensor::ops::matmul::force_faer(faer);
+    let bf16 = args.iter().any(|a| a == "--bf16");
+    let products = |f: &mut dyn FnMut()| {
+        if bf16 {
+            tensor::autocast::with_bf16_autocast(f)
+        } else {
+            f()
+        }
+    };
     println!(
-        "threads: {}, size {size}, mode {mode}{}",
+        "threads: {}, size {size}, mode {mode}{}{}",
         tensor::num_threads(),
-        if faer { ", products on faer" } else { "" }
+        if faer { ", products on faer" } else { "" },
+        if bf16 { ", bf16 autocast" } else { "" }
     );
     let base = peak_rss_mb();
     if mode == "infer" {
@@ -116,6 +126,8 @@ fn run() {
                 m.fold_batchnorm();
             }
             let x = Tensor::rand_uniform(&[1, 3, size, size], 0.0, 1.0, DType::F32, 1);
+            // inference keeps one scope: the weights are rounded once, at the first run
+            let _scope = bf16.then(tensor::autocast::bf16_autocast);
             let run = || no_grad(|| drop(m.forward(&x, 1.0, &mut Ctx::eval())));
             let t0 = Instant::now();
             run();
@@ -150,10 +162,13 @@ fn run() {
             let t0 = Instant::now();
             m.zero_grad();
             let mut ctx = Ctx::train(rep as u64);
-            let of = m.forward(&full, 0.5, &mut ctx);
-            let ow = m.forward(&weak, 0.5, &mut ctx);
-            let terms = viper_objective(&of, Some(&ow), &bins, &ft, Some(&ftw), &w);
-            drop((of, ow));
+            let mut terms = None;
+            products(&mut || {
+                let of = m.forward(&full, 0.5, &mut ctx);
+                let ow = m.forward(&weak, 0.5, &mut ctx);
+                terms = Some(viper_objective(&of, Some(&ow), &bins, &ft, Some(&ftw), &w));
+            });
+            let terms = terms.expect("the forward ran");
             let after_forward = LIVE.load(Ordering::Relaxed);
             let t1 = Instant::now();
             terms.total.backward();

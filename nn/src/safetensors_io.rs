@@ -107,6 +107,10 @@ pub fn serialize(
                     Dtype::F64,
                     bytemuck::cast_slice(&t.to_vec::<f64>()).to_vec(),
                 ),
+                (StoreAs::Native, DType::BF16) => (
+                    Dtype::BF16,
+                    bytemuck::cast_slice(&t.to_vec::<tensor::Bf16>()).to_vec(),
+                ),
             };
             (n.clone(), dt, t.shape().to_vec(), bytes)
         })

@@ -1,4 +1,4 @@
-//! `tensor`: n-dimensional f32/f64 arrays with reverse-mode autograd and
+//! `tensor`: n-dimensional f32/f64 arrays (and bf16 operands) with reverse-mode autograd and
 //! fast CPU kernels (our packed f32 GEMM on AVX2 or AVX-512, faer elsewhere;
 //! convolutions and elementwise kernels parallel with rayon).
 //!
@@ -13,7 +13,9 @@
 //! `Tensor::from_result` (or `view`) with a struct implementing
 //! `node::Backward` that keeps what its gradient reads.
 
+pub mod autocast;
 mod backprop;
+pub mod bf16;
 pub mod dtype;
 mod grad_mode;
 pub mod gradcheck;
@@ -24,7 +26,8 @@ pub mod ops;
 pub mod rng;
 mod tensor;
 
-pub use dtype::{DType, Float, Storage};
+pub use bf16::Bf16;
+pub use dtype::{DType, Element, Float, Storage};
 pub use grad_mode::{GradModeGuard, grad_enabled, no_grad, no_grad_guard};
 pub use layout::Layout;
 pub use node::{BackwardFn, Tensor};

@@ -3,11 +3,11 @@
 
 use std::sync::{Arc, RwLock};
 
-use crate::dtype::{DType, Float, Storage};
+use crate::dtype::{DType, Element, Float, Storage};
 use crate::layout::{Layout, walk};
 use crate::node::{Backward, GradNode, Node, Remake, Tensor};
 use crate::rng::Rng;
-use crate::with_dtype;
+use crate::{with_dtype, with_element};
 
 impl std::fmt::Debug for Tensor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -80,6 +80,16 @@ impl Tensor {
             Layout::contiguous(shape),
             GradNode::leaf(false),
         )
+    }
+
+    /// The whole buffer of a contiguous result, without a copy when this is
+    /// the only handle on it.
+    pub(crate) fn into_storage(self) -> Storage {
+        let arc = match Arc::try_unwrap(self.0) {
+            Ok(node) => node.storage.into_inner().expect("storage lock poisoned"),
+            Err(node) => node.storage.read().expect("storage lock poisoned").clone(),
+        };
+        Arc::try_unwrap(arc).unwrap_or_else(|a| (*a).clone())
     }
 
     /// A view of this tensor's storage with another layout.
@@ -226,7 +236,7 @@ impl Tensor {
 
     /// Runs `f` on this view's elements in row-major order as one slice,
     /// copying only when the view is not contiguous.
-    pub fn with_contig<T: Float, R>(&self, f: impl FnOnce(&[T]) -> R) -> R {
+    pub fn with_contig<T: Element, R>(&self, f: impl FnOnce(&[T]) -> R) -> R {
         self.check_dtype::<T>();
         let s = self.storage();
         let data = T::slice(&s);
@@ -237,7 +247,7 @@ impl Tensor {
     }
     /// The elements in row-major order as a slice-like view: borrowed from
     /// the storage when the view is contiguous, copied otherwise.
-    pub fn contig<T: Float>(&self) -> Contig<T> {
+    pub fn contig<T: Element>(&self) -> Contig<T> {
         self.check_dtype::<T>();
         let storage = self.storage();
         match self.0.layout.contiguous_range() {
@@ -257,16 +267,21 @@ impl Tensor {
         }
     }
     /// The elements in row-major order (a copy).
-    pub fn to_vec<T: Float>(&self) -> Vec<T> {
+    pub fn to_vec<T: Element>(&self) -> Vec<T> {
         self.with_contig(|s: &[T]| s.to_vec())
     }
     /// The elements converted to f64, whatever the dtype.
     pub fn to_vec_f64(&self) -> Vec<f64> {
-        with_dtype!(
-            self.dtype(),
-            T,
-            self.with_contig(|s: &[T]| s.iter().map(|v| v.to_f64()).collect())
-        )
+        match self.dtype() {
+            DType::BF16 => {
+                self.with_contig(|s: &[crate::Bf16]| s.iter().map(|v| v.to_f32() as f64).collect())
+            }
+            dt => with_dtype!(
+                dt,
+                T,
+                self.with_contig(|s: &[T]| s.iter().map(|v| v.to_f64()).collect())
+            ),
+        }
     }
     /// The value of a one-element tensor.
     pub fn item(&self) -> f64 {
@@ -278,7 +293,7 @@ impl Tensor {
         );
         self.to_vec_f64()[0]
     }
-    pub(crate) fn check_dtype<T: Float>(&self) {
+    pub(crate) fn check_dtype<T: Element>(&self) {
         assert_eq!(
             self.dtype(),
             T::DTYPE,
@@ -343,10 +358,10 @@ impl Tensor {
             return;
         }
         let fresh = if whole {
-            with_dtype!(self.dtype(), T, T::wrap(src.to_vec::<T>()))
+            with_element!(self.dtype(), T, T::wrap(src.to_vec::<T>()))
         } else {
             // a strided leaf (a view made leaf by detach): write through its layout
-            with_dtype!(self.dtype(), T, {
+            with_element!(self.dtype(), T, {
                 let mut buf = T::slice(&self.storage()).to_vec();
                 let vals = src.to_vec::<T>();
                 let mut i = 0;
@@ -381,13 +396,13 @@ pub(crate) fn gather<T: Copy>(data: &[T], layout: &Layout) -> Vec<T> {
 
 /// A tensor's elements in row-major order, borrowed when possible (see
 /// [`Tensor::contig`]).
-pub struct Contig<T: Float> {
+pub struct Contig<T: Element> {
     storage: Arc<Storage>,
     range: Option<std::ops::Range<usize>>,
     owned: Vec<T>,
 }
 
-impl<T: Float> std::ops::Deref for Contig<T> {
+impl<T: Element> std::ops::Deref for Contig<T> {
     type Target = [T];
     fn deref(&self) -> &[T] {
         match &self.range {

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::data::PadPose;
 use crate::imageops::Jitter;
-pub use crate::network::NetworkKind;
+pub use crate::network::{NetworkKind, Precision};
 
 /// The loss ablations of the paper's Table II.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -55,6 +55,9 @@ pub struct Config {
     /// ResNet-18 on a bottom-centre crop, F/T only; `image_size` is then its
     /// crop, 224 in the paper)
     pub network: NetworkKind,
+    /// `f32`, or `bf16`: convolutions and matrix products on bf16 operands
+    /// with float32 sums (weights, optimiser, norms and losses in float32)
+    pub precision: Precision,
     pub image_size: usize,
     /// samples per step (fully and weakly labelled batches alike), over
     /// all ranks of a data-parallel run
@@ -117,6 +120,7 @@ impl Default for Config {
             encoder_weights: None,
             init_from: None,
             network: NetworkKind::Viper,
+            precision: Precision::F32,
             image_size: 448,
             batch_size: 14,
             accumulate: 1,

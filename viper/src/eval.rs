@@ -348,6 +348,8 @@ pub struct EvalOptions {
     pub seed: u64,
     /// where the labels' pad pose comes from (fully labelled sets)
     pub pad_pose: crate::data::PadPose,
+    /// of the network's products
+    pub precision: crate::network::Precision,
 }
 
 /// The sets of an evaluation and the network input size it ran at.
@@ -358,6 +360,10 @@ pub struct Evaluation {
 
 /// Evaluates weights on the sets of `o` (the caller writes the report).
 pub fn run(o: &EvalOptions) -> Result<Evaluation> {
+    o.precision.run(|| evaluate_sets(o))
+}
+
+fn evaluate_sets(o: &EvalOptions) -> Result<Evaluation> {
     let (model, info) = crate::forward::load_network(&o.weights, DType::F32)?;
     let trained = info.image_size;
     let default = match model.kind() {

@@ -27,6 +27,9 @@ pub struct InferOptions {
     pub size: Option<usize>,
     pub batch: usize,
     pub quiet: bool,
+    /// of the network's products (BatchNorm is folded into the float32
+    /// weights first, then they are rounded)
+    pub precision: crate::network::Precision,
 }
 
 /// Images under `dir`: its `cam/` frames (a recording or a tree of them)
@@ -170,6 +173,10 @@ impl Runner {
 
 /// Runs inference; returns the number of images processed.
 pub fn run(o: &InferOptions) -> Result<usize> {
+    o.precision.run(|| infer(o))
+}
+
+fn infer(o: &InferOptions) -> Result<usize> {
     if o.batch == 0 {
         bail!("--batch 0: expected at least 1");
     }

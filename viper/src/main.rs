@@ -22,11 +22,16 @@ struct Cli {
     quiet: bool,
 }
 
+/// `viper forward`'s arithmetic: float64 besides the network's precisions.
 #[derive(Clone, Copy, ValueEnum)]
-enum Precision {
+enum ForwardPrecision {
     F32,
     F64,
+    /// bf16 products with float32 sums
+    Bf16,
 }
+
+use viper::network::Precision;
 
 #[derive(Subcommand)]
 enum Cmd {
@@ -117,6 +122,9 @@ struct QuickstartArgs {
     /// open the report with their Table I beside ViPER's
     #[arg(long)]
     baselines: bool,
+    /// of the convolutions and matrix products (bf16: bf16 operands, float32 sums)
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
 }
 
 #[derive(Args)]
@@ -163,6 +171,9 @@ struct TrainArgs {
     /// start the whole network from a run folder or weights file (fine-tuning)
     #[arg(long)]
     init_from: Option<PathBuf>,
+    /// override the config's precision of the products
+    #[arg(long, value_enum)]
+    precision: Option<Precision>,
 }
 
 #[derive(Args)]
@@ -212,6 +223,9 @@ struct EvalArgs {
     /// skip unreadable samples (counted in the report) instead of stopping
     #[arg(long)]
     skip_bad: bool,
+    /// of the products (default: the config's, else f32)
+    #[arg(long, value_enum)]
+    precision: Option<Precision>,
 }
 
 #[derive(Args)]
@@ -234,6 +248,9 @@ struct InferArgs {
     size: Option<usize>,
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// of the products (bf16: bf16 operands, float32 sums)
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
 }
 
 #[derive(Args)]
@@ -257,7 +274,7 @@ struct ForwardArgs {
     output: PathBuf,
     /// arithmetic precision
     #[arg(long, value_enum, default_value = "f32")]
-    precision: Precision,
+    precision: ForwardPrecision,
 }
 
 fn four(v: &[usize]) -> Result<[usize; 4]> {
@@ -358,9 +375,11 @@ fn quickstart_cmd(a: QuickstartArgs, quiet: bool) -> Result<()> {
         frames,
         recordings,
         baselines,
+        precision,
     } = a;
     let q = viper::quickstart::QuickOptions {
         baselines,
+        precision,
         learning_rate: lr,
         image_size: size,
         epochs,
@@ -429,6 +448,7 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
         ablation,
         encoder_weights,
         init_from,
+        precision,
     } = a;
     let mut cfg = match (&config, &data, resume) {
         (Some(c), _, _) => Config::from_file(c)?,
@@ -443,6 +463,9 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
     }
     if let Some(a) = ablation {
         cfg.ablation = a;
+    }
+    if let Some(p) = precision {
+        cfg.precision = p;
     }
     if encoder_weights.is_some() {
         (cfg.encoder_weights, cfg.init_from) = (encoder_weights, None);
@@ -528,8 +551,10 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
         examples,
         batch,
         skip_bad,
+        precision,
     } = a;
     let cfg = config_or_defaults(config.as_deref(), data)?;
+    let precision = precision.unwrap_or(cfg.precision);
     let mut sets = Vec::new();
     for (name, f) in [
         ("test", &cfg.test_folder),
@@ -577,6 +602,7 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
             quiet,
             seed: 0,
             pad_pose: cfg.pad_pose,
+            precision,
         };
         let ev = viper::eval::run(&o)?;
         viper::report::write_evaluation(&o, &ev, "ViPER evaluation report", "`viper eval`")?;
@@ -645,8 +671,10 @@ fn infer_cmd(a: InferArgs, quiet: bool) -> Result<()> {
         calibration,
         size,
         batch,
+        precision,
     } = a;
     let n = viper::infer::run(&viper::infer::InferOptions {
+        precision,
         weights,
         input,
         frames,
@@ -678,11 +706,12 @@ fn forward_cmd(a: ForwardArgs) -> Result<()> {
         output,
         precision,
     } = a;
-    let dt = match precision {
-        Precision::F32 => tensor::DType::F32,
-        Precision::F64 => tensor::DType::F64,
+    let (dt, products) = match precision {
+        ForwardPrecision::F32 => (tensor::DType::F32, Precision::F32),
+        ForwardPrecision::F64 => (tensor::DType::F64, Precision::F32),
+        ForwardPrecision::Bf16 => (tensor::DType::F32, Precision::Bf16),
     };
-    viper::forward::run(&weights, &input, &output, dt)
+    products.run(|| viper::forward::run(&weights, &input, &output, dt))
 }
 
 /// A config file's settings, or the defaults, with `--data` over its root.

@@ -11,6 +11,37 @@ use tensor::{DType, Tensor, no_grad};
 
 use crate::data::{Batch, Framing};
 
+/// The arithmetic of the products (config key `precision`, `--precision`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// float32 throughout
+    #[default]
+    F32,
+    /// convolutions and matrix products (and their gradients) on bf16
+    /// operands with float32 sums; everything else, the weights and the
+    /// optimiser in float32 (`tensor::autocast`)
+    Bf16,
+}
+
+impl Precision {
+    /// Runs `f` with the products in this precision. A training step calls
+    /// it per forward pass: the bf16 weight copies live as long as the call.
+    pub fn run<R>(self, f: impl FnOnce() -> R) -> R {
+        match self {
+            Precision::F32 => f(),
+            Precision::Bf16 => tensor::autocast::with_bf16_autocast(f),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
 /// Which network (config key `network`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -32,6 +32,8 @@ pub struct QuickOptions {
     pub quiet: bool,
     /// also train VPEC and VFTS and compare them in the paper's Table I
     pub baselines: bool,
+    /// of the products, in training and evaluation
+    pub precision: crate::network::Precision,
 }
 
 impl QuickOptions {
@@ -48,6 +50,7 @@ impl QuickOptions {
             seed: 0,
             quiet: false,
             baselines: false,
+            precision: crate::network::Precision::F32,
         }
     }
 }
@@ -91,6 +94,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         decoder_dropout: 0.0,
         transform: vec![],
         seed: q.seed,
+        precision: q.precision,
         ..Config::for_synthetic(&data)
     };
     if !q.quiet {
@@ -124,6 +128,7 @@ pub fn run(q: &QuickOptions) -> Result<EvalSet> {
         quiet: q.quiet,
         seed: 0,
         pad_pose: crate::data::PadPose::Saved,
+        precision: q.precision,
     };
     let intro = format!(
         "`viper quickstart`: the full ViPER network (SE-ResNeXt-50 FPN, F/T and domain heads, \
@@ -206,6 +211,7 @@ fn baselines(q: &QuickOptions, viper: &Config, data: &Path) -> Result<String> {
             quiet: true,
             seed: 0,
             pad_pose: crate::data::PadPose::Saved,
+            precision: q.precision,
         };
         rows.push((label.to_string(), crate::eval::run(&eo)?.sets));
     }

@@ -196,3 +196,43 @@ fn float32_matches_float64_where_winograd_runs() {
         0.0,
     );
 }
+
+/// PyTorch's own error under `torch.autocast("cpu", dtype=torch.bfloat16)`
+/// on this fixture (the same filled network and input, eval mode, against
+/// the same float64 references), `[max-rel, l2-rel]`: measured once with
+/// PyTorch 2.15 (CPU, oneDNN) by running the reference network's
+/// `forward_all` under autocast and comparing as `errors` does.
+const TORCH_BF16_ERR: [(&str, (f64, f64)); 6] = [
+    ("seg_logits", (1.132e-2, 6.584e-3)),
+    ("ft", (5.806e-3, 5.454e-3)),
+    ("dom", (2.652e-3, 2.817e-3)),
+    ("decoder_out", (1.083e-2, 6.410e-3)),
+    ("feat4", (8.906e-3, 7.606e-3)),
+    ("feat5", (1.274e-2, 7.622e-3)),
+];
+
+/// bf16 autocast: every stored output within 2x PyTorch's bf16-autocast
+/// error (both measures). Ours keeps product results in float32 where
+/// PyTorch rounds them to bf16, so it is expected to be nearer.
+#[test]
+fn eval_forward_bf16_autocast_within_twice_pytorch() {
+    let f = load("viper_eval.safetensors");
+    let m = fixture_model(DType::F32);
+    let x = f.tensors["input"].to_dtype(DType::F32);
+    let out =
+        tensor::autocast::with_bf16_autocast(|| no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval())));
+    for (what, err) in TORCH_BF16_ERR {
+        let a = match what {
+            "seg_logits" => &out.seg,
+            "ft" => &out.ft,
+            "dom" => &out.dom,
+            "decoder_out" => &out.decoder_out,
+            "feat4" => &out.feats[3],
+            _ => &out.feats[4],
+        };
+        check(what, a, &f.tensors[what], err, 2.0, 0.0);
+        // and the products did run in bf16: float32 is ~1e-6 off here
+        let (_, l2) = errors(a, &f.tensors[what]);
+        assert!(l2 > 1e-4, "{what}: l2-rel {l2:.1e}, as if in float32");
+    }
+}

@@ -19,10 +19,9 @@ impl Tensor {
         let data = output.contiguous();
         let storage = (*data.storage()).clone();
         let storage = match data.layout().contiguous_range() {
-            Some(r) if r.len() != storage.len() => crate::with_dtype!(data.dtype(), T, {
-                use crate::dtype::Float;
-                T::wrap(T::slice(&storage)[r].to_vec())
-            }),
+            Some(r) if r.len() != storage.len() => {
+                crate::with_element!(data.dtype(), T, T::wrap(T::slice(&storage)[r].to_vec()))
+            }
             _ => storage,
         };
         Tensor::from_result(storage, output.shape(), &refs, |y| Custom {

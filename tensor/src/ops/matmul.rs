@@ -358,7 +358,21 @@ fn mat_mut<T: Float>(
 impl Tensor {
     /// Matrix product over the last two dims, batch dims broadcast
     /// (`[.., m, k] x [.., k, n] -> [.., m, n]`).
+    /// bf16 operands (or float32 ones inside `autocast::bf16_autocast`) run
+    /// as a mixed-precision product with a float32 result (`ops/mixed.rs`).
     pub fn matmul(&self, rhs: &Tensor) -> Tensor {
+        let (a, b) = (self, rhs);
+        if a.dtype() == crate::DType::BF16 || b.dtype() == crate::DType::BF16 {
+            return crate::ops::mixed::matmul(a, b);
+        }
+        if let Some((a, b)) = crate::autocast::operands(a, b) {
+            return crate::ops::mixed::matmul(&a, &b);
+        }
+        a.matmul_float(b)
+    }
+
+    /// `matmul` of float32 or float64 operands, whatever the autocast scope.
+    pub(crate) fn matmul_float(&self, rhs: &Tensor) -> Tensor {
         let (a, b) = (self, rhs);
         assert_eq!(a.dtype(), b.dtype(), "matmul: dtype mismatch");
         assert!(
@@ -445,8 +459,9 @@ impl Backward for Matmul {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
         let (a, b) = (&self.a.get(), &self.b.get());
         vec![
-            needs[0].then(|| g.matmul(&b.t()).sum_to(a.shape())),
-            needs[1].then(|| a.t().matmul(g).sum_to(b.shape())),
+            // float32 as its forward was, whatever scope the walk runs in
+            needs[0].then(|| g.matmul_float(&b.t()).sum_to(a.shape())),
+            needs[1].then(|| a.t().matmul_float(g).sum_to(b.shape())),
         ]
     }
 }

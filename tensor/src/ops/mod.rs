@@ -7,6 +7,7 @@ pub mod dropout;
 pub mod elementwise;
 pub mod fused;
 pub mod matmul;
+pub(crate) mod mixed;
 pub mod norm;
 pub(crate) mod packed;
 pub mod pool;

@@ -2,11 +2,12 @@
 //! squeeze/unsqueeze and split/chunk are views that share storage;
 //! index_select, cat/stack and contiguous copy.
 
-use crate::dtype::{DType, Float};
+use crate::bf16::Bf16;
+use crate::dtype::{DType, Float, Storage};
 use crate::layout::{Layout, walk};
 use crate::node::Backward;
 use crate::tensor::gather;
-use crate::{Tensor, with_dtype};
+use crate::{Tensor, with_dtype, with_element};
 
 /// Resolves a dimension given as `isize` (negative counts from the end).
 pub fn norm_dim(d: isize, rank: usize) -> usize {
@@ -173,7 +174,7 @@ impl Tensor {
         if self.is_contiguous() {
             return self.clone();
         }
-        let storage = with_dtype!(
+        let storage = with_element!(
             self.dtype(),
             T,
             T::wrap(gather(T::slice(&self.storage()), self.layout()))
@@ -182,17 +183,33 @@ impl Tensor {
             Reshape(self.shape().to_vec())
         })
     }
-    /// Converts to another dtype (differentiable).
+    /// Converts to another dtype (differentiable: the gradient comes back
+    /// in this tensor's dtype). To bf16: rounded to nearest, ties to even
+    /// (from f64 through f32, as PyTorch does).
     pub fn to_dtype(&self, dtype: DType) -> Tensor {
         if dtype == self.dtype() {
             return self.clone();
         }
-        let v = self.to_vec_f64();
-        let storage = with_dtype!(
-            dtype,
-            T,
-            T::wrap(v.iter().map(|&x| T::from_f64(x)).collect())
-        );
+        let storage = match (self.dtype(), dtype) {
+            (DType::F32, DType::BF16) => {
+                Storage::BF16(self.with_contig(|s: &[f32]| crate::bf16::round_slice(s)))
+            }
+            (DType::BF16, DType::F32) => {
+                Storage::F32(self.with_contig(|s: &[Bf16]| crate::bf16::widen_slice(s)))
+            }
+            (DType::F64, DType::BF16) => {
+                let v: Vec<f32> = self.to_vec_f64().iter().map(|&x| x as f32).collect();
+                Storage::BF16(crate::bf16::round_slice(&v))
+            }
+            _ => {
+                let v = self.to_vec_f64();
+                with_dtype!(
+                    dtype,
+                    T,
+                    T::wrap(v.iter().map(|&x| T::from_f64(x)).collect())
+                )
+            }
+        };
         Tensor::from_result(storage, self.shape(), &[self], |_| Cast(self.dtype()))
     }
     /// Rows `indices` along `dim` (a copy).
@@ -343,10 +360,17 @@ impl Backward for Reshape {
     }
 }
 
+/// Gradient rule: the gradient in the source's dtype, but f32 for a bf16
+/// source (gradients are summed, and bf16 has no arithmetic).
 struct Cast(DType);
 impl Backward for Cast {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
-        vec![Some(g.to_dtype(self.0))]
+        let to = if self.0 == DType::BF16 {
+            DType::F32
+        } else {
+            self.0
+        };
+        vec![Some(g.to_dtype(to))]
     }
 }
 

@@ -6,6 +6,7 @@
 mod branches;
 #[path = "common/conv_ref.rs"]
 mod conv_ref;
+pub use conv_ref::Shapes;
 
 #[test]
 fn every_kernel_branch_forward_and_gradients() {

@@ -10,6 +10,7 @@ mod elementwise;
 mod fused;
 mod gemm_branches;
 mod matmul;
+mod mixed;
 mod norm_softmax;
 mod pool_upsample;
 mod reduce;

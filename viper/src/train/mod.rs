@@ -442,6 +442,7 @@ fn train_epoch(
             alpha,
             weights: &weights,
             ctx_of_piece: &ctx_of_piece,
+            precision: cfg.precision,
         };
         let first = split.piece_numbers().start;
         let r = step::forward_backward(model, ranks, &bf, bw.as_ref(), first, &setup)?;
@@ -501,15 +502,17 @@ fn validate_epoch(
         let mine = &idx[r * idx.len() / n..(r + 1) * idx.len() / n];
         let vbar = progress(show, mine.len(), "{prefix} {bar:25} {pos}/{len} images");
         vbar.set_prefix(format!("  validate {}", ds.name));
-        let mut set = evaluate(
-            model,
-            ds,
-            mine,
-            cfg.batch_size,
-            0,
-            cfg.skip_bad_samples,
-            Some(&vbar),
-        )?;
+        let mut set = cfg.precision.run(|| {
+            evaluate(
+                model,
+                ds,
+                mine,
+                cfg.batch_size,
+                0,
+                cfg.skip_bad_samples,
+                Some(&vbar),
+            )
+        })?;
         vbar.finish_and_clear();
         set.sum_over(ranks)?;
         sets.push(set);

@@ -13,7 +13,7 @@ use tensor::Tensor;
 
 use crate::data::{Batch, StepBatch};
 use crate::dist::Ranks;
-use crate::network::Network;
+use crate::network::{Network, Precision};
 
 /// Gradient elements per all-reduce call: big enough to run at the link's
 /// bandwidth, small enough that the packing buffer stays small.
@@ -41,6 +41,8 @@ pub struct StepSetup<'a> {
     /// the forward context of global piece `p` (training mode, with its
     /// own dropout seed)
     pub ctx_of_piece: &'a dyn Fn(usize) -> Ctx,
+    /// of the forward passes (their gradients follow it)
+    pub precision: Precision,
 }
 
 /// Runs the forward and backward passes of one step and leaves the summed
@@ -69,15 +71,17 @@ pub fn forward_backward(
             continue;
         }
         let mut ctx = (s.ctx_of_piece)(first_piece + k);
-        let loss = piece_loss(
-            model,
-            piece_full.as_ref(),
-            piece_weak,
-            (n_full, n_weak),
-            s,
-            &mut ctx,
-            &mut terms,
-        );
+        let loss = s.precision.run(|| {
+            piece_loss(
+                model,
+                piece_full.as_ref(),
+                piece_weak,
+                (n_full, n_weak),
+                s,
+                &mut ctx,
+                &mut terms,
+            )
+        });
         loss.backward();
         if let Some(st) = &mut stats {
             st.take_piece();

@@ -825,6 +825,7 @@ fn export_round_trips_and_its_files_give_evals_metrics() {
         quiet: true,
         seed: 0,
         pad_pose: viper::data::PadPose::Saved,
+        precision: viper::network::Precision::F32,
     };
     let ev = viper::eval::run(&o).unwrap();
     viper::report::write_evaluation(&o, &ev, "t", "t").unwrap();

@@ -141,6 +141,7 @@ fn step(m: &Network, full: &StepBatch, weak: &StepBatch, bn_train: bool) -> [f64
         alpha: 0.3,
         weights: &w,
         ctx_of_piece: &ctx,
+        precision: viper::network::Precision::F32,
     };
     forward_backward(m, &Ranks::single(), full, Some(weak), 0, &s)
         .unwrap()

@@ -13,7 +13,7 @@ mod im2col;
 mod shifted;
 mod winograd;
 
-use crate::dtype::Float;
+use crate::dtype::{DType, Float};
 use crate::node::{Backward, Saved, saved};
 use crate::{Tensor, with_dtype};
 
@@ -224,7 +224,20 @@ impl Geom {
 
 impl Tensor {
     /// 2-D convolution, PyTorch's `F.conv2d(x, w, b, stride, padding, dilation, groups)`.
+    /// bf16 operands (or float32 ones inside `autocast::bf16_autocast`) run
+    /// as a mixed-precision product with a float32 result (`ops/mixed.rs`).
     pub fn conv2d(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
+        if self.dtype() == DType::BF16 || w.dtype() == DType::BF16 {
+            return crate::ops::mixed::conv2d(self, w, b, p);
+        }
+        if let Some((x, w)) = crate::autocast::operands(self, w) {
+            return crate::ops::mixed::conv2d(&x, &w, b, p);
+        }
+        self.conv2d_float(w, b, p)
+    }
+
+    /// `conv2d` of float32 or float64 operands, whatever the autocast scope.
+    pub(crate) fn conv2d_float(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
         assert_eq!(self.dtype(), w.dtype(), "conv2d: dtype mismatch");
         let geo = Geom::new(self.shape(), w.shape(), p);
         if let Some(b) = b {
