@@ -62,7 +62,8 @@ impl Linear {
     }
     /// `x [N, in] -> [N, out]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let y = x.matmul(&self.weight.t());
+        // the transpose is a view: autocast could not tell it is a weight
+        let y = x.matmul(&tensor::autocast::weight(&self.weight).t());
         match &self.bias {
             Some(b) => y.add(b),
             None => y,

@@ -79,14 +79,31 @@ pub fn bf16_enabled() -> bool {
 }
 
 /// The bf16 operands of a product of `a` and `b` when autocast applies to
-/// it (inside a scope, both float32), else `None`.
+/// it (inside a scope, float32 or bf16 operands, at least one float32),
+/// else `None`.
 pub(crate) fn operands(a: &Tensor, b: &Tensor) -> Option<(Tensor, Tensor)> {
-    (a.dtype() == DType::F32 && b.dtype() == DType::F32 && bf16_enabled())
-        .then(|| (operand(a), operand(b)))
+    let castable = |t: &Tensor| matches!(t.dtype(), DType::F32 | DType::BF16);
+    let some_f32 = a.dtype() == DType::F32 || b.dtype() == DType::F32;
+    (castable(a) && castable(b) && some_f32 && bf16_enabled()).then(|| (operand(a), operand(b)))
+}
+
+/// Inside a scope, the bf16 copy of a parameter `t` (made once per scope),
+/// else `t`: for a layer that hands a product a view of its weight (a
+/// linear layer's transpose), which the product could not tell from an
+/// activation.
+pub fn weight(t: &Tensor) -> Tensor {
+    if bf16_enabled() && t.dtype() == DType::F32 {
+        operand(t)
+    } else {
+        t.clone()
+    }
 }
 
 /// `t` as bf16: cached for a leaf that requires grad, else a fresh cast.
 fn operand(t: &Tensor) -> Tensor {
+    if t.dtype() == DType::BF16 {
+        return t.clone();
+    }
     if !(t.is_leaf() && t.requires_grad()) {
         return t.to_dtype(DType::BF16);
     }

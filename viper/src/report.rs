@@ -671,8 +671,14 @@ pub fn write_evaluation(
     } else {
         "Sample: every image of each set."
     };
+    let products = match o.precision {
+        crate::network::Precision::F32 => "float32",
+        crate::network::Precision::Bf16 => {
+            "products (convolutions, matrix products) in bf16 with float32 sums"
+        }
+    };
     let intro = format!(
-        "{intro}\n\nWeights: `{}`; network input {size}x{size}. {sample}\n\n\
+        "{intro}\n\nWeights: `{}`; network input {size}x{size}; {products}. {sample}\n\n\
          Metrics: volumetric IoU = Σ min / Σ max over all pixels of the set; \
          contact = any pixel above 1 kPa; weak contact = ‖F‖ > 3 N; RMSEs pooled over components. \
          \"kPa vs kPa\" compares predicted bin values with the true kPa map; \

@@ -160,6 +160,36 @@ fn folding_batchnorm_is_exact_in_eval() {
     }
 }
 
+/// bf16 inference as `viper infer` runs it: BatchNorm folded into the
+/// float32 weights, then one autocast scope over every frame, in which each
+/// weight is rounded once (at the first frame) and reused.
+#[test]
+fn bf16_inference_rounds_the_folded_weights_once() {
+    use tensor::autocast::{bf16_autocast, weight_casts};
+    let mut m = Viper::new(DType::F32, 3);
+    m.fold_batchnorm();
+    let x = Tensor::rand_uniform(&[1, 3, 64, 64], 0.0, 1.0, DType::F32, 9);
+    let plain = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
+    let _scope = bf16_autocast();
+    let first = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
+    let casts = weight_casts();
+    // every convolution and linear weight (the folded biases stay float32)
+    let weights = m
+        .named_parameters()
+        .iter()
+        .filter(|(n, t)| n.ends_with("weight") && t.rank() >= 2)
+        .count();
+    assert_eq!(casts, weights, "one bf16 copy per product weight");
+    let second = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
+    assert_eq!(
+        weight_casts(),
+        casts,
+        "the second frame rounds nothing again"
+    );
+    assert_eq!(first.seg.to_vec_f64(), second.seg.to_vec_f64());
+    assert_ne!(first.seg.to_vec_f64(), plain.seg.to_vec_f64());
+}
+
 /// One step of the full objective (full + weak batch, two forward passes)
 /// repeated on a fixed tiny batch: the loss falls.
 #[test]

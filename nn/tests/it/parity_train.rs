@@ -526,3 +526,109 @@ fn train_batchnorm_whole_network_float64() {
     let r = run(DType::F64, true, "viper_train_bn.safetensors");
     check_run(&r, "viper_train_bn.safetensors", "train_bn", 0.0, 3e-7);
 }
+
+/// PyTorch's own error under `torch.autocast("cpu", dtype=torch.bfloat16)`
+/// on this fixture (BatchNorm frozen; the same filled network, input,
+/// targets and loss, one backward), against the same float64 references,
+/// `[max-rel, l2-rel]`: measured once with PyTorch 2.15 (CPU, oneDNN) by
+/// running the reference's training pass under autocast and comparing as
+/// `errors` does. Gradients are far off in both: bf16 products move ReLU
+/// masks and the errors grow backwards through the encoder (the input's
+/// gradient is 18 % off in PyTorch).
+const TORCH_BF16_TRAIN_ERR: [(&str, (f64, f64)); 21] = [
+    ("seg_logits", (1.379e-02, 7.274e-03)),
+    ("ft", (5.806e-03, 4.243e-03)),
+    ("dom", (6.788e-03, 5.024e-03)),
+    ("grad_input", (1.638e-01, 1.836e-01)),
+    ("grad_feat5", (5.854e-02, 4.879e-02)),
+    ("grad.ft_head.fc2.weight", (8.591e-03, 5.324e-03)),
+    ("grad.ft_head.fc2.bias", (1.989e-03, 2.049e-03)),
+    ("grad.domain_head.fc2.weight", (1.559e-02, 1.985e-02)),
+    ("grad.domain_head.fc2.bias", (8.075e-03, 8.075e-03)),
+    ("grad.domain_head.bn1.weight", (4.378e-01, 1.844e-01)),
+    ("grad.ft_head.conv.bias", (1.238e-01, 3.775e-02)),
+    (
+        "grad.seg.segmentation_head.0.weight",
+        (6.833e-03, 4.110e-03),
+    ),
+    ("grad.seg.segmentation_head.0.bias", (3.059e-03, 3.330e-03)),
+    (
+        "grad.seg.decoder.seg_blocks.3.block.0.block.1.weight",
+        (7.047e-03, 4.891e-03),
+    ),
+    ("grad.seg.decoder.p5.bias", (3.058e-02, 3.896e-02)),
+    (
+        "grad.seg.encoder.layer0.conv1.weight",
+        (1.023e-01, 9.508e-02),
+    ),
+    ("grad.seg.encoder.layer0.bn1.weight", (6.138e-02, 6.738e-02)),
+    ("grad.seg.encoder.layer0.bn1.bias", (5.960e-02, 6.439e-02)),
+    (
+        "grad.seg.encoder.layer1.0.conv2.weight",
+        (4.552e-02, 6.953e-02),
+    ),
+    (
+        "grad.seg.encoder.layer1.0.se_module.fc1.weight",
+        (2.636e-01, 2.130e-01),
+    ),
+    (
+        "grad.seg.encoder.layer4.2.bn3.weight",
+        (1.022e-01, 4.949e-02),
+    ),
+];
+/// PyTorch's bf16 relative error of the total loss, and the largest
+/// relative error of a parameter's gradient norm (norms > 1e-6 of the
+/// largest), on the same run.
+const TORCH_BF16_LOSS_ERR: f64 = 3.753e-4;
+const TORCH_BF16_GRAD_NORM_ERR: f64 = 7.349e-2;
+
+/// bf16 autocast, one training pass: the bound we state for the bf16
+/// gradients of the whole network. Outputs within 2x PyTorch's own
+/// bf16-autocast error; every stored gradient within 3x PyTorch's (both
+/// measures); the loss and every gradient norm within 2x. The per-product
+/// bound is derived in tensor's `tests/it/mixed.rs`; through the network,
+/// what moves the gradients is the bf16 forward (ReLU masks, normalisation
+/// statistics), not the rounding in the backward: with the backward's
+/// operands left unrounded the errors were the same to two digits.
+/// Measured (l2-rel, ours / PyTorch's): from 0.06 (domain_head.fc2.bias)
+/// to 2.4 (grad_feat5 and decoder.p5.bias, the gradient reaching the
+/// encoder from the decoder), median 0.76.
+#[test]
+fn train_frozen_batchnorm_bf16_autocast_within_pytorchs_error() {
+    let fixture = "viper_train.safetensors";
+    let r = tensor::autocast::with_bf16_autocast(|| run(DType::F32, false, fixture));
+    let refs = load(fixture).tensors;
+    for (what, err) in TORCH_BF16_TRAIN_ERR {
+        let (got, k) = match what {
+            "seg_logits" => (r.seg.clone(), 2.0),
+            "ft" => (r.ft.clone(), 2.0),
+            "dom" => (r.dom.clone(), 2.0),
+            "grad_input" => (r.grad_input.clone(), 3.0),
+            "grad_feat5" => (r.grad_feat5.clone(), 3.0),
+            _ => (canonical(&r.grads, &what[5..]), 3.0),
+        };
+        check(what, &got, &refs[what], err, k, 0.0);
+    }
+    let want = refs["losses"].to_vec_f64();
+    let loss_err = (r.losses[0] - want[0]).abs() / want[0].abs();
+    assert!(
+        loss_err <= 2.0 * TORCH_BF16_LOSS_ERR && loss_err > 1e-6,
+        "bf16 total loss off by {loss_err:.2e} (PyTorch's bf16: {TORCH_BF16_LOSS_ERR:.2e}; float32 ~1e-7)"
+    );
+    let norms = refs["grad_norms"].to_vec_f64();
+    let max_norm = norms.iter().cloned().fold(0f64, f64::max);
+    let mut worst = 0f64;
+    for (name, &want) in names_grad_norms().iter().zip(&norms) {
+        if want > 1e-6 * max_norm {
+            let got = canonical(&r.grads, name).sqr().sum_all().item().sqrt();
+            worst = worst.max((got - want).abs() / want);
+        }
+    }
+    if std::env::var("PARITY_VERBOSE").is_ok() {
+        eprintln!("loss rel {loss_err:.3e}, worst grad norm rel {worst:.3e}");
+    }
+    assert!(
+        worst <= 2.0 * TORCH_BF16_GRAD_NORM_ERR,
+        "a bf16 gradient norm off by {worst:.2e} (PyTorch's bf16 worst: {TORCH_BF16_GRAD_NORM_ERR:.2e})"
+    );
+}

@@ -362,11 +362,11 @@ impl Tensor {
     /// as a mixed-precision product with a float32 result (`ops/mixed.rs`).
     pub fn matmul(&self, rhs: &Tensor) -> Tensor {
         let (a, b) = (self, rhs);
-        if a.dtype() == crate::DType::BF16 || b.dtype() == crate::DType::BF16 {
-            return crate::ops::mixed::matmul(a, b);
-        }
         if let Some((a, b)) = crate::autocast::operands(a, b) {
             return crate::ops::mixed::matmul(&a, &b);
+        }
+        if a.dtype() == crate::DType::BF16 || b.dtype() == crate::DType::BF16 {
+            return crate::ops::mixed::matmul(a, b);
         }
         a.matmul_float(b)
     }

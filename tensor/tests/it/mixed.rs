@@ -404,3 +404,23 @@ fn autocast_runs_products_in_bf16_with_one_copy_per_weight() {
         assert_eq!(ga.to_vec_f64(), gb.to_vec_f64());
     }
 }
+
+#[test]
+fn autocast_takes_a_weight_handed_over_as_a_view() {
+    use tensor::autocast::weight;
+    let x = random(&[4, 6], 30).to_dtype(DType::F32);
+    let w = random(&[5, 6], 31)
+        .to_dtype(DType::F32)
+        .requires_grad_(true);
+    let by_hand = x.to_dtype(DType::BF16).matmul(&w.to_dtype(DType::BF16).t());
+    let auto = with_bf16_autocast(|| {
+        let a = x.matmul(&weight(&w).t());
+        let b = x.matmul(&weight(&w).t());
+        assert_eq!(weight_casts(), 1, "the view's parameter is rounded once");
+        assert_eq!(a.to_vec_f64(), b.to_vec_f64());
+        a
+    });
+    assert_eq!(auto.to_vec_f64(), by_hand.to_vec_f64());
+    // outside a scope, `weight` is the parameter itself
+    assert!(weight(&w).shares_storage(&w));
+}

@@ -227,11 +227,11 @@ impl Tensor {
     /// bf16 operands (or float32 ones inside `autocast::bf16_autocast`) run
     /// as a mixed-precision product with a float32 result (`ops/mixed.rs`).
     pub fn conv2d(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
-        if self.dtype() == DType::BF16 || w.dtype() == DType::BF16 {
-            return crate::ops::mixed::conv2d(self, w, b, p);
-        }
         if let Some((x, w)) = crate::autocast::operands(self, w) {
             return crate::ops::mixed::conv2d(&x, &w, b, p);
+        }
+        if self.dtype() == DType::BF16 || w.dtype() == DType::BF16 {
+            return crate::ops::mixed::conv2d(self, w, b, p);
         }
         self.conv2d_float(w, b, p)
     }
