@@ -84,6 +84,19 @@ fn pad_pose_parses_and_redetection_needs_opencv() {
 }
 
 #[test]
+fn precision_parses_and_defaults_to_float32() {
+    use viper::config::Precision;
+    assert_eq!(Config::default().precision, Precision::F32);
+    let c = Config::from_toml("precision = \"bf16\"").unwrap();
+    assert_eq!(c.precision, Precision::Bf16);
+    let e = format!(
+        "{:#}",
+        Config::from_toml("precision = \"fp16\"").unwrap_err()
+    );
+    assert!(e.contains("precision") || e.contains("fp16"), "{e}");
+}
+
+#[test]
 fn accumulation_and_rank_timeout_are_checked() {
     let c = Config::from_toml("accumulate = 7\nrank_timeout_s = 30\n").unwrap();
     assert_eq!((c.accumulate, c.rank_timeout_s), (7, 30.0));

@@ -79,6 +79,70 @@ fn forward_matches_the_pytorch_fixture() {
     }
 }
 
+/// `--precision bf16`: the same files, outputs within bf16's error of the
+/// float64 references (PyTorch's own bf16 autocast is 1.1e-2 off on the
+/// seg logits here; nn's parity tests hold ours to 2x that) and not the
+/// float32 outputs.
+#[test]
+fn forward_in_bf16_is_within_bf16s_error() {
+    let weights = tmp("w16.safetensors");
+    let sd = nn::fixtures::reference_state_dict();
+    write(
+        &weights,
+        sd.into_iter()
+            .map(|(k, v)| {
+                let how = if k.ends_with("num_batches_tracked") {
+                    StoreAs::I64
+                } else {
+                    StoreAs::Native
+                };
+                (k, v, how)
+            })
+            .collect(),
+    );
+    let input = tmp("in16.safetensors");
+    write(
+        &input,
+        vec![(
+            "input".into(),
+            nn::fixtures::image(&[1, 3, 64, 64], 0.0),
+            StoreAs::Native,
+        )],
+    );
+    let output = tmp("out16.safetensors");
+    let o = viper(&[
+        "forward",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+        "--precision",
+        "bf16",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got = safetensors_io::read(&output).unwrap().tensors;
+    assert_eq!(
+        got["seg_logits"].dtype(),
+        tensor::DType::F32,
+        "outputs stay float32"
+    );
+    let want = safetensors_io::read(nn::fixtures::fixtures_dir().join("viper_eval.safetensors"))
+        .unwrap()
+        .tensors;
+    for name in ["seg_logits", "ft", "dom"] {
+        let (g, w) = (got[name].to_vec_f64(), want[name].to_vec_f64());
+        let scale = w.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let err = g
+            .iter()
+            .zip(&w)
+            .fold(0f64, |m, (a, b)| m.max((a - b).abs()))
+            / scale;
+        assert!(err < 2.3e-2 && err > 1e-4, "{name}: relative error {err}");
+    }
+}
+
 /// A float32 `input` tensor of `shape` in a file.
 fn input_file(name: &str, shape: &[usize]) -> PathBuf {
     let p = tmp(name);
