@@ -25,9 +25,10 @@ fn viper(args: &[&str]) -> std::process::Output {
         .expect("runs")
 }
 
-#[test]
-fn forward_matches_the_pytorch_fixture() {
-    let weights = tmp("w.safetensors");
+/// The fixture's weights (reference naming) and image as files, their
+/// names tagged by `tag`.
+fn fixture_files(tag: &str) -> (PathBuf, PathBuf) {
+    let weights = tmp(&format!("w{tag}.safetensors"));
     let sd = nn::fixtures::reference_state_dict();
     write(
         &weights,
@@ -42,7 +43,7 @@ fn forward_matches_the_pytorch_fixture() {
             })
             .collect(),
     );
-    let input = tmp("in.safetensors");
+    let input = tmp(&format!("in{tag}.safetensors"));
     write(
         &input,
         vec![(
@@ -51,6 +52,12 @@ fn forward_matches_the_pytorch_fixture() {
             StoreAs::Native,
         )],
     );
+    (weights, input)
+}
+
+#[test]
+fn forward_matches_the_pytorch_fixture() {
+    let (weights, input) = fixture_files("");
     let output = tmp("out.safetensors");
     let o = viper(&[
         "forward",
@@ -85,30 +92,7 @@ fn forward_matches_the_pytorch_fixture() {
 /// float32 outputs.
 #[test]
 fn forward_in_bf16_is_within_bf16s_error() {
-    let weights = tmp("w16.safetensors");
-    let sd = nn::fixtures::reference_state_dict();
-    write(
-        &weights,
-        sd.into_iter()
-            .map(|(k, v)| {
-                let how = if k.ends_with("num_batches_tracked") {
-                    StoreAs::I64
-                } else {
-                    StoreAs::Native
-                };
-                (k, v, how)
-            })
-            .collect(),
-    );
-    let input = tmp("in16.safetensors");
-    write(
-        &input,
-        vec![(
-            "input".into(),
-            nn::fixtures::image(&[1, 3, 64, 64], 0.0),
-            StoreAs::Native,
-        )],
-    );
+    let (weights, input) = fixture_files("16");
     let output = tmp("out16.safetensors");
     let o = viper(&[
         "forward",
