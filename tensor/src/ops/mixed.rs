@@ -14,7 +14,9 @@
 //!
 //! Error bound of one output (derived in `tests/it/mixed.rs`): with
 //! u = 2^-9 the unit roundoff of bf16 and K the length of the sum,
-//! |y - y_exact| <= (2u + u^2 + K 2^-24 (1 + u)^2) * sum_k |x_k| |w_k|.
+//! |y - y_exact| <= (2u + u^2 + c K 2^-24 (1 + u)^2) * sum_k |x_k| |w_k|,
+//! c = 1 for a plain float32 sum (first order); the tests allow c = 4 for
+//! the Winograd route, whose transforms add sums of their own.
 
 use crate::dtype::DType;
 use crate::node::{Backward, Saved, saved};
