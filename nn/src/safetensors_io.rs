@@ -47,6 +47,14 @@ pub fn parse(bytes: &[u8]) -> std::result::Result<SafetensorsFile, SafetensorsEr
                 Tensor::from_vec(bytemuck::pod_collect_to_vec::<u8, f64>(data), &shape),
                 false,
             ),
+            // bf16 weights load as float32 (exactly: bf16 is float32's top half)
+            Dtype::BF16 => {
+                let v: Vec<tensor::Bf16> = bytemuck::pod_collect_to_vec(data);
+                (
+                    Tensor::from_vec(tensor::bf16::widen_slice(&v), &shape),
+                    false,
+                )
+            }
             Dtype::I64 => {
                 let v: Vec<i64> = bytemuck::pod_collect_to_vec(data);
                 (

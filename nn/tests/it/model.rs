@@ -83,6 +83,26 @@ fn freezing_and_trainable_parameters() {
     assert_eq!(m.trainable_parameters().len(), all);
 }
 
+/// A bf16 tensor is written as safetensors' BF16 and read back as float32,
+/// exactly its values.
+#[test]
+fn safetensors_bf16_is_written_and_read_as_float32() {
+    let x = Tensor::rand_uniform(&[3, 5], -2.0, 2.0, DType::F32, 4).to_dtype(DType::BF16);
+    let bytes = safetensors_io::serialize(
+        &[("w".to_string(), x.clone(), safetensors_io::StoreAs::Native)],
+        None,
+    )
+    .unwrap();
+    let f = safetensors_io::parse(&bytes).unwrap();
+    let y = &f.tensors["w"];
+    assert_eq!((y.dtype(), y.shape()), (DType::F32, &[3usize, 5][..]));
+    assert_eq!(y.to_vec_f64(), x.to_vec_f64());
+    // stored as bf16: two bytes a value
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let v = st.tensor("w").unwrap();
+    assert_eq!((v.dtype(), v.data().len()), (safetensors::Dtype::BF16, 30));
+}
+
 #[test]
 fn safetensors_round_trip() {
     let dir = std::env::temp_dir().join(format!("nn-st-{}", std::process::id()));
