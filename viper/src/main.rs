@@ -377,6 +377,7 @@ fn quickstart_cmd(a: QuickstartArgs, quiet: bool) -> Result<()> {
         baselines,
         precision,
     } = a;
+    note_precision(precision, quiet);
     let q = viper::quickstart::QuickOptions {
         baselines,
         precision,
@@ -467,6 +468,7 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
     if let Some(p) = precision {
         cfg.precision = p;
     }
+    note_precision(cfg.precision, quiet);
     if encoder_weights.is_some() {
         (cfg.encoder_weights, cfg.init_from) = (encoder_weights, None);
     }
@@ -555,6 +557,7 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
     } = a;
     let cfg = config_or_defaults(config.as_deref(), data)?;
     let precision = precision.unwrap_or(cfg.precision);
+    note_precision(precision, quiet);
     let mut sets = Vec::new();
     for (name, f) in [
         ("test", &cfg.test_folder),
@@ -673,6 +676,7 @@ fn infer_cmd(a: InferArgs, quiet: bool) -> Result<()> {
         batch,
         precision,
     } = a;
+    note_precision(precision, quiet);
     let n = viper::infer::run(&viper::infer::InferOptions {
         precision,
         weights,
@@ -715,6 +719,15 @@ fn forward_cmd(a: ForwardArgs) -> Result<()> {
 }
 
 /// A config file's settings, or the defaults, with `--data` over its root.
+/// Says, once per command, what `--precision bf16` buys on this build.
+fn note_precision(p: Precision, quiet: bool) {
+    if p == Precision::Bf16 && !quiet {
+        eprintln!(
+            "note: bf16 products run on the float32 kernels (bf16's accuracy, not yet its speed: no AMX or AVX-512-BF16 kernels)"
+        );
+    }
+}
+
 fn config_or_defaults(config: Option<&std::path::Path>, data: Option<PathBuf>) -> Result<Config> {
     let mut cfg = match config {
         Some(c) => Config::from_file(c)?,
