@@ -16,6 +16,6 @@ done
 T="$VENV/bin/python ../shared/torch-reference/torch_bench.py --threads $RAYON_NUM_THREADS"
 $T --sections env,infer
 for p in fp32 bf16; do
-  $T --sections train --train-precision $p
+  $T --sections train --train-batches 2x2 --train-precision $p
   $T --sections train --size 64 --train-batches 4x4 --train-precision $p
 done
