@@ -105,7 +105,14 @@ fn operand(t: &Tensor) -> Tensor {
         return t.clone();
     }
     if !(t.is_leaf() && t.requires_grad()) {
-        return t.to_dtype(DType::BF16);
+        // an activation: a rule that saves the bf16 copy keeps what a float32
+        // rule would have kept of the source (its values, which the op that
+        // made them mostly keeps anyway, or the way to remake them) and
+        // rounds it again when its gradient runs
+        let src = crate::node::saved(t);
+        return t
+            .to_dtype(DType::BF16)
+            .remade_by(std::sync::Arc::new(move || src.get().to_dtype(DType::BF16)));
     }
     let key = (t.id(), grad_enabled());
     if let Some(c) = SCOPE.with(|s| s.borrow().casts.get(&key).cloned()) {
