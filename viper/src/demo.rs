@@ -241,6 +241,8 @@ pub struct DemoOptions {
     /// the camera's rate: a step waits for the next frame time
     pub rate_hz: f64,
     pub out: Option<PathBuf>,
+    /// of the network's products
+    pub precision: crate::network::Precision,
 }
 
 /// One control step as it went.
@@ -358,6 +360,11 @@ impl Controller {
 /// Runs the demo: home, then control steps at the camera's rate until the
 /// controller is done, stops, or `max_steps` have run.
 pub fn run(o: &DemoOptions) -> Result<DemoReport> {
+    // the network runs on this thread, inside the scope: weights rounded once
+    o.precision.run(|| run_loop(o))
+}
+
+fn run_loop(o: &DemoOptions) -> Result<DemoReport> {
     let (model, trained) = crate::forward::load_model(&o.weights, tensor::DType::F32)?;
     let size = trained.unwrap_or(448);
     if !(o.rate_hz > 0.0 && o.rate_hz.is_finite()) {

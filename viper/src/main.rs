@@ -94,6 +94,9 @@ struct DemoArgs {
     /// write demo_log.csv (per step: state, pose, latency) here
     #[arg(long)]
     out: Option<PathBuf>,
+    /// of the network's products (bf16: bf16 operands, float32 sums)
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
 }
 
 #[derive(Args)]
@@ -325,6 +328,7 @@ fn demo_cmd(a: DemoArgs, quiet: bool) -> Result<()> {
         },
     };
     let sim = matches!(setup, viper::demo::Setup::Simulate { .. });
+    note_precision(a.precision, quiet);
     let r = viper::demo::run(&viper::demo::DemoOptions {
         task: a.task,
         weights: a.weights,
@@ -333,6 +337,7 @@ fn demo_cmd(a: DemoArgs, quiet: bool) -> Result<()> {
         max_steps: a.steps,
         rate_hz: a.rate,
         out: a.out,
+        precision: a.precision,
     })?;
     let mut states: Vec<&str> = Vec::new();
     for s in &r.steps {
