@@ -55,11 +55,12 @@ fn fixture_files(tag: &str) -> (PathBuf, PathBuf) {
     (weights, input)
 }
 
-#[test]
-fn forward_matches_the_pytorch_fixture() {
-    let (weights, input) = fixture_files("");
-    let output = tmp("out.safetensors");
-    let o = viper(&[
+/// `viper forward` with `extra` flags on the fixture's files (tagged by
+/// `tag`): (its outputs, the fixture's references).
+fn forward_fixture(tag: &str, extra: &[&str]) -> (FixtureSet, FixtureSet) {
+    let (weights, input) = fixture_files(tag);
+    let output = tmp(&format!("out{tag}.safetensors"));
+    let mut args = vec![
         "forward",
         "--weights",
         weights.to_str().unwrap(),
@@ -67,21 +68,35 @@ fn forward_matches_the_pytorch_fixture() {
         input.to_str().unwrap(),
         "--output",
         output.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = viper(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let got = safetensors_io::read(&output).unwrap().tensors;
     let want = safetensors_io::read(nn::fixtures::fixtures_dir().join("viper_eval.safetensors"))
         .unwrap()
         .tensors;
+    (got, want)
+}
+
+/// `max|got - want| / max|want|`, the shapes equal.
+fn max_rel_err(got: &tensor::Tensor, want: &tensor::Tensor) -> f64 {
+    assert_eq!(got.shape(), want.shape());
+    let (g, w) = (got.to_vec_f64(), want.to_vec_f64());
+    let scale = w.iter().fold(0f64, |m, v| m.max(v.abs()));
+    g.iter()
+        .zip(&w)
+        .fold(0f64, |m, (a, b)| m.max((a - b).abs()))
+        / scale
+}
+
+type FixtureSet = std::collections::BTreeMap<String, tensor::Tensor>;
+
+#[test]
+fn forward_matches_the_pytorch_fixture() {
+    let (got, want) = forward_fixture("", &[]);
     for (name, tol) in [("seg_logits", 1e-5), ("ft", 1e-5), ("dom", 1e-5)] {
-        let (g, w) = (got[name].to_vec_f64(), want[name].to_vec_f64());
-        assert_eq!(got[name].shape(), want[name].shape());
-        let scale = w.iter().fold(0f64, |m, v| m.max(v.abs()));
-        let err = g
-            .iter()
-            .zip(&w)
-            .fold(0f64, |m, (a, b)| m.max((a - b).abs()))
-            / scale;
+        let err = max_rel_err(&got[name], &want[name]);
         assert!(err < tol, "{name}: relative error {err}");
     }
 }
@@ -92,37 +107,14 @@ fn forward_matches_the_pytorch_fixture() {
 /// float32 outputs.
 #[test]
 fn forward_in_bf16_is_within_bf16s_error() {
-    let (weights, input) = fixture_files("16");
-    let output = tmp("out16.safetensors");
-    let o = viper(&[
-        "forward",
-        "--weights",
-        weights.to_str().unwrap(),
-        "--input",
-        input.to_str().unwrap(),
-        "--output",
-        output.to_str().unwrap(),
-        "--precision",
-        "bf16",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let got = safetensors_io::read(&output).unwrap().tensors;
+    let (got, want) = forward_fixture("16", &["--precision", "bf16"]);
     assert_eq!(
         got["seg_logits"].dtype(),
         tensor::DType::F32,
         "outputs stay float32"
     );
-    let want = safetensors_io::read(nn::fixtures::fixtures_dir().join("viper_eval.safetensors"))
-        .unwrap()
-        .tensors;
     for name in ["seg_logits", "ft", "dom"] {
-        let (g, w) = (got[name].to_vec_f64(), want[name].to_vec_f64());
-        let scale = w.iter().fold(0f64, |m, v| m.max(v.abs()));
-        let err = g
-            .iter()
-            .zip(&w)
-            .fold(0f64, |m, (a, b)| m.max((a - b).abs()))
-            / scale;
+        let err = max_rel_err(&got[name], &want[name]);
         assert!(err < 2.3e-2 && err > 1e-4, "{name}: relative error {err}");
     }
 }
