@@ -28,6 +28,7 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
             .t(),
     );
     let mut packed_results: Vec<(Isa, Vec<u32>)> = Vec::new();
+    let mut direct_results: Vec<(Isa, Vec<u32>)> = Vec::new();
     for i in Isa::ALL.into_iter().filter(|i| i.supported()) {
         isa::set_max_isa(i);
         assert_eq!(isa::active(), i);
@@ -45,7 +46,17 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
                 .collect();
             packed_results.push((i, bits));
         }
+        direct_results.push((i, direct_bits()));
         ran.push(i);
+    }
+    // the direct kernel's versions (each with its own weight-gradient tile)
+    for w in direct_results.windows(2) {
+        assert!(
+            w[0].1 == w[1].1,
+            "{:?} and {:?} direct convolutions differ",
+            w[0].0,
+            w[1].0
+        );
     }
     // the same sums in the same order on every packed kernel
     for w in packed_results.windows(2) {
@@ -69,4 +80,31 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
             "AVX-512 required but not supported"
         );
     }
+}
+
+/// The bits of a grouped convolution on the direct kernel at strides 1 and
+/// 2: forward, input gradient and weight gradient.
+fn direct_bits() -> Vec<u32> {
+    use tensor::ops::conv::{conv2d_backward_input, conv2d_backward_weight};
+    use tensor::{Conv2dParams, ConvKernel, DType, Tensor, conv2d_plan};
+    let mut bits = Vec::new();
+    for stride in [1, 2] {
+        let x = Tensor::randn(&[2, 8, 13, 37], DType::F32, 7);
+        let w = Tensor::randn(&[12, 4, 3, 3], DType::F32, 8);
+        let p = Conv2dParams::new(stride, 1, 1, 2);
+        assert_eq!(
+            conv2d_plan(x.shape(), w.shape(), p).weight_grad,
+            ConvKernel::Direct
+        );
+        let y = x.conv2d(&w, None, p);
+        let gy = Tensor::randn(y.shape(), DType::F32, 9);
+        for t in [
+            y,
+            conv2d_backward_input(x.shape(), &w, &p, &gy),
+            conv2d_backward_weight(&x, w.shape(), &p, &gy),
+        ] {
+            bits.extend(t.to_vec::<f32>().iter().map(|v| v.to_bits()));
+        }
+    }
+    bits
 }

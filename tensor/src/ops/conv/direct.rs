@@ -7,13 +7,17 @@
 //!   `(k*d) % s` at `x + (k*d) / s`, so every kernel tap of every stride
 //!   reads (or, in the input gradient, writes) `LANES` consecutive values;
 //! * register tiles of 4 output channels x `LANES` output columns
-//!   accumulate over all taps (forward), the output gradient of a tile is
-//!   kept in registers while it is scattered to every tap (input gradient),
-//!   and per-(channel, tap) lane accumulators collect the weight gradient.
+//!   accumulate over all taps (forward); at stride 1 the input gradient is
+//!   that forward on the output gradient with the kernel flipped, at other
+//!   strides the output gradient of a tile is kept in registers while it
+//!   is scattered to every tap; per-(channel, tap) lane accumulators
+//!   collect the weight gradient over blocks of output rows.
 //!
 //! The loops are plain Rust over fixed-size arrays; they are compiled a
 //! second time with AVX-512 (and AVX2+FMA) enabled and picked at run time,
-//! so a portable binary still gets the wide vectors.
+//! so a portable binary still gets the wide vectors. A version may take
+//! its own register tile where the tile does not change the order of any
+//! sum (the weight gradient's), so every version gives the same bits.
 
 use rayon::prelude::*;
 
@@ -199,7 +203,15 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
                     let oc = ob * OB + b;
                     if oc < og {
                         let o = oc * plane + oy * geo.wo + x0;
-                        out[o..o + xb].copy_from_slice(&a[..xb]);
+                        if xb == LANES {
+                            // a fixed-size store: a variable length would
+                            // call memmove for every tile
+                            let d: &mut [T; LANES] =
+                                (&mut out[o..o + LANES]).try_into().expect("whole tile");
+                            *d = a;
+                        } else {
+                            out[o..o + xb].copy_from_slice(&a[..xb]);
+                        }
                     }
                 }
             }
@@ -209,9 +221,16 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
 
 /// Taps per block in the gradient kernels: independent accumulator chains.
 pub(crate) const TB: usize = 8;
-/// Weight-gradient register tile: output channels x taps.
+/// Weight-gradient register tile, output channels x taps, per compiled
+/// version: 4 x 2 tiles of 16 lanes are 8 zmm accumulators (AVX-512), 4 x 1
+/// are 8 ymm (AVX2: 4 x 2 would need all 16 ymm and spill). The tile does
+/// not change the order of any sum, so every version gives the same bits.
 pub(crate) const WO: usize = 4;
 pub(crate) const WT: usize = 2;
+pub(crate) const WT_AVX2: usize = 1;
+/// Output rows per block of the weight gradient: every (channel, tap) tile
+/// passes over a block while its output gradient and input rows are in L1.
+pub(crate) const WROWS: usize = 4;
 
 /// The output gradient of one (image, group) with rows padded to whole
 /// `LANES` tiles and channels to `ogp`, zeros elsewhere, so tiles read
@@ -285,10 +304,17 @@ fn backward_input_job<T: Float>(gy: &[T], w: &[T], geo: &Geom, gx: &mut [T], ph:
 }
 
 /// Weight gradient of one group summed over the batch: `gw` og x cg x kh x kw.
-/// Register tiles of `WO` channels x `WT` taps reduce over all output
-/// positions before touching memory.
+/// Register tiles of `WO` channels x `WT` taps pass over blocks of `WROWS`
+/// output rows, each (channel, tap) keeping `LANES` lane sums; the lanes
+/// are summed in f64 at the end.
 #[inline(always)]
-fn backward_weight_job<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]) {
+fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
+    gy: &[T],
+    x: &[T],
+    geo: &Geom,
+    g: usize,
+    gw: &mut [T],
+) {
     let (cg, og) = (geo.cg, geo.og);
     let ntap = geo.k();
     let (ogp, ntp) = (og.div_ceil(WO) * WO, ntap.div_ceil(WT) * WT);
@@ -308,34 +334,33 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &m
             geo,
             ogp,
         );
-        for ob in (0..ogp).step_by(WO) {
-            for tb in (0..ntp).step_by(WT) {
-                let mut a = [[[T::ZERO; LANES]; WT]; WO];
-                for oy in 0..geo.ho {
-                    let base = oy * step;
-                    for x0 in (0..geo.wo).step_by(LANES) {
-                        let mut gv = [[T::ZERO; LANES]; WO];
-                        for (o, gr) in gv.iter_mut().enumerate() {
-                            *gr = *lanes(&gp, ((ob + o) * geo.ho + oy) * wl + x0);
-                        }
-                        let mut sv = [[T::ZERO; LANES]; WT];
-                        for (t, sr) in sv.iter_mut().enumerate() {
-                            *sr = *lanes(&ph.buf, base + taps[tb + t] + x0);
-                        }
-                        for o in 0..WO {
-                            for t in 0..WT {
-                                for l in 0..LANES {
-                                    a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
+        for r0 in (0..geo.ho).step_by(WROWS) {
+            let rows = r0..(r0 + WROWS).min(geo.ho);
+            for ob in (0..ogp).step_by(WO) {
+                for tb in (0..ntp).step_by(WT) {
+                    let mut a: [[[T; LANES]; WT]; WO] = std::array::from_fn(|o| {
+                        std::array::from_fn(|t| acc[(ob + o) * ntp + tb + t])
+                    });
+                    for oy in rows.clone() {
+                        let base = oy * step;
+                        for x0 in (0..geo.wo).step_by(LANES) {
+                            let gv: [[T; LANES]; WO] = std::array::from_fn(|o| {
+                                *lanes(&gp, ((ob + o) * geo.ho + oy) * wl + x0)
+                            });
+                            let sv: [[T; LANES]; WT] =
+                                std::array::from_fn(|t| *lanes(&ph.buf, base + taps[tb + t] + x0));
+                            for o in 0..WO {
+                                for t in 0..WT {
+                                    for l in 0..LANES {
+                                        a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
+                                    }
                                 }
                             }
                         }
                     }
-                }
-                for o in 0..WO {
-                    for t in 0..WT {
-                        let e = &mut acc[(ob + o) * ntp + tb + t];
-                        for l in 0..LANES {
-                            e[l] += a[o][t][l];
+                    for (o, ao) in a.into_iter().enumerate() {
+                        for (t, at) in ao.into_iter().enumerate() {
+                            acc[(ob + o) * ntp + tb + t] = at;
                         }
                     }
                 }
@@ -353,6 +378,10 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &m
 /// version `isa::active()` picks.
 macro_rules! dispatch {
     ($name:ident, $job:ident, ($($arg:ident: $ty:ty),*)) => {
+        dispatch!($name, $job, $job, ($($arg: $ty),*));
+    };
+    // a job for AVX-512 (and the plain build) and one for AVX2
+    ($name:ident, $job:ident, $job2:ident, ($($arg:ident: $ty:ty),*)) => {
         fn $name<T: Float>($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
@@ -362,7 +391,7 @@ macro_rules! dispatch {
                 }
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2<T: Float>($($arg: $ty),*) {
-                    $job::<T>($($arg),*)
+                    $job2::<T>($($arg),*)
                 }
                 match crate::isa::active() {
                     // SAFETY: `active` returns Avx512 only when the CPU supports every feature `wide` enables.
@@ -378,7 +407,17 @@ macro_rules! dispatch {
 }
 dispatch!(forward_one, forward_job, (x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut Phased<T>));
 dispatch!(backward_input_one, backward_input_job, (gy: &[T], w: &[T], geo: &Geom, gx: &mut [T], ph: &mut Phased<T>));
-dispatch!(backward_weight_one, backward_weight_job, (gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]));
+dispatch!(backward_weight_one, backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]));
+
+/// The weight-gradient job with each version's register tile.
+#[inline(always)]
+fn backward_weight_wide<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]) {
+    backward_weight_job::<T, WO, WT>(gy, x, geo, g, gw)
+}
+#[inline(always)]
+fn backward_weight_avx2<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]) {
+    backward_weight_job::<T, WO, WT_AVX2>(gy, x, geo, g, gw)
+}
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
@@ -399,7 +438,14 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     out
 }
 
+/// The input gradient: at stride 1 the forward kernel on the output
+/// gradient with the kernel flipped (it gathers, where the scatter below
+/// adds each tap into overlapping ranges of the phase buffer); otherwise
+/// the scatter.
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if let Some((wt, t)) = super::flipped(w, geo) {
+        return forward(gy, &wt, &t);
+    }
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let k = geo.k();
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];

@@ -93,6 +93,10 @@ pub mod tiles {
     /// direct: weight-gradient register tile, channels x taps
     pub const DIRECT_WO: usize = super::direct::WO;
     pub const DIRECT_WT: usize = super::direct::WT;
+    /// direct: the weight-gradient tile's taps in the AVX2 version
+    pub const DIRECT_WT_AVX2: usize = super::direct::WT_AVX2;
+    /// direct: output rows per weight-gradient block
+    pub const DIRECT_WROWS: usize = super::direct::WROWS;
     /// direct: maps of at most this many output pixels take the batch-wide
     /// weight gradient
     pub const DIRECT_SMALL_WGRAD: usize = super::DIRECT_SMALL_WGRAD;
@@ -345,6 +349,51 @@ fn weight_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
         ConvKernel::Im2col => im2col::backward_weight,
         ConvKernel::Im2colBatched => im2col::backward_weight_batched,
     }
+}
+
+/// The input gradient of a stride-1 convolution is itself a stride-1
+/// convolution of the output gradient (channels swapped, kernel flipped,
+/// padding d*(k-1) - p) whenever that padding is not negative.
+/// Returns the flipped weights and the geometry of that convolution.
+pub(crate) fn flipped<T: Float>(w: &[T], geo: &Geom) -> Option<(Vec<T>, Geom)> {
+    if geo.p.stride != (1, 1) {
+        return None;
+    }
+    let (dh, dw) = geo.p.dilation;
+    let (ph, pw) = geo.p.padding;
+    let (eh, ew) = (dh * (geo.kh - 1), dw * (geo.kw - 1));
+    if ph > eh || pw > ew {
+        return None;
+    }
+    let kk = geo.kh * geo.kw;
+    // w'[g*cg + ci][oc][ky][kx] = w[g*og + oc][ci][kh-1-ky][kw-1-kx]
+    let mut wt = vec![T::ZERO; w.len()];
+    for g in 0..geo.g {
+        for oc in 0..geo.og {
+            for ci in 0..geo.cg {
+                for t in 0..kk {
+                    let (ky, kx) = (t / geo.kw, t % geo.kw);
+                    let src = (((g * geo.og + oc) * geo.cg + ci) * geo.kh + (geo.kh - 1 - ky))
+                        * geo.kw
+                        + (geo.kw - 1 - kx);
+                    wt[((g * geo.cg + ci) * geo.og + oc) * kk + t] = w[src];
+                }
+            }
+        }
+    }
+    let p = Conv2dParams {
+        stride: (1, 1),
+        padding: (eh - ph, ew - pw),
+        dilation: (dh, dw),
+        groups: geo.g,
+    };
+    let t = Geom::new(
+        &[geo.n, geo.o, geo.ho, geo.wo],
+        &[geo.c, geo.og, geo.kh, geo.kw],
+        p,
+    );
+    debug_assert_eq!((t.ho, t.wo), (geo.h, geo.w));
+    Some((wt, t))
 }
 
 /// Gradient of `conv2d` with respect to its input (of shape `x_shape`).

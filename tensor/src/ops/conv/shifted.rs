@@ -210,50 +210,9 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     out
 }
 
-/// The input gradient of a stride-1 convolution is itself a stride-1
-/// convolution of the output gradient (channels swapped, kernel flipped,
-/// padding d*(k-1) - p) whenever that padding is not negative.
-pub(crate) fn backward_input_as_conv<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Option<Vec<T>> {
-    let (dh, dw) = geo.p.dilation;
-    let (ph, pw) = geo.p.padding;
-    let (eh, ew) = (dh * (geo.kh - 1), dw * (geo.kw - 1));
-    if ph > eh || pw > ew {
-        return None;
-    }
-    let kk = geo.kh * geo.kw;
-    // w'[g*cg + ci][oc][ky][kx] = w[g*og + oc][ci][kh-1-ky][kw-1-kx]
-    let mut wt = vec![T::ZERO; w.len()];
-    for g in 0..geo.g {
-        for oc in 0..geo.og {
-            for ci in 0..geo.cg {
-                for t in 0..kk {
-                    let (ky, kx) = (t / geo.kw, t % geo.kw);
-                    let src = (((g * geo.og + oc) * geo.cg + ci) * geo.kh + (geo.kh - 1 - ky))
-                        * geo.kw
-                        + (geo.kw - 1 - kx);
-                    wt[((g * geo.cg + ci) * geo.og + oc) * kk + t] = w[src];
-                }
-            }
-        }
-    }
-    let p = super::Conv2dParams {
-        stride: (1, 1),
-        padding: (eh - ph, ew - pw),
-        dilation: (dh, dw),
-        groups: geo.g,
-    };
-    let t = Geom::new(
-        &[geo.n, geo.o, geo.ho, geo.wo],
-        &[geo.c, geo.og, geo.kh, geo.kw],
-        p,
-    );
-    debug_assert_eq!((t.ho, t.wo), (geo.h, geo.w));
-    Some(forward(gy, &wt, &t))
-}
-
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    if let Some(gx) = backward_input_as_conv(gy, w, geo) {
-        return gx;
+    if let Some((wt, t)) = super::flipped(w, geo) {
+        return forward(gy, &wt, &t);
     }
     let gr = Grid::new(geo);
     let (hw, plane_o) = (geo.h * geo.w, geo.ho * geo.wo);

@@ -9,8 +9,12 @@
 //! * direct (`ops/conv/direct.rs`): several 16-column register tiles with
 //!   a remainder (`wo = 2*LANES + 3`), output channels that are not a
 //!   multiple of the register block (`og = OB + 1`) and the full
-//!   input-gradient register set (`og = MAX_OG`); tap counts with a
-//!   remainder over `TB` and `WT` (27, 9 taps); the three phase-split
+//!   input-gradient register set of the scatter (`og = MAX_OG`, stride 2);
+//!   the stride-1 input gradient as the forward of the flipped kernel, and
+//!   by the scatter when the padding exceeds `k - 1`; tap counts with a
+//!   remainder over `TB` and `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has
+//!   none); weight-gradient blocks of `WROWS` output rows, several with a
+//!   remainder (`ho = 2*WROWS + 1`) and one partial; the three phase-split
 //!   copies (stride 1; stride 2 with odd padding and even width; the
 //!   general path: odd width, even padding, stride 3 with dilation); the
 //!   batch loop of the weight gradient (n = 2); the batch-wide weight
@@ -108,17 +112,31 @@ pub fn cases() -> Vec<Case> {
     let wg_small = WINOGRAD_MIN_MAP.div_ceil(side(WINOGRAD_MIN_MAP) + 1) - 1;
     vec![
         case(
-            "direct: column tiles with remainder, og = OB+1, 27 taps, stride 1",
-            [2, 2 * 3, 3, 2 * l + 3],
+            "direct: column tiles with remainder, og = OB+1, 27 taps, stride 1, weight-gradient row blocks with remainder",
+            [2, 2 * 3, 2 * DIRECT_WROWS + 1, 2 * l + 3],
             [2 * (ob + 1), 3, 3, 3],
             p(1, 1, 1, 2),
             dd,
         ),
         case(
-            "direct: og = MAX_OG (full input-gradient registers), 9 taps",
+            "direct: og = MAX_OG (full input-gradient registers of the scatter), 9 taps, stride 2",
+            [1, 2, 5, 2 * (l + 1)],
+            [2 * mog, 1, 3, 3],
+            p(2, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: og = MAX_OG at stride 1 (input gradient by the forward kernel, og' = 1)",
             [1, 2, 4, l + 1],
             [2 * mog, 1, 3, 3],
             p(1, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: stride 1 with padding > k-1 (input gradient by the scatter)",
+            [1, 2 * 2, 3, l - 2],
+            [2 * (ob + 1), 2, 3, 3],
+            p(1, 3, 1, 2),
             dd,
         ),
         case(
