@@ -632,3 +632,43 @@ fn train_frozen_batchnorm_bf16_autocast_within_pytorchs_error() {
         "a bf16 gradient norm off by {worst:.2e} (PyTorch's bf16 worst: {TORCH_BF16_GRAD_NORM_ERR:.2e})"
     );
 }
+
+/// The fixtures' 64x64 image keeps every decoder map below the size the
+/// Winograd kernel runs at; at 128x128 the finest decoder convolution
+/// (256 -> 128 at 32x32) takes it for the forward and both gradients. There
+/// the float32 gradient of its weight (and of the input, through every
+/// kernel) must match the float64 network's within K32 times the largest
+/// float32 gradient error meta.json records for the frozen-BN pass.
+#[test]
+fn float32_gradients_match_float64_where_winograd_runs() {
+    let p = tensor::Conv2dParams::new(1, 1, 1, 1);
+    let plan = tensor::conv2d_plan(&[1, 256, 32, 32], &[128, 256, 3, 3], p);
+    assert_eq!(plan.weight_grad, tensor::ConvKernel::Winograd);
+    let name = "decoder.seg_blocks.3.block.0.block.0.weight";
+    let x = nn::fixtures::image(&[1, 3, 128, 128], 0.0);
+    let r = Tensor::randn(&[1, 9, 128, 128], DType::F64, 3);
+    let run = |dt: DType| {
+        let m = fixture_model(dt);
+        let xi = x.to_dtype(dt).requires_grad_(true);
+        let out = m.forward(&xi, 1.0, &mut Ctx::eval());
+        out.seg.mul(&r.to_dtype(dt)).sum_all().backward();
+        let g = m
+            .named_parameters()
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .and_then(|(_, p)| p.grad())
+            .expect("the decoder weight has a gradient");
+        (g, xi.grad().expect("input gradient"))
+    };
+    let ((g32, x32), (g64, x64)) = (run(DType::F32), run(DType::F64));
+    let sec = &meta()["train_frozen_bn"];
+    let worst = sec["fp32_vs_fp64 [max_abs_err/max_abs_ref, l2_rel]"]
+        .as_object()
+        .expect("fp32_vs_fp64")
+        .iter()
+        .filter(|(k, _)| k.starts_with("grad"))
+        .map(|(k, _)| meta_err(sec, k))
+        .fold((0.0f64, 0.0f64), |a, b| (a.0.max(b.0), a.1.max(b.1)));
+    check(name, &g32, &g64, worst, K32, 0.0);
+    check("grad_input at 128x128", &x32, &x64, worst, K32, 0.0);
+}

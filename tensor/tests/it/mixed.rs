@@ -262,7 +262,7 @@ fn conv_shapes() -> Vec<Shapes> {
             w: [64, 2, 3, 3],
             p: p(1, 1, 32),
         },
-        // dense 3x3 on a 32x32 map: Winograd (weight gradient shifted)
+        // dense 3x3 on a 32x32 map: Winograd
         Shapes {
             x: [1, 16, 32, 32],
             w: [16, 16, 3, 3],

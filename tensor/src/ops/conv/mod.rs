@@ -55,7 +55,8 @@ pub enum ConvKernel {
     Direct,
     /// `shifted.rs`: stride 1, products over the input shifted by each tap.
     Shifted,
-    /// `winograd.rs`: 3x3, stride 1, padding 1, one group, by F(2x2, 3x3).
+    /// `winograd.rs`: 3x3, stride 1, padding 1, one group, by F(2x2, 3x3)
+    /// (forward and both gradients).
     Winograd,
     /// `im2col.rs`, per image and tile of output rows.
     Im2col,
@@ -108,6 +109,8 @@ pub mod tiles {
     pub const SHIFTED_TILE: usize = super::shifted::TILE;
     /// winograd: 2x2 output tiles per job (jobs run over the whole batch)
     pub const WINOGRAD_JOB: usize = super::winograd::JOB;
+    /// winograd: 2x2 output tiles per chunk of the weight gradient
+    pub const WINOGRAD_WGRAD_JOB: usize = super::winograd::WGRAD_JOB;
     /// winograd: fewest input and output channels it runs for
     pub const WINOGRAD_MIN_CHANNELS: usize = super::winograd::MIN_CHANNELS;
     /// winograd: fewest output pixels per image it runs for
@@ -214,8 +217,6 @@ impl Geom {
             Direct if small && self.ho * self.wo <= DIRECT_SMALL_WGRAD => (Direct, Im2colBatched),
             Direct => (Direct, Direct),
             Shifted | Im2col | Winograd if small => (Im2colBatched, Im2colBatched),
-            // the weight gradient is no convolution of the same shape
-            Winograd => (Winograd, Shifted),
             other => (other, other),
         };
         ConvPlan {
@@ -345,7 +346,7 @@ fn weight_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
     match geo.plan().weight_grad {
         ConvKernel::Direct => direct::backward_weight,
         ConvKernel::Shifted => shifted::backward_weight,
-        ConvKernel::Winograd => unreachable!("internal: no Winograd weight gradient"),
+        ConvKernel::Winograd => winograd::backward_weight,
         ConvKernel::Im2col => im2col::backward_weight,
         ConvKernel::Im2colBatched => im2col::backward_weight_batched,
     }

@@ -11,7 +11,9 @@
 //! its own buffers (a job's `V` is 16·c·JOB floats, cache-sized), so the
 //! result does not depend on the thread count. The input gradient of the
 //! same convolution is the same computation on the output gradient with
-//! the weights flipped and transposed.
+//! the weights flipped and transposed; the weight gradient transforms the
+//! output gradient's 2x2 tiles (`A dY Aᵀ`) and the input patches, takes 16
+//! products over tiles and transforms back (`Gᵀ dU G`).
 //!
 //! The transforms only add, subtract and halve, so the rounding is close
 //! to the direct sum's (the branch tests bound it against the f64 loop).
@@ -26,6 +28,8 @@ use crate::ops::matmul::{gemm, mat_ref};
 
 /// 2x2 output tiles per job.
 pub(crate) const JOB: usize = 128;
+/// Tiles per chunk of the weight gradient (the products' inner dimension).
+pub(crate) const WGRAD_JOB: usize = 256;
 /// Fewest input and output channels worth transforming for (below it the
 /// products are too short to pay for the transforms).
 pub(crate) const MIN_CHANNELS: usize = 16;
@@ -57,6 +61,115 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let u = transform_weights(w, geo.o, geo.c, true);
     run(gy, &u, [geo.n, geo.o, geo.ho, geo.wo], geo.c)
+}
+
+/// The weight gradient. The forward is linear in `U`: with `dM = A dY Aᵀ`
+/// the transformed output gradient of each 2x2 output tile, `dU[ξ] = Σ_t
+/// dM[ξ][·][t] V[ξ][·][t]ᵀ` (16 products over tiles, o x c each), and the
+/// kernel's gradient is `Gᵀ dU G`. Tiles are taken in chunks of `WGRAD_JOB`
+/// over the whole batch; per chunk both transforms run in parallel over
+/// channels and the 16 products in parallel over ξ, each accumulating into
+/// its own `dU[ξ]` chunk after chunk, so the sums do not depend on the
+/// thread count.
+pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+    let (n, c, h, w, o) = (geo.n, geo.c, geo.h, geo.w, geo.o);
+    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let per_image = th * tw;
+    let total = n * per_image;
+    let mut du = vec![T::ZERO; 16 * o * c];
+    // per chunk: V as [ci][ξ][t], dM as [oc][ξ][t]
+    let mut v = vec![T::ZERO; 16 * c * WGRAD_JOB];
+    let mut dm = vec![T::ZERO; 16 * o * WGRAD_JOB];
+    for q0 in (0..total).step_by(WGRAD_JOB) {
+        let qs = q0..(q0 + WGRAD_JOB).min(total);
+        let tl = qs.len();
+        let runs = tile_runs(qs, per_image, tw, WGRAD_JOB);
+        v[..16 * c * tl]
+            .par_chunks_mut(16 * tl)
+            .enumerate()
+            .for_each_init(
+                || vec![T::ZERO; 8 * (tw + 1)],
+                |eo, (ci, vc)| {
+                    let plane = |r: &Run| &x[(r.img * c + ci) * h * w..][..h * w];
+                    transform_channel(plane, [h, w], &runs, eo, vc, tl);
+                },
+            );
+        dm[..16 * o * tl]
+            .par_chunks_mut(16 * tl)
+            .enumerate()
+            .for_each(|(oc, d)| {
+                let plane = |r: &Run| &gy[(r.img * o + oc) * h * w..][..h * w];
+                transform_output_grad(plane, [h, w], &runs, d, tl);
+            });
+        du.par_chunks_mut(o * c).enumerate().for_each(|(xi, d)| {
+            let a = mat_ref(&dm, xi * tl, o, tl, 16 * tl, 1);
+            let b = mat_ref(&v, xi * tl, tl, c, 1, 16 * tl);
+            gemm(d, o, c, a, b, true, Par::Seq);
+        });
+    }
+    // Gᵀ dU G per (oc, ci): 4x4 -> 3x3; Gᵀ rows (1, ½, ½, 0), (0, ½, -½, 0), (0, ½, ½, 1)
+    let half = T::from_f64(0.5);
+    let gt = |a: T, b: T, cc: T, d: T| [a + (b + cc) * half, (b - cc) * half, (b + cc) * half + d];
+    let mut gw = vec![T::ZERO; o * c * 9];
+    gw.par_chunks_mut(c * 9).enumerate().for_each(|(oc, row)| {
+        for (ci, k) in row.chunks_exact_mut(9).enumerate() {
+            let u = |xi: usize| du[(xi * o + oc) * c + ci];
+            // columns first: for each row i of dU, Gᵀ applied along j
+            let r: [[T; 3]; 4] =
+                std::array::from_fn(|i| gt(u(4 * i), u(4 * i + 1), u(4 * i + 2), u(4 * i + 3)));
+            for j in 0..3 {
+                let col = gt(r[0][j], r[1][j], r[2][j], r[3][j]);
+                for (i, val) in col.into_iter().enumerate() {
+                    k[3 * i + j] = val;
+                }
+            }
+        }
+    });
+    gw
+}
+
+/// `dM = A dY Aᵀ` of one channel's 2x2 output-gradient tiles into
+/// `d[ξ * xs + t]`, zero past the map's edge (the clipped outputs).
+fn transform_output_grad<'a, T: Float>(
+    plane: impl Fn(&Run) -> &'a [T],
+    [h, w]: [usize; 2],
+    runs: &[Run],
+    d: &mut [T],
+    xs: usize,
+) {
+    let at = |p: &[T], y: usize, x: usize| {
+        if y < h && x < w {
+            p[y * w + x]
+        } else {
+            T::ZERO
+        }
+    };
+    for r in runs {
+        let p = plane(r);
+        for k in 0..r.len {
+            let (y, x) = (2 * r.ty, 2 * (r.tx0 + k));
+            let (y00, y01, y10, y11) = (
+                at(p, y, x),
+                at(p, y, x + 1),
+                at(p, y + 1, x),
+                at(p, y + 1, x + 1),
+            );
+            // A dY: rows (1, 0), (1, 1), (1, -1), (0, -1) of A times dY
+            let rows = [
+                [y00, y01],
+                [y00 + y10, y01 + y11],
+                [y00 - y10, y01 - y11],
+                [-y10, -y11],
+            ];
+            for (i, [a, b]) in rows.into_iter().enumerate() {
+                // (A dY) Aᵀ along the row
+                let vals = [a, a + b, a - b, -b];
+                for (j, val) in vals.into_iter().enumerate() {
+                    d[(4 * i + j) * xs + r.t0 + k] = val;
+                }
+            }
+        }
+    }
 }
 
 /// `U[r][ξ][s] = (G g Gᵀ)[ξ]` for each 3x3 kernel `g`, `ξ = 4i + j`: `r`
@@ -200,64 +313,79 @@ fn transform_input<T: Float>(
     runs: &[Run],
 ) -> Vec<T> {
     let mut v = vec![T::ZERO; 16 * c * tl];
-    // the run's four input rows, even and odd columns of the padded row,
-    // then combined down the rows (Bᵀ d)
     let mut eo = vec![T::ZERO; 8 * (tw + 1)];
     for ci in 0..c {
-        for r in runs {
-            let plane = &x[(r.img * c + ci) * h * w..][..h * w];
-            let l1 = r.len + 1;
-            for i in 0..4 {
-                let (e, od) = eo[2 * i * l1..(2 * i + 2) * l1].split_at_mut(l1);
-                // padded row 2ty + i is input row 2ty + i - 1
-                let yy = (2 * r.ty + i).wrapping_sub(1);
-                if yy >= h {
-                    e.fill(T::ZERO);
-                    od.fill(T::ZERO);
-                    continue;
-                }
-                let row = &plane[yy * w..(yy + 1) * w];
-                // padded column 2(tx0 + k) is input column 2(tx0 + k) - 1
-                for k in 0..l1 {
-                    let col = 2 * (r.tx0 + k);
-                    e[k] = if col >= 1 && col <= w {
-                        row[col - 1]
-                    } else {
-                        T::ZERO
-                    };
-                    od[k] = row.get(col).copied().unwrap_or(T::ZERO);
-                }
+        // channel ci's plane ξ starts at (ξ c + ci) tl
+        let planes = |r: &Run| &x[(r.img * c + ci) * h * w..][..h * w];
+        transform_channel(planes, [h, w], runs, &mut eo, &mut v[ci * tl..], c * tl);
+    }
+    v
+}
+
+/// `(Bᵀ d B)[ξ]` of one channel's tiles into `v[ξ * xs + t]`; `plane(run)`
+/// is the channel's input plane in the run's image, `eo` scratch of
+/// `8 (tw + 1)` values.
+fn transform_channel<'a, T: Float>(
+    plane: impl Fn(&Run) -> &'a [T],
+    [h, w]: [usize; 2],
+    runs: &[Run],
+    eo: &mut [T],
+    v: &mut [T],
+    xs: usize,
+) {
+    // the run's four input rows, even and odd columns of the padded row,
+    // then combined down the rows (Bᵀ d)
+    for r in runs {
+        let plane = plane(r);
+        let l1 = r.len + 1;
+        for i in 0..4 {
+            let (e, od) = eo[2 * i * l1..(2 * i + 2) * l1].split_at_mut(l1);
+            // padded row 2ty + i is input row 2ty + i - 1
+            let yy = (2 * r.ty + i).wrapping_sub(1);
+            if yy >= h {
+                e.fill(T::ZERO);
+                od.fill(T::ZERO);
+                continue;
             }
-            let (d0, rest) = eo.split_at_mut(2 * l1);
-            let (d1, rest) = rest.split_at_mut(2 * l1);
-            let (d2, d3) = rest.split_at_mut(2 * l1);
-            // Bᵀ d down the rows, in place: d0 - d2, d1 + d2, d2 - d1, d1 - d3
-            for k in 0..2 * l1 {
-                let (a, b, cc, dd) = (d0[k], d1[k], d2[k], d3[k]);
-                d0[k] = a - cc;
-                d1[k] = b + cc;
-                d2[k] = cc - b;
-                d3[k] = b - dd;
+            let row = &plane[yy * w..(yy + 1) * w];
+            // padded column 2(tx0 + k) is input column 2(tx0 + k) - 1
+            for k in 0..l1 {
+                let col = 2 * (r.tx0 + k);
+                e[k] = if col >= 1 && col <= w {
+                    row[col - 1]
+                } else {
+                    T::ZERO
+                };
+                od[k] = row.get(col).copied().unwrap_or(T::ZERO);
             }
-            // (Bᵀ d) B along each row: e[k] - e[k+1], o[k] + e[k+1],
-            // e[k+1] - o[k], o[k] - o[k+1]
-            for (q, d) in [&*d0, &*d1, &*d2, &*d3].into_iter().enumerate() {
-                let (e, od) = d.split_at(l1);
-                let at = |j: usize| ((4 * q + j) * c + ci) * tl + r.t0;
-                let (v0, rest) = v[at(0)..].split_at_mut(c * tl);
-                let (v1, rest) = rest.split_at_mut(c * tl);
-                let (v2, rest) = rest.split_at_mut(c * tl);
-                let v3 = &mut rest[..r.len];
-                for k in 0..r.len {
-                    v0[k] = e[k] - e[k + 1];
-                    v1[k] = od[k] + e[k + 1];
-                    v2[k] = e[k + 1] - od[k];
-                    v3[k] = od[k] - od[k + 1];
-                }
+        }
+        let (d0, rest) = eo[..8 * l1].split_at_mut(2 * l1);
+        let (d1, rest) = rest.split_at_mut(2 * l1);
+        let (d2, d3) = rest.split_at_mut(2 * l1);
+        // Bᵀ d down the rows, in place: d0 - d2, d1 + d2, d2 - d1, d1 - d3
+        for k in 0..2 * l1 {
+            let (a, b, cc, dd) = (d0[k], d1[k], d2[k], d3[k]);
+            d0[k] = a - cc;
+            d1[k] = b + cc;
+            d2[k] = cc - b;
+            d3[k] = b - dd;
+        }
+        // (Bᵀ d) B along each row: e[k] - e[k+1], o[k] + e[k+1],
+        // e[k+1] - o[k], o[k] - o[k+1]
+        for (q, d) in [&*d0, &*d1, &*d2, &*d3].into_iter().enumerate() {
+            let (e, od) = d.split_at(l1);
+            let (v0, rest) = v[4 * q * xs + r.t0..].split_at_mut(xs);
+            let (v1, rest) = rest.split_at_mut(xs);
+            let (v2, rest) = rest.split_at_mut(xs);
+            let v3 = &mut rest[..r.len];
+            for k in 0..r.len {
+                v0[k] = e[k] - e[k + 1];
+                v1[k] = od[k] + e[k + 1];
+                v2[k] = e[k + 1] - od[k];
+                v3[k] = od[k] - od[k + 1];
             }
         }
     }
-    v
 }
 
 /// `M[ξ] = U[ξ] (o x c, rows 16 c apart) * V[ξ] (c x tl)`, one product per

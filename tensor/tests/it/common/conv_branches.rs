@@ -28,7 +28,8 @@
 //!   channels per group.
 //! * winograd (`ops/conv/winograd.rs`): odd heights and widths (the last
 //!   tile row and column clipped) and even ones, more than one `WINOGRAD_JOB` of tiles
-//!   with a job spanning two images and a partial last job; input and
+//!   with a job spanning two images and a partial last job, and the same
+//!   for the weight gradient's chunks of `WINOGRAD_WGRAD_JOB`; input and
 //!   output channel counts at and just above `WINOGRAD_MIN_CHANNELS`, and
 //!   one below it and a map just under `WINOGRAD_MIN_MAP` (both routed to
 //!   shifted). Its maps are too large for element-by-element central
@@ -108,7 +109,8 @@ pub fn cases() -> Vec<Case> {
     // winograd: an odd side whose maps are large enough (and above
     // SMALL_MAP), with more than one job of tiles per image and not a whole
     // number of jobs in two; and a map one row short of the smallest
-    let wg_h = (big.max(side(WINOGRAD_MIN_MAP)).max(side(WINOGRAD_JOB) * 2) + 1) | 1;
+    let jobs = WINOGRAD_JOB.max(WINOGRAD_WGRAD_JOB);
+    let wg_h = (big.max(side(WINOGRAD_MIN_MAP)).max(side(jobs) * 2) + 1) | 1;
     let wg_small = WINOGRAD_MIN_MAP.div_ceil(side(WINOGRAD_MIN_MAP) + 1) - 1;
     vec![
         case(
@@ -172,7 +174,7 @@ pub fn cases() -> Vec<Case> {
             [2, WINOGRAD_MIN_CHANNELS, wg_h, wg_h + 2],
             [WINOGRAD_MIN_CHANNELS + 3, WINOGRAD_MIN_CHANNELS, 3, 3],
             p(1, 1, 1, 1),
-            [Winograd, Winograd, Shifted],
+            [Winograd; 3],
         )
         .loops_only(),
         case(
@@ -180,7 +182,7 @@ pub fn cases() -> Vec<Case> {
             [1, WINOGRAD_MIN_CHANNELS + 1, wg_h - 1, wg_h + 1],
             [WINOGRAD_MIN_CHANNELS, WINOGRAD_MIN_CHANNELS + 1, 3, 3],
             p(1, 1, 1, 1),
-            [Winograd, Winograd, Shifted],
+            [Winograd; 3],
         )
         .loops_only(),
         case(
