@@ -50,23 +50,9 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
         ran.push(i);
     }
     // the direct kernel's versions (each with its own weight-gradient tile)
-    for w in direct_results.windows(2) {
-        assert!(
-            w[0].1 == w[1].1,
-            "{:?} and {:?} direct convolutions differ",
-            w[0].0,
-            w[1].0
-        );
-    }
+    assert_same_bits(&direct_results, "direct convolutions");
     // the same sums in the same order on every packed kernel
-    for w in packed_results.windows(2) {
-        assert!(
-            w[0].1 == w[1].1,
-            "{:?} and {:?} products differ",
-            w[0].0,
-            w[1].0
-        );
-    }
+    assert_same_bits(&packed_results, "products");
     isa::set_max_isa(Isa::Avx512);
     // and at the widest cap with every product through faer instead
     tensor::ops::matmul::force_faer(true);
@@ -78,6 +64,18 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
         assert!(
             ran.contains(&Isa::Avx512),
             "AVX-512 required but not supported"
+        );
+    }
+}
+
+/// Every instruction set's result has the same bits as the one before it.
+fn assert_same_bits(results: &[(Isa, Vec<u32>)], what: &str) {
+    for w in results.windows(2) {
+        assert!(
+            w[0].1 == w[1].1,
+            "{:?} and {:?} {what} differ",
+            w[0].0,
+            w[1].0
         );
     }
 }

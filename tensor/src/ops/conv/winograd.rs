@@ -78,8 +78,9 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
     let total = n * per_image;
     let mut du = vec![T::ZERO; 16 * o * c];
     // per chunk: V as [ci][ξ][t], dM as [oc][ξ][t]
-    let mut v = vec![T::ZERO; 16 * c * WGRAD_JOB];
-    let mut dm = vec![T::ZERO; 16 * o * WGRAD_JOB];
+    let chunk = WGRAD_JOB.min(total);
+    let mut v = vec![T::ZERO; 16 * c * chunk];
+    let mut dm = vec![T::ZERO; 16 * o * chunk];
     for q0 in (0..total).step_by(WGRAD_JOB) {
         let qs = q0..(q0 + WGRAD_JOB).min(total);
         let tl = qs.len();
