@@ -1,5 +1,7 @@
-//! Times one f32 product shape with our packed kernel and with faer, alternating.
-//! Usage: gemm_probe M N K [ta tb]  (ta/tb = 1: that operand transposed)
+//! Times one f32 product shape with our packed kernel and with faer,
+//! alternating; with `bf16`, the product of bf16 operands on the bf16 unit
+//! and on the float32 fallback (`tensor::isa::set_bf16_units`) instead.
+//! Usage: gemm_probe M N K [ta tb] [bf16]  (ta/tb = 1: that operand transposed)
 use tensor::{DType, Tensor};
 fn main() {
     let v: Vec<usize> = std::env::args()
@@ -18,10 +20,21 @@ fn main() {
     } else {
         Tensor::randn(&[k, n], DType::F32, 2)
     };
+    let bf16 = std::env::args().any(|a| a == "bf16");
+    let (a, b) = if bf16 {
+        (a.to_dtype(DType::BF16), b.to_dtype(DType::BF16))
+    } else {
+        (a, b)
+    };
     let _g = tensor::no_grad_guard();
     let reps = (2e10 / (2.0 * (m * n * k) as f64)).clamp(3.0, 200.0) as usize;
-    let time = |faer: bool| {
-        tensor::ops::matmul::force_faer(faer);
+    // `other`: faer, or the float32 fallback of a bf16 product
+    let time = |other: bool| {
+        if bf16 {
+            tensor::isa::set_bf16_units(!other);
+        } else {
+            tensor::ops::matmul::force_faer(other);
+        }
         drop(a.matmul(&b));
         let t = std::time::Instant::now();
         for _ in 0..reps {
@@ -36,9 +49,11 @@ fn main() {
     }
     let gf = |s: f64| 2.0 * (m * n * k) as f64 / s / 1e9;
     println!(
-        "{m}x{n}x{k} ta={ta} tb={tb}: ours {:.3} ms {:.1} GF/s | faer {:.3} ms {:.1} GF/s",
+        "{m}x{n}x{k} ta={ta} tb={tb}: ours{} {:.3} ms {:.1} GF/s | {} {:.3} ms {:.1} GF/s",
+        if bf16 { " bf16 unit" } else { "" },
         o * 1e3,
         gf(o),
+        if bf16 { "fp32 fallback" } else { "faer" },
         f * 1e3,
         gf(f)
     );

@@ -69,3 +69,49 @@ pub fn active() -> Isa {
         .find(|i| *i <= cap && i.supported())
         .unwrap_or(Isa::Scalar)
 }
+
+/// What runs the products of bf16 operands (`ops/mixed.rs`): a bf16 unit
+/// of the CPU, or the float32 kernels on the operands widened (exact).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bf16Unit {
+    /// The float32 kernels (every CPU).
+    Fp32,
+    /// AVX-512-BF16 `vdpbf16ps`: two bf16 products per float32 lane and
+    /// instruction, summed into the lane in float32.
+    Avx512Bf16,
+}
+
+impl Bf16Unit {
+    /// Whether this CPU has the unit (and the float32 cap allows AVX-512,
+    /// whose registers the bf16 kernel works in).
+    pub fn supported(self) -> bool {
+        match self {
+            Bf16Unit::Fp32 => true,
+            #[cfg(target_arch = "x86_64")]
+            Bf16Unit::Avx512Bf16 => {
+                Isa::Avx512.supported() && std::arch::is_x86_feature_detected!("avx512bf16")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            Bf16Unit::Avx512Bf16 => false,
+        }
+    }
+}
+
+static BF16_UNITS: AtomicU8 = AtomicU8::new(1);
+
+/// Lets (or, with `false`, stops) bf16 products use a bf16 unit: tests
+/// run the float32 fallback on a CPU that has one this way.
+pub fn set_bf16_units(on: bool) {
+    BF16_UNITS.store(on as u8, Ordering::Relaxed);
+}
+
+/// The unit bf16 products run on now: the bf16 unit where the CPU has it,
+/// the switch allows it and the float32 cap is AVX-512; else float32.
+pub fn bf16_unit() -> Bf16Unit {
+    let allowed = BF16_UNITS.load(Ordering::Relaxed) == 1 && active() == Isa::Avx512;
+    if allowed && Bf16Unit::Avx512Bf16.supported() {
+        Bf16Unit::Avx512Bf16
+    } else {
+        Bf16Unit::Fp32
+    }
+}

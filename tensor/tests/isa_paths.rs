@@ -2,7 +2,8 @@
 //! the packed GEMM (`gemm_branches.rs`) under every instruction set this
 //! CPU supports (`tensor::isa::set_max_isa`): each compiled version of the
 //! dispatched kernels, and faer where our packed kernel does not run; the
-//! packed kernels of the instruction sets give the same bits. Alone
+//! packed kernels of the instruction sets give the same bits; the bf16
+//! products on the bf16 unit and on the float32 fallback. Alone
 //! in its test binary: the cap is process-wide.
 
 #[path = "it/common/conv_branches.rs"]
@@ -12,7 +13,7 @@ mod conv_ref;
 #[path = "it/common/gemm_cases.rs"]
 mod gemm_cases;
 
-use tensor::isa::{self, Isa};
+use tensor::isa::{self, Bf16Unit, Isa};
 use tensor::ops::matmul::PackedTiles;
 
 #[test]
@@ -54,6 +55,7 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     // the same sums in the same order on every packed kernel
     assert_same_bits(&packed_results, "products");
     isa::set_max_isa(Isa::Avx512);
+    bf16_products_on_the_unit_and_the_fallback(&a, &b);
     // and at the widest cap with every product through faer instead
     tensor::ops::matmul::force_faer(true);
     branches::check_all(false);
@@ -66,6 +68,39 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
             "AVX-512 required but not supported"
         );
     }
+}
+
+/// The bf16 branch cases on the bf16 unit (where this CPU has one) and on
+/// the float32 fallback; where both run, a product of `a` and `b` differs
+/// between them (the unit sums in pairs), which shows the unit ran.
+fn bf16_products_on_the_unit_and_the_fallback(a: &tensor::Tensor, b: &tensor::Tensor) {
+    let mut bits = Vec::new();
+    for on in [true, false] {
+        isa::set_bf16_units(on);
+        let unit = isa::bf16_unit();
+        let fails = gemm_cases::check_all_bf16();
+        assert!(fails.is_empty(), "{unit:?}: {}", fails.join("\n"));
+        let p = a
+            .to_dtype(tensor::DType::BF16)
+            .matmul(&b.to_dtype(tensor::DType::BF16));
+        bits.push((
+            unit,
+            p.to_vec::<f32>()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect::<Vec<_>>(),
+        ));
+    }
+    isa::set_bf16_units(true);
+    assert_eq!(bits[1].0, Bf16Unit::Fp32, "the switch turns the unit off");
+    if Bf16Unit::Avx512Bf16.supported() {
+        assert_eq!(bits[0].0, Bf16Unit::Avx512Bf16);
+        assert!(
+            bits[0].1 != bits[1].1,
+            "bf16 unit and fallback gave the same bits"
+        );
+    }
+    eprintln!("bf16 units checked: {:?}", [bits[0].0, bits[1].0]);
 }
 
 /// Every instruction set's result has the same bits as the one before it.

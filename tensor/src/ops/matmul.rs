@@ -44,9 +44,16 @@ pub(crate) struct MatView<'a, T> {
     cols: usize,
     rs: usize,
     cs: usize,
+    /// bf16 values (see `packed::View::bf16`)
+    bf16: bool,
 }
 
 impl<'a, T: Float> MatView<'a, T> {
+    /// The view with its values marked as bf16 (`on`) or not: a product of
+    /// two marked f32 views may run on a bf16 unit (`isa::bf16_unit`).
+    pub(crate) fn bf16(self, on: bool) -> Self {
+        MatView { bf16: on, ..self }
+    }
     pub(crate) fn ncols(&self) -> usize {
         self.cols
     }
@@ -87,6 +94,7 @@ impl<'a, T: Float> MatView<'a, T> {
             cs: self.cs,
             rows_at: None,
             cols_at: None,
+            bf16: self.bf16,
         })
     }
 }
@@ -111,6 +119,7 @@ pub(crate) fn mat_ref<T: Float>(
         cols,
         rs,
         cs,
+        bf16: false,
     }
 }
 
@@ -302,7 +311,9 @@ pub(crate) enum Gather<'a> {
 }
 
 /// `dst (a.rows x B's columns, row-major at row stride ldc) (+)= a * B`
-/// with B gathered from `b` as `g` says, in one pass of our packed kernel.
+/// with B gathered from `b` as `g` says, in one pass of our packed kernel;
+/// B is taken as bf16 values where `a` is marked so (both are operands of
+/// one convolution).
 /// Only where that kernel runs: callers check `gathered_available` and take
 /// another route otherwise.
 pub(crate) fn gemm_gathered<T: Float>(
@@ -336,6 +347,7 @@ pub(crate) fn gemm_gathered<T: Float>(
         cs,
         rows_at,
         cols_at,
+        bf16: a.bf16,
     };
     packed::gemm(d, ldc, pa, pb, accumulate, matches!(par, Par::Rayon(_)));
 }
@@ -368,11 +380,13 @@ impl Tensor {
         if a.dtype() == crate::DType::BF16 || b.dtype() == crate::DType::BF16 {
             return crate::ops::mixed::matmul(a, b);
         }
-        a.matmul_float(b)
+        a.matmul_float(b, false)
     }
 
     /// `matmul` of float32 or float64 operands, whatever the autocast scope.
-    pub(crate) fn matmul_float(&self, rhs: &Tensor) -> Tensor {
+    /// with `bf16`, of float32 operands holding bf16 values, whose products
+    /// may run on a bf16 unit (the gradient rule is float32's).
+    pub(crate) fn matmul_float(&self, rhs: &Tensor, bf16: bool) -> Tensor {
         let (a, b) = (self, rhs);
         assert_eq!(a.dtype(), b.dtype(), "matmul: dtype mismatch");
         assert!(
@@ -427,6 +441,7 @@ impl Tensor {
             let one = |i: usize, dst: &mut [T], par: Par| {
                 let am = mat_ref(da, offs(&la, i), m, k, la.strides[r], la.strides[r + 1]);
                 let bm = mat_ref(db, offs(&lb, i), k, n, lb.strides[r], lb.strides[r + 1]);
+                let (am, bm) = (am.bf16(bf16), bm.bf16(bf16));
                 gemm(dst, m, n, am, bm, false, par);
             };
             let mut out = vec![T::ZERO; nb * m * n];
@@ -460,8 +475,8 @@ impl Backward for Matmul {
         let (a, b) = (&self.a.get(), &self.b.get());
         vec![
             // float32 as its forward was, whatever scope the walk runs in
-            needs[0].then(|| g.matmul_float(&b.t()).sum_to(a.shape())),
-            needs[1].then(|| a.t().matmul_float(g).sum_to(b.shape())),
+            needs[0].then(|| g.matmul_float(&b.t(), false).sum_to(a.shape())),
+            needs[1].then(|| a.t().matmul_float(g, false).sum_to(b.shape())),
         ]
     }
 }

@@ -7,10 +7,16 @@
 //! operand), and come back in float32: a bf16 input's gradient is float32,
 //! which its cast's rule hands on unchanged (see `Tensor::to_dtype`).
 //!
-//! Kernels: on every CPU today, the float32 kernels on the operands widened
-//! to float32 (exact), which give the unit's results up to the order of
-//! the float32 sums. Bf16 kernels for AMX and AVX-512-BF16 are not written
-//! yet: they need a CPU that has them to be tested on.
+//! Kernels: the convolution and product code of float32 on the operands
+//! widened to float32 (exact), told that they hold bf16 values
+//! (`Geom::bf16`, `MatView::bf16`), so that the products of im2col, of the
+//! shifted route and of `matmul` run on the CPU's bf16 unit where it has
+//! one (`isa::bf16_unit`: AVX-512-BF16 `vdpbf16ps`, `packed/avx512_bf16.rs`)
+//! and on the float32 packed kernel otherwise: the same results up to the
+//! order of the float32 sums. The grouped (direct) and Winograd routes stay
+//! float32 (Winograd's products read transforms, which are not bf16
+//! values). AMX is not written yet: it needs a CPU that has it to be
+//! tested on.
 //!
 //! Error bound of one output (derived in `tests/it/mixed.rs`): with
 //! u = 2^-9 the unit roundoff of bf16 and K the length of the sum,
@@ -20,9 +26,7 @@
 
 use crate::dtype::DType;
 use crate::node::{Backward, Saved, saved};
-use crate::ops::conv::{
-    Conv2dParams, conv2d_backward_bias, conv2d_backward_input, conv2d_backward_weight,
-};
+use crate::ops::conv::{Conv2dParams, backward_input, backward_weight, conv2d_backward_bias};
 use crate::{Tensor, no_grad};
 
 /// Panics unless `t` is bf16, naming the op and operand.
@@ -58,7 +62,8 @@ pub(crate) fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams
             "conv2d: a bf16 product takes a float32 bias"
         );
     }
-    let y = no_grad(|| widened(x).conv2d_float(&widened(w), b.map(Tensor::detach).as_ref(), p));
+    let y =
+        no_grad(|| widened(x).conv2d_float(&widened(w), b.map(Tensor::detach).as_ref(), p, true));
     let mut inputs = vec![x, w];
     inputs.extend(b);
     let shape = y.shape().to_vec();
@@ -85,9 +90,8 @@ impl Backward for Conv2d {
         let gb = rounded(g);
         let operand = |s: &Option<Saved>| widened(&s.as_ref().expect(kept).get());
         let mut v = vec![
-            needs[0].then(|| conv2d_backward_input(&self.x_shape, &operand(&self.w), &self.p, &gb)),
-            needs[1]
-                .then(|| conv2d_backward_weight(&operand(&self.x), &self.w_shape, &self.p, &gb)),
+            needs[0].then(|| backward_input(&self.x_shape, &operand(&self.w), &self.p, &gb, true)),
+            needs[1].then(|| backward_weight(&operand(&self.x), &self.w_shape, &self.p, &gb, true)),
         ];
         if let Some(&nb) = needs.get(2) {
             // the bias is added in float32: its gradient reads g unrounded
@@ -101,7 +105,7 @@ impl Backward for Conv2d {
 pub(crate) fn matmul(a: &Tensor, b: &Tensor) -> Tensor {
     expect_bf16("matmul", "the left operand", a);
     expect_bf16("matmul", "the right operand", b);
-    let y = no_grad(|| widened(a).matmul_float(&widened(b)));
+    let y = no_grad(|| widened(a).matmul_float(&widened(b), true));
     let shape = y.shape().to_vec();
     Tensor::from_result(y.into_storage(), &shape, &[a, b], |_| Matmul {
         a: saved(a),
@@ -119,8 +123,8 @@ impl Backward for Matmul {
         let (a, b) = (widened(&self.a.get()), widened(&self.b.get()));
         let gb = rounded(g);
         vec![
-            needs[0].then(|| gb.matmul_float(&b.t()).sum_to(a.shape())),
-            needs[1].then(|| a.t().matmul_float(&gb).sum_to(b.shape())),
+            needs[0].then(|| gb.matmul_float(&b.t(), true).sum_to(a.shape())),
+            needs[1].then(|| a.t().matmul_float(&gb, true).sum_to(b.shape())),
         ]
     }
 }

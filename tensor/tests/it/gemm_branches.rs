@@ -18,6 +18,19 @@ fn every_packed_gemm_branch() {
     );
 }
 
+/// The same branches with bf16 operands: on the bf16 unit where this CPU
+/// has one (`isa_paths.rs` runs them with the unit switched off too).
+#[test]
+fn every_bf16_gemm_branch() {
+    let fails = gemm_cases::check_all_bf16();
+    assert!(
+        fails.is_empty(),
+        "{} bf16 products wrong:\n{}",
+        fails.len(),
+        fails.join("\n")
+    );
+}
+
 /// Split by columns (n >= m) and by rows (m > n): each element is the same
 /// sum in the same order whatever the split.
 #[test]

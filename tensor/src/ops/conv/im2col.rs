@@ -16,9 +16,7 @@ use rayon::prelude::*;
 use super::Geom;
 use crate::dtype::Float;
 use crate::ops::elementwise::par_fill;
-use crate::ops::matmul::{
-    NARROW, gathered_available, gemm, gemm_overwrite, mat_ref, par_among, par_for,
-};
+use crate::ops::matmul::{NARROW, gathered_available, gemm, gemm_overwrite, par_among, par_for};
 
 /// Output columns per tile (whole output rows).
 pub(crate) const TILE_COLS: usize = 1024;
@@ -200,8 +198,8 @@ pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -
     gw.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
         let cols = batch_cols(x, geo, g);
         let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
-        let gm = mat_ref(&gyc, 0, og, np, np, 1);
-        let ct = mat_ref(&cols, 0, np, k, 1, np);
+        let gm = geo.view(&gyc, 0, og, np, np, 1);
+        let ct = geo.view(&cols, 0, np, k, 1, np);
         gemm(dst, og, k, gm, ct, false, par_among(geo.g, og * k * np));
     });
     gw
@@ -215,8 +213,8 @@ pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) ->
         .map(|g| {
             let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
             let mut cols = vec![T::ZERO; k * np];
-            let wt = mat_ref(w, g * og * k, k, og, 1, k);
-            let gm = mat_ref(&gyc, 0, og, np, np, 1);
+            let wt = geo.view(w, g * og * k, k, og, 1, k);
+            let gm = geo.view(&gyc, 0, og, np, np, 1);
             gemm(
                 &mut cols,
                 k,
@@ -255,8 +253,8 @@ fn forward_pointwise<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     unsafe {
         par_fill(geo.n * geo.o * p, og * p, |ng, dst| {
             let (n, g) = (ng / geo.g, ng % geo.g);
-            let wm = mat_ref(w, g * og * cg, og, cg, cg, 1);
-            let xm = mat_ref(x, (n * geo.c + g * cg) * p, cg, p, p, 1);
+            let wm = geo.view(w, g * og * cg, og, cg, cg, 1);
+            let xm = geo.view(x, (n * geo.c + g * cg) * p, cg, p, p, 1);
             gemm_overwrite(dst, og, p, wm, xm, par_among(jobs, og * cg * p));
         })
     }
@@ -271,9 +269,9 @@ fn forward_pointwise_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
         .into_par_iter()
         .map(|g| {
             let xc = batch_rows(x, geo.n, geo.c, g * cg, cg, p);
-            let wm = mat_ref(w, g * og * cg, og, cg, cg, 1);
+            let wm = geo.view(w, g * og * cg, og, cg, cg, 1);
             let mut c = vec![T::ZERO; og * np];
-            let xm = mat_ref(&xc, 0, cg, np, np, 1);
+            let xm = geo.view(&xc, 0, cg, np, np, 1);
             gemm(
                 &mut c,
                 og,
@@ -314,7 +312,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let pt = (oy1 - oy0) * geo.wo;
             let xg = &x
                 [(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
-            let wm = mat_ref(w, g * og * k, og, k, k, 1);
+            let wm = geo.view(w, g * og * k, og, k, k, 1);
             let par = par_among(jobs, og * k * pt);
             let mut out = vec![T::ZERO; og * pt];
             col.resize(k * pt, T::ZERO);
@@ -324,7 +322,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
                 og,
                 pt,
                 wm,
-                mat_ref(col, 0, k, pt, pt, 1),
+                geo.view(col, 0, k, pt, pt, 1),
                 false,
                 par,
             );
@@ -373,7 +371,7 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                 let (n, t) = (it / tiles, it % tiles);
                 let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
                 let pt = (oy1 - oy0) * geo.wo;
-                let gm = mat_ref(gy, (n * geo.o + g * og) * p + oy0 * geo.wo, og, pt, p, 1);
+                let gm = geo.view(gy, (n * geo.o + g * og) * p + oy0 * geo.wo, og, pt, p, 1);
                 let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w
                     ..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
                 let par = if seq {
@@ -382,7 +380,7 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                     par_for(og * k * pt)
                 };
                 if geo.is_pointwise() {
-                    let xt = mat_ref(xg, oy0 * geo.wo, pt, cg, 1, geo.h * geo.w);
+                    let xt = geo.view(xg, oy0 * geo.wo, pt, cg, 1, geo.h * geo.w);
                     gemm(&mut acc, og, k, gm, xt, true, par);
                 } else {
                     col.resize(k * pt, T::ZERO);
@@ -392,7 +390,7 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                         og,
                         k,
                         gm,
-                        mat_ref(&col, 0, pt, k, 1, pt),
+                        geo.view(&col, 0, pt, k, 1, pt),
                         true,
                         par,
                     );
@@ -424,8 +422,8 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
         return unsafe {
             par_fill(geo.n * geo.c * hw, cg * hw, |ng, dst| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
-                let wt = mat_ref(w, g * og * k, k, og, 1, k);
-                let gm = mat_ref(gy, (n * geo.o + g * og) * p, og, p, p, 1);
+                let wt = geo.view(w, g * og * k, k, og, 1, k);
+                let gm = geo.view(gy, (n * geo.o + g * og) * p, og, p, p, 1);
                 gemm_overwrite(dst, cg, p, wt, gm, par_among(jobs, og * k * p));
             })
         };
@@ -435,7 +433,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
         .enumerate()
         .for_each(|(ng, dst)| {
             let (n, g) = (ng / geo.g, ng % geo.g);
-            let wt = mat_ref(w, g * og * k, k, og, 1, k);
+            let wt = geo.view(w, g * og * k, k, og, 1, k);
             let gbase = (n * geo.o + g * og) * p;
             let mut col = Vec::new();
             for t in 0..tiles {
@@ -448,7 +446,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
                     k,
                     pt,
                     wt,
-                    mat_ref(gy, gbase + oy0 * geo.wo, og, pt, p, 1),
+                    geo.view(gy, gbase + oy0 * geo.wo, og, pt, p, 1),
                     false,
                     par,
                 );

@@ -15,6 +15,7 @@ mod winograd;
 
 use crate::dtype::{DType, Float};
 use crate::node::{Backward, Saved, saved};
+use crate::ops::matmul::{MatView, mat_ref};
 use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -141,6 +142,9 @@ pub(crate) struct Geom {
     pub cg: usize,
     pub og: usize,
     pub p: Conv2dParams,
+    /// The operands are bf16 values (`ops/mixed.rs`): the products of
+    /// im2col and shifted may run on a bf16 unit (`Geom::view`).
+    pub bf16: bool,
 }
 
 impl Geom {
@@ -189,7 +193,21 @@ impl Geom {
             cg,
             og: o / g,
             p,
+            bf16: false,
         }
+    }
+    /// A view of an operand (or of a copy of one) of this convolution,
+    /// marked bf16 when the operands are.
+    pub(crate) fn view<'a, T: Float>(
+        &self,
+        data: &'a [T],
+        off: usize,
+        rows: usize,
+        cols: usize,
+        rs: usize,
+        cs: usize,
+    ) -> MatView<'a, T> {
+        mat_ref(data, off, rows, cols, rs, cs).bf16(self.bf16)
     }
     pub fn k(&self) -> usize {
         self.cg * self.kh * self.kw
@@ -238,13 +256,24 @@ impl Tensor {
         if self.dtype() == DType::BF16 || w.dtype() == DType::BF16 {
             return crate::ops::mixed::conv2d(self, w, b, p);
         }
-        self.conv2d_float(w, b, p)
+        self.conv2d_float(w, b, p, false)
     }
 
-    /// `conv2d` of float32 or float64 operands, whatever the autocast scope.
-    pub(crate) fn conv2d_float(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
+    /// `conv2d` of float32 or float64 operands, whatever the autocast scope;
+    /// with `bf16`, float32 operands that hold bf16 values, whose products
+    /// may run on a bf16 unit (the gradient rule is float32's).
+    pub(crate) fn conv2d_float(
+        &self,
+        w: &Tensor,
+        b: Option<&Tensor>,
+        p: Conv2dParams,
+        bf16: bool,
+    ) -> Tensor {
         assert_eq!(self.dtype(), w.dtype(), "conv2d: dtype mismatch");
-        let geo = Geom::new(self.shape(), w.shape(), p);
+        let geo = Geom {
+            bf16,
+            ..Geom::new(self.shape(), w.shape(), p)
+        };
         if let Some(b) = b {
             assert_eq!(
                 b.shape(),
@@ -388,11 +417,14 @@ pub(crate) fn flipped<T: Float>(w: &[T], geo: &Geom) -> Option<(Vec<T>, Geom)> {
         dilation: (dh, dw),
         groups: geo.g,
     };
-    let t = Geom::new(
-        &[geo.n, geo.o, geo.ho, geo.wo],
-        &[geo.c, geo.og, geo.kh, geo.kw],
-        p,
-    );
+    let t = Geom {
+        bf16: geo.bf16,
+        ..Geom::new(
+            &[geo.n, geo.o, geo.ho, geo.wo],
+            &[geo.c, geo.og, geo.kh, geo.kw],
+            p,
+        )
+    };
     debug_assert_eq!((t.ho, t.wo), (geo.h, geo.w));
     Some((wt, t))
 }
@@ -404,7 +436,22 @@ pub fn conv2d_backward_input(
     p: &Conv2dParams,
     g: &Tensor,
 ) -> Tensor {
-    let geo = Geom::new(x_shape, w.shape(), *p);
+    backward_input(x_shape, w, p, g, false)
+}
+
+/// `conv2d_backward_input`; with `bf16`, of float32 operands holding bf16
+/// values (see `Geom::bf16`).
+pub(crate) fn backward_input(
+    x_shape: &[usize],
+    w: &Tensor,
+    p: &Conv2dParams,
+    g: &Tensor,
+    bf16: bool,
+) -> Tensor {
+    let geo = Geom {
+        bf16,
+        ..Geom::new(x_shape, w.shape(), *p)
+    };
     let gx = with_dtype!(w.dtype(), T, {
         g.with_contig(|gs: &[T]| {
             w.with_contig(|ws: &[T]| T::wrap(input_grad_kernel::<T>(&geo)(gs, ws, &geo)))
@@ -420,7 +467,22 @@ pub fn conv2d_backward_weight(
     p: &Conv2dParams,
     g: &Tensor,
 ) -> Tensor {
-    let geo = Geom::new(x.shape(), w_shape, *p);
+    backward_weight(x, w_shape, p, g, false)
+}
+
+/// `conv2d_backward_weight`; with `bf16`, of float32 operands holding bf16
+/// values (see `Geom::bf16`).
+pub(crate) fn backward_weight(
+    x: &Tensor,
+    w_shape: &[usize],
+    p: &Conv2dParams,
+    g: &Tensor,
+    bf16: bool,
+) -> Tensor {
+    let geo = Geom {
+        bf16,
+        ..Geom::new(x.shape(), w_shape, *p)
+    };
     let gw = with_dtype!(x.dtype(), T, {
         g.with_contig(|gs: &[T]| {
             x.with_contig(|xs: &[T]| T::wrap(weight_grad_kernel::<T>(&geo)(gs, xs, &geo)))

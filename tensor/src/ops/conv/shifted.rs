@@ -14,7 +14,7 @@ use super::Geom;
 use crate::dtype::Float;
 use crate::ops::elementwise::par_fill;
 use crate::ops::matmul::{
-    Gather, MatView, gathered_available, gemm, gemm_gathered, gemm_ld, mat_ref, par_among,
+    Gather, MatView, gathered_available, gemm, gemm_gathered, gemm_ld, par_among,
 };
 
 /// Padded row width, channel stride (padded rows + 1 spare row, so every
@@ -84,7 +84,7 @@ fn to_grid<T: Float>(g: &Grid, y: &[T], c: usize, geo: &Geom) -> Vec<T> {
 fn w_tap<'a, T: Float>(w: &'a [T], geo: &Geom, g: usize, ky: usize, kx: usize) -> MatView<'a, T> {
     let k = geo.k();
     let kk = geo.kh * geo.kw;
-    mat_ref(w, g * geo.og * k + ky * geo.kw + kx, geo.og, geo.cg, k, kk)
+    geo.view(w, g * geo.og * k + ky * geo.kw + kx, geo.og, geo.cg, k, kk)
 }
 
 fn mode(geo: &Geom, work: usize) -> (bool, Par) {
@@ -113,7 +113,7 @@ fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
             let xp = pad(&gr, xg, geo.cg, geo);
-            let wm = mat_ref(w, g * geo.og * k, geo.og, k, k, 1);
+            let wm = geo.view(w, g * geo.og * k, geo.og, k, k, 1);
             let mut acc = vec![T::ZERO; geo.og * gr.pg];
             let par = par_among(jobs, geo.og * k * gr.pg);
             let b = Gather::Rows {
@@ -165,7 +165,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let mut acc = vec![T::ZERO; geo.og * tl];
             for ky in 0..geo.kh {
                 for kx in 0..geo.kw {
-                    let xs = mat_ref(
+                    let xs = geo.view(
                         &padded[ng],
                         gr.shift(geo, ky, kx) + p0,
                         geo.cg,
@@ -226,7 +226,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
             geo.og,
             geo,
         );
-        let gm = mat_ref(&gyg, 0, geo.og, gr.pg, gr.pg, 1);
+        let gm = geo.view(&gyg, 0, geo.og, gr.pg, gr.pg, 1);
         let mut dxp = vec![T::ZERO; geo.cg * gr.plane];
         for ky in 0..geo.kh {
             for kx in 0..geo.kw {
@@ -287,7 +287,7 @@ fn backward_weight_gathered<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
                     geo.og,
                     geo,
                 );
-                let gm = mat_ref(&gyg, 0, geo.og, gr.pg, gr.pg, 1);
+                let gm = geo.view(&gyg, 0, geo.og, gr.pg, gr.pg, 1);
                 let b = Gather::Cols {
                     at: &cols_at,
                     rows: gr.pg,
@@ -346,12 +346,12 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                 let (n, t) = (it / tiles, it % tiles);
                 let (xp, gyg) = &inputs[n * geo.g + g];
                 let (p0, p1) = (t * TILE, ((t + 1) * TILE).min(gr.pg));
-                let gm = mat_ref(gyg, p0, geo.og, p1 - p0, gr.pg, 1);
+                let gm = geo.view(gyg, p0, geo.og, p1 - p0, gr.pg, 1);
                 for ky in 0..geo.kh {
                     for kx in 0..geo.kw {
                         let tp = ky * geo.kw + kx;
                         let xt =
-                            mat_ref(xp, gr.shift(geo, ky, kx) + p0, p1 - p0, geo.cg, 1, gr.plane);
+                            geo.view(xp, gr.shift(geo, ky, kx) + p0, p1 - p0, geo.cg, 1, gr.plane);
                         let d = &mut taps[tp * geo.og * geo.cg..(tp + 1) * geo.og * geo.cg];
                         gemm(d, geo.og, geo.cg, gm, xt, true, Par::Seq);
                     }

@@ -51,7 +51,7 @@ impl Kernel for Avx512 {
 const _: () = assert!(KC * Avx512::NR * 4 <= 32 * 1024 && Avx512::LANES == MAX_LANES);
 
 /// Lane masks of the two column vectors for `nr` valid columns.
-fn masks(nr: usize) -> (u16, u16) {
+pub(crate) fn masks(nr: usize) -> (u16, u16) {
     let bits = |n: usize| if n >= 16 { u16::MAX } else { (1u16 << n) - 1 };
     (bits(nr), bits(nr.saturating_sub(16)))
 }

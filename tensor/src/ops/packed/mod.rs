@@ -28,15 +28,17 @@
 
 mod avx2;
 mod avx512;
+mod avx512_bf16;
 
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::isa::{self, Isa};
+use crate::isa::{self, Bf16Unit, Isa};
 use avx2::Avx2;
 use avx512::Avx512;
+use avx512_bf16::Avx512Bf16;
 
 /// Inner-dimension block, the same on every instruction set (so the sums,
 /// and results, are too).
@@ -73,6 +75,9 @@ pub(crate) trait Kernel {
     const MC: usize;
     /// Columns of B per packed block (a multiple of `NR`).
     const NC: usize;
+    /// Whether the tile reads bf16 pairs: the packing turns each panel's
+    /// rows (k, k+1) into one row of pairs (`avx512_bf16::pair_rows`).
+    const PAIRS: bool = false;
 
     /// `c (mr x nr at row stride ldc) = a * b`, or `+=` with `add`, from
     /// packed panels `a` (`kc x MR`) and `b` (`kc x NR`).
@@ -131,6 +136,9 @@ pub(crate) struct View<'a> {
     pub cs: usize,
     pub rows_at: Option<&'a [usize]>,
     pub cols_at: Option<&'a [usize]>,
+    /// The values are bf16 (low halves zero): a product of two such views
+    /// may run on a bf16 unit (`isa::bf16_unit`).
+    pub bf16: bool,
 }
 
 impl<'a> View<'a> {
@@ -282,6 +290,10 @@ unsafe fn gemm_raw(
         return;
     }
     let out = Out { ptr: c, ldc };
+    if a.bf16 && b.bf16 && isa::bf16_unit() == Bf16Unit::Avx512Bf16 {
+        // SAFETY: as below; `bf16_unit` found AVX-512F and AVX-512-BF16.
+        return unsafe { split::<Avx512Bf16>(out, a, b, accumulate, parallel) };
+    }
     // C holds (m-1)*ldc + n elements (asserted above), readable where
     // `accumulate` (the caller's contract); each kernel runs only on the
     // instruction set `isa::active` found on this CPU.
@@ -422,6 +434,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
                 let at = (i * kb + p) * slot;
                 let (mc, kc) = (K::MC.min(m - ic), KC.min(k - pc));
                 pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a_all[at..at + slot]);
+                pair_a::<K>(mc, kc, &mut bufs.a_all[at..at + slot]);
             }
         }
     }
@@ -430,6 +443,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
         for (p, pc) in (0..k).step_by(KC).enumerate() {
             let kc = KC.min(k - pc);
             pack_b::<K>(&b, pc, kc, jc, nc, &mut bufs.b);
+            pair_b::<K>(nc, kc, &mut bufs.b);
             let add = accumulate || pc > 0;
             for (i, ic) in (0..m).step_by(K::MC).enumerate() {
                 let mc = K::MC.min(m - ic);
@@ -438,6 +452,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
                     &bufs.a_all[at..at + slot]
                 } else {
                     pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a);
+                    pair_a::<K>(mc, kc, &mut bufs.a);
                     &bufs.a[..]
                 };
                 for jr in (0..nc).step_by(K::NR) {
@@ -454,6 +469,27 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
                     }
                 }
             }
+        }
+    }
+}
+
+/// The packed A block's panels as bf16 pairs, where `K` reads pairs.
+fn pair_a<K: Kernel>(mc: usize, kc: usize, block: &mut [f32]) {
+    if K::PAIRS {
+        assert_eq!(K::MR, Avx512Bf16::MR, "internal: pairs of another tile");
+        let count = row_panels::<K>(mc).1;
+        for panel in block.chunks_exact_mut(kc * K::MR).take(count) {
+            avx512_bf16::pair_rows::<{ Avx512Bf16::MR }>(panel, kc);
+        }
+    }
+}
+
+/// The packed B block's panels as bf16 pairs, where `K` reads pairs.
+fn pair_b<K: Kernel>(nc: usize, kc: usize, block: &mut [f32]) {
+    if K::PAIRS {
+        assert_eq!(K::NR, Avx512Bf16::NR, "internal: pairs of another tile");
+        for panel in block.chunks_exact_mut(kc * K::NR).take(nc.div_ceil(K::NR)) {
+            avx512_bf16::pair_rows::<{ Avx512Bf16::NR }>(panel, kc);
         }
     }
 }

@@ -149,3 +149,98 @@ pub fn check_all() -> Vec<String> {
     }
     fails
 }
+
+/// `a (m x k) * b (k x n)` of bf16 operands (a mixed-precision product,
+/// on the bf16 unit where `tensor::isa::bf16_unit` has one), and its two
+/// gradients for a random output gradient (whose products read `b` and `a`
+/// transposed: the column-major packs), against the f64 loops of the
+/// rounded values. The operands are exact in float32, so what is left is
+/// the float32 sums' error: at most k 2^-24 of the sum of the terms'
+/// magnitudes (first order), for any order of the sums.
+pub fn check_bf16(m: usize, n: usize, k: usize) -> Result<(), String> {
+    let (a, _) = operand(m, k, Layout::Row, (m * 31 + k) as u64);
+    let (b, _) = operand(k, n, Layout::Row, (n * 17 + k) as u64 + 1);
+    let (g, _) = operand(m, n, Layout::Row, (m * n + k) as u64 + 2);
+    let round = |t: &Tensor| t.to_dtype(DType::BF16).to_vec_f64();
+    let (ar, br, gr) = (round(&a), round(&b), round(&g));
+    let (a, b) = (a.requires_grad_(true), b.requires_grad_(true));
+    let y = a.to_dtype(DType::BF16).matmul(&b.to_dtype(DType::BF16));
+    y.backward_with(&g);
+    // C[i][j] = sum_p L[i][p] R[p][j] with L, R given by index functions
+    let product = |rows: usize,
+                   cols: usize,
+                   depth: usize,
+                   l: &dyn Fn(usize, usize) -> f64,
+                   r: &dyn Fn(usize, usize) -> f64| {
+        let (mut c, mut mag) = (vec![0.0; rows * cols], vec![0.0; rows * cols]);
+        for i in 0..rows {
+            for p in 0..depth {
+                let x = l(i, p);
+                for j in 0..cols {
+                    c[i * cols + j] += x * r(p, j);
+                    mag[i * cols + j] += (x * r(p, j)).abs();
+                }
+            }
+        }
+        (c, mag)
+    };
+    let close = |what: &str, got: Vec<f64>, (want, mag): (Vec<f64>, Vec<f64>), depth: usize| {
+        let bound = depth as f64 * 2f64.powi(-24) * (1.0 + 1e-3);
+        for (i, ((&x, &w), &s)) in got.iter().zip(&want).zip(&mag).enumerate() {
+            if (x - w).abs() > bound * s {
+                return Err(format!(
+                    "bf16 {m}x{n}x{k} {what}[{i}]: {x} vs {w}, off by {:e} > {:e}",
+                    (x - w).abs(),
+                    bound * s
+                ));
+            }
+        }
+        Ok(())
+    };
+    close(
+        "product",
+        y.to_vec_f64(),
+        product(m, n, k, &|i, p| ar[i * k + p], &|p, j| br[p * n + j]),
+        k,
+    )?;
+    // dA = G B^T (m x k, depth n), dB = A^T G (k x n, depth m)
+    let ga = a.grad().expect("a's gradient").to_vec_f64();
+    close(
+        "gradient of a",
+        ga,
+        product(m, k, n, &|i, j| gr[i * n + j], &|j, p| br[p * n + j]),
+        n,
+    )?;
+    let gb = b.grad().expect("b's gradient").to_vec_f64();
+    close(
+        "gradient of b",
+        gb,
+        product(k, n, m, &|p, i| ar[i * k + p], &|i, j| gr[i * n + j]),
+        m,
+    )
+}
+
+/// The bf16 products at the shapes of `check_all` (rows x columns at a
+/// depth of two blocks, then every depth: odd ones leave a last bf16 pair
+/// half empty), their failures collected.
+pub fn check_all_bf16() -> Vec<String> {
+    let t = tiles();
+    let (mr, nr, kc) = (t.mr, t.nr, t.kc);
+    let mut fails = Vec::new();
+    let mut run = |r: Result<(), String>| fails.extend(r.err());
+    for m in rows(t) {
+        for n in cols(t) {
+            let n = if n < NARROW && m >= 2 * n {
+                n.max(m / 2 + 1)
+            } else {
+                n
+            };
+            run(check_bf16(m, n, kc + t.lanes + 1));
+        }
+    }
+    for k in depths(t) {
+        run(check_bf16(mr + mr / 2 + 1, nr + nr / 2, k));
+    }
+    run(check_bf16(2 * mr + 5, 5, NARROW_MIN_K + 3));
+    fails
+}
