@@ -4,6 +4,8 @@
 //!
 //! `cargo run --release -p tensor --example conv_probe -- N C H W O K STRIDE PAD GROUPS [REPS]`
 //! e.g. the ResNeXt 3x3 g32 layer at 112²: `1 128 112 112 128 3 1 1 32`.
+//! With `BF16=1` in the environment: the forward under bf16 autocast, and
+//! forward + both gradients of the mixed-precision op through autograd.
 
 use std::time::Instant;
 
@@ -48,6 +50,19 @@ fn main() {
             t[reps / 2] * 1e3
         );
     };
+    if std::env::var_os("BF16").is_some() {
+        use tensor::autocast::with_bf16_autocast;
+        time("fwd", &|| {
+            drop(with_bf16_autocast(|| x.conv2d(&wt, None, prm)))
+        });
+        drop(_g);
+        let (xl, wl) = (x.requires_grad_(true), wt.requires_grad_(true));
+        time("f+b", &|| {
+            let y = with_bf16_autocast(|| xl.conv2d(&wl, None, prm));
+            y.backward_with(&gy);
+        });
+        return;
+    }
     time("fwd", &|| drop(x.conv2d(&wt, None, prm)));
     time("dx", &|| {
         drop(conv2d_backward_input(x.shape(), &wt, &prm, &gy))

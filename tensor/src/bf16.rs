@@ -16,15 +16,14 @@ impl Bf16 {
     #[inline(always)]
     pub fn from_f32(v: f32) -> Bf16 {
         let b = v.to_bits();
-        if v.is_nan() {
-            return Bf16((b >> 16) as u16 | 0x0040);
-        }
         // adding 0x7fff (+1 when the kept part is odd) carries into the
         // kept half exactly when the dropped half is above the tie (or at
         // it with an odd kept part); an exponent carry gives the next
-        // binade or infinity, as it should
-        let odd = (b >> 16) & 1;
-        Bf16((b.wrapping_add(0x7fff + odd) >> 16) as u16)
+        // binade or infinity, as it should. Branch-free (a select), so
+        // that conversion loops vectorise.
+        let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
+        let nan = (b & 0x7fff_ffff) > 0x7f80_0000;
+        Bf16(if nan { (b >> 16) | 0x0040 } else { rounded } as u16)
     }
 
     /// The float32 of the same value (exact).
@@ -42,20 +41,31 @@ impl std::fmt::Debug for Bf16 {
 
 /// `src` rounded to bfloat16 (see [`Bf16::from_f32`]).
 pub fn round_slice(src: &[f32]) -> Vec<Bf16> {
-    use rayon::prelude::*;
-    src.par_iter()
-        .with_min_len(CHUNK)
-        .map(|&s| Bf16::from_f32(s))
-        .collect()
+    convert(src, Bf16::from_f32)
 }
 
 /// `src` widened to float32 (exact).
 pub fn widen_slice(src: &[Bf16]) -> Vec<f32> {
+    convert(src, Bf16::to_f32)
+}
+
+/// `f` of each element, in parallel parts of `CHUNK`, each a plain loop
+/// (which vectorises) straight into the new vector (no zero-fill first).
+fn convert<S: Copy + Sync, D: Send>(src: &[S], f: impl Fn(S) -> D + Sync) -> Vec<D> {
     use rayon::prelude::*;
-    src.par_iter()
-        .with_min_len(CHUNK)
-        .map(|s| s.to_f32())
-        .collect()
+    let mut out = Vec::with_capacity(src.len());
+    out.spare_capacity_mut()[..src.len()]
+        .par_chunks_mut(CHUNK)
+        .zip(src.par_chunks(CHUNK))
+        .for_each(|(d, s)| {
+            for (d, &s) in d.iter_mut().zip(s) {
+                d.write(f(s));
+            }
+        });
+    // SAFETY: the capacity is src.len(), and the chunks, which cover it,
+    // wrote every element.
+    unsafe { out.set_len(src.len()) };
+    out
 }
 
 /// Elements per parallel part of a conversion.
