@@ -2,7 +2,9 @@
 //! by: independent FMA chains on the widest vectors the CPU has (AVX-512:
 //! 24 zmm, AVX2: 12 ymm, enough to cover a 4-cycle latency on two ports),
 //! on one thread and on every thread of the pool (`RAYON_NUM_THREADS`),
-//! three runs each. Prints the median of the all-thread runs last.
+//! three runs each. Prints the median of the all-thread runs; then, where
+//! the CPU has AVX-512-BF16, the same for `vdpbf16ps` chains (the bf16
+//! products' peak).
 //! Usage: `cargo run --release -p tensor --example fma_peak`
 
 use std::time::Instant;
@@ -72,6 +74,35 @@ mod probes {
         black_box(a);
         (s, iters as f64 * N as f64 * 16.0 * 2.0)
     }
+
+    pub fn avx512_bf16(iters: u64) -> (f64, f64) {
+        // SAFETY: chosen only where the CPU has AVX-512-BF16 (main).
+        unsafe { avx512_bf16_chains(iters) }
+    }
+
+    /// `vdpbf16ps` chains: two bf16 products per f32 lane and instruction.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn avx512_bf16_chains(iters: u64) -> (f64, f64) {
+        const N: usize = 24;
+        let mut a: [__m512; N] = std::array::from_fn(|k| _mm512_set1_ps(1.0 + 0.01 * k as f32));
+        // SAFETY: a reinterpretation of 64 bytes of plain bits (bf16 pairs 1e-3, 1e-3).
+        let m: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi32(0x3a83_3a83)) };
+        let t = Instant::now();
+        for _ in 0..iters {
+            for x in a.iter_mut() {
+                *x = _mm512_dpbf16_ps(*x, m, m);
+            }
+            for x in a.iter_mut() {
+                // SAFETY: an empty instruction: keeps the chain in its register.
+                unsafe {
+                    std::arch::asm!("/* {0} */", inout(zmm_reg) * x, options(nomem, nostack))
+                };
+            }
+        }
+        let s = t.elapsed().as_secs_f64();
+        black_box(a);
+        (s, iters as f64 * N as f64 * 32.0 * 2.0)
+    }
 }
 
 fn gflops(probe: Probe, threads: usize) -> f64 {
@@ -102,4 +133,16 @@ fn main() {
     println!("{threads} threads: {all:.1?} GFLOP/s");
     all.sort_by(f64::total_cmp);
     println!("median, {threads} threads: {:.1} GFLOP/s", all[1]);
+    #[cfg(target_arch = "x86_64")]
+    if tensor::isa::bf16_unit() == tensor::isa::Bf16Unit::Avx512Bf16 {
+        // the bf16 products' peak, what `bf16.sh`'s shares divide by
+        let probe: Probe = probes::avx512_bf16;
+        let one: Vec<f64> = (0..3).map(|_| gflops(probe, 1)).collect();
+        let mut all: Vec<f64> = (0..3).map(|_| gflops(probe, threads)).collect();
+        println!("bf16 peak, AVX-512-BF16 (24 zmm vdpbf16ps chains)");
+        println!("1 thread: {one:.1?} GFLOP/s");
+        println!("{threads} threads: {all:.1?} GFLOP/s");
+        all.sort_by(f64::total_cmp);
+        println!("median bf16, {threads} threads: {:.1} GFLOP/s", all[1]);
+    }
 }

@@ -15,15 +15,7 @@ impl Bf16 {
     /// round to infinity; a NaN stays a NaN (made quiet, sign kept).
     #[inline(always)]
     pub fn from_f32(v: f32) -> Bf16 {
-        let b = v.to_bits();
-        // adding 0x7fff (+1 when the kept part is odd) carries into the
-        // kept half exactly when the dropped half is above the tie (or at
-        // it with an odd kept part); an exponent carry gives the next
-        // binade or infinity, as it should. Branch-free (a select), so
-        // that conversion loops vectorise.
-        let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
-        let nan = (b & 0x7fff_ffff) > 0x7f80_0000;
-        Bf16(if nan { (b >> 16) | 0x0040 } else { rounded } as u16)
+        Bf16(round_bits(v.to_bits()) as u16)
     }
 
     /// The float32 of the same value (exact).
@@ -31,6 +23,19 @@ impl Bf16 {
     pub fn to_f32(self) -> f32 {
         f32::from_bits((self.0 as u32) << 16)
     }
+}
+
+/// The bits of the bfloat16 nearest the float32 of bits `b` (see
+/// [`Bf16::from_f32`]), in the low half.
+#[inline(always)]
+pub(crate) fn round_bits(b: u32) -> u32 {
+    // adding 0x7fff (+1 when the kept part is odd) carries into the kept
+    // half exactly when the dropped half is above the tie (or at it with an
+    // odd kept part); an exponent carry gives the next binade or infinity,
+    // as it should. Branch-free (a select), so that loops vectorise.
+    let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
+    let nan = (b & 0x7fff_ffff) > 0x7f80_0000;
+    if nan { (b >> 16) | 0x0040 } else { rounded }
 }
 
 impl std::fmt::Debug for Bf16 {

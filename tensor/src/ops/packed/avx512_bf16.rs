@@ -3,14 +3,15 @@
 //! row of bf16 pairs (`pair_rows`), so that one `vdpbf16ps` adds two
 //! products to each of 16 float32 accumulators where an FMA adds one.
 //!
-//! For products of bf16 values only (`View::bf16`): the pairing keeps the
-//! high half of each float32, which is the value exactly when its low half
-//! is zero. Sums run in float32 as on the float32 kernel, two products at
+//! For products marked bf16 (`View::bf16`): the pairing rounds each float32
+//! to the nearest bf16 (exact for bf16 values, the operands of the
+//! mixed-precision ops; Winograd's transforms of them are rounded). Sums run in float32 as on the float32 kernel, two products at
 //! a time per lane (in the order the CPU's `vdpbf16ps` has); denormal
 //! operands and results count as zero there (the instruction's rule).
 
 use super::avx512::Avx512;
 use super::{Kernel, MAX_LANES};
+use crate::bf16::round_bits;
 
 /// AVX-512-BF16 (`Bf16Unit::Avx512Bf16`).
 pub(crate) struct Avx512Bf16;
@@ -58,8 +59,8 @@ impl Kernel for Avx512Bf16 {
 }
 
 /// Rows `2q` and `2q + 1` of a packed panel (`kc` rows of `W` floats)
-/// become row `q` of `W` pairs (low half: row 2q's bf16, high: row
-/// 2q + 1's, zero past the last row), in place: row q of pairs ends where
+/// become row `q` of `W` pairs (low half: row 2q's nearest bf16, high:
+/// row 2q + 1's, zero past the last row), in place: row q of pairs ends where
 /// row 2q began, so it never overwrites a row still to be read.
 pub(crate) fn pair_rows<const W: usize>(panel: &mut [f32], kc: usize) {
     let bits: &mut [u32] = bytemuck::cast_slice_mut(&mut panel[..kc * W]);
@@ -72,7 +73,7 @@ pub(crate) fn pair_rows<const W: usize>(panel: &mut [f32], kc: usize) {
         };
         let row: &mut [u32; W] = (&mut bits[q * W..][..W]).try_into().expect("W");
         for j in 0..W {
-            row[j] = (hi[j] & 0xffff_0000) | (lo[j] >> 16);
+            row[j] = (round_bits(hi[j]) << 16) | round_bits(lo[j]);
         }
     }
 }
