@@ -182,7 +182,9 @@ fn folding_batchnorm_is_exact_in_eval() {
 
 /// bf16 inference as `viper infer` runs it: BatchNorm folded into the
 /// float32 weights, then one autocast scope over every frame, in which each
-/// weight is rounded once (at the first frame) and reused.
+/// weight is rounded once (at the first frame) and reused. Where the CPU
+/// has a bf16 unit, the products that run on it round as they pack and
+/// take no copy: then only the other routes' weights are copied.
 #[test]
 fn bf16_inference_rounds_the_folded_weights_once() {
     use tensor::autocast::{bf16_autocast, weight_casts};
@@ -199,7 +201,14 @@ fn bf16_inference_rounds_the_folded_weights_once() {
         .iter()
         .filter(|(n, t)| n.ends_with("weight") && t.rank() >= 2)
         .count();
-    assert_eq!(casts, weights, "one bf16 copy per product weight");
+    if tensor::isa::bf16_unit() == tensor::isa::Bf16Unit::Fp32 {
+        assert_eq!(casts, weights, "one bf16 copy per product weight");
+    } else {
+        assert!(
+            0 < casts && casts < weights,
+            "{casts} copies of {weights} weights: the unit's routes take none"
+        );
+    }
     let second = no_grad(|| m.forward(&x, 1.0, &mut Ctx::eval()));
     assert_eq!(
         weight_casts(),

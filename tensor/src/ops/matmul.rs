@@ -375,10 +375,10 @@ impl Tensor {
     pub fn matmul(&self, rhs: &Tensor) -> Tensor {
         let (a, b) = (self, rhs);
         if let Some((a, b)) = crate::autocast::operands(a, b) {
-            return crate::ops::mixed::matmul(&a, &b);
+            return crate::ops::mixed::matmul(&a, &b, Some((self, rhs)));
         }
         if a.dtype() == crate::DType::BF16 || b.dtype() == crate::DType::BF16 {
-            return crate::ops::mixed::matmul(a, b);
+            return crate::ops::mixed::matmul(a, b, None);
         }
         a.matmul_float(b, false)
     }

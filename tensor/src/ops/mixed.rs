@@ -18,6 +18,14 @@
 //! values). AMX is not written yet: it needs a CPU that has it to be
 //! tested on.
 //!
+//! The unit's kernel rounds what it packs to the nearest bf16, so a pass
+//! whose products all run on it (`unit_rounds`) reads float32 values as
+//! they are: the forward reads the float32 tensors autocast cast from,
+//! the gradients the output gradient unrounded, and inference (no graph
+//! recorded) skips the bf16 copies altogether (`conv2d_uncast`). The
+//! results are the same bits as through the copies (rounding a bf16 value
+//! again leaves it).
+//!
 //! Error bound of one output (derived in `tests/it/mixed.rs`): with
 //! u = 2^-9 the unit roundoff of bf16 and K the length of the sum,
 //! |y - y_exact| <= (2u + u^2 + c K 2^-24 (1 + u)^2) * sum_k |x_k| |w_k|,
@@ -25,8 +33,12 @@
 //! the Winograd route, whose transforms add sums of their own.
 
 use crate::dtype::DType;
+use crate::isa::{Bf16Unit, bf16_unit};
 use crate::node::{Backward, Saved, saved};
-use crate::ops::conv::{Conv2dParams, backward_input, backward_weight, conv2d_backward_bias};
+use crate::ops::conv::{
+    Conv2dParams, ConvKernel, backward_input, backward_weight, conv2d_backward_bias, conv2d_plan,
+};
+use crate::ops::matmul::gathered_available;
 use crate::{Tensor, no_grad};
 
 /// Panics unless `t` is bf16, naming the op and operand.
@@ -50,9 +62,65 @@ fn rounded(g: &Tensor) -> Tensor {
     no_grad(|| g.to_dtype(DType::BF16).to_dtype(DType::F32))
 }
 
+/// Whether every product of a pass on `kernel` runs on the bf16 unit,
+/// which rounds its operands to the nearest bf16 as it packs them: such a
+/// pass may read float32 values unrounded (rounding a bf16 value again
+/// leaves it) and is spared the widened copies. The direct and Winograd
+/// kernels compute in float32 outside those products, so they read
+/// rounded values.
+fn unit_rounds(kernel: ConvKernel) -> bool {
+    matches!(
+        kernel,
+        ConvKernel::Im2col | ConvKernel::Im2colBatched | ConvKernel::Shifted
+    ) && products_round()
+}
+
+/// Whether products of marked views run on the bf16 unit (our packed
+/// kernel runs, and the unit is there).
+fn products_round() -> bool {
+    bf16_unit() == Bf16Unit::Avx512Bf16 && gathered_available::<f32>()
+}
+
+/// What a product on the unit reads of an operand: `src`, the float32 it
+/// was cast from, where there is one, else its widened values.
+fn unrounded(t: &Tensor, src: Option<&Tensor>) -> Tensor {
+    match src {
+        Some(s) if s.dtype() == DType::F32 => s.detach(),
+        _ => widened(t),
+    }
+}
+
+/// Under autocast, `conv2d` of float32 `x` and `w` where no gradient is
+/// recorded (inference) and the unit rounds the forward's operands: the
+/// float32 kernels on `x` and `w` as they are, with no bf16 copies (the
+/// same result as through them). `None` where that does not apply.
+pub(crate) fn conv2d_uncast(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    p: Conv2dParams,
+) -> Option<Tensor> {
+    let records = crate::grad_enabled()
+        && (x.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad));
+    let applies = crate::autocast::bf16_enabled()
+        && x.dtype() == DType::F32
+        && w.dtype() == DType::F32
+        && !records
+        && unit_rounds(conv2d_plan(x.shape(), w.shape(), p).forward);
+    applies.then(|| x.conv2d_float(w, b, p, true))
+}
+
 /// `conv2d` of bf16 `x` and `w` with an optional float32 bias; the result
-/// is float32.
-pub(crate) fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
+/// is float32. `src`: the float32 tensors autocast cast `x` and `w` from
+/// (either may itself be bf16), which the forward reads instead where the
+/// unit rounds (`unit_rounds`).
+pub(crate) fn conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    p: Conv2dParams,
+    src: Option<(&Tensor, &Tensor)>,
+) -> Tensor {
     expect_bf16("conv2d", "the input", x);
     expect_bf16("conv2d", "the weight", w);
     if let Some(b) = b {
@@ -62,8 +130,16 @@ pub(crate) fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams
             "conv2d: a bf16 product takes a float32 bias"
         );
     }
-    let y =
-        no_grad(|| widened(x).conv2d_float(&widened(w), b.map(Tensor::detach).as_ref(), p, true));
+    let plan = conv2d_plan(x.shape(), w.shape(), p);
+    let (xf, wf) = if unit_rounds(plan.forward) {
+        (
+            unrounded(x, src.map(|s| s.0)),
+            unrounded(w, src.map(|s| s.1)),
+        )
+    } else {
+        (widened(x), widened(w))
+    };
+    let y = no_grad(|| xf.conv2d_float(&wf, b.map(Tensor::detach).as_ref(), p, true));
     let mut inputs = vec![x, w];
     inputs.extend(b);
     let shape = y.shape().to_vec();
@@ -87,11 +163,25 @@ struct Conv2d {
 impl Backward for Conv2d {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
         let kept = "the rule saved what the gradient reads";
-        let gb = rounded(g);
+        let plan = conv2d_plan(&self.x_shape, &self.w_shape, self.p);
+        // the output gradient as its pass reads it (see `unit_rounds`)
+        let grad = |k: ConvKernel| {
+            if unit_rounds(k) {
+                g.clone()
+            } else {
+                rounded(g)
+            }
+        };
         let operand = |s: &Option<Saved>| widened(&s.as_ref().expect(kept).get());
         let mut v = vec![
-            needs[0].then(|| backward_input(&self.x_shape, &operand(&self.w), &self.p, &gb, true)),
-            needs[1].then(|| backward_weight(&operand(&self.x), &self.w_shape, &self.p, &gb, true)),
+            needs[0].then(|| {
+                let gb = grad(plan.input_grad);
+                backward_input(&self.x_shape, &operand(&self.w), &self.p, &gb, true)
+            }),
+            needs[1].then(|| {
+                let gb = grad(plan.weight_grad);
+                backward_weight(&operand(&self.x), &self.w_shape, &self.p, &gb, true)
+            }),
         ];
         if let Some(&nb) = needs.get(2) {
             // the bias is added in float32: its gradient reads g unrounded
@@ -102,10 +192,20 @@ impl Backward for Conv2d {
 }
 
 /// `matmul` of bf16 operands (batch dims broadcast); the result is float32.
-pub(crate) fn matmul(a: &Tensor, b: &Tensor) -> Tensor {
+/// `src` as for `conv2d` (every product of a matmul is one of the unit's
+/// where `products_round`).
+pub(crate) fn matmul(a: &Tensor, b: &Tensor, src: Option<(&Tensor, &Tensor)>) -> Tensor {
     expect_bf16("matmul", "the left operand", a);
     expect_bf16("matmul", "the right operand", b);
-    let y = no_grad(|| widened(a).matmul_float(&widened(b), true));
+    let (af, bf) = if products_round() {
+        (
+            unrounded(a, src.map(|s| s.0)),
+            unrounded(b, src.map(|s| s.1)),
+        )
+    } else {
+        (widened(a), widened(b))
+    };
+    let y = no_grad(|| af.matmul_float(&bf, true));
     let shape = y.shape().to_vec();
     Tensor::from_result(y.into_storage(), &shape, &[a, b], |_| Matmul {
         a: saved(a),
@@ -121,7 +221,11 @@ struct Matmul {
 impl Backward for Matmul {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
         let (a, b) = (widened(&self.a.get()), widened(&self.b.get()));
-        let gb = rounded(g);
+        let gb = if products_round() {
+            g.clone()
+        } else {
+            rounded(g)
+        };
         vec![
             needs[0].then(|| gb.matmul_float(&b.t(), true).sum_to(a.shape())),
             needs[1].then(|| a.t().matmul_float(&gb, true).sum_to(b.shape())),

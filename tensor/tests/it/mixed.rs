@@ -390,6 +390,10 @@ fn autocast_runs_products_in_bf16_with_one_copy_per_weight() {
     });
     assert_eq!(weight_casts(), 0, "copies dropped with the scope");
     assert_eq!(auto.to_vec_f64(), by_hand.to_vec_f64());
+    // with no graph recorded, products on a bf16 unit read the float32
+    // operands and round them as they pack: the same bits
+    let inferred = tensor::no_grad(|| with_bf16_autocast(|| two_layers(&x, &w1, &w2)));
+    assert_eq!(inferred.to_vec_f64(), by_hand.to_vec_f64());
     let plain = two_layers(&x, &w1, &w2);
     assert_ne!(
         plain.to_vec_f64(),

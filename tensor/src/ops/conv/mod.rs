@@ -250,11 +250,14 @@ impl Tensor {
     /// bf16 operands (or float32 ones inside `autocast::bf16_autocast`) run
     /// as a mixed-precision product with a float32 result (`ops/mixed.rs`).
     pub fn conv2d(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
-        if let Some((x, w)) = crate::autocast::operands(self, w) {
-            return crate::ops::mixed::conv2d(&x, &w, b, p);
+        if let Some(y) = crate::ops::mixed::conv2d_uncast(self, w, b, p) {
+            return y;
+        }
+        if let Some((xb, wb)) = crate::autocast::operands(self, w) {
+            return crate::ops::mixed::conv2d(&xb, &wb, b, p, Some((self, w)));
         }
         if self.dtype() == DType::BF16 || w.dtype() == DType::BF16 {
-            return crate::ops::mixed::conv2d(self, w, b, p);
+            return crate::ops::mixed::conv2d(self, w, b, p, None);
         }
         self.conv2d_float(w, b, p, false)
     }
