@@ -105,6 +105,7 @@ pub(crate) fn conv2d_uncast(
     let applies = crate::autocast::bf16_enabled()
         && x.dtype() == DType::F32
         && w.dtype() == DType::F32
+        && b.is_none_or(|b| b.dtype() == DType::F32)
         && !records
         && unit_rounds(conv2d_plan(x.shape(), w.shape(), p).forward);
     applies.then(|| x.conv2d_float(w, b, p, true))
