@@ -10,7 +10,10 @@
 //! autocast cache does: a training step that runs two forwards rounds each
 //! weight once, and its gradient comes back to the float32 master weight
 //! through the cast. Values written into such a leaf inside the scope are
-//! not seen by the products that follow (the optimiser steps outside it).
+//! not seen by the products that follow, except by forwards whose products
+//! run on a bf16 unit, which read the leaf itself and round as they pack
+//! (`ops/mixed.rs`); the optimiser steps outside the scope, so neither
+//! happens in training.
 //!
 //! The scope is per thread, like grad mode.
 
