@@ -21,31 +21,48 @@ mod probes {
     use std::hint::black_box;
     use std::time::Instant;
 
+    /// `$iters` rounds of `$n` independent chains `x = $step(x)` from
+    /// `$init(k)`, each kept in its `$reg` register by an empty asm:
+    /// (seconds, flops), `$flops` flops per step.
+    macro_rules! time_chains {
+        ($n:expr, $init:expr, $step:expr, $reg:ident, $flops:expr, $iters:expr) => {{
+            let mut a: [_; $n] = std::array::from_fn($init);
+            let t = Instant::now();
+            for _ in 0..$iters {
+                for x in a.iter_mut() {
+                    *x = $step(*x);
+                }
+                for x in a.iter_mut() {
+                    // SAFETY: an empty instruction: keeps the chain in its register.
+                    unsafe {
+                        std::arch::asm!("/* {0} */", inout($reg) * x, options(nomem, nostack))
+                    };
+                }
+            }
+            let s = t.elapsed().as_secs_f64();
+            black_box(a);
+            (s, $iters as f64 * $n as f64 * $flops)
+        }};
+    }
+
     pub fn avx2(iters: u64) -> (f64, f64) {
         // SAFETY: chosen only where the CPU has AVX2 and FMA (main).
         unsafe { avx2_chains(iters) }
     }
 
+    /// 12 ymm FMA chains.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn avx2_chains(iters: u64) -> (f64, f64) {
-        const N: usize = 12;
-        let mut a: [__m256; N] = std::array::from_fn(|k| _mm256_set1_ps(1.0 + 0.01 * k as f32));
         let (m, c) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
-        let t = Instant::now();
-        for _ in 0..iters {
-            for x in a.iter_mut() {
-                *x = _mm256_fmadd_ps(*x, m, c);
-            }
-            for x in a.iter_mut() {
-                // SAFETY: an empty instruction: keeps the chain in its register.
-                unsafe {
-                    std::arch::asm!("/* {0} */", inout(ymm_reg) * x, options(nomem, nostack))
-                };
-            }
-        }
-        let s = t.elapsed().as_secs_f64();
-        black_box(a);
-        (s, iters as f64 * N as f64 * 8.0 * 2.0)
+        let init = |k: usize| _mm256_set1_ps(1.0 + 0.01 * k as f32);
+        time_chains!(
+            12,
+            init,
+            |x| _mm256_fmadd_ps(x, m, c),
+            ymm_reg,
+            8.0 * 2.0,
+            iters
+        )
     }
 
     pub fn avx512(iters: u64) -> (f64, f64) {
@@ -53,26 +70,19 @@ mod probes {
         unsafe { avx512_chains(iters) }
     }
 
+    /// 24 zmm FMA chains.
     #[target_feature(enable = "avx512f")]
     unsafe fn avx512_chains(iters: u64) -> (f64, f64) {
-        const N: usize = 24;
-        let mut a: [__m512; N] = std::array::from_fn(|k| _mm512_set1_ps(1.0 + 0.01 * k as f32));
         let (m, c) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
-        let t = Instant::now();
-        for _ in 0..iters {
-            for x in a.iter_mut() {
-                *x = _mm512_fmadd_ps(*x, m, c);
-            }
-            for x in a.iter_mut() {
-                // SAFETY: an empty instruction: keeps the chain in its register.
-                unsafe {
-                    std::arch::asm!("/* {0} */", inout(zmm_reg) * x, options(nomem, nostack))
-                };
-            }
-        }
-        let s = t.elapsed().as_secs_f64();
-        black_box(a);
-        (s, iters as f64 * N as f64 * 16.0 * 2.0)
+        let init = |k: usize| _mm512_set1_ps(1.0 + 0.01 * k as f32);
+        time_chains!(
+            24,
+            init,
+            |x| _mm512_fmadd_ps(x, m, c),
+            zmm_reg,
+            16.0 * 2.0,
+            iters
+        )
     }
 
     pub fn avx512_bf16(iters: u64) -> (f64, f64) {
@@ -80,28 +90,21 @@ mod probes {
         unsafe { avx512_bf16_chains(iters) }
     }
 
-    /// `vdpbf16ps` chains: two bf16 products per f32 lane and instruction.
+    /// 24 zmm `vdpbf16ps` chains: two bf16 products per f32 lane and
+    /// instruction.
     #[target_feature(enable = "avx512f,avx512bf16")]
     unsafe fn avx512_bf16_chains(iters: u64) -> (f64, f64) {
-        const N: usize = 24;
-        let mut a: [__m512; N] = std::array::from_fn(|k| _mm512_set1_ps(1.0 + 0.01 * k as f32));
         // SAFETY: a reinterpretation of 64 bytes of plain bits (bf16 pairs 1e-3, 1e-3).
         let m: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi32(0x3a83_3a83)) };
-        let t = Instant::now();
-        for _ in 0..iters {
-            for x in a.iter_mut() {
-                *x = _mm512_dpbf16_ps(*x, m, m);
-            }
-            for x in a.iter_mut() {
-                // SAFETY: an empty instruction: keeps the chain in its register.
-                unsafe {
-                    std::arch::asm!("/* {0} */", inout(zmm_reg) * x, options(nomem, nostack))
-                };
-            }
-        }
-        let s = t.elapsed().as_secs_f64();
-        black_box(a);
-        (s, iters as f64 * N as f64 * 32.0 * 2.0)
+        let init = |k: usize| _mm512_set1_ps(1.0 + 0.01 * k as f32);
+        time_chains!(
+            24,
+            init,
+            |x| _mm512_dpbf16_ps(x, m, m),
+            zmm_reg,
+            32.0 * 2.0,
+            iters
+        )
     }
 }
 
@@ -126,23 +129,23 @@ fn main() {
     };
     let threads = rayon::current_num_threads();
     let _warm_up = gflops(probe, 1); // the clock ramps up
-    let one: Vec<f64> = (0..3).map(|_| gflops(probe, 1)).collect();
-    let mut all: Vec<f64> = (0..3).map(|_| gflops(probe, threads)).collect();
-    println!("fp32 FMA peak, {name}");
-    println!("1 thread: {one:.1?} GFLOP/s");
-    println!("{threads} threads: {all:.1?} GFLOP/s");
-    all.sort_by(f64::total_cmp);
-    println!("median, {threads} threads: {:.1} GFLOP/s", all[1]);
+    report(&format!("fp32 FMA peak, {name}"), "median", probe, threads);
     #[cfg(target_arch = "x86_64")]
     if tensor::isa::bf16_unit() == tensor::isa::Bf16Unit::Avx512Bf16 {
         // the bf16 products' peak, what `bf16.sh`'s shares divide by
-        let probe: Probe = probes::avx512_bf16;
-        let one: Vec<f64> = (0..3).map(|_| gflops(probe, 1)).collect();
-        let mut all: Vec<f64> = (0..3).map(|_| gflops(probe, threads)).collect();
-        println!("bf16 peak, AVX-512-BF16 (24 zmm vdpbf16ps chains)");
-        println!("1 thread: {one:.1?} GFLOP/s");
-        println!("{threads} threads: {all:.1?} GFLOP/s");
-        all.sort_by(f64::total_cmp);
-        println!("median bf16, {threads} threads: {:.1} GFLOP/s", all[1]);
+        let title = "bf16 peak, AVX-512-BF16 (24 zmm vdpbf16ps chains)";
+        report(title, "median bf16", probes::avx512_bf16, threads);
     }
+}
+
+/// Three runs on one thread and three on `threads`, printed under `title`,
+/// then the median of the latter (`kernels.sh` reads the "median," line).
+fn report(title: &str, median: &str, probe: Probe, threads: usize) {
+    let one: Vec<f64> = (0..3).map(|_| gflops(probe, 1)).collect();
+    let mut all: Vec<f64> = (0..3).map(|_| gflops(probe, threads)).collect();
+    println!("{title}");
+    println!("1 thread: {one:.1?} GFLOP/s");
+    println!("{threads} threads: {all:.1?} GFLOP/s");
+    all.sort_by(f64::total_cmp);
+    println!("{median}, {threads} threads: {:.1} GFLOP/s", all[1]);
 }

@@ -44,13 +44,13 @@ pub(crate) struct MatView<'a, T> {
     cols: usize,
     rs: usize,
     cs: usize,
-    /// bf16 values (see `packed::View::bf16`)
+    /// a bf16 product's operand (see `packed::View::bf16`)
     bf16: bool,
 }
 
 impl<'a, T: Float> MatView<'a, T> {
-    /// The view with its values marked as bf16 (`on`) or not: a product of
-    /// two marked f32 views may run on a bf16 unit (`isa::bf16_unit`).
+    /// The view marked (`on`) or not as a bf16 product's operand (see
+    /// `packed::View::bf16`).
     pub(crate) fn bf16(self, on: bool) -> Self {
         MatView { bf16: on, ..self }
     }
@@ -312,8 +312,8 @@ pub(crate) enum Gather<'a> {
 
 /// `dst (a.rows x B's columns, row-major at row stride ldc) (+)= a * B`
 /// with B gathered from `b` as `g` says, in one pass of our packed kernel;
-/// B is taken as bf16 values where `a` is marked so (both are operands of
-/// one convolution).
+/// B is a bf16 product's operand where `a` is marked so (both are operands
+/// of one convolution).
 /// Only where that kernel runs: callers check `gathered_available` and take
 /// another route otherwise.
 pub(crate) fn gemm_gathered<T: Float>(
@@ -383,9 +383,9 @@ impl Tensor {
         a.matmul_float(b, false)
     }
 
-    /// `matmul` of float32 or float64 operands, whatever the autocast scope.
-    /// with `bf16`, of float32 operands holding bf16 values, whose products
-    /// may run on a bf16 unit (the gradient rule is float32's).
+    /// `matmul` of float32 or float64 operands, whatever the autocast scope;
+    /// with `bf16`, as a bf16 product (see `packed::View::bf16`; the
+    /// gradient rule is float32's).
     pub(crate) fn matmul_float(&self, rhs: &Tensor, bf16: bool) -> Tensor {
         let (a, b) = (self, rhs);
         assert_eq!(a.dtype(), b.dtype(), "matmul: dtype mismatch");

@@ -8,7 +8,7 @@
 //! which its cast's rule hands on unchanged (see `Tensor::to_dtype`).
 //!
 //! Kernels: the convolution and product code of float32 on the operands
-//! widened to float32 (exact), told that they hold bf16 values
+//! widened to float32 (exact), told that it is a bf16 product
 //! (`Geom::bf16`, `MatView::bf16`), so that the products of im2col, of the
 //! shifted route and of `matmul` run on the CPU's bf16 unit where it has
 //! one (`isa::bf16_unit`: AVX-512-BF16 `vdpbf16ps`, `packed/avx512_bf16.rs`)

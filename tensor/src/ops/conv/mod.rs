@@ -142,8 +142,9 @@ pub(crate) struct Geom {
     pub cg: usize,
     pub og: usize,
     pub p: Conv2dParams,
-    /// The operands are bf16 values (`ops/mixed.rs`): the products of
-    /// im2col and shifted may run on a bf16 unit (`Geom::view`).
+    /// A bf16 convolution (`ops/mixed.rs`): the products of im2col and
+    /// shifted take their operands as a bf16 product's (`Geom::view`,
+    /// `packed::View::bf16`).
     pub bf16: bool,
 }
 
@@ -196,8 +197,12 @@ impl Geom {
             bf16: false,
         }
     }
+    /// This geometry, of a bf16 convolution or not.
+    pub(crate) fn with_bf16(self, bf16: bool) -> Geom {
+        Geom { bf16, ..self }
+    }
     /// A view of an operand (or of a copy of one) of this convolution,
-    /// marked bf16 when the operands are.
+    /// marked as a bf16 product's where the convolution is bf16.
     pub(crate) fn view<'a, T: Float>(
         &self,
         data: &'a [T],
@@ -263,8 +268,8 @@ impl Tensor {
     }
 
     /// `conv2d` of float32 or float64 operands, whatever the autocast scope;
-    /// with `bf16`, float32 operands that hold bf16 values, whose products
-    /// may run on a bf16 unit (the gradient rule is float32's).
+    /// with `bf16`, as a bf16 convolution (`Geom::bf16`; the gradient rule
+    /// is float32's).
     pub(crate) fn conv2d_float(
         &self,
         w: &Tensor,
@@ -273,10 +278,7 @@ impl Tensor {
         bf16: bool,
     ) -> Tensor {
         assert_eq!(self.dtype(), w.dtype(), "conv2d: dtype mismatch");
-        let geo = Geom {
-            bf16,
-            ..Geom::new(self.shape(), w.shape(), p)
-        };
+        let geo = Geom::new(self.shape(), w.shape(), p).with_bf16(bf16);
         if let Some(b) = b {
             assert_eq!(
                 b.shape(),
@@ -420,14 +422,12 @@ pub(crate) fn flipped<T: Float>(w: &[T], geo: &Geom) -> Option<(Vec<T>, Geom)> {
         dilation: (dh, dw),
         groups: geo.g,
     };
-    let t = Geom {
-        bf16: geo.bf16,
-        ..Geom::new(
-            &[geo.n, geo.o, geo.ho, geo.wo],
-            &[geo.c, geo.og, geo.kh, geo.kw],
-            p,
-        )
-    };
+    let t = Geom::new(
+        &[geo.n, geo.o, geo.ho, geo.wo],
+        &[geo.c, geo.og, geo.kh, geo.kw],
+        p,
+    )
+    .with_bf16(geo.bf16);
     debug_assert_eq!((t.ho, t.wo), (geo.h, geo.w));
     Some((wt, t))
 }
@@ -442,8 +442,8 @@ pub fn conv2d_backward_input(
     backward_input(x_shape, w, p, g, false)
 }
 
-/// `conv2d_backward_input`; with `bf16`, of float32 operands holding bf16
-/// values (see `Geom::bf16`).
+/// `conv2d_backward_input`; with `bf16`, of a bf16 convolution
+/// (`Geom::bf16`).
 pub(crate) fn backward_input(
     x_shape: &[usize],
     w: &Tensor,
@@ -451,10 +451,7 @@ pub(crate) fn backward_input(
     g: &Tensor,
     bf16: bool,
 ) -> Tensor {
-    let geo = Geom {
-        bf16,
-        ..Geom::new(x_shape, w.shape(), *p)
-    };
+    let geo = Geom::new(x_shape, w.shape(), *p).with_bf16(bf16);
     let gx = with_dtype!(w.dtype(), T, {
         g.with_contig(|gs: &[T]| {
             w.with_contig(|ws: &[T]| T::wrap(input_grad_kernel::<T>(&geo)(gs, ws, &geo)))
@@ -473,8 +470,8 @@ pub fn conv2d_backward_weight(
     backward_weight(x, w_shape, p, g, false)
 }
 
-/// `conv2d_backward_weight`; with `bf16`, of float32 operands holding bf16
-/// values (see `Geom::bf16`).
+/// `conv2d_backward_weight`; with `bf16`, of a bf16 convolution
+/// (`Geom::bf16`).
 pub(crate) fn backward_weight(
     x: &Tensor,
     w_shape: &[usize],
@@ -482,10 +479,7 @@ pub(crate) fn backward_weight(
     g: &Tensor,
     bf16: bool,
 ) -> Tensor {
-    let geo = Geom {
-        bf16,
-        ..Geom::new(x.shape(), w_shape, *p)
-    };
+    let geo = Geom::new(x.shape(), w_shape, *p).with_bf16(bf16);
     let gw = with_dtype!(x.dtype(), T, {
         g.with_contig(|gs: &[T]| {
             x.with_contig(|xs: &[T]| T::wrap(weight_grad_kernel::<T>(&geo)(gs, xs, &geo)))

@@ -24,21 +24,10 @@ impl Kernel for Avx512 {
         ldc: usize,
         add: bool,
     ) {
-        let (m0, m1) = masks(nr);
         // a last panel of at most 16 columns needs only one vector per row
-        let one = nr <= Self::LANES;
-        macro_rules! run {
-            ($($r:literal)*) => {
-                match (mr, one) {
-                    // SAFETY: the caller's contract (`Kernel::tile`).
-                    $(($r, false) => unsafe { micro::<$r, 2>(kc, a, b, c, ldc, add, [m0, m1]) },
-                      // SAFETY: as above, with one vector of columns.
-                      ($r, true) => unsafe { micro::<$r, 1>(kc, a, b, c, ldc, add, [m0, m1]) },)*
-                    _ => unreachable!("internal: tile of {mr} rows"),
-                }
-            };
-        }
-        run!(1 2 3 4 5 6 7 8 9 10 11 12);
+        let (masks, one) = (masks(nr), nr <= Self::LANES);
+        // SAFETY: the caller's contract (`Kernel::tile`).
+        unsafe { by_tile_shape!(micro(kc, a, b, c, ldc, add, masks), mr, one) }
     }
 
     unsafe fn transpose(src: &[&[f32]; MAX_LANES], valid: usize, dst: *mut f32, ld: usize) {
@@ -51,9 +40,62 @@ impl Kernel for Avx512 {
 const _: () = assert!(KC * Avx512::NR * 4 <= 32 * 1024 && Avx512::LANES == MAX_LANES);
 
 /// Lane masks of the two column vectors for `nr` valid columns.
-pub(crate) fn masks(nr: usize) -> (u16, u16) {
+pub(crate) fn masks(nr: usize) -> [u16; 2] {
     let bits = |n: usize| if n >= 16 { u16::MAX } else { (1u16 << n) - 1 };
-    (bits(nr), bits(nr.saturating_sub(16)))
+    [bits(nr), bits(nr.saturating_sub(16))]
+}
+
+/// `$micro::<M, V>$args` for a tile of `$mr` rows (1..=12) and one vector
+/// of columns (`$one`) or two: the AVX-512 tiles' dispatch, an unsafe call
+/// (the caller's block states why it is sound).
+macro_rules! by_tile_shape {
+    ($micro:ident $args:tt, $mr:expr, $one:expr) => {
+        by_tile_shape!(@rows $micro $args, $mr, $one; 1 2 3 4 5 6 7 8 9 10 11 12)
+    };
+    (@rows $micro:ident $args:tt, $mr:expr, $one:expr; $($r:literal)*) => {
+        match ($mr, $one) {
+            $(($r, false) => $micro::<$r, 2> $args,
+              ($r, true) => $micro::<$r, 1> $args,)*
+            (mr, _) => unreachable!("internal: tile of {mr} rows"),
+        }
+    };
+}
+pub(crate) use by_tile_shape;
+
+/// The accumulators of an `M` x `V`-vector tile stored into (or, with
+/// `add`, added to) C through the column masks: the AVX-512 tiles' end.
+///
+/// Always inlined into its caller's AVX-512 code, so the accumulators stay
+/// in registers (a call would spill all of them: measured 10 % of the
+/// bf16 tile's time).
+///
+/// # Safety
+/// AVX-512F available; `c` valid for reads and writes of rows `0..M`
+/// (stride `ldc`) at the columns the masks select.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) unsafe fn store_tile<const M: usize, const V: usize>(
+    acc: &[[std::arch::x86_64::__m512; V]; M],
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+    masks: [u16; 2],
+) {
+    use std::arch::x86_64::*;
+    for (i, row) in acc.iter().enumerate() {
+        for (v, &x) in row.iter().enumerate() {
+            // SAFETY: row i < M of C, columns limited by the masks (caller).
+            unsafe {
+                let r = c.add(i * ldc + 16 * v);
+                let x = if add {
+                    _mm512_add_ps(x, _mm512_maskz_loadu_ps(masks[v], r))
+                } else {
+                    x
+                };
+                _mm512_mask_storeu_ps(r, masks[v], x);
+            }
+        }
+    }
 }
 
 /// The register tile: `M` rows x `V` vectors of 16 columns, summed over
@@ -91,20 +133,8 @@ unsafe fn micro<const M: usize, const V: usize>(
             }
         }
     }
-    for (i, row) in acc.iter().enumerate() {
-        for (v, &x) in row.iter().enumerate() {
-            // SAFETY: row i < M of C, columns limited by the masks (caller).
-            unsafe {
-                let r = c.add(i * ldc + 16 * v);
-                let x = if add {
-                    _mm512_add_ps(x, _mm512_maskz_loadu_ps(masks[v], r))
-                } else {
-                    x
-                };
-                _mm512_mask_storeu_ps(r, masks[v], x);
-            }
-        }
-    }
+    // SAFETY: C's rows and masked columns are the caller's contract.
+    unsafe { store_tile(&acc, c, ldc, add, masks) }
 }
 
 #[cfg(not(target_arch = "x86_64"))]

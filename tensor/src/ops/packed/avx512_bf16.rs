@@ -4,12 +4,14 @@
 //! products to each of 16 float32 accumulators where an FMA adds one.
 //!
 //! For products marked bf16 (`View::bf16`): the pairing rounds each float32
-//! to the nearest bf16 (exact for bf16 values, the operands of the
-//! mixed-precision ops; Winograd's transforms of them are rounded). Sums run in float32 as on the float32 kernel, two products at
-//! a time per lane (in the order the CPU's `vdpbf16ps` has); denormal
-//! operands and results count as zero there (the instruction's rule).
+//! to the nearest bf16 (which leaves a bf16 value as it is). Sums run in
+//! float32 as on the float32 kernel, two products at a time per lane (in
+//! the order the CPU's `vdpbf16ps` has); denormal operands and results
+//! count as zero there (the instruction's rule).
 
-use super::avx512::Avx512;
+#[cfg(target_arch = "x86_64")]
+use super::avx512::store_tile;
+use super::avx512::{Avx512, by_tile_shape, masks};
 use super::{Kernel, MAX_LANES};
 use crate::bf16::round_bits;
 
@@ -34,22 +36,11 @@ impl Kernel for Avx512Bf16 {
         ldc: usize,
         add: bool,
     ) {
-        let (m0, m1) = super::avx512::masks(nr);
-        let one = nr <= Self::LANES;
+        let (masks, one) = (masks(nr), nr <= Self::LANES);
         let (a, b) = (a.cast::<u32>(), b.cast::<u32>());
-        macro_rules! run {
-            ($($r:literal)*) => {
-                match (mr, one) {
-                    // SAFETY: the caller's contract (`Kernel::tile`), the
-                    // panels paired (`PAIRS`): kc.div_ceil(2) rows of pairs.
-                    $(($r, false) => unsafe { micro::<$r, 2>(kc, a, b, c, ldc, add, [m0, m1]) },
-                      // SAFETY: as above, with one vector of columns.
-                      ($r, true) => unsafe { micro::<$r, 1>(kc, a, b, c, ldc, add, [m0, m1]) },)*
-                    _ => unreachable!("internal: tile of {mr} rows"),
-                }
-            };
-        }
-        run!(1 2 3 4 5 6 7 8 9 10 11 12);
+        // SAFETY: the caller's contract (`Kernel::tile`), the panels paired
+        // (`PAIRS`): kc.div_ceil(2) rows of pairs.
+        unsafe { by_tile_shape!(micro(kc, a, b, c, ldc, add, masks), mr, one) }
     }
 
     unsafe fn transpose(src: &[&[f32]; MAX_LANES], valid: usize, dst: *mut f32, ld: usize) {
@@ -114,20 +105,8 @@ unsafe fn micro<const M: usize, const V: usize>(
             }
         }
     }
-    for (i, row) in acc.iter().enumerate() {
-        for (v, &x) in row.iter().enumerate() {
-            // SAFETY: row i < M of C, columns limited by the masks (caller).
-            unsafe {
-                let r = c.add(i * ldc + 16 * v);
-                let x = if add {
-                    _mm512_add_ps(x, _mm512_maskz_loadu_ps(masks[v], r))
-                } else {
-                    x
-                };
-                _mm512_mask_storeu_ps(r, masks[v], x);
-            }
-        }
-    }
+    // SAFETY: C's rows and masked columns are the caller's contract.
+    unsafe { store_tile(&acc, c, ldc, add, masks) }
 }
 
 /// 32 bf16 values from the bits of a vector (a reinterpretation).

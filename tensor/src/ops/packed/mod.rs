@@ -136,8 +136,10 @@ pub(crate) struct View<'a> {
     pub cs: usize,
     pub rows_at: Option<&'a [usize]>,
     pub cols_at: Option<&'a [usize]>,
-    /// The values are bf16 (low halves zero): a product of two such views
-    /// may run on a bf16 unit (`isa::bf16_unit`).
+    /// A bf16 product's operand: a product of two such views runs on the
+    /// bf16 unit where `isa::bf16_unit` has one, which rounds them to the
+    /// nearest bf16; elsewhere on the float32 kernel as they are (so there
+    /// they must be bf16 values already: `ops/mixed.rs` sees to that).
     pub bf16: bool,
 }
 
