@@ -139,12 +139,15 @@ fn run() {
                     s.elapsed().as_secs_f64()
                 })
                 .collect();
+            // the best run too: what to compare across builds on a noisy VM
+            let best = t.iter().copied().fold(f64::INFINITY, f64::min);
             let med = median(t);
             println!(
-                "infer bs1 {}: first {:.1} ms, median {:.1} ms, {:.1} GFLOP/s",
+                "infer bs1 {}: first {:.1} ms, median {:.1} ms, best {:.1} ms, {:.1} GFLOP/s",
                 if fold { "BN folded" } else { "BN as layers" },
                 first * 1e3,
                 med * 1e3,
+                best * 1e3,
                 2.0 * gmacs(size) / med
             );
         }

@@ -89,7 +89,9 @@ impl Bf16Unit {
             Bf16Unit::Fp32 => true,
             #[cfg(target_arch = "x86_64")]
             Bf16Unit::Avx512Bf16 => {
-                Isa::Avx512.supported() && std::arch::is_x86_feature_detected!("avx512bf16")
+                Isa::Avx512.supported()
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512bf16")
             }
             #[cfg(not(target_arch = "x86_64"))]
             Bf16Unit::Avx512Bf16 => false,

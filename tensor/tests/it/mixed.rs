@@ -303,6 +303,62 @@ fn bf16_conv2d_on_every_kernel_route() {
     }
 }
 
+/// On the bf16 unit a float32 denormal operand counts as zero however it
+/// is packed (`vcvtne2ps2bf16` flushes it; the packing's scalar tails do
+/// the same), even one that would round up to the least normal bf16: at
+/// the start of a row (the vector part) and past the last 32 (the tail), on
+/// either side of the product.
+#[test]
+fn denormals_count_as_zero_on_the_bf16_unit() {
+    if tensor::isa::bf16_unit() != tensor::isa::Bf16Unit::Avx512Bf16 {
+        return;
+    }
+    for (k, at) in [(64, 0), (65, 64), (97, 95)] {
+        let mut a = vec![0f32; k];
+        a[at] = f32::from_bits(0x007f_ffff);
+        let ones = Tensor::from_vec(vec![1f32; k], &[k, 1]);
+        let a = Tensor::from_vec(a, &[1, k]);
+        let row = with_bf16_autocast(|| a.matmul(&ones));
+        let col = with_bf16_autocast(|| ones.t().matmul(&a.t()));
+        assert_eq!(
+            (row.to_vec_f64()[0], col.to_vec_f64()[0]),
+            (0.0, 0.0),
+            "k {k}, denormal at {at}"
+        );
+    }
+}
+
+/// Operands strided in both dimensions (every other element of a row, every
+/// third of a column): under autocast the unit's packing reads the float32
+/// sources as they are, where neither rows nor columns are contiguous, so it
+/// packs them as float32 and pairs the panels in place. Products of a whole
+/// KC block and a remainder, several row panels and a partial column panel.
+#[test]
+fn bf16_matmul_of_strided_views() {
+    let (m, k, n) = (29, 300, 45);
+    let a = random(&[m, k, 2], 8).to_dtype(DType::F32);
+    let b = random(&[k, n, 3], 9).to_dtype(DType::F32);
+    let (a, b) = (a.narrow(2, 0, 1).squeeze(2), b.narrow(2, 2, 1).squeeze(2));
+    let y = with_bf16_autocast(|| a.matmul(&b));
+    let f64mm = |a: &[f64], b: &[f64]| {
+        let (ta, tb) = (
+            Tensor::from_f64s(a, &[m, k], DType::F64),
+            Tensor::from_f64s(b, &[k, n], DType::F64),
+        );
+        ta.matmul(&tb).to_vec_f64()
+    };
+    let (av, bv) = (a.to_vec_f64(), b.to_vec_f64());
+    check_bf16(
+        "strided forward",
+        &y.to_vec_f64(),
+        &f64mm(&av, &bv),
+        &f64mm(&rounded(&av), &rounded(&bv)),
+        &f64mm(&abs(&av), &abs(&bv)),
+        k,
+    )
+    .unwrap();
+}
+
 #[test]
 fn bf16_matmul_with_broadcast_batches() {
     let (m, k, n) = (37, 29, 41);

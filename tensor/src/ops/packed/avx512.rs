@@ -168,41 +168,58 @@ unsafe fn transpose16(src: &[&[f32]; 16], valid: usize, dst: *mut f32, ld: usize
             _mm512_setzero_ps()
         }
     });
-    // per 128-bit lane L: t[2q] = rows 2q, 2q+1 at columns 4L, 4L+1
-    // interleaved, t[2q+1] the same at 4L+2, 4L+3
-    let t: [__m512; 16] = std::array::from_fn(|i| {
-        let (a, b) = (r[i & !1], r[i | 1]);
-        if i % 2 == 0 {
-            _mm512_unpacklo_ps(a, b)
-        } else {
-            _mm512_unpackhi_ps(a, b)
+    // SAFETY: AVX-512F (this function's feature).
+    for (j, x) in unsafe { transpose_regs(r) }.into_iter().enumerate() {
+        // SAFETY: j < 16: inside dst (caller).
+        unsafe { _mm512_storeu_ps(dst.add(j * ld), x) };
+    }
+}
+
+/// The 16 x 16 transpose in registers: lane i of output j is lane j of
+/// input i (plain bit moves, so any 32-bit lanes, not only floats).
+///
+/// # Safety
+/// AVX-512F available (always inlined into code compiled for it).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) unsafe fn transpose_regs(
+    r: [std::arch::x86_64::__m512; 16],
+) -> [std::arch::x86_64::__m512; 16] {
+    use std::arch::x86_64::*;
+    // SAFETY: AVX-512F (caller); shuffles of registers only.
+    unsafe {
+        // per 128-bit lane L: t[2q] = rows 2q, 2q+1 at columns 4L, 4L+1
+        // interleaved, t[2q+1] the same at 4L+2, 4L+3
+        let t: [__m512; 16] = std::array::from_fn(|i| {
+            let (a, b) = (r[i & !1], r[i | 1]);
+            if i % 2 == 0 {
+                _mm512_unpacklo_ps(a, b)
+            } else {
+                _mm512_unpackhi_ps(a, b)
+            }
+        });
+        // u[4g + c], lane L: rows 4g..4g+4 of column 4L + c
+        let u: [__m512; 16] = std::array::from_fn(|i| {
+            let (g, c) = (i / 4, i % 4);
+            let (a, b) = (t[4 * g + (c / 2)], t[4 * g + 2 + (c / 2)]);
+            if c % 2 == 0 {
+                _mm512_shuffle_ps::<0x44>(a, b)
+            } else {
+                _mm512_shuffle_ps::<0xEE>(a, b)
+            }
+        });
+        let mut out = [_mm512_setzero_ps(); 16];
+        for c in 0..4 {
+            let v = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
+            let w = _mm512_shuffle_f32x4::<0xDD>(u[c], u[4 + c]);
+            let v2 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
+            let w2 = _mm512_shuffle_f32x4::<0xDD>(u[8 + c], u[12 + c]);
+            out[c] = _mm512_shuffle_f32x4::<0x88>(v, v2);
+            out[4 + c] = _mm512_shuffle_f32x4::<0x88>(w, w2);
+            out[8 + c] = _mm512_shuffle_f32x4::<0xDD>(v, v2);
+            out[12 + c] = _mm512_shuffle_f32x4::<0xDD>(w, w2);
         }
-    });
-    // u[4g + c], lane L: rows 4g..4g+4 of column 4L + c
-    let u: [__m512; 16] = std::array::from_fn(|i| {
-        let (g, c) = (i / 4, i % 4);
-        let (a, b) = (t[4 * g + (c / 2)], t[4 * g + 2 + (c / 2)]);
-        if c % 2 == 0 {
-            _mm512_shuffle_ps::<0x44>(a, b)
-        } else {
-            _mm512_shuffle_ps::<0xEE>(a, b)
-        }
-    });
-    for c in 0..4 {
-        let v = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
-        let w = _mm512_shuffle_f32x4::<0xDD>(u[c], u[4 + c]);
-        let v2 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
-        let w2 = _mm512_shuffle_f32x4::<0xDD>(u[8 + c], u[12 + c]);
-        let out = [
-            (c, _mm512_shuffle_f32x4::<0x88>(v, v2)),
-            (4 + c, _mm512_shuffle_f32x4::<0x88>(w, w2)),
-            (8 + c, _mm512_shuffle_f32x4::<0xDD>(v, v2)),
-            (12 + c, _mm512_shuffle_f32x4::<0xDD>(w, w2)),
-        ];
-        for (j, x) in out {
-            // SAFETY: j < 16: inside dst (caller).
-            unsafe { _mm512_storeu_ps(dst.add(j * ld), x) };
-        }
+        out
     }
 }
 

@@ -75,9 +75,6 @@ pub(crate) trait Kernel {
     const MC: usize;
     /// Columns of B per packed block (a multiple of `NR`).
     const NC: usize;
-    /// Whether the tile reads bf16 pairs: the packing turns each panel's
-    /// rows (k, k+1) into one row of pairs (`avx512_bf16::pair_rows`).
-    const PAIRS: bool = false;
 
     /// `c (mr x nr at row stride ldc) = a * b`, or `+=` with `add`, from
     /// packed panels `a` (`kc x MR`) and `b` (`kc x NR`).
@@ -106,6 +103,24 @@ pub(crate) trait Kernel {
     /// `i < valid`; `dst` valid for writes at `j*ld .. j*ld + LANES`,
     /// `j < LANES`.
     unsafe fn transpose(src: &[&[f32]; MAX_LANES], valid: usize, dst: *mut f32, ld: usize);
+
+    /// Rows `[ic, ic+mc)`, columns `[pc, pc+kc)` of A packed as the tile
+    /// reads them: `pack_a`'s panels, unless the kernel reads another form.
+    fn pack_a_block(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f32])
+    where
+        Self: Sized,
+    {
+        pack_a::<Self>(a, ic, mc, pc, kc, out)
+    }
+
+    /// Rows `[pc, pc+kc)`, columns `[jc, jc+nc)` of B packed as the tile
+    /// reads them: `pack_b`'s panels, unless the kernel reads another form.
+    fn pack_b_block(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f32])
+    where
+        Self: Sized,
+    {
+        pack_b::<Self>(b, pc, kc, jc, nc, out)
+    }
 }
 
 /// The tile and block sizes of the kernel for `isa` (none for `Scalar`:
@@ -435,8 +450,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
             for (p, pc) in (0..k).step_by(KC).enumerate() {
                 let at = (i * kb + p) * slot;
                 let (mc, kc) = (K::MC.min(m - ic), KC.min(k - pc));
-                pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a_all[at..at + slot]);
-                pair_a::<K>(mc, kc, &mut bufs.a_all[at..at + slot]);
+                K::pack_a_block(&a, ic, mc, pc, kc, &mut bufs.a_all[at..at + slot]);
             }
         }
     }
@@ -444,8 +458,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
         let nc = K::NC.min(n - jc);
         for (p, pc) in (0..k).step_by(KC).enumerate() {
             let kc = KC.min(k - pc);
-            pack_b::<K>(&b, pc, kc, jc, nc, &mut bufs.b);
-            pair_b::<K>(nc, kc, &mut bufs.b);
+            K::pack_b_block(&b, pc, kc, jc, nc, &mut bufs.b);
             let add = accumulate || pc > 0;
             for (i, ic) in (0..m).step_by(K::MC).enumerate() {
                 let mc = K::MC.min(m - ic);
@@ -453,8 +466,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
                     let at = (i * kb + p) * slot;
                     &bufs.a_all[at..at + slot]
                 } else {
-                    pack_a::<K>(&a, ic, mc, pc, kc, &mut bufs.a);
-                    pair_a::<K>(mc, kc, &mut bufs.a);
+                    K::pack_a_block(&a, ic, mc, pc, kc, &mut bufs.a);
                     &bufs.a[..]
                 };
                 for jr in (0..nc).step_by(K::NR) {
@@ -475,30 +487,16 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
     }
 }
 
-/// The packed A block's panels as bf16 pairs, where `K` reads pairs.
-fn pair_a<K: Kernel>(mc: usize, kc: usize, block: &mut [f32]) {
-    if K::PAIRS {
-        assert_eq!(K::MR, Avx512Bf16::MR, "internal: pairs of another tile");
-        let count = row_panels::<K>(mc).1;
-        for panel in block.chunks_exact_mut(kc * K::MR).take(count) {
-            avx512_bf16::pair_rows::<{ Avx512Bf16::MR }>(panel, kc);
-        }
-    }
-}
-
-/// The packed B block's panels as bf16 pairs, where `K` reads pairs.
-fn pair_b<K: Kernel>(nc: usize, kc: usize, block: &mut [f32]) {
-    if K::PAIRS {
-        assert_eq!(K::NR, Avx512Bf16::NR, "internal: pairs of another tile");
-        for panel in block.chunks_exact_mut(kc * K::NR).take(nc.div_ceil(K::NR)) {
-            avx512_bf16::pair_rows::<{ Avx512Bf16::NR }>(panel, kc);
-        }
-    }
-}
-
 /// Rows `[pc, pc+kc)`, columns `[jc, jc+nc)` of B as `NR`-column panels
 /// `[panel][p][NR]`, the last panel zero-padded.
-fn pack_b<K: Kernel>(b: &View<'_>, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f32]) {
+pub(super) fn pack_b<K: Kernel>(
+    b: &View<'_>,
+    pc: usize,
+    kc: usize,
+    jc: usize,
+    nc: usize,
+    out: &mut [f32],
+) {
     for (jp, panel) in out[..nc.div_ceil(K::NR) * kc * K::NR]
         .chunks_exact_mut(kc * K::NR)
         .enumerate()
@@ -594,7 +592,7 @@ fn transpose<K: Kernel>(src: &[&[f32]; MAX_LANES], valid: usize, dst: &mut [f32]
 /// below `MR / 2` is merged with the last whole panel and the two split
 /// evenly (64 rows on a 12-row tile: 4 x 12 + 2 x 8), since a register tile
 /// of few rows has too few accumulators to hide the FMA latency.
-fn row_panels<K: Kernel>(mc: usize) -> ([(usize, usize); MAX_PANELS], usize) {
+pub(super) fn row_panels<K: Kernel>(mc: usize) -> ([(usize, usize); MAX_PANELS], usize) {
     let mr = K::MR;
     let (q, r) = (mc / mr, mc % mr);
     let mut out = [(0, 0); MAX_PANELS];
@@ -621,7 +619,14 @@ fn row_panels<K: Kernel>(mc: usize) -> ([(usize, usize); MAX_PANELS], usize) {
 /// Rows `[ic, ic+mc)`, columns `[pc, pc+kc)` of A as `MR`-row panels
 /// `[panel][p][MR]` cut by `row_panels`. The slots of a short panel past
 /// its rows are left as they are: its tile reads only its own rows.
-fn pack_a<K: Kernel>(a: &View<'_>, ic: usize, mc: usize, pc: usize, kc: usize, out: &mut [f32]) {
+pub(super) fn pack_a<K: Kernel>(
+    a: &View<'_>,
+    ic: usize,
+    mc: usize,
+    pc: usize,
+    kc: usize,
+    out: &mut [f32],
+) {
     let (mr, l) = (K::MR, K::LANES);
     let (panels, count) = row_panels::<K>(mc);
     assert!(
