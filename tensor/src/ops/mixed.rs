@@ -21,10 +21,10 @@
 //! The unit's kernel rounds what it packs to the nearest bf16, so a pass
 //! whose products all run on it (`unit_rounds`) reads float32 values as
 //! they are: the forward reads the float32 tensors autocast cast from,
-//! the gradients the output gradient unrounded, and inference (no graph
-//! recorded) skips the bf16 copies altogether (`conv2d_uncast`). The
-//! results are the same bits as through the copies (rounding a bf16 value
-//! again leaves it).
+//! the gradients the output gradient unrounded, and a convolution whose
+//! passes all run on the unit (inference: the forward alone) skips the
+//! bf16 copies altogether (`conv2d_uncast`). The results are the same bits
+//! as through the copies (rounding a bf16 value again leaves it).
 //!
 //! Error bound of one output (derived in `tests/it/mixed.rs`): with
 //! u = 2^-9 the unit roundoff of bf16 and K the length of the sum,
@@ -90,10 +90,12 @@ fn unrounded(t: &Tensor, src: Option<&Tensor>) -> Tensor {
     }
 }
 
-/// Under autocast, `conv2d` of float32 `x` and `w` where no gradient is
-/// recorded (inference) and the unit rounds the forward's operands: the
-/// float32 kernels on `x` and `w` as they are, with no bf16 copies (the
-/// same result as through them). `None` where that does not apply.
+/// Under autocast, `conv2d` of float32 `x` and `w` where the unit rounds
+/// the operands of every pass that runs: the forward's where no gradient is
+/// recorded (inference), else the gradients' too. The float32 kernels and
+/// gradient rule on `x` and `w` as they are, their products on the unit,
+/// with no bf16 copies: the same results as through them, and the
+/// gradients reach `x` and `w` directly. `None` where that does not apply.
 pub(crate) fn conv2d_uncast(
     x: &Tensor,
     w: &Tensor,
@@ -102,12 +104,13 @@ pub(crate) fn conv2d_uncast(
 ) -> Option<Tensor> {
     let records = crate::grad_enabled()
         && (x.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad));
+    let plan = conv2d_plan(x.shape(), w.shape(), p);
     let applies = crate::autocast::bf16_enabled()
         && x.dtype() == DType::F32
         && w.dtype() == DType::F32
         && b.is_none_or(|b| b.dtype() == DType::F32)
-        && !records
-        && unit_rounds(conv2d_plan(x.shape(), w.shape(), p).forward);
+        && unit_rounds(plan.forward)
+        && (!records || (unit_rounds(plan.input_grad) && unit_rounds(plan.weight_grad)));
     applies.then(|| x.conv2d_float(w, b, p, true))
 }
 

@@ -439,9 +439,30 @@ fn autocast_runs_products_in_bf16_with_one_copy_per_weight() {
     let h2 = bf(&x.mul_scalar(0.5)).conv2d(&c1, None, p).relu();
     let by_hand = bf(&h.add(&h2)).conv2d(&c2, None, p);
 
+    // a convolution whose passes all run on the bf16 unit takes no copies
+    // (the unit rounds as it packs); the others one per weight
+    let on_unit = |cin: usize, cout: usize| {
+        let plan = conv2d_plan(&[1, cin, 9, 9], &[cout, cin, 3, 3], p);
+        let unit = tensor::isa::bf16_unit() != tensor::isa::Bf16Unit::Fp32;
+        let route = |k: ConvKernel| {
+            matches!(
+                k,
+                ConvKernel::Im2col | ConvKernel::Im2colBatched | ConvKernel::Shifted
+            )
+        };
+        unit && route(plan.forward) && route(plan.input_grad) && route(plan.weight_grad)
+    };
+    let copies = [(3, 5), (5, 2)]
+        .iter()
+        .filter(|&&(i, o)| !on_unit(i, o))
+        .count();
     let auto = with_bf16_autocast(|| {
         let y = two_layers(&x, &w1, &w2);
-        assert_eq!(weight_casts(), 2, "one bf16 copy per weight");
+        assert_eq!(
+            weight_casts(),
+            copies,
+            "one bf16 copy per weight off the unit"
+        );
         y
     });
     assert_eq!(weight_casts(), 0, "copies dropped with the scope");

@@ -268,8 +268,7 @@ impl Tensor {
     }
 
     /// `conv2d` of float32 or float64 operands, whatever the autocast scope;
-    /// with `bf16`, as a bf16 convolution (`Geom::bf16`; the gradient rule
-    /// is float32's).
+    /// with `bf16`, as a bf16 convolution (`Geom::bf16`), its gradients too.
     pub(crate) fn conv2d_float(
         &self,
         w: &Tensor,
@@ -312,39 +311,34 @@ impl Tensor {
                 x_shape: self.shape().to_vec(),
                 w_shape: w.shape().to_vec(),
                 p,
+                bf16,
             }
         })
     }
 }
 
 /// Gradient rule: the input when the weight takes a gradient, the weight
-/// when the input does. Only the gradients that flow somewhere are made.
+/// when the input does. Only the gradients that flow somewhere are made;
+/// those of a bf16 convolution as bf16 products.
 struct Conv2d {
     x: Option<Saved>,
     w: Option<Saved>,
     x_shape: Vec<usize>,
     w_shape: Vec<usize>,
     p: Conv2dParams,
+    bf16: bool,
 }
 impl Backward for Conv2d {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
         let kept = "the rule saved what the gradient reads";
         let mut v = vec![
             needs[0].then(|| {
-                conv2d_backward_input(
-                    &self.x_shape,
-                    &self.w.as_ref().expect(kept).get(),
-                    &self.p,
-                    g,
-                )
+                let w = self.w.as_ref().expect(kept).get();
+                backward_input(&self.x_shape, &w, &self.p, g, self.bf16)
             }),
             needs[1].then(|| {
-                conv2d_backward_weight(
-                    &self.x.as_ref().expect(kept).get(),
-                    &self.w_shape,
-                    &self.p,
-                    g,
-                )
+                let x = self.x.as_ref().expect(kept).get();
+                backward_weight(&x, &self.w_shape, &self.p, g, self.bf16)
             }),
         ];
         if let Some(&nb) = needs.get(2) {
