@@ -51,7 +51,7 @@ impl FeatureHead {
         }
     }
     pub fn forward(&self, x: &Tensor, ctx: &mut Ctx) -> Tensor {
-        let h = self.bn.forward_relu(&self.conv.forward(x), ctx);
+        let h = self.bn.after_conv_relu(&self.conv, x, ctx);
         let h = h.adaptive_avg_pool2d((1, 1)).flatten(1, 3);
         let h = self.bn1.forward_relu(&self.fc1.forward(&h), ctx);
         let h = dropout(&h, self.p_drop, ctx);

@@ -139,6 +139,19 @@ impl BatchNorm {
             eps: self.eps,
         })
     }
+    /// `relu(self.forward(conv.forward(x)))`: where this BatchNorm is folded
+    /// into `conv`, the convolution's fused bias + ReLU
+    /// (`Tensor::conv2d_relu`), else `forward_relu` of its output.
+    pub fn after_conv_relu(&self, conv: &Conv2d, x: &Tensor, ctx: &Ctx) -> Tensor {
+        if self.folded {
+            assert!(
+                !ctx.bn_train,
+                "a BatchNorm folded for inference cannot run in train mode"
+            );
+            return x.conv2d_relu(&conv.weight, conv.bias.as_ref(), conv.p);
+        }
+        self.forward_relu(&conv.forward(x), ctx)
+    }
     /// `relu(self.forward(x))` as one fused op (less graph memory).
     pub fn forward_relu(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
         match self.begin(ctx) {

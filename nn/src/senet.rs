@@ -101,8 +101,8 @@ impl Bottleneck {
         }
     }
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
-        let h = self.bn1.forward_relu(&self.conv1.forward(x), ctx);
-        let h = self.bn2.forward_relu(&self.conv2.forward(&h), ctx);
+        let h = self.bn1.after_conv_relu(&self.conv1, x, ctx);
+        let h = self.bn2.after_conv_relu(&self.conv2, &h, ctx);
         let h = self.bn3.forward(&self.conv3.forward(&h), ctx);
         let gate = self.se_module.gate(&h);
         let short = match &self.downsample {
@@ -189,7 +189,7 @@ impl Encoder {
     }
     /// `layer0` without its pool: conv 7x7/2, BN, ReLU.
     pub fn stem(&self, x: &Tensor, ctx: &Ctx) -> Tensor {
-        self.bn1.forward_relu(&self.conv1.forward(x), ctx)
+        self.bn1.after_conv_relu(&self.conv1, x, ctx)
     }
 }
 

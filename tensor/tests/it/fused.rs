@@ -44,3 +44,46 @@ proptest! {
         check_gradients(op, &inputs, tol).map_err(TestCaseError::fail)?;
     }
 }
+
+/// `conv2d_relu` against `conv2d(..).relu()`, bit for bit: with no graph
+/// (the fused in-place bias + ReLU), with a bias and without, in float32
+/// and float64 and under bf16 autocast; with a graph recorded it is the two
+/// ops, gradients included. Values straddle zero so the ReLU cuts some.
+#[test]
+fn conv2d_relu_is_conv_then_relu() {
+    use tensor::autocast::with_bf16_autocast;
+    use tensor::{Conv2dParams, no_grad};
+    let p = Conv2dParams::new(1, 1, 1, 1);
+    for dt in [DType::F32, DType::F64] {
+        let x = random(&[2, 3, 7, 5], 40).to_dtype(dt);
+        let w = random(&[4, 3, 3, 3], 41).to_dtype(dt);
+        let b = random(&[4], 42).to_dtype(dt);
+        for bias in [None, Some(&b)] {
+            let want = x.conv2d(&w, bias, p).relu();
+            let got = no_grad(|| x.conv2d_relu(&w, bias, p));
+            assert!(want.to_vec_f64().contains(&0.0), "the ReLU cuts");
+            assert_eq!(
+                got.to_vec_f64(),
+                want.to_vec_f64(),
+                "{dt:?}, bias {}",
+                bias.is_some()
+            );
+            if dt == DType::F32 {
+                let auto = |f: &dyn Fn() -> Tensor| no_grad(|| with_bf16_autocast(f));
+                assert_eq!(
+                    auto(&|| x.conv2d_relu(&w, bias, p)).to_vec_f64(),
+                    auto(&|| x.conv2d(&w, bias, p).relu()).to_vec_f64(),
+                    "under autocast, bias {}",
+                    bias.is_some()
+                );
+            }
+        }
+        let wg = w.requires_grad_(true);
+        let y = x.conv2d_relu(&wg, Some(&b), p);
+        y.sum_all().backward();
+        let g = wg.grad().expect("weight grad");
+        let we = w.detach().requires_grad_(true);
+        x.conv2d(&we, Some(&b), p).relu().sum_all().backward();
+        assert_eq!(g.to_vec_f64(), we.grad().expect("grad").to_vec_f64());
+    }
+}

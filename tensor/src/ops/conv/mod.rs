@@ -267,6 +267,35 @@ impl Tensor {
         self.conv2d_float(w, b, p, false)
     }
 
+    /// `relu(conv2d(x, w, b))`. Where no graph is recorded (inference), the
+    /// bias and the ReLU are one pass over the convolution's own output, in
+    /// place, instead of a bias pass and a ReLU into a new tensor: the same
+    /// values, a pass and a buffer fewer (a layer whose BatchNorm was folded
+    /// into its weights and bias runs this way).
+    pub fn conv2d_relu(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
+        let records = crate::grad_enabled()
+            && (self.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad));
+        if records {
+            return self.conv2d(w, b, p).relu();
+        }
+        let y = self.conv2d(w, None, p);
+        let plane = y.shape()[2] * y.shape()[3];
+        if let Some(b) = b {
+            assert_eq!(
+                b.shape(),
+                &[y.shape()[1]],
+                "conv2d: bias shape {:?}, expected [{}]",
+                b.shape(),
+                y.shape()[1]
+            );
+        }
+        with_dtype!(y.dtype(), T, {
+            let bias = b.map(|b| b.to_vec::<T>());
+            y.update_data::<T, _>(|v| bias_relu(v, bias.as_deref(), plane));
+        });
+        y
+    }
+
     /// `conv2d` of float32 or float64 operands, whatever the autocast scope;
     /// with `bf16`, as a bf16 convolution (`Geom::bf16`), its gradients too.
     pub(crate) fn conv2d_float(
@@ -350,6 +379,22 @@ impl Backward for Conv2d {
 
 /// A gradient kernel: (output gradient, weight or input, geometry) -> gradient.
 type Bwd<T> = fn(&[T], &[T], &Geom) -> Vec<T>;
+
+/// `out = relu(out + b[channel])` per `plane`-sized channel plane (no bias:
+/// the ReLU alone), as `add_bias` then `Tensor::relu` compute it.
+fn bias_relu<T: Float>(out: &mut [T], b: Option<&[T]>, plane: usize) {
+    use rayon::prelude::*;
+    if plane == 0 {
+        return;
+    }
+    out.par_chunks_mut(plane).enumerate().for_each(|(i, c)| {
+        let v = b.map_or(T::ZERO, |b| b[i % b.len()]);
+        for x in c.iter_mut() {
+            let y = if b.is_some() { *x + v } else { *x };
+            *x = if y > T::ZERO { y } else { T::ZERO };
+        }
+    });
+}
 
 fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
     use rayon::prelude::*;
