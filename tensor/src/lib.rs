@@ -130,3 +130,10 @@ fn single_malloc_arena() {}
 pub fn num_threads() -> usize {
     rayon::current_num_threads()
 }
+
+/// Floats of weight panels kept for convolutions that record nothing (see
+/// `ops/packed/kept.rs`: each registered weight's products are packed once
+/// and reused until the weight changes or is dropped).
+pub fn kept_weight_floats() -> usize {
+    ops::packed::kept_floats()
+}

@@ -46,6 +46,8 @@ pub(crate) struct MatView<'a, T> {
     cs: usize,
     /// a bf16 product's operand (see `packed::View::bf16`)
     bf16: bool,
+    /// a registered weight (see `packed::View::weight`)
+    weight: Option<packed::WeightId>,
 }
 
 impl<'a, T: Float> MatView<'a, T> {
@@ -53,6 +55,11 @@ impl<'a, T: Float> MatView<'a, T> {
     /// `packed::View::bf16`).
     pub(crate) fn bf16(self, on: bool) -> Self {
         MatView { bf16: on, ..self }
+    }
+    /// The view marked as (a part of) registered weight `id`, whose
+    /// packing the product may keep (`packed::View::weight`).
+    pub(crate) fn weight(self, id: Option<packed::WeightId>) -> Self {
+        MatView { weight: id, ..self }
     }
     pub(crate) fn ncols(&self) -> usize {
         self.cols
@@ -95,6 +102,7 @@ impl<'a, T: Float> MatView<'a, T> {
             rows_at: None,
             cols_at: None,
             bf16: self.bf16,
+            weight: self.weight,
         })
     }
 }
@@ -120,6 +128,7 @@ pub(crate) fn mat_ref<T: Float>(
         rs,
         cs,
         bf16: false,
+        weight: None,
     }
 }
 
@@ -348,6 +357,7 @@ pub(crate) fn gemm_gathered<T: Float>(
         rows_at,
         cols_at,
         bf16: a.bf16,
+        weight: None,
     };
     packed::gemm(d, ldc, pa, pb, accumulate, matches!(par, Par::Rayon(_)));
 }

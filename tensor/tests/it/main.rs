@@ -9,6 +9,7 @@ mod conv_branches;
 mod elementwise;
 mod fused;
 mod gemm_branches;
+mod kept_weights;
 mod matmul;
 mod mixed;
 mod norm_softmax;

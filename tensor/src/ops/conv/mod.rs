@@ -16,6 +16,7 @@ mod winograd;
 use crate::dtype::{DType, Float};
 use crate::node::{Backward, Saved, saved};
 use crate::ops::matmul::{MatView, mat_ref};
+use crate::ops::packed::{self, WeightId};
 use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -146,6 +147,9 @@ pub(crate) struct Geom {
     /// shifted take their operands as a bf16 product's (`Geom::view`,
     /// `packed::View::bf16`).
     pub bf16: bool,
+    /// The weight registered for kept panels (`packed::register`): set
+    /// where nothing is recorded, so the weight cannot change meanwhile.
+    pub weight: Option<WeightId>,
 }
 
 impl Geom {
@@ -195,11 +199,29 @@ impl Geom {
             og: o / g,
             p,
             bf16: false,
+            weight: None,
         }
     }
     /// This geometry, of a bf16 convolution or not.
     pub(crate) fn with_bf16(self, bf16: bool) -> Geom {
         Geom { bf16, ..self }
+    }
+    /// This geometry with weight `id` registered for kept panels, or none.
+    pub(crate) fn with_weight(self, weight: Option<WeightId>) -> Geom {
+        Geom { weight, ..self }
+    }
+    /// A view of (part of) the weight: `view`, marked as the registered
+    /// weight's where there is one, so its products may keep its panels.
+    pub(crate) fn weight_view<'a, T: Float>(
+        &self,
+        w: &'a [T],
+        off: usize,
+        rows: usize,
+        cols: usize,
+        rs: usize,
+        cs: usize,
+    ) -> MatView<'a, T> {
+        self.view(w, off, rows, cols, rs, cs).weight(self.weight)
     }
     /// A view of an operand (or of a copy of one) of this convolution,
     /// marked as a bf16 product's where the convolution is bf16.
@@ -316,13 +338,21 @@ impl Tensor {
                 geo.o
             );
         }
+        let records = crate::grad_enabled()
+            && (self.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad));
+        let kept = kept_weight(w, records);
         let storage = with_dtype!(self.dtype(), T, {
             let mut out = self.with_contig(|xs: &[T]| {
-                w.with_contig(|ws: &[T]| match geo.forward_kernel() {
-                    ConvKernel::Direct => direct::forward(xs, ws, &geo),
-                    ConvKernel::Shifted => shifted::forward(xs, ws, &geo),
-                    ConvKernel::Winograd => winograd::forward(xs, ws, &geo),
-                    ConvKernel::Im2col | ConvKernel::Im2colBatched => im2col::forward(xs, ws, &geo),
+                w.with_contig(|ws: &[T]| {
+                    let geo = geo.with_weight(kept.as_ref().and_then(|k| k.of(ws)));
+                    match geo.forward_kernel() {
+                        ConvKernel::Direct => direct::forward(xs, ws, &geo),
+                        ConvKernel::Shifted => shifted::forward(xs, ws, &geo),
+                        ConvKernel::Winograd => winograd::forward(xs, ws, &geo),
+                        ConvKernel::Im2col | ConvKernel::Im2colBatched => {
+                            im2col::forward(xs, ws, &geo)
+                        }
+                    }
                 })
             });
             if let Some(b) = b {
@@ -344,6 +374,37 @@ impl Tensor {
             }
         })
     }
+}
+
+/// A float32 weight registered for kept panels (`packed::kept`), for a
+/// convolution that records nothing; held for the call, so its storage
+/// stays alive and unchanged while the products read it.
+struct KeptWeight {
+    storage: std::sync::Arc<crate::dtype::Storage>,
+    id: WeightId,
+}
+
+impl KeptWeight {
+    /// The id, if `ws` (the values the kernels read) lies in this storage:
+    /// a weight's buffer replaced by another thread meanwhile is not.
+    fn of<T: Float>(&self, ws: &[T]) -> Option<WeightId> {
+        let buf = T::slice(&self.storage).as_ptr_range();
+        let at = ws.as_ptr_range();
+        (buf.start <= at.start && at.end <= buf.end).then_some(self.id)
+    }
+}
+
+/// Registers `w` for kept panels where the packed float32 kernel runs and
+/// nothing is recorded; otherwise sweeps the panels of weights gone or
+/// changed (a training step after an evaluation frees its panels).
+fn kept_weight(w: &Tensor, records: bool) -> Option<KeptWeight> {
+    if records || w.dtype() != DType::F32 || !packed::available() {
+        packed::sweep();
+        return None;
+    }
+    let storage = w.storage();
+    let id = packed::register(&storage);
+    Some(KeptWeight { storage, id })
 }
 
 /// Gradient rule: the input when the weight takes a gradient, the weight

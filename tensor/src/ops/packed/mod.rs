@@ -29,6 +29,7 @@
 mod avx2;
 mod avx512;
 mod avx512_bf16;
+mod kept;
 
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
@@ -39,6 +40,7 @@ use crate::isa::{self, Bf16Unit, Isa};
 use avx2::Avx2;
 use avx512::Avx512;
 use avx512_bf16::Avx512Bf16;
+pub(crate) use kept::{WeightId, kept_floats, register, sweep};
 
 /// Inner-dimension block, the same on every instruction set (so the sums,
 /// and results, are too).
@@ -64,7 +66,7 @@ const _: () = assert!(
 /// One instruction set's part of the product: its register tile, the
 /// transpose the packing uses, and the block sizes that suit its registers
 /// and caches. The loops and the packing around them are shared.
-pub(crate) trait Kernel {
+pub(crate) trait Kernel: 'static {
     /// Rows of C per register tile (below `LANES`, at most `MAX_MR`).
     const MR: usize;
     /// Columns of C per register tile: two vectors.
@@ -156,6 +158,9 @@ pub(crate) struct View<'a> {
     /// nearest bf16; elsewhere on the float32 kernel as they are (so there
     /// they must be bf16 values already: `ops/mixed.rs` sees to that).
     pub bf16: bool,
+    /// A registered weight (`kept::register`): as the A operand, its
+    /// panels are packed once and kept for later products.
+    pub weight: Option<WeightId>,
 }
 
 impl<'a> View<'a> {
@@ -435,25 +440,41 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
     let bl = KC * K::NC.min(n.div_ceil(K::NR) * K::NR);
     let slot = K::MC * KC;
     let (mb, kb) = (m.div_ceil(K::MC), k.div_ceil(KC));
-    let once = n > K::NC && mb * kb * slot <= A_ALL_MAX;
+    let all = mb * kb * slot;
+    let pack_all = |out: &mut [f32]| {
+        for (i, ic) in (0..m).step_by(K::MC).enumerate() {
+            for (p, pc) in (0..k).step_by(KC).enumerate() {
+                let at = (i * kb + p) * slot;
+                let (mc, kc) = (K::MC.min(m - ic), KC.min(k - pc));
+                K::pack_a_block(&a, ic, mc, pc, kc, &mut out[at..at + slot]);
+            }
+        }
+    };
+    let kept = a.weight.and_then(|id| {
+        let key = kept::PackKey {
+            kernel: std::any::TypeId::of::<K>(),
+            off: a.off,
+            rows: m,
+            cols: k,
+            rs: a.rs,
+            cs: a.cs,
+        };
+        kept::panels(id, key, all, pack_all)
+    });
+    let once = kept.is_some() || (n > K::NC && all <= A_ALL_MAX);
     if bufs.b.len() < bl {
         bufs.b.resize(bl, 0.0);
     }
     if bufs.a.len() < slot {
         bufs.a.resize(slot, 0.0);
     }
-    if once {
-        if bufs.a_all.len() < mb * kb * slot {
-            bufs.a_all.resize(mb * kb * slot, 0.0);
+    if once && kept.is_none() {
+        if bufs.a_all.len() < all {
+            bufs.a_all.resize(all, 0.0);
         }
-        for (i, ic) in (0..m).step_by(K::MC).enumerate() {
-            for (p, pc) in (0..k).step_by(KC).enumerate() {
-                let at = (i * kb + p) * slot;
-                let (mc, kc) = (K::MC.min(m - ic), KC.min(k - pc));
-                K::pack_a_block(&a, ic, mc, pc, kc, &mut bufs.a_all[at..at + slot]);
-            }
-        }
+        pack_all(&mut bufs.a_all[..all]);
     }
+    let a_all: &[f32] = kept.as_deref().map_or(&bufs.a_all, |v| v);
     for jc in (0..n).step_by(K::NC) {
         let nc = K::NC.min(n - jc);
         for (p, pc) in (0..k).step_by(KC).enumerate() {
@@ -464,7 +485,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
                 let mc = K::MC.min(m - ic);
                 let ablock = if once {
                     let at = (i * kb + p) * slot;
-                    &bufs.a_all[at..at + slot]
+                    &a_all[at..at + slot]
                 } else {
                     K::pack_a_block(&a, ic, mc, pc, kc, &mut bufs.a);
                     &bufs.a[..]
