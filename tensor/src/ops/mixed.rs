@@ -102,8 +102,7 @@ pub(crate) fn conv2d_uncast(
     b: Option<&Tensor>,
     p: Conv2dParams,
 ) -> Option<Tensor> {
-    let records = crate::grad_enabled()
-        && (x.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad));
+    let records = crate::ops::conv::records(x, w, b);
     let plan = conv2d_plan(x.shape(), w.shape(), p);
     let applies = crate::autocast::bf16_enabled()
         && x.dtype() == DType::F32

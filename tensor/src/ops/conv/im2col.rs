@@ -253,7 +253,7 @@ fn forward_pointwise<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     unsafe {
         par_fill(geo.n * geo.o * p, og * p, |ng, dst| {
             let (n, g) = (ng / geo.g, ng % geo.g);
-            let wm = geo.weight_view(w, g * og * cg, og, cg, cg, 1);
+            let wm = geo.view(w, g * og * cg, og, cg, cg, 1).weight(geo.weight);
             let xm = geo.view(x, (n * geo.c + g * cg) * p, cg, p, p, 1);
             gemm_overwrite(dst, og, p, wm, xm, par_among(jobs, og * cg * p));
         })
@@ -269,7 +269,7 @@ fn forward_pointwise_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
         .into_par_iter()
         .map(|g| {
             let xc = batch_rows(x, geo.n, geo.c, g * cg, cg, p);
-            let wm = geo.weight_view(w, g * og * cg, og, cg, cg, 1);
+            let wm = geo.view(w, g * og * cg, og, cg, cg, 1).weight(geo.weight);
             let mut c = vec![T::ZERO; og * np];
             let xm = geo.view(&xc, 0, cg, np, np, 1);
             gemm(
@@ -312,7 +312,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let pt = (oy1 - oy0) * geo.wo;
             let xg = &x
                 [(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
-            let wm = geo.weight_view(w, g * og * k, og, k, k, 1);
+            let wm = geo.view(w, g * og * k, og, k, k, 1).weight(geo.weight);
             let par = par_among(jobs, og * k * pt);
             let mut out = vec![T::ZERO; og * pt];
             col.resize(k * pt, T::ZERO);

@@ -210,19 +210,6 @@ impl Geom {
     pub(crate) fn with_weight(self, weight: Option<WeightId>) -> Geom {
         Geom { weight, ..self }
     }
-    /// A view of (part of) the weight: `view`, marked as the registered
-    /// weight's where there is one, so its products may keep its panels.
-    pub(crate) fn weight_view<'a, T: Float>(
-        &self,
-        w: &'a [T],
-        off: usize,
-        rows: usize,
-        cols: usize,
-        rs: usize,
-        cs: usize,
-    ) -> MatView<'a, T> {
-        self.view(w, off, rows, cols, rs, cs).weight(self.weight)
-    }
     /// A view of an operand (or of a copy of one) of this convolution,
     /// marked as a bf16 product's where the convolution is bf16.
     pub(crate) fn view<'a, T: Float>(
@@ -295,9 +282,7 @@ impl Tensor {
     /// values, a pass and a buffer fewer (a layer whose BatchNorm was folded
     /// into its weights and bias runs this way).
     pub fn conv2d_relu(&self, w: &Tensor, b: Option<&Tensor>, p: Conv2dParams) -> Tensor {
-        let records = crate::grad_enabled()
-            && (self.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad));
-        if records {
+        if records(self, w, b) {
             return self.conv2d(w, b, p).relu();
         }
         let y = self.conv2d(w, None, p);
@@ -338,9 +323,7 @@ impl Tensor {
                 geo.o
             );
         }
-        let records = crate::grad_enabled()
-            && (self.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad));
-        let kept = kept_weight(w, records);
+        let kept = kept_weight(w, records(self, w, b));
         let storage = with_dtype!(self.dtype(), T, {
             let mut out = self.with_contig(|xs: &[T]| {
                 w.with_contig(|ws: &[T]| {
@@ -374,6 +357,12 @@ impl Tensor {
             }
         })
     }
+}
+
+/// Whether a convolution of `x`, `w` and `b` records a gradient rule.
+pub(crate) fn records(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {
+    crate::grad_enabled()
+        && (x.requires_grad() || w.requires_grad() || b.is_some_and(Tensor::requires_grad))
 }
 
 /// A float32 weight registered for kept panels (`packed::kept`), for a

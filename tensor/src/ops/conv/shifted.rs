@@ -113,7 +113,9 @@ fn forward_gathered<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
             let xp = pad(&gr, xg, geo.cg, geo);
-            let wm = geo.weight_view(w, g * geo.og * k, geo.og, k, k, 1);
+            let wm = geo
+                .view(w, g * geo.og * k, geo.og, k, k, 1)
+                .weight(geo.weight);
             let mut acc = vec![T::ZERO; geo.og * gr.pg];
             let par = par_among(jobs, geo.og * k * gr.pg);
             let b = Gather::Rows {

@@ -110,8 +110,9 @@ pub(crate) fn register(storage: &Arc<Storage>) -> WeightId {
     id
 }
 
-/// Drops the panels of weights gone or changed (when products run with a
-/// graph recorded, so that an evaluation's panels do not outlive it).
+/// Drops the panels of weights gone or changed (called where products run
+/// with a graph recorded: in training, an evaluation's panels go once the
+/// optimizer has changed the weights).
 pub(crate) fn sweep() {
     let mut k = kept();
     if !k.entries.is_empty() {
