@@ -36,7 +36,8 @@ use crate::dtype::DType;
 use crate::isa::{Bf16Unit, bf16_unit};
 use crate::node::{Backward, Saved, saved};
 use crate::ops::conv::{
-    Conv2dParams, ConvKernel, backward_input, backward_weight, conv2d_backward_bias, conv2d_plan,
+    Conv2dParams, ConvKernel, WeightPanels, backward_input, backward_weight, conv2d_backward_bias,
+    conv2d_plan,
 };
 use crate::ops::matmul::gathered_available;
 use crate::{Tensor, no_grad};
@@ -110,7 +111,7 @@ pub(crate) fn conv2d_uncast(
         && b.is_none_or(|b| b.dtype() == DType::F32)
         && unit_rounds(plan.forward)
         && (!records || (unit_rounds(plan.input_grad) && unit_rounds(plan.weight_grad)));
-    applies.then(|| x.conv2d_float(w, b, p, true))
+    applies.then(|| x.conv2d_float(w, b, p, true, WeightPanels::Keep))
 }
 
 /// `conv2d` of bf16 `x` and `w` with an optional float32 bias; the result
@@ -142,7 +143,10 @@ pub(crate) fn conv2d(
     } else {
         (widened(x), widened(w))
     };
-    let y = no_grad(|| xf.conv2d_float(&wf, b.map(Tensor::detach).as_ref(), p, true));
+    // `wf` is a copy made for this call, or a float32 weight whose call
+    // records a graph (else `conv2d_uncast` ran): no panels worth keeping
+    let bias = b.map(Tensor::detach);
+    let y = no_grad(|| xf.conv2d_float(&wf, bias.as_ref(), p, true, WeightPanels::Pack));
     let mut inputs = vec![x, w];
     inputs.extend(b);
     let shape = y.shape().to_vec();

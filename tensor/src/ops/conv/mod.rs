@@ -273,7 +273,7 @@ impl Tensor {
         if self.dtype() == DType::BF16 || w.dtype() == DType::BF16 {
             return crate::ops::mixed::conv2d(self, w, b, p, None);
         }
-        self.conv2d_float(w, b, p, false)
+        self.conv2d_float(w, b, p, false, WeightPanels::Keep)
     }
 
     /// `relu(conv2d(x, w, b))`. Where no graph is recorded (inference), the
@@ -305,12 +305,15 @@ impl Tensor {
 
     /// `conv2d` of float32 or float64 operands, whatever the autocast scope;
     /// with `bf16`, as a bf16 convolution (`Geom::bf16`), its gradients too.
+    /// `panels`: whether the weight's packed panels may be kept (see
+    /// `WeightPanels`).
     pub(crate) fn conv2d_float(
         &self,
         w: &Tensor,
         b: Option<&Tensor>,
         p: Conv2dParams,
         bf16: bool,
+        panels: WeightPanels,
     ) -> Tensor {
         assert_eq!(self.dtype(), w.dtype(), "conv2d: dtype mismatch");
         let geo = Geom::new(self.shape(), w.shape(), p).with_bf16(bf16);
@@ -323,7 +326,7 @@ impl Tensor {
                 geo.o
             );
         }
-        let kept = kept_weight(w, records(self, w, b));
+        let kept = kept_weight(w, panels == WeightPanels::Keep && !records(self, w, b));
         let storage = with_dtype!(self.dtype(), T, {
             let mut out = self.with_contig(|xs: &[T]| {
                 w.with_contig(|ws: &[T]| {
@@ -383,11 +386,21 @@ impl KeptWeight {
     }
 }
 
-/// Registers `w` for kept panels where the packed float32 kernel runs and
-/// nothing is recorded; otherwise sweeps the panels of weights gone or
-/// changed (a training step after an evaluation frees its panels).
-fn kept_weight(w: &Tensor, records: bool) -> Option<KeptWeight> {
-    if records || w.dtype() != DType::F32 || !packed::available() {
+/// Whether a convolution may keep its weight's packed panels: `Keep` for a
+/// weight that outlives the call (a parameter), `Pack` for a temporary
+/// (the float32 copy of a bf16 weight), whose panels no later call reads.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub(crate) enum WeightPanels {
+    Keep,
+    Pack,
+}
+
+/// Registers `w` for kept panels where `keep` (nothing is recorded, the
+/// weight outlives the call) and the packed float32 kernel runs; otherwise
+/// sweeps the panels of weights gone or changed (a training step after an
+/// evaluation frees its panels).
+fn kept_weight(w: &Tensor, keep: bool) -> Option<KeptWeight> {
+    if !keep || w.dtype() != DType::F32 || !packed::available() {
         packed::sweep();
         return None;
     }
