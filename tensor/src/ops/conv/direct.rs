@@ -338,17 +338,25 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
             let rows = r0..(r0 + WROWS).min(geo.ho);
             for ob in (0..ogp).step_by(WO) {
                 for tb in (0..ntp).step_by(WT) {
-                    let mut a: [[[T; LANES]; WT]; WO] = std::array::from_fn(|o| {
-                        std::array::from_fn(|t| acc[(ob + o) * ntp + tb + t])
-                    });
+                    // plain loops, not `array::from_fn`: that stayed an
+                    // out-of-line call without the wide vectors (profiled)
+                    let mut a = [[[T::ZERO; LANES]; WT]; WO];
+                    for (o, ao) in a.iter_mut().enumerate() {
+                        for (t, at) in ao.iter_mut().enumerate() {
+                            *at = acc[(ob + o) * ntp + tb + t];
+                        }
+                    }
                     for oy in rows.clone() {
                         let base = oy * step;
                         for x0 in (0..geo.wo).step_by(LANES) {
-                            let gv: [[T; LANES]; WO] = std::array::from_fn(|o| {
-                                *lanes(&gp, ((ob + o) * geo.ho + oy) * wl + x0)
-                            });
-                            let sv: [[T; LANES]; WT] =
-                                std::array::from_fn(|t| *lanes(&ph.buf, base + taps[tb + t] + x0));
+                            let mut gv = [[T::ZERO; LANES]; WO];
+                            for (o, g) in gv.iter_mut().enumerate() {
+                                *g = *lanes(&gp, ((ob + o) * geo.ho + oy) * wl + x0);
+                            }
+                            let mut sv = [[T::ZERO; LANES]; WT];
+                            for (t, s) in sv.iter_mut().enumerate() {
+                                *s = *lanes(&ph.buf, base + taps[tb + t] + x0);
+                            }
                             for o in 0..WO {
                                 for t in 0..WT {
                                     for l in 0..LANES {
