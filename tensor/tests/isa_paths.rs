@@ -50,7 +50,8 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
         direct_results.push((i, direct_bits()));
         ran.push(i);
     }
-    // the direct kernel's versions (each with its own weight-gradient tile)
+    // the direct kernel's versions (each with its own weight-gradient tile;
+    // AVX-512's forward with its paired tile: width 37 at stride 1)
     assert_same_bits(&direct_results, "direct convolutions");
     // the same sums in the same order on every packed kernel
     assert_same_bits(&packed_results, "products");

@@ -7,7 +7,8 @@
 //!   `(k*d) % s` at `x + (k*d) / s`, so every kernel tap of every stride
 //!   reads (or, in the input gradient, writes) `LANES` consecutive values;
 //! * register tiles of 4 output channels x `LANES` output columns
-//!   accumulate over all taps (forward); at stride 1 the input gradient is
+//!   accumulate over all taps (forward; two such tiles side by side where
+//!   the operands are f32 on AVX-512, `pair`); at stride 1 the input gradient is
 //!   that forward on the output gradient with the kernel flipped, at other
 //!   strides the output gradient of a tile is kept in registers while it
 //!   is scattered to every tap; per-(channel, tap) lane accumulators
@@ -181,10 +182,21 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
     }
     let plane = geo.ho * geo.wo;
     let (taps, step) = (ph.taps(geo), ph.row_step(geo));
+    // f32 on AVX-512: pairs of tiles first (`pair`), the rest one by one
+    let pairs = pair::runs::<T>();
+    let paired = if pairs { geo.wo / PAIR * PAIR } else { 0 };
     for oy in 0..geo.ho {
         for ob in 0..ogp / OB {
             let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
-            for x0 in (0..geo.wo).step_by(LANES) {
+            for x0 in (0..paired).step_by(PAIR) {
+                let mut acc = [[T::ZERO; PAIR]; OB];
+                pair::tile(&ph.buf, oy * step + x0, &taps, wb, &mut acc);
+                for (b, a) in acc.iter().enumerate().take(og - ob * OB) {
+                    let o = (ob * OB + b) * plane + oy * geo.wo + x0;
+                    out[o..o + PAIR].copy_from_slice(a);
+                }
+            }
+            for x0 in (paired..geo.wo).step_by(LANES) {
                 let mut acc = [[T::ZERO; LANES]; OB];
                 let base = oy * step + x0;
                 for (t, &tp) in taps.iter().enumerate() {
@@ -214,6 +226,98 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
                         }
                     }
                 }
+            }
+        }
+    }
+}
+
+/// Output columns of the forward's paired register tile (`pair::tile`).
+pub(crate) const PAIR: usize = 2 * LANES;
+
+/// The forward's paired tile: `OB` channels x two `LANES` tiles side by
+/// side, eight accumulator chains where one tile has four (an FMA's
+/// latency is four of its issue slots: four chains leave no slack). Written
+/// with AVX-512 intrinsics for f32, since LLVM kept the plain-Rust form of
+/// this larger tile scalar. Each output is the same sum in the same order as
+/// in the one-tile loop (one fused multiply-add per tap, taps in order), so
+/// the results are the same bits.
+mod pair {
+    use super::{LANES, OB, PAIR};
+    use crate::dtype::{DType, Float};
+
+    /// Whether the paired tile runs: f32 operands on a CPU (and cap) with
+    /// AVX-512.
+    pub(super) fn runs<T: Float>() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            T::DTYPE == DType::F32 && crate::isa::active() == crate::isa::Isa::Avx512
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    }
+
+    /// `acc[b][l]` = sum over taps `t` of `src[base + taps[t] + l] * wb[t*OB + b]`,
+    /// for `l < PAIR`. Call only where `runs::<T>()`.
+    #[inline(always)]
+    pub(super) fn tile<T: Float>(
+        src: &[T],
+        base: usize,
+        taps: &[usize],
+        wb: &[T],
+        acc: &mut [[T; PAIR]; OB],
+    ) {
+        assert!(
+            runs::<T>(),
+            "internal: paired direct tile without AVX-512 f32"
+        );
+        let src: &[f32] = bytemuck::cast_slice(src);
+        let wb: &[f32] = bytemuck::cast_slice(wb);
+        let acc: &mut [[f32; PAIR]; OB] = bytemuck::cast_mut(acc);
+        let last = taps.iter().max().map_or(0, |&t| base + t + PAIR);
+        assert!(
+            last <= src.len() && taps.len() * OB <= wb.len(),
+            "internal: paired direct tile out of bounds"
+        );
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `runs` found AVX-512F; every tap's `PAIR` values lie in
+        // `src` and every weight in `wb` (asserted above).
+        unsafe {
+            avx512(src, base, taps, wb, acc)
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F available; `base + t + PAIR <= src.len()` for every tap `t`,
+    /// `taps.len() * OB <= wb.len()`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn avx512(
+        src: &[f32],
+        base: usize,
+        taps: &[usize],
+        wb: &[f32],
+        acc: &mut [[f32; PAIR]; OB],
+    ) {
+        use std::arch::x86_64::*;
+        let mut a = [[_mm512_setzero_ps(); 2]; OB];
+        for (t, &tp) in taps.iter().enumerate() {
+            // SAFETY: base + tp + PAIR <= src.len() (the caller's contract).
+            let (s0, s1) = unsafe {
+                let p = src.as_ptr().add(base + tp);
+                (_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(LANES)))
+            };
+            for (b, ab) in a.iter_mut().enumerate() {
+                // SAFETY: t * OB + b < taps.len() * OB <= wb.len().
+                let w = _mm512_set1_ps(unsafe { *wb.get_unchecked(t * OB + b) });
+                ab[0] = _mm512_fmadd_ps(s0, w, ab[0]);
+                ab[1] = _mm512_fmadd_ps(s1, w, ab[1]);
+            }
+        }
+        for (ab, dst) in a.iter().zip(acc.iter_mut()) {
+            // SAFETY: each row of `acc` holds PAIR = 2 * LANES floats.
+            unsafe {
+                _mm512_storeu_ps(dst.as_mut_ptr(), ab[0]);
+                _mm512_storeu_ps(dst.as_mut_ptr().add(LANES), ab[1]);
             }
         }
     }

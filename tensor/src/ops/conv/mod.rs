@@ -87,6 +87,8 @@ pub fn conv2d_plan(x: &[usize], w: &[usize], p: Conv2dParams) -> ConvPlan {
 pub mod tiles {
     /// direct: output columns per register tile
     pub const DIRECT_LANES: usize = super::direct::LANES;
+    /// direct: output columns of the forward's paired tile (f32, AVX-512)
+    pub const DIRECT_PAIR: usize = super::direct::PAIR;
     /// direct: output channels per forward register tile
     pub const DIRECT_OB: usize = super::direct::OB;
     /// direct: most output channels per group (input-gradient registers)

@@ -6,8 +6,10 @@
 //! would leave a branch untested fails loudly).
 //!
 //! How the branches are covered:
-//! * direct (`ops/conv/direct.rs`): several 16-column register tiles with
-//!   a remainder (`wo = 2*LANES + 3`), output channels that are not a
+//! * direct (`ops/conv/direct.rs`): the forward's paired tile, a single
+//!   16-column tile after it and a remainder (`wo = PAIR + LANES + 3`; on
+//!   AVX2 and scalar, single tiles only), and single tiles without a pair
+//!   (`wo <= LANES + 1` in the other cases), output channels that are not a
 //!   multiple of the register block (`og = OB + 1`) and the full
 //!   input-gradient register set of the scatter (`og = MAX_OG`, stride 2);
 //!   the stride-1 input gradient as the forward of the flipped kernel, and
@@ -114,8 +116,8 @@ pub fn cases() -> Vec<Case> {
     let wg_small = WINOGRAD_MIN_MAP.div_ceil(side(WINOGRAD_MIN_MAP) + 1) - 1;
     vec![
         case(
-            "direct: column tiles with remainder, og = OB+1, 27 taps, stride 1, weight-gradient row blocks with remainder",
-            [2, 2 * 3, 2 * DIRECT_WROWS + 1, 2 * l + 3],
+            "direct: a paired column tile, a single one and a remainder, og = OB+1, 27 taps, stride 1, weight-gradient row blocks with remainder",
+            [2, 2 * 3, 2 * DIRECT_WROWS + 1, DIRECT_PAIR + l + 3],
             [2 * (ob + 1), 3, 3, 3],
             p(1, 1, 1, 2),
             dd,
