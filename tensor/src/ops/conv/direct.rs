@@ -20,6 +20,9 @@
 //! its own register tile where the tile does not change the order of any
 //! sum (the weight gradient's), so every version gives the same bits.
 
+use std::borrow::Cow;
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use super::Geom;
@@ -166,9 +169,26 @@ fn lanes<T: Float>(s: &[T], at: usize) -> &[T; LANES] {
         .expect("slack covers a full tile")
 }
 
-/// Forward of one (image, group): `x` is cg x h x w, `out` og x ho x wo.
+/// Writes a whole tile at the start of `dst`: a fixed length compiles to
+/// vector stores (a variable one called memmove for every tile).
 #[inline(always)]
-fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut Phased<T>) {
+fn put<T: Copy, const N: usize>(dst: &mut [MaybeUninit<T>], src: &[T; N]) {
+    let d: &mut [MaybeUninit<T>; N] = (&mut dst[..N]).try_into().expect("whole tile");
+    for (d, &v) in d.iter_mut().zip(src) {
+        d.write(v);
+    }
+}
+
+/// Forward of one (image, group): `x` is cg x h x w, `out` og x ho x wo,
+/// every element of which it writes.
+#[inline(always)]
+fn forward_job<T: Float>(
+    x: &[T],
+    w: &[T],
+    geo: &Geom,
+    out: &mut [MaybeUninit<T>],
+    ph: &mut Phased<T>,
+) {
     ph.load(x, geo);
     let og = geo.og;
     let ntap = geo.k();
@@ -193,7 +213,7 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
                 pair::tile(&ph.buf, oy * step + x0, &taps, wb, &mut acc);
                 for (b, a) in acc.iter().enumerate().take(og - ob * OB) {
                     let o = (ob * OB + b) * plane + oy * geo.wo + x0;
-                    out[o..o + PAIR].copy_from_slice(a);
+                    put(&mut out[o..], a);
                 }
             }
             for x0 in (paired..geo.wo).step_by(LANES) {
@@ -216,13 +236,11 @@ fn forward_job<T: Float>(x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut P
                     if oc < og {
                         let o = oc * plane + oy * geo.wo + x0;
                         if xb == LANES {
-                            // a fixed-size store: a variable length would
-                            // call memmove for every tile
-                            let d: &mut [T; LANES] =
-                                (&mut out[o..o + LANES]).try_into().expect("whole tile");
-                            *d = a;
+                            put(&mut out[o..], &a);
                         } else {
-                            out[o..o + xb].copy_from_slice(&a[..xb]);
+                            for (d, &v) in out[o..o + xb].iter_mut().zip(&a[..xb]) {
+                                d.write(v);
+                            }
                         }
                     }
                 }
@@ -338,10 +356,14 @@ pub(crate) const WROWS: usize = 4;
 
 /// The output gradient of one (image, group) with rows padded to whole
 /// `LANES` tiles and channels to `ogp`, zeros elsewhere, so tiles read
-/// full vectors: `ogp x ho x wl`.
+/// full vectors: `ogp x ho x wl`; `gy` itself where that is its shape
+/// already (whole tiles per row, no channel padding: 112² maps of 4).
 #[inline(always)]
-fn padded_gy<T: Float>(gy: &[T], geo: &Geom, ogp: usize) -> (Vec<T>, usize) {
+fn padded_gy<'a, T: Float>(gy: &'a [T], geo: &Geom, ogp: usize) -> (Cow<'a, [T]>, usize) {
     let wl = geo.wo.div_ceil(LANES) * LANES;
+    if wl == geo.wo && ogp == geo.og {
+        return (Cow::Borrowed(&gy[..ogp * geo.ho * wl]), wl);
+    }
     let mut buf = vec![T::ZERO; ogp * geo.ho * wl];
     for oc in 0..geo.og {
         for oy in 0..geo.ho {
@@ -350,7 +372,7 @@ fn padded_gy<T: Float>(gy: &[T], geo: &Geom, ogp: usize) -> (Vec<T>, usize) {
             buf[d..d + geo.wo].copy_from_slice(&gy[s..s + geo.wo]);
         }
     }
-    (buf, wl)
+    (Cow::Owned(buf), wl)
 }
 
 /// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w.
@@ -517,7 +539,7 @@ macro_rules! dispatch {
         }
     };
 }
-dispatch!(forward_one, forward_job, (x: &[T], w: &[T], geo: &Geom, out: &mut [T], ph: &mut Phased<T>));
+dispatch!(forward_one, forward_job, (x: &[T], w: &[T], geo: &Geom, out: &mut [MaybeUninit<T>], ph: &mut Phased<T>));
 dispatch!(backward_input_one, backward_input_job, (gy: &[T], w: &[T], geo: &Geom, gx: &mut [T], ph: &mut Phased<T>));
 dispatch!(backward_weight_one, backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]));
 
@@ -534,10 +556,20 @@ fn backward_weight_avx2<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let k = geo.k();
-    let mut out = vec![T::ZERO; geo.n * geo.o * plane];
+    // no zero-fill: every job writes its whole output (NaN first in test
+    // builds, as `par_fill` does, so an element left out would show)
+    let len = geo.n * geo.o * plane;
+    let mut out = Vec::with_capacity(len);
+    let spare = &mut out.spare_capacity_mut()[..len];
+    if cfg!(debug_assertions) {
+        spare.iter_mut().for_each(|v| {
+            v.write(T::from_f64(f64::NAN));
+        });
+    }
     // one phase buffer per rayon task, reused across its jobs (the padding
     // stays zero: loads write only the interior)
-    out.par_chunks_mut(geo.og * plane)
+    spare
+        .par_chunks_mut(geo.og * plane)
         .enumerate()
         .for_each_init(
             || Phased::zeros(geo),
@@ -547,6 +579,10 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
                 forward_one(xg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, o, ph);
             },
         );
+    // SAFETY: the capacity is `len`, and each job has written all of its
+    // og x ho x wo chunk (`forward_job` stores every channel's every row
+    // and column), so all `len` elements are initialised.
+    unsafe { out.set_len(len) };
     out
 }
 

@@ -9,7 +9,10 @@
 //! * direct (`ops/conv/direct.rs`): the forward's paired tile, a single
 //!   16-column tile after it and a remainder (`wo = PAIR + LANES + 3`; on
 //!   AVX2 and scalar, single tiles only), and single tiles without a pair
-//!   (`wo <= LANES + 1` in the other cases), output channels that are not a
+//!   (`wo <= LANES + 1` in the other cases), and rows of whole pairs;
+//!   the output gradient copied into padded rows, and read in place where
+//!   rows are whole tiles and `og` a multiple of the tile (stride 1 and 2);
+//!   output channels that are not a
 //!   multiple of the register block (`og = OB + 1`) and the full
 //!   input-gradient register set of the scatter (`og = MAX_OG`, stride 2);
 //!   the stride-1 input gradient as the forward of the flipped kernel, and
@@ -120,6 +123,20 @@ pub fn cases() -> Vec<Case> {
             [2, 2 * 3, 2 * DIRECT_WROWS + 1, DIRECT_PAIR + l + 3],
             [2 * (ob + 1), 3, 3, 3],
             p(1, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: rows of whole pairs (no single tile), og a multiple of WO (the output gradient read in place)",
+            [1, 2 * 2, 3, DIRECT_PAIR],
+            [2 * 2 * DIRECT_WO, 2, 3, 3],
+            p(1, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: stride 2 onto whole tiles, og a multiple of WO (the scatter's output gradient read in place)",
+            [1, 2 * 2, 5, 2 * l],
+            [2 * 2 * DIRECT_WO, 2, 3, 3],
+            p(2, 1, 1, 2),
             dd,
         ),
         case(
