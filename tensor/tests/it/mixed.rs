@@ -359,6 +359,32 @@ fn bf16_matmul_of_strided_views() {
     .unwrap();
 }
 
+/// A transposed bf16 operand (a `Linear` weight as its product reads it)
+/// is widened as stored and read transposed (`ops/mixed.rs`): the same
+/// bits, forward and both gradients, as through a contiguous copy of it.
+#[test]
+fn bf16_matmul_of_a_transposed_operand_matches_its_contiguous_copy() {
+    let (m, k, n) = (37, 300, 45);
+    let x = random(&[m, k], 12).to_dtype(DType::F32);
+    let w = random(&[n, k], 13).to_dtype(DType::F32);
+    let bits = |t: &Tensor| -> Vec<u64> { t.to_vec_f64().iter().map(|v| v.to_bits()).collect() };
+    let run = |contiguous: bool| {
+        let xg = x.requires_grad_(true);
+        let wg = w.requires_grad_(true);
+        let wt = wg.to_dtype(DType::BF16).t();
+        let wt = if contiguous { wt.contiguous() } else { wt };
+        assert_eq!(wt.is_contiguous(), contiguous);
+        let y = xg.to_dtype(DType::BF16).matmul(&wt);
+        y.backward_with(&random(&[m, n], 14).to_dtype(DType::F32));
+        (
+            bits(&y),
+            bits(&xg.grad().expect("x has a gradient")),
+            bits(&wg.grad().expect("w has a gradient")),
+        )
+    };
+    assert_eq!(run(false), run(true));
+}
+
 #[test]
 fn bf16_matmul_with_broadcast_batches() {
     let (m, k, n) = (37, 29, 41);
