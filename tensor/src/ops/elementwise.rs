@@ -16,11 +16,7 @@ pub(crate) const PAR_MIN: usize = 1 << 15;
 /// elements (the last may be shorter), in parallel, with no zero-fill
 /// first: a kernel that writes every element anyway would otherwise pay one
 /// more pass over memory (measured: 8 % of the 448x448 training step in
-/// `memset`).
-///
-/// With debug assertions on (the test builds) the buffer is first filled
-/// with NaN, so an element a kernel forgot to write shows in its results
-/// instead of passing as a stale value that happened to be right.
+/// `memset`). In test builds the room starts as NaN (`unwritten`).
 ///
 /// # Safety
 /// `fill` must write every element of each chunk it is given.
@@ -29,14 +25,8 @@ pub(crate) unsafe fn par_fill<T: Float>(
     chunk: usize,
     fill: impl Fn(usize, &mut [MaybeUninit<T>]) + Sync,
 ) -> Vec<T> {
-    let mut out = Vec::with_capacity(n);
-    let spare = &mut out.spare_capacity_mut()[..n];
-    if cfg!(debug_assertions) {
-        spare.iter_mut().for_each(|v| {
-            v.write(T::from_f64(f64::NAN));
-        });
-    }
-    spare
+    let mut out = Vec::new();
+    unwritten(&mut out, n)
         .par_chunks_mut(chunk.max(1))
         .enumerate()
         .for_each(|(q, d)| fill(q, d));
@@ -44,6 +34,22 @@ pub(crate) unsafe fn par_fill<T: Float>(
     // all `n` elements (the chunks cover them).
     unsafe { out.set_len(n) };
     out
+}
+
+/// Room for `n` elements in the empty `out`, to be written before
+/// `out.set_len(n)`. With debug assertions on (the test builds) it is first
+/// filled with NaN, so an element a kernel forgot to write shows in its
+/// results instead of passing as a stale value that happened to be right.
+pub(crate) fn unwritten<T: Float>(out: &mut Vec<T>, n: usize) -> &mut [MaybeUninit<T>] {
+    assert!(out.is_empty(), "internal: unwritten takes an empty vector");
+    out.reserve_exact(n);
+    let spare = &mut out.spare_capacity_mut()[..n];
+    if cfg!(debug_assertions) {
+        spare.iter_mut().for_each(|v| {
+            v.write(T::from_f64(f64::NAN));
+        });
+    }
+    spare
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]

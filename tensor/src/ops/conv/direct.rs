@@ -29,6 +29,7 @@ use super::Geom;
 use crate::dtype::Float;
 #[cfg(target_arch = "x86_64")]
 use crate::isa::Isa;
+use crate::ops::elementwise::unwritten;
 
 /// Output columns per register tile (one zmm of f32).
 pub(crate) const LANES: usize = 16;
@@ -556,19 +557,12 @@ fn backward_weight_avx2<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let k = geo.k();
-    // no zero-fill: every job writes its whole output (NaN first in test
-    // builds, as `par_fill` does, so an element left out would show)
+    // no zero-fill: every job writes its whole output
     let len = geo.n * geo.o * plane;
-    let mut out = Vec::with_capacity(len);
-    let spare = &mut out.spare_capacity_mut()[..len];
-    if cfg!(debug_assertions) {
-        spare.iter_mut().for_each(|v| {
-            v.write(T::from_f64(f64::NAN));
-        });
-    }
+    let mut out = Vec::new();
     // one phase buffer per rayon task, reused across its jobs (the padding
     // stays zero: loads write only the interior)
-    spare
+    unwritten(&mut out, len)
         .par_chunks_mut(geo.og * plane)
         .enumerate()
         .for_each_init(
