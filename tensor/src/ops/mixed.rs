@@ -52,18 +52,10 @@ fn expect_bf16(op: &str, what: &str, t: &Tensor) {
     );
 }
 
-/// Float32 values of a bf16 tensor, cut from the graph. A transposed
-/// matrix (a `Linear` weight as its product reads it) is widened as it is
-/// stored and viewed transposed again, which the products read as they
-/// are: widening it through a strided gather cost 4 % of the 64² step.
+/// Float32 values of a bf16 tensor, cut from the graph (a transposed
+/// weight stays a transposed view: `to_dtype`).
 fn widened(t: &Tensor) -> Tensor {
-    no_grad(|| {
-        if t.rank() == 2 && !t.is_contiguous() && t.t().is_contiguous() {
-            t.t().to_dtype(DType::F32).t()
-        } else {
-            t.to_dtype(DType::F32)
-        }
-    })
+    no_grad(|| t.to_dtype(DType::F32))
 }
 
 /// A float32 gradient rounded to bf16 and widened: what a bf16 product

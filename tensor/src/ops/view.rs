@@ -190,6 +190,16 @@ impl Tensor {
         if dtype == self.dtype() {
             return self.clone();
         }
+        if let Some(order) = dense_order(self) {
+            // a permuted view of dense values (a transposed weight):
+            // converted as stored and viewed permuted again, instead of
+            // through a strided gather (4 % of the 64² bf16 step)
+            let mut back = vec![0; order.len()];
+            for (i, &d) in order.iter().enumerate() {
+                back[d] = i;
+            }
+            return self.permute(&order).to_dtype(dtype).permute(&back);
+        }
         let storage = match (self.dtype(), dtype) {
             (DType::F32, DType::BF16) => {
                 Storage::BF16(self.with_contig(|s: &[f32]| crate::bf16::round_slice(s)))
@@ -437,4 +447,22 @@ impl Backward for Cat {
             })
             .collect()
     }
+}
+
+/// For a view that is not contiguous but whose dims, reordered, are (a
+/// transpose or permutation of dense values), that order of its dims.
+fn dense_order(t: &Tensor) -> Option<Vec<usize>> {
+    if t.is_contiguous() {
+        return None;
+    }
+    let mut order: Vec<usize> = (0..t.rank()).collect();
+    // descending strides; size-1 dims' strides say nothing, last
+    order.sort_by_key(|&d| (t.shape()[d] == 1, std::cmp::Reverse(t.strides()[d])));
+    let l = t.layout();
+    let reordered = Layout {
+        shape: order.iter().map(|&d| l.shape[d]).collect(),
+        strides: order.iter().map(|&d| l.strides[d]).collect(),
+        offset: l.offset,
+    };
+    reordered.is_contiguous().then_some(order)
 }

@@ -124,6 +124,31 @@ fn conversions_and_views() {
     assert_eq!(b.reshape(&[12, 5]).shape(), &[12, 5]);
 }
 
+/// A permuted view of dense values (a transposed weight) is converted as
+/// stored and viewed permuted again, not gathered: the same values, a
+/// non-contiguous result, and the gradient reaches the source through the
+/// permutations. (A view with gaps takes the gather: `conversions_and_views`.)
+#[test]
+fn a_permuted_view_converts_as_stored() {
+    let x = random(&[3, 4, 5], 3)
+        .to_dtype(DType::F32)
+        .requires_grad_(true);
+    let p = x.permute(&[2, 0, 1]);
+    let b = p.to_dtype(DType::BF16);
+    assert_eq!(b.shape(), &[5, 3, 4]);
+    assert!(!b.is_contiguous(), "converted as stored, viewed permuted");
+    assert_eq!(
+        b.to_vec_f64(),
+        p.contiguous().to_dtype(DType::BF16).to_vec_f64()
+    );
+    let g = random(&[5, 3, 4], 4).to_dtype(DType::F32);
+    b.to_dtype(DType::F32).backward_with(&g);
+    assert_eq!(
+        x.grad().expect("x has a gradient").to_vec_f64(),
+        g.permute(&[1, 2, 0]).contiguous().to_vec_f64()
+    );
+}
+
 #[test]
 fn the_cast_backward_gives_float32() {
     let x = random(&[2, 3], 3).to_dtype(DType::F32).requires_grad_(true);
@@ -360,7 +385,7 @@ fn bf16_matmul_of_strided_views() {
 }
 
 /// A transposed bf16 operand (a `Linear` weight as its product reads it)
-/// is widened as stored and read transposed (`ops/mixed.rs`): the same
+/// is widened as stored and read transposed (`Tensor::to_dtype`): the same
 /// bits, forward and both gradients, as through a contiguous copy of it.
 #[test]
 fn bf16_matmul_of_a_transposed_operand_matches_its_contiguous_copy() {
