@@ -204,14 +204,19 @@ fn forward_job<T: Float>(
     let plane = geo.ho * geo.wo;
     let (taps, step) = (ph.taps(geo), ph.row_step(geo));
     // f32 on AVX-512: pairs of tiles first (`pair`), the rest one by one
-    let pairs = pair::runs::<T>();
-    let paired = if pairs { geo.wo / PAIR * PAIR } else { 0 };
+    let pair = pair::Tile::new::<T>(&taps);
+    let paired = if pair.is_some() {
+        geo.wo / PAIR * PAIR
+    } else {
+        0
+    };
     for oy in 0..geo.ho {
         for ob in 0..ogp / OB {
             let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
             for x0 in (0..paired).step_by(PAIR) {
+                let pair = pair.as_ref().expect("pairs only where the tile runs");
                 let mut acc = [[T::ZERO; PAIR]; OB];
-                pair::tile(&ph.buf, oy * step + x0, &taps, wb, &mut acc);
+                pair.run(&ph.buf, oy * step + x0, wb, &mut acc);
                 for (b, a) in acc.iter().enumerate().take(og - ob * OB) {
                     let o = (ob * OB + b) * plane + oy * geo.wo + x0;
                     put(&mut out[o..], a);
@@ -250,7 +255,7 @@ fn forward_job<T: Float>(
     }
 }
 
-/// Output columns of the forward's paired register tile (`pair::tile`).
+/// Output columns of the forward's paired register tile (`pair::Tile`).
 pub(crate) const PAIR: usize = 2 * LANES;
 
 /// The forward's paired tile: `OB` channels x two `LANES` tiles side by
@@ -264,44 +269,51 @@ mod pair {
     use super::{LANES, OB, PAIR};
     use crate::dtype::{DType, Float};
 
-    /// Whether the paired tile runs: f32 operands on a CPU (and cap) with
-    /// AVX-512.
-    pub(super) fn runs<T: Float>() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            T::DTYPE == DType::F32 && crate::isa::active() == crate::isa::Isa::Avx512
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        false
+    /// A job's tap offsets, with what the paired tile's loads need checked
+    /// once per job instead of once per tile: f32 operands on a CPU (and
+    /// cap) with AVX-512, and the largest offset.
+    pub(super) struct Tile<'a> {
+        taps: &'a [usize],
+        max_tap: usize,
     }
 
-    /// `acc[b][l]` = sum over taps `t` of `src[base + taps[t] + l] * wb[t*OB + b]`,
-    /// for `l < PAIR`. Call only where `runs::<T>()`.
-    #[inline(always)]
-    pub(super) fn tile<T: Float>(
-        src: &[T],
-        base: usize,
-        taps: &[usize],
-        wb: &[T],
-        acc: &mut [[T; PAIR]; OB],
-    ) {
-        assert!(
-            runs::<T>(),
-            "internal: paired direct tile without AVX-512 f32"
-        );
-        let src: &[f32] = bytemuck::cast_slice(src);
-        let wb: &[f32] = bytemuck::cast_slice(wb);
-        let acc: &mut [[f32; PAIR]; OB] = bytemuck::cast_mut(acc);
-        let last = taps.iter().max().map_or(0, |&t| base + t + PAIR);
-        assert!(
-            last <= src.len() && taps.len() * OB <= wb.len(),
-            "internal: paired direct tile out of bounds"
-        );
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `runs` found AVX-512F; every tap's `PAIR` values lie in
-        // `src` and every weight in `wb` (asserted above).
-        unsafe {
-            avx512(src, base, taps, wb, acc)
+    impl<'a> Tile<'a> {
+        /// `None` where the paired tile does not run.
+        pub(super) fn new<T: Float>(taps: &'a [usize]) -> Option<Tile<'a>> {
+            #[cfg(target_arch = "x86_64")]
+            let runs = T::DTYPE == DType::F32 && crate::isa::active() == crate::isa::Isa::Avx512;
+            #[cfg(not(target_arch = "x86_64"))]
+            let runs = false;
+            runs.then(|| Tile {
+                taps,
+                max_tap: taps.iter().copied().max().unwrap_or(0),
+            })
+        }
+
+        /// `acc[b][l]` = sum over taps `t` of
+        /// `src[base + taps[t] + l] * wb[t*OB + b]`, for `l < PAIR`.
+        #[inline(always)]
+        pub(super) fn run<T: Float>(
+            &self,
+            src: &[T],
+            base: usize,
+            wb: &[T],
+            acc: &mut [[T; PAIR]; OB],
+        ) {
+            let src: &[f32] = bytemuck::cast_slice(src);
+            let wb: &[f32] = bytemuck::cast_slice(wb);
+            let acc: &mut [[f32; PAIR]; OB] = bytemuck::cast_mut(acc);
+            assert!(
+                base + self.max_tap + PAIR <= src.len() && self.taps.len() * OB <= wb.len(),
+                "internal: paired direct tile out of bounds"
+            );
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `new` found AVX-512F (a CPU feature does not go away);
+            // every tap's `PAIR` values lie in `src` and every weight in `wb`
+            // (asserted above; `max_tap` is the largest of `taps`).
+            unsafe {
+                avx512(src, base, self.taps, wb, acc)
+            }
         }
     }
 
