@@ -39,10 +39,12 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
         let fails = gemm_cases::check_all();
         assert!(fails.is_empty(), "{i:?}: {}", fails.join("\n"));
         if PackedTiles::active().is_some() {
-            let bits = a
-                .matmul(&b)
-                .to_vec::<f32>()
+            // and a product of 40 columns, whose A (row- and column-major)
+            // AVX-512 reads in place and AVX2 packs
+            let (n40, at) = (b.narrow(1, 0, 40), a.t().contiguous().t());
+            let bits = [a.matmul(&b), a.matmul(&n40), at.matmul(&n40)]
                 .iter()
+                .flat_map(|y| y.to_vec::<f32>())
                 .map(|x| x.to_bits())
                 .collect();
             packed_results.push((i, bits));

@@ -147,6 +147,20 @@ pub(crate) const NARROW: usize = 64;
 /// memory-bound either way).
 pub(crate) const NARROW_MIN_K: usize = 16;
 
+/// Whether `gemm` computes `a * b` transposed: fewer than `NARROW`
+/// columns against at least twice as many rows, an inner dimension of at
+/// least `NARROW_MIN_K`, and not a product our packed kernel runs with A
+/// read in place (`packed::reads_a_in_place`: from one vector's columns
+/// on, that fills the vectors without packing A at all).
+fn narrow<T: Float>(a: MatView<'_, T>, b: MatView<'_, T>) -> bool {
+    let (m, n) = (a.rows, b.cols);
+    let in_place = || {
+        gathered_available::<T>()
+            && matches!((a.packed(), b.packed()), (Some(pa), Some(pb)) if packed::reads_a_in_place(&pa, &pb))
+    };
+    n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= NARROW_MIN_K && !in_place()
+}
+
 /// `dst (m x n, row-major) (+)= a * b`.
 ///
 /// Both our packed kernel and faer's vectorise the destination's
@@ -165,7 +179,7 @@ pub(crate) fn gemm<T: Float>(
     par: Par,
 ) {
     debug_assert_eq!((a.rows, b.cols), (m, n));
-    if n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= NARROW_MIN_K {
+    if narrow(a, b) {
         let mut t = vec![T::ZERO; m * n];
         gemm_ld(&mut t, m, b.t(), a.t(), false, par);
         for (i, row) in dst.chunks_exact_mut(n).enumerate() {
@@ -196,9 +210,8 @@ pub(crate) fn gemm_overwrite<T: Float>(
         "internal: gemm_overwrite of {m}x{n} into {}",
         dst.len()
     );
-    let narrow = n > 0 && n < NARROW && m >= 2 * n && a.ncols() >= NARROW_MIN_K;
     if gathered_available::<T>()
-        && !narrow
+        && !narrow(a, b)
         && let (Some(pa), Some(pb)) = (a.packed(), b.packed())
     {
         // SAFETY: T is f32 (`packed` returned views only for f32), so the
@@ -236,21 +249,28 @@ pub struct PackedTiles {
     /// most floats of A (rounded up to whole blocks) packed once for a
     /// product of several `nc` blocks; a larger A is packed per block
     pub a_once_max: usize,
+    /// products of `lanes ..= a_in_place_max_n` columns read a row- or
+    /// column-major A in place instead of packing it (0: this kernel
+    /// always packs A)
+    pub a_in_place_max_n: usize,
 }
 
 impl PackedTiles {
     /// The kernel compiled for `isa`, whether or not this CPU has it;
     /// none for `Isa::Scalar` (faer's products).
     pub fn of(isa: crate::isa::Isa) -> Option<PackedTiles> {
-        packed::tiles_for(isa).map(|[mr, nr, kc, mc, nc, lanes, a_once_max]| PackedTiles {
-            mr,
-            nr,
-            kc,
-            mc,
-            nc,
-            lanes,
-            a_once_max,
-        })
+        packed::tiles_for(isa).map(
+            |[mr, nr, kc, mc, nc, lanes, a_once_max, a_in_place_max_n]| PackedTiles {
+                mr,
+                nr,
+                kc,
+                mc,
+                nc,
+                lanes,
+                a_once_max,
+                a_in_place_max_n,
+            },
+        )
     }
 
     /// The kernel f32 products run on now; none where they run on faer

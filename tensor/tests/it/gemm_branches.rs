@@ -31,6 +31,35 @@ fn every_bf16_gemm_branch() {
     );
 }
 
+/// A read in place (row- and column-major) gives the bits of the same
+/// product with A packed (a strided A, which is always packed): the same
+/// sums in the same order.
+#[test]
+fn a_read_in_place_gives_the_packed_bits() {
+    let t = gemm_cases::tiles();
+    if t.a_in_place_max_n == 0 {
+        return;
+    }
+    let (m, n, k) = (3 * t.mr + 2, t.a_in_place_max_n - 3, 2 * t.kc + 7);
+    let wide = Tensor::randn(&[m, k, 2], DType::F32, 7);
+    let strided = wide.narrow(2, 0, 1).squeeze(2);
+    let b = Tensor::randn(&[k, n], DType::F32, 8);
+    let bits = |a: &Tensor| -> Vec<u32> {
+        a.matmul(&b)
+            .to_vec::<f32>()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect()
+    };
+    let packed = bits(&strided);
+    assert_eq!(bits(&strided.contiguous()), packed, "row-major A");
+    assert_eq!(
+        bits(&strided.t().contiguous().t()),
+        packed,
+        "column-major A"
+    );
+}
+
 /// Split by columns (n >= m) and by rows (m > n): each element is the same
 /// sum in the same order whatever the split.
 #[test]

@@ -2,7 +2,7 @@
 //! zmm = 24 of the 32 vector registers as accumulators) and a 16 x 16
 //! register transpose for the packing.
 
-use super::{KC, Kernel, MAX_LANES};
+use super::{InPlace, KC, Kernel, MAX_LANES};
 
 /// AVX-512 F (`Isa::Avx512`).
 pub(crate) struct Avx512;
@@ -28,6 +28,33 @@ impl Kernel for Avx512 {
         let (masks, one) = (masks(nr), nr <= Self::LANES);
         // SAFETY: the caller's contract (`Kernel::tile`).
         unsafe { by_tile_shape!(micro(kc, a, b, c, ldc, add, masks), mr, one) }
+    }
+
+    const A_IN_PLACE: bool = true;
+
+    unsafe fn tile_in_place(
+        mr: usize,
+        nr: usize,
+        kc: usize,
+        a: InPlace,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        add: bool,
+    ) {
+        let (masks, one) = (masks(nr), nr <= Self::LANES);
+        // SAFETY: the caller's contract (`Kernel::tile_in_place`).
+        unsafe {
+            if a.rs == 1 {
+                by_tile_shape!(
+                    micro_columns(kc, a.ptr, a.cs, b, c, ldc, add, masks),
+                    mr,
+                    one
+                )
+            } else {
+                by_tile_shape!(micro_rows(kc, a.ptr, a.rs, b, c, ldc, add, masks), mr, one)
+            }
+        }
     }
 
     unsafe fn transpose(src: &[&[f32]; MAX_LANES], valid: usize, dst: *mut f32, ld: usize) {
@@ -135,6 +162,117 @@ unsafe fn micro<const M: usize, const V: usize>(
     }
     // SAFETY: C's rows and masked columns are the caller's contract.
     unsafe { store_tile(&acc, c, ldc, add, masks) }
+}
+
+/// `micro` reading A where it lies, column-major (row i of column p at
+/// `a + p*cs + i`): the same FMAs in the same order, so the same sums.
+///
+/// # Safety
+/// As `micro`, with `a` valid for reads at `p*cs + i`, p < kc, i < M.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_columns<const M: usize, const V: usize>(
+    kc: usize,
+    a: *const f32,
+    cs: usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+    masks: [u16; 2],
+) {
+    use std::arch::x86_64::*;
+    const NR: usize = Avx512::NR;
+    let mut acc = [[_mm512_setzero_ps(); V]; M];
+    for p in 0..kc {
+        // SAFETY: p < kc and V <= 2, so these reads stay inside the panel (caller).
+        let bv: [__m512; V] =
+            std::array::from_fn(|v| unsafe { _mm512_loadu_ps(b.add(p * NR + 16 * v)) });
+        // SAFETY: column p < kc of A (caller).
+        let col = unsafe { a.add(p * cs) };
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: row i < M of column p (caller).
+            let av = _mm512_set1_ps(unsafe { *col.add(i) });
+            for v in 0..V {
+                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+            }
+        }
+    }
+    // SAFETY: C's rows and masked columns are the caller's contract.
+    unsafe { store_tile(&acc, c, ldc, add, masks) }
+}
+
+/// `micro` reading A where it lies, row-major (row i of column p at
+/// `a + i*rs + p`): the same FMAs in the same order, so the same sums.
+///
+/// # Safety
+/// As `micro`, with `a` valid for reads at `i*rs + p`, p < kc, i < M.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_rows<const M: usize, const V: usize>(
+    kc: usize,
+    a: *const f32,
+    rs: usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+    masks: [u16; 2],
+) {
+    use std::arch::x86_64::*;
+    const NR: usize = Avx512::NR;
+    let mut acc = [[_mm512_setzero_ps(); V]; M];
+    let mut rows = [a; M];
+    for (i, r) in rows.iter_mut().enumerate() {
+        // SAFETY: row i < M of A (caller).
+        *r = unsafe { a.add(i * rs) };
+    }
+    for p in 0..kc {
+        // SAFETY: p < kc and V <= 2, so these reads stay inside the panel (caller).
+        let bv: [__m512; V] =
+            std::array::from_fn(|v| unsafe { _mm512_loadu_ps(b.add(p * NR + 16 * v)) });
+        for (row, &r) in acc.iter_mut().zip(&rows) {
+            // SAFETY: column p < kc of a row of A (caller).
+            let av = _mm512_set1_ps(unsafe { *r.add(p) });
+            for v in 0..V {
+                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+            }
+        }
+    }
+    // SAFETY: C's rows and masked columns are the caller's contract.
+    unsafe { store_tile(&acc, c, ldc, add, masks) }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_columns<const M: usize, const V: usize>(
+    _: usize,
+    _: *const f32,
+    _: usize,
+    _: *const f32,
+    _: *mut f32,
+    _: usize,
+    _: bool,
+    _: [u16; 2],
+) {
+    unreachable!("the packed kernel runs only where `available` says so")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_rows<const M: usize, const V: usize>(
+    _: usize,
+    _: *const f32,
+    _: usize,
+    _: *const f32,
+    _: *mut f32,
+    _: usize,
+    _: bool,
+    _: [u16; 2],
+) {
+    unreachable!("the packed kernel runs only where `available` says so")
 }
 
 #[cfg(not(target_arch = "x86_64"))]

@@ -97,6 +97,29 @@ pub(crate) trait Kernel: 'static {
         add: bool,
     );
 
+    /// Whether the kernel has `tile_in_place`.
+    const A_IN_PLACE: bool = false;
+
+    /// `tile` with A read where it lies (`a`: row-major or column-major)
+    /// instead of from a packed panel; the same sums, so the same bits.
+    ///
+    /// # Safety
+    /// As `tile`, with `a` valid for reads of rows `0..mr`, columns
+    /// `0..kc` at its strides; only where `A_IN_PLACE`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile_in_place(
+        _mr: usize,
+        _nr: usize,
+        _kc: usize,
+        _a: InPlace,
+        _b: *const f32,
+        _c: *mut f32,
+        _ldc: usize,
+        _add: bool,
+    ) {
+        unreachable!("internal: tile_in_place on a kernel without it")
+    }
+
     /// `dst[j*ld + i] = src[i][j]` for i, j < `LANES`, rows `i >= valid`
     /// taken as zeros.
     ///
@@ -127,9 +150,19 @@ pub(crate) trait Kernel: 'static {
 
 /// The tile and block sizes of the kernel for `isa` (none for `Scalar`:
 /// products run on faer there).
-pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 7]> {
-    fn of<K: Kernel>() -> [usize; 7] {
-        [K::MR, K::NR, KC, K::MC, K::NC, K::LANES, A_ALL_MAX]
+pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 8]> {
+    fn of<K: Kernel>() -> [usize; 8] {
+        let in_place = if K::A_IN_PLACE { IN_PLACE_MAX_N } else { 0 };
+        [
+            K::MR,
+            K::NR,
+            KC,
+            K::MC,
+            K::NC,
+            K::LANES,
+            A_ALL_MAX,
+            in_place,
+        ]
     }
     match isa {
         Isa::Scalar => None,
@@ -218,6 +251,46 @@ impl<'a> View<'a> {
                 ..self
             },
         }
+    }
+}
+
+/// A block of A read in place by `Kernel::tile_in_place`: element (i, p)
+/// at `ptr + i*rs + p*cs`, with `rs == 1` (column-major) or `cs == 1`
+/// (row-major).
+#[derive(Clone, Copy)]
+pub(crate) struct InPlace {
+    ptr: *const f32,
+    rs: usize,
+    cs: usize,
+}
+
+/// Products of at most this many columns read A in place rather than pack
+/// it, where the kernel can (`Kernel::A_IN_PLACE`): packing A costs a read
+/// and a write of it for every `NC` block, which few column panels do not
+/// repay (the A rows stream from cache as the tile needs them). At least
+/// one vector's columns: below that the narrow route (`matmul::gemm`,
+/// computed transposed) fills the vectors better.
+pub(crate) const IN_PLACE_MAX_N: usize = 64;
+
+/// Whether `block::<K>` reads A in place for a product of `n` columns: a
+/// row- or column-major A that is not a registered weight (whose packing
+/// is kept), and `K::LANES <= n <= IN_PLACE_MAX_N`.
+fn in_place<K: Kernel>(a: &View<'_>, n: usize) -> bool {
+    K::A_IN_PLACE
+        && a.weight.is_none()
+        && (a.rs == 1 || a.cs == 1)
+        && (K::LANES..=IN_PLACE_MAX_N).contains(&n)
+}
+
+/// Whether the product `a * b` reads A in place on the kernel that would
+/// run it (see `in_place`), so that `matmul::gemm` need not take the
+/// narrow route for it.
+pub(crate) fn reads_a_in_place(a: &View<'_>, b: &View<'_>) -> bool {
+    let bf16_unit = a.bf16 && b.bf16 && isa::bf16_unit() == Bf16Unit::Avx512Bf16;
+    match isa::active() {
+        Isa::Avx512 if !bf16_unit => in_place::<Avx512>(a, b.cols),
+        Isa::Avx2 if !bf16_unit => in_place::<Avx2>(a, b.cols),
+        _ => false,
     }
 }
 
@@ -461,11 +534,12 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
         };
         kept::panels(id, key, all, pack_all)
     });
-    let once = kept.is_some() || (n > K::NC && all <= A_ALL_MAX);
+    let direct = kept.is_none() && in_place::<K>(&a, n);
+    let once = !direct && (kept.is_some() || (n > K::NC && all <= A_ALL_MAX));
     if bufs.b.len() < bl {
         bufs.b.resize(bl, 0.0);
     }
-    if bufs.a.len() < slot {
+    if !direct && bufs.a.len() < slot {
         bufs.a.resize(slot, 0.0);
     }
     if once && kept.is_none() {
@@ -483,7 +557,9 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
             let add = accumulate || pc > 0;
             for (i, ic) in (0..m).step_by(K::MC).enumerate() {
                 let mc = K::MC.min(m - ic);
-                let ablock = if once {
+                let ablock = if direct {
+                    &[][..]
+                } else if once {
                     let at = (i * kb + p) * slot;
                     &a_all[at..at + slot]
                 } else {
@@ -495,12 +571,18 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
                     let bp = &bufs.b[(jr / K::NR) * kc * K::NR..(jr / K::NR + 1) * kc * K::NR];
                     let (panels, count) = row_panels::<K>(mc);
                     for (ip, &(ir, mr)) in panels[..count].iter().enumerate() {
+                        let at = c.at((ic + ir) * c.ldc + jc + jr);
+                        if direct {
+                            // SAFETY: as below; rows ic+ir.. < m and
+                            // columns pc.. < k of A lie in `a.data`
+                            // (`gemm_raw` asserted `in_bounds`).
+                            unsafe { tile_in_place::<K>(mr, nr, kc, &a, ic + ir, pc, bp, at, add) };
+                            continue;
+                        }
                         let ap = &ablock[ip * kc * K::MR..(ip + 1) * kc * K::MR];
                         // SAFETY: rows ic+ir.. < m and columns jc+jr.. < n
                         // of C (the caller's contract).
-                        unsafe {
-                            tile::<K>(mr, nr, kc, ap, bp, c.at((ic + ir) * c.ldc + jc + jr), add)
-                        };
+                        unsafe { tile::<K>(mr, nr, kc, ap, bp, at, add) };
                     }
                 }
             }
@@ -721,4 +803,38 @@ unsafe fn tile<K: Kernel>(
     // SAFETY: the panels hold kc*MR and kc*NR floats and mr, nr are in
     // range (asserted); C's rows and columns are the caller's contract.
     unsafe { K::tile(mr, nr, kc, ap.as_ptr(), bp.as_ptr(), c.ptr, c.ldc, add) }
+}
+
+/// `tile` with rows `[i0, i0+mr)`, columns `[p0, p0+kc)` of A read in place.
+///
+/// # Safety
+/// As `tile`; `a` in bounds (`View::in_bounds`), `i0 + mr <= a.rows`,
+/// `p0 + kc <= a.cols`, `in_place::<K>` true for it.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_in_place<K: Kernel>(
+    mr: usize,
+    nr: usize,
+    kc: usize,
+    a: &View<'_>,
+    i0: usize,
+    p0: usize,
+    bp: &[f32],
+    c: Out,
+    add: bool,
+) {
+    assert!(bp.len() >= kc * K::NR && (1..=K::NR).contains(&nr));
+    assert!((1..=K::MR).contains(&mr) && i0 + mr <= a.rows && p0 + kc <= a.cols);
+    assert!(a.rows_at.is_none() && a.cols_at.is_none() && (a.rs == 1 || a.cs == 1));
+    let start = a.off + i0 * a.rs + p0 * a.cs;
+    let a = InPlace {
+        // SAFETY: `start` is element (i0, p0), inside `a.data` (in bounds).
+        ptr: unsafe { a.data.as_ptr().add(start) },
+        rs: a.rs,
+        cs: a.cs,
+    };
+    // SAFETY: the elements read, (i0 + i, p0 + p) for i < mr, p < kc, lie
+    // inside the view (asserted), so inside `a.data`; C and the
+    // instruction set are the caller's contract.
+    unsafe { K::tile_in_place(mr, nr, kc, a, bp.as_ptr(), c.ptr, c.ldc, add) }
 }

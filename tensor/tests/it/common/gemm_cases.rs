@@ -18,7 +18,14 @@
 //!   both strides > 1 (the element-wise packs), for A and B;
 //! * split between threads by rows and by columns (and bit-identical
 //!   results on 1 and 2 threads);
-//! * the narrow product (fewer than `NARROW` columns, computed transposed).
+//! * the narrow product (fewer than `NARROW` columns, computed transposed);
+//! * A read in place (`a_in_place_max_n`, on kernels that have it): every
+//!   row count above at `LANES`, `LANES + 1`, `NR + LANES - 1` and
+//!   `a_in_place_max_n` columns, with row- and column-major A (the two
+//!   in-place tiles; a strided A is packed), at two and three `KC`
+//!   blocks, split between threads by rows and by columns; and one column
+//!   past the limit, where A is packed again. The narrow route's shapes
+//!   (m >= 2n) among them run in place where the kernel reads A so.
 
 use tensor::gradcheck::assert_close;
 use tensor::isa::Isa;
@@ -147,7 +154,35 @@ pub fn check_all() -> Vec<String> {
             run(check(2 * mr + 5, 5, NARROW_MIN_K + 3, la, lb));
         }
     }
+    for (m, n, k) in in_place_cases(t) {
+        for la in LAYOUTS {
+            run(check(m, n, k, la, Layout::Row));
+        }
+        run(check(m, n, k, Layout::Row, Layout::Col));
+    }
     fails
+}
+
+/// Shapes whose A the kernel reads in place (none where it packs every A),
+/// and one just past the column limit (A packed): see the module comment.
+pub fn in_place_cases(t: PackedTiles) -> Vec<(usize, usize, usize)> {
+    let max = t.a_in_place_max_n;
+    if max == 0 {
+        return Vec::new();
+    }
+    let (l, nr, kc) = (t.lanes, t.nr, t.kc);
+    let mut cases = Vec::new();
+    for m in rows(t) {
+        for n in [l, l + 1, nr + l - 1, max] {
+            cases.push((m, n, kc + l + 1));
+        }
+    }
+    // three KC blocks; the first split between threads by rows (m > n),
+    // the second by columns
+    cases.push((4 * t.mr + 3, max, 2 * kc + 5));
+    cases.push((t.mr + 1, max, 2 * kc + 5));
+    cases.push((2 * t.mr + 1, max + 1, kc + 3));
+    cases
 }
 
 /// `a (m x k) * b (k x n)` of bf16 operands (a mixed-precision product,
