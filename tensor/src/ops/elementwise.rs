@@ -52,6 +52,15 @@ pub(crate) fn unwritten<T: Float>(out: &mut Vec<T>, n: usize) -> &mut [MaybeUnin
     spare
 }
 
+/// `dst = src` into room not yet written (`unwritten`); the slice method
+/// for it is newer than our minimum Rust.
+pub(crate) fn write_copied<T: Copy>(dst: &mut [MaybeUninit<T>], src: &[T]) {
+    assert_eq!(dst.len(), src.len(), "internal: write_copied lengths");
+    // SAFETY: `MaybeUninit<T>` has `T`'s layout, the lengths are equal
+    // (asserted), and a shared and a mutable borrow cannot overlap.
+    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<T>(), src.len()) }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum UnaryOp {
     Neg,

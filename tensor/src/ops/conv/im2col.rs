@@ -11,11 +11,13 @@
 //! batch-wide measured no faster, and its other rounding moved the
 //! ill-conditioned batch-norm parity gradients by 2x.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-use crate::ops::elementwise::par_fill;
+use crate::ops::elementwise::{par_fill, unwritten, write_copied};
 use crate::ops::matmul::{NARROW, gathered_available, gemm, gemm_overwrite, par_among, par_for};
 
 /// Output columns per tile (whole output rows).
@@ -172,37 +174,44 @@ fn batch_cols<T: Float>(x: &[T], geo: &Geom, g: usize) -> Vec<T> {
 /// `rows x (n*p)`.
 fn batch_rows<T: Float>(y: &[T], n: usize, ch: usize, r0: usize, rows: usize, p: usize) -> Vec<T> {
     let np = n * p;
-    let mut out = vec![T::ZERO; rows * np];
+    let mut out = Vec::new();
+    let room = unwritten(&mut out, rows * np);
     for i in 0..n {
         for r in 0..rows {
             let src = &y[(i * ch + r0 + r) * p..(i * ch + r0 + r + 1) * p];
-            out[r * np + i * p..r * np + (i + 1) * p].copy_from_slice(src);
+            write_copied(&mut room[r * np + i * p..r * np + (i + 1) * p], src);
         }
     }
+    // SAFETY: the n x rows runs of p elements written above tile all
+    // rows * np of the room.
+    unsafe { out.set_len(rows * np) };
     out
 }
 
 /// The inverse of `batch_rows` for one image: image `i`'s `p` columns of
-/// every row of `src` (`rows x np`, np = n*p) into its `[rows, p]` planes.
-fn unbatch_rows<T: Float>(src: &[T], np: usize, i: usize, p: usize, dst: &mut [T]) {
+/// every row of `src` (`rows x np`, np = n*p) into its `[rows, p]` planes
+/// (every element of `dst`, whose length is a multiple of `p`).
+fn unbatch_rows<T: Float>(src: &[T], np: usize, i: usize, p: usize, dst: &mut [MaybeUninit<T>]) {
     for (r, d) in dst.chunks_exact_mut(p.max(1)).enumerate() {
-        d.copy_from_slice(&src[r * np + i * p..r * np + (i + 1) * p]);
+        write_copied(d, &src[r * np + i * p..r * np + (i + 1) * p]);
     }
 }
 
 pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
     let np = geo.n * p;
-    let mut gw = vec![T::ZERO; geo.o * k];
     // one product per group with K = n*p: no partial sums to add up
-    gw.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
-        let cols = batch_cols(x, geo, g);
-        let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
-        let gm = geo.view(&gyc, 0, og, np, np, 1);
-        let ct = geo.view(&cols, 0, np, k, 1, np);
-        gemm(dst, og, k, gm, ct, false, par_among(geo.g, og * k * np));
-    });
-    gw
+    // SAFETY: each chunk is one group's og x k gradient, which
+    // `gemm_overwrite` writes whole.
+    unsafe {
+        par_fill(geo.o * k, og * k, |g, dst| {
+            let cols = batch_cols(x, geo, g);
+            let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
+            let gm = geo.view(&gyc, 0, og, np, np, 1);
+            let ct = geo.view(&cols, 0, np, k, 1, np);
+            gemm_overwrite(dst, og, k, gm, ct, par_among(geo.g, og * k * np));
+        })
+    }
 }
 
 pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
@@ -212,32 +221,31 @@ pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) ->
         .into_par_iter()
         .map(|g| {
             let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
-            let mut cols = vec![T::ZERO; k * np];
             let wt = geo.view(w, g * og * k, k, og, 1, k);
             let gm = geo.view(&gyc, 0, og, np, np, 1);
-            gemm(
-                &mut cols,
-                k,
-                np,
-                wt,
-                gm,
-                false,
-                par_among(geo.g, og * k * np),
-            );
+            let mut cols = Vec::new();
+            let room = unwritten(&mut cols, k * np);
+            gemm_overwrite(room, k, np, wt, gm, par_among(geo.g, og * k * np));
+            // SAFETY: `gemm_overwrite` wrote all k x np elements.
+            unsafe { cols.set_len(k * np) };
             cols
         })
         .collect();
+    if geo.is_pointwise() {
+        // SAFETY: each chunk is one (image, group)'s cg planes of hw = p
+        // pixels, which `unbatch_rows` writes whole.
+        return unsafe {
+            par_fill(geo.n * geo.c * hw, cg * hw, |ig, dst| {
+                unbatch_rows(&per_group[ig % geo.g], np, ig / geo.g, p, dst)
+            })
+        };
+    }
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
     gx.par_chunks_mut(cg * hw)
         .enumerate()
         .for_each(|(ig, dst)| {
             let (i, g) = (ig / geo.g, ig % geo.g);
-            let cols = &per_group[g];
-            if geo.is_pointwise() {
-                unbatch_rows(cols, np, i, p, dst);
-            } else {
-                col2im(cols, geo, (0, geo.ho), dst, (np, i * p));
-            }
+            col2im(&per_group[g], geo, (0, geo.ho), dst, (np, i * p));
         });
     gx
 }
@@ -270,25 +278,22 @@ fn forward_pointwise_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
         .map(|g| {
             let xc = batch_rows(x, geo.n, geo.c, g * cg, cg, p);
             let wm = geo.view(w, g * og * cg, og, cg, cg, 1).weight(geo.weight);
-            let mut c = vec![T::ZERO; og * np];
             let xm = geo.view(&xc, 0, cg, np, np, 1);
-            gemm(
-                &mut c,
-                og,
-                np,
-                wm,
-                xm,
-                false,
-                par_among(geo.g, og * cg * np),
-            );
+            let mut c = Vec::new();
+            let room = unwritten(&mut c, og * np);
+            gemm_overwrite(room, og, np, wm, xm, par_among(geo.g, og * cg * np));
+            // SAFETY: `gemm_overwrite` wrote all og x np elements.
+            unsafe { c.set_len(og * np) };
             c
         })
         .collect();
-    let mut out = vec![T::ZERO; geo.n * geo.o * p];
-    out.par_chunks_mut(og * p)
-        .enumerate()
-        .for_each(|(ig, dst)| unbatch_rows(&per_group[ig % geo.g], np, ig / geo.g, p, dst));
-    out
+    // SAFETY: each chunk is one (image, group)'s og planes of p pixels,
+    // which `unbatch_rows` writes whole.
+    unsafe {
+        par_fill(geo.n * geo.o * p, og * p, |ig, dst| {
+            unbatch_rows(&per_group[ig % geo.g], np, ig / geo.g, p, dst)
+        })
+    }
 }
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
