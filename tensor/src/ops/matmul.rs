@@ -249,18 +249,19 @@ pub struct PackedTiles {
     /// most floats of A (rounded up to whole blocks) packed once for a
     /// product of several `nc` blocks; a larger A is packed per block
     pub a_once_max: usize,
-    /// products of `lanes ..= a_in_place_max_n` columns read a row- or
-    /// column-major A in place instead of packing it (0: this kernel
-    /// always packs A)
-    pub a_in_place_max_n: usize,
+    /// products of `lanes ..=` this many columns read a row-major A in
+    /// place instead of packing it (0: this kernel always packs A)
+    pub a_in_place_max_n_row_major: usize,
+    /// ... and a column-major A
+    pub a_in_place_max_n_col_major: usize,
 }
 
 impl PackedTiles {
     /// The kernel compiled for `isa`, whether or not this CPU has it;
     /// none for `Isa::Scalar` (faer's products).
     pub fn of(isa: crate::isa::Isa) -> Option<PackedTiles> {
-        packed::tiles_for(isa).map(
-            |[mr, nr, kc, mc, nc, lanes, a_once_max, a_in_place_max_n]| PackedTiles {
+        packed::tiles_for(isa).map(|[mr, nr, kc, mc, nc, lanes, a_once_max, rows, cols]| {
+            PackedTiles {
                 mr,
                 nr,
                 kc,
@@ -268,9 +269,10 @@ impl PackedTiles {
                 nc,
                 lanes,
                 a_once_max,
-                a_in_place_max_n,
-            },
-        )
+                a_in_place_max_n_row_major: rows,
+                a_in_place_max_n_col_major: cols,
+            }
+        })
     }
 
     /// The kernel f32 products run on now; none where they run on faer

@@ -37,10 +37,15 @@ fn every_bf16_gemm_branch() {
 #[test]
 fn a_read_in_place_gives_the_packed_bits() {
     let t = gemm_cases::tiles();
-    if t.a_in_place_max_n == 0 {
+    if t.a_in_place_max_n_col_major == 0 {
         return;
     }
-    let (m, n, k) = (3 * t.mr + 2, t.a_in_place_max_n - 3, 2 * t.kc + 7);
+    // within both layouts' limits
+    let n = t
+        .a_in_place_max_n_col_major
+        .min(t.a_in_place_max_n_row_major)
+        - 3;
+    let (m, k) = (3 * t.mr + 2, 2 * t.kc + 7);
     let wide = Tensor::randn(&[m, k, 2], DType::F32, 7);
     let strided = wide.narrow(2, 0, 1).squeeze(2);
     let b = Tensor::randn(&[k, n], DType::F32, 8);

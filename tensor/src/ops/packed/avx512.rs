@@ -51,6 +51,20 @@ impl Kernel for Avx512 {
                     mr,
                     one
                 )
+            } else if mr > 8 {
+                // rows at a stride of 4 KiB (any power-of-two row length
+                // from 1024 floats) share one L1 set, which holds 8 lines:
+                // 12 rows streaming at once missed it on every step
+                // (1024x16x1024: 101-107 GFLOP/s, split in two 131-163;
+                // the same sums, so the same bits)
+                let h = mr / 2;
+                by_tile_shape!(micro_rows(kc, a.ptr, a.rs, b, c, ldc, add, masks), h, one);
+                let (a2, c2) = (a.ptr.add(h * a.rs), c.add(h * ldc));
+                by_tile_shape!(
+                    micro_rows(kc, a2, a.rs, b, c2, ldc, add, masks),
+                    mr - h,
+                    one
+                )
             } else {
                 by_tile_shape!(micro_rows(kc, a.ptr, a.rs, b, c, ldc, add, masks), mr, one)
             }

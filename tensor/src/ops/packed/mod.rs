@@ -21,6 +21,11 @@
 //! (`View::rows_at`), which is how stride-1 convolutions run as one product
 //! without im2col.
 //!
+//! A product of few columns (`IN_PLACE_MAX_N_*`) would pack all of A for
+//! a few column panels: there, on kernels that can
+//! (`Kernel::A_IN_PLACE`), the tile broadcasts a row- or column-major A
+//! straight from where it lies, and only B is packed.
+//!
 //! Every element of C is the same sum in the same order (the `KC` blocks
 //! in order, each summed in registers from zero and added to C) however
 //! the work is split between threads, and on either instruction set, so
@@ -150,9 +155,10 @@ pub(crate) trait Kernel: 'static {
 
 /// The tile and block sizes of the kernel for `isa` (none for `Scalar`:
 /// products run on faer there).
-pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 8]> {
-    fn of<K: Kernel>() -> [usize; 8] {
-        let in_place = if K::A_IN_PLACE { IN_PLACE_MAX_N } else { 0 };
+pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 9]> {
+    fn of<K: Kernel>() -> [usize; 9] {
+        let on = usize::from(K::A_IN_PLACE);
+        let (rows, cols) = (on * IN_PLACE_MAX_N_ROW_MAJOR, on * IN_PLACE_MAX_N_COL_MAJOR);
         [
             K::MR,
             K::NR,
@@ -161,7 +167,8 @@ pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 8]> {
             K::NC,
             K::LANES,
             A_ALL_MAX,
-            in_place,
+            rows,
+            cols,
         ]
     }
     match isa {
@@ -264,22 +271,30 @@ pub(crate) struct InPlace {
     cs: usize,
 }
 
-/// Products of at most this many columns read A in place rather than pack
-/// it, where the kernel can (`Kernel::A_IN_PLACE`): packing A costs a read
-/// and a write of it for every `NC` block, which few column panels do not
-/// repay (the A rows stream from cache as the tile needs them). At least
-/// one vector's columns: below that the narrow route (`matmul::gemm`,
-/// computed transposed) fills the vectors better.
-pub(crate) const IN_PLACE_MAX_N: usize = 64;
+/// Products of at most this many columns read a row-major A in place
+/// rather than pack it, where the kernel can (`Kernel::A_IN_PLACE`):
+/// packing A costs a read and a write of it for every `NC` block, which few
+/// column panels do not repay (the A rows stream from cache as the tile
+/// needs them). At least one vector's columns: below that the narrow route
+/// (`matmul::gemm`, computed transposed) fills the vectors better.
+pub(crate) const IN_PLACE_MAX_N_ROW_MAJOR: usize = 256;
+/// ... and a column-major A, whose columns (one line per step of the
+/// inner dimension) a packed panel reads better from 4 column panels on
+/// (measured 6 % slower in place at 196 columns, 10 % faster at 128).
+pub(crate) const IN_PLACE_MAX_N_COL_MAJOR: usize = 128;
 
 /// Whether `block::<K>` reads A in place for a product of `n` columns: a
 /// row- or column-major A that is not a registered weight (whose packing
-/// is kept), and `K::LANES <= n <= IN_PLACE_MAX_N`.
+/// is kept), and `K::LANES <= n` up to the layout's limit.
 fn in_place<K: Kernel>(a: &View<'_>, n: usize) -> bool {
-    K::A_IN_PLACE
-        && a.weight.is_none()
-        && (a.rs == 1 || a.cs == 1)
-        && (K::LANES..=IN_PLACE_MAX_N).contains(&n)
+    let max = if a.rs == 1 {
+        IN_PLACE_MAX_N_COL_MAJOR
+    } else if a.cs == 1 {
+        IN_PLACE_MAX_N_ROW_MAJOR
+    } else {
+        0
+    };
+    K::A_IN_PLACE && a.weight.is_none() && (K::LANES..=max).contains(&n)
 }
 
 /// Whether the product `a * b` reads A in place on the kernel that would

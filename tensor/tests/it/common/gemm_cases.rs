@@ -19,13 +19,15 @@
 //! * split between threads by rows and by columns (and bit-identical
 //!   results on 1 and 2 threads);
 //! * the narrow product (fewer than `NARROW` columns, computed transposed);
-//! * A read in place (`a_in_place_max_n`, on kernels that have it): every
-//!   row count above at `LANES`, `LANES + 1`, `NR + LANES - 1` and
-//!   `a_in_place_max_n` columns, with row- and column-major A (the two
-//!   in-place tiles; a strided A is packed), at two and three `KC`
-//!   blocks, split between threads by rows and by columns; and one column
-//!   past the limit, where A is packed again. The narrow route's shapes
-//!   (m >= 2n) among them run in place where the kernel reads A so.
+//! * A read in place (`a_in_place_max_n_row_major` / `_col_major`, on
+//!   kernels that have it): every row count above (tiles of more than 8
+//!   rows of a row-major A run as two halves) at `LANES`, `LANES + 1`,
+//!   `NR + LANES - 1` and each layout's limit of columns, with row- and
+//!   column-major A (the two in-place tiles; a strided A is packed), at
+//!   two and three `KC` blocks, split between threads by rows and by
+//!   columns; and one column past each limit, where A is packed again. The
+//!   narrow route's shapes (m >= 2n) among them run in place where the
+//!   kernel reads A so.
 
 use tensor::gradcheck::assert_close;
 use tensor::isa::Isa;
@@ -154,34 +156,39 @@ pub fn check_all() -> Vec<String> {
             run(check(2 * mr + 5, 5, NARROW_MIN_K + 3, la, lb));
         }
     }
-    for (m, n, k) in in_place_cases(t) {
-        for la in LAYOUTS {
-            run(check(m, n, k, la, Layout::Row));
-        }
-        run(check(m, n, k, Layout::Row, Layout::Col));
+    for (m, n, k, la) in in_place_cases(t) {
+        run(check(m, n, k, la, Layout::Row));
+        run(check(m, n, k, la, Layout::Col));
     }
     fails
 }
 
 /// Shapes whose A the kernel reads in place (none where it packs every A),
-/// and one just past the column limit (A packed): see the module comment.
-pub fn in_place_cases(t: PackedTiles) -> Vec<(usize, usize, usize)> {
-    let max = t.a_in_place_max_n;
-    if max == 0 {
-        return Vec::new();
-    }
+/// with A's layout, and one just past each layout's column limit (A
+/// packed): see the module comment.
+pub fn in_place_cases(t: PackedTiles) -> Vec<(usize, usize, usize, Layout)> {
     let (l, nr, kc) = (t.lanes, t.nr, t.kc);
     let mut cases = Vec::new();
-    for m in rows(t) {
-        for n in [l, l + 1, nr + l - 1, max] {
-            cases.push((m, n, kc + l + 1));
+    for (la, max) in [
+        (Layout::Row, t.a_in_place_max_n_row_major),
+        (Layout::Col, t.a_in_place_max_n_col_major),
+    ] {
+        if max == 0 {
+            continue;
         }
+        for m in rows(t) {
+            for n in [l, l + 1, nr + l - 1, max] {
+                cases.push((m, n, kc + l + 1, la));
+            }
+        }
+        // three KC blocks; the first split between threads by rows (m > n),
+        // the second by columns
+        cases.push((2 * max + 3, max, 2 * kc + 5, la));
+        cases.push((t.mr + 1, max, 2 * kc + 5, la));
+        cases.push((2 * t.mr + 1, max + 1, kc + 3, la));
+        // a strided A of the same shape is packed
+        cases.push((2 * t.mr + 1, max, kc + 3, Layout::Strided));
     }
-    // three KC blocks; the first split between threads by rows (m > n),
-    // the second by columns
-    cases.push((4 * t.mr + 3, max, 2 * kc + 5));
-    cases.push((t.mr + 1, max, 2 * kc + 5));
-    cases.push((2 * t.mr + 1, max + 1, kc + 3));
     cases
 }
 
