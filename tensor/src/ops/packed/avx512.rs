@@ -27,7 +27,7 @@ impl Kernel for Avx512 {
         // a last panel of at most 16 columns needs only one vector per row
         let (masks, one) = (masks(nr), nr <= Self::LANES);
         // SAFETY: the caller's contract (`Kernel::tile`).
-        unsafe { by_tile_shape!(micro(kc, a, b, c, ldc, add, masks), mr, one) }
+        unsafe { by_tile_shape!(micro(kc, a, Self::MR, b, c, ldc, add, masks), mr, one) }
     }
 
     const A_IN_PLACE: bool = true;
@@ -46,11 +46,7 @@ impl Kernel for Avx512 {
         // SAFETY: the caller's contract (`Kernel::tile_in_place`).
         unsafe {
             if a.rs == 1 {
-                by_tile_shape!(
-                    micro_columns(kc, a.ptr, a.cs, b, c, ldc, add, masks),
-                    mr,
-                    one
-                )
+                by_tile_shape!(micro(kc, a.ptr, a.cs, b, c, ldc, add, masks), mr, one)
             } else if mr > 8 {
                 // rows at a stride of 4 KiB (any power-of-two row length
                 // from 1024 floats) share one L1 set, which holds 8 lines:
@@ -141,52 +137,17 @@ pub(crate) unsafe fn store_tile<const M: usize, const V: usize>(
 
 /// The register tile: `M` rows x `V` vectors of 16 columns, summed over
 /// `kc` from zero, then stored into (or, with `add`, added to) C through
-/// the column masks.
+/// the column masks. Row i of A's column p is at `a + p*cs + i`: a packed
+/// panel (`cs = MR`) or a column-major A read in place.
 ///
 /// # Safety
-/// AVX-512F must be available; `a` must be valid for `kc*MR` reads, `b`
-/// for `kc*NR`, and `c` for reads and writes of rows `0..M` (stride
-/// `ldc`) at the columns the masks select.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn micro<const M: usize, const V: usize>(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    add: bool,
-    masks: [u16; 2],
-) {
-    use std::arch::x86_64::*;
-    const MR: usize = Avx512::MR;
-    const NR: usize = Avx512::NR;
-    let mut acc = [[_mm512_setzero_ps(); V]; M];
-    for p in 0..kc {
-        // SAFETY: p < kc and V <= 2, so these reads stay inside the panels (caller).
-        let bv: [__m512; V] =
-            std::array::from_fn(|v| unsafe { _mm512_loadu_ps(b.add(p * NR + 16 * v)) });
-        for (i, row) in acc.iter_mut().enumerate() {
-            // SAFETY: i < M <= MR, inside the A panel (caller).
-            let av = _mm512_set1_ps(unsafe { *a.add(p * MR + i) });
-            for v in 0..V {
-                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
-            }
-        }
-    }
-    // SAFETY: C's rows and masked columns are the caller's contract.
-    unsafe { store_tile(&acc, c, ldc, add, masks) }
-}
-
-/// `micro` reading A where it lies, column-major (row i of column p at
-/// `a + p*cs + i`): the same FMAs in the same order, so the same sums.
-///
-/// # Safety
-/// As `micro`, with `a` valid for reads at `p*cs + i`, p < kc, i < M.
+/// AVX-512F must be available; `a` must be valid for reads at `p*cs + i`
+/// (p < kc, i < M), `b` for `kc*NR` reads, and `c` for reads and writes
+/// of rows `0..M` (stride `ldc`) at the columns the masks select.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn micro_columns<const M: usize, const V: usize>(
+unsafe fn micro<const M: usize, const V: usize>(
     kc: usize,
     a: *const f32,
     cs: usize,
@@ -217,7 +178,7 @@ unsafe fn micro_columns<const M: usize, const V: usize>(
     unsafe { store_tile(&acc, c, ldc, add, masks) }
 }
 
-/// `micro` reading A where it lies, row-major (row i of column p at
+/// `micro` reading a row-major A where it lies (row i of column p at
 /// `a + i*rs + p`): the same FMAs in the same order, so the same sums.
 ///
 /// # Safety
@@ -261,21 +222,6 @@ unsafe fn micro_rows<const M: usize, const V: usize>(
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)]
-unsafe fn micro_columns<const M: usize, const V: usize>(
-    _: usize,
-    _: *const f32,
-    _: usize,
-    _: *const f32,
-    _: *mut f32,
-    _: usize,
-    _: bool,
-    _: [u16; 2],
-) {
-    unreachable!("the packed kernel runs only where `available` says so")
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
 unsafe fn micro_rows<const M: usize, const V: usize>(
     _: usize,
     _: *const f32,
@@ -290,9 +236,11 @@ unsafe fn micro_rows<const M: usize, const V: usize>(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
 unsafe fn micro<const M: usize, const V: usize>(
     _: usize,
     _: *const f32,
+    _: usize,
     _: *const f32,
     _: *mut f32,
     _: usize,
