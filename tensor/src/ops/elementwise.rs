@@ -52,13 +52,80 @@ pub(crate) fn unwritten<T: Float>(out: &mut Vec<T>, n: usize) -> &mut [MaybeUnin
     spare
 }
 
+/// Runs of at most this many elements are copied (or filled) by
+/// `copy_run`, `fill_run` and `write_copied` as fixed-size moves: a slice
+/// copy or fill of unknown length is a call to memmove or memset, which on
+/// a small map's rows (2-8 elements each) was most of the work (im2col was
+/// 62 % of a 4x4 grouped weight gradient).
+pub(crate) const SHORT_RUN: usize = 16;
+
+/// `$short` with the constant `N` equal to `$len` where `$len <=
+/// SHORT_RUN` (a jump on the length), else `$long`.
+macro_rules! by_run_length {
+    ($len:expr, |$n:ident| $short:block, $long:block) => {
+        by_run_length!(@ $len, $n, $short, $long; 0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16)
+    };
+    (@ $len:expr, $n:ident, $short:block, $long:block; $($k:literal)*) => {
+        match $len {
+            $($k => {
+                const $n: usize = $k;
+                $short
+            })*
+            _ => $long,
+        }
+    };
+}
+
+const _: () = assert!(SHORT_RUN == 16, "by_run_length lists the lengths 0..=16");
+
 /// `dst = src` into room not yet written (`unwritten`); the slice method
 /// for it is newer than our minimum Rust.
+#[inline(always)]
 pub(crate) fn write_copied<T: Copy>(dst: &mut [MaybeUninit<T>], src: &[T]) {
     assert_eq!(dst.len(), src.len(), "internal: write_copied lengths");
-    // SAFETY: `MaybeUninit<T>` has `T`'s layout, the lengths are equal
-    // (asserted), and a shared and a mutable borrow cannot overlap.
-    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<T>(), src.len()) }
+    by_run_length!(
+        src.len(),
+        |N| {
+            let d: &mut [MaybeUninit<T>; N] = dst.try_into().expect("length matched");
+            let s: &[T; N] = src.try_into().expect("length matched");
+            for (d, &v) in d.iter_mut().zip(s) {
+                d.write(v);
+            }
+        },
+        {
+            // SAFETY: `MaybeUninit<T>` has `T`'s layout, the lengths are equal
+            // (asserted), and a shared and a mutable borrow cannot overlap.
+            unsafe {
+                std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<T>(), src.len())
+            }
+        }
+    )
+}
+
+/// `dst = src`, a run of unknown length (see `SHORT_RUN`).
+#[inline(always)]
+pub(crate) fn copy_run<T: Copy>(dst: &mut [T], src: &[T]) {
+    by_run_length!(
+        dst.len(),
+        |N| {
+            let d: &mut [T; N] = dst.try_into().expect("length matched");
+            *d = src.try_into().expect("copy_run: lengths differ");
+        },
+        { dst.copy_from_slice(src) }
+    )
+}
+
+/// `dst = [v; dst.len()]`, a run of unknown length (see `SHORT_RUN`).
+#[inline(always)]
+pub(crate) fn fill_run<T: Copy>(dst: &mut [T], v: T) {
+    by_run_length!(
+        dst.len(),
+        |N| {
+            let d: &mut [T; N] = dst.try_into().expect("length matched");
+            *d = [v; N];
+        },
+        { dst.fill(v) }
+    )
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]

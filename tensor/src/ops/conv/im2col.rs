@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-use crate::ops::elementwise::{par_fill, unwritten, write_copied};
+use crate::ops::elementwise::{copy_run, fill_run, par_fill, unwritten, write_copied};
 use crate::ops::matmul::{NARROW, gathered_available, gemm, gemm_overwrite, par_among, par_for};
 
 /// Output columns per tile (whole output rows).
@@ -76,18 +76,21 @@ fn im2col<T: Float>(
                     let d = &mut dst[(oy - oy0) * wo..(oy - oy0 + 1) * wo];
                     let iy = (oy * sh + ky * dh) as isize - ph as isize;
                     if iy < 0 || iy >= h as isize {
-                        d.fill(T::ZERO);
+                        fill_run(d, T::ZERO);
                         continue;
                     }
                     let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                    d[..lo].fill(T::ZERO);
-                    d[hi..].fill(T::ZERO);
+                    fill_run(&mut d[..lo], T::ZERO);
+                    fill_run(&mut d[hi..], T::ZERO);
                     if lo == hi {
                         continue; // no tap of this row lands inside the input
                     }
                     let base = offx + (lo * sw) as isize;
                     if sw == 1 {
-                        d[lo..hi].copy_from_slice(&src[base as usize..base as usize + (hi - lo)]);
+                        copy_run(
+                            &mut d[lo..hi],
+                            &src[base as usize..base as usize + (hi - lo)],
+                        );
                     } else {
                         for (j, v) in d[lo..hi].iter_mut().enumerate() {
                             *v = src[base as usize + j * sw];
@@ -96,6 +99,20 @@ fn im2col<T: Float>(
                 }
             }
         }
+    }
+}
+
+/// `col` as room for `n` elements that `im2col` overwrites whole: NaN
+/// first in test builds (as `elementwise::unwritten`), so an element it
+/// failed to write shows in the results instead of a zero or a stale
+/// value passing as right; elsewhere only what the vector grows by is
+/// zeroed.
+fn column_room<T: Float>(col: &mut Vec<T>, n: usize) {
+    if cfg!(debug_assertions) {
+        col.clear();
+        col.resize(n, T::from_f64(f64::NAN));
+    } else {
+        col.resize(n, T::ZERO);
     }
 }
 
@@ -143,7 +160,8 @@ fn col2im<T: Float>(
 fn batch_cols<T: Float>(x: &[T], geo: &Geom, g: usize) -> Vec<T> {
     let (p, cg, hw, kk) = (geo.ho * geo.wo, geo.cg, geo.h * geo.w, geo.kh * geo.kw);
     let np = geo.n * p;
-    let mut cols = vec![T::ZERO; geo.k() * np];
+    let mut cols = Vec::new();
+    column_room(&mut cols, geo.k() * np);
     // channel ranges in parallel: each owns a contiguous block of rows
     let per = cg.div_ceil(4 * rayon::current_num_threads()).max(1);
     cols.par_chunks_mut(per * kk * np)
@@ -159,8 +177,10 @@ fn batch_cols<T: Float>(x: &[T], geo: &Geom, g: usize) -> Vec<T> {
                 let xs = &x[(base + c0) * hw..(base + c1) * hw];
                 if geo.is_pointwise() {
                     for r in 0..c1 - c0 {
-                        chunk[r * np + i * p..r * np + (i + 1) * p]
-                            .copy_from_slice(&xs[r * hw..(r + 1) * hw]);
+                        copy_run(
+                            &mut chunk[r * np + i * p..r * np + (i + 1) * p],
+                            &xs[r * hw..(r + 1) * hw],
+                        );
                     }
                 } else {
                     im2col(xs, &sub, (0, geo.ho), chunk, (np, i * p));
@@ -320,7 +340,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             let wm = geo.view(w, g * og * k, og, k, k, 1).weight(geo.weight);
             let par = par_among(jobs, og * k * pt);
             let mut out = vec![T::ZERO; og * pt];
-            col.resize(k * pt, T::ZERO);
+            column_room(col, k * pt);
             im2col(xg, geo, (oy0, oy1), col, (pt, 0));
             gemm(
                 &mut out,
@@ -388,7 +408,7 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                     let xt = geo.view(xg, oy0 * geo.wo, pt, cg, 1, geo.h * geo.w);
                     gemm(&mut acc, og, k, gm, xt, true, par);
                 } else {
-                    col.resize(k * pt, T::ZERO);
+                    column_room(&mut col, k * pt);
                     im2col(xg, geo, (oy0, oy1), &mut col, (pt, 0));
                     gemm(
                         &mut acc,
