@@ -194,11 +194,10 @@ impl Tensor {
             // a permuted view of dense values (a transposed weight):
             // converted as stored and viewed permuted again, instead of
             // through a strided gather (4 % of the 64² bf16 step)
-            let mut back = vec![0; order.len()];
-            for (i, &d) in order.iter().enumerate() {
-                back[d] = i;
-            }
-            return self.permute(&order).to_dtype(dtype).permute(&back);
+            return self
+                .permute(&order)
+                .to_dtype(dtype)
+                .permute(&inverse_permutation(&order));
         }
         let storage = match (self.dtype(), dtype) {
             (DType::F32, DType::BF16) => {
@@ -387,12 +386,17 @@ impl Backward for Cast {
 struct Permute(Vec<usize>);
 impl Backward for Permute {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
-        let mut inv = vec![0; self.0.len()];
-        for (i, &p) in self.0.iter().enumerate() {
-            inv[p] = i;
-        }
-        vec![Some(g.permute(&inv))]
+        vec![Some(g.permute(&inverse_permutation(&self.0)))]
     }
+}
+
+/// The order that undoes `permute(order)`.
+fn inverse_permutation(order: &[usize]) -> Vec<usize> {
+    let mut inv = vec![0; order.len()];
+    for (i, &p) in order.iter().enumerate() {
+        inv[p] = i;
+    }
+    inv
 }
 
 struct Narrow {

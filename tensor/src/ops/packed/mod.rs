@@ -549,12 +549,12 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
         };
         kept::panels(id, key, all, pack_all)
     });
-    let direct = kept.is_none() && in_place::<K>(&a, n);
-    let once = !direct && (kept.is_some() || (n > K::NC && all <= A_ALL_MAX));
+    let a_in_place = kept.is_none() && in_place::<K>(&a, n);
+    let once = !a_in_place && (kept.is_some() || (n > K::NC && all <= A_ALL_MAX));
     if bufs.b.len() < bl {
         bufs.b.resize(bl, 0.0);
     }
-    if !direct && bufs.a.len() < slot {
+    if !a_in_place && bufs.a.len() < slot {
         bufs.a.resize(slot, 0.0);
     }
     if once && kept.is_none() {
@@ -572,7 +572,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
             let add = accumulate || pc > 0;
             for (i, ic) in (0..m).step_by(K::MC).enumerate() {
                 let mc = K::MC.min(m - ic);
-                let ablock = if direct {
+                let ablock = if a_in_place {
                     &[][..]
                 } else if once {
                     let at = (i * kb + p) * slot;
@@ -587,7 +587,7 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
                     let (panels, count) = row_panels::<K>(mc);
                     for (ip, &(ir, mr)) in panels[..count].iter().enumerate() {
                         let at = c.at((ic + ir) * c.ldc + jc + jr);
-                        if direct {
+                        if a_in_place {
                             // SAFETY: as below; rows ic+ir.. < m and
                             // columns pc.. < k of A lie in `a.data`
                             // (`gemm_raw` asserted `in_bounds`).
