@@ -53,7 +53,7 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
         ran.push(i);
     }
     // the direct kernel's versions (each with its own weight-gradient tile;
-    // AVX-512's forward with its paired tile: width 37 at stride 1)
+    // AVX-512's forward with its intrinsics tiles, pairs and single)
     assert_same_bits(&direct_results, "direct convolutions");
     // the same sums in the same order on every packed kernel
     assert_same_bits(&packed_results, "products");
@@ -124,14 +124,17 @@ fn direct_bits() -> Vec<u32> {
     use tensor::ops::conv::{conv2d_backward_input, conv2d_backward_weight};
     use tensor::{Conv2dParams, ConvKernel, DType, Tensor, conv2d_plan};
     let mut bits = Vec::new();
-    for stride in [1, 2] {
-        let x = Tensor::randn(&[2, 8, 13, 37], DType::F32, 7);
+    // width 37: over the flat run at both strides; 47: along rows at stride 1
+    for (stride, width) in [(1, 37), (2, 37), (1, 47)] {
+        let x = Tensor::randn(&[2, 8, 13, width], DType::F32, 7);
         let w = Tensor::randn(&[12, 4, 3, 3], DType::F32, 8);
         let p = Conv2dParams::new(stride, 1, 1, 2);
         assert_eq!(
             conv2d_plan(x.shape(), w.shape(), p).weight_grad,
             ConvKernel::Direct
         );
+        let layout = tensor::ops::conv::tiles::direct_layout(x.shape(), w.shape(), p);
+        assert_eq!(layout.by_rows, width == 47, "{layout:?}");
         let y = x.conv2d(&w, None, p);
         let gy = Tensor::randn(y.shape(), DType::F32, 9);
         for t in [

@@ -2,17 +2,22 @@
 //! g32: 4-16 channels per group), where im2col + GEMM would run a GEMM with
 //! M = 4. Each (image, group) is one job:
 //!
-//! * the group's input is copied once into a zero-padded, stride-phase-split
-//!   buffer (`Phased`): column `x*s + k*d` of a padded row lives in phase
-//!   `(k*d) % s` at `x + (k*d) / s`, so every kernel tap of every stride
-//!   reads (or, in the input gradient, writes) `LANES` consecutive values;
-//! * register tiles of 4 output channels x `LANES` output columns
-//!   accumulate over all taps (forward; two such tiles side by side where
-//!   the operands are f32 on AVX-512, `pair`); at stride 1 the input gradient is
-//!   that forward on the output gradient with the kernel flipped, at other
-//!   strides the output gradient of a tile is kept in registers while it
-//!   is scattered to every tap; per-(channel, tap) lane accumulators
-//!   collect the weight gradient over blocks of output rows.
+//! * the group's input is copied once into a zero-padded buffer split by
+//!   stride phase in both directions (`Flat`): padded pixel (R, C) lives in
+//!   plane (R % sy, C % sx) at row R / sy, column C / sx, rows without slack
+//!   between them. Output pixel (oy, ox) then reads, for every tap, the value
+//!   `oy * cols + ox` past that tap's offset: the output rows flatten into one
+//!   run `j = oy * cols + ox` (columns `ox >= wo` are computed and dropped),
+//!   so a 16-lane tile covers several rows of a small map instead of holding
+//!   8, 4 or 2 of its columns, and every stride reads consecutive values;
+//! * register tiles of 4 output channels x `LANES` flat outputs accumulate
+//!   over all taps (forward; two such tiles side by side where the operands
+//!   are f32 on AVX-512, `zmm`); at stride 1 the input gradient is that
+//!   forward on the output gradient with the kernel flipped, at other strides
+//!   the output gradient of a tile is kept in registers while it is
+//!   scattered to every tap; per-(channel, tap) lane accumulators collect the
+//!   weight gradient over blocks of tiles. The output gradient is copied into
+//!   the flat layout with zeros in the dropped columns, so they add nothing.
 //!
 //! The loops are plain Rust over fixed-size arrays; they are compiled a
 //! second time with AVX-512 (and AVX2+FMA) enabled and picked at run time,
@@ -20,7 +25,6 @@
 //! its own register tile where the tile does not change the order of any
 //! sum (the weight gradient's), so every version gives the same bits.
 
-use std::borrow::Cow;
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
@@ -29,90 +33,151 @@ use super::Geom;
 use crate::dtype::Float;
 #[cfg(target_arch = "x86_64")]
 use crate::isa::Isa;
-use crate::ops::elementwise::unwritten;
+use crate::ops::elementwise::{unwritten, write_copied};
 
-/// Output columns per register tile (one zmm of f32).
+/// Flat outputs per register tile (one zmm of f32).
 pub(crate) const LANES: usize = 16;
 /// Output channels per register tile.
 pub(crate) const OB: usize = 4;
 /// Largest channels-per-group the input-gradient tile holds in registers.
 pub(crate) const MAX_OG: usize = 16;
+/// Flat outputs per block of the forward: every channel block passes over
+/// a block while its input rows are in L1 (a multiple of `PAIR`, so only a
+/// job's last block has a partial tile).
+pub(crate) const CHUNK: usize = 4 * PAIR;
 
-/// A group's input, zero-padded and split by column stride phase.
-pub(crate) struct Phased<T> {
-    buf: Vec<T>,
-    rows: usize,   // padded rows
-    phases: usize, // = stride w
-    width: usize,  // per phase, with LANES of slack
+/// Where a job's values lie in its buffer: the phase planes of the padded
+/// input and the flattened output. Depends on the geometry only, so one
+/// serves every job of a call.
+pub(crate) struct Flat {
+    /// output channels per group
+    og: usize,
+    /// stride phases (rows, columns)
+    sy: usize,
+    sx: usize,
+    /// rows and columns per phase plane; `cols` is the output pitch
+    rows: usize,
+    cols: usize,
+    /// flat outputs, `ho * cols`: valid where `j % cols < wo`
+    len: usize,
+    /// `len` rounded up to whole pairs: what the tiles read and write
+    span: usize,
+    /// buffer offset of every tap (ci, ky, kx) for flat output 0
+    taps: Vec<usize>,
+    /// the buffer: every plane, and room for the last tiles past the largest tap
+    buf_len: usize,
+    /// the forward's tiles run along output rows (see `forward_job`)
+    by_rows: bool,
 }
 
-impl<T: Float> Phased<T> {
-    #[inline(always)]
-    fn zeros(geo: &Geom) -> Self {
-        let rows = geo.h + 2 * geo.p.padding.0;
+impl Flat {
+    fn new(geo: &Geom) -> Flat {
+        let (sy, sx) = geo.p.stride;
+        let hp = geo.h + 2 * geo.p.padding.0;
         let wp = geo.w + 2 * geo.p.padding.1;
-        let phases = geo.p.stride.1;
-        let width = wp.div_ceil(phases) + LANES;
-        Phased {
-            buf: vec![T::ZERO; geo.cg * rows * phases * width],
+        let (rows, cols) = (hp.div_ceil(sy), wp.div_ceil(sx));
+        let len = geo.ho * cols;
+        let mut f = Flat {
+            og: geo.og,
+            sy,
+            sx,
             rows,
-            phases,
-            width,
-        }
-    }
-    #[inline(always)]
-    fn at(&self, ci: usize, row: usize, q: usize) -> usize {
-        ((ci * self.rows + row) * self.phases + q) * self.width
-    }
-    /// Buffer offset of every tap (ci, ky, kx) for output row 0; output row
-    /// `oy` adds `oy * row_step()`. Precomputed so the hot loops do no division.
-    fn taps(&self, geo: &Geom) -> Vec<usize> {
-        let mut v = Vec::with_capacity(geo.k());
+            cols,
+            len,
+            span: len.div_ceil(PAIR) * PAIR,
+            taps: Vec::with_capacity(geo.k()),
+            buf_len: 0,
+            by_rows: geo.ho * geo.wo.div_ceil(LANES) <= len.div_ceil(LANES),
+        };
+        let (dy, dx) = geo.p.dilation;
         for ci in 0..geo.cg {
             for ky in 0..geo.kh {
                 for kx in 0..geo.kw {
-                    let (q, off) = tap(kx, geo.p.dilation.1, geo.p.stride.1);
-                    v.push(self.at(ci, ky * geo.p.dilation.0, q) + off);
+                    let (y, x) = (ky * dy, kx * dx);
+                    f.taps.push(f.at(ci, y % sy, x % sx, y / sy) + x / sx);
                 }
             }
         }
-        v
+        let max_tap = f.taps.iter().copied().max().unwrap_or(0);
+        // a pair from a row's last valid output may reach a pair past `span`
+        f.buf_len = (geo.cg * sy * sx * rows * cols).max(max_tap + f.span + PAIR);
+        f
     }
-    fn row_step(&self, geo: &Geom) -> usize {
-        geo.p.stride.0 * self.phases * self.width
-    }
-    /// Fills from `x` (cg x h x w).
+    /// Start of row `r` of plane (qy, qx) of channel `ci`.
     #[inline(always)]
-    fn load(&mut self, x: &[T], geo: &Geom) {
-        let (ph, pw, s) = (geo.p.padding.0, geo.p.padding.1, self.phases);
+    fn at(&self, ci: usize, qy: usize, qx: usize, r: usize) -> usize {
+        (((ci * self.sy + qy) * self.sx + qx) * self.rows + r) * self.cols
+    }
+    /// A zeroed buffer: the padding stays zero, since `load` writes only
+    /// the interior.
+    fn zeros<T: Float>(&self) -> Vec<T> {
+        vec![T::ZERO; self.buf_len]
+    }
+    /// The forward's staged output (og x span), where it runs over the flat
+    /// run; empty where it runs along rows.
+    fn stage<T: Float>(&self) -> Vec<T> {
+        let chans = if self.by_rows { 0 } else { self.og };
+        vec![T::ZERO; chans * self.span]
+    }
+    /// Buffer offsets of the rows of input row `iy` of channel `ci`, one
+    /// per column phase, with the first input column each holds.
+    #[inline(always)]
+    fn row(&self, ci: usize, iy: usize, geo: &Geom) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let (ry, pw, sx) = (iy + geo.p.padding.0, geo.p.padding.1, self.sx);
+        let w = geo.w;
+        (0..sx).filter_map(move |q| {
+            // phase q holds padded columns q, q+sx, ..: input columns from
+            // the first ix with (ix + pw) % sx == q, every sx-th
+            let first = (q + sx - pw % sx) % sx;
+            (first < w).then(|| {
+                let at = self.at(ci, ry % self.sy, q, ry / self.sy) + (first + pw) / sx;
+                (at, first)
+            })
+        })
+    }
+    /// At column stride 2, where input row `iy` of channel `ci` puts its
+    /// even columns and its odd ones (`w > 1`: both phases hold some).
+    #[inline(always)]
+    fn halves(&self, ci: usize, iy: usize, geo: &Geom) -> (usize, usize) {
+        let (mut e, mut o) = (0, 0);
+        for (at, first) in self.row(ci, iy, geo) {
+            if first == 0 {
+                e = at;
+            } else {
+                o = at;
+            }
+        }
+        (e, o)
+    }
+    /// Fills the interior from `x` (cg x h x w).
+    #[inline(always)]
+    fn load<T: Float>(&self, buf: &mut [T], x: &[T], geo: &Geom) {
+        let w = geo.w;
         for ci in 0..geo.cg {
             for iy in 0..geo.h {
-                let src = &x[(ci * geo.h + iy) * geo.w..(ci * geo.h + iy + 1) * geo.w];
-                let base = self.at(ci, iy + ph, 0);
-                if s == 1 {
-                    self.buf[base + pw..base + pw + geo.w].copy_from_slice(src);
-                    continue;
-                }
-                if s == 2 && !pw.is_multiple_of(2) && geo.w.is_multiple_of(2) {
-                    // the ResNeXt case (3x3, pad 1, stride 2): even input
-                    // columns go to phase 1, odd ones to phase 0, in order
-                    let (p0, p1) = (base + pw.div_ceil(2), base + self.width + pw / 2);
-                    let half = geo.w / 2;
-                    for (i, pair) in src.chunks_exact(2).enumerate().take(half) {
-                        self.buf[p1 + i] = pair[0];
-                        self.buf[p0 + i] = pair[1];
+                let src = &x[(ci * geo.h + iy) * w..(ci * geo.h + iy + 1) * w];
+                if self.sx == 2 && w > 1 {
+                    // the ResNeXt case: even and odd columns to their
+                    // phases, in pairs (a strided copy stays scalar)
+                    let (e, o) = self.halves(ci, iy, geo);
+                    for (i, pair) in src.chunks_exact(2).enumerate() {
+                        buf[e + i] = pair[0];
+                        buf[o + i] = pair[1];
+                    }
+                    if w % 2 == 1 {
+                        buf[e + w / 2] = src[w - 1];
                     }
                     continue;
                 }
-                // phase q holds padded columns q, q+s, ..: input columns from
-                // the first ix with (ix + pw) % s == q, every s-th
-                for q in 0..s {
-                    let first = (q + s - pw % s) % s;
-                    let j0 = (first + pw) / s;
-                    let dst = &mut self.buf[base + q * self.width + j0..];
-                    for (d, &v) in dst
+                for (at, first) in self.row(ci, iy, geo) {
+                    if self.sx == 1 {
+                        buf[at..at + w].copy_from_slice(src);
+                        continue;
+                    }
+                    let n = (w - first).div_ceil(self.sx);
+                    for (d, &v) in buf[at..at + n]
                         .iter_mut()
-                        .zip(src[first.min(src.len())..].iter().step_by(s))
+                        .zip(src[first..].iter().step_by(self.sx))
                     {
                         *d = v;
                     }
@@ -122,52 +187,128 @@ impl<T: Float> Phased<T> {
     }
     /// Reads the interior back into `x` (cg x h x w): the adjoint of `load`.
     #[inline(always)]
-    fn store(&self, x: &mut [T], geo: &Geom) {
-        let (ph, pw, s) = (geo.p.padding.0, geo.p.padding.1, self.phases);
+    fn store<T: Float>(&self, buf: &[T], x: &mut [T], geo: &Geom) {
+        let w = geo.w;
         for ci in 0..geo.cg {
             for iy in 0..geo.h {
-                let dst = &mut x[(ci * geo.h + iy) * geo.w..(ci * geo.h + iy + 1) * geo.w];
-                let base = self.at(ci, iy + ph, 0);
-                if s == 1 {
-                    dst.copy_from_slice(&self.buf[base + pw..base + pw + geo.w]);
-                    continue;
-                }
-                if s == 2 && !pw.is_multiple_of(2) && geo.w.is_multiple_of(2) {
+                let dst = &mut x[(ci * geo.h + iy) * w..(ci * geo.h + iy + 1) * w];
+                if self.sx == 2 && w > 1 {
                     // mirror of the stride-2 case of `load`
-                    let (p0, p1) = (base + pw.div_ceil(2), base + self.width + pw / 2);
-                    let half = geo.w / 2;
-                    let (e, o) = (&self.buf[p1..p1 + half], &self.buf[p0..p0 + half]);
-                    for ((pair, &a), &b) in dst.chunks_exact_mut(2).zip(e).zip(o) {
-                        pair[0] = a;
-                        pair[1] = b;
+                    let (e, o) = self.halves(ci, iy, geo);
+                    for (i, pair) in dst.chunks_exact_mut(2).enumerate() {
+                        pair[0] = buf[e + i];
+                        pair[1] = buf[o + i];
+                    }
+                    if w % 2 == 1 {
+                        dst[w - 1] = buf[e + w / 2];
                     }
                     continue;
                 }
-                let (mut q, mut j) = (pw % s, pw / s);
-                for d in dst.iter_mut() {
-                    *d = self.buf[base + q * self.width + j];
-                    q += 1;
-                    if q == s {
-                        q = 0;
-                        j += 1;
+                for (at, first) in self.row(ci, iy, geo) {
+                    if self.sx == 1 {
+                        dst.copy_from_slice(&buf[at..at + w]);
+                        continue;
+                    }
+                    let n = (w - first).div_ceil(self.sx);
+                    for (d, &v) in dst[first..]
+                        .iter_mut()
+                        .step_by(self.sx)
+                        .zip(&buf[at..at + n])
+                    {
+                        *d = v;
                     }
                 }
             }
         }
     }
-}
-
-/// Phase and offset of tap `k` in a stride-phase-split row.
-#[inline(always)]
-fn tap(k: usize, d: usize, s: usize) -> (usize, usize) {
-    ((k * d) % s, (k * d) / s)
+    /// `gy` of one (image, group), og x ho x wo, in the flat layout:
+    /// `chans x span`, zeros in the dropped columns, the padding channels
+    /// and past `len`.
+    #[inline(always)]
+    fn flat_gy<T: Float>(&self, gy: &[T], geo: &Geom, chans: usize) -> Vec<T> {
+        let mut out = vec![T::ZERO; chans * self.span];
+        let plane = geo.ho * geo.wo;
+        for oc in 0..geo.og {
+            for oy in 0..geo.ho {
+                let s = oc * plane + oy * geo.wo;
+                let d = oc * self.span + oy * self.cols;
+                out[d..d + geo.wo].copy_from_slice(&gy[s..s + geo.wo]);
+            }
+        }
+        out
+    }
 }
 
 #[inline(always)]
 fn lanes<T: Float>(s: &[T], at: usize) -> &[T; LANES] {
     s[at..at + LANES]
         .try_into()
-        .expect("slack covers a full tile")
+        .expect("the span covers a full tile")
+}
+
+/// Where the forward's tiles start in [start, end): on f32 with AVX-512
+/// pairs while more than a tile's outputs are left, then one tile; single
+/// tiles elsewhere. (start, whether a pair)
+#[inline(always)]
+fn tile_starts(start: usize, end: usize, pairs: bool) -> impl Iterator<Item = (usize, bool)> {
+    let mut j = start;
+    std::iter::from_fn(move || {
+        (j < end).then(|| {
+            let pair = pairs && j + LANES < end;
+            let at = j;
+            j += if pair { PAIR } else { LANES };
+            (at, pair)
+        })
+    })
+}
+
+/// One forward tile: `acc[b][l]` = the sum over taps of the buffer at
+/// `j0 + tap + l` times channel `b`'s weight in `wb`.
+#[inline(always)]
+fn forward_tile<T: Float, const N: usize>(
+    buf: &[T],
+    j0: usize,
+    wb: &[T],
+    taps: &[usize],
+    simd: Option<&zmm::Tile<'_>>,
+) -> [[T; N]; OB] {
+    let mut acc = [[T::ZERO; N]; OB];
+    if let Some(simd) = simd {
+        simd.run(buf, j0, wb, &mut acc);
+        return acc;
+    }
+    for (t, &tp) in taps.iter().enumerate() {
+        let s: &[T; N] = buf[j0 + tp..j0 + tp + N].try_into().expect("span");
+        let wv: &[T; OB] = wb[t * OB..(t + 1) * OB].try_into().expect("block");
+        for b in 0..OB {
+            for l in 0..N {
+                acc[b][l] = s[l].mul_add(wv[b], acc[b][l]);
+            }
+        }
+    }
+    acc
+}
+
+/// Stores a tile of row `oy` from column `x0` straight into the output
+/// (og x ho x wo), channels `ob..` below `og`, columns below `wo`.
+#[inline(always)]
+fn store_in_row<T: Float, const N: usize>(
+    out: &mut [MaybeUninit<T>],
+    geo: &Geom,
+    (oy, x0, ob): (usize, usize, usize),
+    acc: [[T; N]; OB],
+) {
+    let (plane, n) = (geo.ho * geo.wo, N.min(geo.wo - x0));
+    // by value: a slice of `acc` would make it live in memory, and then
+    // LLVM left the tile loops scalar in some builds
+    for (b, a) in acc.into_iter().enumerate().take(geo.og - ob) {
+        let o = (ob + b) * plane + oy * geo.wo + x0;
+        if n == N {
+            put(&mut out[o..], &a);
+        } else {
+            write_copied(&mut out[o..o + n], &a[..n]);
+        }
+    }
 }
 
 /// Writes a whole tile at the start of `dst`: a fixed length compiles to
@@ -179,106 +320,31 @@ fn put<T: Copy, const N: usize>(dst: &mut [MaybeUninit<T>], src: &[T; N]) {
         d.write(v);
     }
 }
-
-/// Forward of one (image, group): `x` is cg x h x w, `out` og x ho x wo,
-/// every element of which it writes.
-#[inline(always)]
-fn forward_job<T: Float>(
-    x: &[T],
-    w: &[T],
-    geo: &Geom,
-    out: &mut [MaybeUninit<T>],
-    ph: &mut Phased<T>,
-) {
-    ph.load(x, geo);
-    let og = geo.og;
-    let ntap = geo.k();
-    let ogp = og.div_ceil(OB) * OB;
-    // weights as [oc-block][tap][OB], zero-padded to whole blocks
-    let mut wt = vec![T::ZERO; ogp * ntap];
-    for oc in 0..og {
-        for t in 0..ntap {
-            wt[((oc / OB) * ntap + t) * OB + oc % OB] = w[oc * ntap + t];
-        }
-    }
-    let plane = geo.ho * geo.wo;
-    let (taps, step) = (ph.taps(geo), ph.row_step(geo));
-    // f32 on AVX-512: pairs of tiles first (`pair`), the rest one by one
-    let pair = pair::Tile::new::<T>(&taps);
-    let paired = if pair.is_some() {
-        geo.wo / PAIR * PAIR
-    } else {
-        0
-    };
-    for oy in 0..geo.ho {
-        for ob in 0..ogp / OB {
-            let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
-            for x0 in (0..paired).step_by(PAIR) {
-                let pair = pair.as_ref().expect("pairs only where the tile runs");
-                let mut acc = [[T::ZERO; PAIR]; OB];
-                pair.run(&ph.buf, oy * step + x0, wb, &mut acc);
-                for (b, a) in acc.iter().enumerate().take(og - ob * OB) {
-                    let o = (ob * OB + b) * plane + oy * geo.wo + x0;
-                    put(&mut out[o..], a);
-                }
-            }
-            for x0 in (paired..geo.wo).step_by(LANES) {
-                let mut acc = [[T::ZERO; LANES]; OB];
-                let base = oy * step + x0;
-                for (t, &tp) in taps.iter().enumerate() {
-                    let s = lanes(&ph.buf, base + tp);
-                    let wv: &[T; OB] = wb[t * OB..(t + 1) * OB].try_into().expect("block");
-                    for b in 0..OB {
-                        for l in 0..LANES {
-                            acc[b][l] = s[l].mul_add(wv[b], acc[b][l]);
-                        }
-                    }
-                }
-                let xb = LANES.min(geo.wo - x0);
-                // by value: a slice of `acc` would make it live in memory,
-                // and then LLVM left the tile loops scalar in some builds
-                for (b, a) in acc.into_iter().enumerate() {
-                    let oc = ob * OB + b;
-                    if oc < og {
-                        let o = oc * plane + oy * geo.wo + x0;
-                        if xb == LANES {
-                            put(&mut out[o..], &a);
-                        } else {
-                            for (d, &v) in out[o..o + xb].iter_mut().zip(&a[..xb]) {
-                                d.write(v);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Output columns of the forward's paired register tile (`pair::Tile`).
+/// Flat outputs of the forward's paired register tile (`zmm::Tile`).
 pub(crate) const PAIR: usize = 2 * LANES;
 
-/// The forward's paired tile: `OB` channels x two `LANES` tiles side by
-/// side, eight accumulator chains where one tile has four (an FMA's
-/// latency is four of its issue slots: four chains leave no slack). Written
-/// with AVX-512 intrinsics for f32, since LLVM kept the plain-Rust form of
-/// this larger tile scalar. Each output is the same sum in the same order as
-/// in the one-tile loop (one fused multiply-add per tap, taps in order), so
-/// the results are the same bits.
-mod pair {
-    use super::{LANES, OB, PAIR};
+/// The forward's tiles in AVX-512 intrinsics for f32: the paired one, `OB`
+/// channels x two `LANES` tiles side by side, eight accumulator chains where
+/// one tile has four (an FMA's latency is four of its issue slots: four
+/// chains leave no slack), and the single one. LLVM kept the plain-Rust form
+/// of the larger tile scalar, and compiled the single one to a mix of 128-
+/// and 256-bit FMAs in some builds. Each output is the same sum in the same
+/// order as in the plain loop (one fused multiply-add per tap, taps in
+/// order), so the results are the same bits.
+mod zmm {
+    use super::{LANES, OB};
     use crate::dtype::{DType, Float};
 
-    /// A job's tap offsets, with what the paired tile's loads need checked
-    /// once per job instead of once per tile: f32 operands on a CPU (and
-    /// cap) with AVX-512, and the largest offset.
+    /// A job's tap offsets, with what the tiles' loads need checked once
+    /// per job instead of once per tile: f32 operands on a CPU (and cap)
+    /// with AVX-512, and the largest offset.
     pub(super) struct Tile<'a> {
         taps: &'a [usize],
         max_tap: usize,
     }
 
     impl<'a> Tile<'a> {
-        /// `None` where the paired tile does not run.
+        /// `None` where these tiles do not run.
         pub(super) fn new<T: Float>(taps: &'a [usize]) -> Option<Tile<'a>> {
             #[cfg(target_arch = "x86_64")]
             let runs = T::DTYPE == DType::F32 && crate::isa::active() == crate::isa::Isa::Avx512;
@@ -291,64 +357,72 @@ mod pair {
         }
 
         /// `acc[b][l]` = sum over taps `t` of
-        /// `src[base + taps[t] + l] * wb[t*OB + b]`, for `l < PAIR`.
+        /// `src[base + taps[t] + l] * wb[t*OB + b]`, for `l < N` (`N` is
+        /// `LANES` or `PAIR`).
         #[inline(always)]
-        pub(super) fn run<T: Float>(
+        pub(super) fn run<T: Float, const N: usize>(
             &self,
             src: &[T],
             base: usize,
             wb: &[T],
-            acc: &mut [[T; PAIR]; OB],
+            acc: &mut [[T; N]; OB],
         ) {
             let src: &[f32] = bytemuck::cast_slice(src);
             let wb: &[f32] = bytemuck::cast_slice(wb);
-            let acc: &mut [[f32; PAIR]; OB] = bytemuck::cast_mut(acc);
+            let acc: &mut [f32] = bytemuck::cast_slice_mut(acc.as_flattened_mut());
             assert!(
-                base + self.max_tap + PAIR <= src.len() && self.taps.len() * OB <= wb.len(),
-                "internal: paired direct tile out of bounds"
+                base + self.max_tap + N <= src.len() && self.taps.len() * OB <= wb.len(),
+                "internal: direct tile out of bounds"
             );
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `new` found AVX-512F (a CPU feature does not go away);
-            // every tap's `PAIR` values lie in `src` and every weight in `wb`
-            // (asserted above; `max_tap` is the largest of `taps`).
+            // every tap's `N` values lie in `src` and every weight in `wb`
+            // (asserted above; `max_tap` is the largest of `taps`); `acc`
+            // holds OB x N floats.
             unsafe {
-                avx512(src, base, self.taps, wb, acc)
+                match N / LANES {
+                    1 => avx512::<1>(src, base, self.taps, wb, acc),
+                    2 => avx512::<2>(src, base, self.taps, wb, acc),
+                    _ => unreachable!("internal: direct tiles are one or two zmm wide"),
+                }
             }
         }
     }
 
+    /// `H` zmm of outputs per channel.
+    ///
     /// # Safety
-    /// AVX-512F available; `base + t + PAIR <= src.len()` for every tap `t`,
-    /// `taps.len() * OB <= wb.len()`.
+    /// AVX-512F available; `base + t + H * LANES <= src.len()` for every tap
+    /// `t`, `taps.len() * OB <= wb.len()`, `acc.len() == OB * H * LANES`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn avx512(
+    unsafe fn avx512<const H: usize>(
         src: &[f32],
         base: usize,
         taps: &[usize],
         wb: &[f32],
-        acc: &mut [[f32; PAIR]; OB],
+        acc: &mut [f32],
     ) {
         use std::arch::x86_64::*;
-        let mut a = [[_mm512_setzero_ps(); 2]; OB];
+        let mut a = [[_mm512_setzero_ps(); H]; OB];
         for (t, &tp) in taps.iter().enumerate() {
-            // SAFETY: base + tp + PAIR <= src.len() (the caller's contract).
-            let (s0, s1) = unsafe {
-                let p = src.as_ptr().add(base + tp);
-                (_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(LANES)))
-            };
+            let mut s = [_mm512_setzero_ps(); H];
+            for (h, sh) in s.iter_mut().enumerate() {
+                // SAFETY: base + tp + H * LANES <= src.len() (the contract).
+                *sh = unsafe { _mm512_loadu_ps(src.as_ptr().add(base + tp + h * LANES)) };
+            }
             for (b, ab) in a.iter_mut().enumerate() {
                 // SAFETY: t * OB + b < taps.len() * OB <= wb.len().
                 let w = _mm512_set1_ps(unsafe { *wb.get_unchecked(t * OB + b) });
-                ab[0] = _mm512_fmadd_ps(s0, w, ab[0]);
-                ab[1] = _mm512_fmadd_ps(s1, w, ab[1]);
+                for (av, &sv) in ab.iter_mut().zip(&s) {
+                    *av = _mm512_fmadd_ps(sv, w, *av);
+                }
             }
         }
-        for (ab, dst) in a.iter().zip(acc.iter_mut()) {
-            // SAFETY: each row of `acc` holds PAIR = 2 * LANES floats.
-            unsafe {
-                _mm512_storeu_ps(dst.as_mut_ptr(), ab[0]);
-                _mm512_storeu_ps(dst.as_mut_ptr().add(LANES), ab[1]);
+        for (b, ab) in a.iter().enumerate() {
+            for (h, &v) in ab.iter().enumerate() {
+                // SAFETY: (b * H + h + 1) * LANES <= OB * H * LANES = acc.len().
+                unsafe { _mm512_storeu_ps(acc.as_mut_ptr().add((b * H + h) * LANES), v) };
             }
         }
     }
@@ -363,118 +437,244 @@ pub(crate) const TB: usize = 8;
 pub(crate) const WO: usize = 4;
 pub(crate) const WT: usize = 2;
 pub(crate) const WT_AVX2: usize = 1;
-/// Output rows per block of the weight gradient: every (channel, tap) tile
-/// passes over a block while its output gradient and input rows are in L1.
-pub(crate) const WROWS: usize = 4;
+/// Fewest flat outputs per block of the weight gradient: every (channel,
+/// tap) tile passes over a block while its output gradient and input rows
+/// are in L1, so a block is as long as `WBLOCK_BYTES` of them allow, but at
+/// least this (a register tile's lane sums are loaded and stored per block).
+pub(crate) const WBLOCK: usize = 8 * LANES;
+/// What a weight-gradient block's output gradient and input rows may take.
+const WBLOCK_BYTES: usize = 32 << 10;
 
-/// The output gradient of one (image, group) with rows padded to whole
-/// `LANES` tiles and channels to `ogp`, zeros elsewhere, so tiles read
-/// full vectors: `ogp x ho x wl`; `gy` itself where that is its shape
-/// already (whole tiles per row, no channel padding: 112² maps of 4).
-#[inline(always)]
-fn padded_gy<'a, T: Float>(gy: &'a [T], geo: &Geom, ogp: usize) -> (Cow<'a, [T]>, usize) {
-    let wl = geo.wo.div_ceil(LANES) * LANES;
-    if wl == geo.wo && ogp == geo.og {
-        return (Cow::Borrowed(&gy[..ogp * geo.ho * wl]), wl);
-    }
-    let mut buf = vec![T::ZERO; ogp * geo.ho * wl];
-    for oc in 0..geo.og {
-        for oy in 0..geo.ho {
-            let s = (oc * geo.ho + oy) * geo.wo;
-            let d = (oc * geo.ho + oy) * wl;
-            buf[d..d + geo.wo].copy_from_slice(&gy[s..s + geo.wo]);
-        }
-    }
-    (Cow::Owned(buf), wl)
+/// Flat outputs per block of the weight gradient, a multiple of `LANES`.
+fn weight_block<T>(geo: &Geom, ogp: usize) -> usize {
+    let per = (ogp + geo.cg * geo.kh) * std::mem::size_of::<T>();
+    (WBLOCK_BYTES / per / LANES * LANES).max(WBLOCK)
 }
 
-/// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w.
-/// For every output tile the gradients of all `og` channels sit in
-/// registers; blocks of `TB` taps accumulate independently (no FMA chain
-/// longer than `og`) and are added into the phase buffer.
-#[inline(always)]
-fn backward_input_job<T: Float>(gy: &[T], w: &[T], geo: &Geom, gx: &mut [T], ph: &mut Phased<T>) {
-    ph.buf.fill(T::ZERO);
-    let og = geo.og;
-    let ntap = geo.k();
+/// The forward's weights, per group as [oc block][tap][OB], zero-padded to
+/// whole blocks: laid out once for every job of a call.
+fn forward_weights<T: Float>(w: &[T], geo: &Geom) -> Vec<T> {
+    let (og, ntap) = (geo.og, geo.k());
+    let ogp = og.div_ceil(OB) * OB;
+    let mut wt = vec![T::ZERO; geo.g * ogp * ntap];
+    for g in 0..geo.g {
+        for oc in 0..og {
+            for t in 0..ntap {
+                wt[(g * ogp + oc / OB * OB) * ntap + t * OB + oc % OB] =
+                    w[(g * og + oc) * ntap + t];
+            }
+        }
+    }
+    wt
+}
+
+/// The scatter's weights, per group as [tap][oc] with `MAX_OG` channels per
+/// tap and the taps padded to whole `TB` blocks with zero weights.
+fn scatter_weights<T: Float>(w: &[T], geo: &Geom) -> Vec<T> {
+    let (og, ntap) = (geo.og, geo.k());
     let ntp = ntap.div_ceil(TB) * TB;
-    // weights as [tap][oc]; padding taps have zero weights and offset 0
-    let mut wt = vec![T::ZERO; ntp * MAX_OG];
-    for oc in 0..og {
-        for t in 0..ntap {
-            wt[t * MAX_OG + oc] = w[oc * ntap + t];
+    let mut wt = vec![T::ZERO; geo.g * ntp * MAX_OG];
+    for g in 0..geo.g {
+        for oc in 0..og {
+            for t in 0..ntap {
+                wt[(g * ntp + t) * MAX_OG + oc] = w[(g * og + oc) * ntap + t];
+            }
         }
     }
-    let mut taps = ph.taps(geo);
-    taps.resize(ntp, 0);
-    let step = ph.row_step(geo);
-    let (gp, wl) = padded_gy(gy, geo, og);
-    for oy in 0..geo.ho {
-        for x0 in (0..geo.wo).step_by(LANES) {
-            let mut g = [[T::ZERO; LANES]; MAX_OG];
-            for (oc, gr) in g.iter_mut().enumerate().take(og) {
-                *gr = *lanes(&gp, (oc * geo.ho + oy) * wl + x0);
-            }
-            let base = oy * step + x0;
-            for tb in (0..ntp).step_by(TB) {
-                let mut acc = [[T::ZERO; LANES]; TB];
-                for (oc, gr) in g.iter().enumerate().take(og) {
-                    for (b, a) in acc.iter_mut().enumerate() {
-                        let wv = wt[(tb + b) * MAX_OG + oc];
-                        for l in 0..LANES {
-                            a[l] = gr[l].mul_add(wv, a[l]);
-                        }
+    wt
+}
+
+/// `taps` padded with offset 0 to a multiple of `m` (the padding taps have
+/// zero weights, or lane sums nobody reads).
+fn padded_taps(taps: &[usize], m: usize) -> Vec<usize> {
+    let mut t = taps.to_vec();
+    t.resize(taps.len().div_ceil(m) * m, 0);
+    t
+}
+
+/// How the direct kernel lays out a convolution's work, for tests that
+/// must reach each of its branches (`tiles::direct_layout`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layout {
+    /// the forward's tiles run along output rows (else over the flat run)
+    pub by_rows: bool,
+    /// the output pitch: columns per phase plane
+    pub cols: usize,
+    /// flat outputs, ho x cols
+    pub len: usize,
+    /// flat outputs per weight-gradient block, float32
+    pub weight_block: usize,
+}
+
+pub(crate) fn layout(geo: &Geom) -> Layout {
+    let fl = Flat::new(geo);
+    Layout {
+        by_rows: fl.by_rows,
+        cols: fl.cols,
+        len: fl.len,
+        weight_block: weight_block::<f32>(geo, geo.og.div_ceil(WO) * WO),
+    }
+}
+
+/// Forward of one (image, group): `x` is cg x h x w, `wt` the group's
+/// `forward_weights`, `out` og x ho x wo, every element of which it writes.
+/// Where whole rows take fewer tiles than the flat run (maps a few tiles
+/// wide), tiles run along each row and are stored straight into `out`;
+/// otherwise over `CHUNK`s of the run, stored whole into `stage` (og x
+/// span), whose valid columns are then copied out row by row (storing
+/// tiles that straddle rows piece by piece cost a fifth of the forward).
+#[inline(always)]
+fn forward_job<T: Float>(
+    x: &[T],
+    wt: &[T],
+    fl: &Flat,
+    simd: Option<&zmm::Tile<'_>>,
+    geo: &Geom,
+    out: &mut [MaybeUninit<T>],
+    room: &mut Room<T>,
+) {
+    let Room { buf, stage } = room;
+    fl.load(buf, x, geo);
+    let (ntap, taps, pairs) = (geo.k(), &fl.taps[..], simd.is_some());
+    let blocks = geo.og.div_ceil(OB);
+    if fl.by_rows {
+        for oy in 0..geo.ho {
+            let row = oy * fl.cols;
+            for ob in 0..blocks {
+                let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
+                for (j0, pair) in tile_starts(row, row + geo.wo, pairs) {
+                    let at = (oy, j0 - row, ob * OB);
+                    if pair {
+                        let acc = forward_tile::<T, PAIR>(buf, j0, wb, taps, simd);
+                        store_in_row(out, geo, at, acc);
+                    } else {
+                        let acc = forward_tile::<T, LANES>(buf, j0, wb, taps, simd);
+                        store_in_row(out, geo, at, acc);
                     }
                 }
-                for (b, a) in acc.iter().enumerate() {
-                    let at = base + taps[tb + b];
-                    let d: &mut [T; LANES] =
-                        (&mut ph.buf[at..at + LANES]).try_into().expect("slack");
-                    let mut v = *d;
+            }
+        }
+        return;
+    }
+    for c0 in (0..fl.len).step_by(CHUNK) {
+        let end = (c0 + CHUNK).min(fl.len);
+        for ob in 0..blocks {
+            let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
+            let rows = ob * OB..(ob * OB + OB).min(geo.og);
+            for (j0, pair) in tile_starts(c0, end, pairs) {
+                if pair {
+                    let acc = forward_tile::<T, PAIR>(buf, j0, wb, taps, simd);
+                    for (oc, a) in rows.clone().zip(acc) {
+                        stage_tile(stage, oc * fl.span + j0, a);
+                    }
+                } else {
+                    let acc = forward_tile::<T, LANES>(buf, j0, wb, taps, simd);
+                    for (oc, a) in rows.clone().zip(acc) {
+                        stage_tile(stage, oc * fl.span + j0, a);
+                    }
+                }
+            }
+        }
+    }
+    let plane = geo.ho * geo.wo;
+    for oc in 0..geo.og {
+        for oy in 0..geo.ho {
+            let (o, s) = (oc * plane + oy * geo.wo, oc * fl.span + oy * fl.cols);
+            write_copied(&mut out[o..o + geo.wo], &stage[s..s + geo.wo]);
+        }
+    }
+}
+
+/// A forward task's buffers, reused across its jobs: the input's phase
+/// planes (`Flat::zeros`) and the staged output (`Flat::stage`).
+struct Room<T> {
+    buf: Vec<T>,
+    stage: Vec<T>,
+}
+
+/// `stage[at..at + N] = a`, as a fixed-size copy.
+#[inline(always)]
+fn stage_tile<T: Copy, const N: usize>(stage: &mut [T], at: usize, a: [T; N]) {
+    let d: &mut [T; N] = (&mut stage[at..at + N]).try_into().expect("span");
+    *d = a;
+}
+
+/// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w,
+/// `wt` the group's `scatter_weights`, `taps` padded to whole `TB` blocks.
+/// For every tile the gradients of all `og` channels sit in registers;
+/// blocks of `TB` taps accumulate independently (no FMA chain longer than
+/// `og`) and are added into the buffer.
+#[inline(always)]
+fn backward_input_job<T: Float>(
+    gy: &[T],
+    wt: &[T],
+    fl: &Flat,
+    taps: &[usize],
+    geo: &Geom,
+    gx: &mut [T],
+    buf: &mut [T],
+) {
+    buf.fill(T::ZERO);
+    let og = geo.og;
+    let gp = fl.flat_gy(gy, geo, og);
+    for j0 in (0..fl.len).step_by(LANES) {
+        let mut g = [[T::ZERO; LANES]; MAX_OG];
+        for (oc, gr) in g.iter_mut().enumerate().take(og) {
+            *gr = *lanes(&gp, oc * fl.span + j0);
+        }
+        for tb in (0..taps.len()).step_by(TB) {
+            let mut acc = [[T::ZERO; LANES]; TB];
+            for (oc, gr) in g.iter().enumerate().take(og) {
+                for (b, a) in acc.iter_mut().enumerate() {
+                    let wv = wt[(tb + b) * MAX_OG + oc];
                     for l in 0..LANES {
-                        v[l] += a[l];
+                        a[l] = gr[l].mul_add(wv, a[l]);
                     }
-                    *d = v;
                 }
+            }
+            for (b, a) in acc.iter().enumerate() {
+                let at = j0 + taps[tb + b];
+                let d: &mut [T; LANES] = (&mut buf[at..at + LANES]).try_into().expect("span");
+                let mut v = *d;
+                for l in 0..LANES {
+                    v[l] += a[l];
+                }
+                *d = v;
             }
         }
     }
-    ph.store(gx, geo);
+    fl.store(buf, gx, geo);
 }
 
 /// Weight gradient of one group summed over the batch: `gw` og x cg x kh x kw.
-/// Register tiles of `WO` channels x `WT` taps pass over blocks of `WROWS`
-/// output rows, each (channel, tap) keeping `LANES` lane sums; the lanes
+/// Register tiles of `WO` channels x `WT` taps pass over blocks of `WBLOCK`
+/// flat outputs, each (channel, tap) keeping `LANES` lane sums; the lanes
 /// are summed in f64 at the end.
 #[inline(always)]
 fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
     gy: &[T],
     x: &[T],
+    fl: &Flat,
     geo: &Geom,
     g: usize,
     gw: &mut [T],
 ) {
     let (cg, og) = (geo.cg, geo.og);
     let ntap = geo.k();
-    let (ogp, ntp) = (og.div_ceil(WO) * WO, ntap.div_ceil(WT) * WT);
-    let plane = geo.ho * geo.wo;
+    let taps = padded_taps(&fl.taps, WT);
+    let (ogp, ntp) = (og.div_ceil(WO) * WO, taps.len());
+    let block = weight_block::<T>(geo, ogp);
+    let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     // lane sums per (oc, tap), padded
     let mut acc = vec![[T::ZERO; LANES]; ogp * ntp];
-    let mut ph = Phased::zeros(geo);
-    let mut taps = ph.taps(geo);
-    taps.resize(ntp, 0);
-    let step = ph.row_step(geo);
+    let mut buf = fl.zeros();
     for n in 0..geo.n {
-        let xg =
-            &x[(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
-        ph.load(xg, geo);
-        let (gp, wl) = padded_gy(
-            &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane],
-            geo,
-            ogp,
-        );
-        for r0 in (0..geo.ho).step_by(WROWS) {
-            let rows = r0..(r0 + WROWS).min(geo.ho);
+        let xg = &x[(n * geo.c + g * cg) * hw..(n * geo.c + (g + 1) * cg) * hw];
+        fl.load(&mut buf, xg, geo);
+        let gyg = &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane];
+        let gp = fl.flat_gy(gyg, geo, ogp);
+        for b0 in (0..fl.len).step_by(block) {
+            let tiles = (b0..(b0 + block).min(fl.len)).step_by(LANES);
             for ob in (0..ogp).step_by(WO) {
                 for tb in (0..ntp).step_by(WT) {
                     // plain loops, not `array::from_fn`: that stayed an
@@ -485,22 +685,19 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
                             *at = acc[(ob + o) * ntp + tb + t];
                         }
                     }
-                    for oy in rows.clone() {
-                        let base = oy * step;
-                        for x0 in (0..geo.wo).step_by(LANES) {
-                            let mut gv = [[T::ZERO; LANES]; WO];
-                            for (o, g) in gv.iter_mut().enumerate() {
-                                *g = *lanes(&gp, ((ob + o) * geo.ho + oy) * wl + x0);
-                            }
-                            let mut sv = [[T::ZERO; LANES]; WT];
-                            for (t, s) in sv.iter_mut().enumerate() {
-                                *s = *lanes(&ph.buf, base + taps[tb + t] + x0);
-                            }
-                            for o in 0..WO {
-                                for t in 0..WT {
-                                    for l in 0..LANES {
-                                        a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
-                                    }
+                    for j0 in tiles.clone() {
+                        let mut gv = [[T::ZERO; LANES]; WO];
+                        for (o, g) in gv.iter_mut().enumerate() {
+                            *g = *lanes(&gp, (ob + o) * fl.span + j0);
+                        }
+                        let mut sv = [[T::ZERO; LANES]; WT];
+                        for (t, s) in sv.iter_mut().enumerate() {
+                            *s = *lanes(&buf, taps[tb + t] + j0);
+                        }
+                        for o in 0..WO {
+                            for t in 0..WT {
+                                for l in 0..LANES {
+                                    a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
                                 }
                             }
                         }
@@ -552,63 +749,90 @@ macro_rules! dispatch {
         }
     };
 }
-dispatch!(forward_one, forward_job, (x: &[T], w: &[T], geo: &Geom, out: &mut [MaybeUninit<T>], ph: &mut Phased<T>));
-dispatch!(backward_input_one, backward_input_job, (gy: &[T], w: &[T], geo: &Geom, gx: &mut [T], ph: &mut Phased<T>));
-dispatch!(backward_weight_one, backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]));
+dispatch!(forward_one, forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&zmm::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
+dispatch!(backward_input_one, backward_input_job, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], buf: &mut [T]));
+dispatch!(backward_weight_one, backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
 /// The weight-gradient job with each version's register tile.
 #[inline(always)]
-fn backward_weight_wide<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]) {
-    backward_weight_job::<T, WO, WT>(gy, x, geo, g, gw)
+fn backward_weight_wide<T: Float>(
+    gy: &[T],
+    x: &[T],
+    fl: &Flat,
+    geo: &Geom,
+    g: usize,
+    gw: &mut [T],
+) {
+    backward_weight_job::<T, WO, WT>(gy, x, fl, geo, g, gw)
 }
 #[inline(always)]
-fn backward_weight_avx2<T: Float>(gy: &[T], x: &[T], geo: &Geom, g: usize, gw: &mut [T]) {
-    backward_weight_job::<T, WO, WT_AVX2>(gy, x, geo, g, gw)
+fn backward_weight_avx2<T: Float>(
+    gy: &[T],
+    x: &[T],
+    fl: &Flat,
+    geo: &Geom,
+    g: usize,
+    gw: &mut [T],
+) {
+    backward_weight_job::<T, WO, WT_AVX2>(gy, x, fl, geo, g, gw)
 }
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
-    let k = geo.k();
+    let fl = Flat::new(geo);
+    let wt = forward_weights(w, geo);
+    let wg = wt.len() / geo.g;
+    let simd = zmm::Tile::new::<T>(&fl.taps);
     // no zero-fill: every job writes its whole output
     let len = geo.n * geo.o * plane;
     let mut out = Vec::new();
-    // one phase buffer per rayon task, reused across its jobs (the padding
-    // stays zero: loads write only the interior)
+    // one buffer per rayon task, reused across its jobs (the padding stays
+    // zero: loads write only the interior)
     unwritten(&mut out, len)
         .par_chunks_mut(geo.og * plane)
         .enumerate()
         .for_each_init(
-            || Phased::zeros(geo),
-            |ph, (ng, o)| {
+            || Room {
+                buf: fl.zeros(),
+                stage: fl.stage(),
+            },
+            |room, (ng, o)| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
                 let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
-                forward_one(xg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, o, ph);
+                let wg = &wt[g * wg..(g + 1) * wg];
+                forward_one(xg, wg, &fl, simd.as_ref(), geo, o, room);
             },
         );
     // SAFETY: the capacity is `len`, and each job has written all of its
-    // og x ho x wo chunk (`forward_job` stores every channel's every row
-    // and column), so all `len` elements are initialised.
+    // og x ho x wo chunk (along rows, the tiles of a row cover its columns
+    // and `store_in_row` writes them for every channel; over the flat run,
+    // the rows are copied out of `stage` whole), so all `len` elements are
+    // initialised.
     unsafe { out.set_len(len) };
     out
 }
 
 /// The input gradient: at stride 1 the forward kernel on the output
 /// gradient with the kernel flipped (it gathers, where the scatter below
-/// adds each tap into overlapping ranges of the phase buffer); otherwise
-/// the scatter.
+/// adds each tap into overlapping ranges of the buffer); otherwise the
+/// scatter.
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     if let Some((wt, t)) = super::flipped(w, geo) {
         return forward(gy, &wt, &t);
     }
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
-    let k = geo.k();
+    let fl = Flat::new(geo);
+    let wt = scatter_weights(w, geo);
+    let wg = wt.len() / geo.g;
+    let taps = padded_taps(&fl.taps, TB);
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
     gx.par_chunks_mut(geo.cg * hw).enumerate().for_each_init(
-        || Phased::zeros(geo),
-        |ph, (ng, d)| {
+        || fl.zeros(),
+        |buf, (ng, d)| {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let gyg = &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
-            backward_input_one(gyg, &w[g * geo.og * k..(g + 1) * geo.og * k], geo, d, ph);
+            let wg = &wt[g * wg..(g + 1) * wg];
+            backward_input_one(gyg, wg, &fl, &taps, geo, d, buf);
         },
     );
     gx
@@ -616,9 +840,10 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
 
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let k = geo.k();
+    let fl = Flat::new(geo);
     let mut gw = vec![T::ZERO; geo.o * k];
     gw.par_chunks_mut(geo.og * k)
         .enumerate()
-        .for_each(|(g, d)| backward_weight_one(gy, x, geo, g, d));
+        .for_each(|(g, d)| backward_weight_one(gy, x, &fl, geo, g, d));
     gw
 }

@@ -2,7 +2,7 @@
 //! buffer stays small (and in cache) and tiles run in parallel. On small
 //! output maps the gradients are computed for the whole batch at once
 //! (`batched`): the images' columns side by side make one product of N x
-//! the width. The forward of a pointwise convolution on a map of fewer
+//! the width. The forward of a convolution on a map of fewer
 //! than `NARROW` pixels is batch-wide too where our packed kernel runs it
 //! (each output the same sum in the same order as per image, so the same
 //! bits): per image it is a narrow product, which transposes the weights
@@ -288,20 +288,20 @@ fn forward_pointwise<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     }
 }
 
-/// A pointwise convolution on a small map, per group one product of the
-/// weights with every image's planes side by side (see the module comment).
-fn forward_pointwise_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    let (p, og, cg) = (geo.ho * geo.wo, geo.og, geo.cg);
+/// A convolution on a small map, per group one product of the weights with
+/// every image's columns side by side (see the module comment).
+fn forward_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    let (p, og, k) = (geo.ho * geo.wo, geo.og, geo.k());
     let np = geo.n * p;
     let per_group: Vec<Vec<T>> = (0..geo.g)
         .into_par_iter()
         .map(|g| {
-            let xc = batch_rows(x, geo.n, geo.c, g * cg, cg, p);
-            let wm = geo.view(w, g * og * cg, og, cg, cg, 1).weight(geo.weight);
-            let xm = geo.view(&xc, 0, cg, np, np, 1);
+            let cols = batch_cols(x, geo, g);
+            let wm = geo.view(w, g * og * k, og, k, k, 1).weight(geo.weight);
+            let xm = geo.view(&cols, 0, k, np, np, 1);
             let mut c = Vec::new();
             let room = unwritten(&mut c, og * np);
-            gemm_overwrite(room, og, np, wm, xm, par_among(geo.g, og * cg * np));
+            gemm_overwrite(room, og, np, wm, xm, par_among(geo.g, og * k * np));
             // SAFETY: `gemm_overwrite` wrote all og x np elements.
             unsafe { c.set_len(og * np) };
             c
@@ -317,11 +317,11 @@ fn forward_pointwise_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
 }
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    // per image, a map this small is a narrow product (see the module comment)
+    if batched(geo) && geo.ho * geo.wo < NARROW && gathered_available::<T>() {
+        return forward_batched(x, w, geo);
+    }
     if geo.is_pointwise() {
-        // per image, a map this small is a narrow product (see the module comment)
-        if batched(geo) && geo.ho * geo.wo < NARROW && gathered_available::<T>() {
-            return forward_pointwise_batched(x, w, geo);
-        }
         return forward_pointwise(x, w, geo);
     }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);

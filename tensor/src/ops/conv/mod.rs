@@ -100,8 +100,16 @@ pub mod tiles {
     pub const DIRECT_WT: usize = super::direct::WT;
     /// direct: the weight-gradient tile's taps in the AVX2 version
     pub const DIRECT_WT_AVX2: usize = super::direct::WT_AVX2;
-    /// direct: output rows per weight-gradient block
-    pub const DIRECT_WROWS: usize = super::direct::WROWS;
+    /// direct: fewest flat outputs per weight-gradient block
+    pub const DIRECT_WBLOCK: usize = super::direct::WBLOCK;
+    /// direct: how it lays out a convolution (input and weight shapes as
+    /// for `conv2d_plan`)
+    pub use super::direct::Layout as DirectLayout;
+    pub fn direct_layout(x: &[usize], w: &[usize], p: crate::Conv2dParams) -> DirectLayout {
+        super::direct::layout(&super::Geom::new(x, w, p))
+    }
+    /// direct: flat outputs per block of the forward
+    pub const DIRECT_CHUNK: usize = super::direct::CHUNK;
     /// direct: maps of at most this many output pixels take the batch-wide
     /// weight gradient
     pub const DIRECT_SMALL_WGRAD: usize = super::DIRECT_SMALL_WGRAD;

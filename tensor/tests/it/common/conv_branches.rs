@@ -6,24 +6,26 @@
 //! would leave a branch untested fails loudly).
 //!
 //! How the branches are covered:
-//! * direct (`ops/conv/direct.rs`): the forward's paired tile, a single
-//!   16-column tile after it and a remainder (`wo = PAIR + LANES + 3`; on
-//!   AVX2 and scalar, single tiles only), and single tiles without a pair
-//!   (`wo <= LANES + 1` in the other cases), and rows of whole pairs;
-//!   the output gradient copied into padded rows, and read in place where
-//!   rows are whole tiles and `og` a multiple of the tile (stride 1 and 2);
-//!   output channels that are not a
-//!   multiple of the register block (`og = OB + 1`) and the full
-//!   input-gradient register set of the scatter (`og = MAX_OG`, stride 2);
-//!   the stride-1 input gradient as the forward of the flipped kernel, and
-//!   by the scatter when the padding exceeds `k - 1`; tap counts with a
-//!   remainder over `TB` and `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has
-//!   none); weight-gradient blocks of `WROWS` output rows, several with a
-//!   remainder (`ho = 2*WROWS + 1`) and one partial; the three phase-split
-//!   copies (stride 1; stride 2 with odd padding and even width; the
-//!   general path: odd width, even padding, stride 3 with dilation); the
-//!   batch loop of the weight gradient (n = 2); the batch-wide weight
-//!   gradient on maps of at most `DIRECT_SMALL_WGRAD` pixels.
+//! * direct (`ops/conv/direct.rs`), each case checking the layout it is
+//!   for (`direct_layout`): the forward along output rows (maps about a
+//!   whole number of tiles wide) with a pair and a single tile per row,
+//!   whole or partial (`wo = PAIR + LANES`, `PAIR + LANES - 1`), and a
+//!   partial pair (`wo = 2*PAIR - 2`); the forward over the flat run with
+//!   several `CHUNK`s, the last ending in a partial pair, and runs ending
+//!   in a whole single tile, a partial one and whole pairs (AVX-512 f32 has
+//!   the pairs; f64 and the other instruction sets run single tiles, see
+//!   `isa_paths`); output channels not a multiple of the register block
+//!   (`og = OB + 1`), `og = MAX_OG` (the scatter's full register set, and
+//!   the flipped forward's og' = 1); the input gradient as the forward of
+//!   the flipped kernel at stride 1, and by the scatter at other strides
+//!   and where the padding exceeds `k - 1`; tap counts with a remainder
+//!   over `TB` and `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has none);
+//!   several weight-gradient blocks, the last partial; the loads of each
+//!   phase split: stride 1, column stride 2 with even and odd widths (in
+//!   pairs), a one-column input at stride 2 and stride 3 with dilation 2
+//!   (the general split), row stride 2 with column stride 1 and the
+//!   reverse; the batch loop of the weight gradient (n = 2); the batch-wide
+//!   weight gradient on maps of at most `DIRECT_SMALL_WGRAD` pixels.
 //! * shifted (`ops/conv/shifted.rs`): a grid of more than `SHIFTED_TILE`
 //!   columns (two tiles, the second partial) in the forward and weight
 //!   gradient, with the weight gradient's per-thread splits; the input
@@ -50,7 +52,9 @@
 //!   products sequentially.
 //! * batch-wide gradients (maps of at most `SMALL_MAP` pixels, n > 1):
 //!   dense 3x3, pointwise, strided, grouped, and more channels than
-//!   one parallel chunk of column rows.
+//!   one parallel chunk of column rows; the im2col forward batch-wide on
+//!   maps of fewer than `NARROW` pixels (pointwise, 1x1 stride 2, grouped
+//!   3x3 stride 2) and per image on a map of `NARROW`.
 //! * the transposed narrow product (`ops/matmul.rs`): fewer than `NARROW`
 //!   output columns, at least twice as many rows, K >= `NARROW_MIN_K`.
 
@@ -69,11 +73,19 @@ pub struct Case {
     /// that the element-by-element differences take minutes: those are
     /// checked against the f64 loops only)
     pub fd: bool,
+    /// for direct cases: what the layout must be for the branch named
+    pub layout: Option<fn(&DirectLayout) -> bool>,
 }
 
 impl Case {
     fn loops_only(self) -> Case {
         Case { fd: false, ..self }
+    }
+    fn direct(self, layout: fn(&DirectLayout) -> bool) -> Case {
+        Case {
+            layout: Some(layout),
+            ..self
+        }
     }
 }
 
@@ -93,6 +105,7 @@ fn case(
         s: Shapes { x, w, p },
         plan,
         fd: true,
+        layout: None,
     }
 }
 
@@ -117,28 +130,80 @@ pub fn cases() -> Vec<Case> {
     let jobs = WINOGRAD_JOB.max(WINOGRAD_WGRAD_JOB);
     let wg_h = (big.max(side(WINOGRAD_MIN_MAP)).max(side(jobs) * 2) + 1) | 1;
     let wg_small = WINOGRAD_MIN_MAP.div_ceil(side(WINOGRAD_MIN_MAP) + 1) - 1;
+    // direct over the flat run (8-wide maps: 10 columns per output row): more
+    // than one CHUNK, the last ending in a partial pair (len % PAIR > LANES)
+    let flat_h = (DIRECT_CHUNK / 10 + 1..)
+        .find(|h| (h * 10) % DIRECT_PAIR > l)
+        .expect("some height");
+    // a 3-row map longer than one weight-gradient block, not a multiple of it
+    let wb = direct_layout(&[2, 4, 3, 8], &[4, 2, 3, 3], p(1, 1, 1, 2)).weight_block;
+    let wb_w = wb / 3 + 5;
     vec![
         case(
-            "direct: a paired column tile, a single one and a remainder, og = OB+1, 27 taps, stride 1, weight-gradient row blocks with remainder",
-            [2, 2 * 3, 2 * DIRECT_WROWS + 1, DIRECT_PAIR + l + 3],
+            "direct along rows: a pair and a partial single tile per row, og = OB+1, 27 taps, stride 1",
+            [2, 2 * 3, 3, DIRECT_PAIR + l - 1],
             [2 * (ob + 1), 3, 3, 3],
             p(1, 1, 1, 2),
             dd,
-        ),
+        )
+        .direct(|l| l.by_rows),
         case(
-            "direct: rows of whole pairs (no single tile), og a multiple of WO (the output gradient read in place)",
-            [1, 2 * 2, 3, DIRECT_PAIR],
-            [2 * 2 * DIRECT_WO, 2, 3, 3],
+            "direct along rows: a pair and a whole single tile per row",
+            [1, 2 * 2, 2, DIRECT_PAIR + l],
+            [2 * ob, 2, 3, 3],
             p(1, 1, 1, 2),
             dd,
-        ),
+        )
+        .direct(|l| l.by_rows),
         case(
-            "direct: stride 2 onto whole tiles, og a multiple of WO (the scatter's output gradient read in place)",
-            [1, 2 * 2, 5, 2 * l],
-            [2 * 2 * DIRECT_WO, 2, 3, 3],
-            p(2, 1, 1, 2),
+            "direct along rows: a whole pair and a partial one per row",
+            [1, 2 * 2, 2, 2 * DIRECT_PAIR - 2],
+            [2 * ob, 2, 3, 3],
+            p(1, 1, 1, 2),
             dd,
-        ),
+        )
+        .direct(|l| l.by_rows),
+        case(
+            "direct over the flat run: several CHUNKs, the last ending in a partial pair",
+            [1, 2 * 2, flat_h, 8],
+            [2 * (ob + 1), 2, 3, 3],
+            p(1, 1, 1, 2),
+            dd,
+        )
+        .direct(|l| !l.by_rows && l.len > DIRECT_CHUNK && l.len % DIRECT_PAIR > DIRECT_LANES),
+        case(
+            "direct over the flat run: ending in a whole single tile (8x8 map), n = 2",
+            [2, 2 * 2, 8, 8],
+            [2 * ob, 2, 3, 3],
+            p(1, 1, 1, 2),
+            [Direct, Direct, Batched],
+        )
+        .direct(|l| !l.by_rows && l.len % DIRECT_PAIR == DIRECT_LANES),
+        case(
+            "direct over the flat run: ending in a partial single tile",
+            [1, 2 * 2, 7, 8],
+            [2 * ob, 2, 3, 3],
+            p(1, 1, 1, 2),
+            dd,
+        )
+        .direct(|l| !l.by_rows && (1..DIRECT_LANES).contains(&(l.len % DIRECT_PAIR))),
+        case(
+            "direct over the flat run: whole pairs",
+            [1, 2 * 2, 8, 10],
+            [2 * ob, 2, 3, 3],
+            p(1, 1, 1, 2),
+            dd,
+        )
+        .direct(|l| !l.by_rows && l.len % DIRECT_PAIR == 0),
+        case(
+            "direct: several weight-gradient blocks, the last partial; n = 2",
+            [2, 2 * 2, 3, wb_w],
+            [2 * 2, 2, 3, 3],
+            p(1, 1, 1, 2),
+            dd,
+        )
+        .loops_only()
+        .direct(|l| l.len > l.weight_block && l.len % l.weight_block != 0),
         case(
             "direct: og = MAX_OG (full input-gradient registers of the scatter), 9 taps, stride 2",
             [1, 2, 5, 2 * (l + 1)],
@@ -161,24 +226,51 @@ pub fn cases() -> Vec<Case> {
             dd,
         ),
         case(
-            "direct: stride 2, odd padding, even width (the ResNeXt phase split)",
+            "direct: stride 2, odd padding, even width (the load in pairs), n = 2",
             [2, 2 * 4, 9, 2 * (l + 2)],
             [2 * 2 * ob, 4, 3, 3],
             p(2, 1, 1, 2),
             dd,
         ),
         case(
-            "direct: stride 2, odd width (general phase split)",
+            "direct: stride 2, odd width (the load in pairs and a last column)",
             [1, 3 * 2, 7, width_for(l + 2, 3, 2, 1, 1) + 1],
             [3 * 3, 2, 3, 3],
             p(2, 1, 1, 3),
             dd,
         ),
         case(
-            "direct: stride 3, dilation 2, even padding (general phase split)",
+            "direct: stride 2 on a one-column input (the general split)",
+            [1, 2 * 2, 5, 1],
+            [2 * 2, 2, 3, 3],
+            p(2, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: stride 3, dilation 2, even padding (the general split)",
             [1, 2 * 2, 9, width_for(l + 1, 3, 3, 2, 2)],
             [2 * 3, 2, 3, 3],
             p(3, 2, 2, 2),
+            dd,
+        ),
+        case(
+            "direct: row stride 2, column stride 1 (row phases only)",
+            [1, 2 * 2, 9, l + 3],
+            [2 * ob, 2, 3, 3],
+            Conv2dParams {
+                stride: (2, 1),
+                ..p(1, 1, 1, 2)
+            },
+            dd,
+        ),
+        case(
+            "direct: row stride 1, column stride 2 (column phases only)",
+            [1, 2 * 2, 5, 2 * l + 3],
+            [2 * ob, 2, 3, 3],
+            Conv2dParams {
+                stride: (1, 2),
+                ..p(1, 1, 1, 2)
+            },
             dd,
         ),
         case(
@@ -320,6 +412,20 @@ pub fn cases() -> Vec<Case> {
             [Im2col, Batched, Batched],
         ),
         case(
+            "batch-wide: 1x1 stride 2 (the forward batch-wide through the column matrices)",
+            [2, 6, 7, 9],
+            [5, 6, 1, 1],
+            p(2, 0, 1, 1),
+            [Im2col, Batched, Batched],
+        ),
+        case(
+            "batch-wide gradients, the forward per image: 1x1 stride 2 onto NARROW pixels",
+            [2, 3, 2 * side(NARROW) - 1, 2 * side(NARROW) - 1],
+            [4, 3, 1, 1],
+            p(2, 0, 1, 1),
+            [Im2col, Batched, Batched],
+        ),
+        case(
             "batch-wide: 3x3 stride 2, grouped og = MAX_OG+1",
             [2, 2 * 3, 9, 9],
             [2 * (mog + 1), 3, 3, 3],
@@ -361,10 +467,19 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
             c.name, c.plan
         ));
     }
+    if let Some(ok) = c.layout {
+        let l = direct_layout(&c.s.x, &c.s.w, c.s.p);
+        if !ok(&l) {
+            return Err(format!("{}: the direct layout is {l:?}", c.name));
+        }
+    }
     let s = &c.s;
     let out = s.out();
     if c.name.starts_with("narrow") && out[2] * out[3] >= NARROW {
         return Err(format!("{}: {out:?} is not narrow", c.name));
+    }
+    if c.name.contains("forward per image") && out[2] * out[3] < NARROW {
+        return Err(format!("{}: {out:?} has fewer than NARROW pixels", c.name));
     }
     let x = random(&s.x, 11);
     let w = random(&s.w, 12);
