@@ -320,6 +320,7 @@ fn put<T: Copy, const N: usize>(dst: &mut [MaybeUninit<T>], src: &[T; N]) {
         d.write(v);
     }
 }
+
 /// Flat outputs of the forward's paired register tile (`zmm::Tile`).
 pub(crate) const PAIR: usize = 2 * LANES;
 
