@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use crate::dtype::Float;
 use crate::node::{Backward, Remake, Saved, saved};
-use crate::ops::elementwise::{UnaryOp, par_fill, unary_backward};
+use crate::ops::elementwise::par_fill;
 use crate::ops::reduce::{sum_and_dot_dev, sum_f64, sum_sq_dev};
 use crate::{Tensor, with_dtype};
 
@@ -99,7 +99,7 @@ impl Tensor {
     ) -> Tensor {
         let (n, c, s) = ncs(self, "batch_norm");
         let m = n * s;
-        let (storage, mean_t, invstd_t, remake) = with_dtype!(self.dtype(), T, {
+        let (storage, mean_t, invstd_t, remake, relu_mask) = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
             let (mean, invstd): (Vec<f64>, Vec<f64>) = if p.training {
                 assert!(
@@ -174,6 +174,7 @@ impl Tensor {
                 .map(|ci| b[ci] - T::from_f64(mean[ci]) * scale[ci])
                 .collect();
             let out = affine_channels(&x, &scale, &shift, s, relu);
+            let mask = relu.then(|| Affine::keep(&scale, &shift));
             let remake = remake_affine(self, scale, shift, s, relu);
             let dt = self.dtype();
             (
@@ -181,6 +182,7 @@ impl Tensor {
                 Tensor::from_f64s(&mean, &[c], dt),
                 Tensor::from_f64s(&invstd, &[c], dt),
                 remake,
+                mask,
             )
         });
         let mut inputs = vec![self];
@@ -195,7 +197,7 @@ impl Tensor {
             has_bias: bias.is_some(),
             mean: mean_t,
             invstd: invstd_t,
-            relu_out: relu.then(|| Saved::Remade(remake.clone())),
+            relu_mask,
         })
         .remade_by(remake)
     }
@@ -237,7 +239,7 @@ impl Tensor {
         );
         let cg = c / groups;
         let gsz = cg * s;
-        let (storage, mean_t, invstd_t, remake) = with_dtype!(self.dtype(), T, {
+        let (storage, mean_t, invstd_t, remake, relu_mask) = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
             let w = opt_vec::<T>(weight, c, "group_norm", 1.0);
             let b = opt_vec::<T>(bias, c, "group_norm", 0.0);
@@ -259,6 +261,7 @@ impl Tensor {
                 })
                 .unzip();
             let out = affine_channels(&x, &scale, &shift, s, relu);
+            let mask = relu.then(|| Affine::keep(&scale, &shift));
             let remake = remake_affine(self, scale, shift, s, relu);
             let dt = self.dtype();
             let (mean, invstd): (Vec<f64>, Vec<f64>) = stats.into_iter().unzip();
@@ -267,6 +270,7 @@ impl Tensor {
                 Tensor::from_f64s(&mean, &[n * groups], dt),
                 Tensor::from_f64s(&invstd, &[n * groups], dt),
                 remake,
+                mask,
             )
         });
         let mut inputs = vec![self];
@@ -279,7 +283,7 @@ impl Tensor {
             has_bias: bias.is_some(),
             mean: mean_t,
             invstd: invstd_t,
-            relu_out: relu.then(|| Saved::Remade(remake.clone())),
+            relu_mask,
         })
         .remade_by(remake)
     }
@@ -336,8 +340,35 @@ enum NormKind {
     },
 }
 
-/// Both norms: the input, the weight, the statistics used, and the output
-/// when a ReLU was fused onto it (its mask).
+/// The forward's `scale` and `shift` (per channel, or per plane for the
+/// group norm) where a ReLU was fused on: the backward remakes the ReLU's
+/// mask from the input, `x * scale + shift > 0`, the forward's own
+/// expression (so the same mask to the bit), instead of remaking the
+/// output and masking the gradient in passes of their own.
+struct Affine {
+    scale: Tensor,
+    shift: Tensor,
+}
+
+impl Affine {
+    fn keep<T: Float>(scale: &[T], shift: &[T]) -> Affine {
+        let t = |v: &[T]| Tensor::new_contig(T::wrap(v.to_vec()), &[v.len()]);
+        Affine {
+            scale: t(scale),
+            shift: t(shift),
+        }
+    }
+}
+
+/// Whether a fused ReLU lets the gradient at input `x` through (always,
+/// without one): `x * sc + sh > 0`, as the forward computed it.
+#[inline(always)]
+fn through<T: Float, const RELU: bool>(x: T, sc: T, sh: T) -> bool {
+    !RELU || x * sc + sh > T::ZERO
+}
+
+/// Both norms: the input, the weight, the statistics used, and the
+/// affine map when a ReLU was fused onto it.
 struct Norm {
     kind: NormKind,
     x: Saved,
@@ -345,24 +376,12 @@ struct Norm {
     has_bias: bool,
     mean: Tensor,
     invstd: Tensor,
-    relu_out: Option<Saved>,
+    relu_mask: Option<Affine>,
 }
 impl Backward for Norm {
     fn backward(&self, g: &Tensor, _: &[bool]) -> Vec<Option<Tensor>> {
-        let masked;
-        let g = match &self.relu_out {
-            Some(y) => {
-                masked = unary_backward(UnaryOp::Relu, Some(&y.get()), g);
-                &masked
-            }
-            None => g,
-        };
         let (x, w) = (&self.x.get(), self.w.as_ref().map(Saved::get));
-        let (w, mean, invstd) = (w.as_ref(), &self.mean, &self.invstd);
-        let (gx, gw, gb) = match self.kind {
-            NormKind::Batch { training } => batch_norm_backward(x, w, mean, invstd, training, g),
-            NormKind::Group { groups } => group_norm_backward(x, w, groups, mean, invstd, g),
-        };
+        let (gx, gw, gb) = self.grads(x, w.as_ref(), g);
         let mut v = vec![Some(gx)];
         if w.is_some() {
             v.push(Some(gw));
@@ -374,128 +393,188 @@ impl Backward for Norm {
     }
 }
 
-fn batch_norm_backward(
-    x: &Tensor,
-    w: Option<&Tensor>,
-    mean: &Tensor,
-    invstd: &Tensor,
-    training: bool,
-    g: &Tensor,
-) -> (Tensor, Tensor, Tensor) {
-    let (n, c, s) = ncs(x, "batch_norm");
-    let m = (n * s) as f64;
-    let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
-        let xs = x.contig::<T>();
-        let gs = g.contig::<T>();
-        let wv = opt_vec::<T>(w, c, "batch_norm", 1.0);
-        let (mu, is) = (mean.to_vec_f64(), invstd.to_vec_f64());
-        // per channel: sum(dy), sum(dy * xhat)
-        let sums: Vec<(f64, f64)> = (0..c)
-            .into_par_iter()
-            .map(|ci| {
-                let (mut sd, mut sdx) = (0f64, 0f64);
-                for ni in 0..n {
-                    let r = (ni * c + ci) * s..(ni * c + ci + 1) * s;
-                    let (d, dx) = sum_and_dot_dev(&gs[r.clone()], &xs[r], mu[ci]);
-                    sd += d;
-                    sdx += dx;
+impl Norm {
+    /// (dx, dweight, dbias) of either norm, with or without its ReLU.
+    fn grads(&self, x: &Tensor, w: Option<&Tensor>, g: &Tensor) -> (Tensor, Tensor, Tensor) {
+        let (n, c, s) = ncs(x, "norm");
+        let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
+            let a = Grads {
+                x: &x.contig::<T>(),
+                g: &g.contig::<T>(),
+                w: &opt_vec::<T>(w, c, "norm", 1.0),
+                mean: &self.mean.to_vec_f64(),
+                invstd: &self.invstd.to_vec_f64(),
+                ncs: (n, c, s),
+            };
+            let aff = self
+                .relu_mask
+                .as_ref()
+                .map(|r| (r.scale.to_vec::<T>(), r.shift.to_vec::<T>()));
+            let (gx, gw, gb) = match (self.kind, &aff) {
+                (NormKind::Batch { training }, Some((sc, sh))) => {
+                    batch_norm_grads::<T, true>(&a, sc, sh, training)
                 }
-                (sd, sdx * is[ci])
-            })
-            .collect();
-        // SAFETY: chunk i is plane i (`s` long) and so are the zipped
-        // ranges of `xs` and `gs`: each element is written.
-        let gx = unsafe {
-            par_fill(xs.len(), s, |i, o| {
-                let ci = i % c;
-                let r = i * s..(i + 1) * s;
-                let k = wv[ci].to_f64() * is[ci];
-                if training {
-                    let (md, mdx) = (sums[ci].0 / m, sums[ci].1 / m);
-                    for ((o, &xv), &gv) in o.iter_mut().zip(&xs[r.clone()]).zip(&gs[r]) {
-                        let xhat = (xv.to_f64() - mu[ci]) * is[ci];
-                        o.write(T::from_f64(k * (gv.to_f64() - md - xhat * mdx)));
-                    }
-                } else {
-                    for (o, &gv) in o.iter_mut().zip(&gs[r]) {
-                        o.write(T::from_f64(k * gv.to_f64()));
-                    }
+                (NormKind::Batch { training }, None) => {
+                    batch_norm_grads::<T, false>(&a, &[], &[], training)
                 }
-            })
-        };
-        let gw: Vec<T> = sums.iter().map(|s| T::from_f64(s.1)).collect();
-        let gb: Vec<T> = sums.iter().map(|s| T::from_f64(s.0)).collect();
-        (T::wrap(gx), T::wrap(gw), T::wrap(gb))
-    });
-    (
-        Tensor::new_contig(gx, x.shape()),
-        Tensor::new_contig(gw, &[c]),
-        Tensor::new_contig(gb, &[c]),
-    )
+                (NormKind::Group { groups }, Some((sc, sh))) => {
+                    group_norm_grads::<T, true>(&a, sc, sh, groups)
+                }
+                (NormKind::Group { groups }, None) => {
+                    group_norm_grads::<T, false>(&a, &[], &[], groups)
+                }
+            };
+            (T::wrap(gx), T::wrap(gw), T::wrap(gb))
+        });
+        (
+            Tensor::new_contig(gx, x.shape()),
+            Tensor::new_contig(gw, &[c]),
+            Tensor::new_contig(gb, &[c]),
+        )
+    }
 }
 
-fn group_norm_backward(
-    x: &Tensor,
-    w: Option<&Tensor>,
+/// What both norms' gradients read: the input, the output gradient, the
+/// weight, the statistics (per channel or per (image, group)) and (N, C, S).
+struct Grads<'a, T> {
+    x: &'a [T],
+    g: &'a [T],
+    w: &'a [T],
+    mean: &'a [f64],
+    invstd: &'a [f64],
+    ncs: (usize, usize, usize),
+}
+
+/// (dx, dweight, dbias) of the batch norm; with `RELU`, of the fused
+/// norm + ReLU, `scale` and `shift` per channel.
+fn batch_norm_grads<T: Float, const RELU: bool>(
+    a: &Grads<'_, T>,
+    scale: &[T],
+    shift: &[T],
+    training: bool,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (n, c, s) = a.ncs;
+    let m = (n * s) as f64;
+    let (mu, is) = (a.mean, a.invstd);
+    let aff = |ci: usize| {
+        if RELU {
+            (scale[ci], shift[ci])
+        } else {
+            (T::ZERO, T::ZERO)
+        }
+    };
+    // per channel: sum(dy), sum(dy * xhat)
+    let sums: Vec<(f64, f64)> = (0..c)
+        .into_par_iter()
+        .map(|ci| {
+            let (sc, sh) = aff(ci);
+            let (mut sd, mut sdx) = (0f64, 0f64);
+            for ni in 0..n {
+                let r = (ni * c + ci) * s..(ni * c + ci + 1) * s;
+                let keep = |x: T| through::<T, RELU>(x, sc, sh);
+                let (d, dx) = sum_and_dot_dev(&a.g[r.clone()], &a.x[r], mu[ci], keep);
+                sd += d;
+                sdx += dx;
+            }
+            (sd, sdx * is[ci])
+        })
+        .collect();
+    // SAFETY: chunk i is plane i (`s` long) and so are the zipped
+    // ranges of `x` and `g`: each element is written.
+    let gx = unsafe {
+        par_fill(a.x.len(), s, |i, o| {
+            let ci = i % c;
+            let (sc, sh) = aff(ci);
+            let r = i * s..(i + 1) * s;
+            let k = a.w[ci].to_f64() * is[ci];
+            let kept = |gv: T, xv: T| {
+                if through::<T, RELU>(xv, sc, sh) {
+                    gv.to_f64()
+                } else {
+                    0.0
+                }
+            };
+            let elems = o.iter_mut().zip(&a.x[r.clone()]).zip(&a.g[r]);
+            if training {
+                let (md, mdx) = (sums[ci].0 / m, sums[ci].1 / m);
+                for ((o, &xv), &gv) in elems {
+                    let xhat = (xv.to_f64() - mu[ci]) * is[ci];
+                    o.write(T::from_f64(k * (kept(gv, xv) - md - xhat * mdx)));
+                }
+            } else {
+                for ((o, &xv), &gv) in elems {
+                    o.write(T::from_f64(k * kept(gv, xv)));
+                }
+            }
+        })
+    };
+    let gw = sums.iter().map(|s| T::from_f64(s.1)).collect();
+    let gb = sums.iter().map(|s| T::from_f64(s.0)).collect();
+    (gx, gw, gb)
+}
+
+/// (dx, dweight, dbias) of the group norm; with `RELU`, of the fused
+/// norm + ReLU, `scale` and `shift` per (image, channel) plane.
+fn group_norm_grads<T: Float, const RELU: bool>(
+    a: &Grads<'_, T>,
+    scale: &[T],
+    shift: &[T],
     groups: usize,
-    mean: &Tensor,
-    invstd: &Tensor,
-    g: &Tensor,
-) -> (Tensor, Tensor, Tensor) {
-    let (_, c, s) = ncs(x, "group_norm");
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (_, c, s) = a.ncs;
     let cg = c / groups;
     let gsz = cg * s;
-    let (gx, gw, gb) = with_dtype!(x.dtype(), T, {
-        let xs = x.contig::<T>();
-        let gs = g.contig::<T>();
-        let wv = opt_vec::<T>(w, c, "group_norm", 1.0);
-        let (mu, is) = (mean.to_vec_f64(), invstd.to_vec_f64());
-        let mut gx = vec![T::ZERO; xs.len()];
-        // per (n, c): sum(dy), sum(dy * xhat) for the parameter gradients
-        let per_nc: Vec<Vec<(f64, f64)>> = gx
-            .par_chunks_mut(gsz.max(1))
-            .enumerate()
-            .map(|(ng, o)| {
-                let gi = ng % groups;
-                let (m, k) = (mu[ng], is[ng]);
-                let base = ng * gsz;
-                let (mut a, mut bsum) = (0f64, 0f64); // mean(dxhat), mean(dxhat * xhat)
-                let mut pc = vec![(0f64, 0f64); cg];
-                for j in 0..gsz {
-                    let ci = gi * cg + j / s;
-                    let xhat = (xs[base + j].to_f64() - m) * k;
-                    let dy = gs[base + j].to_f64();
-                    let dxhat = dy * wv[ci].to_f64();
-                    a += dxhat;
-                    bsum += dxhat * xhat;
-                    pc[j / s].0 += dy;
-                    pc[j / s].1 += dy * xhat;
-                }
-                let (a, bsum) = (a / gsz as f64, bsum / gsz as f64);
-                for (j, o) in o.iter_mut().enumerate() {
-                    let ci = gi * cg + j / s;
-                    let xhat = (xs[base + j].to_f64() - m) * k;
-                    let dxhat = gs[base + j].to_f64() * wv[ci].to_f64();
-                    *o = T::from_f64(k * (dxhat - a - xhat * bsum));
-                }
-                pc
-            })
-            .collect();
-        let mut gw = vec![0f64; c];
-        let mut gb = vec![0f64; c];
-        for (ng, pc) in per_nc.iter().enumerate() {
+    let (xs, wv) = (a.x, a.w);
+    let mut gx = vec![T::ZERO; xs.len()];
+    // the output gradient at element j of group `ng`, through the ReLU
+    let dy = |ng: usize, j: usize| {
+        let at = ng * gsz + j;
+        let keep = !RELU || {
+            // planes of group ng are ng * cg ..
+            let p = ng * cg + j / s;
+            through::<T, RELU>(xs[at], scale[p], shift[p])
+        };
+        if keep { a.g[at].to_f64() } else { 0.0 }
+    };
+    // per (n, c): sum(dy), sum(dy * xhat) for the parameter gradients
+    let per_nc: Vec<Vec<(f64, f64)>> = gx
+        .par_chunks_mut(gsz.max(1))
+        .enumerate()
+        .map(|(ng, o)| {
             let gi = ng % groups;
-            for (j, &(d, dx)) in pc.iter().enumerate() {
-                gb[gi * cg + j] += d;
-                gw[gi * cg + j] += dx;
+            let (m, k) = (a.mean[ng], a.invstd[ng]);
+            let base = ng * gsz;
+            let (mut a, mut bsum) = (0f64, 0f64); // mean(dxhat), mean(dxhat * xhat)
+            let mut pc = vec![(0f64, 0f64); cg];
+            for j in 0..gsz {
+                let ci = gi * cg + j / s;
+                let xhat = (xs[base + j].to_f64() - m) * k;
+                let dy = dy(ng, j);
+                let dxhat = dy * wv[ci].to_f64();
+                a += dxhat;
+                bsum += dxhat * xhat;
+                pc[j / s].0 += dy;
+                pc[j / s].1 += dy * xhat;
             }
+            let (a, bsum) = (a / gsz as f64, bsum / gsz as f64);
+            for (j, o) in o.iter_mut().enumerate() {
+                let ci = gi * cg + j / s;
+                let xhat = (xs[base + j].to_f64() - m) * k;
+                let dxhat = dy(ng, j) * wv[ci].to_f64();
+                *o = T::from_f64(k * (dxhat - a - xhat * bsum));
+            }
+            pc
+        })
+        .collect();
+    let mut gw = vec![0f64; c];
+    let mut gb = vec![0f64; c];
+    for (ng, pc) in per_nc.iter().enumerate() {
+        let gi = ng % groups;
+        for (j, &(d, dx)) in pc.iter().enumerate() {
+            gb[gi * cg + j] += d;
+            gw[gi * cg + j] += dx;
         }
-        let cv = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::from_f64).collect() };
-        (T::wrap(gx), T::wrap(cv(gw)), T::wrap(cv(gb)))
-    });
-    (
-        Tensor::new_contig(gx, x.shape()),
-        Tensor::new_contig(gw, &[c]),
-        Tensor::new_contig(gb, &[c]),
-    )
+    }
+    let cv = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::from_f64).collect() };
+    (gx, cv(gw), cv(gb))
 }

@@ -266,21 +266,29 @@ pub(crate) fn sum_sq_dev<T: Float>(x: &[T], m: f64) -> f64 {
     acc.iter().sum::<f64>() + tail
 }
 
-/// (Σ g, Σ g (x - m)), in f64.
-pub(crate) fn sum_and_dot_dev<T: Float>(g: &[T], x: &[T], m: f64) -> (f64, f64) {
+/// (Σ g', Σ g' (x - m)), in f64, where g' is `g` where `keep(x)` holds
+/// and zero elsewhere (a fused ReLU's mask, remade from `x`).
+pub(crate) fn sum_and_dot_dev<T: Float>(
+    g: &[T],
+    x: &[T],
+    m: f64,
+    keep: impl Fn(T) -> bool,
+) -> (f64, f64) {
+    let kept = |gv: T, xv: T| if keep(xv) { gv.to_f64() } else { 0.0 };
     let (mut sg, mut sgx) = ([0f64; LANES], [0f64; LANES]);
     let (mut gi, mut xi) = (g.chunks_exact(LANES), x.chunks_exact(LANES));
     for (gc, xc) in (&mut gi).zip(&mut xi) {
         for l in 0..LANES {
-            let gv = gc[l].to_f64();
+            let gv = kept(gc[l], xc[l]);
             sg[l] += gv;
             sgx[l] += gv * (xc[l].to_f64() - m);
         }
     }
     let (mut tg, mut tgx) = (0f64, 0f64);
     for (&gv, &xv) in gi.remainder().iter().zip(xi.remainder()) {
-        tg += gv.to_f64();
-        tgx += gv.to_f64() * (xv.to_f64() - m);
+        let gv = kept(gv, xv);
+        tg += gv;
+        tgx += gv * (xv.to_f64() - m);
     }
     (sg.iter().sum::<f64>() + tg, sgx.iter().sum::<f64>() + tgx)
 }

@@ -62,7 +62,70 @@ fn norm_sums_cover_their_lanes() {
     };
     check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
     let f = |t: &[Tensor]| t[0].group_norm(3, Some(&t[1]), Some(&t[2]), 1e-5).mul(&g);
+    check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
+    // the fused ReLU's mask, remade from the input inside both loops
+    let f = |t: &[Tensor]| {
+        t[0].batch_norm_relu(None, None, Some(&t[1]), Some(&t[2]), p)
+            .mul(&g)
+    };
+    check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
+    let f = |t: &[Tensor]| {
+        t[0].group_norm_relu(3, Some(&t[1]), Some(&t[2]), 1e-5)
+            .mul(&g)
+    };
     check_gradients(f, &[x, w, b], tol).unwrap();
+}
+
+/// Gradients of `inputs` through `f(inputs) * g`, summed.
+fn grads_of(f: impl Fn(&[Tensor]) -> Tensor, inputs: &[Tensor], g: &Tensor) -> Vec<Vec<f64>> {
+    let leaves: Vec<Tensor> = inputs
+        .iter()
+        .map(|t| t.detach().requires_grad_(true))
+        .collect();
+    f(&leaves).mul(g).sum_all().backward();
+    leaves
+        .iter()
+        .map(|t| t.grad().expect("a gradient").to_vec_f64())
+        .collect()
+}
+
+/// The fused norm + ReLU's gradients are those of the norm then the ReLU
+/// to the bit in float32 (the mask is the forward's own expression, the
+/// sums the same), at planes spanning whole lane blocks and a tail, with
+/// about half the outputs cut by the ReLU; in training and eval mode.
+#[test]
+fn fused_norm_relu_gradients_are_the_unfused_bits() {
+    use tensor::ops::reduce::LANES;
+    let (n, c, s) = (2, 4, 2 * LANES + 7);
+    let f32s = |t: Tensor| t.to_dtype(DType::F32);
+    let x = f32s(random(&[n, c, s], 11).mul_scalar(2.0).add_scalar(0.1));
+    let (w, b) = (f32s(random(&[c], 12)), f32s(random(&[c], 13)));
+    let g = f32s(random(&[n, c, s], 14));
+    let rm = Tensor::from_f64s(&vec![0.1; c], &[c], DType::F32);
+    let rv = Tensor::from_f64s(&vec![1.3; c], &[c], DType::F32);
+    let inputs = [x, w, b];
+    for training in [true, false] {
+        let p = BatchNormParams {
+            training,
+            momentum: 0.0,
+            eps: 1e-5,
+        };
+        let (rm, rv) = (Some(&rm), Some(&rv));
+        let fused = |t: &[Tensor]| t[0].batch_norm_relu(rm, rv, Some(&t[1]), Some(&t[2]), p);
+        let apart = |t: &[Tensor]| t[0].batch_norm(rm, rv, Some(&t[1]), Some(&t[2]), p).relu();
+        assert_eq!(
+            grads_of(fused, &inputs, &g),
+            grads_of(apart, &inputs, &g),
+            "batch norm, training {training}"
+        );
+    }
+    let fused = |t: &[Tensor]| t[0].group_norm_relu(2, Some(&t[1]), Some(&t[2]), 1e-5);
+    let apart = |t: &[Tensor]| t[0].group_norm(2, Some(&t[1]), Some(&t[2]), 1e-5).relu();
+    assert_eq!(
+        grads_of(fused, &inputs, &g),
+        grads_of(apart, &inputs, &g),
+        "group norm"
+    );
 }
 
 proptest! {
