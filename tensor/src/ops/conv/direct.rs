@@ -221,12 +221,16 @@ impl Flat {
             }
         }
     }
-    /// `gy` of one (image, group), og x ho x wo, in the flat layout:
-    /// `chans x span`, zeros in the dropped columns, the padding channels
-    /// and past `len`.
+    /// A buffer for `flat_gy` of `chans` channels: zeros, which stay in
+    /// the dropped columns, the padding channels and past `len`, since
+    /// `flat_gy` writes only the valid columns (so it can be reused).
+    fn gy_zeros<T: Float>(&self, chans: usize) -> Vec<T> {
+        vec![T::ZERO; chans * self.span]
+    }
+    /// Lays `gy` of one (image, group), og x ho x wo, into `out` (a
+    /// `gy_zeros` buffer) in the flat layout, `chans x span`.
     #[inline(always)]
-    fn flat_gy<T: Float>(&self, gy: &[T], geo: &Geom, chans: usize) -> Vec<T> {
-        let mut out = vec![T::ZERO; chans * self.span];
+    fn flat_gy<T: Float>(&self, gy: &[T], geo: &Geom, out: &mut [T]) {
         let plane = geo.ho * geo.wo;
         for oc in 0..geo.og {
             for oy in 0..geo.ho {
@@ -235,7 +239,6 @@ impl Flat {
                 out[d..d + geo.wo].copy_from_slice(&gy[s..s + geo.wo]);
             }
         }
-        out
     }
 }
 
@@ -536,23 +539,21 @@ fn forward_job<T: Float>(
 ) {
     let Room { buf, stage } = room;
     fl.load(buf, x, geo);
-    let (ntap, taps, pairs) = (geo.k(), &fl.taps[..], simd.is_some());
+    let (ntap, taps) = (geo.k(), &fl.taps[..]);
     let blocks = geo.og.div_ceil(OB);
+    let weights = |ob: usize| &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
     if fl.by_rows {
         for oy in 0..geo.ho {
             let row = oy * fl.cols;
             for ob in 0..blocks {
-                let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
-                for (j0, pair) in tile_starts(row, row + geo.wo, pairs) {
-                    let at = (oy, j0 - row, ob * OB);
-                    if pair {
-                        let acc = forward_tile::<T, PAIR>(buf, j0, wb, taps, simd);
-                        store_in_row(out, geo, at, acc);
-                    } else {
-                        let acc = forward_tile::<T, LANES>(buf, j0, wb, taps, simd);
-                        store_in_row(out, geo, at, acc);
-                    }
-                }
+                let mut to = InRow {
+                    out: &mut *out,
+                    geo,
+                    oy,
+                    row,
+                    ob: ob * OB,
+                };
+                run_tiles(buf, weights(ob), taps, simd, row..row + geo.wo, &mut to);
             }
         }
         return;
@@ -560,21 +561,13 @@ fn forward_job<T: Float>(
     for c0 in (0..fl.len).step_by(CHUNK) {
         let end = (c0 + CHUNK).min(fl.len);
         for ob in 0..blocks {
-            let wb = &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
-            let rows = ob * OB..(ob * OB + OB).min(geo.og);
-            for (j0, pair) in tile_starts(c0, end, pairs) {
-                if pair {
-                    let acc = forward_tile::<T, PAIR>(buf, j0, wb, taps, simd);
-                    for (oc, a) in rows.clone().zip(acc) {
-                        stage_tile(stage, oc * fl.span + j0, a);
-                    }
-                } else {
-                    let acc = forward_tile::<T, LANES>(buf, j0, wb, taps, simd);
-                    for (oc, a) in rows.clone().zip(acc) {
-                        stage_tile(stage, oc * fl.span + j0, a);
-                    }
-                }
-            }
+            let chans = ob * OB..(ob * OB + OB).min(geo.og);
+            let mut to = Staged {
+                stage: &mut stage[..],
+                span: fl.span,
+                chans,
+            };
+            run_tiles(buf, weights(ob), taps, simd, c0..end, &mut to);
         }
     }
     let plane = geo.ho * geo.wo;
@@ -593,11 +586,64 @@ struct Room<T> {
     stage: Vec<T>,
 }
 
-/// `stage[at..at + N] = a`, as a fixed-size copy.
+/// The forward's tiles over flat outputs `range`, pairs where they fit,
+/// each handed to `to` with the flat output it starts at.
 #[inline(always)]
-fn stage_tile<T: Copy, const N: usize>(stage: &mut [T], at: usize, a: [T; N]) {
-    let d: &mut [T; N] = (&mut stage[at..at + N]).try_into().expect("span");
-    *d = a;
+fn run_tiles<T: Float>(
+    buf: &[T],
+    wb: &[T],
+    taps: &[usize],
+    simd: Option<&zmm::Tile<'_>>,
+    range: std::ops::Range<usize>,
+    to: &mut impl PutTile<T>,
+) {
+    for (j0, pair) in tile_starts(range.start, range.end, simd.is_some()) {
+        if pair {
+            to.put(j0, forward_tile::<T, PAIR>(buf, j0, wb, taps, simd));
+        } else {
+            to.put(j0, forward_tile::<T, LANES>(buf, j0, wb, taps, simd));
+        }
+    }
+}
+
+/// Where a forward tile of `OB` channels x `N` flat outputs goes.
+trait PutTile<T> {
+    fn put<const N: usize>(&mut self, j0: usize, acc: [[T; N]; OB]);
+}
+
+/// Straight into output row `oy` (flat outputs from `row`), channels from `ob`.
+struct InRow<'a, T> {
+    out: &'a mut [MaybeUninit<T>],
+    geo: &'a Geom,
+    oy: usize,
+    row: usize,
+    ob: usize,
+}
+
+impl<T: Float> PutTile<T> for InRow<'_, T> {
+    #[inline(always)]
+    fn put<const N: usize>(&mut self, j0: usize, acc: [[T; N]; OB]) {
+        store_in_row(self.out, self.geo, (self.oy, j0 - self.row, self.ob), acc);
+    }
+}
+
+/// Whole into the stage (og x span), channels `chans`.
+struct Staged<'a, T> {
+    stage: &'a mut [T],
+    span: usize,
+    chans: std::ops::Range<usize>,
+}
+
+impl<T: Float> PutTile<T> for Staged<'_, T> {
+    #[inline(always)]
+    fn put<const N: usize>(&mut self, j0: usize, acc: [[T; N]; OB]) {
+        for (oc, a) in self.chans.clone().zip(acc) {
+            // a fixed-size copy
+            let at = oc * self.span + j0;
+            let d: &mut [T; N] = (&mut self.stage[at..at + N]).try_into().expect("span");
+            *d = a;
+        }
+    }
 }
 
 /// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w,
@@ -613,15 +659,15 @@ fn backward_input_job<T: Float>(
     taps: &[usize],
     geo: &Geom,
     gx: &mut [T],
-    buf: &mut [T],
+    (buf, gp): &mut (Vec<T>, Vec<T>),
 ) {
     buf.fill(T::ZERO);
     let og = geo.og;
-    let gp = fl.flat_gy(gy, geo, og);
+    fl.flat_gy(gy, geo, gp);
     for j0 in (0..fl.len).step_by(LANES) {
         let mut g = [[T::ZERO; LANES]; MAX_OG];
         for (oc, gr) in g.iter_mut().enumerate().take(og) {
-            *gr = *lanes(&gp, oc * fl.span + j0);
+            *gr = *lanes(gp, oc * fl.span + j0);
         }
         for tb in (0..taps.len()).step_by(TB) {
             let mut acc = [[T::ZERO; LANES]; TB];
@@ -668,12 +714,12 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     // lane sums per (oc, tap), padded
     let mut acc = vec![[T::ZERO; LANES]; ogp * ntp];
-    let mut buf = fl.zeros();
+    let (mut buf, mut gp) = (fl.zeros(), fl.gy_zeros(ogp));
     for n in 0..geo.n {
         let xg = &x[(n * geo.c + g * cg) * hw..(n * geo.c + (g + 1) * cg) * hw];
         fl.load(&mut buf, xg, geo);
         let gyg = &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane];
-        let gp = fl.flat_gy(gyg, geo, ogp);
+        fl.flat_gy(gyg, geo, &mut gp);
         for b0 in (0..fl.len).step_by(block) {
             let tiles = (b0..(b0 + block).min(fl.len)).step_by(LANES);
             for ob in (0..ogp).step_by(WO) {
@@ -751,7 +797,7 @@ macro_rules! dispatch {
     };
 }
 dispatch!(forward_one, forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&zmm::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
-dispatch!(backward_input_one, backward_input_job, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], buf: &mut [T]));
+dispatch!(backward_input_one, backward_input_job, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
 dispatch!(backward_weight_one, backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
 /// The weight-gradient job with each version's register tile.
@@ -827,13 +873,14 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     let wg = wt.len() / geo.g;
     let taps = padded_taps(&fl.taps, TB);
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
+    // per rayon task: the input-gradient planes and the flat output gradient
     gx.par_chunks_mut(geo.cg * hw).enumerate().for_each_init(
-        || fl.zeros(),
-        |buf, (ng, d)| {
+        || (fl.zeros(), fl.gy_zeros(geo.og)),
+        |room, (ng, d)| {
             let (n, g) = (ng / geo.g, ng % geo.g);
             let gyg = &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
             let wg = &wt[g * wg..(g + 1) * wg];
-            backward_input_one(gyg, wg, &fl, &taps, geo, d, buf);
+            backward_input_one(gyg, wg, &fl, &taps, geo, d, room);
         },
     );
     gx
