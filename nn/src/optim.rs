@@ -104,7 +104,7 @@ impl Adam {
                                 .zip(vs.par_chunks_mut(CHUNK))
                                 .zip(gs.par_chunks(CHUNK))
                                 .for_each(|(((ps, ms), vs), gs)| {
-                                    adam_update(
+                                    adam_update_wide(
                                         ps,
                                         ms,
                                         vs,
@@ -272,6 +272,7 @@ impl StepLr {
 /// `g += wd p; m = b1 m + (1-b1) g; v = b2 v + (1-b2) g^2;
 /// p -= lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)`.
 /// `k` = [b1, b2, wd, 1-b1, 1-b2, lr/bc1, 1/sqrt(bc2), eps].
+#[inline(always)]
 fn adam_update<T: tensor::Float>(ps: &mut [T], ms: &mut [T], vs: &mut [T], gs: &[T], k: [T; 8]) {
     let [b1, b2, wd, one_b1, one_b2, step, sbc2, eps] = k;
     for (((p, m), v), &g) in ps.iter_mut().zip(ms.iter_mut()).zip(vs.iter_mut()).zip(gs) {
@@ -283,3 +284,6 @@ fn adam_update<T: tensor::Float>(ps: &mut [T], ms: &mut [T], vs: &mut [T], gs: &
         *v = vk;
     }
 }
+
+// 16 lanes of sqrt and divide where the baseline build has 4
+tensor::widened!(adam_update_wide = adam_update, (ps: &mut [T], ms: &mut [T], vs: &mut [T], gs: &[T], k: [T; 8]));

@@ -117,3 +117,43 @@ pub fn bf16_unit() -> Bf16Unit {
         Bf16Unit::Fp32
     }
 }
+
+/// Defines `fn $name<T: $crate::Float>(args) -> ret` that runs `$job` built for the
+/// widest vectors [`active`] allows: AVX-512 (F + VL), then AVX2 + FMA, else
+/// the baseline build (128-bit SSE2 on x86-64, which is what the loops
+/// outside the hand-written kernels would otherwise get). `$job` must be
+/// `#[inline(always)]`, with what it calls per element, so that its body
+/// is compiled into each version; a second job may be named for AVX2 (a
+/// register tile sized for its 16 registers). Plain IEEE arithmetic and
+/// `mul_add` give the same bits on every version.
+#[macro_export]
+macro_rules! widened {
+    ($name:ident = $job:ident, ($($arg:ident: $ty:ty),*) $(-> $ret:ty)?) => {
+        $crate::widened!($name = $job, $job, ($($arg: $ty),*) $(-> $ret)?);
+    };
+    ($name:ident = $job:ident, $job2:ident, ($($arg:ident: $ty:ty),*) $(-> $ret:ty)?) => {
+        fn $name<T: $crate::Float>($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+                fn wide<T: $crate::Float>($($arg: $ty),*) $(-> $ret)? {
+                    $job::<T>($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2<T: $crate::Float>($($arg: $ty),*) $(-> $ret)? {
+                    $job2::<T>($($arg),*)
+                }
+                match $crate::isa::active() {
+                    // SAFETY: `active` returns Avx512 only when the CPU
+                    // supports every feature `wide` enables.
+                    $crate::isa::Isa::Avx512 => return unsafe { wide::<T>($($arg),*) },
+                    // SAFETY: `active` returns Avx2 only when the CPU
+                    // supports AVX2 and FMA.
+                    $crate::isa::Isa::Avx2 => return unsafe { avx2::<T>($($arg),*) },
+                    $crate::isa::Isa::Scalar => {}
+                }
+            }
+            $job::<T>($($arg),*)
+        }
+    };
+}

@@ -30,6 +30,7 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     );
     let mut packed_results: Vec<(Isa, Vec<u32>)> = Vec::new();
     let mut direct_results: Vec<(Isa, Vec<u32>)> = Vec::new();
+    let mut norm_results: Vec<(Isa, Vec<u32>)> = Vec::new();
     for i in Isa::ALL.into_iter().filter(|i| i.supported()) {
         isa::set_max_isa(i);
         assert_eq!(isa::active(), i);
@@ -50,11 +51,14 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
             packed_results.push((i, bits));
         }
         direct_results.push((i, direct_bits()));
+        norm_results.push((i, norm_bits()));
         ran.push(i);
     }
     // the direct kernel's versions (each with its own weight-gradient tile;
     // AVX-512's forward with its intrinsics tiles, pairs and single)
     assert_same_bits(&direct_results, "direct convolutions");
+    // the norms' loops, built for each instruction set's vectors
+    assert_same_bits(&norm_results, "batch norms");
     // the same sums in the same order on every packed kernel
     assert_same_bits(&packed_results, "products");
     isa::set_max_isa(Isa::Avx512);
@@ -141,6 +145,46 @@ fn direct_bits() -> Vec<u32> {
             y,
             conv2d_backward_input(x.shape(), &w, &p, &gy),
             conv2d_backward_weight(&x, w.shape(), &p, &gy),
+        ] {
+            bits.extend(t.to_vec::<f32>().iter().map(|v| v.to_bits()));
+        }
+    }
+    bits
+}
+
+/// The bits of the batch norm (+ ReLU), training and eval, forward and
+/// the gradients of input, weight and bias, on planes of two of the sums'
+/// lane blocks and a tail (which no vector fills either).
+fn norm_bits() -> Vec<u32> {
+    use tensor::ops::reduce::LANES;
+    use tensor::{BatchNormParams, DType, Tensor};
+    let (n, c, s) = (2, 3, 2 * LANES + 5);
+    let x0 = Tensor::randn(&[n, c, s], DType::F32, 10);
+    let g = Tensor::randn(&[n, c, s], DType::F32, 11);
+    let rm = Tensor::from_f64s(&[0.1, -0.2, 0.3], &[c], DType::F32);
+    let rv = Tensor::from_f64s(&[1.1, 0.9, 1.3], &[c], DType::F32);
+    let mut bits = Vec::new();
+    for (training, relu) in [(true, true), (true, false), (false, true)] {
+        let x = x0.detach().requires_grad_(true);
+        let w = Tensor::randn(&[c], DType::F32, 12).requires_grad_(true);
+        let b = Tensor::randn(&[c], DType::F32, 13).requires_grad_(true);
+        let p = BatchNormParams {
+            training,
+            momentum: 0.0,
+            eps: 1e-5,
+        };
+        let (rm, rv, wo, bo) = (Some(&rm), Some(&rv), Some(&w), Some(&b));
+        let y = if relu {
+            x.batch_norm_relu(rm, rv, wo, bo, p)
+        } else {
+            x.batch_norm(rm, rv, wo, bo, p)
+        };
+        y.mul(&g).sum_all().backward();
+        for t in [
+            y.detach(),
+            x.grad().unwrap(),
+            w.grad().unwrap(),
+            b.grad().unwrap(),
         ] {
             bits.extend(t.to_vec::<f32>().iter().map(|v| v.to_bits()));
         }

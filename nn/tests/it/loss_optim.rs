@@ -158,6 +158,45 @@ fn adam_matches_pytorch() {
     assert_eq!(o2.steps(), 4);
 }
 
+/// Adam's float32 update (compiled for the CPU's widest vectors) is the
+/// scalar formula to the bit, over two of its parallel chunks and a tail
+/// that no vector fills (2^14 + 37 values), for two steps.
+#[test]
+fn adam_float32_update_is_the_scalar_formula() {
+    let n = (1 << 14) + 37;
+    let p0 = Tensor::randn(&[n], DType::F32, 3);
+    let c = Tensor::randn(&[n], DType::F32, 4);
+    let p = p0.detach().requires_grad_(true);
+    let (lr, wd) = (0.01, 0.02);
+    let mut opt = Adam::with_groups(vec![(
+        vec![("p".into(), p.clone())],
+        Group {
+            lr,
+            weight_decay: wd,
+        },
+    )]);
+    let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+    let (mut want, cs) = (p0.to_vec::<f32>(), c.to_vec::<f32>());
+    let (mut m, mut v) = (vec![0f32; n], vec![0f32; n]);
+    for t in 1..=2 {
+        p.zero_grad();
+        p.mul(&c).sum_all().backward();
+        opt.step();
+        let (bc1, bc2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        let (step, sbc2) = ((lr / bc1) as f32, (1.0 / bc2.sqrt()) as f32);
+        for i in 0..n {
+            let gk = cs[i] + wd as f32 * want[i];
+            let mk = b1 as f32 * m[i] + (1.0 - b1) as f32 * gk;
+            let vk = b2 as f32 * v[i] + (1.0 - b2) as f32 * gk * gk;
+            want[i] -= step * mk / (vk.sqrt() * sbc2 + eps as f32);
+            (m[i], v[i]) = (mk, vk);
+        }
+        let got = p.to_vec::<f32>();
+        let bad = (0..n).find(|&i| got[i].to_bits() != want[i].to_bits());
+        assert!(bad.is_none(), "step {t}: first difference at {bad:?}");
+    }
+}
+
 #[test]
 fn sgd_momentum_matches_pytorch() {
     let p = Tensor::from_f64s(&[1.0, -2.0, 0.5], &[3], DType::F64).requires_grad_(true);

@@ -3,12 +3,14 @@
 
 use rayon::prelude::*;
 
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use crate::dtype::Float;
 use crate::node::{Backward, Remake, Saved, saved};
 use crate::ops::elementwise::par_fill;
 use crate::ops::reduce::{sum_and_dot_dev, sum_f64, sum_sq_dev};
+use crate::widened;
 use crate::{Tensor, with_dtype};
 
 /// (N, C, S) of an `[N, C, *]` tensor.
@@ -109,18 +111,7 @@ impl Tensor {
                 );
                 let stats: Vec<(f64, f64)> = (0..c)
                     .into_par_iter()
-                    .map(|ci| {
-                        let mut sum = 0f64;
-                        for ni in 0..n {
-                            sum += sum_f64(&x[(ni * c + ci) * s..(ni * c + ci + 1) * s]);
-                        }
-                        let mean = sum / m as f64;
-                        let mut sq = 0f64;
-                        for ni in 0..n {
-                            sq += sum_sq_dev(&x[(ni * c + ci) * s..(ni * c + ci + 1) * s], mean);
-                        }
-                        (mean, sq / m as f64)
-                    })
+                    .map(|ci| channel_stats_wide(&x, (n, c, s), ci))
                     .collect();
                 if let (Some(rm), Some(rv)) = (running_mean, running_var) {
                     let (rmv, rvv) = (rm.to_vec_f64(), rv.to_vec_f64());
@@ -312,20 +303,45 @@ fn affine_channels<T: Float>(x: &[T], scale: &[T], shift: &[T], s: usize, relu: 
     // the last possibly shorter alike), and the zip writes each element.
     unsafe {
         par_fill(x.len(), s, |i, o| {
-            let xi = &x[i * s..];
-            let (sc, sh) = (scale[i % c], shift[i % c]);
-            if relu {
-                for (o, &v) in o.iter_mut().zip(xi) {
-                    o.write((v * sc + sh).max(T::ZERO));
-                }
-            } else {
-                for (o, &v) in o.iter_mut().zip(xi) {
-                    o.write(v * sc + sh);
-                }
-            }
+            affine_plane_wide(o, &x[i * s..], (scale[i % c], shift[i % c]), relu);
         })
     }
 }
+
+/// Mean and biased variance of channel `ci` of `x` ([N, C, S]), in f64.
+#[inline(always)]
+fn channel_stats<T: Float>(x: &[T], ncs: (usize, usize, usize), ci: usize) -> (f64, f64) {
+    let (n, c, s) = ncs;
+    let plane = |ni: usize| &x[(ni * c + ci) * s..(ni * c + ci + 1) * s];
+    let m = (n * s) as f64;
+    let mut sum = 0f64;
+    for ni in 0..n {
+        sum += sum_f64(plane(ni));
+    }
+    let mean = sum / m;
+    let mut sq = 0f64;
+    for ni in 0..n {
+        sq += sum_sq_dev(plane(ni), mean);
+    }
+    (mean, sq / m)
+}
+
+/// `o = x * sc + sh` (then ReLU) over one plane.
+#[inline(always)]
+fn affine_plane<T: Float>(o: &mut [MaybeUninit<T>], x: &[T], (sc, sh): (T, T), relu: bool) {
+    if relu {
+        for (o, &v) in o.iter_mut().zip(x) {
+            o.write((v * sc + sh).max(T::ZERO));
+        }
+    } else {
+        for (o, &v) in o.iter_mut().zip(x) {
+            o.write(v * sc + sh);
+        }
+    }
+}
+
+widened!(channel_stats_wide = channel_stats, (x: &[T], ncs: (usize, usize, usize), ci: usize) -> (f64, f64));
+widened!(affine_plane_wide = affine_plane, (o: &mut [MaybeUninit<T>], x: &[T], aff: (T, T), relu: bool));
 
 // ---- gradient rule ----
 
@@ -456,26 +472,12 @@ fn batch_norm_grads<T: Float, const RELU: bool>(
     let (n, c, s) = a.ncs;
     let m = (n * s) as f64;
     let (mu, is) = (a.mean, a.invstd);
-    let aff = |ci: usize| {
-        if RELU {
-            (scale[ci], shift[ci])
-        } else {
-            (T::ZERO, T::ZERO)
-        }
-    };
+    let aff = |ci: usize| RELU.then(|| (scale[ci], shift[ci]));
     // per channel: sum(dy), sum(dy * xhat)
     let sums: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
         .map(|ci| {
-            let (sc, sh) = aff(ci);
-            let (mut sd, mut sdx) = (0f64, 0f64);
-            for ni in 0..n {
-                let r = (ni * c + ci) * s..(ni * c + ci + 1) * s;
-                let keep = |x: T| through::<T, RELU>(x, sc, sh);
-                let (d, dx) = sum_and_dot_dev(&a.g[r.clone()], &a.x[r], mu[ci], keep);
-                sd += d;
-                sdx += dx;
-            }
+            let (sd, sdx) = channel_grad_sums_wide(a.g, a.x, a.ncs, ci, mu[ci], aff(ci));
             (sd, sdx * is[ci])
         })
         .collect();
@@ -484,34 +486,96 @@ fn batch_norm_grads<T: Float, const RELU: bool>(
     let gx = unsafe {
         par_fill(a.x.len(), s, |i, o| {
             let ci = i % c;
-            let (sc, sh) = aff(ci);
             let r = i * s..(i + 1) * s;
-            let k = a.w[ci].to_f64() * is[ci];
-            let kept = |gv: T, xv: T| {
-                if through::<T, RELU>(xv, sc, sh) {
-                    gv.to_f64()
-                } else {
-                    0.0
-                }
+            let p = PlaneDx {
+                k: a.w[ci].to_f64() * is[ci],
+                mu: mu[ci],
+                is: is[ci],
+                means: training.then(|| (sums[ci].0 / m, sums[ci].1 / m)),
             };
-            let elems = o.iter_mut().zip(&a.x[r.clone()]).zip(&a.g[r]);
-            if training {
-                let (md, mdx) = (sums[ci].0 / m, sums[ci].1 / m);
-                for ((o, &xv), &gv) in elems {
-                    let xhat = (xv.to_f64() - mu[ci]) * is[ci];
-                    o.write(T::from_f64(k * (kept(gv, xv) - md - xhat * mdx)));
-                }
-            } else {
-                for ((o, &xv), &gv) in elems {
-                    o.write(T::from_f64(k * kept(gv, xv)));
-                }
-            }
+            plane_dx_wide(o, &a.x[r.clone()], &a.g[r], p, aff(ci));
         })
     };
     let gw = sums.iter().map(|s| T::from_f64(s.1)).collect();
     let gb = sums.iter().map(|s| T::from_f64(s.0)).collect();
     (gx, gw, gb)
 }
+
+/// Σ dy and Σ dy (x - mean) over channel `ci`'s planes, dy through the
+/// fused ReLU where `aff` holds its (scale, shift).
+#[inline(always)]
+fn channel_grad_sums<T: Float>(
+    g: &[T],
+    x: &[T],
+    ncs: (usize, usize, usize),
+    ci: usize,
+    mean: f64,
+    aff: Option<(T, T)>,
+) -> (f64, f64) {
+    let (n, c, s) = ncs;
+    let mut sums = (0f64, 0f64);
+    for ni in 0..n {
+        let r = (ni * c + ci) * s..(ni * c + ci + 1) * s;
+        let (d, dx) = match aff {
+            Some((sc, sh)) => {
+                let keep = |x: T| through::<T, true>(x, sc, sh);
+                sum_and_dot_dev(&g[r.clone()], &x[r], mean, keep)
+            }
+            None => sum_and_dot_dev(&g[r.clone()], &x[r], mean, |_| true),
+        };
+        sums.0 += d;
+        sums.1 += dx;
+    }
+    sums
+}
+
+/// What one plane's dx needs: `k` = weight x invstd, the channel's mean
+/// and invstd, and in training the means of Σ dy and Σ dy xhat.
+#[derive(Clone, Copy)]
+struct PlaneDx {
+    k: f64,
+    mu: f64,
+    is: f64,
+    means: Option<(f64, f64)>,
+}
+
+/// dx of one plane of the batch norm, dy through the fused ReLU where
+/// `aff` holds its (scale, shift).
+#[inline(always)]
+fn plane_dx<T: Float>(o: &mut [MaybeUninit<T>], x: &[T], g: &[T], p: PlaneDx, aff: Option<(T, T)>) {
+    match aff {
+        Some((sc, sh)) => plane_dx_kept(o, x, g, p, |x: T| through::<T, true>(x, sc, sh)),
+        None => plane_dx_kept(o, x, g, p, |_| true),
+    }
+}
+
+#[inline(always)]
+fn plane_dx_kept<T: Float>(
+    o: &mut [MaybeUninit<T>],
+    x: &[T],
+    g: &[T],
+    p: PlaneDx,
+    keep: impl Fn(T) -> bool,
+) {
+    let kept = |gv: T, xv: T| if keep(xv) { gv.to_f64() } else { 0.0 };
+    let elems = o.iter_mut().zip(x).zip(g);
+    match p.means {
+        Some((md, mdx)) => {
+            for ((o, &xv), &gv) in elems {
+                let xhat = (xv.to_f64() - p.mu) * p.is;
+                o.write(T::from_f64(p.k * (kept(gv, xv) - md - xhat * mdx)));
+            }
+        }
+        None => {
+            for ((o, &xv), &gv) in elems {
+                o.write(T::from_f64(p.k * kept(gv, xv)));
+            }
+        }
+    }
+}
+
+widened!(channel_grad_sums_wide = channel_grad_sums, (g: &[T], x: &[T], ncs: (usize, usize, usize), ci: usize, mean: f64, aff: Option<(T, T)>) -> (f64, f64));
+widened!(plane_dx_wide = plane_dx, (o: &mut [MaybeUninit<T>], x: &[T], g: &[T], p: PlaneDx, aff: Option<(T, T)>));
 
 /// (dx, dweight, dbias) of the group norm; with `RELU`, of the fused
 /// norm + ReLU, `scale` and `shift` per (image, channel) plane.

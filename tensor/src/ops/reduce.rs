@@ -236,6 +236,7 @@ impl Tensor {
 pub const LANES: usize = 32;
 
 /// Σ x, in f64.
+#[inline(always)]
 pub(crate) fn sum_f64<T: Float>(x: &[T]) -> f64 {
     let mut acc = [0f64; LANES];
     let mut it = x.chunks_exact(LANES);
@@ -249,6 +250,7 @@ pub(crate) fn sum_f64<T: Float>(x: &[T]) -> f64 {
 }
 
 /// Σ (x - m)², in f64.
+#[inline(always)]
 pub(crate) fn sum_sq_dev<T: Float>(x: &[T], m: f64) -> f64 {
     let mut acc = [0f64; LANES];
     let mut it = x.chunks_exact(LANES);
@@ -268,6 +270,7 @@ pub(crate) fn sum_sq_dev<T: Float>(x: &[T], m: f64) -> f64 {
 
 /// (Σ g', Σ g' (x - m)), in f64, where g' is `g` where `keep(x)` holds
 /// and zero elsewhere (a fused ReLU's mask, remade from `x`).
+#[inline(always)]
 pub(crate) fn sum_and_dot_dev<T: Float>(
     g: &[T],
     x: &[T],

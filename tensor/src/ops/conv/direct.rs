@@ -31,9 +31,9 @@ use rayon::prelude::*;
 
 use super::Geom;
 use crate::dtype::Float;
-#[cfg(target_arch = "x86_64")]
-use crate::isa::Isa;
 use crate::ops::elementwise::{unwritten, write_copied};
+#[cfg(target_arch = "x86_64")]
+use crate::widened;
 
 /// Flat outputs per register tile (one zmm of f32).
 pub(crate) const LANES: usize = 16;
@@ -765,40 +765,9 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
     }
 }
 
-/// Compiles `$job` a second time with wide vectors enabled and runs the
-/// version `isa::active()` picks.
-macro_rules! dispatch {
-    ($name:ident, $job:ident, ($($arg:ident: $ty:ty),*)) => {
-        dispatch!($name, $job, $job, ($($arg: $ty),*));
-    };
-    // a job for AVX-512 (and the plain build) and one for AVX2
-    ($name:ident, $job:ident, $job2:ident, ($($arg:ident: $ty:ty),*)) => {
-        fn $name<T: Float>($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-                fn wide<T: Float>($($arg: $ty),*) {
-                    $job::<T>($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                fn avx2<T: Float>($($arg: $ty),*) {
-                    $job2::<T>($($arg),*)
-                }
-                match crate::isa::active() {
-                    // SAFETY: `active` returns Avx512 only when the CPU supports every feature `wide` enables.
-                    Isa::Avx512 => return unsafe { wide::<T>($($arg),*) },
-                    // SAFETY: `active` returns Avx2 only when the CPU supports AVX2 and FMA.
-                    Isa::Avx2 => return unsafe { avx2::<T>($($arg),*) },
-                    Isa::Scalar => {}
-                }
-            }
-            $job::<T>($($arg),*)
-        }
-    };
-}
-dispatch!(forward_one, forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&zmm::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
-dispatch!(backward_input_one, backward_input_job, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
-dispatch!(backward_weight_one, backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
+widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&zmm::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
+widened!(backward_input_one = backward_input_job, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
+widened!(backward_weight_one = backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
 /// The weight-gradient job with each version's register tile.
 #[inline(always)]
