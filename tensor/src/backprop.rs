@@ -8,44 +8,72 @@ use std::sync::Arc;
 
 use crate::dtype::Float;
 use crate::grad_mode::no_grad_guard;
+use crate::layout::Layout;
 use crate::node::{GradNode, Recorded, Tensor};
 use crate::with_dtype;
 
 fn accumulate(map: &mut HashMap<usize, Tensor>, id: usize, g: Tensor) {
     match map.remove(&id) {
-        Some(prev) => map.insert(id, add_into(prev, &g)),
+        Some(prev) => map.insert(id, add_into(prev, g)),
         None => map.insert(id, g),
     };
 }
 
-/// `prev + g`, written into `prev`'s buffer when nothing else can see it
-/// (the common case: a gradient an op just made), else a new tensor. The
-/// same additions either way.
-fn add_into(prev: Tensor, g: &Tensor) -> Tensor {
-    let whole = |t: &Tensor| {
-        let l = t.layout();
-        l.offset == 0 && l.is_contiguous() && t.storage().len() == l.numel()
+/// `prev + g`, written into whichever of the two buffers nothing else can
+/// see (the common case: a gradient an op just made), else a new tensor.
+/// The same sums every way: IEEE addition commutes.
+fn add_into(prev: Tensor, g: Tensor) -> Tensor {
+    let prev = match add_in_place(prev, &g) {
+        Ok(sum) => return sum,
+        Err(prev) => prev,
     };
-    // no other handle on this node (an op may hand the same gradient to
-    // two inputs), and the buffer exactly its elements
-    let alone = Arc::strong_count(&prev.0) == 1;
-    if !alone || prev.shape() != g.shape() || prev.dtype() != g.dtype() || !whole(&prev) {
-        return prev.add(g);
+    // prev is shared (an op may hand one gradient to two inputs) or a view
+    match add_in_place(g, &prev) {
+        Ok(sum) => sum,
+        Err(g) => prev.add(&g),
+    }
+}
+
+/// `dst += src` in `dst`'s buffer if it is `dst`'s alone and exactly its
+/// elements (`Err(dst)` unchanged otherwise): contiguous, or laid out as
+/// `src` is (the transposed weight gradients of `matmul`).
+fn add_in_place(dst: Tensor, src: &Tensor) -> Result<Tensor, Tensor> {
+    // (whether to add in place, whether by the storages' order)
+    let (fits, same_layout) = {
+        let (dl, sl) = (dst.layout(), src.layout());
+        let whole = |t: &Tensor, l: &Layout| l.is_dense() && t.storage().len() == l.numel();
+        // src read in dst's order: contiguous both, or the same dense layout
+        // (then the storages line up element for element)
+        let same_layout = !dl.is_contiguous() && dl == sl && whole(src, sl);
+        // no other handle on this node, the same shape and type
+        let fits = Arc::strong_count(&dst.0) == 1
+            && dst.shape() == src.shape()
+            && dst.dtype() == src.dtype()
+            && whole(&dst, dl)
+            && (dl.is_contiguous() || same_layout);
+        (fits, same_layout)
+    };
+    if !fits {
+        return Err(dst);
     }
     let added = {
-        let mut guard = prev.0.storage.write().expect("storage lock poisoned");
+        let mut guard = dst.0.storage.write().expect("storage lock poisoned");
         // unique: no other tensor (or view) holds this buffer either
         match Arc::get_mut(&mut guard) {
             Some(st) => {
-                with_dtype!(g.dtype(), T, {
-                    g.with_contig(|gs: &[T]| add_assign(T::slice_mut(st), gs))
+                with_dtype!(src.dtype(), T, {
+                    if same_layout {
+                        add_assign(T::slice_mut(st), T::slice(&src.storage()))
+                    } else {
+                        src.with_contig(|ss: &[T]| add_assign(T::slice_mut(st), ss))
+                    }
                 });
                 true
             }
             None => false,
         }
     };
-    if added { prev } else { prev.add(g) }
+    if added { Ok(dst) } else { Err(dst) }
 }
 
 fn add_assign<T: Float>(d: &mut [T], s: &[T]) {

@@ -66,6 +66,27 @@ impl Layout {
         }
         true
     }
+    /// Whether the view's elements fill `0..numel` of its storage, each once,
+    /// in some order of its dimensions (contiguous, or a permutation of it
+    /// such as a transpose).
+    pub fn is_dense(&self) -> bool {
+        let mut dims: Vec<(usize, usize)> = self
+            .shape
+            .iter()
+            .zip(&self.strides)
+            .filter(|(d, _)| **d != 1)
+            .map(|(&d, &s)| (s, d))
+            .collect();
+        dims.sort_unstable();
+        let mut expected = 1;
+        for (s, d) in dims {
+            if s != expected {
+                return false;
+            }
+            expected *= d;
+        }
+        self.offset == 0
+    }
     /// The contiguous range of storage this view covers, when it is contiguous.
     pub fn contiguous_range(&self) -> Option<std::ops::Range<usize>> {
         self.is_contiguous()

@@ -339,3 +339,39 @@ fn update_data_is_seen_by_every_handle_and_no_other_tensor() {
     assert_eq!(t.to_vec_f64(), vec![-1.0, 7.0, 20.0, 40.0]);
     assert_eq!(p.to_vec_f64(), vec![-1.0, 20.0, 30.0, 40.0]);
 }
+
+/// A weight read transposed by two ops gets two gradients laid out alike
+/// (transposed views, as the heads' weights in the network do), which are
+/// added in one buffer, storage against storage (`add_in_place`; a leaf's
+/// stored gradient is made contiguous after, so this is seen only in the
+/// values): the sum is the two gradients added elementwise.
+#[test]
+fn gradients_laid_out_alike_accumulate_in_place() {
+    let w = Tensor::randn(&[6, 5], DType::F32, 1).requires_grad_(true);
+    let (c1, c2) = (
+        Tensor::randn(&[5, 6], DType::F32, 2),
+        Tensor::randn(&[5, 6], DType::F32, 3),
+    );
+    let grad_of = |cs: &[&Tensor]| {
+        let w = w.detach().requires_grad_(true);
+        let mut loss: Option<Tensor> = None;
+        for c in cs {
+            let y = w.t().mul(c).sqr().sum_all();
+            loss = Some(match loss {
+                Some(l) => l.add(&y),
+                None => y,
+            });
+        }
+        loss.unwrap().backward();
+        w.grad().unwrap()
+    };
+    let both = grad_of(&[&c1, &c2]);
+    let (g1, g2) = (grad_of(&[&c1]), grad_of(&[&c2]));
+    let want: Vec<f32> = g1
+        .to_vec::<f32>()
+        .iter()
+        .zip(g2.to_vec::<f32>())
+        .map(|(a, b)| a + b)
+        .collect();
+    assert_eq!(both.to_vec::<f32>(), want);
+}

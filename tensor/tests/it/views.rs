@@ -108,3 +108,17 @@ proptest! {
         }
     }
 }
+
+/// `Layout::is_dense`: contiguous and permuted views fill their storage;
+/// narrowed, expanded and offset ones do not.
+#[test]
+fn dense_layouts() {
+    let t = Tensor::randn(&[2, 3, 4], DType::F32, 1);
+    assert!(t.layout().is_dense());
+    assert!(t.permute(&[2, 0, 1]).layout().is_dense());
+    assert!(t.transpose(1, 2).layout().is_dense());
+    assert!(!t.narrow(2, 0, 3).layout().is_dense());
+    assert!(!t.narrow(0, 1, 1).layout().is_dense());
+    assert!(!t.narrow(1, 0, 1).expand(&[2, 5, 4]).layout().is_dense());
+    assert!(Tensor::randn(&[1, 3], DType::F32, 2).layout().is_dense());
+}
