@@ -426,13 +426,9 @@ impl Norm {
                 .relu_mask
                 .as_ref()
                 .map(|r| (r.scale.to_vec::<T>(), r.shift.to_vec::<T>()));
-            let (gx, gw, gb) = match (self.kind, &aff) {
-                (NormKind::Batch { training }, Some((sc, sh))) => {
-                    batch_norm_grads::<T, true>(&a, sc, sh, training)
-                }
-                (NormKind::Batch { training }, None) => {
-                    batch_norm_grads::<T, false>(&a, &[], &[], training)
-                }
+            let aff = aff.as_ref().map(|(sc, sh)| (&sc[..], &sh[..]));
+            let (gx, gw, gb) = match (self.kind, aff) {
+                (NormKind::Batch { training }, aff) => batch_norm_grads(&a, aff, training),
                 (NormKind::Group { groups }, Some((sc, sh))) => {
                     group_norm_grads::<T, true>(&a, sc, sh, groups)
                 }
@@ -461,18 +457,17 @@ struct Grads<'a, T> {
     ncs: (usize, usize, usize),
 }
 
-/// (dx, dweight, dbias) of the batch norm; with `RELU`, of the fused
-/// norm + ReLU, `scale` and `shift` per channel.
-fn batch_norm_grads<T: Float, const RELU: bool>(
+/// (dx, dweight, dbias) of the batch norm; with `relu` = (scale, shift)
+/// per channel, of the fused norm + ReLU.
+fn batch_norm_grads<T: Float>(
     a: &Grads<'_, T>,
-    scale: &[T],
-    shift: &[T],
+    relu: Option<(&[T], &[T])>,
     training: bool,
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
     let (n, c, s) = a.ncs;
     let m = (n * s) as f64;
     let (mu, is) = (a.mean, a.invstd);
-    let aff = |ci: usize| RELU.then(|| (scale[ci], shift[ci]));
+    let aff = |ci: usize| relu.map(|(sc, sh)| (sc[ci], sh[ci]));
     // per channel: sum(dy), sum(dy * xhat)
     let sums: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
