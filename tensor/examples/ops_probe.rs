@@ -1,5 +1,6 @@
 //! Times memory-bound ops of a training step on one activation: batch norm
-//! (+ReLU) forward in training mode and its backward, a bf16 round trip,
+//! (+ReLU) forward in training mode and its backward, the same of the
+//! group norm (+ReLU, 32 groups, as the FPN decoder's), a bf16 round trip,
 //! an add and a ReLU; best of many repetitions.
 //!
 //! `cargo run --release -p tensor --example ops_probe -- N C H W [REPS]`
@@ -45,6 +46,14 @@ fn main() {
         let y = x.batch_norm_relu(None, None, Some(&wt), Some(&b), p);
         y.backward_with(&g);
     });
+    let groups = if c % 32 == 0 { 32 } else { 1 };
+    let gn_fwd = best(reps, || {
+        tensor::no_grad(|| x.group_norm_relu(groups, Some(&wt), Some(&b), 1e-5));
+    });
+    let gn_both = best(reps, || {
+        let y = x.group_norm_relu(groups, Some(&wt), Some(&b), 1e-5);
+        y.backward_with(&g);
+    });
     let cast = best(reps, || {
         tensor::no_grad(|| x.to_dtype(DType::BF16).to_dtype(DType::F32));
     });
@@ -55,6 +64,6 @@ fn main() {
         tensor::no_grad(|| x.relu());
     });
     println!(
-        "bn+relu fwd {fwd:.2} ms, fwd+bwd {both:.2} ms, bf16 round trip {cast:.2} ms, add {add:.2} ms, relu {relu:.2} ms"
+        "bn+relu fwd {fwd:.2} ms, fwd+bwd {both:.2} ms, gn+relu ({groups} groups) fwd {gn_fwd:.2} ms, fwd+bwd {gn_both:.2} ms, bf16 round trip {cast:.2} ms, add {add:.2} ms, relu {relu:.2} ms"
     );
 }

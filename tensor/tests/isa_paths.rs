@@ -58,7 +58,7 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     // AVX-512's forward with its intrinsics tiles, pairs and single)
     assert_same_bits(&direct_results, "direct convolutions");
     // the norms' loops, built for each instruction set's vectors
-    assert_same_bits(&norm_results, "batch norms");
+    assert_same_bits(&norm_results, "batch and group norms");
     // the same sums in the same order on every packed kernel
     assert_same_bits(&packed_results, "products");
     isa::set_max_isa(Isa::Avx512);
@@ -152,9 +152,10 @@ fn direct_bits() -> Vec<u32> {
     bits
 }
 
-/// The bits of the batch norm (+ ReLU), training and eval, forward and
-/// the gradients of input, weight and bias, on planes of two of the sums'
-/// lane blocks and a tail (which no vector fills either).
+/// The bits of the batch norm (+ ReLU), training and eval, and of the
+/// group norm (+ ReLU): forward and the gradients of input, weight and
+/// bias, on planes of two of the sums' lane blocks and a tail (which no
+/// vector fills either).
 fn norm_bits() -> Vec<u32> {
     use tensor::ops::reduce::LANES;
     use tensor::{BatchNormParams, DType, Tensor};
@@ -179,15 +180,29 @@ fn norm_bits() -> Vec<u32> {
         } else {
             x.batch_norm(rm, rv, wo, bo, p)
         };
-        y.mul(&g).sum_all().backward();
-        for t in [
-            y.detach(),
-            x.grad().unwrap(),
-            w.grad().unwrap(),
-            b.grad().unwrap(),
-        ] {
-            bits.extend(t.to_vec::<f32>().iter().map(|v| v.to_bits()));
-        }
+        bits.extend(result_bits(&y, &g, &[&x, &w, &b]));
+        // the group norm (one group of all planes), fused or not
+        let (x, w, b) = (
+            x0.detach().requires_grad_(true),
+            w.detach().requires_grad_(true),
+            b.detach().requires_grad_(true),
+        );
+        let y = if relu {
+            x.group_norm_relu(1, Some(&w), Some(&b), 1e-5)
+        } else {
+            x.group_norm(1, Some(&w), Some(&b), 1e-5)
+        };
+        bits.extend(result_bits(&y, &g, &[&x, &w, &b]));
     }
     bits
+}
+
+/// The bits of `y` and of the inputs' gradients of `sum(y * g)`.
+fn result_bits(y: &tensor::Tensor, g: &tensor::Tensor, inputs: &[&tensor::Tensor]) -> Vec<u32> {
+    y.mul(g).sum_all().backward();
+    let grads = inputs.iter().map(|t| t.grad().unwrap());
+    std::iter::once(y.detach())
+        .chain(grads)
+        .flat_map(|t| t.to_vec::<f32>().into_iter().map(f32::to_bits))
+        .collect()
 }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use crate::dtype::Float;
 use crate::node::{Backward, Remake, Saved, saved};
-use crate::ops::elementwise::par_fill;
+use crate::ops::elementwise::{par_fill, unwritten};
 use crate::ops::reduce::{sum_and_dot_dev, sum_f64, sum_sq_dev};
 use crate::widened;
 use crate::{Tensor, with_dtype};
@@ -237,8 +237,7 @@ impl Tensor {
             let stats: Vec<(f64, f64)> = x
                 .par_chunks(gsz.max(1))
                 .map(|xs| {
-                    let mean = sum_f64(xs) / gsz as f64;
-                    let var = sum_sq_dev(xs, mean) / gsz as f64;
+                    let (mean, var) = slice_stats_wide(xs);
                     (mean, 1.0 / (var + eps).sqrt())
                 })
                 .collect();
@@ -326,6 +325,14 @@ fn channel_stats<T: Float>(x: &[T], ncs: (usize, usize, usize), ci: usize) -> (f
     (mean, sq / m)
 }
 
+/// Mean and biased variance of `x` (one group of the group norm), in f64.
+#[inline(always)]
+fn slice_stats<T: Float>(x: &[T]) -> (f64, f64) {
+    let m = x.len() as f64;
+    let mean = sum_f64(x) / m;
+    (mean, sum_sq_dev(x, mean) / m)
+}
+
 /// `o = x * sc + sh` (then ReLU) over one plane.
 #[inline(always)]
 fn affine_plane<T: Float>(o: &mut [MaybeUninit<T>], x: &[T], (sc, sh): (T, T), relu: bool) {
@@ -341,6 +348,7 @@ fn affine_plane<T: Float>(o: &mut [MaybeUninit<T>], x: &[T], (sc, sh): (T, T), r
 }
 
 widened!(channel_stats_wide = channel_stats, (x: &[T], ncs: (usize, usize, usize), ci: usize) -> (f64, f64));
+widened!(slice_stats_wide = slice_stats, (x: &[T]) -> (f64, f64));
 widened!(affine_plane_wide = affine_plane, (o: &mut [MaybeUninit<T>], x: &[T], aff: (T, T), relu: bool));
 
 // ---- gradient rule ----
@@ -484,6 +492,7 @@ fn batch_norm_grads<T: Float>(
             let r = i * s..(i + 1) * s;
             let p = PlaneDx {
                 k: a.w[ci].to_f64() * is[ci],
+                w: 1.0,
                 mu: mu[ci],
                 is: is[ci],
                 means: training.then(|| (sums[ci].0 / m, sums[ci].1 / m)),
@@ -524,11 +533,15 @@ fn channel_grad_sums<T: Float>(
     sums
 }
 
-/// What one plane's dx needs: `k` = weight x invstd, the channel's mean
-/// and invstd, and in training the means of Σ dy and Σ dy xhat.
+/// What one plane's dx, `k (w dy - md - xhat mdx)`, needs: the batch
+/// norm's `k` = weight x invstd with `w` = 1, the group norm's `k` =
+/// invstd with `w` its channel's weight (its means are the group's, of
+/// dy w); the mean and invstd, and in training the means (md, mdx) of
+/// Σ w dy and Σ w dy xhat (in eval: `k w dy`).
 #[derive(Clone, Copy)]
 struct PlaneDx {
     k: f64,
+    w: f64,
     mu: f64,
     is: f64,
     means: Option<(f64, f64)>,
@@ -558,12 +571,12 @@ fn plane_dx_kept<T: Float>(
         Some((md, mdx)) => {
             for ((o, &xv), &gv) in elems {
                 let xhat = (xv.to_f64() - p.mu) * p.is;
-                o.write(T::from_f64(p.k * (kept(gv, xv) - md - xhat * mdx)));
+                o.write(T::from_f64(p.k * (kept(gv, xv) * p.w - md - xhat * mdx)));
             }
         }
         None => {
             for ((o, &xv), &gv) in elems {
-                o.write(T::from_f64(p.k * kept(gv, xv)));
+                o.write(T::from_f64(p.k * (kept(gv, xv) * p.w)));
             }
         }
     }
@@ -573,7 +586,9 @@ widened!(channel_grad_sums_wide = channel_grad_sums, (g: &[T], x: &[T], ncs: (us
 widened!(plane_dx_wide = plane_dx, (o: &mut [MaybeUninit<T>], x: &[T], g: &[T], p: PlaneDx, aff: Option<(T, T)>));
 
 /// (dx, dweight, dbias) of the group norm; with `RELU`, of the fused
-/// norm + ReLU, `scale` and `shift` per (image, channel) plane.
+/// norm + ReLU, `scale` and `shift` per (image, channel) plane. The same
+/// two passes per plane as the batch norm's (the sums, then dx), with the
+/// group's means of dy w and dy w xhat in place of a channel's.
 fn group_norm_grads<T: Float, const RELU: bool>(
     a: &Grads<'_, T>,
     scale: &[T],
@@ -583,48 +598,50 @@ fn group_norm_grads<T: Float, const RELU: bool>(
     let (_, c, s) = a.ncs;
     let cg = c / groups;
     let gsz = cg * s;
-    let (xs, wv) = (a.x, a.w);
-    let mut gx = vec![T::ZERO; xs.len()];
-    // the output gradient at element j of group `ng`, through the ReLU
-    let dy = |ng: usize, j: usize| {
-        let at = ng * gsz + j;
-        let keep = !RELU || {
-            // planes of group ng are ng * cg ..
-            let p = ng * cg + j / s;
-            through::<T, RELU>(xs[at], scale[p], shift[p])
-        };
-        if keep { a.g[at].to_f64() } else { 0.0 }
-    };
+    let aff = |p: usize| RELU.then(|| (scale[p], shift[p]));
+    let mut gx = Vec::new();
     // per (n, c): sum(dy), sum(dy * xhat) for the parameter gradients
-    let per_nc: Vec<Vec<(f64, f64)>> = gx
+    let per_nc: Vec<Vec<(f64, f64)>> = unwritten(&mut gx, a.x.len())
         .par_chunks_mut(gsz.max(1))
         .enumerate()
         .map(|(ng, o)| {
-            let gi = ng % groups;
             let (m, k) = (a.mean[ng], a.invstd[ng]);
-            let base = ng * gsz;
-            let (mut a, mut bsum) = (0f64, 0f64); // mean(dxhat), mean(dxhat * xhat)
-            let mut pc = vec![(0f64, 0f64); cg];
-            for j in 0..gsz {
-                let ci = gi * cg + j / s;
-                let xhat = (xs[base + j].to_f64() - m) * k;
-                let dy = dy(ng, j);
-                let dxhat = dy * wv[ci].to_f64();
-                a += dxhat;
-                bsum += dxhat * xhat;
-                pc[j / s].0 += dy;
-                pc[j / s].1 += dy * xhat;
+            let plane = |pl: usize| ng * gsz + pl * s..ng * gsz + (pl + 1) * s;
+            let weight = |pl: usize| a.w[(ng % groups) * cg + pl].to_f64();
+            let pc: Vec<(f64, f64)> = (0..cg)
+                .map(|pl| {
+                    let r = plane(pl);
+                    let (x, g) = (&a.x[r.clone()], &a.g[r]);
+                    let p = ng * cg + pl;
+                    let (d, dx) = channel_grad_sums_wide(g, x, (1, 1, s), 0, m, aff(p));
+                    (d, dx * k)
+                })
+                .collect();
+            // mean(dxhat), mean(dxhat * xhat) over the group, dxhat = dy w
+            let (mut md, mut mdx) = (0f64, 0f64);
+            for (pl, &(d, dx)) in pc.iter().enumerate() {
+                md += d * weight(pl);
+                mdx += dx * weight(pl);
             }
-            let (a, bsum) = (a / gsz as f64, bsum / gsz as f64);
-            for (j, o) in o.iter_mut().enumerate() {
-                let ci = gi * cg + j / s;
-                let xhat = (xs[base + j].to_f64() - m) * k;
-                let dxhat = dy(ng, j) * wv[ci].to_f64();
-                *o = T::from_f64(k * (dxhat - a - xhat * bsum));
+            let means = Some((md / gsz as f64, mdx / gsz as f64));
+            for pl in 0..cg {
+                let r = plane(pl);
+                let (x, g) = (&a.x[r.clone()], &a.g[r]);
+                let p = PlaneDx {
+                    k,
+                    w: weight(pl),
+                    mu: m,
+                    is: k,
+                    means,
+                };
+                plane_dx_wide(&mut o[pl * s..(pl + 1) * s], x, g, p, aff(ng * cg + pl));
             }
             pc
         })
         .collect();
+    // SAFETY: the chunks (whole groups, `x.len()` a multiple of `gsz`) are
+    // the group's `cg` planes, each written whole by `plane_dx_wide`.
+    unsafe { gx.set_len(a.x.len()) };
     let mut gw = vec![0f64; c];
     let mut gb = vec![0f64; c];
     for (ng, pc) in per_nc.iter().enumerate() {

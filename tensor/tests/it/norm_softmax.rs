@@ -61,19 +61,27 @@ fn norm_sums_cover_their_lanes() {
             .mul(&g)
     };
     check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
-    let f = |t: &[Tensor]| t[0].group_norm(3, Some(&t[1]), Some(&t[2]), 1e-5).mul(&g);
-    check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
+    // one group of one plane per channel, then one group of all three planes
+    for groups in [3, 1] {
+        let f = |t: &[Tensor]| {
+            t[0].group_norm(groups, Some(&t[1]), Some(&t[2]), 1e-5)
+                .mul(&g)
+        };
+        check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
+    }
     // the fused ReLU's mask, remade from the input inside both loops
     let f = |t: &[Tensor]| {
         t[0].batch_norm_relu(None, None, Some(&t[1]), Some(&t[2]), p)
             .mul(&g)
     };
     check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
-    let f = |t: &[Tensor]| {
-        t[0].group_norm_relu(3, Some(&t[1]), Some(&t[2]), 1e-5)
-            .mul(&g)
-    };
-    check_gradients(f, &[x, w, b], tol).unwrap();
+    for groups in [3, 1] {
+        let f = |t: &[Tensor]| {
+            t[0].group_norm_relu(groups, Some(&t[1]), Some(&t[2]), 1e-5)
+                .mul(&g)
+        };
+        check_gradients(f, &[x.clone(), w.clone(), b.clone()], tol).unwrap();
+    }
 }
 
 /// Gradients of `inputs` through `f(inputs) * g`, summed.
