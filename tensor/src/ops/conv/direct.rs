@@ -12,7 +12,7 @@
 //!   8, 4 or 2 of its columns, and every stride reads consecutive values;
 //! * register tiles of 4 output channels x `LANES` flat outputs accumulate
 //!   over all taps (forward; two such tiles side by side where the operands
-//!   are f32 on AVX-512, `zmm`); at stride 1 the input gradient is that
+//!   are f32 on AVX-512, `vector`); at stride 1 the input gradient is that
 //!   forward on the output gradient with the kernel flipped, at other strides
 //!   the output gradient of a tile is kept in registers while it is
 //!   scattered to every tap; per-(channel, tap) lane accumulators collect the
@@ -21,9 +21,11 @@
 //!
 //! The loops are plain Rust over fixed-size arrays; they are compiled a
 //! second time with AVX-512 (and AVX2+FMA) enabled and picked at run time,
-//! so a portable binary still gets the wide vectors. A version may take
-//! its own register tile where the tile does not change the order of any
-//! sum (the weight gradient's), so every version gives the same bits.
+//! so a portable binary still gets the wide vectors. The f32 forward tiles
+//! are intrinsics on both (`vector`: LLVM's vectorisation of their plain
+//! form came and went between builds). A version may take its own
+//! register tile where the tile does not change the order of any sum (the
+//! weight gradient's), so every version gives the same bits.
 
 use std::mem::MaybeUninit;
 
@@ -273,7 +275,7 @@ fn forward_tile<T: Float, const N: usize>(
     j0: usize,
     wb: &[T],
     taps: &[usize],
-    simd: Option<&zmm::Tile<'_>>,
+    simd: Option<&vector::Tile<'_>>,
 ) -> [[T; N]; OB] {
     let mut acc = [[T::ZERO; N]; OB];
     if let Some(simd) = simd {
@@ -324,45 +326,63 @@ fn put<T: Copy, const N: usize>(dst: &mut [MaybeUninit<T>], src: &[T; N]) {
     }
 }
 
-/// Flat outputs of the forward's paired register tile (`zmm::Tile`).
+/// Flat outputs of the forward's paired register tile (`vector::Tile`).
 pub(crate) const PAIR: usize = 2 * LANES;
 
-/// The forward's tiles in AVX-512 intrinsics for f32: the paired one, `OB`
+/// The forward's tiles in intrinsics for f32. AVX-512: the paired one, `OB`
 /// channels x two `LANES` tiles side by side, eight accumulator chains where
 /// one tile has four (an FMA's latency is four of its issue slots: four
-/// chains leave no slack), and the single one. LLVM kept the plain-Rust form
-/// of the larger tile scalar, and compiled the single one to a mix of 128-
-/// and 256-bit FMAs in some builds. Each output is the same sum in the same
-/// order as in the plain loop (one fused multiply-add per tap, taps in
-/// order), so the results are the same bits.
-mod zmm {
-    use super::{LANES, OB};
+/// chains leave no slack), and the single one; AVX2 + FMA: the single tile
+/// as two ymm per channel (eight chains; a pair would need all 16 ymm for
+/// its accumulators). LLVM kept the plain-Rust form of the larger tile
+/// scalar, compiled the single one to a mix of 128- and 256-bit FMAs in
+/// some builds, and in later builds the AVX2 version to scalar FMAs with
+/// the accumulators on the stack (3.7 GFLOP/s on the 3x3 g32 layer at
+/// 112², 20x slower). Each output is the same sum in the same order as in
+/// the plain loop (one fused multiply-add per tap, taps in order), so the
+/// results are the same bits.
+mod vector {
+    use super::{LANES, OB, PAIR};
     use crate::dtype::{DType, Float};
 
     /// A job's tap offsets, with what the tiles' loads need checked once
     /// per job instead of once per tile: f32 operands on a CPU (and cap)
-    /// with AVX-512, and the largest offset.
+    /// with AVX-512 or AVX2 + FMA, and the largest offset.
     pub(super) struct Tile<'a> {
         taps: &'a [usize],
         max_tap: usize,
+        /// AVX-512 (pairs and single tiles), else AVX2 + FMA (single)
+        wide: bool,
     }
 
     impl<'a> Tile<'a> {
         /// `None` where these tiles do not run.
         pub(super) fn new<T: Float>(taps: &'a [usize]) -> Option<Tile<'a>> {
             #[cfg(target_arch = "x86_64")]
-            let runs = T::DTYPE == DType::F32 && crate::isa::active() == crate::isa::Isa::Avx512;
+            let isa = (T::DTYPE == DType::F32).then(crate::isa::active);
+            #[cfg(target_arch = "x86_64")]
+            let (runs, wide) = match isa {
+                Some(crate::isa::Isa::Avx512) => (true, true),
+                Some(crate::isa::Isa::Avx2) => (true, false),
+                _ => (false, false),
+            };
             #[cfg(not(target_arch = "x86_64"))]
-            let runs = false;
+            let (runs, wide) = (false, false);
             runs.then(|| Tile {
                 taps,
                 max_tap: taps.iter().copied().max().unwrap_or(0),
+                wide,
             })
+        }
+
+        /// Whether paired tiles (`PAIR` outputs) run.
+        pub(super) fn pairs(&self) -> bool {
+            self.wide
         }
 
         /// `acc[b][l]` = sum over taps `t` of
         /// `src[base + taps[t] + l] * wb[t*OB + b]`, for `l < N` (`N` is
-        /// `LANES` or `PAIR`).
+        /// `LANES`, or `PAIR` where `pairs()`).
         #[inline(always)]
         pub(super) fn run<T: Float, const N: usize>(
             &self,
@@ -375,19 +395,22 @@ mod zmm {
             let wb: &[f32] = bytemuck::cast_slice(wb);
             let acc: &mut [f32] = bytemuck::cast_slice_mut(acc.as_flattened_mut());
             assert!(
-                base + self.max_tap + N <= src.len() && self.taps.len() * OB <= wb.len(),
+                base + self.max_tap + N <= src.len()
+                    && self.taps.len() * OB <= wb.len()
+                    && (N == LANES || N == PAIR && self.wide),
                 "internal: direct tile out of bounds"
             );
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `new` found AVX-512F (a CPU feature does not go away);
-            // every tap's `N` values lie in `src` and every weight in `wb`
-            // (asserted above; `max_tap` is the largest of `taps`); `acc`
-            // holds OB x N floats.
+            // SAFETY: `new` found AVX-512F where `wide`, else AVX2 and FMA
+            // (a CPU feature does not go away); every tap's `N` values lie
+            // in `src` and every weight in `wb` (asserted above; `max_tap`
+            // is the largest of `taps`); `acc` holds OB x N floats; pairs
+            // only where `wide` (asserted).
             unsafe {
-                match N / LANES {
-                    1 => avx512::<1>(src, base, self.taps, wb, acc),
-                    2 => avx512::<2>(src, base, self.taps, wb, acc),
-                    _ => unreachable!("internal: direct tiles are one or two zmm wide"),
+                match (self.wide, N / LANES) {
+                    (true, 1) => avx512::<1>(src, base, self.taps, wb, acc),
+                    (true, _) => avx512::<2>(src, base, self.taps, wb, acc),
+                    (false, _) => avx2(src, base, self.taps, wb, acc),
                 }
             }
         }
@@ -427,6 +450,38 @@ mod zmm {
             for (h, &v) in ab.iter().enumerate() {
                 // SAFETY: (b * H + h + 1) * LANES <= OB * H * LANES = acc.len().
                 unsafe { _mm512_storeu_ps(acc.as_mut_ptr().add((b * H + h) * LANES), v) };
+            }
+        }
+    }
+
+    /// One `LANES` tile as two ymm per channel.
+    ///
+    /// # Safety
+    /// AVX2 and FMA available; `base + t + LANES <= src.len()` for every
+    /// tap `t`, `taps.len() * OB <= wb.len()`, `acc.len() == OB * LANES`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn avx2(src: &[f32], base: usize, taps: &[usize], wb: &[f32], acc: &mut [f32]) {
+        use std::arch::x86_64::*;
+        const Y: usize = LANES / 8;
+        let mut a = [[_mm256_setzero_ps(); Y]; OB];
+        for (t, &tp) in taps.iter().enumerate() {
+            // SAFETY: base + tp + LANES <= src.len() (the contract).
+            let s: [__m256; Y] = std::array::from_fn(|h| unsafe {
+                _mm256_loadu_ps(src.as_ptr().add(base + tp + h * 8))
+            });
+            for (b, ab) in a.iter_mut().enumerate() {
+                // SAFETY: t * OB + b < taps.len() * OB <= wb.len().
+                let w = _mm256_set1_ps(unsafe { *wb.get_unchecked(t * OB + b) });
+                for (av, &sv) in ab.iter_mut().zip(&s) {
+                    *av = _mm256_fmadd_ps(sv, w, *av);
+                }
+            }
+        }
+        for (b, ab) in a.iter().enumerate() {
+            for (h, &v) in ab.iter().enumerate() {
+                // SAFETY: (b * Y + h + 1) * 8 <= OB * LANES = acc.len().
+                unsafe { _mm256_storeu_ps(acc.as_mut_ptr().add((b * Y + h) * 8), v) };
             }
         }
     }
@@ -532,7 +587,7 @@ fn forward_job<T: Float>(
     x: &[T],
     wt: &[T],
     fl: &Flat,
-    simd: Option<&zmm::Tile<'_>>,
+    simd: Option<&vector::Tile<'_>>,
     geo: &Geom,
     out: &mut [MaybeUninit<T>],
     room: &mut Room<T>,
@@ -593,11 +648,11 @@ fn run_tiles<T: Float>(
     buf: &[T],
     wb: &[T],
     taps: &[usize],
-    simd: Option<&zmm::Tile<'_>>,
+    simd: Option<&vector::Tile<'_>>,
     range: std::ops::Range<usize>,
     to: &mut impl PutTile<T>,
 ) {
-    for (j0, pair) in tile_starts(range.start, range.end, simd.is_some()) {
+    for (j0, pair) in tile_starts(range.start, range.end, simd.is_some_and(|t| t.pairs())) {
         if pair {
             to.put(j0, forward_tile::<T, PAIR>(buf, j0, wb, taps, simd));
         } else {
@@ -765,7 +820,7 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
     }
 }
 
-widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&zmm::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
+widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&vector::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
 widened!(backward_input_one = backward_input_job, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
 widened!(backward_weight_one = backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
@@ -798,7 +853,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let fl = Flat::new(geo);
     let wt = forward_weights(w, geo);
     let wg = wt.len() / geo.g;
-    let simd = zmm::Tile::new::<T>(&fl.taps);
+    let simd = vector::Tile::new::<T>(&fl.taps);
     // no zero-fill: every job writes its whole output
     let len = geo.n * geo.o * plane;
     let mut out = Vec::new();
