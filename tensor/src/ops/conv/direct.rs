@@ -489,6 +489,9 @@ mod vector {
 
 /// Taps per block in the gradient kernels: independent accumulator chains.
 pub(crate) const TB: usize = 8;
+/// The input gradient's block on AVX2 (see `backward_input_avx2`); divides `TB`.
+pub(crate) const TB_AVX2: usize = 4;
+const _: () = assert!(TB.is_multiple_of(TB_AVX2));
 /// Weight-gradient register tile, output channels x taps, per compiled
 /// version: 4 x 2 tiles of 16 lanes are 8 zmm accumulators (AVX-512), 4 x 1
 /// are 8 ymm (AVX2: 4 x 2 would need all 16 ymm and spill). The tile does
@@ -707,7 +710,7 @@ impl<T: Float> PutTile<T> for Staged<'_, T> {
 /// blocks of `TB` taps accumulate independently (no FMA chain longer than
 /// `og`) and are added into the buffer.
 #[inline(always)]
-fn backward_input_job<T: Float>(
+fn backward_input_job<T: Float, const TBK: usize>(
     gy: &[T],
     wt: &[T],
     fl: &Flat,
@@ -724,8 +727,8 @@ fn backward_input_job<T: Float>(
         for (oc, gr) in g.iter_mut().enumerate().take(og) {
             *gr = *lanes(gp, oc * fl.span + j0);
         }
-        for tb in (0..taps.len()).step_by(TB) {
-            let mut acc = [[T::ZERO; LANES]; TB];
+        for tb in (0..taps.len()).step_by(TBK) {
+            let mut acc = [[T::ZERO; LANES]; TBK];
             for (oc, gr) in g.iter().enumerate().take(og) {
                 for (b, a) in acc.iter_mut().enumerate() {
                     let wv = wt[(tb + b) * MAX_OG + oc];
@@ -821,8 +824,38 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
 }
 
 widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&vector::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
-widened!(backward_input_one = backward_input_job, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
+widened!(backward_input_one = backward_input_wide, backward_input_avx2, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
 widened!(backward_weight_one = backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
+
+/// The input-gradient job with each version's block of taps: `TB` taps
+/// of 16 lanes are 8 zmm accumulators (AVX-512) but all 16 ymm (AVX2,
+/// whose output-gradient tile then spilled: 27 GFLOP/s), so AVX2 takes
+/// half a block. Each tap's sum is added into the buffer on its own, in
+/// tap order, whatever the block: the same bits.
+#[inline(always)]
+fn backward_input_wide<T: Float>(
+    gy: &[T],
+    wt: &[T],
+    fl: &Flat,
+    taps: &[usize],
+    geo: &Geom,
+    gx: &mut [T],
+    room: &mut (Vec<T>, Vec<T>),
+) {
+    backward_input_job::<T, TB>(gy, wt, fl, taps, geo, gx, room)
+}
+#[inline(always)]
+fn backward_input_avx2<T: Float>(
+    gy: &[T],
+    wt: &[T],
+    fl: &Flat,
+    taps: &[usize],
+    geo: &Geom,
+    gx: &mut [T],
+    room: &mut (Vec<T>, Vec<T>),
+) {
+    backward_input_job::<T, TB_AVX2>(gy, wt, fl, taps, geo, gx, room)
+}
 
 /// The weight-gradient job with each version's register tile.
 #[inline(always)]
