@@ -19,7 +19,8 @@
 //!   the flipped forward's og' = 1); the input gradient as the forward of
 //!   the flipped kernel at stride 1, and by the scatter at other strides
 //!   and where the padding exceeds `k - 1`; tap counts with a remainder
-//!   over `TB` and `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has none);
+//!   over `TB` and `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has none, and
+//!   its scatter's `TB_AVX2` blocks run over the taps padded to whole `TB`);
 //!   several weight-gradient blocks, the last partial; the loads of each
 //!   phase split: stride 1, column stride 2 with even and odd widths (in
 //!   pairs), a one-column input at stride 2 and stride 3 with dilation 2
