@@ -237,7 +237,8 @@ impl Tensor {
             let stats: Vec<(f64, f64)> = x
                 .par_chunks(gsz.max(1))
                 .map(|xs| {
-                    let (mean, var) = slice_stats_wide(xs);
+                    // a group is one contiguous run, as one channel of one plane
+                    let (mean, var) = channel_stats_wide(xs, (1, 1, xs.len()), 0);
                     (mean, 1.0 / (var + eps).sqrt())
                 })
                 .collect();
@@ -325,14 +326,6 @@ fn channel_stats<T: Float>(x: &[T], ncs: (usize, usize, usize), ci: usize) -> (f
     (mean, sq / m)
 }
 
-/// Mean and biased variance of `x` (one group of the group norm), in f64.
-#[inline(always)]
-fn slice_stats<T: Float>(x: &[T]) -> (f64, f64) {
-    let m = x.len() as f64;
-    let mean = sum_f64(x) / m;
-    (mean, sum_sq_dev(x, mean) / m)
-}
-
 /// `o = x * sc + sh` (then ReLU) over one plane.
 #[inline(always)]
 fn affine_plane<T: Float>(o: &mut [MaybeUninit<T>], x: &[T], (sc, sh): (T, T), relu: bool) {
@@ -348,7 +341,6 @@ fn affine_plane<T: Float>(o: &mut [MaybeUninit<T>], x: &[T], (sc, sh): (T, T), r
 }
 
 widened!(channel_stats_wide = channel_stats, (x: &[T], ncs: (usize, usize, usize), ci: usize) -> (f64, f64));
-widened!(slice_stats_wide = slice_stats, (x: &[T]) -> (f64, f64));
 widened!(affine_plane_wide = affine_plane, (o: &mut [MaybeUninit<T>], x: &[T], aff: (T, T), relu: bool));
 
 // ---- gradient rule ----

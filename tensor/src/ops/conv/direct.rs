@@ -358,17 +358,17 @@ mod vector {
     impl<'a> Tile<'a> {
         /// `None` where these tiles do not run.
         pub(super) fn new<T: Float>(taps: &'a [usize]) -> Option<Tile<'a>> {
+            // Some(whether AVX-512) where the tiles run
             #[cfg(target_arch = "x86_64")]
-            let isa = (T::DTYPE == DType::F32).then(crate::isa::active);
-            #[cfg(target_arch = "x86_64")]
-            let (runs, wide) = match isa {
-                Some(crate::isa::Isa::Avx512) => (true, true),
-                Some(crate::isa::Isa::Avx2) => (true, false),
-                _ => (false, false),
+            let wide = match crate::isa::active() {
+                _ if T::DTYPE != DType::F32 => None,
+                crate::isa::Isa::Avx512 => Some(true),
+                crate::isa::Isa::Avx2 => Some(false),
+                crate::isa::Isa::Scalar => None,
             };
             #[cfg(not(target_arch = "x86_64"))]
-            let (runs, wide) = (false, false);
-            runs.then(|| Tile {
+            let wide = None;
+            wide.map(|wide| Tile {
                 taps,
                 max_tap: taps.iter().copied().max().unwrap_or(0),
                 wide,
@@ -489,7 +489,7 @@ mod vector {
 
 /// Taps per block in the gradient kernels: independent accumulator chains.
 pub(crate) const TB: usize = 8;
-/// The input gradient's block on AVX2 (see `backward_input_avx2`); divides `TB`.
+/// The input gradient's block on AVX2 (see `backward_input_one`); divides `TB`.
 pub(crate) const TB_AVX2: usize = 4;
 const _: () = assert!(TB.is_multiple_of(TB_AVX2));
 /// Weight-gradient register tile, output channels x taps, per compiled
@@ -824,62 +824,13 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
 }
 
 widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&vector::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
-widened!(backward_input_one = backward_input_wide, backward_input_avx2, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
-widened!(backward_weight_one = backward_weight_wide, backward_weight_avx2, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
-
-/// The input-gradient job with each version's block of taps: `TB` taps
-/// of 16 lanes are 8 zmm accumulators (AVX-512) but all 16 ymm (AVX2,
-/// whose output-gradient tile then spilled: 27 GFLOP/s), so AVX2 takes
-/// half a block. Each tap's sum is added into the buffer on its own, in
-/// tap order, whatever the block: the same bits.
-#[inline(always)]
-fn backward_input_wide<T: Float>(
-    gy: &[T],
-    wt: &[T],
-    fl: &Flat,
-    taps: &[usize],
-    geo: &Geom,
-    gx: &mut [T],
-    room: &mut (Vec<T>, Vec<T>),
-) {
-    backward_input_job::<T, TB>(gy, wt, fl, taps, geo, gx, room)
-}
-#[inline(always)]
-fn backward_input_avx2<T: Float>(
-    gy: &[T],
-    wt: &[T],
-    fl: &Flat,
-    taps: &[usize],
-    geo: &Geom,
-    gx: &mut [T],
-    room: &mut (Vec<T>, Vec<T>),
-) {
-    backward_input_job::<T, TB_AVX2>(gy, wt, fl, taps, geo, gx, room)
-}
-
-/// The weight-gradient job with each version's register tile.
-#[inline(always)]
-fn backward_weight_wide<T: Float>(
-    gy: &[T],
-    x: &[T],
-    fl: &Flat,
-    geo: &Geom,
-    g: usize,
-    gw: &mut [T],
-) {
-    backward_weight_job::<T, WO, WT>(gy, x, fl, geo, g, gw)
-}
-#[inline(always)]
-fn backward_weight_avx2<T: Float>(
-    gy: &[T],
-    x: &[T],
-    fl: &Flat,
-    geo: &Geom,
-    g: usize,
-    gw: &mut [T],
-) {
-    backward_weight_job::<T, WO, WT_AVX2>(gy, x, fl, geo, g, gw)
-}
+// Each version's block of taps: `TB` taps of 16 lanes are 8 zmm
+// accumulators (AVX-512) but all 16 ymm (AVX2, whose output-gradient tile
+// then spilled: 27 GFLOP/s), so AVX2 takes half a block. Each tap's sum is
+// added into the buffer on its own, in tap order, whatever the block: the
+// same bits. The weight gradient's register tile likewise (`WT_AVX2`).
+widened!(backward_input_one = backward_input_job::<TB>, backward_input_job::<TB_AVX2>, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
+widened!(backward_weight_one = backward_weight_job::<WO, WT>, backward_weight_job::<WO, WT_AVX2>, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
