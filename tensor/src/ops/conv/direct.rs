@@ -12,12 +12,15 @@
 //!   8, 4 or 2 of its columns, and every stride reads consecutive values;
 //! * register tiles of 4 output channels x `LANES` flat outputs accumulate
 //!   over all taps (forward; two such tiles side by side where the operands
-//!   are f32 on AVX-512, `vector`); at stride 1 the input gradient is that
-//!   forward on the output gradient with the kernel flipped, at other strides
-//!   the output gradient of a tile is kept in registers while it is
-//!   scattered to every tap; per-(channel, tap) lane accumulators collect the
-//!   weight gradient over blocks of tiles. The output gradient is copied into
-//!   the flat layout with zeros in the dropped columns, so they add nothing.
+//!   are f32 on AVX-512, `vector`); the input gradient is that forward on
+//!   the output gradient too: with the kernel flipped at stride 1, and at
+//!   other strides one stride-1 forward per stride phase of the input
+//!   (`phases`), whose outputs a job interleaves into place while they are
+//!   in cache (it gathers, where a scatter of every tap would add into
+//!   overlapping ranges: 25 % faster at ResNeXt's stride 2); per-(channel,
+//!   tap) lane accumulators collect the weight gradient over blocks of
+//!   tiles. The output gradient is copied into the flat layout with zeros
+//!   in the dropped columns, so they add nothing.
 //!
 //! The loops are plain Rust over fixed-size arrays; they are compiled a
 //! second time with AVX-512 (and AVX2+FMA) enabled and picked at run time,
@@ -31,7 +34,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::Geom;
+use super::{Geom, phases};
 use crate::dtype::Float;
 use crate::ops::elementwise::{unwritten, write_copied};
 #[cfg(target_arch = "x86_64")]
@@ -41,7 +44,8 @@ use crate::widened;
 pub(crate) const LANES: usize = 16;
 /// Output channels per register tile.
 pub(crate) const OB: usize = 4;
-/// Largest channels-per-group the input-gradient tile holds in registers.
+/// Most channels per group the kernel takes (ResNeXt's groups have at most
+/// 16 in and out; wider groups make GEMMs worth running).
 pub(crate) const MAX_OG: usize = 16;
 /// Flat outputs per block of the forward: every channel block passes over
 /// a block while its input rows are in L1 (a multiple of `PAIR`, so only a
@@ -180,42 +184,6 @@ impl Flat {
                     for (d, &v) in buf[at..at + n]
                         .iter_mut()
                         .zip(src[first..].iter().step_by(self.sx))
-                    {
-                        *d = v;
-                    }
-                }
-            }
-        }
-    }
-    /// Reads the interior back into `x` (cg x h x w): the adjoint of `load`.
-    #[inline(always)]
-    fn store<T: Float>(&self, buf: &[T], x: &mut [T], geo: &Geom) {
-        let w = geo.w;
-        for ci in 0..geo.cg {
-            for iy in 0..geo.h {
-                let dst = &mut x[(ci * geo.h + iy) * w..(ci * geo.h + iy + 1) * w];
-                if self.sx == 2 && w > 1 {
-                    // mirror of the stride-2 case of `load`
-                    let (e, o) = self.halves(ci, iy, geo);
-                    for (i, pair) in dst.chunks_exact_mut(2).enumerate() {
-                        pair[0] = buf[e + i];
-                        pair[1] = buf[o + i];
-                    }
-                    if w % 2 == 1 {
-                        dst[w - 1] = buf[e + w / 2];
-                    }
-                    continue;
-                }
-                for (at, first) in self.row(ci, iy, geo) {
-                    if self.sx == 1 {
-                        dst.copy_from_slice(&buf[at..at + w]);
-                        continue;
-                    }
-                    let n = (w - first).div_ceil(self.sx);
-                    for (d, &v) in dst[first..]
-                        .iter_mut()
-                        .step_by(self.sx)
-                        .zip(&buf[at..at + n])
                     {
                         *d = v;
                     }
@@ -487,11 +455,6 @@ mod vector {
     }
 }
 
-/// Taps per block in the gradient kernels: independent accumulator chains.
-pub(crate) const TB: usize = 8;
-/// The input gradient's block on AVX2 (see `backward_input_one`); divides `TB`.
-pub(crate) const TB_AVX2: usize = 4;
-const _: () = assert!(TB.is_multiple_of(TB_AVX2));
 /// Weight-gradient register tile, output channels x taps, per compiled
 /// version: 4 x 2 tiles of 16 lanes are 8 zmm accumulators (AVX-512), 4 x 1
 /// are 8 ymm (AVX2: 4 x 2 would need all 16 ymm and spill). The tile does
@@ -524,22 +487,6 @@ fn forward_weights<T: Float>(w: &[T], geo: &Geom) -> Vec<T> {
             for t in 0..ntap {
                 wt[(g * ogp + oc / OB * OB) * ntap + t * OB + oc % OB] =
                     w[(g * og + oc) * ntap + t];
-            }
-        }
-    }
-    wt
-}
-
-/// The scatter's weights, per group as [tap][oc] with `MAX_OG` channels per
-/// tap and the taps padded to whole `TB` blocks with zero weights.
-fn scatter_weights<T: Float>(w: &[T], geo: &Geom) -> Vec<T> {
-    let (og, ntap) = (geo.og, geo.k());
-    let ntp = ntap.div_ceil(TB) * TB;
-    let mut wt = vec![T::ZERO; geo.g * ntp * MAX_OG];
-    for g in 0..geo.g {
-        for oc in 0..og {
-            for t in 0..ntap {
-                wt[(g * ntp + t) * MAX_OG + oc] = w[(g * og + oc) * ntap + t];
             }
         }
     }
@@ -704,53 +651,6 @@ impl<T: Float> PutTile<T> for Staged<'_, T> {
     }
 }
 
-/// Input gradient of one (image, group): `gy` og x ho x wo, `gx` cg x h x w,
-/// `wt` the group's `scatter_weights`, `taps` padded to whole `TB` blocks.
-/// For every tile the gradients of all `og` channels sit in registers;
-/// blocks of `TB` taps accumulate independently (no FMA chain longer than
-/// `og`) and are added into the buffer.
-#[inline(always)]
-fn backward_input_job<T: Float, const TBK: usize>(
-    gy: &[T],
-    wt: &[T],
-    fl: &Flat,
-    taps: &[usize],
-    geo: &Geom,
-    gx: &mut [T],
-    (buf, gp): &mut (Vec<T>, Vec<T>),
-) {
-    buf.fill(T::ZERO);
-    let og = geo.og;
-    fl.flat_gy(gy, geo, gp);
-    for j0 in (0..fl.len).step_by(LANES) {
-        let mut g = [[T::ZERO; LANES]; MAX_OG];
-        for (oc, gr) in g.iter_mut().enumerate().take(og) {
-            *gr = *lanes(gp, oc * fl.span + j0);
-        }
-        for tb in (0..taps.len()).step_by(TBK) {
-            let mut acc = [[T::ZERO; LANES]; TBK];
-            for (oc, gr) in g.iter().enumerate().take(og) {
-                for (b, a) in acc.iter_mut().enumerate() {
-                    let wv = wt[(tb + b) * MAX_OG + oc];
-                    for l in 0..LANES {
-                        a[l] = gr[l].mul_add(wv, a[l]);
-                    }
-                }
-            }
-            for (b, a) in acc.iter().enumerate() {
-                let at = j0 + taps[tb + b];
-                let d: &mut [T; LANES] = (&mut buf[at..at + LANES]).try_into().expect("span");
-                let mut v = *d;
-                for l in 0..LANES {
-                    v[l] += a[l];
-                }
-                *d = v;
-            }
-        }
-    }
-    fl.store(buf, gx, geo);
-}
-
 /// Weight gradient of one group summed over the batch: `gw` og x cg x kh x kw.
 /// Register tiles of `WO` channels x `WT` taps pass over blocks of `WBLOCK`
 /// flat outputs, each (channel, tap) keeping `LANES` lane sums; the lanes
@@ -824,12 +724,6 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
 }
 
 widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&vector::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
-// Each version's block of taps: `TB` taps of 16 lanes are 8 zmm
-// accumulators (AVX-512) but all 16 ymm (AVX2, whose output-gradient tile
-// then spilled: 27 GFLOP/s), so AVX2 takes half a block. Each tap's sum is
-// added into the buffer on its own, in tap order, whatever the block: the
-// same bits. The weight gradient's register tile likewise (`WT_AVX2`).
-widened!(backward_input_one = backward_input_job::<TB>, backward_input_job::<TB_AVX2>, (gy: &[T], wt: &[T], fl: &Flat, taps: &[usize], geo: &Geom, gx: &mut [T], room: &mut (Vec<T>, Vec<T>)));
 widened!(backward_weight_one = backward_weight_job::<WO, WT>, backward_weight_job::<WO, WT_AVX2>, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
@@ -868,30 +762,93 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
 }
 
 /// The input gradient: at stride 1 the forward kernel on the output
-/// gradient with the kernel flipped (it gathers, where the scatter below
-/// adds each tap into overlapping ranges of the buffer); otherwise the
-/// scatter.
+/// gradient with the kernel flipped; otherwise that for each stride phase
+/// of the input (`phases`), per (image, group) job, the phases' outputs
+/// interleaved into place while they are in cache.
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    if let Some((wt, t)) = super::flipped(w, geo) {
+    if let Some((wt, t)) = phases::flipped(w, geo) {
         return forward(gy, &wt, &t);
     }
+    let phases = phases::phases(w, geo);
+    let flats: Vec<Flat> = phases.iter().map(|ph| Flat::new(&ph.geo)).collect();
+    let runs: Vec<Option<PhaseRun<'_, T>>> = phases
+        .iter()
+        .zip(&flats)
+        .map(|(ph, fl)| {
+            ph.reached().then(|| PhaseRun {
+                wt: forward_weights(&ph.w, &ph.geo),
+                simd: vector::Tile::new::<T>(&fl.taps),
+                fl,
+                geo: &ph.geo,
+            })
+        })
+        .collect();
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
-    let fl = Flat::new(geo);
-    let wt = scatter_weights(w, geo);
-    let wg = wt.len() / geo.g;
-    let taps = padded_taps(&fl.taps, TB);
-    let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
-    // per rayon task: the input-gradient planes and the flat output gradient
-    gx.par_chunks_mut(geo.cg * hw).enumerate().for_each_init(
-        || (fl.zeros(), fl.gy_zeros(geo.og)),
-        |room, (ng, d)| {
-            let (n, g) = (ng / geo.g, ng % geo.g);
-            let gyg = &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
-            let wg = &wt[g * wg..(g + 1) * wg];
-            backward_input_one(gyg, wg, &fl, &taps, geo, d, room);
-        },
-    );
+    let len = geo.n * geo.c * hw;
+    let mut gx = Vec::new();
+    unwritten(&mut gx, len)
+        .par_chunks_mut(geo.cg * hw)
+        .enumerate()
+        .for_each_init(
+            || {
+                let rooms = runs
+                    .iter()
+                    .map(|r| r.as_ref().map(PhaseRun::room))
+                    .collect();
+                (rooms, vec![Vec::new(); runs.len()])
+            },
+            |(rooms, outs): &mut (Vec<Option<Room<T>>>, Vec<Vec<T>>), (ng, d)| {
+                let (n, g) = (ng / geo.g, ng % geo.g);
+                let gyg =
+                    &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
+                for ((run, room), out) in runs.iter().zip(rooms.iter_mut()).zip(outs.iter_mut()) {
+                    if let (Some(run), Some(room)) = (run, room) {
+                        run.forward(gyg, g, out, room);
+                    }
+                }
+                phases::interleave(d, &phases, outs, geo);
+            },
+        );
+    // SAFETY: the capacity is `len`, and every job's cg x h x w chunk was
+    // written whole by `interleave`.
+    unsafe { gx.set_len(len) };
     gx
+}
+
+/// One phase's forward, prepared once per call.
+struct PhaseRun<'a, T> {
+    wt: Vec<T>,
+    simd: Option<vector::Tile<'a>>,
+    fl: &'a Flat,
+    geo: &'a Geom,
+}
+
+impl<T: Float> PhaseRun<'_, T> {
+    fn room(&self) -> Room<T> {
+        Room {
+            buf: self.fl.zeros(),
+            stage: self.fl.stage(),
+        }
+    }
+    /// Group `g`'s forward of the phase on `gyg` into `out` (replaced).
+    fn forward(&self, gyg: &[T], g: usize, out: &mut Vec<T>, room: &mut Room<T>) {
+        let wg = self.wt.len() / self.geo.g;
+        let wg = &self.wt[g * wg..(g + 1) * wg];
+        let len = self.geo.og * self.geo.ho * self.geo.wo;
+        out.clear();
+        forward_one(
+            gyg,
+            wg,
+            self.fl,
+            self.simd.as_ref(),
+            self.geo,
+            unwritten(out, len),
+            room,
+        );
+        // SAFETY: the capacity is `len` (`unwritten`), and the job wrote
+        // all of its og x ho x wo output (as in `forward`).
+        unsafe { out.set_len(len) };
+    }
 }
 
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {

@@ -10,6 +10,7 @@
 
 mod direct;
 mod im2col;
+mod phases;
 mod shifted;
 mod winograd;
 
@@ -91,10 +92,8 @@ pub mod tiles {
     pub const DIRECT_PAIR: usize = super::direct::PAIR;
     /// direct: output channels per forward register tile
     pub const DIRECT_OB: usize = super::direct::OB;
-    /// direct: most output channels per group (input-gradient registers)
+    /// direct: most output channels per group
     pub const DIRECT_MAX_OG: usize = super::direct::MAX_OG;
-    /// direct: taps per input-gradient block
-    pub const DIRECT_TB: usize = super::direct::TB;
     /// direct: weight-gradient register tile, channels x taps
     pub const DIRECT_WO: usize = super::direct::WO;
     pub const DIRECT_WT: usize = super::direct::WT;
@@ -496,52 +495,6 @@ fn weight_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
         ConvKernel::Im2col => im2col::backward_weight,
         ConvKernel::Im2colBatched => im2col::backward_weight_batched,
     }
-}
-
-/// The input gradient of a stride-1 convolution is itself a stride-1
-/// convolution of the output gradient (channels swapped, kernel flipped,
-/// padding d*(k-1) - p) whenever that padding is not negative.
-/// Returns the flipped weights and the geometry of that convolution.
-pub(crate) fn flipped<T: Float>(w: &[T], geo: &Geom) -> Option<(Vec<T>, Geom)> {
-    if geo.p.stride != (1, 1) {
-        return None;
-    }
-    let (dh, dw) = geo.p.dilation;
-    let (ph, pw) = geo.p.padding;
-    let (eh, ew) = (dh * (geo.kh - 1), dw * (geo.kw - 1));
-    if ph > eh || pw > ew {
-        return None;
-    }
-    let kk = geo.kh * geo.kw;
-    // w'[g*cg + ci][oc][ky][kx] = w[g*og + oc][ci][kh-1-ky][kw-1-kx]
-    let mut wt = vec![T::ZERO; w.len()];
-    for g in 0..geo.g {
-        for oc in 0..geo.og {
-            for ci in 0..geo.cg {
-                for t in 0..kk {
-                    let (ky, kx) = (t / geo.kw, t % geo.kw);
-                    let src = (((g * geo.og + oc) * geo.cg + ci) * geo.kh + (geo.kh - 1 - ky))
-                        * geo.kw
-                        + (geo.kw - 1 - kx);
-                    wt[((g * geo.cg + ci) * geo.og + oc) * kk + t] = w[src];
-                }
-            }
-        }
-    }
-    let p = Conv2dParams {
-        stride: (1, 1),
-        padding: (eh - ph, ew - pw),
-        dilation: (dh, dw),
-        groups: geo.g,
-    };
-    let t = Geom::new(
-        &[geo.n, geo.o, geo.ho, geo.wo],
-        &[geo.c, geo.og, geo.kh, geo.kw],
-        p,
-    )
-    .with_bf16(geo.bf16);
-    debug_assert_eq!((t.ho, t.wo), (geo.h, geo.w));
-    Some((wt, t))
 }
 
 /// Gradient of `conv2d` with respect to its input (of shape `x_shape`).

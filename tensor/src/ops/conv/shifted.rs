@@ -213,7 +213,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
 }
 
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    if let Some((wt, t)) = super::flipped(w, geo) {
+    if let Some((wt, t)) = super::phases::flipped(w, geo) {
         return forward(gy, &wt, &t);
     }
     let gr = Grid::new(geo);

@@ -15,12 +15,15 @@
 //!   in a whole single tile, a partial one and whole pairs (AVX-512 f32 has
 //!   the pairs; f64 and the other instruction sets run single tiles, see
 //!   `isa_paths`); output channels not a multiple of the register block
-//!   (`og = OB + 1`), `og = MAX_OG` (the scatter's full register set, and
-//!   the flipped forward's og' = 1); the input gradient as the forward of
-//!   the flipped kernel at stride 1, and by the scatter at other strides
-//!   and where the padding exceeds `k - 1`; tap counts with a remainder
-//!   over `TB` and `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has none, and
-//!   its scatter's `TB_AVX2` blocks run over the taps padded to whole `TB`);
+//!   (`og = OB + 1`), `og = MAX_OG` (and the flipped forward's og' = 1);
+//!   the input gradient as the forward of the flipped kernel at stride 1,
+//!   and per stride phase (`phases.rs`) at other strides and where the
+//!   padding exceeds `k - 1`: phases of 2x2, 2x1, 1x2 and 1x1 taps
+//!   (3x3 at stride 2), phases no tap reaches (2x2 at stride 3), row
+//!   phases with no row (a one-row input) and column phases with no
+//!   column (a one-column input), odd widths (the interleave's last
+//!   column), stride 3 (its general interleave); tap counts with a
+//!   remainder over `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has none);
 //!   several weight-gradient blocks, the last partial; the loads of each
 //!   phase split: stride 1, column stride 2 with even and odd widths (in
 //!   pairs), a one-column input at stride 2 and stride 3 with dilation 2
@@ -206,7 +209,7 @@ pub fn cases() -> Vec<Case> {
         .loops_only()
         .direct(|l| l.len > l.weight_block && l.len % l.weight_block != 0),
         case(
-            "direct: og = MAX_OG (full input-gradient registers of the scatter), 9 taps, stride 2",
+            "direct: og = MAX_OG, 9 taps, stride 2",
             [1, 2, 5, 2 * (l + 1)],
             [2 * mog, 1, 3, 3],
             p(2, 1, 1, 2),
@@ -220,7 +223,7 @@ pub fn cases() -> Vec<Case> {
             dd,
         ),
         case(
-            "direct: stride 1 with padding > k-1 (input gradient by the scatter)",
+            "direct: stride 1 with padding > k-1 (input gradient by one phase, not whole)",
             [1, 2 * 2, 3, l - 2],
             [2 * (ob + 1), 2, 3, 3],
             p(1, 3, 1, 2),
@@ -252,6 +255,20 @@ pub fn cases() -> Vec<Case> {
             [1, 2 * 2, 9, width_for(l + 1, 3, 3, 2, 2)],
             [2 * 3, 2, 3, 3],
             p(3, 2, 2, 2),
+            dd,
+        ),
+        case(
+            "direct: 2x2 kernel at stride 3 (phases no tap reaches get zeros)",
+            [1, 2 * 2, 7, 2 * l + 1],
+            [2 * 2, 2, 2, 2],
+            p(3, 0, 1, 2),
+            dd,
+        ),
+        case(
+            "direct: stride 2 on a one-row input (row phases with no rows)",
+            [1, 2 * 2, 1, l + 3],
+            [2 * 2, 2, 3, 3],
+            p(2, 1, 1, 2),
             dd,
         ),
         case(
