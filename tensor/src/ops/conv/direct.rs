@@ -310,7 +310,7 @@ pub(crate) const PAIR: usize = 2 * LANES;
 /// the plain loop (one fused multiply-add per tap, taps in order), so the
 /// results are the same bits.
 mod vector {
-    use super::{LANES, OB, PAIR};
+    use super::{LANES, OB, PAIR, WO, WT};
     use crate::dtype::{DType, Float};
 
     /// A job's tap offsets, with what the tiles' loads need checked once
@@ -453,15 +453,106 @@ mod vector {
             }
         }
     }
+
+    /// Whether `wgrad` runs: f32 operands on AVX2 + FMA (AVX-512 keeps the
+    /// plain loop, which LLVM compiles to zmm FMAs).
+    pub(super) fn wgrad_runs<T: Float>() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return T::DTYPE == DType::F32 && crate::isa::active() == crate::isa::Isa::Avx2;
+        #[allow(unreachable_code)]
+        false
+    }
+
+    /// The weight gradient's tile, `a[o][t][l] += src[taps[t] + j0 + l] *
+    /// gy[gys[o] + j0 + l]` for the tiles `j0` in `j0s` (step `LANES`), in
+    /// the plain loop's order: each lane its own chain, tiles in order. Its
+    /// 8-lane halves run one after the other: 8 ymm accumulators, 6 loads
+    /// per 8 FMAs (the plain loop's AVX2 build, 4 x 1 tiles of 16 lanes,
+    /// ran 10 loads per 8 FMAs with its addresses reloaded from the stack).
+    #[inline(always)]
+    pub(super) fn wgrad<T: Float>(
+        gy: &[T],
+        gys: [usize; WO],
+        src: &[T],
+        taps: [usize; WT],
+        j0s: std::ops::Range<usize>,
+        a: &mut [[[T; LANES]; WT]; WO],
+    ) {
+        let gy: &[f32] = bytemuck::cast_slice(gy);
+        let src: &[f32] = bytemuck::cast_slice(src);
+        let a: &mut [f32] = bytemuck::cast_slice_mut(a.as_flattened_mut().as_flattened_mut());
+        // the last tile's end (tiles start at j0s.start, LANES apart)
+        let end = j0s.start + j0s.len().div_ceil(LANES) * LANES;
+        assert!(
+            wgrad_runs::<T>()
+                && gys.iter().all(|&g| g + end <= gy.len())
+                && taps.iter().all(|&t| t + end <= src.len()),
+            "internal: direct weight tile out of bounds"
+        );
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `wgrad_runs` found AVX2 and FMA; every load lies in `gy`
+        // or `src` (asserted: each base plus the last tile's end); `a`
+        // holds WO x WT x LANES floats.
+        unsafe {
+            wgrad_avx2(gy, gys, src, taps, j0s, a)
+        }
+    }
+
+    /// # Safety
+    /// AVX2 and FMA available; `g + j0 + LANES <= gy.len()` for every `g` of
+    /// `gys` and tile `j0`, likewise `t + j0 + LANES <= src.len()` for the
+    /// taps; `a.len() == WO * WT * LANES`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn wgrad_avx2(
+        gy: &[f32],
+        gys: [usize; WO],
+        src: &[f32],
+        taps: [usize; WT],
+        j0s: std::ops::Range<usize>,
+        a: &mut [f32],
+    ) {
+        use std::arch::x86_64::*;
+        let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
+        for h in (0..LANES).step_by(8) {
+            // `h + 8 <= LANES`: each half lies in its tile's LANES values
+            let at = |o: usize, t: usize| (o * WT + t) * LANES + h;
+            let mut acc = [[_mm256_setzero_ps(); WT]; WO];
+            for (o, ao) in acc.iter_mut().enumerate() {
+                for (t, v) in ao.iter_mut().enumerate() {
+                    // SAFETY: at(o, t) + 8 <= WO * WT * LANES = a.len().
+                    *v = unsafe { _mm256_loadu_ps(ap.add(at(o, t))) };
+                }
+            }
+            for j0 in j0s.clone().step_by(LANES) {
+                let s: [__m256; WT] = std::array::from_fn(|t| {
+                    // SAFETY: taps[t] + j0 + LANES <= src.len() (the contract).
+                    unsafe { _mm256_loadu_ps(sp.add(taps[t] + j0 + h)) }
+                });
+                for (o, ao) in acc.iter_mut().enumerate() {
+                    // SAFETY: gys[o] + j0 + LANES <= gy.len() (the contract).
+                    let g = unsafe { _mm256_loadu_ps(gp.add(gys[o] + j0 + h)) };
+                    for (v, &st) in ao.iter_mut().zip(&s) {
+                        *v = _mm256_fmadd_ps(st, g, *v);
+                    }
+                }
+            }
+            for (o, ao) in acc.iter().enumerate() {
+                for (t, &v) in ao.iter().enumerate() {
+                    // SAFETY: at(o, t) + 8 <= a.len(), as for the loads.
+                    unsafe { _mm256_storeu_ps(ap.add(at(o, t)), v) };
+                }
+            }
+        }
+    }
 }
 
-/// Weight-gradient register tile, output channels x taps, per compiled
-/// version: 4 x 2 tiles of 16 lanes are 8 zmm accumulators (AVX-512), 4 x 1
-/// are 8 ymm (AVX2: 4 x 2 would need all 16 ymm and spill). The tile does
-/// not change the order of any sum, so every version gives the same bits.
+/// Weight-gradient register tile, output channels x taps: 4 x 2 tiles of
+/// 16 lanes are 8 zmm accumulators (AVX-512), and on AVX2 8 ymm per 8-lane
+/// half (`vector::wgrad`). The tile does not change the order of any sum,
+/// so every version gives the same bits.
 pub(crate) const WO: usize = 4;
 pub(crate) const WT: usize = 2;
-pub(crate) const WT_AVX2: usize = 1;
 /// Fewest flat outputs per block of the weight gradient: every (channel,
 /// tap) tile passes over a block while its output gradient and input rows
 /// are in L1, so a block is as long as `WBLOCK_BYTES` of them allow, but at
@@ -656,14 +747,7 @@ impl<T: Float> PutTile<T> for Staged<'_, T> {
 /// flat outputs, each (channel, tap) keeping `LANES` lane sums; the lanes
 /// are summed in f64 at the end.
 #[inline(always)]
-fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
-    gy: &[T],
-    x: &[T],
-    fl: &Flat,
-    geo: &Geom,
-    g: usize,
-    gw: &mut [T],
-) {
+fn backward_weight_job<T: Float>(gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]) {
     let (cg, og) = (geo.cg, geo.og);
     let ntap = geo.k();
     let taps = padded_taps(&fl.taps, WT);
@@ -673,13 +757,15 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
     // lane sums per (oc, tap), padded
     let mut acc = vec![[T::ZERO; LANES]; ogp * ntp];
     let (mut buf, mut gp) = (fl.zeros(), fl.gy_zeros(ogp));
+    let simd = vector::wgrad_runs::<T>();
     for n in 0..geo.n {
         let xg = &x[(n * geo.c + g * cg) * hw..(n * geo.c + (g + 1) * cg) * hw];
         fl.load(&mut buf, xg, geo);
         let gyg = &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane];
         fl.flat_gy(gyg, geo, &mut gp);
         for b0 in (0..fl.len).step_by(block) {
-            let tiles = (b0..(b0 + block).min(fl.len)).step_by(LANES);
+            // the block's tiles start LANES apart
+            let tiles = b0..(b0 + block).min(fl.len);
             for ob in (0..ogp).step_by(WO) {
                 for tb in (0..ntp).step_by(WT) {
                     // plain loops, not `array::from_fn`: that stayed an
@@ -690,19 +776,25 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
                             *at = acc[(ob + o) * ntp + tb + t];
                         }
                     }
-                    for j0 in tiles.clone() {
-                        let mut gv = [[T::ZERO; LANES]; WO];
-                        for (o, g) in gv.iter_mut().enumerate() {
-                            *g = *lanes(&gp, (ob + o) * fl.span + j0);
-                        }
-                        let mut sv = [[T::ZERO; LANES]; WT];
-                        for (t, s) in sv.iter_mut().enumerate() {
-                            *s = *lanes(&buf, taps[tb + t] + j0);
-                        }
-                        for o in 0..WO {
-                            for t in 0..WT {
-                                for l in 0..LANES {
-                                    a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
+                    if simd {
+                        let gys = std::array::from_fn(|o| (ob + o) * fl.span);
+                        let tps = std::array::from_fn(|t| taps[tb + t]);
+                        vector::wgrad(&gp, gys, &buf, tps, tiles.clone(), &mut a);
+                    } else {
+                        for j0 in tiles.clone().step_by(LANES) {
+                            let mut gv = [[T::ZERO; LANES]; WO];
+                            for (o, g) in gv.iter_mut().enumerate() {
+                                *g = *lanes(&gp, (ob + o) * fl.span + j0);
+                            }
+                            let mut sv = [[T::ZERO; LANES]; WT];
+                            for (t, s) in sv.iter_mut().enumerate() {
+                                *s = *lanes(&buf, taps[tb + t] + j0);
+                            }
+                            for o in 0..WO {
+                                for t in 0..WT {
+                                    for l in 0..LANES {
+                                        a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
+                                    }
                                 }
                             }
                         }
@@ -724,7 +816,7 @@ fn backward_weight_job<T: Float, const WO: usize, const WT: usize>(
 }
 
 widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&vector::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
-widened!(backward_weight_one = backward_weight_job::<WO, WT>, backward_weight_job::<WO, WT_AVX2>, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
+widened!(backward_weight_one = backward_weight_job, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);

@@ -97,8 +97,6 @@ pub mod tiles {
     /// direct: weight-gradient register tile, channels x taps
     pub const DIRECT_WO: usize = super::direct::WO;
     pub const DIRECT_WT: usize = super::direct::WT;
-    /// direct: the weight-gradient tile's taps in the AVX2 version
-    pub const DIRECT_WT_AVX2: usize = super::direct::WT_AVX2;
     /// direct: fewest flat outputs per weight-gradient block
     pub const DIRECT_WBLOCK: usize = super::direct::WBLOCK;
     /// direct: how it lays out a convolution (input and weight shapes as

@@ -23,7 +23,7 @@
 //!   phases with no row (a one-row input) and column phases with no
 //!   column (a one-column input), odd widths (the interleave's last
 //!   column), stride 3 (its general interleave); tap counts with a
-//!   remainder over `WT` (27, 9 taps; AVX2's `WT_AVX2` = 1 has none);
+//!   remainder over `WT` (27, 9 taps), in the plain loop and AVX2's tile;
 //!   several weight-gradient blocks, the last partial; the loads of each
 //!   phase split: stride 1, column stride 2 with even and odd widths (in
 //!   pairs), a one-column input at stride 2 and stride 3 with dilation 2
