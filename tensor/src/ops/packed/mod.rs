@@ -641,9 +641,11 @@ pub(super) fn pack_b<K: Kernel>(
     }
 }
 
-/// `dst = src`: a whole panel row (16 or 32 floats) as a fixed-size copy,
-/// which compiles to a few vector moves; a slice copy of unknown length is
-/// a call to `memmove`, 12 % of the 64² training step's time when it was.
+/// `dst = src`: a whole panel row of B (16 or 32 floats) or column of A (6
+/// or 12) as a fixed-size copy, which compiles to a few vector moves; a
+/// slice copy of unknown length is a call to `memmove`, 12 % of the 64²
+/// training step's time when B's were, 8 % of a column-major A's product
+/// (the 1x1 convolution's input gradient) when A's were.
 #[inline(always)]
 fn copy_row(dst: &mut [f32], src: &[f32]) {
     fn fixed<const N: usize>(dst: &mut [f32], src: &[f32]) {
@@ -651,6 +653,8 @@ fn copy_row(dst: &mut [f32], src: &[f32]) {
         *d = *<&[f32; N]>::try_from(src).expect("N floats");
     }
     match dst.len() {
+        6 => fixed::<6>(dst, src),
+        12 => fixed::<12>(dst, src),
         16 => fixed::<16>(dst, src),
         32 => fixed::<32>(dst, src),
         _ => dst.copy_from_slice(src),
@@ -758,7 +762,7 @@ pub(super) fn pack_a<K: Kernel>(
             // column-major A: each column's MR values are contiguous
             for (p, col) in panel.chunks_exact_mut(mr).enumerate() {
                 let s = a.off + (pc + p) * a.cs + i0;
-                col[..h].copy_from_slice(&a.data[s..s + h]);
+                copy_row(&mut col[..h], &a.data[s..s + h]);
             }
         } else if a.cs == 1 {
             // row-major A (weights): transpose MR rows of kc values (a short
