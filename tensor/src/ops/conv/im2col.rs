@@ -386,44 +386,59 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
     };
     let per = items.div_ceil(splits);
     let seq = geo.g * splits >= threads;
-    let partials: Vec<Vec<T>> = (0..geo.g * splits)
+    // split `s` of group `g`'s sum, added into `acc` (og x k)
+    let sum_into = |g: usize, s: usize, acc: &mut [T]| {
+        let mut col = Vec::new();
+        for it in s * per..((s + 1) * per).min(items) {
+            let (n, t) = (it / tiles, it % tiles);
+            let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
+            let pt = (oy1 - oy0) * geo.wo;
+            let gm = geo.view(gy, (n * geo.o + g * og) * p + oy0 * geo.wo, og, pt, p, 1);
+            let xg = &x
+                [(n * geo.c + g * cg) * geo.h * geo.w..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
+            let par = if seq {
+                faer::Par::Seq
+            } else {
+                par_for(og * k * pt)
+            };
+            if geo.is_pointwise() {
+                let xt = geo.view(xg, oy0 * geo.wo, pt, cg, 1, geo.h * geo.w);
+                gemm(acc, og, k, gm, xt, true, par);
+            } else {
+                column_room(&mut col, k * pt);
+                im2col(xg, geo, (oy0, oy1), &mut col, (pt, 0));
+                let cols = geo.view(&col, 0, pt, k, 1, pt);
+                gemm(acc, og, k, gm, cols, true, par);
+            }
+        }
+    };
+    // one split per group: each sums into its own part of the result (no
+    // partial buffers: at 2048 x 2048 weights, two more 16 MB buffers to
+    // fault in, sum and unmap were most of the time on a VM)
+    if splits == 1 {
+        let mut gw = vec![T::ZERO; geo.o * k];
+        gw.par_chunks_mut(og * k)
+            .enumerate()
+            .for_each(|(g, dst)| sum_into(g, 0, dst));
+        return gw;
+    }
+    let mut partials: Vec<Vec<T>> = (0..geo.g * splits)
         .into_par_iter()
         .map(|j| {
-            let (g, s) = (j / splits, j % splits);
             let mut acc = vec![T::ZERO; og * k];
-            let mut col = Vec::new();
-            for it in s * per..((s + 1) * per).min(items) {
-                let (n, t) = (it / tiles, it % tiles);
-                let (oy0, oy1) = (t * tr, ((t + 1) * tr).min(geo.ho));
-                let pt = (oy1 - oy0) * geo.wo;
-                let gm = geo.view(gy, (n * geo.o + g * og) * p + oy0 * geo.wo, og, pt, p, 1);
-                let xg = &x[(n * geo.c + g * cg) * geo.h * geo.w
-                    ..(n * geo.c + (g + 1) * cg) * geo.h * geo.w];
-                let par = if seq {
-                    faer::Par::Seq
-                } else {
-                    par_for(og * k * pt)
-                };
-                if geo.is_pointwise() {
-                    let xt = geo.view(xg, oy0 * geo.wo, pt, cg, 1, geo.h * geo.w);
-                    gemm(&mut acc, og, k, gm, xt, true, par);
-                } else {
-                    column_room(&mut col, k * pt);
-                    im2col(xg, geo, (oy0, oy1), &mut col, (pt, 0));
-                    gemm(
-                        &mut acc,
-                        og,
-                        k,
-                        gm,
-                        geo.view(&col, 0, pt, k, 1, pt),
-                        true,
-                        par,
-                    );
-                }
-            }
+            sum_into(j / splits, j % splits, &mut acc);
             acc
         })
         .collect();
+    if geo.g == 1 {
+        // the first split's buffer takes the others' sums, in split order
+        let rest = partials.split_off(1);
+        let mut gw = partials.pop().expect("one split");
+        for part in &rest {
+            gw.par_iter_mut().zip(part).for_each(|(d, &v)| *d += v);
+        }
+        return gw;
+    }
     let mut gw = vec![T::ZERO; geo.o * k];
     gw.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
         for s in 0..splits {

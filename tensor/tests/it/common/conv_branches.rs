@@ -53,7 +53,10 @@
 //!   gradient), strided 1x1, pointwise with enough jobs to run sequentially, rows with no tap inside the
 //!   input and rows entirely in the padding, grouped with more than
 //!   `MAX_OG` channels per group at stride 2, enough jobs to run the
-//!   products sequentially.
+//!   products sequentially; the weight gradient's three ways of adding its
+//!   splits (one per group; a single group's into the first; several
+//!   groups') depend on the thread count: its cases also run on 1 and 3
+//!   threads (`im2col_weight_gradient_on_one_to_three_threads`).
 //! * batch-wide gradients (maps of at most `SMALL_MAP` pixels, n > 1):
 //!   dense 3x3, pointwise, strided, grouped, and more channels than
 //!   one parallel chunk of column rows; the im2col forward batch-wide on
@@ -408,6 +411,14 @@ pub fn cases() -> Vec<Case> {
             p(2, 1, 1, 2),
             [Im2col; 3],
         ),
+        case(
+            "im2col: grouped, n = 2 (with 3 threads: several splits of several groups)",
+            [2, 2 * 2, 2 * big, 2 * big],
+            [2 * (mog + 1), 2, 3, 3],
+            p(2, 1, 1, 2),
+            [Im2col; 3],
+        )
+        .loops_only(),
         case(
             "im2col: sequential products (jobs >= 2*threads), 1x1 stride 2",
             [4, 2, 2 * big - 1, 2 * big - 1],
