@@ -633,8 +633,10 @@ fn forward_job<T: Float>(
     out: &mut [MaybeUninit<T>],
     room: &mut Room<T>,
 ) {
-    let Room { buf, stage } = room;
-    fl.load(buf, x, geo);
+    let Room { buf, stage, loaded } = room;
+    if !*loaded {
+        fl.load(buf, x, geo);
+    }
     let (ntap, taps) = (geo.k(), &fl.taps[..]);
     let blocks = geo.og.div_ceil(OB);
     let weights = |ob: usize| &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
@@ -680,6 +682,9 @@ fn forward_job<T: Float>(
 struct Room<T> {
     buf: Vec<T>,
     stage: Vec<T>,
+    /// `buf` holds the job's input already (the input gradient's phases
+    /// share one load); else the forward loads it
+    loaded: bool,
 }
 
 /// The forward's tiles over flat outputs `range`, pairs where they fit,
@@ -836,6 +841,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             || Room {
                 buf: fl.zeros(),
                 stage: fl.stage(),
+                loaded: false,
             },
             |room, (ng, o)| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
@@ -875,6 +881,25 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
             })
         })
         .collect();
+    // the phases are padded alike (`phases`), so one padded copy of a
+    // job's output gradient serves them all: loaded by the first, in one
+    // buffer as long as the longest needs
+    let reached: Vec<&PhaseRun<'_, T>> = runs.iter().flatten().collect();
+    assert!(
+        reached
+            .windows(2)
+            .all(|w| (w[0].fl.rows, w[0].fl.cols) == (w[1].fl.rows, w[1].fl.cols)),
+        "internal: stride phases padded differently"
+    );
+    let room = || Room {
+        loaded: false,
+        buf: vec![T::ZERO; reached.iter().map(|r| r.fl.buf_len).max().unwrap_or(0)],
+        stage: reached
+            .iter()
+            .map(|r| r.fl.stage())
+            .max_by_key(Vec::len)
+            .unwrap_or_default(),
+    };
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     let len = geo.n * geo.c * hw;
     let mut gx = Vec::new();
@@ -882,20 +907,16 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
         .par_chunks_mut(geo.cg * hw)
         .enumerate()
         .for_each_init(
-            || {
-                let rooms = runs
-                    .iter()
-                    .map(|r| r.as_ref().map(PhaseRun::room))
-                    .collect();
-                (rooms, vec![Vec::new(); runs.len()])
-            },
-            |(rooms, outs): &mut (Vec<Option<Room<T>>>, Vec<Vec<T>>), (ng, d)| {
+            || (room(), vec![Vec::new(); runs.len()]),
+            |(room, outs): &mut (Room<T>, Vec<Vec<T>>), (ng, d)| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
                 let gyg =
                     &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
-                for ((run, room), out) in runs.iter().zip(rooms.iter_mut()).zip(outs.iter_mut()) {
-                    if let (Some(run), Some(room)) = (run, room) {
+                room.loaded = false;
+                for (run, out) in runs.iter().zip(outs.iter_mut()) {
+                    if let Some(run) = run {
                         run.forward(gyg, g, out, room);
+                        room.loaded = true;
                     }
                 }
                 phases::interleave(d, &phases, outs, geo);
@@ -916,27 +937,15 @@ struct PhaseRun<'a, T> {
 }
 
 impl<T: Float> PhaseRun<'_, T> {
-    fn room(&self) -> Room<T> {
-        Room {
-            buf: self.fl.zeros(),
-            stage: self.fl.stage(),
-        }
-    }
     /// Group `g`'s forward of the phase on `gyg` into `out` (replaced).
     fn forward(&self, gyg: &[T], g: usize, out: &mut Vec<T>, room: &mut Room<T>) {
         let wg = self.wt.len() / self.geo.g;
         let wg = &self.wt[g * wg..(g + 1) * wg];
         let len = self.geo.og * self.geo.ho * self.geo.wo;
         out.clear();
-        forward_one(
-            gyg,
-            wg,
-            self.fl,
-            self.simd.as_ref(),
-            self.geo,
-            unwritten(out, len),
-            room,
-        );
+        let fl = self.fl;
+        let simd = self.simd.as_ref();
+        forward_one(gyg, wg, fl, simd, self.geo, unwritten(out, len), room);
         // SAFETY: the capacity is `len` (`unwritten`), and the job wrote
         // all of its og x ho x wo output (as in `forward`).
         unsafe { out.set_len(len) };

@@ -104,18 +104,30 @@ pub(crate) fn phases<T: Float>(w: &[T], geo: &Geom) -> Vec<Phase<T>> {
     let (sy, sx) = geo.p.stride;
     let (py, px) = geo.p.padding;
     let (dy, dx) = geo.p.dilation;
+    let rows = axes((geo.h, geo.ho, geo.kh), (sy, py, dy));
+    let cols = axes((geo.w, geo.wo, geo.kw), (sx, px, dx));
     let mut out = Vec::with_capacity(sy * sx);
-    for ry in 0..sy {
-        let rows = axis(ry, (geo.h, geo.ho, geo.kh), (sy, py, dy));
-        for rx in 0..sx {
-            let cols = axis(rx, (geo.w, geo.wo, geo.kw), (sx, px, dx));
-            if rows.len == 0 || cols.len == 0 {
-                continue;
-            }
-            out.push(phase(w, geo, rows, cols));
+    for &r in rows.iter().filter(|a| a.len > 0) {
+        for &c in cols.iter().filter(|a| a.len > 0) {
+            out.push(phase(w, geo, r, c));
         }
     }
     out
+}
+
+/// The `s` phases of an axis, padded alike (the largest padding any needs,
+/// each output offset moved with it): their convolutions then read the
+/// same padded copy of the output gradient, which a job loads once for all
+/// of them (`direct::backward_input`), for a few border outputs computed
+/// and not read.
+fn axes((h, ho, k): (usize, usize, usize), (s, p, d): (usize, usize, usize)) -> Vec<Axis> {
+    let mut all: Vec<Axis> = (0..s).map(|r| axis(r, (h, ho, k), (s, p, d))).collect();
+    let pad = all.iter().map(|a| a.pad).max().unwrap_or(0);
+    for a in &mut all {
+        a.off += pad - a.pad;
+        a.pad = pad;
+    }
+    all
 }
 
 fn phase<T: Float>(w: &[T], geo: &Geom, rows: Axis, cols: Axis) -> Phase<T> {
@@ -257,8 +269,10 @@ mod tests {
 
     fn check_axis(h: usize, ho: usize, k: usize, s: usize, p: usize, d: usize) {
         let mut rows_seen = 0;
-        for r in 0..s {
-            let ax = axis(r, (h, ho, k), (s, p, d));
+        let all = axes((h, ho, k), (s, p, d));
+        assert!(all.windows(2).all(|w| w[0].pad == w[1].pad), "padded alike");
+        for (r, &ax) in all.iter().enumerate() {
+            assert_eq!(ax.first, r);
             rows_seen += ax.len;
             // the stride-1 convolution's output has room for the phase
             let out_len = ho + 2 * ax.pad - (ax.taps.max(1) - 1) * ax.dilation;
