@@ -123,26 +123,21 @@ pub fn bf16_unit() -> Bf16Unit {
 /// the baseline build (128-bit SSE2 on x86-64, which is what the loops
 /// outside the hand-written kernels would otherwise get). `$job` must be
 /// `#[inline(always)]`, with what it calls per element, so that its body
-/// is compiled into each version; a second job may be named for AVX2, and
-/// either may be given const arguments after `T` (`job::<TILE>`: a
-/// register tile sized for AVX2's 16 registers). Plain IEEE arithmetic and
-/// `mul_add` give the same bits on every version.
+/// is compiled into each version. Plain IEEE arithmetic and `mul_add` give
+/// the same bits on every version.
 #[macro_export]
 macro_rules! widened {
-    ($name:ident = $job:ident $(::<$($c:ident),+>)?, ($($arg:ident: $ty:ty),*) $(-> $ret:ty)?) => {
-        $crate::widened!($name = $job $(::<$($c),+>)?, $job $(::<$($c),+>)?, ($($arg: $ty),*) $(-> $ret)?);
-    };
-    ($name:ident = $job:ident $(::<$($c:ident),+>)?, $job2:ident $(::<$($c2:ident),+>)?, ($($arg:ident: $ty:ty),*) $(-> $ret:ty)?) => {
+    ($name:ident = $job:ident, ($($arg:ident: $ty:ty),*) $(-> $ret:ty)?) => {
         fn $name<T: $crate::Float>($($arg: $ty),*) $(-> $ret)? {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
                 fn wide<T: $crate::Float>($($arg: $ty),*) $(-> $ret)? {
-                    $job::<T $($(, $c)+)?>($($arg),*)
+                    $job::<T>($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2<T: $crate::Float>($($arg: $ty),*) $(-> $ret)? {
-                    $job2::<T $($(, $c2)+)?>($($arg),*)
+                    $job::<T>($($arg),*)
                 }
                 match $crate::isa::active() {
                     // SAFETY: `active` returns Avx512 only when the CPU
@@ -154,7 +149,7 @@ macro_rules! widened {
                     $crate::isa::Isa::Scalar => {}
                 }
             }
-            $job::<T $($(, $c)+)?>($($arg),*)
+            $job::<T>($($arg),*)
         }
     };
 }

@@ -54,7 +54,7 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
         norm_results.push((i, norm_bits()));
         ran.push(i);
     }
-    // the direct kernel's versions (each with its own weight-gradient tile;
+    // the direct kernel's versions (AVX2's weight-gradient tile in intrinsics;
     // AVX-512's forward with its intrinsics tiles, pairs and single)
     assert_same_bits(&direct_results, "direct convolutions");
     // the norms' loops, built for each instruction set's vectors

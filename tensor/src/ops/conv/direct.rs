@@ -457,10 +457,9 @@ mod vector {
     /// Whether `wgrad` runs: f32 operands on AVX2 + FMA (AVX-512 keeps the
     /// plain loop, which LLVM compiles to zmm FMAs).
     pub(super) fn wgrad_runs<T: Float>() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        return T::DTYPE == DType::F32 && crate::isa::active() == crate::isa::Isa::Avx2;
-        #[allow(unreachable_code)]
-        false
+        cfg!(target_arch = "x86_64")
+            && T::DTYPE == DType::F32
+            && crate::isa::active() == crate::isa::Isa::Avx2
     }
 
     /// The weight gradient's tile, `a[o][t][l] += src[taps[t] + j0 + l] *
@@ -747,6 +746,18 @@ impl<T: Float> PutTile<T> for Staged<'_, T> {
     }
 }
 
+/// Image `n`'s planes of group `g` in `v` (`chans` planes of `plane`
+/// values per image, `per` of them per group).
+fn group_planes<T>(
+    v: &[T],
+    (n, g): (usize, usize),
+    (chans, per): (usize, usize),
+    plane: usize,
+) -> &[T] {
+    let first = n * chans + g * per;
+    &v[first * plane..(first + per) * plane]
+}
+
 /// Weight gradient of one group summed over the batch: `gw` og x cg x kh x kw.
 /// Register tiles of `WO` channels x `WT` taps pass over blocks of `WBLOCK`
 /// flat outputs, each (channel, tap) keeping `LANES` lane sums; the lanes
@@ -764,9 +775,9 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: us
     let (mut buf, mut gp) = (fl.zeros(), fl.gy_zeros(ogp));
     let simd = vector::wgrad_runs::<T>();
     for n in 0..geo.n {
-        let xg = &x[(n * geo.c + g * cg) * hw..(n * geo.c + (g + 1) * cg) * hw];
+        let xg = group_planes(x, (n, g), (geo.c, cg), hw);
         fl.load(&mut buf, xg, geo);
-        let gyg = &gy[(n * geo.o + g * og) * plane..(n * geo.o + (g + 1) * og) * plane];
+        let gyg = group_planes(gy, (n, g), (geo.o, og), plane);
         fl.flat_gy(gyg, geo, &mut gp);
         for b0 in (0..fl.len).step_by(block) {
             // the block's tiles start LANES apart
@@ -845,7 +856,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             },
             |room, (ng, o)| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
-                let xg = &x[(n * geo.c + g * geo.cg) * hw..(n * geo.c + (g + 1) * geo.cg) * hw];
+                let xg = group_planes(x, (n, g), (geo.c, geo.cg), hw);
                 let wg = &wt[g * wg..(g + 1) * wg];
                 forward_one(xg, wg, &fl, simd.as_ref(), geo, o, room);
             },
@@ -910,8 +921,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
             || (room(), vec![Vec::new(); runs.len()]),
             |(room, outs): &mut (Room<T>, Vec<Vec<T>>), (ng, d)| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
-                let gyg =
-                    &gy[(n * geo.o + g * geo.og) * plane..(n * geo.o + (g + 1) * geo.og) * plane];
+                let gyg = group_planes(gy, (n, g), (geo.o, geo.og), plane);
                 room.loaded = false;
                 for (run, out) in runs.iter().zip(outs.iter_mut()) {
                     if let Some(run) = run {
