@@ -36,3 +36,46 @@ fn im2col_weight_gradient_on_one_to_three_threads() {
         );
     }
 }
+
+/// The direct forward splits a group's channel blocks into parts when
+/// (image, group) pairs are fewer than threads: its cases on 1, 2 and 3
+/// threads, with split parts along rows and over the flat run, one of
+/// them with a partial last part.
+#[test]
+fn direct_forward_split_on_one_to_three_threads() {
+    use tensor::ops::conv::tiles::{DIRECT_OB, direct_layout, direct_part_blocks};
+    let (mut rows, mut flat, mut partial) = (false, false, false);
+    for threads in [1, 2, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("a pool");
+        let failures: Vec<String> = pool.install(|| {
+            branches::cases()
+                .iter()
+                .filter(|c| c.plan[0] == tensor::ConvKernel::Direct)
+                .filter_map(|c| {
+                    let s = &c.s;
+                    let blocks = (s.w[0] / s.p.groups).div_ceil(DIRECT_OB);
+                    let per = direct_part_blocks(&s.x, &s.w, s.p);
+                    if per < blocks {
+                        let by_rows = direct_layout(&s.x, &s.w, s.p).by_rows;
+                        rows |= by_rows;
+                        flat |= !by_rows;
+                        partial |= blocks % per != 0;
+                    }
+                    branches::check(c, false).err()
+                })
+                .collect()
+        });
+        assert!(
+            failures.is_empty(),
+            "{threads} threads: {}",
+            failures.join("\n")
+        );
+    }
+    assert!(
+        rows && flat && partial,
+        "no split case along rows ({rows}), over the flat run ({flat}) or with a partial last part ({partial})"
+    );
+}

@@ -15,6 +15,7 @@ fn cases() -> Vec<([usize; 4], [usize; 4], Conv2dParams, ConvKernel)> {
     // a map wider than one column block of B, so A's panels serve several
     let wide = tiles.map_or(64, |t| t.nc + t.nr + 3);
     let small = tensor::ops::conv::tiles::SMALL_MAP;
+    let few = tensor::ops::conv::tiles::DIRECT_FEW_CHANNELS + 1;
     vec![
         // pointwise per image, split by columns: m = 40 < n
         (
@@ -40,10 +41,11 @@ fn cases() -> Vec<([usize; 4], [usize; 4], Conv2dParams, ConvKernel)> {
             },
             ConvKernel::Im2col,
         ),
-        // im2col tiles: a strided 5x5
+        // im2col tiles: a strided 5x5 (of more channels than the direct
+        // forward takes for one group)
         (
-            [1, 3, 40, 44],
-            [20, 3, 5, 5],
+            [1, few, 40, 44],
+            [20, few, 5, 5],
             Conv2dParams::new(2, 2, 1, 1),
             ConvKernel::Im2col,
         ),

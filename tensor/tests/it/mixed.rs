@@ -295,9 +295,15 @@ fn conv_shapes() -> Vec<Shapes> {
         },
         // small dense 3x3: shifted forward, batched im2col gradients
         Shapes {
-            x: [2, 4, 12, 12],
-            w: [6, 4, 3, 3],
+            x: [2, 5, 12, 12],
+            w: [6, 5, 3, 3],
             p: p(1, 1, 1),
+        },
+        // the stem's: a direct forward of one group, im2col gradients
+        Shapes {
+            x: [1, 3, 20, 22],
+            w: [9, 3, 7, 7],
+            p: p(2, 3, 1),
         },
         // strided: im2col
         Shapes {

@@ -47,6 +47,11 @@ pub(crate) const OB: usize = 4;
 /// Most channels per group the kernel takes (ResNeXt's groups have at most
 /// 16 in and out; wider groups make GEMMs worth running).
 pub(crate) const MAX_OG: usize = 16;
+/// Most input channels of a one-group convolution whose forward runs here
+/// (an image's three: im2col would copy each value kh·kw times for a GEMM
+/// with K = c·kh·kw; the network's 7x7 stem on one thread: 12.2 ms
+/// against im2col's 17.5).
+pub(crate) const FEW_CHANNELS: usize = 4;
 /// Flat outputs per block of the forward: every channel block passes over
 /// a block while its input rows are in L1 (a multiple of `PAIR`, so only a
 /// job's last block has a partial tile).
@@ -262,8 +267,9 @@ fn forward_tile<T: Float, const N: usize>(
     acc
 }
 
-/// Stores a tile of row `oy` from column `x0` straight into the output
-/// (og x ho x wo), channels `ob..` below `og`, columns below `wo`.
+/// Stores a tile of row `oy` from column `x0` straight into `out` (the
+/// output from channel `ob` on, x ho x wo), channels below `og`, columns
+/// below `wo`.
 #[inline(always)]
 fn store_in_row<T: Float, const N: usize>(
     out: &mut [MaybeUninit<T>],
@@ -275,7 +281,7 @@ fn store_in_row<T: Float, const N: usize>(
     // by value: a slice of `acc` would make it live in memory, and then
     // LLVM left the tile loops scalar in some builds
     for (b, a) in acc.into_iter().enumerate().take(geo.og - ob) {
-        let o = (ob + b) * plane + oy * geo.wo + x0;
+        let o = b * plane + oy * geo.wo + x0;
         if n == N {
             put(&mut out[o..], &a);
         } else {
@@ -615,8 +621,9 @@ pub(crate) fn layout(geo: &Geom) -> Layout {
     }
 }
 
-/// Forward of one (image, group): `x` is cg x h x w, `wt` the group's
-/// `forward_weights`, `out` og x ho x wo, every element of which it writes.
+/// Forward of one (image, group), channel blocks `blocks` of it: `x` is
+/// cg x h x w, `wt` the group's `forward_weights`, `out` those blocks'
+/// channels (below `og`) x ho x wo, every element of which it writes.
 /// Where whole rows take fewer tiles than the flat run (maps a few tiles
 /// wide), tiles run along each row and are stored straight into `out`;
 /// otherwise over `CHUNK`s of the run, stored whole into `stage` (og x
@@ -629,7 +636,7 @@ fn forward_job<T: Float>(
     fl: &Flat,
     simd: Option<&vector::Tile<'_>>,
     geo: &Geom,
-    out: &mut [MaybeUninit<T>],
+    (out, blocks): (&mut [MaybeUninit<T>], std::ops::Range<usize>),
     room: &mut Room<T>,
 ) {
     let Room { buf, stage, loaded } = room;
@@ -637,18 +644,19 @@ fn forward_job<T: Float>(
         fl.load(buf, x, geo);
     }
     let (ntap, taps) = (geo.k(), &fl.taps[..]);
-    let blocks = geo.og.div_ceil(OB);
+    let first = blocks.start * OB;
     let weights = |ob: usize| &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
     if fl.by_rows {
         for oy in 0..geo.ho {
             let row = oy * fl.cols;
-            for ob in 0..blocks {
+            for ob in blocks.clone() {
                 let mut to = InRow {
                     out: &mut *out,
                     geo,
                     oy,
                     row,
                     ob: ob * OB,
+                    first,
                 };
                 run_tiles(buf, weights(ob), taps, simd, row..row + geo.wo, &mut to);
             }
@@ -657,7 +665,7 @@ fn forward_job<T: Float>(
     }
     for c0 in (0..fl.len).step_by(CHUNK) {
         let end = (c0 + CHUNK).min(fl.len);
-        for ob in 0..blocks {
+        for ob in blocks.clone() {
             let chans = ob * OB..(ob * OB + OB).min(geo.og);
             let mut to = Staged {
                 stage: &mut stage[..],
@@ -668,9 +676,12 @@ fn forward_job<T: Float>(
         }
     }
     let plane = geo.ho * geo.wo;
-    for oc in 0..geo.og {
+    for oc in first..(blocks.end * OB).min(geo.og) {
         for oy in 0..geo.ho {
-            let (o, s) = (oc * plane + oy * geo.wo, oc * fl.span + oy * fl.cols);
+            let (o, s) = (
+                (oc - first) * plane + oy * geo.wo,
+                oc * fl.span + oy * fl.cols,
+            );
             write_copied(&mut out[o..o + geo.wo], &stage[s..s + geo.wo]);
         }
     }
@@ -711,19 +722,22 @@ trait PutTile<T> {
     fn put<const N: usize>(&mut self, j0: usize, acc: [[T; N]; OB]);
 }
 
-/// Straight into output row `oy` (flat outputs from `row`), channels from `ob`.
+/// Straight into output row `oy` (flat outputs from `row`), channels from
+/// `ob`, of an output whose first channel is `first`.
 struct InRow<'a, T> {
     out: &'a mut [MaybeUninit<T>],
     geo: &'a Geom,
     oy: usize,
     row: usize,
     ob: usize,
+    first: usize,
 }
 
 impl<T: Float> PutTile<T> for InRow<'_, T> {
     #[inline(always)]
     fn put<const N: usize>(&mut self, j0: usize, acc: [[T; N]; OB]) {
-        store_in_row(self.out, self.geo, (self.oy, j0 - self.row, self.ob), acc);
+        let out = &mut self.out[(self.ob - self.first) * self.geo.ho * self.geo.wo..];
+        store_in_row(out, self.geo, (self.oy, j0 - self.row, self.ob), acc);
     }
 }
 
@@ -831,7 +845,7 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: us
     }
 }
 
-widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&vector::Tile<'_>>, geo: &Geom, out: &mut [MaybeUninit<T>], room: &mut Room<T>));
+widened!(forward_one = forward_job, (x: &[T], wt: &[T], fl: &Flat, simd: Option<&vector::Tile<'_>>, geo: &Geom, part: (&mut [MaybeUninit<T>], std::ops::Range<usize>), room: &mut Room<T>));
 widened!(backward_weight_one = backward_weight_job, (gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: usize, gw: &mut [T]));
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
@@ -840,34 +854,54 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let wt = forward_weights(w, geo);
     let wg = wt.len() / geo.g;
     let simd = vector::Tile::new::<T>(&fl.taps);
+    let per = part_blocks(geo);
     // no zero-fill: every job writes its whole output
     let len = geo.n * geo.o * plane;
     let mut out = Vec::new();
-    // one buffer per rayon task, reused across its jobs (the padding stays
-    // zero: loads write only the interior)
-    unwritten(&mut out, len)
-        .par_chunks_mut(geo.og * plane)
+    let parts: Vec<_> = unwritten(&mut out, len)
+        .chunks_mut(geo.og * plane)
         .enumerate()
-        .for_each_init(
-            || Room {
-                buf: fl.zeros(),
-                stage: fl.stage(),
-                loaded: false,
-            },
-            |room, (ng, o)| {
-                let (n, g) = (ng / geo.g, ng % geo.g);
-                let xg = group_planes(x, (n, g), (geo.c, geo.cg), hw);
-                let wg = &wt[g * wg..(g + 1) * wg];
-                forward_one(xg, wg, &fl, simd.as_ref(), geo, o, room);
-            },
-        );
+        .flat_map(|(ng, o)| {
+            o.chunks_mut(per * OB * plane)
+                .enumerate()
+                .map(move |(i, o)| (ng, o, i * per..((i + 1) * per).min(geo.og.div_ceil(OB))))
+        })
+        .collect();
+    // one buffer per rayon task, reused across its jobs (the padding stays
+    // zero: loads write only the interior; parts of one (image, group)
+    // each load it)
+    parts.into_par_iter().for_each_init(
+        || Room {
+            buf: fl.zeros(),
+            stage: fl.stage(),
+            loaded: false,
+        },
+        |room, (ng, o, blocks)| {
+            let (n, g) = (ng / geo.g, ng % geo.g);
+            let xg = group_planes(x, (n, g), (geo.c, geo.cg), hw);
+            let wg = &wt[g * wg..(g + 1) * wg];
+            forward_one(xg, wg, &fl, simd.as_ref(), geo, (o, blocks), room);
+        },
+    );
     // SAFETY: the capacity is `len`, and each job has written all of its
-    // og x ho x wo chunk (along rows, the tiles of a row cover its columns
-    // and `store_in_row` writes them for every channel; over the flat run,
-    // the rows are copied out of `stage` whole), so all `len` elements are
+    // channels x ho x wo chunk (along rows, the tiles of a row cover its
+    // columns and `store_in_row` writes them for every channel; over the
+    // flat run, the rows are copied out of `stage` whole), and the parts
+    // cover every (image, group)'s og channels, so all `len` elements are
     // initialised.
     unsafe { out.set_len(len) };
     out
+}
+
+/// Channel blocks per forward job: a whole group's, unless there are
+/// fewer (image, group) pairs than threads (a dense convolution of an
+/// image, the network's stem), where the blocks split into one part per
+/// thread. Which job computes an output changes nothing in how it is
+/// computed, so the bits do not depend on the split.
+pub(crate) fn part_blocks(geo: &Geom) -> usize {
+    let (jobs, blocks) = (geo.n * geo.g, geo.og.div_ceil(OB));
+    let parts = rayon::current_num_threads().div_ceil(jobs).clamp(1, blocks);
+    blocks.div_ceil(parts)
 }
 
 /// The input gradient: at stride 1 the forward kernel on the output
@@ -955,7 +989,8 @@ impl<T: Float> PhaseRun<'_, T> {
         out.clear();
         let fl = self.fl;
         let simd = self.simd.as_ref();
-        forward_one(gyg, wg, fl, simd, self.geo, unwritten(out, len), room);
+        let part = (unwritten(out, len), 0..self.geo.og.div_ceil(OB));
+        forward_one(gyg, wg, fl, simd, self.geo, part, room);
         // SAFETY: the capacity is `len` (`unwritten`), and the job wrote
         // all of its og x ho x wo output (as in `forward`).
         unsafe { out.set_len(len) };

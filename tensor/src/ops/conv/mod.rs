@@ -54,7 +54,8 @@ impl Conv2dParams {
 /// A convolution kernel (see BENCHMARKS.md, "Which kernel runs where").
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ConvKernel {
-    /// `direct.rs`: grouped, few output channels per group.
+    /// `direct.rs`: grouped, few output channels per group; and the
+    /// forward of a one-group convolution of few input channels (an image's).
     Direct,
     /// `shifted.rs`: stride 1, products over the input shifted by each tap.
     Shifted,
@@ -94,6 +95,14 @@ pub mod tiles {
     pub const DIRECT_OB: usize = super::direct::OB;
     /// direct: most output channels per group
     pub const DIRECT_MAX_OG: usize = super::direct::MAX_OG;
+    /// direct: most input channels of a one-group forward
+    pub const DIRECT_FEW_CHANNELS: usize = super::direct::FEW_CHANNELS;
+    /// direct: output channel blocks per forward job under the current
+    /// thread count (fewer than a group's where (image, group) pairs are
+    /// fewer than threads)
+    pub fn direct_part_blocks(x: &[usize], w: &[usize], p: crate::Conv2dParams) -> usize {
+        super::direct::part_blocks(&super::Geom::new(x, w, p))
+    }
     /// direct: weight-gradient register tile, channels x taps
     pub const DIRECT_WO: usize = super::direct::WO;
     pub const DIRECT_WT: usize = super::direct::WT;
@@ -236,9 +245,15 @@ impl Geom {
     pub fn is_pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.p.stride == (1, 1) && self.p.padding == (0, 0)
     }
+    /// A one-group convolution of at most `direct::FEW_CHANNELS` input
+    /// channels and more than one tap, whose forward runs direct.
+    fn few_channels(&self) -> bool {
+        self.g == 1 && self.c <= direct::FEW_CHANNELS && self.kh * self.kw > 1
+    }
     fn forward_kernel(&self) -> ConvKernel {
-        if self.g > 1 && self.og <= direct::MAX_OG {
-            // a GEMM with M = og would waste the micro-kernel
+        if self.g > 1 && self.og <= direct::MAX_OG || self.few_channels() {
+            // a GEMM with M = og would waste the micro-kernel, one with
+            // K = c kh kw its im2col copy (kh kw values per input value)
             ConvKernel::Direct
         } else if winograd::applies(self) {
             ConvKernel::Winograd
@@ -253,6 +268,10 @@ impl Geom {
         let forward = self.forward_kernel();
         let small = im2col::batched(self);
         let (input_grad, weight_grad) = match forward {
+            // the direct gradients were slower here (the stem on one
+            // thread: input 21 against 18 ms, weight 27 against 18)
+            Direct if self.few_channels() && small => (Im2colBatched, Im2colBatched),
+            Direct if self.few_channels() => (Im2col, Im2col),
             Direct if small && self.ho * self.wo <= DIRECT_SMALL_WGRAD => (Direct, Im2colBatched),
             Direct => (Direct, Direct),
             Shifted | Im2col | Winograd if small => (Im2colBatched, Im2colBatched),

@@ -29,7 +29,14 @@
 //!   pairs), a one-column input at stride 2 and stride 3 with dilation 2
 //!   (the general split), row stride 2 with column stride 1 and the
 //!   reverse; the batch loop of the weight gradient (n = 2); the batch-wide
-//!   weight gradient on maps of at most `DIRECT_SMALL_WGRAD` pixels.
+//!   weight gradient on maps of at most `DIRECT_SMALL_WGRAD` pixels; the
+//!   forward of one-group convolutions of at most `DIRECT_FEW_CHANNELS`
+//!   inputs (the stem's, along rows and over the flat run; their gradients
+//!   are im2col's). A forward job takes a part of a group's channel blocks
+//!   where (image, group) pairs are fewer than threads: the direct cases
+//!   also run on 1, 2 and 3 threads
+//!   (`direct_forward_split_on_one_to_three_threads`), which reaches parts
+//!   along rows and over the flat run, the last part partial.
 //! * shifted (`ops/conv/shifted.rs`): a grid of more than `SHIFTED_TILE`
 //!   columns (two tiles, the second partial) in the forward and weight
 //!   gradient, with the weight gradient's per-thread splits; the input
@@ -123,6 +130,9 @@ fn width_for(wo: usize, k: usize, s: usize, pad: usize, d: usize) -> usize {
 
 pub fn cases() -> Vec<Case> {
     let (l, ob, mog) = (DIRECT_LANES, DIRECT_OB, DIRECT_MAX_OG);
+    // the fewest input channels a one-group convolution with more than one
+    // tap takes to a GEMM rather than the direct forward
+    let few = DIRECT_FEW_CHANNELS + 1;
     let side = |px: usize| (px as f64).sqrt() as usize; // largest square map within px
     let dd = [Direct, Direct, Direct];
     // im2col: a map of more than TILE_COLS outputs, wo = 40 columns per row
@@ -295,6 +305,22 @@ pub fn cases() -> Vec<Case> {
             dd,
         ),
         case(
+            "direct: one group of FEW_CHANNELS inputs, 7x7 stride 2 (the stem's forward), 2 OB + 1 outputs",
+            [1, DIRECT_FEW_CHANNELS, 9, width_for(DIRECT_PAIR, 7, 2, 3, 1)],
+            [2 * ob + 1, DIRECT_FEW_CHANNELS, 7, 7],
+            p(2, 3, 1, 1),
+            [Direct, Im2col, Im2col],
+        )
+        .direct(|l| l.by_rows),
+        case(
+            "direct: one group of 1 input over the flat run, 3x3 stride 1, n = 2",
+            [2, 1, 7, 8],
+            [ob + 1, 1, 3, 3],
+            p(1, 1, 1, 1),
+            [Direct, Batched, Batched],
+        )
+        .direct(|l| !l.by_rows),
+        case(
             "direct: batch-wide weight gradient on a map <= DIRECT_SMALL_WGRAD",
             [2, 2 * 2, side(DIRECT_SMALL_WGRAD), side(DIRECT_SMALL_WGRAD)],
             [2 * (ob + 1), 2, 3, 3],
@@ -340,8 +366,8 @@ pub fn cases() -> Vec<Case> {
         .loops_only(),
         case(
             "shifted: two grid tiles (second partial), weight-gradient splits",
-            [1, 2, s_h, 40],
-            [3, 2, 3, 3],
+            [1, few, s_h, 40],
+            [3, few, 3, 3],
             p(1, 1, 1, 1),
             [Shifted; 3],
         ),
@@ -371,8 +397,8 @@ pub fn cases() -> Vec<Case> {
         ),
         case(
             "im2col: several row tiles (last partial), 3x3 stride 2",
-            [1, 2, 2 * t_ho, 2 * t_wo],
-            [3, 2, 3, 3],
+            [1, few, 2 * t_ho, 2 * t_wo],
+            [3, few, 3, 3],
             p(2, 1, 1, 1),
             [Im2col; 3],
         ),
@@ -399,8 +425,8 @@ pub fn cases() -> Vec<Case> {
         ),
         case(
             "im2col: rows in the padding and rows with no tap inside the input",
-            [1, 2, 3, 2],
-            [3, 2, 3, 3],
+            [1, few, 3, 2],
+            [3, few, 3, 3],
             p(2, 3, 3, 1),
             [Im2col; 3],
         ),
