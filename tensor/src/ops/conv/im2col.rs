@@ -288,6 +288,45 @@ fn forward_pointwise<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     }
 }
 
+/// For a 1x1 convolution without padding at a stride above 1 (ResNet's
+/// downsampling shortcuts), the pointwise convolution of the subsampled
+/// input: one product per image, written in place, where the tiled path
+/// gathered the same columns tile by tile and copied every output tile
+/// once more (1x1 256 -> 512 at stride 2 from 112²: 8.1 ms against 4.9
+/// for the same product at stride 1).
+fn subsampled(geo: &Geom) -> Option<Geom> {
+    let one = (geo.kh, geo.kw, geo.p.padding) == (1, 1, (0, 0));
+    (one && !geo.is_pointwise()).then(|| {
+        let p = super::Conv2dParams {
+            stride: (1, 1),
+            dilation: (1, 1),
+            ..geo.p
+        };
+        Geom::new(&[geo.n, geo.c, geo.ho, geo.wo], &[geo.o, geo.cg, 1, 1], p)
+            .with_bf16(geo.bf16)
+            .with_weight(geo.weight)
+    })
+}
+
+/// `x[:, :, ::sy, ::sx]` (n x c x ho x wo) for `subsampled`.
+fn subsample<T: Float>(x: &[T], geo: &Geom) -> Vec<T> {
+    let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
+    let (sy, sx) = geo.p.stride;
+    // SAFETY: each chunk is one input plane's ho x wo subsample, every
+    // element of which the loop writes.
+    unsafe {
+        par_fill(geo.n * geo.c * plane, plane, |nc, dst| {
+            let src = &x[nc * hw..(nc + 1) * hw];
+            for (oy, row) in dst.chunks_exact_mut(geo.wo).enumerate() {
+                let from = &src[oy * sy * geo.w..];
+                for (d, &v) in row.iter_mut().zip(from.iter().step_by(sx)) {
+                    d.write(v);
+                }
+            }
+        })
+    }
+}
+
 /// A convolution on a small map, per group one product of the weights with
 /// every image's columns side by side (see the module comment).
 fn forward_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
@@ -323,6 +362,9 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     }
     if geo.is_pointwise() {
         return forward_pointwise(x, w, geo);
+    }
+    if let Some(sub) = subsampled(geo) {
+        return forward_pointwise(&subsample(x, geo), w, &sub);
     }
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let tr = tile_rows(geo);

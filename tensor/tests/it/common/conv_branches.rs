@@ -57,7 +57,9 @@
 //! * im2col (`ops/conv/im2col.rs`): more than `IM2COL_TILE_COLS` output
 //!   columns (several row tiles, the last partial) for the column path and
 //!   the pointwise one (one product per image forward, tiles in its weight
-//!   gradient), strided 1x1, pointwise with enough jobs to run sequentially, rows with no tap inside the
+//!   gradient), strided 1x1 (whose forward is the pointwise one of the
+//!   subsampled input: at stride 2, and at strides (3, 2) with odd sides,
+//!   grouped, n = 2), pointwise with enough jobs to run sequentially, rows with no tap inside the
 //!   input and rows entirely in the padding, grouped with more than
 //!   `MAX_OG` channels per group at stride 2, enough jobs to run the
 //!   products sequentially; the weight gradient's three ways of adding its
@@ -414,6 +416,16 @@ pub fn cases() -> Vec<Case> {
             [1, 2, 2 * t_ho - 1, 2 * t_wo - 1],
             [3, 2, 1, 1],
             p(2, 0, 1, 1),
+            [Im2col; 3],
+        ),
+        case(
+            "im2col: 1x1 at strides (3, 2), odd sides, two groups of MAX_OG+1 outputs, n = 2 (the subsampled pointwise forward)",
+            [2, 2 * 2, 3 * big - 1, 2 * big - 1],
+            [2 * (mog + 1), 2, 1, 1],
+            Conv2dParams {
+                stride: (3, 2),
+                ..p(1, 0, 1, 2)
+            },
             [Im2col; 3],
         ),
         case(
