@@ -101,6 +101,21 @@ impl Tensor {
             let x = inside(ox, p.stride.1, p.padding.1, p.kernel.1, p.dilation.1, w)?;
             Some(y * w + x)
         };
+        if !(crate::grad_enabled() && self.requires_grad()) {
+            // nothing recorded: no indices to keep
+            let storage = with_dtype!(self.dtype(), T, {
+                let x = self.contig::<T>();
+                let mut out = vec![T::ZERO; planes * ho * wo];
+                out.par_chunks_mut(ho * wo)
+                    .enumerate()
+                    .for_each_init(Vec::new, |rows, (pl, o)| {
+                        let xp = &x[pl * h * w..(pl + 1) * h * w];
+                        max_plane(xp, (h, w, wo), &p, o, rows);
+                    });
+                T::wrap(out)
+            });
+            return Tensor::new_contig(storage, &[self.dim(0), self.dim(1), ho, wo]);
+        }
         let (storage, idx) = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
             let mut out = vec![T::ZERO; planes * ho * wo];
@@ -327,6 +342,48 @@ impl Backward for AdaptiveAvgPool2d {
 /// (planes, h, w) of an NCHW shape.
 fn planes_of(shape: &[usize]) -> (usize, usize, usize) {
     (shape[0] * shape[1], shape[2], shape[3])
+}
+
+/// `b` where it is larger or NaN, else `a`: the maximum of the indexed
+/// scan (a NaN, once met, stays).
+#[inline(always)]
+fn max_nan<T: Float>(a: T, b: T) -> T {
+    if b > a || b.is_nan() { b } else { a }
+}
+
+/// One plane's max pool without indices (`o` is ho x wo, wo > 0): per output row,
+/// the window's input rows first, a running maximum over whole rows (which
+/// vectorises), then its columns along that row. The same values as the
+/// indexed scan, but for which of two equal zeros is kept.
+fn max_plane<T: Float>(
+    xp: &[T],
+    (h, w, wo): (usize, usize, usize),
+    p: &Pool2dParams,
+    o: &mut [T],
+    rows: &mut Vec<T>,
+) {
+    let ((ky, kx), (sy, sx), (py, px), (dy, dx)) = (p.kernel, p.stride, p.padding, p.dilation);
+    for (oy, orow) in o.chunks_exact_mut(wo).enumerate() {
+        rows.clear();
+        rows.resize(w, T::NEG_INFINITY);
+        for t in 0..ky {
+            let Some(iy) = (oy * sy + t * dy).checked_sub(py).filter(|&iy| iy < h) else {
+                continue;
+            };
+            for (r, &v) in rows.iter_mut().zip(&xp[iy * w..(iy + 1) * w]) {
+                *r = max_nan(*r, v);
+            }
+        }
+        for (ox, d) in orow.iter_mut().enumerate() {
+            let mut best = T::NEG_INFINITY;
+            for t in 0..kx {
+                if let Some(ix) = (ox * sx + t * dx).checked_sub(px).filter(|&ix| ix < w) {
+                    best = max_nan(best, rows[ix]);
+                }
+            }
+            *d = best;
+        }
+    }
 }
 
 fn max_pool2d_backward(shape: &[usize], idx: &[u32], g: &Tensor) -> Tensor {

@@ -60,29 +60,20 @@ impl Tensor {
         let storage = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
             let mut out = vec![T::ZERO; planes * ho * wo];
-            out.par_chunks_mut(ho * wo).enumerate().for_each(|(pl, o)| {
-                let xp = &x[pl * h * w..(pl + 1) * h * w];
-                if mode == UpsampleMode::Nearest {
-                    // one tap of weight 1: a gather (the weighted form below
-                    // would give NaN next to an infinity)
-                    for (orow, &(y0, ..)) in o.chunks_exact_mut(wo).zip(&ty) {
-                        let src = &xp[y0 * w..(y0 + 1) * w];
-                        for (d, &(x0, ..)) in orow.iter_mut().zip(&tx) {
-                            *d = src[x0];
-                        }
+            let txt: Vec<(usize, usize, T, T)> = tx
+                .iter()
+                .map(|&(x0, x1, a, b)| (x0, x1, T::from_f64(a), T::from_f64(b)))
+                .collect();
+            out.par_chunks_mut(ho * wo)
+                .enumerate()
+                .for_each_init(Vec::new, |rows, (pl, o)| {
+                    let xp = &x[pl * h * w..(pl + 1) * h * w];
+                    if mode == UpsampleMode::Nearest {
+                        nearest_plane(xp, w, &ty, &tx, o);
+                    } else {
+                        bilinear_plane(xp, w, &ty, &txt, o, rows);
                     }
-                    return;
-                }
-                for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
-                    let (wy0, wy1) = (T::from_f64(wy0), T::from_f64(wy1));
-                    for (ox, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
-                        let (wx0, wx1) = (T::from_f64(wx0), T::from_f64(wx1));
-                        let top = xp[y0 * w + x0] * wx0 + xp[y0 * w + x1] * wx1;
-                        let bot = xp[y1 * w + x0] * wx0 + xp[y1 * w + x1] * wx1;
-                        o[oy * wo + ox] = top * wy0 + bot * wy1;
-                    }
-                }
-            });
+                });
             T::wrap(out)
         });
         Tensor::from_result(storage, &[s[0], s[1], ho, wo], &[self], |_| Upsample {
@@ -100,6 +91,70 @@ impl Tensor {
     /// Bilinear resize to `size`.
     pub fn upsample_bilinear(&self, size: (usize, usize), align_corners: bool) -> Tensor {
         self.upsample(size, UpsampleMode::Bilinear { align_corners })
+    }
+}
+
+/// One plane of nearest resizing: one tap of weight 1, a gather (the
+/// weighted form would give NaN next to an infinity); an output row whose
+/// source row is the previous one's is a copy of it.
+fn nearest_plane<T: Float>(
+    xp: &[T],
+    w: usize,
+    ty: &[(usize, usize, f64, f64)],
+    tx: &[(usize, usize, f64, f64)],
+    o: &mut [T],
+) {
+    let wo = tx.len();
+    for (oy, &(y0, ..)) in ty.iter().enumerate() {
+        let (done, rest) = o.split_at_mut(oy * wo);
+        let orow = &mut rest[..wo];
+        if oy > 0 && ty[oy - 1].0 == y0 {
+            orow.copy_from_slice(&done[(oy - 1) * wo..]);
+            continue;
+        }
+        let src = &xp[y0 * w..(y0 + 1) * w];
+        for (d, &(x0, ..)) in orow.iter_mut().zip(tx) {
+            *d = src[x0];
+        }
+    }
+}
+
+/// One plane of bilinear resizing, `top * wy0 + bot * wy1` with `top` and
+/// `bot` the rows' horizontal interpolations: each input row's is made
+/// once (`rows`: input rows x wo, made when first needed) rather
+/// than once per output row, and the vertical step runs along whole rows.
+/// The same operations in the same order as per output value, so the
+/// same bits.
+fn bilinear_plane<T: Float>(
+    xp: &[T],
+    w: usize,
+    ty: &[(usize, usize, f64, f64)],
+    tx: &[(usize, usize, T, T)],
+    o: &mut [T],
+    rows: &mut Vec<T>,
+) {
+    let (h, wo) = (xp.len() / w, tx.len());
+    rows.clear();
+    rows.resize(h * wo, T::ZERO);
+    // the last input row made: sources never decrease along the output
+    // rows, and y0 <= y1 <= y0 + 1, so a row not past it is made already
+    let mut made = None;
+    for (orow, &(y0, y1, wy0, wy1)) in o.chunks_exact_mut(wo).zip(ty) {
+        for r in [y0, y1] {
+            if made.is_some_and(|m| r <= m) {
+                continue;
+            }
+            let src = &xp[r * w..(r + 1) * w];
+            for (d, &(x0, x1, wx0, wx1)) in rows[r * wo..(r + 1) * wo].iter_mut().zip(tx) {
+                *d = src[x0] * wx0 + src[x1] * wx1;
+            }
+            made = Some(r);
+        }
+        let (wy0, wy1) = (T::from_f64(wy0), T::from_f64(wy1));
+        let (top, bot) = (&rows[y0 * wo..(y0 + 1) * wo], &rows[y1 * wo..(y1 + 1) * wo]);
+        for ((d, &t), &b) in orow.iter_mut().zip(top).zip(bot) {
+            *d = t * wy0 + b * wy1;
+        }
     }
 }
 

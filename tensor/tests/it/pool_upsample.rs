@@ -14,21 +14,22 @@ fn params() -> impl Strategy<Value = (Pool2dParams, usize, usize)> {
         1usize..4,
         any::<bool>(),
         1usize..3,
+        1usize..3,
     )
-        .prop_flat_map(|(kh, kw, s, s2, ceil, d)| {
+        .prop_flat_map(|(kh, kw, s, s2, ceil, d, d2)| {
             let p = (0..=kh / 2, 0..=kw / 2);
-            (p, Just((kh, kw, s, s2, ceil, d)), 0usize..6, 0usize..6)
+            (p, Just((kh, kw, s, s2, ceil, d, d2)), 0usize..6, 0usize..6)
         })
-        .prop_map(|((ph, pw), (kh, kw, s, s2, ceil, d), eh, ew)| {
+        .prop_map(|((ph, pw), (kh, kw, s, s2, ceil, d, d2), eh, ew)| {
             let p = Pool2dParams {
                 kernel: (kh, kw),
                 stride: (s, s2),
                 padding: (ph, pw),
-                dilation: (d, 1),
+                dilation: (d, d2),
                 ceil_mode: ceil,
             };
             let h = (d * (kh - 1) + 1).saturating_sub(2 * ph).max(1) + eh;
-            let w = kw.saturating_sub(2 * pw).max(1) + ew;
+            let w = (d2 * (kw - 1) + 1).saturating_sub(2 * pw).max(1) + ew;
             (p, h, w)
         })
 }
@@ -117,6 +118,8 @@ proptest! {
         let want = naive_max(&x.to_vec_f64(), n * c, h, w, &p);
         assert_close(&x.max_pool2d(p).to_vec_f64(), &want, 0.0, 0.0).map_err(TestCaseError::fail)?;
         assert_close(&x.to_dtype(DType::F32).max_pool2d(p).to_vec_f64(), &want, 1e-6, 1e-6).map_err(TestCaseError::fail)?;
+        // recording a graph takes the indexed scan (above: the row-wise maxima)
+        assert_close(&x.requires_grad_(true).max_pool2d(p).to_vec_f64(), &want, 0.0, 0.0).map_err(TestCaseError::fail)?;
         // windows that see only padding give -inf; clamp so finite differences stay finite
         check_gradients(|t| t[0].max_pool2d(p).clamp(-1e3, 1e3), std::slice::from_ref(&x), Tolerance::default()).map_err(TestCaseError::fail)?;
         check_gradients(|t| t[0].permute(&[0, 1, 3, 2]).max_pool2d(p).clamp(-1e3, 1e3), std::slice::from_ref(&random_distinct(&[n, c, w, h], seed, 0.01)), Tolerance::default()).map_err(TestCaseError::fail)?;
@@ -189,6 +192,27 @@ proptest! {
 }
 
 /// The SE-ResNeXt stem pool: 3x3 stride 2 ceil_mode on an odd size.
+/// A NaN in a window is its maximum (as in PyTorch), with a graph recorded
+/// (the indexed scan) or not (row-wise maxima), wherever it lies.
+#[test]
+fn max_pool_propagates_nan() {
+    let p = Pool2dParams::new(3, 2, 1, false);
+    for at in [0, 4, 12, 24] {
+        let mut v: Vec<f32> = (0..25).map(|i| i as f32).collect();
+        v[at] = f32::NAN;
+        let x = Tensor::from_vec(v, &[1, 1, 5, 5]);
+        let plain = x.max_pool2d(p).to_vec::<f32>();
+        let indexed = x.requires_grad_(true).max_pool2d(p).to_vec::<f32>();
+        let (r, c) = (at / 5, at % 5);
+        for (i, (a, b)) in plain.iter().zip(&indexed).enumerate() {
+            let (oy, ox) = (i / 3, i % 3);
+            let seen = (2 * oy).abs_diff(r) <= 1 && (2 * ox).abs_diff(c) <= 1;
+            assert_eq!(a.is_nan(), seen, "NaN at {at}, output {i}: {a}");
+            assert_eq!(b.is_nan(), seen, "NaN at {at}, output {i} (indexed): {b}");
+        }
+    }
+}
+
 #[test]
 fn stem_pool_ceil_mode_shape() {
     let x = Tensor::zeros(&[1, 1, 112, 112], DType::F32);
