@@ -1,10 +1,12 @@
 //! The packed GEMM's AVX2 + FMA half: a 6 x 16 register tile (6 rows x two
 //! ymm = 12 of the 16 vector registers as accumulators, two for B and one
-//! for the broadcast of A) and an 8 x 8 register transpose for the packing.
+//! for the broadcast of A), which also reads a row- or column-major A in
+//! place for products of few columns, and an 8 x 8 register transpose for
+//! the packing.
 //! The same sums in the same order as the AVX-512 tile (`KC` is shared),
 //! so products are bit-identical on either path.
 
-use super::{KC, Kernel, MAX_LANES};
+use super::{InPlace, KC, Kernel, MAX_LANES};
 
 /// AVX2 + FMA (`Isa::Avx2`).
 pub(crate) struct Avx2;
@@ -32,9 +34,46 @@ impl Kernel for Avx2 {
             ($($r:literal)*) => {
                 match (mr, one) {
                     // SAFETY: the caller's contract (`Kernel::tile`).
-                    $(($r, false) => unsafe { micro::<$r, 2>(kc, a, b, c, ldc, add, nr) },
+                    $(($r, false) => unsafe { micro::<$r, 2>(kc, a, Self::MR, b, c, ldc, add, nr) },
                       // SAFETY: as above, with one vector of columns.
-                      ($r, true) => unsafe { micro::<$r, 1>(kc, a, b, c, ldc, add, nr) },)*
+                      ($r, true) => unsafe { micro::<$r, 1>(kc, a, Self::MR, b, c, ldc, add, nr) },)*
+                    _ => unreachable!("internal: tile of {mr} rows"),
+                }
+            };
+        }
+        run!(1 2 3 4 5 6);
+    }
+
+    const A_IN_PLACE: bool = true;
+    // 2048 x n x 2048 with A column-major on a Zen 3, 2 threads: in place
+    // 1.9x faster at 16 columns, 1.25x at 32, 5 % at 64, even at 96, 5-10 %
+    // slower at 128 (row-major A: faster up to 256 columns)
+    const IN_PLACE_COL_MAX: usize = 64;
+
+    unsafe fn tile_in_place(
+        mr: usize,
+        nr: usize,
+        kc: usize,
+        a: InPlace,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        add: bool,
+    ) {
+        let one = nr <= Self::LANES;
+        macro_rules! run {
+            ($($r:literal)*) => {
+                match (mr, one, a.rs == 1) {
+                    // SAFETY: the caller's contract (`Kernel::tile_in_place`):
+                    // a column-major A steps `cs` per column, a row-major
+                    // one `rs` per row.
+                    $(($r, false, true) => unsafe { micro::<$r, 2>(kc, a.ptr, a.cs, b, c, ldc, add, nr) },
+                      // SAFETY: as above.
+                      ($r, true, true) => unsafe { micro::<$r, 1>(kc, a.ptr, a.cs, b, c, ldc, add, nr) },
+                      // SAFETY: as above.
+                      ($r, false, false) => unsafe { micro_rows::<$r, 2>(kc, a.ptr, a.rs, b, c, ldc, add, nr) },
+                      // SAFETY: as above.
+                      ($r, true, false) => unsafe { micro_rows::<$r, 1>(kc, a.ptr, a.rs, b, c, ldc, add, nr) },)*
                     _ => unreachable!("internal: tile of {mr} rows"),
                 }
             };
@@ -54,17 +93,21 @@ const _: () = assert!(KC * Avx2::NR * 4 <= 16 * 1024 && Avx2::LANES <= MAX_LANES
 /// The register tile: `M` rows x `V` vectors of 8 columns, summed over
 /// `kc` from zero, then stored into (or, with `add`, added to) C; the
 /// columns from `nr` on are left alone (masked loads and stores, used only
-/// on a last, partial panel: AMD's masked stores are slow).
+/// on a last, partial panel: AMD's masked stores are slow). Row i of A's
+/// column p is at `a + p*cs + i`: a packed panel (`cs = MR`) or a
+/// column-major A read in place.
 ///
 /// # Safety
-/// AVX2 and FMA must be available; `a` must be valid for `kc*MR` reads,
-/// `b` for `kc*NR`, and `c` for reads and writes of rows `0..M` (stride
-/// `ldc`) at columns `0..nr`, `nr <= 8 V`.
+/// AVX2 and FMA must be available; `a` must be valid for reads at
+/// `p*cs + i`, p < kc, i < M, `b` for `kc*NR`, and `c` for reads and
+/// writes of rows `0..M` (stride `ldc`) at columns `0..nr`, `nr <= 8 V`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn micro<const M: usize, const V: usize>(
     kc: usize,
     a: *const f32,
+    cs: usize,
     b: *const f32,
     c: *mut f32,
     ldc: usize,
@@ -72,29 +115,96 @@ unsafe fn micro<const M: usize, const V: usize>(
     nr: usize,
 ) {
     use std::arch::x86_64::*;
-    const MR: usize = Avx2::MR;
     const NR: usize = Avx2::NR;
     let mut acc = [[_mm256_setzero_ps(); V]; M];
     for p in 0..kc {
         // SAFETY: p < kc and V <= 2, so these reads stay inside the panels (caller).
         let bv: [__m256; V] =
             std::array::from_fn(|v| unsafe { _mm256_loadu_ps(b.add(p * NR + 8 * v)) });
+        // SAFETY: column p < kc of A (caller).
+        let col = unsafe { a.add(p * cs) };
         for (i, row) in acc.iter_mut().enumerate() {
-            // SAFETY: i < M <= MR, inside the A panel (caller).
-            let av = _mm256_set1_ps(unsafe { *a.add(p * MR + i) });
+            // SAFETY: row i < M of column p (caller).
+            let av = _mm256_set1_ps(unsafe { *col.add(i) });
             for v in 0..V {
                 row[v] = _mm256_fmadd_ps(av, bv[v], row[v]);
             }
         }
     }
+    // SAFETY: C's rows and columns below nr are the caller's contract.
+    unsafe { store_tile(&acc, c, ldc, add, nr) }
+}
+
+/// `micro` reading a row-major A where it lies (row i of column p at
+/// `a + i*rs + p`): the same FMAs in the same order, so the same sums.
+///
+/// # Safety
+/// As `micro`, with `a` valid for reads at `i*rs + p`, p < kc, i < M.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_rows<const M: usize, const V: usize>(
+    kc: usize,
+    a: *const f32,
+    rs: usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+    nr: usize,
+) {
+    use std::arch::x86_64::*;
+    const NR: usize = Avx2::NR;
+    let mut acc = [[_mm256_setzero_ps(); V]; M];
+    let mut rows = [a; M];
+    for (i, r) in rows.iter_mut().enumerate() {
+        // SAFETY: row i < M of A (caller).
+        *r = unsafe { a.add(i * rs) };
+    }
+    for p in 0..kc {
+        // SAFETY: p < kc and V <= 2, so these reads stay inside the panel (caller).
+        let bv: [__m256; V] =
+            std::array::from_fn(|v| unsafe { _mm256_loadu_ps(b.add(p * NR + 8 * v)) });
+        for (row, &r) in acc.iter_mut().zip(&rows) {
+            // SAFETY: column p < kc of a row of A (caller).
+            let av = _mm256_set1_ps(unsafe { *r.add(p) });
+            for v in 0..V {
+                row[v] = _mm256_fmadd_ps(av, bv[v], row[v]);
+            }
+        }
+    }
+    // SAFETY: C's rows and columns below nr are the caller's contract.
+    unsafe { store_tile(&acc, c, ldc, add, nr) }
+}
+
+/// The accumulators of an `M` x `V`-vector tile stored into (or, with
+/// `add`, added to) C, columns below `nr`: the AVX2 tiles' end. Always
+/// inlined, so the accumulators stay in registers.
+///
+/// # Safety
+/// AVX2 available; `c` valid for reads and writes of rows `0..M` (stride
+/// `ldc`) at columns `0..nr`, `nr <= 8 V`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn store_tile<const M: usize, const V: usize>(
+    acc: &[[std::arch::x86_64::__m256; V]; M],
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+    nr: usize,
+) {
+    use std::arch::x86_64::*;
     let full = nr == 8 * V;
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let masks: [__m256i; V] = std::array::from_fn(|v| {
-        _mm256_cmpgt_epi32(
-            _mm256_set1_epi32(nr.saturating_sub(8 * v).min(8) as i32),
-            lane,
-        )
-    });
+    // SAFETY: AVX2 is available (caller).
+    let masks: [__m256i; V] = unsafe {
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        std::array::from_fn(|v| {
+            _mm256_cmpgt_epi32(
+                _mm256_set1_epi32(nr.saturating_sub(8 * v).min(8) as i32),
+                lane,
+            )
+        })
+    };
     for (i, row) in acc.iter().enumerate() {
         for (v, &x) in row.iter().enumerate() {
             // SAFETY: row i < M of C; whole vectors only when all 8 V
@@ -122,9 +232,26 @@ unsafe fn micro<const M: usize, const V: usize>(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
 unsafe fn micro<const M: usize, const V: usize>(
     _: usize,
     _: *const f32,
+    _: usize,
+    _: *const f32,
+    _: *mut f32,
+    _: usize,
+    _: bool,
+    _: usize,
+) {
+    unreachable!("the packed kernel runs only where `available` says so")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_rows<const M: usize, const V: usize>(
+    _: usize,
+    _: *const f32,
+    _: usize,
     _: *const f32,
     _: *mut f32,
     _: usize,

@@ -104,6 +104,8 @@ pub(crate) trait Kernel: 'static {
 
     /// Whether the kernel has `tile_in_place`.
     const A_IN_PLACE: bool = false;
+    /// Most columns of a product that reads a column-major A in place.
+    const IN_PLACE_COL_MAX: usize = IN_PLACE_MAX_N_COL_MAJOR;
 
     /// `tile` with A read where it lies (`a`: row-major or column-major)
     /// instead of from a packed panel; the same sums, so the same bits.
@@ -158,7 +160,7 @@ pub(crate) trait Kernel: 'static {
 pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 9]> {
     fn of<K: Kernel>() -> [usize; 9] {
         let on = usize::from(K::A_IN_PLACE);
-        let (rows, cols) = (on * IN_PLACE_MAX_N_ROW_MAJOR, on * IN_PLACE_MAX_N_COL_MAJOR);
+        let (rows, cols) = (on * IN_PLACE_MAX_N_ROW_MAJOR, on * K::IN_PLACE_COL_MAX);
         [
             K::MR,
             K::NR,
@@ -280,7 +282,8 @@ pub(crate) struct InPlace {
 pub(crate) const IN_PLACE_MAX_N_ROW_MAJOR: usize = 256;
 /// ... and a column-major A, whose columns (one line per step of the
 /// inner dimension) a packed panel reads better from 4 column panels on
-/// (measured 6 % slower in place at 196 columns, 10 % faster at 128).
+/// (measured 6 % slower in place at 196 columns, 10 % faster at 128, on
+/// AVX-512; `Kernel::IN_PLACE_COL_MAX` for a kernel's own limit).
 pub(crate) const IN_PLACE_MAX_N_COL_MAJOR: usize = 128;
 
 /// Whether `block::<K>` reads A in place for a product of `n` columns: a
@@ -288,7 +291,7 @@ pub(crate) const IN_PLACE_MAX_N_COL_MAJOR: usize = 128;
 /// is kept), and `K::LANES <= n` up to the layout's limit.
 fn in_place<K: Kernel>(a: &View<'_>, n: usize) -> bool {
     let max = if a.rs == 1 {
-        IN_PLACE_MAX_N_COL_MAJOR
+        K::IN_PLACE_COL_MAX
     } else if a.cs == 1 {
         IN_PLACE_MAX_N_ROW_MAJOR
     } else {
