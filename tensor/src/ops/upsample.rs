@@ -134,8 +134,10 @@ fn bilinear_plane<T: Float>(
     rows: &mut Vec<T>,
 ) {
     let (h, wo) = (xp.len() / w, tx.len());
-    rows.clear();
-    rows.resize(h * wo, T::ZERO);
+    // reused across planes: a row is read only after this plane made it
+    if rows.len() < h * wo {
+        rows.resize(h * wo, T::ZERO);
+    }
     // the last input row made: sources never decrease along the output
     // rows, and y0 <= y1 <= y0 + 1, so a row not past it is made already
     let mut made = None;

@@ -18,11 +18,7 @@ fn every_kernel_branch_forward_and_gradients() {
 #[test]
 fn im2col_weight_gradient_on_one_to_three_threads() {
     for threads in [1, 2, 3] {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("a pool");
-        let failures: Vec<String> = pool.install(|| {
+        let failures = on_threads(threads, || {
             branches::cases()
                 .iter()
                 .filter(|c| c.plan[2] == tensor::ConvKernel::Im2col)
@@ -37,6 +33,15 @@ fn im2col_weight_gradient_on_one_to_three_threads() {
     }
 }
 
+/// `f` in a pool of `threads` threads.
+fn on_threads(threads: usize, f: impl FnOnce() -> Vec<String> + Send) -> Vec<String> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a pool")
+        .install(f)
+}
+
 /// The direct forward splits a group's channel blocks into parts when
 /// (image, group) pairs are fewer than threads: its cases on 1, 2 and 3
 /// threads, with split parts along rows and over the flat run, one of
@@ -46,11 +51,7 @@ fn direct_forward_split_on_one_to_three_threads() {
     use tensor::ops::conv::tiles::{DIRECT_OB, direct_layout, direct_part_blocks};
     let (mut rows, mut flat, mut partial) = (false, false, false);
     for threads in [1, 2, 3] {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("a pool");
-        let failures: Vec<String> = pool.install(|| {
+        let failures = on_threads(threads, || {
             branches::cases()
                 .iter()
                 .filter(|c| c.plan[0] == tensor::ConvKernel::Direct)

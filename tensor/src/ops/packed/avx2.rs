@@ -8,6 +8,14 @@
 
 use super::{InPlace, KC, Kernel, MAX_LANES};
 
+/// `$micro::<M, V>$args` for a tile of `$mr` rows (1..=6) and one vector
+/// of columns (`$one`) or two: the AVX-512 tiles' dispatch over AVX2's rows.
+macro_rules! by_tile_shape {
+    ($micro:ident $args:tt, $mr:expr, $one:expr) => {
+        super::avx512::by_tile_shape!(@rows $micro $args, $mr, $one; 1 2 3 4 5 6)
+    };
+}
+
 /// AVX2 + FMA (`Isa::Avx2`).
 pub(crate) struct Avx2;
 
@@ -30,18 +38,8 @@ impl Kernel for Avx2 {
     ) {
         // a last panel of at most 8 columns needs only one vector per row
         let one = nr <= Self::LANES;
-        macro_rules! run {
-            ($($r:literal)*) => {
-                match (mr, one) {
-                    // SAFETY: the caller's contract (`Kernel::tile`).
-                    $(($r, false) => unsafe { micro::<$r, 2>(kc, a, Self::MR, b, c, ldc, add, nr) },
-                      // SAFETY: as above, with one vector of columns.
-                      ($r, true) => unsafe { micro::<$r, 1>(kc, a, Self::MR, b, c, ldc, add, nr) },)*
-                    _ => unreachable!("internal: tile of {mr} rows"),
-                }
-            };
-        }
-        run!(1 2 3 4 5 6);
+        // SAFETY: the caller's contract (`Kernel::tile`).
+        unsafe { by_tile_shape!(micro(kc, a, Self::MR, b, c, ldc, add, nr), mr, one) }
     }
 
     const A_IN_PLACE: bool = true;
@@ -61,24 +59,15 @@ impl Kernel for Avx2 {
         add: bool,
     ) {
         let one = nr <= Self::LANES;
-        macro_rules! run {
-            ($($r:literal)*) => {
-                match (mr, one, a.rs == 1) {
-                    // SAFETY: the caller's contract (`Kernel::tile_in_place`):
-                    // a column-major A steps `cs` per column, a row-major
-                    // one `rs` per row.
-                    $(($r, false, true) => unsafe { micro::<$r, 2>(kc, a.ptr, a.cs, b, c, ldc, add, nr) },
-                      // SAFETY: as above.
-                      ($r, true, true) => unsafe { micro::<$r, 1>(kc, a.ptr, a.cs, b, c, ldc, add, nr) },
-                      // SAFETY: as above.
-                      ($r, false, false) => unsafe { micro_rows::<$r, 2>(kc, a.ptr, a.rs, b, c, ldc, add, nr) },
-                      // SAFETY: as above.
-                      ($r, true, false) => unsafe { micro_rows::<$r, 1>(kc, a.ptr, a.rs, b, c, ldc, add, nr) },)*
-                    _ => unreachable!("internal: tile of {mr} rows"),
-                }
-            };
+        // SAFETY: the caller's contract (`Kernel::tile_in_place`): a
+        // column-major A steps `cs` per column, a row-major one `rs` per row.
+        unsafe {
+            if a.rs == 1 {
+                by_tile_shape!(micro(kc, a.ptr, a.cs, b, c, ldc, add, nr), mr, one)
+            } else {
+                by_tile_shape!(micro_rows(kc, a.ptr, a.rs, b, c, ldc, add, nr), mr, one)
+            }
         }
-        run!(1 2 3 4 5 6);
     }
 
     unsafe fn transpose(src: &[&[f32]; MAX_LANES], valid: usize, dst: *mut f32, ld: usize) {
