@@ -6,6 +6,8 @@
 //! products on the bf16 unit and on the float32 fallback. Alone
 //! in its test binary: the cap is process-wide.
 
+#[path = "it/common/bf16_conv.rs"]
+mod bf16_conv;
 #[path = "it/common/conv_branches.rs"]
 mod branches;
 #[path = "it/common/conv_ref.rs"]
@@ -77,35 +79,44 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     }
 }
 
-/// The bf16 branch cases on the bf16 unit (where this CPU has one) and on
-/// the float32 fallback; where both run, a product of `a` and `b` differs
+/// The bf16 branch cases (the products' and the direct kernel's) on the
+/// bf16 unit (where this CPU has one) and on the float32 fallback; where
+/// both run, a product of `a` and `b` and a grouped convolution differ
 /// between them (the unit sums in pairs), which shows the unit ran.
 fn bf16_products_on_the_unit_and_the_fallback(a: &tensor::Tensor, b: &tensor::Tensor) {
     let mut bits = Vec::new();
     for on in [true, false] {
         isa::set_bf16_units(on);
         let unit = isa::bf16_unit();
-        let fails = gemm_cases::check_all_bf16();
+        let mut fails = gemm_cases::check_all_bf16();
+        fails.extend(branches::check_all_bf16());
         assert!(fails.is_empty(), "{unit:?}: {}", fails.join("\n"));
-        let p = a
-            .to_dtype(tensor::DType::BF16)
-            .matmul(&b.to_dtype(tensor::DType::BF16));
+        let bf = |t: &tensor::Tensor| t.to_dtype(tensor::DType::BF16);
+        let p = bf(a).matmul(&bf(b));
+        // and a grouped convolution, whose forward is the direct kernel's
+        let (x, w) = (
+            tensor::Tensor::randn(&[1, 12, 9, 20], tensor::DType::F32, 9),
+            tensor::Tensor::randn(&[8, 3, 3, 3], tensor::DType::F32, 10),
+        );
+        let y = bf(&x).conv2d(&bf(&w), None, tensor::Conv2dParams::new(1, 1, 1, 4));
         bits.push((
             unit,
-            p.to_vec::<f32>()
+            [p, y]
                 .iter()
-                .map(|x| x.to_bits())
-                .collect::<Vec<_>>(),
+                .map(|t| t.to_vec::<f32>().iter().map(|x| x.to_bits()).collect())
+                .collect::<Vec<Vec<_>>>(),
         ));
     }
     isa::set_bf16_units(true);
     assert_eq!(bits[1].0, Bf16Unit::Fp32, "the switch turns the unit off");
     if Bf16Unit::Avx512Bf16.supported() {
         assert_eq!(bits[0].0, Bf16Unit::Avx512Bf16);
-        assert!(
-            bits[0].1 != bits[1].1,
-            "bf16 unit and fallback gave the same bits"
-        );
+        for (i, what) in ["product", "direct convolution"].iter().enumerate() {
+            assert!(
+                bits[0].1[i] != bits[1].1[i],
+                "bf16 unit and fallback gave the same bits for the {what}"
+            );
+        }
     }
     eprintln!("bf16 units checked: {:?}", [bits[0].0, bits[1].0]);
 }

@@ -13,10 +13,12 @@
 //! shifted route and of `matmul` run on the CPU's bf16 unit where it has
 //! one (`isa::bf16_unit`: AVX-512-BF16 `vdpbf16ps`, `packed/avx512_bf16.rs`)
 //! and on the float32 packed kernel otherwise: the same results up to the
-//! order of the float32 sums. The grouped (direct) and Winograd routes stay
-//! float32 (Winograd's products read transforms, which are not bf16
-//! values). AMX is not written yet: it needs a CPU that has it to be
-//! tested on.
+//! order of the float32 sums. The direct kernel runs on the unit too
+//! (`conv/direct.rs`, `direct::on_unit`): its forward and input gradient
+//! in pairs of input channels, its weight gradient in pairs of outputs.
+//! The Winograd route stays float32 (its products read transforms, which
+//! are not bf16 values). AMX is not
+//! written yet: it needs a CPU that has it to be tested on.
 //!
 //! The unit's kernel rounds what it packs to the nearest bf16, so a pass
 //! whose products all run on it (`unit_rounds`) reads float32 values as
@@ -27,7 +29,7 @@
 //! as through the copies (rounding a bf16 value again leaves it).
 //!
 //! Error bound of one output (derived in `tests/it/mixed.rs`): with
-//! u = 2^-9 the unit roundoff of bf16 and K the length of the sum,
+//! u = 2^-8 the unit roundoff of bf16 (8 bits of precision) and K the length of the sum,
 //! |y - y_exact| <= (2u + u^2 + c K 2^-24 (1 + u)^2) * sum_k |x_k| |w_k|,
 //! c = 1 for a plain float32 sum (first order); the tests allow c = 4 for
 //! the Winograd route, whose transforms add sums of their own.
@@ -65,16 +67,17 @@ fn rounded(g: &Tensor) -> Tensor {
 }
 
 /// Whether every product of a pass on `kernel` runs on the bf16 unit,
-/// which rounds its operands to the nearest bf16 as it packs them: such a
-/// pass may read float32 values unrounded (rounding a bf16 value again
-/// leaves it) and is spared the widened copies. The direct and Winograd
-/// kernels compute in float32 outside those products, so they read
-/// rounded values.
+/// which rounds its operands to the nearest bf16 as it lays them out: such
+/// a pass may read float32 values unrounded (rounding a bf16 value again
+/// leaves it) and is spared the widened copies. The direct kernel runs
+/// each of its passes on the unit (`direct::on_unit`); the Winograd kernel
+/// computes in float32 outside the products, so it reads rounded values.
 fn unit_rounds(kernel: ConvKernel) -> bool {
-    matches!(
-        kernel,
-        ConvKernel::Im2col | ConvKernel::Im2colBatched | ConvKernel::Shifted
-    ) && products_round()
+    match kernel {
+        ConvKernel::Im2col | ConvKernel::Im2colBatched | ConvKernel::Shifted => products_round(),
+        ConvKernel::Direct => bf16_unit() == Bf16Unit::Avx512Bf16,
+        ConvKernel::Winograd => false,
+    }
 }
 
 /// Whether products of marked views run on the bf16 unit (our packed

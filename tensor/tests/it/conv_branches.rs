@@ -2,6 +2,8 @@
 //! the definition's loops and central finite differences (the cases and how
 //! they cover the kernels: `common/conv_branches.rs`).
 
+#[path = "common/bf16_conv.rs"]
+pub mod bf16_conv;
 #[path = "common/conv_branches.rs"]
 mod branches;
 #[path = "common/conv_ref.rs"]
@@ -11,6 +13,15 @@ pub use conv_ref::Shapes;
 #[test]
 fn every_kernel_branch_forward_and_gradients() {
     branches::check_all(true);
+}
+
+/// The direct cases as bf16 convolutions: on a CPU with AVX-512-BF16 the
+/// forward and the input gradient run the pair tiles (`isa_paths` runs
+/// them on the float32 fallback too).
+#[test]
+fn direct_branches_in_bf16() {
+    let fails = branches::check_all_bf16();
+    assert!(fails.is_empty(), "{}", fails.join("\n"));
 }
 
 /// The im2col weight gradient splits its sum by the thread count (see

@@ -20,7 +20,14 @@
 //!   overlapping ranges: 25 % faster at ResNeXt's stride 2); per-(channel,
 //!   tap) lane accumulators collect the weight gradient over blocks of
 //!   tiles. The output gradient is copied into the flat layout with zeros
-//!   in the dropped columns, so they add nothing.
+//!   in the dropped columns, so they add nothing;
+//! * a bf16 convolution on a CPU with AVX-512-BF16 (`on_unit`) runs the
+//!   forward (and so the input gradient) on the bf16 unit: each plane of the
+//!   buffer holds two input channels as the halves of 32-bit pairs, rounded
+//!   as they are loaded, and a tap (channel pair, ky, kx) is one
+//!   `vdpbf16ps` adding both channels' products to a lane: half the
+//!   instructions of the float32 tile. An odd group's last pair has a zero
+//!   high half, in the input and the weights.
 //!
 //! The loops are plain Rust over fixed-size arrays; they are compiled a
 //! second time with AVX-512 (and AVX2+FMA) enabled and picked at run time,
@@ -35,7 +42,8 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use super::{Geom, phases};
-use crate::dtype::Float;
+use crate::dtype::{DType, Float};
+use crate::isa::{Bf16Unit, bf16_unit};
 use crate::ops::elementwise::{unwritten, write_copied};
 #[cfg(target_arch = "x86_64")]
 use crate::widened;
@@ -79,10 +87,15 @@ pub(crate) struct Flat {
     buf_len: usize,
     /// the forward's tiles run along output rows (see `forward_job`)
     by_rows: bool,
+    /// on the bf16 unit: each plane holds a pair of input channels (2c,
+    /// 2c + 1) as the two bf16 halves of one 32-bit value (`pairs`)
+    pairs: bool,
 }
 
 impl Flat {
-    fn new(geo: &Geom) -> Flat {
+    /// The layout of `geo`'s jobs; with `pairs`, of its input in channel
+    /// pairs (`on_unit`).
+    fn new(geo: &Geom, pairs: bool) -> Flat {
         let (sy, sx) = geo.p.stride;
         let hp = geo.h + 2 * geo.p.padding.0;
         let wp = geo.w + 2 * geo.p.padding.1;
@@ -99,9 +112,10 @@ impl Flat {
             taps: Vec::with_capacity(geo.k()),
             buf_len: 0,
             by_rows: geo.ho * geo.wo.div_ceil(LANES) <= len.div_ceil(LANES),
+            pairs,
         };
         let (dy, dx) = geo.p.dilation;
-        for ci in 0..geo.cg {
+        for ci in 0..f.planes(geo) {
             for ky in 0..geo.kh {
                 for kx in 0..geo.kw {
                     let (y, x) = (ky * dy, kx * dx);
@@ -111,8 +125,16 @@ impl Flat {
         }
         let max_tap = f.taps.iter().copied().max().unwrap_or(0);
         // a pair from a row's last valid output may reach a pair past `span`
-        f.buf_len = (geo.cg * sy * sx * rows * cols).max(max_tap + f.span + PAIR);
+        f.buf_len = (f.planes(geo) * sy * sx * rows * cols).max(max_tap + f.span + PAIR);
         f
+    }
+    /// Input channels of the buffer: the group's, or its pairs.
+    fn planes(&self, geo: &Geom) -> usize {
+        if self.pairs {
+            geo.cg.div_ceil(2)
+        } else {
+            geo.cg
+        }
     }
     /// Start of row `r` of plane (qy, qx) of channel `ci`.
     #[inline(always)]
@@ -160,39 +182,64 @@ impl Flat {
         }
         (e, o)
     }
-    /// Fills the interior from `x` (cg x h x w).
+    /// Fills the interior from `x` (cg x h x w); in pairs, rounding each
+    /// value to bf16 as the unit does (`pairs` is the row of pairs it
+    /// builds them in).
     #[inline(always)]
-    fn load<T: Float>(&self, buf: &mut [T], x: &[T], geo: &Geom) {
+    fn load<T: Float>(&self, buf: &mut [T], x: &[T], geo: &Geom, pairs: &mut Vec<u32>) {
+        let (h, w) = (geo.h, geo.w);
+        let row = |ci: usize, iy: usize| &x[(ci * h + iy) * w..(ci * h + iy + 1) * w];
+        if !self.pairs {
+            for ci in 0..geo.cg {
+                for iy in 0..h {
+                    self.load_row(buf, ci, iy, row(ci, iy), geo);
+                }
+            }
+            return;
+        }
+        assert!(
+            T::DTYPE == DType::F32,
+            "internal: channel pairs of {:?}",
+            T::DTYPE
+        );
+        pairs.resize(w, 0);
+        for cp in 0..self.planes(geo) {
+            for iy in 0..h {
+                let hi = (2 * cp + 1 < geo.cg).then(|| bytemuck::cast_slice(row(2 * cp + 1, iy)));
+                crate::ops::packed::pair_row(bytemuck::cast_slice(row(2 * cp, iy)), hi, pairs);
+                let bits: &[T] = bytemuck::cast_slice(&pairs[..]);
+                self.load_row(buf, cp, iy, bits, geo);
+            }
+        }
+    }
+    /// Input row `iy` of buffer channel `ci` from `src` (w values).
+    #[inline(always)]
+    fn load_row<T: Float>(&self, buf: &mut [T], ci: usize, iy: usize, src: &[T], geo: &Geom) {
         let w = geo.w;
-        for ci in 0..geo.cg {
-            for iy in 0..geo.h {
-                let src = &x[(ci * geo.h + iy) * w..(ci * geo.h + iy + 1) * w];
-                if self.sx == 2 && w > 1 {
-                    // the ResNeXt case: even and odd columns to their
-                    // phases, in pairs (a strided copy stays scalar)
-                    let (e, o) = self.halves(ci, iy, geo);
-                    for (i, pair) in src.chunks_exact(2).enumerate() {
-                        buf[e + i] = pair[0];
-                        buf[o + i] = pair[1];
-                    }
-                    if w % 2 == 1 {
-                        buf[e + w / 2] = src[w - 1];
-                    }
-                    continue;
-                }
-                for (at, first) in self.row(ci, iy, geo) {
-                    if self.sx == 1 {
-                        buf[at..at + w].copy_from_slice(src);
-                        continue;
-                    }
-                    let n = (w - first).div_ceil(self.sx);
-                    for (d, &v) in buf[at..at + n]
-                        .iter_mut()
-                        .zip(src[first..].iter().step_by(self.sx))
-                    {
-                        *d = v;
-                    }
-                }
+        if self.sx == 2 && w > 1 {
+            // the ResNeXt case: even and odd columns to their phases, in
+            // pairs (a strided copy stays scalar)
+            let (e, o) = self.halves(ci, iy, geo);
+            for (i, pair) in src.chunks_exact(2).enumerate() {
+                buf[e + i] = pair[0];
+                buf[o + i] = pair[1];
+            }
+            if w % 2 == 1 {
+                buf[e + w / 2] = src[w - 1];
+            }
+            return;
+        }
+        for (at, first) in self.row(ci, iy, geo) {
+            if self.sx == 1 {
+                buf[at..at + w].copy_from_slice(src);
+                continue;
+            }
+            let n = (w - first).div_ceil(self.sx);
+            for (d, &v) in buf[at..at + n]
+                .iter_mut()
+                .zip(src[first..].iter().step_by(self.sx))
+            {
+                *d = v;
             }
         }
     }
@@ -318,6 +365,7 @@ pub(crate) const PAIR: usize = 2 * LANES;
 mod vector {
     use super::{LANES, OB, PAIR, WO, WT};
     use crate::dtype::{DType, Float};
+    use crate::isa::Bf16Unit;
 
     /// A job's tap offsets, with what the tiles' loads need checked once
     /// per job instead of once per tile: f32 operands on a CPU (and cap)
@@ -327,11 +375,16 @@ mod vector {
         max_tap: usize,
         /// AVX-512 (pairs and single tiles), else AVX2 + FMA (single)
         wide: bool,
+        /// the operands are channel pairs of bf16 (`Flat::pairs`): each
+        /// tap is a `vdpbf16ps`, two products per lane
+        unit: bool,
     }
 
     impl<'a> Tile<'a> {
-        /// `None` where these tiles do not run.
-        pub(super) fn new<T: Float>(taps: &'a [usize]) -> Option<Tile<'a>> {
+        /// `None` where these tiles do not run; `unit`: the operands are
+        /// bf16 pairs, which only these tiles read (so `unit` needs the
+        /// bf16 unit, and then they run).
+        pub(super) fn new<T: Float>(taps: &'a [usize], unit: bool) -> Option<Tile<'a>> {
             // Some(whether AVX-512) where the tiles run
             #[cfg(target_arch = "x86_64")]
             let wide = match crate::isa::active() {
@@ -342,10 +395,15 @@ mod vector {
             };
             #[cfg(not(target_arch = "x86_64"))]
             let wide = None;
+            assert!(
+                !unit || (wide == Some(true) && crate::isa::bf16_unit() == Bf16Unit::Avx512Bf16),
+                "internal: bf16 pairs without the bf16 unit"
+            );
             wide.map(|wide| Tile {
                 taps,
                 max_tap: taps.iter().copied().max().unwrap_or(0),
                 wide,
+                unit,
             })
         }
 
@@ -375,16 +433,18 @@ mod vector {
                 "internal: direct tile out of bounds"
             );
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `new` found AVX-512F where `wide`, else AVX2 and FMA
-            // (a CPU feature does not go away); every tap's `N` values lie
-            // in `src` and every weight in `wb` (asserted above; `max_tap`
-            // is the largest of `taps`); `acc` holds OB x N floats; pairs
-            // only where `wide` (asserted).
+            // SAFETY: `new` found AVX-512F where `wide`, else AVX2 and FMA,
+            // and AVX-512-BF16 where `unit` (a CPU feature does not go
+            // away); every tap's `N` values lie in `src` and every weight
+            // in `wb` (asserted above; `max_tap` is the largest of `taps`);
+            // `acc` holds OB x N floats; pairs only where `wide` (asserted).
             unsafe {
-                match (self.wide, N / LANES) {
-                    (true, 1) => avx512::<1>(src, base, self.taps, wb, acc),
-                    (true, _) => avx512::<2>(src, base, self.taps, wb, acc),
-                    (false, _) => avx2(src, base, self.taps, wb, acc),
+                match (self.wide, self.unit, N / LANES) {
+                    (true, true, 1) => avx512_bf16::<1>(src, base, self.taps, wb, acc),
+                    (true, true, _) => avx512_bf16::<2>(src, base, self.taps, wb, acc),
+                    (true, false, 1) => avx512::<1>(src, base, self.taps, wb, acc),
+                    (true, false, _) => avx512::<2>(src, base, self.taps, wb, acc),
+                    (false, ..) => avx2(src, base, self.taps, wb, acc),
                 }
             }
         }
@@ -417,6 +477,46 @@ mod vector {
                 let w = _mm512_set1_ps(unsafe { *wb.get_unchecked(t * OB + b) });
                 for (av, &sv) in ab.iter_mut().zip(&s) {
                     *av = _mm512_fmadd_ps(sv, w, *av);
+                }
+            }
+        }
+        for (b, ab) in a.iter().enumerate() {
+            for (h, &v) in ab.iter().enumerate() {
+                // SAFETY: (b * H + h + 1) * LANES <= OB * H * LANES = acc.len().
+                unsafe { _mm512_storeu_ps(acc.as_mut_ptr().add((b * H + h) * LANES), v) };
+            }
+        }
+    }
+
+    /// `avx512` on bf16 pairs: `src` and `wb` hold two bf16 per float
+    /// (`Flat::pairs`), and each tap adds both products to a lane, in the
+    /// order `vdpbf16ps` has.
+    ///
+    /// # Safety
+    /// AVX-512F and AVX-512-BF16 available; otherwise as `avx512`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn avx512_bf16<const H: usize>(
+        src: &[f32],
+        base: usize,
+        taps: &[usize],
+        wb: &[f32],
+        acc: &mut [f32],
+    ) {
+        use crate::ops::packed::as_bh;
+        use std::arch::x86_64::*;
+        let mut a = [[_mm512_setzero_ps(); H]; OB];
+        for (t, &tp) in taps.iter().enumerate() {
+            let s: [__m512bh; H] = std::array::from_fn(|h| {
+                // SAFETY: base + tp + H * LANES <= src.len() (the contract).
+                as_bh(unsafe { _mm512_loadu_si512(src.as_ptr().add(base + tp + h * LANES).cast()) })
+            });
+            for (b, ab) in a.iter_mut().enumerate() {
+                // SAFETY: t * OB + b < taps.len() * OB <= wb.len().
+                let pair = unsafe { wb.get_unchecked(t * OB + b) }.to_bits();
+                let w = as_bh(_mm512_set1_epi32(pair as i32));
+                for (av, &sv) in ab.iter_mut().zip(&s) {
+                    *av = _mm512_dpbf16_ps(*av, sv, w);
                 }
             }
         }
@@ -503,6 +603,83 @@ mod vector {
         }
     }
 
+    /// `wgrad` on bf16 operands (`gy`, `src` as bits) on the bf16 unit:
+    /// `a[o][t][l] +=` the products of flat outputs `j0 + 2l` and `j0 + 2l +
+    /// 1`, for tiles `j0` of `PAIR` outputs from `j0s.start` (a multiple of
+    /// `PAIR` apart from the block's start), in the order `vdpbf16ps` has.
+    #[inline(always)]
+    pub(super) fn wgrad_bf16<T: Float>(
+        gy: &[u16],
+        gys: [usize; WO],
+        src: &[u16],
+        taps: [usize; WT],
+        j0s: std::ops::Range<usize>,
+        a: &mut [[[T; LANES]; WT]; WO],
+    ) {
+        let a: &mut [f32] = bytemuck::cast_slice_mut(a.as_flattened_mut().as_flattened_mut());
+        let end = j0s.start + j0s.len().div_ceil(PAIR) * PAIR;
+        assert!(
+            T::DTYPE == DType::F32
+                && crate::isa::bf16_unit() == Bf16Unit::Avx512Bf16
+                && gys.iter().all(|&g| g + end <= gy.len())
+                && taps.iter().all(|&t| t + end <= src.len()),
+            "internal: direct bf16 weight tile out of bounds"
+        );
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the unit is there (AVX-512F and BF16, asserted); every
+        // load lies in `gy` or `src` (asserted: each base plus the last
+        // tile's end); `a` holds WO x WT x LANES floats.
+        unsafe {
+            wgrad_avx512_bf16(gy, gys, src, taps, j0s, a)
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F and BF16 available; `g + j0 + PAIR <= gy.len()` for every
+    /// `g` of `gys` and tile `j0`, likewise `t + j0 + PAIR <= src.len()`
+    /// for the taps; `a.len() == WO * WT * LANES`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn wgrad_avx512_bf16(
+        gy: &[u16],
+        gys: [usize; WO],
+        src: &[u16],
+        taps: [usize; WT],
+        j0s: std::ops::Range<usize>,
+        a: &mut [f32],
+    ) {
+        use crate::ops::packed::as_bh;
+        use std::arch::x86_64::*;
+        let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
+        let at = |o: usize, t: usize| (o * WT + t) * LANES;
+        let mut acc = [[_mm512_setzero_ps(); WT]; WO];
+        for (o, ao) in acc.iter_mut().enumerate() {
+            for (t, v) in ao.iter_mut().enumerate() {
+                // SAFETY: at(o, t) + LANES <= WO * WT * LANES = a.len().
+                *v = unsafe { _mm512_loadu_ps(ap.add(at(o, t))) };
+            }
+        }
+        for j0 in j0s.step_by(PAIR) {
+            let s: [__m512bh; WT] = std::array::from_fn(|t| {
+                // SAFETY: taps[t] + j0 + PAIR <= src.len() (the contract).
+                as_bh(unsafe { _mm512_loadu_si512(sp.add(taps[t] + j0).cast()) })
+            });
+            for (o, ao) in acc.iter_mut().enumerate() {
+                // SAFETY: gys[o] + j0 + PAIR <= gy.len() (the contract).
+                let g = as_bh(unsafe { _mm512_loadu_si512(gp.add(gys[o] + j0).cast()) });
+                for (v, &st) in ao.iter_mut().zip(&s) {
+                    *v = _mm512_dpbf16_ps(*v, st, g);
+                }
+            }
+        }
+        for (o, ao) in acc.iter().enumerate() {
+            for (t, &v) in ao.iter().enumerate() {
+                // SAFETY: at(o, t) + LANES <= a.len(), as for the loads.
+                unsafe { _mm512_storeu_ps(ap.add(at(o, t)), v) };
+            }
+        }
+    }
+
     /// # Safety
     /// AVX2 and FMA available; `g + j0 + LANES <= gy.len()` for every `g` of
     /// `gys` and tile `j0`, likewise `t + j0 + LANES <= src.len()` for the
@@ -573,20 +750,44 @@ fn weight_block<T>(geo: &Geom, ogp: usize) -> usize {
 }
 
 /// The forward's weights, per group as [oc block][tap][OB], zero-padded to
-/// whole blocks: laid out once for every job of a call.
-fn forward_weights<T: Float>(w: &[T], geo: &Geom) -> Vec<T> {
-    let (og, ntap) = (geo.og, geo.k());
+/// whole blocks: laid out once for every job of a call. In `fl`'s pairs,
+/// a tap is (channel pair, ky, kx) and its weight the pair of the two
+/// channels' weights (the high half zero past an odd group's last channel).
+fn forward_weights<T: Float>(w: &[T], geo: &Geom, fl: &Flat) -> Vec<T> {
+    let (og, ntap, k) = (geo.og, fl.taps.len(), geo.k());
     let ogp = og.div_ceil(OB) * OB;
     let mut wt = vec![T::ZERO; geo.g * ogp * ntap];
+    let khw = geo.kh * geo.kw;
     for g in 0..geo.g {
         for oc in 0..og {
+            let wo = &w[(g * og + oc) * k..][..k];
             for t in 0..ntap {
-                wt[(g * ogp + oc / OB * OB) * ntap + t * OB + oc % OB] =
-                    w[(g * og + oc) * ntap + t];
+                let v = if fl.pairs {
+                    // tap t is channel pair t / khw at kernel offset t % khw:
+                    // channel 2 (t / khw)'s weight, and the next channel's
+                    let lo = 2 * (t / khw) * khw + t % khw;
+                    let hi = (lo + khw < k).then(|| wo[lo + khw].to_f64() as f32);
+                    let bits = crate::ops::packed::pair(wo[lo].to_f64() as f32, hi);
+                    // T is f32 (`on_unit`): the pair's bits as they are
+                    *bytemuck::cast_ref::<f32, T>(&f32::from_bits(bits))
+                } else {
+                    wo[t]
+                };
+                wt[(g * ogp + oc / OB * OB) * ntap + t * OB + oc % OB] = v;
             }
         }
     }
     wt
+}
+
+/// Whether the forward of a convolution of `geo` runs on the bf16 unit: a
+/// bf16 convolution (`Geom::bf16`) of float32 values on a CPU with
+/// AVX-512-BF16, in pairs of input channels (`Flat::pairs`), two products
+/// per lane and instruction. Its input, output gradient and weights are
+/// rounded to bf16 as they are laid out (`pair_row`), so it reads float32
+/// values unrounded.
+pub(crate) fn on_unit<T: Float>(geo: &Geom) -> bool {
+    geo.bf16 && T::DTYPE == DType::F32 && bf16_unit() == Bf16Unit::Avx512Bf16
 }
 
 /// `taps` padded with offset 0 to a multiple of `m` (the padding taps have
@@ -612,7 +813,7 @@ pub struct Layout {
 }
 
 pub(crate) fn layout(geo: &Geom) -> Layout {
-    let fl = Flat::new(geo);
+    let fl = Flat::new(geo, false);
     Layout {
         by_rows: fl.by_rows,
         cols: fl.cols,
@@ -639,11 +840,16 @@ fn forward_job<T: Float>(
     (out, blocks): (&mut [MaybeUninit<T>], std::ops::Range<usize>),
     room: &mut Room<T>,
 ) {
-    let Room { buf, stage, loaded } = room;
+    let Room {
+        buf,
+        stage,
+        loaded,
+        pairs,
+    } = room;
     if !*loaded {
-        fl.load(buf, x, geo);
+        fl.load(buf, x, geo, pairs);
     }
-    let (ntap, taps) = (geo.k(), &fl.taps[..]);
+    let (ntap, taps) = (fl.taps.len(), &fl.taps[..]);
     let first = blocks.start * OB;
     let weights = |ob: usize| &wt[ob * ntap * OB..(ob + 1) * ntap * OB];
     if fl.by_rows {
@@ -695,6 +901,8 @@ struct Room<T> {
     /// `buf` holds the job's input already (the input gradient's phases
     /// share one load); else the forward loads it
     loaded: bool,
+    /// a row of channel pairs (`Flat::load`)
+    pairs: Vec<u32>,
 }
 
 /// The forward's tiles over flat outputs `range`, pairs where they fit,
@@ -782,17 +990,33 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: us
     let ntap = geo.k();
     let taps = padded_taps(&fl.taps, WT);
     let (ogp, ntp) = (og.div_ceil(WO) * WO, taps.len());
-    let block = weight_block::<T>(geo, ogp);
+    // on the unit: the operands as bf16, tiles of PAIR flat outputs
+    let unit = on_unit::<T>(geo);
+    let block = if unit {
+        weight_block::<T>(geo, ogp).div_ceil(PAIR) * PAIR
+    } else {
+        weight_block::<T>(geo, ogp)
+    };
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
     // lane sums per (oc, tap), padded
     let mut acc = vec![[T::ZERO; LANES]; ogp * ntp];
     let (mut buf, mut gp) = (fl.zeros(), fl.gy_zeros(ogp));
     let simd = vector::wgrad_runs::<T>();
+    let (mut xb, mut gb) = if unit {
+        (vec![0u16; buf.len()], vec![0u16; gp.len()])
+    } else {
+        (Vec::new(), Vec::new())
+    };
     for n in 0..geo.n {
         let xg = group_planes(x, (n, g), (geo.c, cg), hw);
-        fl.load(&mut buf, xg, geo);
+        fl.load(&mut buf, xg, geo, &mut Vec::new());
         let gyg = group_planes(gy, (n, g), (geo.o, og), plane);
         fl.flat_gy(gyg, geo, &mut gp);
+        if unit {
+            // T is f32 (`on_unit`)
+            crate::ops::packed::round_row(bytemuck::cast_slice(&buf), &mut xb);
+            crate::ops::packed::round_row(bytemuck::cast_slice(&gp), &mut gb);
+        }
         for b0 in (0..fl.len).step_by(block) {
             // the block's tiles start LANES apart
             let tiles = b0..(b0 + block).min(fl.len);
@@ -806,9 +1030,11 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: us
                             *at = acc[(ob + o) * ntp + tb + t];
                         }
                     }
-                    if simd {
-                        let gys = std::array::from_fn(|o| (ob + o) * fl.span);
-                        let tps = std::array::from_fn(|t| taps[tb + t]);
+                    let gys = std::array::from_fn(|o| (ob + o) * fl.span);
+                    let tps = std::array::from_fn(|t| taps[tb + t]);
+                    if unit {
+                        vector::wgrad_bf16(&gb, gys, &xb, tps, tiles.clone(), &mut a);
+                    } else if simd {
                         vector::wgrad(&gp, gys, &buf, tps, tiles.clone(), &mut a);
                     } else {
                         for j0 in tiles.clone().step_by(LANES) {
@@ -850,10 +1076,10 @@ widened!(backward_weight_one = backward_weight_job, (gy: &[T], x: &[T], fl: &Fla
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (hw, plane) = (geo.h * geo.w, geo.ho * geo.wo);
-    let fl = Flat::new(geo);
-    let wt = forward_weights(w, geo);
+    let fl = Flat::new(geo, on_unit::<T>(geo));
+    let wt = forward_weights(w, geo, &fl);
     let wg = wt.len() / geo.g;
-    let simd = vector::Tile::new::<T>(&fl.taps);
+    let simd = vector::Tile::new::<T>(&fl.taps, fl.pairs);
     let per = part_blocks(geo);
     // no zero-fill: every job writes its whole output
     let len = geo.n * geo.o * plane;
@@ -875,6 +1101,7 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
             buf: fl.zeros(),
             stage: fl.stage(),
             loaded: false,
+            pairs: Vec::new(),
         },
         |room, (ng, o, blocks)| {
             let (n, g) = (ng / geo.g, ng % geo.g);
@@ -913,14 +1140,17 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
         return forward(gy, &wt, &t);
     }
     let phases = phases::phases(w, geo);
-    let flats: Vec<Flat> = phases.iter().map(|ph| Flat::new(&ph.geo)).collect();
+    let flats: Vec<Flat> = phases
+        .iter()
+        .map(|ph| Flat::new(&ph.geo, on_unit::<T>(&ph.geo)))
+        .collect();
     let runs: Vec<Option<PhaseRun<'_, T>>> = phases
         .iter()
         .zip(&flats)
         .map(|(ph, fl)| {
             ph.reached().then(|| PhaseRun {
-                wt: forward_weights(&ph.w, &ph.geo),
-                simd: vector::Tile::new::<T>(&fl.taps),
+                wt: forward_weights(&ph.w, &ph.geo, fl),
+                simd: vector::Tile::new::<T>(&fl.taps, fl.pairs),
                 fl,
                 geo: &ph.geo,
             })
@@ -938,6 +1168,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> 
     );
     let room = || Room {
         loaded: false,
+        pairs: Vec::new(),
         buf: vec![T::ZERO; reached.iter().map(|r| r.fl.buf_len).max().unwrap_or(0)],
         stage: reached
             .iter()
@@ -999,7 +1230,7 @@ impl<T: Float> PhaseRun<'_, T> {
 
 pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let k = geo.k();
-    let fl = Flat::new(geo);
+    let fl = Flat::new(geo, false);
     let mut gw = vec![T::ZERO; geo.o * k];
     gw.par_chunks_mut(geo.og * k)
         .enumerate()

@@ -21,6 +21,7 @@ use super::avx512::transpose_regs;
 use super::avx512::{Avx512, by_tile_shape, masks};
 use super::{Kernel, MAX_LANES, View, pack_a, pack_b, row_panels};
 use crate::bf16::round_bits;
+use crate::isa::Bf16Unit;
 
 /// AVX-512-BF16 (`Bf16Unit::Avx512Bf16`).
 pub(crate) struct Avx512Bf16;
@@ -145,8 +146,65 @@ fn unit_round(b: u32) -> u32 {
 
 /// One pair of `lo` (low half) and `hi` (high; zero for none).
 #[inline(always)]
-fn pair(lo: f32, hi: Option<f32>) -> u32 {
+pub(crate) fn pair(lo: f32, hi: Option<f32>) -> u32 {
     (hi.map_or(0, |h| unit_round(h.to_bits())) << 16) | unit_round(lo.to_bits())
+}
+
+/// `dst[j] = pair(lo[j], hi[j])` for a row of any length (`hi`, where
+/// there is one, and `dst` as long as `lo`): the direct kernel's input in
+/// pairs of channels (`conv/direct.rs`).
+pub(crate) fn pair_row(lo: &[f32], hi: Option<&[f32]>, dst: &mut [u32]) {
+    assert!(
+        Bf16Unit::Avx512Bf16.supported()
+            && dst.len() == lo.len()
+            && hi.is_none_or(|h| h.len() == lo.len()),
+        "internal: pair_row of {} values into {} without the unit or of unequal rows",
+        lo.len(),
+        dst.len()
+    );
+    for (i, d) in dst.chunks_mut(32).enumerate() {
+        let at = 32 * i..32 * i + d.len();
+        interleave(&lo[at.clone()], hi.map(|h| &h[at]), d);
+    }
+}
+
+/// `dst[j]` = the bits of `src[j]`'s bf16 as the unit rounds it
+/// (`unit_round`), for rows of any length: the direct kernel's weight
+/// gradient reads its operands so (`conv/direct.rs`).
+pub(crate) fn round_row(src: &[f32], dst: &mut [u16]) {
+    assert!(
+        Bf16Unit::Avx512Bf16.supported() && dst.len() == src.len(),
+        "internal: round_row of {} values into {} without the unit",
+        src.len(),
+        dst.len()
+    );
+    let whole = src.len() / 16 * 16;
+    // SAFETY: the CPU has AVX-512F and BF16 (asserted), and both slices
+    // hold `whole` values.
+    unsafe { round_row_simd(&src[..whole], &mut dst[..whole]) };
+    for (d, &v) in dst[whole..].iter_mut().zip(&src[whole..]) {
+        *d = unit_round(v.to_bits()) as u16;
+    }
+}
+
+/// # Safety
+/// AVX-512F and BF16 available; `dst` as long as `src`, a multiple of 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn round_row_simd(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    for (s, d) in src.chunks_exact(16).zip(dst.chunks_exact_mut(16)) {
+        // SAFETY: 16 floats of `s`, 16 bf16 (32 bytes) of `d`.
+        unsafe {
+            let v: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(_mm512_loadu_ps(s.as_ptr())));
+            _mm256_storeu_si256(d.as_mut_ptr().cast(), v);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn round_row_simd(_: &[f32], _: &mut [u16]) {
+    unreachable!("the bf16 kernel runs only where `bf16_unit` says so")
 }
 
 /// `dst[j] = pair(lo[j], hi[j])` for `j < lo.len()`, zero for the rest of
@@ -363,7 +421,7 @@ unsafe fn micro<const M: usize, const V: usize>(
 /// 32 bf16 values from the bits of a vector (a reinterpretation).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn as_bh(v: std::arch::x86_64::__m512i) -> std::arch::x86_64::__m512bh {
+pub(crate) fn as_bh(v: std::arch::x86_64::__m512i) -> std::arch::x86_64::__m512bh {
     // SAFETY: both are 64-byte vectors of plain bits, any pattern valid.
     unsafe { std::mem::transmute(v) }
 }
@@ -387,4 +445,55 @@ unsafe fn micro<const M: usize, const V: usize>(
     _: [u16; 2],
 ) {
     unreachable!("the bf16 kernel runs only where `bf16_unit` says so")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Values with every rounding case: ties either way, values just above
+    /// and below them, denormals (which the unit flushes), NaNs, infinities.
+    fn values(n: usize) -> Vec<f32> {
+        let specials = [
+            0x3f80_8000, // a tie, kept part even: down
+            0x3f81_8000, // a tie, kept part odd: up
+            0x3f80_8001,
+            0x3f80_7fff,
+            0x0000_0001, // denormals
+            0x807f_ffff,
+            0x7fc0_0001, // NaNs
+            0xff80_0001,
+            0x7f80_0000, // infinity
+            0x7f7f_ffff, // rounds to infinity
+        ];
+        (0..n)
+            .map(|i| match specials.get(i % 13) {
+                Some(&b) => f32::from_bits(b),
+                None => (i as f32 * 0.37).sin() * 1e3,
+            })
+            .collect()
+    }
+
+    /// `round_row` and `pair_row` against the scalar rule `unit_round`, on
+    /// lengths with and without a vector part and a tail.
+    #[test]
+    fn rows_round_as_the_unit_rounds() {
+        if !Bf16Unit::Avx512Bf16.supported() {
+            return;
+        }
+        for n in [0, 1, 15, 16, 17, 31, 32, 33, 47, 70] {
+            let (lo, hi) = (values(n), values(n + 5)[5..].to_vec());
+            let want: Vec<u16> = lo.iter().map(|v| unit_round(v.to_bits()) as u16).collect();
+            let mut got = vec![0u16; n];
+            round_row(&lo, &mut got);
+            assert_eq!(got, want, "round_row of {n}");
+            let mut pairs = vec![0u32; n];
+            pair_row(&lo, Some(&hi), &mut pairs);
+            let want: Vec<u32> = (0..n).map(|j| pair(lo[j], Some(hi[j]))).collect();
+            assert_eq!(pairs, want, "pair_row of {n}");
+            pair_row(&lo, None, &mut pairs);
+            let want: Vec<u32> = (0..n).map(|j| pair(lo[j], None)).collect();
+            assert_eq!(pairs, want, "pair_row of {n} without a high half");
+        }
+    }
 }

@@ -34,6 +34,9 @@
 mod avx2;
 mod avx512;
 mod avx512_bf16;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use avx512_bf16::as_bh;
+pub(crate) use avx512_bf16::{pair, pair_row, round_row};
 mod kept;
 
 use std::cell::RefCell;

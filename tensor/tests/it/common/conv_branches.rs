@@ -36,7 +36,13 @@
 //!   where (image, group) pairs are fewer than threads: the direct cases
 //!   also run on 1, 2 and 3 threads
 //!   (`direct_forward_split_on_one_to_three_threads`), which reaches parts
-//!   along rows and over the flat run, the last part partial.
+//!   along rows and over the flat run, the last part partial. The same
+//!   cases run as bf16 convolutions (`check_all_bf16`): on a CPU with
+//!   AVX-512-BF16 they reach the pair tiles of the unit (forward and input
+//!   gradient in channel pairs, groups of even and odd channel counts; the
+//!   weight gradient in pairs of outputs, whose blocks of `PAIR` outputs
+//!   the several-blocks case reaches), on the float32 fallback otherwise
+//!   (`isa_paths` runs both).
 //! * shifted (`ops/conv/shifted.rs`): a grid of more than `SHIFTED_TILE`
 //!   columns (two tiles, the second partial) in the forward and weight
 //!   gradient, with the weight gradient's per-thread splits; the input
@@ -592,6 +598,26 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
         .map_err(err(c, "finite differences"))?;
     }
     Ok(())
+}
+
+/// The cases that reach the direct kernel, as bf16 convolutions
+/// (`bf16_conv::conv_case`): on the bf16 unit its forward and input
+/// gradient run in pairs of input channels, whose tiles and loads have the
+/// float32 kernel's branches (the same tile starts, stores and phase
+/// splits); the groups' channel counts are even and odd (a last pair with
+/// one channel). Failures, one line each.
+pub fn check_all_bf16() -> Vec<String> {
+    cases()
+        .into_iter()
+        .filter(|c| c.plan[..2].contains(&Direct))
+        .enumerate()
+        .filter_map(|(i, c)| {
+            let name = c.name;
+            super::bf16_conv::conv_case(c.s, 100 + 10 * i as u64)
+                .err()
+                .map(|e| format!("{name} (bf16): {e}"))
+        })
+        .collect()
 }
 
 /// Runs every case, collecting all failures into one report.
