@@ -16,9 +16,10 @@
 //! order of the float32 sums. The direct kernel runs on the unit too
 //! (`conv/direct.rs`, `direct::on_unit`): its forward and input gradient
 //! in pairs of input channels, its weight gradient in pairs of outputs.
-//! The Winograd route stays float32 (its products read transforms, which
-//! are not bf16 values). AMX is not
-//! written yet: it needs a CPU that has it to be tested on.
+//! The Winograd route transforms the rounded operands in float32 and runs
+//! its 16 products as bf16 products: on the unit they round the transforms
+//! too, which the error bound below accounts for. AMX is not written yet:
+//! it needs a CPU that has it to be tested on.
 //!
 //! The unit's kernel rounds what it packs to the nearest bf16, so a pass
 //! whose products all run on it (`unit_rounds`) reads float32 values as
@@ -29,10 +30,16 @@
 //! as through the copies (rounding a bf16 value again leaves it).
 //!
 //! Error bound of one output (derived in `tests/it/mixed.rs`): with
-//! u = 2^-8 the unit roundoff of bf16 (8 bits of precision) and K the length of the sum,
+//! u = 2^-8 the unit roundoff of bf16 (8 bits of precision) and K the
+//! length of the sum,
 //! |y - y_exact| <= (2u + u^2 + c K 2^-24 (1 + u)^2) * sum_k |x_k| |w_k|,
 //! c = 1 for a plain float32 sum (first order); the tests allow c = 4 for
-//! the Winograd route, whose transforms add sums of their own.
+//! the Winograd route, whose transforms add sums of their own. Where the
+//! Winograd products run on the unit, the rounded transforms add at most
+//! ((2u + u^2)(1 + u)^2 + 8 K 2^-24) times the transforms of the
+//! magnitudes, |Aᵀ| (Σ |G| |w| |Gᵀ| ⊙ |Bᵀ| |x| |B|) |A| (derived in
+//! `tests/it/common/bf16_conv.rs`; 10-16x the sum of magnitudes on the
+//! test's shapes, where the errors measured stay within the first bound).
 
 use crate::dtype::DType;
 use crate::isa::{Bf16Unit, bf16_unit};
@@ -71,7 +78,9 @@ fn rounded(g: &Tensor) -> Tensor {
 /// a pass may read float32 values unrounded (rounding a bf16 value again
 /// leaves it) and is spared the widened copies. The direct kernel runs
 /// each of its passes on the unit (`direct::on_unit`); the Winograd kernel
-/// computes in float32 outside the products, so it reads rounded values.
+/// transforms its operands in float32 before its products, so it reads
+/// rounded values (the transforms of unrounded ones would give other bits
+/// than the bf16 operands cast by hand).
 fn unit_rounds(kernel: ConvKernel) -> bool {
     match kernel {
         ConvKernel::Im2col | ConvKernel::Im2colBatched | ConvKernel::Shifted => products_round(),

@@ -15,11 +15,11 @@ fn every_kernel_branch_forward_and_gradients() {
     branches::check_all(true);
 }
 
-/// The direct cases as bf16 convolutions: on a CPU with AVX-512-BF16 the
-/// forward and the input gradient run the pair tiles (`isa_paths` runs
-/// them on the float32 fallback too).
+/// The direct and Winograd cases as bf16 convolutions: on a CPU with
+/// AVX-512-BF16 they run on the unit (`isa_paths` runs them on the float32
+/// fallback too).
 #[test]
-fn direct_branches_in_bf16() {
+fn direct_and_winograd_branches_in_bf16() {
     let fails = branches::check_all_bf16();
     assert!(fails.is_empty(), "{}", fails.join("\n"));
 }

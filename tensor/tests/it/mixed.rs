@@ -15,6 +15,10 @@
 //! 2. that the operands were rounded at all: the result is nearer (by 4x
 //!    at least) to the float64 product of the rounded operands than to
 //!    that of the unrounded ones.
+//!
+//! Where Winograd's products run on the bf16 unit, which rounds the
+//! transforms too, the bound has a second term and 2. does not hold
+//! (`common/bf16_conv.rs`, `check_bf16_winograd`).
 
 use proptest::prelude::*;
 use tensor::autocast::{weight_casts, with_bf16_autocast};

@@ -17,6 +17,9 @@
 //!
 //! The transforms only add, subtract and halve, so the rounding is close
 //! to the direct sum's (the branch tests bound it against the f64 loop).
+//! In a bf16 convolution (`Geom::bf16`) the products are bf16 products:
+//! on the bf16 unit they round the transforms (`U`, `V`, `dM`) to bf16 as
+//! they pack them, for a bound derived in `tests/it/common/bf16_conv.rs`.
 
 use faer::Par;
 use rayon::prelude::*;
@@ -53,14 +56,14 @@ pub(crate) fn applies(geo: &Geom) -> bool {
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let u = transform_weights(w, geo.o, geo.c, false);
-    run(x, &u, [geo.n, geo.c, geo.h, geo.w], geo.o)
+    run(x, &u, [geo.n, geo.c, geo.h, geo.w], geo.o, geo.bf16)
 }
 
 /// The input gradient: the forward of `gy` with the kernel flipped and its
 /// channel axes swapped (stride 1, padding 1 = kernel - 1 - padding).
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let u = transform_weights(w, geo.o, geo.c, true);
-    run(gy, &u, [geo.n, geo.o, geo.ho, geo.wo], geo.c)
+    run(gy, &u, [geo.n, geo.o, geo.ho, geo.wo], geo.c, geo.bf16)
 }
 
 /// The weight gradient. The forward is linear in `U`: with `dM = A dY Aᵀ`
@@ -103,8 +106,8 @@ pub(crate) fn backward_weight<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T>
                 transform_output_grad(plane, [h, w], &runs, d, tl);
             });
         du.par_chunks_mut(o * c).enumerate().for_each(|(xi, d)| {
-            let a = mat_ref(&dm, xi * tl, o, tl, 16 * tl, 1);
-            let b = mat_ref(&v, xi * tl, tl, c, 1, 16 * tl);
+            let a = mat_ref(&dm, xi * tl, o, tl, 16 * tl, 1).bf16(geo.bf16);
+            let b = mat_ref(&v, xi * tl, tl, c, 1, 16 * tl).bf16(geo.bf16);
             gemm(d, o, c, a, b, true, Par::Seq);
         });
     }
@@ -208,8 +211,8 @@ fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T
 }
 
 /// `y (n x o x h x w) = conv3x3(x (n x c x h x w))` with transformed
-/// weights `u` (o x 16 x c).
-fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize) -> Vec<T> {
+/// weights `u` (o x 16 x c); `bf16`: the products are bf16 products.
+fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize, bf16: bool) -> Vec<T> {
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     let per_image = th * tw;
     let total = n * per_image;
@@ -219,7 +222,7 @@ fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize) -> Vec<T>
         .into_par_iter()
         .map(|j| {
             let qs = j * JOB..((j + 1) * JOB).min(total);
-            job(x, u, [c, h, w], o, tw, per_image, qs)
+            job(x, u, [c, h, w], (o, bf16), tw, per_image, qs)
         })
         .collect();
     // SAFETY: every pixel of a plane lies in exactly one tile, every tile
@@ -291,7 +294,7 @@ fn job<T: Float>(
     x: &[T],
     u: &[T],
     [c, h, w]: [usize; 3],
-    o: usize,
+    (o, bf16): (usize, bool),
     tw: usize,
     per_image: usize,
     qs: std::ops::Range<usize>,
@@ -300,7 +303,7 @@ fn job<T: Float>(
     // qs is one job: its runs' t0 are indices in it
     let runs = tile_runs(qs, per_image, tw, JOB);
     let v = transform_input(x, [c, h, w], tw, tl, &runs);
-    let m = products(u, &v, o, c, tl);
+    let m = products(u, &v, (o, c, tl), bf16);
     transform_output(&m, o, tl)
 }
 
@@ -390,12 +393,13 @@ fn transform_channel<'a, T: Float>(
 }
 
 /// `M[ξ] = U[ξ] (o x c, rows 16 c apart) * V[ξ] (c x tl)`, one product per
-/// ξ on this thread.
-fn products<T: Float>(u: &[T], v: &[T], o: usize, c: usize, tl: usize) -> Vec<T> {
+/// ξ on this thread; with `bf16`, bf16 products (`View::bf16`: on the bf16
+/// unit, which rounds the transforms as it packs them).
+fn products<T: Float>(u: &[T], v: &[T], (o, c, tl): (usize, usize, usize), bf16: bool) -> Vec<T> {
     let mut m = vec![T::ZERO; 16 * o * tl];
     for (xi, mx) in m.chunks_exact_mut(o * tl).enumerate() {
-        let a = mat_ref(u, xi * c, o, c, 16 * c, 1);
-        let b = mat_ref(v, xi * c * tl, c, tl, tl, 1);
+        let a = mat_ref(u, xi * c, o, c, 16 * c, 1).bf16(bf16);
+        let b = mat_ref(v, xi * c * tl, c, tl, tl, 1).bf16(bf16);
         gemm(mx, o, tl, a, b, false, Par::Seq);
     }
     m

@@ -600,16 +600,17 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
     Ok(())
 }
 
-/// The cases that reach the direct kernel, as bf16 convolutions
-/// (`bf16_conv::conv_case`): on the bf16 unit its forward and input
-/// gradient run in pairs of input channels, whose tiles and loads have the
-/// float32 kernel's branches (the same tile starts, stores and phase
-/// splits); the groups' channel counts are even and odd (a last pair with
-/// one channel). Failures, one line each.
+/// The cases that reach the direct or the Winograd kernel, as bf16
+/// convolutions (`bf16_conv::conv_case`): on the bf16 unit the direct
+/// forward and input gradient run in pairs of input channels, whose tiles
+/// and loads have the float32 kernel's branches (the same tile starts,
+/// stores and phase splits), the groups' channel counts even and odd (a
+/// last pair with one channel); Winograd's products run on the unit over
+/// its jobs and chunks. Failures, one line each.
 pub fn check_all_bf16() -> Vec<String> {
     cases()
         .into_iter()
-        .filter(|c| c.plan[..2].contains(&Direct))
+        .filter(|c| c.plan.contains(&Direct) || c.plan.contains(&Winograd))
         .enumerate()
         .filter_map(|(i, c)| {
             let name = c.name;
