@@ -84,7 +84,7 @@ fn rounded(g: &Tensor) -> Tensor {
 fn unit_rounds(kernel: ConvKernel) -> bool {
     match kernel {
         ConvKernel::Im2col | ConvKernel::Im2colBatched | ConvKernel::Shifted => products_round(),
-        ConvKernel::Direct => bf16_unit() == Bf16Unit::Avx512Bf16,
+        ConvKernel::Direct => crate::ops::conv::direct_on_unit(),
         ConvKernel::Winograd => false,
     }
 }

@@ -787,7 +787,13 @@ fn forward_weights<T: Float>(w: &[T], geo: &Geom, fl: &Flat) -> Vec<T> {
 /// rounded to bf16 as they are laid out (`pair_row`), so it reads float32
 /// values unrounded.
 pub(crate) fn on_unit<T: Float>(geo: &Geom) -> bool {
-    geo.bf16 && T::DTYPE == DType::F32 && bf16_unit() == Bf16Unit::Avx512Bf16
+    geo.bf16 && T::DTYPE == DType::F32 && unit_present()
+}
+
+/// Whether the CPU (and the switches of `isa`) let bf16 convolutions run
+/// here on the unit (`on_unit`).
+pub(crate) fn unit_present() -> bool {
+    bf16_unit() == Bf16Unit::Avx512Bf16
 }
 
 /// `taps` padded with offset 0 to a multiple of `m` (the padding taps have

@@ -388,6 +388,12 @@ impl Tensor {
     }
 }
 
+/// Whether a bf16 convolution's direct passes run on the bf16 unit here
+/// (`direct::on_unit`), for `ops/mixed.rs`.
+pub(crate) fn direct_on_unit() -> bool {
+    direct::unit_present()
+}
+
 /// Whether a convolution of `x`, `w` and `b` records a gradient rule.
 pub(crate) fn records(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {
     crate::grad_enabled()

@@ -200,8 +200,10 @@ pub(crate) struct View<'a> {
     pub cols_at: Option<&'a [usize]>,
     /// A bf16 product's operand: a product of two such views runs on the
     /// bf16 unit where `isa::bf16_unit` has one, which rounds them to the
-    /// nearest bf16; elsewhere on the float32 kernel as they are (so there
-    /// they must be bf16 values already: `ops/mixed.rs` sees to that).
+    /// nearest bf16; elsewhere on the float32 kernel as they are (so a
+    /// caller that needs rounded operands there passes bf16 values:
+    /// `ops/mixed.rs` does; Winograd's transforms of them are not, and on
+    /// the fallback stay unrounded, which its bound allows).
     pub bf16: bool,
     /// A registered weight (`kept::register`): as the A operand, its
     /// panels are packed once and kept for later products.

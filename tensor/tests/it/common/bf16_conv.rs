@@ -154,41 +154,51 @@ pub mod winograd_magnitudes {
         })
     }
 
-    pub fn forward(x: &[f64], w: &[f64], [n, c, h, wd]: [usize; 4], o: usize) -> Vec<f64> {
-        let mut y = vec![0.0; n * o * h * wd];
-        let us: Vec<[[f64; 4]; 4]> = (0..o * c).map(|k| kernel(&w[9 * k..9 * k + 9])).collect();
+    /// `f(image, ty, tx, |V| of each channel)` for every 2x2 tile of `x`
+    /// (n x c x h x w).
+    fn each_tile(
+        x: &[f64],
+        [n, c, h, wd]: [usize; 4],
+        mut f: impl FnMut(usize, usize, usize, &[[[f64; 4]; 4]]),
+    ) {
         for img in 0..n {
             for ty in 0..h.div_ceil(2) {
                 for tx in 0..wd.div_ceil(2) {
                     let vs: Vec<_> = (0..c)
                         .map(|ci| patch(&x[(img * c + ci) * h * wd..][..h * wd], (h, wd), (ty, tx)))
                         .collect();
-                    for oc in 0..o {
-                        let mut m = [[0.0; 4]; 4];
-                        for (ci, v) in vs.iter().enumerate() {
-                            let u = &us[oc * c + ci];
-                            for a in 0..4 {
-                                for b in 0..4 {
-                                    m[a][b] += u[a][b] * v[a][b];
-                                }
-                            }
+                    f(img, ty, tx, &vs);
+                }
+            }
+        }
+    }
+
+    pub fn forward(x: &[f64], w: &[f64], [n, c, h, wd]: [usize; 4], o: usize) -> Vec<f64> {
+        let mut y = vec![0.0; n * o * h * wd];
+        let us: Vec<[[f64; 4]; 4]> = (0..o * c).map(|k| kernel(&w[9 * k..9 * k + 9])).collect();
+        each_tile(x, [n, c, h, wd], |img, ty, tx, vs| {
+            for oc in 0..o {
+                let mut m = [[0.0; 4]; 4];
+                for (ci, v) in vs.iter().enumerate() {
+                    let u = &us[oc * c + ci];
+                    for a in 0..4 {
+                        for b in 0..4 {
+                            m[a][b] += u[a][b] * v[a][b];
                         }
-                        for (a, row) in AT.iter().enumerate() {
-                            for (b, col) in AT.iter().enumerate() {
-                                let (yy, xx) = (2 * ty + a, 2 * tx + b);
-                                if yy < h && xx < wd {
-                                    y[((img * o + oc) * h + yy) * wd + xx] = (0..4)
-                                        .map(|i| {
-                                            (0..4).map(|j| row[i] * m[i][j] * col[j]).sum::<f64>()
-                                        })
-                                        .sum();
-                                }
-                            }
+                    }
+                }
+                for (a, row) in AT.iter().enumerate() {
+                    for (b, col) in AT.iter().enumerate() {
+                        let (yy, xx) = (2 * ty + a, 2 * tx + b);
+                        if yy < h && xx < wd {
+                            y[((img * o + oc) * h + yy) * wd + xx] = (0..4)
+                                .map(|i| (0..4).map(|j| row[i] * m[i][j] * col[j]).sum::<f64>())
+                                .sum();
                         }
                     }
                 }
             }
-        }
+        });
         y
     }
 
@@ -207,43 +217,34 @@ pub mod winograd_magnitudes {
 
     pub fn weight(gy: &[f64], x: &[f64], [n, c, h, wd]: [usize; 4], o: usize) -> Vec<f64> {
         let mut du = vec![[[0.0; 4]; 4]; o * c];
-        for img in 0..n {
-            for ty in 0..h.div_ceil(2) {
-                for tx in 0..wd.div_ceil(2) {
-                    let vs: Vec<_> = (0..c)
-                        .map(|ci| patch(&x[(img * c + ci) * h * wd..][..h * wd], (h, wd), (ty, tx)))
-                        .collect();
-                    for oc in 0..o {
-                        // |dM| = |A| |dY| |Aᵀ| of the tile's 2x2 output gradient
-                        let dy = |a: usize, b: usize| {
-                            let (yy, xx) = (2 * ty + a, 2 * tx + b);
-                            if yy < h && xx < wd {
-                                gy[((img * o + oc) * h + yy) * wd + xx].abs()
-                            } else {
-                                0.0
-                            }
-                        };
-                        let dm: [[f64; 4]; 4] = std::array::from_fn(|i| {
-                            std::array::from_fn(|j| {
-                                (0..2)
-                                    .map(|a| {
-                                        (0..2).map(|b| AT[a][i] * dy(a, b) * AT[b][j]).sum::<f64>()
-                                    })
-                                    .sum()
-                            })
-                        });
-                        for (ci, v) in vs.iter().enumerate() {
-                            let d = &mut du[oc * c + ci];
-                            for i in 0..4 {
-                                for j in 0..4 {
-                                    d[i][j] += dm[i][j] * v[i][j];
-                                }
-                            }
+        each_tile(x, [n, c, h, wd], |img, ty, tx, vs| {
+            for oc in 0..o {
+                // |dM| = |A| |dY| |Aᵀ| of the tile's 2x2 output gradient
+                let dy = |a: usize, b: usize| {
+                    let (yy, xx) = (2 * ty + a, 2 * tx + b);
+                    if yy < h && xx < wd {
+                        gy[((img * o + oc) * h + yy) * wd + xx].abs()
+                    } else {
+                        0.0
+                    }
+                };
+                let dm: [[f64; 4]; 4] = std::array::from_fn(|i| {
+                    std::array::from_fn(|j| {
+                        (0..2)
+                            .map(|a| (0..2).map(|b| AT[a][i] * dy(a, b) * AT[b][j]).sum::<f64>())
+                            .sum()
+                    })
+                });
+                for (ci, v) in vs.iter().enumerate() {
+                    let d = &mut du[oc * c + ci];
+                    for i in 0..4 {
+                        for j in 0..4 {
+                            d[i][j] += dm[i][j] * v[i][j];
                         }
                     }
                 }
             }
-        }
+        });
         du.iter()
             .flat_map(|d| {
                 (0..9).map(move |t| {
