@@ -560,20 +560,26 @@ mod vector {
         }
     }
 
-    /// Whether `wgrad` runs: f32 operands on AVX2 + FMA (AVX-512 keeps the
-    /// plain loop, which LLVM compiles to zmm FMAs).
+    /// Whether `wgrad` runs: f32 operands on AVX-512 or AVX2 + FMA. (LLVM
+    /// compiled the plain loop's AVX-512 build with its accumulators and
+    /// addresses on the stack, stored and reloaded every step: 12 GFLOP/s
+    /// on the strided 3x3 g32 layer, one thread.)
     pub(super) fn wgrad_runs<T: Float>() -> bool {
         cfg!(target_arch = "x86_64")
             && T::DTYPE == DType::F32
-            && crate::isa::active() == crate::isa::Isa::Avx2
+            && matches!(
+                crate::isa::active(),
+                crate::isa::Isa::Avx512 | crate::isa::Isa::Avx2
+            )
     }
 
     /// The weight gradient's tile, `a[o][t][l] += src[taps[t] + j0 + l] *
     /// gy[gys[o] + j0 + l]` for the tiles `j0` in `j0s` (step `LANES`), in
-    /// the plain loop's order: each lane its own chain, tiles in order. Its
-    /// 8-lane halves run one after the other: 8 ymm accumulators, 6 loads
-    /// per 8 FMAs (the plain loop's AVX2 build, 4 x 1 tiles of 16 lanes,
-    /// ran 10 loads per 8 FMAs with its addresses reloaded from the stack).
+    /// the plain loop's order: each lane its own chain, tiles in order.
+    /// AVX-512: 8 zmm accumulators, 6 loads per 8 FMAs. AVX2: its 8-lane
+    /// halves one after the other, 8 ymm accumulators each (the plain
+    /// loop's AVX2 build, 4 x 1 tiles of 16 lanes, ran 10 loads per 8 FMAs
+    /// with its addresses reloaded from the stack).
     #[inline(always)]
     pub(super) fn wgrad<T: Float>(
         gy: &[T],
@@ -581,25 +587,77 @@ mod vector {
         src: &[T],
         taps: [usize; WT],
         j0s: std::ops::Range<usize>,
-        a: &mut [[[T; LANES]; WT]; WO],
+        acc: &mut [[T; LANES]],
+        rows: [usize; WO],
     ) {
         let gy: &[f32] = bytemuck::cast_slice(gy);
         let src: &[f32] = bytemuck::cast_slice(src);
-        let a: &mut [f32] = bytemuck::cast_slice_mut(a.as_flattened_mut().as_flattened_mut());
+        let a: &mut [f32] = bytemuck::cast_slice_mut(acc.as_flattened_mut());
         // the last tile's end (tiles start at j0s.start, LANES apart)
         let end = j0s.start + j0s.len().div_ceil(LANES) * LANES;
         assert!(
             wgrad_runs::<T>()
                 && gys.iter().all(|&g| g + end <= gy.len())
-                && taps.iter().all(|&t| t + end <= src.len()),
+                && taps.iter().all(|&t| t + end <= src.len())
+                && rows.iter().all(|&r| (r + WT) * LANES <= a.len()),
             "internal: direct weight tile out of bounds"
         );
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: `wgrad_runs` found AVX2 and FMA; every load lies in `gy`
-        // or `src` (asserted: each base plus the last tile's end); `a`
-        // holds WO x WT x LANES floats.
+        // SAFETY: `wgrad_runs` found AVX-512F, or else AVX2 and FMA; every
+        // load lies in `gy` or `src` (asserted: each base plus the last
+        // tile's end), every lane sum in `a` (asserted: each row's WT).
         unsafe {
-            wgrad_avx2(gy, gys, src, taps, j0s, a)
+            if crate::isa::active() == crate::isa::Isa::Avx512 {
+                wgrad_avx512(gy, gys, src, taps, j0s, a, rows)
+            } else {
+                wgrad_avx2(gy, gys, src, taps, j0s, a, rows)
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F available; `g + j0 + LANES <= gy.len()` for every `g` of
+    /// `gys` and tile `j0`, likewise `t + j0 + LANES <= src.len()` for the
+    /// taps; `(r + WT) * LANES <= a.len()` for every `r` of `rows`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn wgrad_avx512(
+        gy: &[f32],
+        gys: [usize; WO],
+        src: &[f32],
+        taps: [usize; WT],
+        j0s: std::ops::Range<usize>,
+        a: &mut [f32],
+        rows: [usize; WO],
+    ) {
+        use std::arch::x86_64::*;
+        let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
+        let at = |o: usize, t: usize| (rows[o] + t) * LANES;
+        let mut acc = [[_mm512_setzero_ps(); WT]; WO];
+        for (o, ao) in acc.iter_mut().enumerate() {
+            for (t, v) in ao.iter_mut().enumerate() {
+                // SAFETY: at(o, t) + LANES <= a.len() (the contract).
+                *v = unsafe { _mm512_loadu_ps(ap.add(at(o, t))) };
+            }
+        }
+        for j0 in j0s.step_by(LANES) {
+            let s: [__m512; WT] = std::array::from_fn(|t| {
+                // SAFETY: taps[t] + j0 + LANES <= src.len() (the contract).
+                unsafe { _mm512_loadu_ps(sp.add(taps[t] + j0)) }
+            });
+            for (o, ao) in acc.iter_mut().enumerate() {
+                // SAFETY: gys[o] + j0 + LANES <= gy.len() (the contract).
+                let g = unsafe { _mm512_loadu_ps(gp.add(gys[o] + j0)) };
+                for (v, &st) in ao.iter_mut().zip(&s) {
+                    *v = _mm512_fmadd_ps(st, g, *v);
+                }
+            }
+        }
+        for (o, ao) in acc.iter().enumerate() {
+            for (t, &v) in ao.iter().enumerate() {
+                // SAFETY: at(o, t) + LANES <= a.len(), as for the loads.
+                unsafe { _mm512_storeu_ps(ap.add(at(o, t)), v) };
+            }
         }
     }
 
@@ -614,30 +672,32 @@ mod vector {
         src: &[u16],
         taps: [usize; WT],
         j0s: std::ops::Range<usize>,
-        a: &mut [[[T; LANES]; WT]; WO],
+        acc: &mut [[T; LANES]],
+        rows: [usize; WO],
     ) {
-        let a: &mut [f32] = bytemuck::cast_slice_mut(a.as_flattened_mut().as_flattened_mut());
+        let a: &mut [f32] = bytemuck::cast_slice_mut(acc.as_flattened_mut());
         let end = j0s.start + j0s.len().div_ceil(PAIR) * PAIR;
         assert!(
             T::DTYPE == DType::F32
                 && crate::isa::bf16_unit() == Bf16Unit::Avx512Bf16
                 && gys.iter().all(|&g| g + end <= gy.len())
-                && taps.iter().all(|&t| t + end <= src.len()),
+                && taps.iter().all(|&t| t + end <= src.len())
+                && rows.iter().all(|&r| (r + WT) * LANES <= a.len()),
             "internal: direct bf16 weight tile out of bounds"
         );
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the unit is there (AVX-512F and BF16, asserted); every
         // load lies in `gy` or `src` (asserted: each base plus the last
-        // tile's end); `a` holds WO x WT x LANES floats.
+        // tile's end), every lane sum in `a` (asserted: each row's WT).
         unsafe {
-            wgrad_avx512_bf16(gy, gys, src, taps, j0s, a)
+            wgrad_avx512_bf16(gy, gys, src, taps, j0s, a, rows)
         }
     }
 
     /// # Safety
     /// AVX-512F and BF16 available; `g + j0 + PAIR <= gy.len()` for every
     /// `g` of `gys` and tile `j0`, likewise `t + j0 + PAIR <= src.len()`
-    /// for the taps; `a.len() == WO * WT * LANES`.
+    /// for the taps; `(r + WT) * LANES <= a.len()` for every `r` of `rows`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bf16")]
     unsafe fn wgrad_avx512_bf16(
@@ -647,15 +707,16 @@ mod vector {
         taps: [usize; WT],
         j0s: std::ops::Range<usize>,
         a: &mut [f32],
+        rows: [usize; WO],
     ) {
         use crate::ops::packed::as_bh;
         use std::arch::x86_64::*;
         let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
-        let at = |o: usize, t: usize| (o * WT + t) * LANES;
+        let at = |o: usize, t: usize| (rows[o] + t) * LANES;
         let mut acc = [[_mm512_setzero_ps(); WT]; WO];
         for (o, ao) in acc.iter_mut().enumerate() {
             for (t, v) in ao.iter_mut().enumerate() {
-                // SAFETY: at(o, t) + LANES <= WO * WT * LANES = a.len().
+                // SAFETY: at(o, t) + LANES <= a.len() (the contract).
                 *v = unsafe { _mm512_loadu_ps(ap.add(at(o, t))) };
             }
         }
@@ -683,7 +744,7 @@ mod vector {
     /// # Safety
     /// AVX2 and FMA available; `g + j0 + LANES <= gy.len()` for every `g` of
     /// `gys` and tile `j0`, likewise `t + j0 + LANES <= src.len()` for the
-    /// taps; `a.len() == WO * WT * LANES`.
+    /// taps; `(r + WT) * LANES <= a.len()` for every `r` of `rows`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn wgrad_avx2(
@@ -693,16 +754,17 @@ mod vector {
         taps: [usize; WT],
         j0s: std::ops::Range<usize>,
         a: &mut [f32],
+        rows: [usize; WO],
     ) {
         use std::arch::x86_64::*;
         let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
         for h in (0..LANES).step_by(8) {
             // `h + 8 <= LANES`: each half lies in its tile's LANES values
-            let at = |o: usize, t: usize| (o * WT + t) * LANES + h;
+            let at = |o: usize, t: usize| (rows[o] + t) * LANES + h;
             let mut acc = [[_mm256_setzero_ps(); WT]; WO];
             for (o, ao) in acc.iter_mut().enumerate() {
                 for (t, v) in ao.iter_mut().enumerate() {
-                    // SAFETY: at(o, t) + 8 <= WO * WT * LANES = a.len().
+                    // SAFETY: at(o, t) + 8 <= a.len() (the contract).
                     *v = unsafe { _mm256_loadu_ps(ap.add(at(o, t))) };
                 }
             }
@@ -986,6 +1048,49 @@ fn group_planes<T>(
     &v[first * plane..(first + per) * plane]
 }
 
+/// The weight gradient's tile in plain loops (f64, and f32 without AVX2):
+/// `vector::wgrad`'s sums in its order. Plain loops, not `array::from_fn`:
+/// that stayed an out-of-line call without the wide vectors (profiled).
+#[inline(always)]
+fn wgrad_plain<T: Float>(
+    gy: &[T],
+    gys: [usize; WO],
+    src: &[T],
+    taps: [usize; WT],
+    j0s: std::ops::Range<usize>,
+    acc: &mut [[T; LANES]],
+    rows: [usize; WO],
+) {
+    let mut a = [[[T::ZERO; LANES]; WT]; WO];
+    for (o, ao) in a.iter_mut().enumerate() {
+        for (t, at) in ao.iter_mut().enumerate() {
+            *at = acc[rows[o] + t];
+        }
+    }
+    for j0 in j0s.step_by(LANES) {
+        let mut gv = [[T::ZERO; LANES]; WO];
+        for (o, g) in gv.iter_mut().enumerate() {
+            *g = *lanes(gy, gys[o] + j0);
+        }
+        let mut sv = [[T::ZERO; LANES]; WT];
+        for (t, s) in sv.iter_mut().enumerate() {
+            *s = *lanes(src, taps[t] + j0);
+        }
+        for o in 0..WO {
+            for t in 0..WT {
+                for l in 0..LANES {
+                    a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
+                }
+            }
+        }
+    }
+    for (o, ao) in a.into_iter().enumerate() {
+        for (t, at) in ao.into_iter().enumerate() {
+            acc[rows[o] + t] = at;
+        }
+    }
+}
+
 /// Weight gradient of one group summed over the batch: `gw` og x cg x kh x kw.
 /// Register tiles of `WO` channels x `WT` taps pass over blocks of `WBLOCK`
 /// flat outputs, each (channel, tap) keeping `LANES` lane sums; the lanes
@@ -1028,43 +1133,16 @@ fn backward_weight_job<T: Float>(gy: &[T], x: &[T], fl: &Flat, geo: &Geom, g: us
             let tiles = b0..(b0 + block).min(fl.len);
             for ob in (0..ogp).step_by(WO) {
                 for tb in (0..ntp).step_by(WT) {
-                    // plain loops, not `array::from_fn`: that stayed an
-                    // out-of-line call without the wide vectors (profiled)
-                    let mut a = [[[T::ZERO; LANES]; WT]; WO];
-                    for (o, ao) in a.iter_mut().enumerate() {
-                        for (t, at) in ao.iter_mut().enumerate() {
-                            *at = acc[(ob + o) * ntp + tb + t];
-                        }
-                    }
                     let gys = std::array::from_fn(|o| (ob + o) * fl.span);
                     let tps = std::array::from_fn(|t| taps[tb + t]);
+                    // the tile's lane sums: (o, t) at acc[rows[o] + t]
+                    let rows = std::array::from_fn(|o| (ob + o) * ntp + tb);
                     if unit {
-                        vector::wgrad_bf16(&gb, gys, &xb, tps, tiles.clone(), &mut a);
+                        vector::wgrad_bf16(&gb, gys, &xb, tps, tiles.clone(), &mut acc, rows);
                     } else if simd {
-                        vector::wgrad(&gp, gys, &buf, tps, tiles.clone(), &mut a);
+                        vector::wgrad(&gp, gys, &buf, tps, tiles.clone(), &mut acc, rows);
                     } else {
-                        for j0 in tiles.clone().step_by(LANES) {
-                            let mut gv = [[T::ZERO; LANES]; WO];
-                            for (o, g) in gv.iter_mut().enumerate() {
-                                *g = *lanes(&gp, (ob + o) * fl.span + j0);
-                            }
-                            let mut sv = [[T::ZERO; LANES]; WT];
-                            for (t, s) in sv.iter_mut().enumerate() {
-                                *s = *lanes(&buf, taps[tb + t] + j0);
-                            }
-                            for o in 0..WO {
-                                for t in 0..WT {
-                                    for l in 0..LANES {
-                                        a[o][t][l] = sv[t][l].mul_add(gv[o][l], a[o][t][l]);
-                                    }
-                                }
-                            }
-                        }
-                    }
-                    for (o, ao) in a.into_iter().enumerate() {
-                        for (t, at) in ao.into_iter().enumerate() {
-                            acc[(ob + o) * ntp + tb + t] = at;
-                        }
+                        wgrad_plain(&gp, gys, &buf, tps, tiles.clone(), &mut acc, rows);
                     }
                 }
             }
