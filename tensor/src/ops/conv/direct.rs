@@ -632,14 +632,8 @@ mod vector {
     ) {
         use std::arch::x86_64::*;
         let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
-        let at = |o: usize, t: usize| (rows[o] + t) * LANES;
-        let mut acc = [[_mm512_setzero_ps(); WT]; WO];
-        for (o, ao) in acc.iter_mut().enumerate() {
-            for (t, v) in ao.iter_mut().enumerate() {
-                // SAFETY: at(o, t) + LANES <= a.len() (the contract).
-                *v = unsafe { _mm512_loadu_ps(ap.add(at(o, t))) };
-            }
-        }
+        // SAFETY: the lane sums lie in `a` (the contract).
+        let mut acc = unsafe { load_sums(ap, rows) };
         for j0 in j0s.step_by(LANES) {
             let s: [__m512; WT] = std::array::from_fn(|t| {
                 // SAFETY: taps[t] + j0 + LANES <= src.len() (the contract).
@@ -653,10 +647,48 @@ mod vector {
                 }
             }
         }
-        for (o, ao) in acc.iter().enumerate() {
+        // SAFETY: as for the loads.
+        unsafe { store_sums(ap, rows, &acc) };
+    }
+
+    /// The AVX-512 weight tiles' lane sums, (o, t) at `(rows[o] + t) *
+    /// LANES` of `a`.
+    ///
+    /// # Safety
+    /// AVX-512F available; `(r + WT) * LANES` floats from `a` readable for
+    /// every `r` of `rows`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn load_sums(a: *const f32, rows: [usize; WO]) -> [[std::arch::x86_64::__m512; WT]; WO] {
+        use std::arch::x86_64::*;
+        let mut acc = [[_mm512_setzero_ps(); WT]; WO];
+        for (ao, &r) in acc.iter_mut().zip(&rows) {
+            for (t, v) in ao.iter_mut().enumerate() {
+                // SAFETY: (r + t + 1) * LANES <= (r + WT) * LANES (the contract).
+                *v = unsafe { _mm512_loadu_ps(a.add((r + t) * LANES)) };
+            }
+        }
+        acc
+    }
+
+    /// `load_sums` backwards: the tile's sums into `a`.
+    ///
+    /// # Safety
+    /// As `load_sums`, with `a` writable there.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn store_sums(
+        a: *mut f32,
+        rows: [usize; WO],
+        acc: &[[std::arch::x86_64::__m512; WT]; WO],
+    ) {
+        use std::arch::x86_64::*;
+        for (ao, &r) in acc.iter().zip(&rows) {
             for (t, &v) in ao.iter().enumerate() {
-                // SAFETY: at(o, t) + LANES <= a.len(), as for the loads.
-                unsafe { _mm512_storeu_ps(ap.add(at(o, t)), v) };
+                // SAFETY: as in `load_sums`.
+                unsafe { _mm512_storeu_ps(a.add((r + t) * LANES), v) };
             }
         }
     }
@@ -712,14 +744,8 @@ mod vector {
         use crate::ops::packed::as_bh;
         use std::arch::x86_64::*;
         let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
-        let at = |o: usize, t: usize| (rows[o] + t) * LANES;
-        let mut acc = [[_mm512_setzero_ps(); WT]; WO];
-        for (o, ao) in acc.iter_mut().enumerate() {
-            for (t, v) in ao.iter_mut().enumerate() {
-                // SAFETY: at(o, t) + LANES <= a.len() (the contract).
-                *v = unsafe { _mm512_loadu_ps(ap.add(at(o, t))) };
-            }
-        }
+        // SAFETY: the lane sums lie in `a` (the contract).
+        let mut acc = unsafe { load_sums(ap, rows) };
         for j0 in j0s.step_by(PAIR) {
             let s: [__m512bh; WT] = std::array::from_fn(|t| {
                 // SAFETY: taps[t] + j0 + PAIR <= src.len() (the contract).
@@ -733,12 +759,8 @@ mod vector {
                 }
             }
         }
-        for (o, ao) in acc.iter().enumerate() {
-            for (t, &v) in ao.iter().enumerate() {
-                // SAFETY: at(o, t) + LANES <= a.len(), as for the loads.
-                unsafe { _mm512_storeu_ps(ap.add(at(o, t)), v) };
-            }
-        }
+        // SAFETY: as for the loads.
+        unsafe { store_sums(ap, rows, &acc) };
     }
 
     /// # Safety
