@@ -119,6 +119,9 @@ pub mod tiles {
     /// direct: maps of at most this many output pixels take the batch-wide
     /// weight gradient
     pub const DIRECT_SMALL_WGRAD: usize = super::DIRECT_SMALL_WGRAD;
+    /// batch-wide gradients of grouped convolutions off the direct kernel:
+    /// output maps of at most this many pixels
+    pub const GROUPED_SMALL_MAP: usize = super::GROUPED_SMALL_MAP;
     /// im2col: output columns per row tile
     pub const IM2COL_TILE_COLS: usize = super::im2col::TILE_COLS;
     /// im2col: maps of at most this many output pixels run batch-wide
@@ -142,6 +145,15 @@ pub mod tiles {
 /// On maps of at most this many output pixels the direct weight gradient is
 /// mostly overhead; the batch-wide product (K = n*p) wins there.
 const DIRECT_SMALL_WGRAD: usize = 64;
+
+/// On maps of more output pixels than this, the gradients of a grouped
+/// convolution off the direct kernel (more than `direct::MAX_OG` channels
+/// per group) run per image even in a batch: there the batch-wide products
+/// per group (the input gradient's of K = og, then its col2im) measured up
+/// to 4x slower (1024 channels in 32 groups at 14², batch 2: input gradient
+/// 7.8 against 1.8 ms, weight gradient 2.4 against 1.8), below it faster
+/// (the input gradient 2.4-3.8x at 2²) or level (4²).
+const GROUPED_SMALL_MAP: usize = 16;
 
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Geom {
@@ -274,7 +286,11 @@ impl Geom {
             Direct if self.few_channels() => (Im2col, Im2col),
             Direct if small && self.ho * self.wo <= DIRECT_SMALL_WGRAD => (Direct, Im2colBatched),
             Direct => (Direct, Direct),
-            Shifted | Im2col | Winograd if small => (Im2colBatched, Im2colBatched),
+            Shifted | Im2col | Winograd
+                if small && (self.g == 1 || self.ho * self.wo <= GROUPED_SMALL_MAP) =>
+            {
+                (Im2colBatched, Im2colBatched)
+            }
             other => (other, other),
         };
         ConvPlan {

@@ -73,8 +73,9 @@
 //!   groups') depend on the thread count: its cases also run on 1 and 3
 //!   threads (`im2col_weight_gradient_on_one_to_three_threads`).
 //! * batch-wide gradients (maps of at most `SMALL_MAP` pixels, n > 1):
-//!   dense 3x3, pointwise, strided, grouped, and more channels than
-//!   one parallel chunk of column rows; the im2col forward batch-wide on
+//!   dense 3x3, pointwise, strided, grouped (on a map of
+//!   `GROUPED_SMALL_MAP` pixels, and per image on one just above), and
+//!   more channels than one parallel chunk of column rows; the im2col forward batch-wide on
 //!   maps of fewer than `NARROW` pixels (pointwise, 1x1 stride 2, grouped
 //!   3x3 stride 2) and per image on a map of `NARROW`.
 //! * the transposed narrow product (`ops/matmul.rs`): fewer than `NARROW`
@@ -149,6 +150,8 @@ pub fn cases() -> Vec<Case> {
     let s_h = SHIFTED_TILE / 42 + 3;
     // the smallest square map above SMALL_MAP, so n > 1 stays per image
     let big = side(SMALL_MAP) + 1;
+    // the largest square output map of batch-wide grouped gradients
+    let gsmall = side(GROUPED_SMALL_MAP);
     // winograd: an odd side whose maps are large enough (and above
     // SMALL_MAP), with more than one job of tiles per image and not a whole
     // number of jobs in two; and a map one row short of the smallest
@@ -499,11 +502,18 @@ pub fn cases() -> Vec<Case> {
             [Im2col, Batched, Batched],
         ),
         case(
-            "batch-wide: 3x3 stride 2, grouped og = MAX_OG+1",
-            [2, 2 * 3, 9, 9],
+            "batch-wide: 3x3 stride 2, grouped og = MAX_OG+1, GROUPED_SMALL_MAP pixels",
+            [2, 2 * 3, 2 * gsmall - 1, 2 * gsmall - 1],
             [2 * (mog + 1), 3, 3, 3],
             p(2, 1, 1, 2),
             [Im2col, Batched, Batched],
+        ),
+        case(
+            "per image in a batch: 3x3 stride 2, grouped og = MAX_OG+1, a map above GROUPED_SMALL_MAP",
+            [2, 2 * 3, 2 * gsmall + 1, 2 * gsmall + 1],
+            [2 * (mog + 1), 3, 3, 3],
+            p(2, 1, 1, 2),
+            [Im2col; 3],
         ),
         case(
             "narrow product: pointwise with fewer than NARROW columns",
