@@ -780,10 +780,16 @@ mod vector {
     ) {
         use std::arch::x86_64::*;
         let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
-        for h in (0..LANES).step_by(8) {
-            // `h + 8 <= LANES`: each half lies in its tile's LANES values
-            let at = |o: usize, t: usize| (rows[o] + t) * LANES + h;
-            let mut acc = [[_mm256_setzero_ps(); WT]; WO];
+        // per 8-lane half and pair of taps: 8 ymm accumulators (all of a
+        // tile's 16 would leave none for the operands)
+        for (h, tq) in (0..LANES)
+            .step_by(8)
+            .flat_map(|h| (0..WT).step_by(2).map(move |tq| (h, tq)))
+        {
+            // `h + 8 <= LANES`, `tq + 2 <= WT`: each half lies in its tile's
+            // LANES values, each pair in its WT taps
+            let at = |o: usize, t: usize| (rows[o] + tq + t) * LANES + h;
+            let mut acc = [[_mm256_setzero_ps(); 2]; WO];
             for (o, ao) in acc.iter_mut().enumerate() {
                 for (t, v) in ao.iter_mut().enumerate() {
                     // SAFETY: at(o, t) + 8 <= a.len() (the contract).
@@ -791,9 +797,9 @@ mod vector {
                 }
             }
             for j0 in j0s.clone().step_by(LANES) {
-                let s: [__m256; WT] = std::array::from_fn(|t| {
-                    // SAFETY: taps[t] + j0 + LANES <= src.len() (the contract).
-                    unsafe { _mm256_loadu_ps(sp.add(taps[t] + j0 + h)) }
+                let s: [__m256; 2] = std::array::from_fn(|t| {
+                    // SAFETY: taps[tq + t] + j0 + LANES <= src.len() (the contract).
+                    unsafe { _mm256_loadu_ps(sp.add(taps[tq + t] + j0 + h)) }
                 });
                 for (o, ao) in acc.iter_mut().enumerate() {
                     // SAFETY: gys[o] + j0 + LANES <= gy.len() (the contract).
@@ -813,12 +819,15 @@ mod vector {
     }
 }
 
-/// Weight-gradient register tile, output channels x taps: 4 x 2 tiles of
-/// 16 lanes are 8 zmm accumulators (AVX-512), and on AVX2 8 ymm per 8-lane
-/// half (`vector::wgrad`). The tile does not change the order of any sum,
-/// so every version gives the same bits.
+/// Weight-gradient register tile, output channels x taps: 4 x 4 tiles of
+/// 16 lanes are 16 zmm accumulators (AVX-512: 8 loads per 16 FMAs), and on
+/// AVX2 8 ymm per 8-lane half and pair of taps (`vector::wgrad`). The tile
+/// does not change the order of any sum, so every version gives the same
+/// bits.
 pub(crate) const WO: usize = 4;
-pub(crate) const WT: usize = 2;
+pub(crate) const WT: usize = 4;
+// AVX2's tile runs the taps in pairs
+const _: () = assert!(WT.is_multiple_of(2));
 /// Fewest flat outputs per block of the weight gradient: every (channel,
 /// tap) tile passes over a block while its output gradient and input rows
 /// are in L1, so a block is as long as `WBLOCK_BYTES` of them allow, but at

@@ -23,7 +23,8 @@
 //!   phases with no row (a one-row input) and column phases with no
 //!   column (a one-column input), odd widths (the interleave's last
 //!   column), stride 3 (its general interleave); tap counts with a
-//!   remainder over `WT` (27, 9 taps), in the plain loop and AVX2's tile;
+//!   remainder over `WT` (27, 9 taps: asserted), in the plain loop, AVX2's
+//!   tile (in pairs of taps) and AVX-512's;
 //!   several weight-gradient blocks, the last partial; the loads of each
 //!   phase split: stride 1, column stride 2 with even and odd widths (in
 //!   pairs), a one-column input at stride 2 and stride 3 with dilation 2
@@ -139,6 +140,9 @@ fn width_for(wo: usize, k: usize, s: usize, pad: usize, d: usize) -> usize {
 
 pub fn cases() -> Vec<Case> {
     let (l, ob, mog) = (DIRECT_LANES, DIRECT_OB, DIRECT_MAX_OG);
+    // the 27- and 9-tap cases below must leave a remainder over the
+    // weight-gradient tile's taps
+    const { assert!(!27usize.is_multiple_of(DIRECT_WT) && !9usize.is_multiple_of(DIRECT_WT)) };
     // the fewest input channels a one-group convolution with more than one
     // tap takes to a GEMM rather than the direct forward
     let few = DIRECT_FEW_CHANNELS + 1;
