@@ -576,10 +576,10 @@ mod vector {
     /// The weight gradient's tile, `a[o][t][l] += src[taps[t] + j0 + l] *
     /// gy[gys[o] + j0 + l]` for the tiles `j0` in `j0s` (step `LANES`), in
     /// the plain loop's order: each lane its own chain, tiles in order.
-    /// AVX-512: 8 zmm accumulators, 6 loads per 8 FMAs. AVX2: its 8-lane
-    /// halves one after the other, 8 ymm accumulators each (the plain
-    /// loop's AVX2 build, 4 x 1 tiles of 16 lanes, ran 10 loads per 8 FMAs
-    /// with its addresses reloaded from the stack).
+    /// AVX-512: 16 zmm accumulators, 8 loads per 16 FMAs. AVX2: its 8-lane
+    /// halves and pairs of taps one after the other, 8 ymm accumulators
+    /// each (the plain loop's AVX2 build, 4 x 1 tiles of 16 lanes, ran 10
+    /// loads per 8 FMAs with its addresses reloaded from the stack).
     #[inline(always)]
     pub(super) fn wgrad<T: Float>(
         gy: &[T],
