@@ -573,6 +573,21 @@ mod vector {
             )
     }
 
+    /// Whether a weight tile's reads lie in its operands: every output
+    /// gradient row `gys` and tap `taps` plus `end` (the last tile's end)
+    /// within its slice's length, every row of lane sums `rows` (`WT` of
+    /// `LANES` each) within theirs.
+    fn tile_fits(
+        (gys, gy_len): ([usize; WO], usize),
+        (taps, src_len): ([usize; WT], usize),
+        (rows, sums_len): ([usize; WO], usize),
+        end: usize,
+    ) -> bool {
+        gys.iter().all(|&g| g + end <= gy_len)
+            && taps.iter().all(|&t| t + end <= src_len)
+            && rows.iter().all(|&r| (r + WT) * LANES <= sums_len)
+    }
+
     /// The weight gradient's tile, `a[o][t][l] += src[taps[t] + j0 + l] *
     /// gy[gys[o] + j0 + l]` for the tiles `j0` in `j0s` (step `LANES`), in
     /// the plain loop's order: each lane its own chain, tiles in order.
@@ -597,9 +612,7 @@ mod vector {
         let end = j0s.start + j0s.len().div_ceil(LANES) * LANES;
         assert!(
             wgrad_runs::<T>()
-                && gys.iter().all(|&g| g + end <= gy.len())
-                && taps.iter().all(|&t| t + end <= src.len())
-                && rows.iter().all(|&r| (r + WT) * LANES <= a.len()),
+                && tile_fits((gys, gy.len()), (taps, src.len()), (rows, a.len()), end),
             "internal: direct weight tile out of bounds"
         );
         #[cfg(target_arch = "x86_64")]
@@ -712,9 +725,7 @@ mod vector {
         assert!(
             T::DTYPE == DType::F32
                 && crate::isa::bf16_unit() == Bf16Unit::Avx512Bf16
-                && gys.iter().all(|&g| g + end <= gy.len())
-                && taps.iter().all(|&t| t + end <= src.len())
-                && rows.iter().all(|&r| (r + WT) * LANES <= a.len()),
+                && tile_fits((gys, gy.len()), (taps, src.len()), (rows, a.len()), end),
             "internal: direct bf16 weight tile out of bounds"
         );
         #[cfg(target_arch = "x86_64")]
@@ -782,37 +793,36 @@ mod vector {
         let (gp, sp, ap) = (gy.as_ptr(), src.as_ptr(), a.as_mut_ptr());
         // per 8-lane half and pair of taps: 8 ymm accumulators (all of a
         // tile's 16 would leave none for the operands)
-        for (h, tq) in (0..LANES)
-            .step_by(8)
-            .flat_map(|h| (0..WT).step_by(2).map(move |tq| (h, tq)))
-        {
-            // `h + 8 <= LANES`, `tq + 2 <= WT`: each half lies in its tile's
-            // LANES values, each pair in its WT taps
-            let at = |o: usize, t: usize| (rows[o] + tq + t) * LANES + h;
-            let mut acc = [[_mm256_setzero_ps(); 2]; WO];
-            for (o, ao) in acc.iter_mut().enumerate() {
-                for (t, v) in ao.iter_mut().enumerate() {
-                    // SAFETY: at(o, t) + 8 <= a.len() (the contract).
-                    *v = unsafe { _mm256_loadu_ps(ap.add(at(o, t))) };
-                }
-            }
-            for j0 in j0s.clone().step_by(LANES) {
-                let s: [__m256; 2] = std::array::from_fn(|t| {
-                    // SAFETY: taps[tq + t] + j0 + LANES <= src.len() (the contract).
-                    unsafe { _mm256_loadu_ps(sp.add(taps[tq + t] + j0 + h)) }
-                });
+        for h in (0..LANES).step_by(8) {
+            for tq in (0..WT).step_by(2) {
+                // `h + 8 <= LANES`, `tq + 2 <= WT`: each half lies in its tile's
+                // LANES values, each pair in its WT taps
+                let at = |o: usize, t: usize| (rows[o] + tq + t) * LANES + h;
+                let mut acc = [[_mm256_setzero_ps(); 2]; WO];
                 for (o, ao) in acc.iter_mut().enumerate() {
-                    // SAFETY: gys[o] + j0 + LANES <= gy.len() (the contract).
-                    let g = unsafe { _mm256_loadu_ps(gp.add(gys[o] + j0 + h)) };
-                    for (v, &st) in ao.iter_mut().zip(&s) {
-                        *v = _mm256_fmadd_ps(st, g, *v);
+                    for (t, v) in ao.iter_mut().enumerate() {
+                        // SAFETY: at(o, t) + 8 <= a.len() (the contract).
+                        *v = unsafe { _mm256_loadu_ps(ap.add(at(o, t))) };
                     }
                 }
-            }
-            for (o, ao) in acc.iter().enumerate() {
-                for (t, &v) in ao.iter().enumerate() {
-                    // SAFETY: at(o, t) + 8 <= a.len(), as for the loads.
-                    unsafe { _mm256_storeu_ps(ap.add(at(o, t)), v) };
+                for j0 in j0s.clone().step_by(LANES) {
+                    let s: [__m256; 2] = std::array::from_fn(|t| {
+                        // SAFETY: taps[tq + t] + j0 + LANES <= src.len() (the contract).
+                        unsafe { _mm256_loadu_ps(sp.add(taps[tq + t] + j0 + h)) }
+                    });
+                    for (o, ao) in acc.iter_mut().enumerate() {
+                        // SAFETY: gys[o] + j0 + LANES <= gy.len() (the contract).
+                        let g = unsafe { _mm256_loadu_ps(gp.add(gys[o] + j0 + h)) };
+                        for (v, &st) in ao.iter_mut().zip(&s) {
+                            *v = _mm256_fmadd_ps(st, g, *v);
+                        }
+                    }
+                }
+                for (o, ao) in acc.iter().enumerate() {
+                    for (t, &v) in ao.iter().enumerate() {
+                        // SAFETY: at(o, t) + 8 <= a.len(), as for the loads.
+                        unsafe { _mm256_storeu_ps(ap.add(at(o, t)), v) };
+                    }
                 }
             }
         }
