@@ -8,7 +8,9 @@
 //! `--size S` scales the images, `--full N --weak M` the training batches
 //! (the quickstart's step: `train --size 64 --full 4 --weak 4`); `--faer`
 //! runs every product on faer instead of our packed kernel; `--bf16` runs
-//! the forwards under bf16 autocast (the step's: one scope per step).
+//! the forwards under bf16 autocast (the step's: one scope per step);
+//! `--conv-trace` prints, after the timed runs, every convolution pass by
+//! shape and kernel: calls, time per run, share and GFLOP/s.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -84,6 +86,43 @@ fn main() {
     tensor::on_pool(run);
 }
 
+/// The convolution passes recorded over `runs` runs, one line per pass,
+/// shape and kernel, the costliest first.
+fn print_conv_trace(runs: usize) {
+    use std::collections::BTreeMap;
+    let mut by: BTreeMap<String, (usize, f64, f64)> = BTreeMap::new();
+    for t in tensor::take_conv_trace() {
+        let key = format!(
+            "{:<10} x {:?} w {:?} s{} g{} {:?}{}",
+            format!("{:?}", t.pass),
+            t.x,
+            t.w,
+            t.stride,
+            t.groups,
+            t.kernel,
+            if t.bf16 { " bf16" } else { "" }
+        );
+        let e = by.entry(key).or_default();
+        *e = (e.0 + 1, e.1 + t.ms, e.2 + t.macs);
+    }
+    let total: f64 = by.values().map(|v| v.1).sum();
+    let mut rows: Vec<_> = by.into_iter().collect();
+    rows.sort_by(|a, b| b.1.1.total_cmp(&a.1.1));
+    println!(
+        "convolution passes, per run (of {runs}): {:.1} ms in all",
+        total / runs as f64
+    );
+    for (key, (calls, ms, macs)) in rows {
+        println!(
+            "  {:>8.2} ms {:>5.1} % {:>6.1} GFLOP/s {:>3}x  {key}",
+            ms / runs as f64,
+            100.0 * ms / total,
+            2.0 * macs / (ms * 1e6),
+            calls / runs
+        );
+    }
+}
+
 fn run() {
     let args: Vec<String> = std::env::args().collect();
     let mode = args
@@ -105,6 +144,7 @@ fn run() {
     let faer = args.iter().any(|a| a == "--faer");
     tensor::ops::matmul::force_faer(faer);
     let bf16 = args.iter().any(|a| a == "--bf16");
+    let trace = args.iter().any(|a| a == "--conv-trace");
     let products = |f: &mut dyn FnMut()| {
         if bf16 {
             tensor::autocast::with_bf16_autocast(f)
@@ -132,6 +172,7 @@ fn run() {
             let t0 = Instant::now();
             run();
             let first = t0.elapsed().as_secs_f64();
+            tensor::set_conv_trace(trace);
             let t: Vec<f64> = (0..reps)
                 .map(|_| {
                     let s = Instant::now();
@@ -150,6 +191,10 @@ fn run() {
                 best * 1e3,
                 2.0 * gmacs(size) / med
             );
+            tensor::set_conv_trace(false);
+            if trace {
+                print_conv_trace(reps);
+            }
         }
     } else {
         let m = Viper::new(DType::F32, 0);
@@ -178,6 +223,8 @@ fn run() {
             let t2 = Instant::now();
             opt.step();
             let t3 = Instant::now();
+            // the first step, which packs and allocates, is not timed
+            tensor::set_conv_trace(trace);
             if rep > 0 {
                 phases.0.push((t1 - t0).as_secs_f64());
                 phases.1.push((t2 - t1).as_secs_f64());
@@ -189,6 +236,10 @@ fn run() {
                 terms.total.item(),
                 mb(after_forward)
             );
+        }
+        tensor::set_conv_trace(false);
+        if trace {
+            print_conv_trace(reps);
         }
         let (f, b, o) = (
             median(phases.0.clone()),

@@ -31,7 +31,10 @@ pub use dtype::{DType, Element, Float, Storage};
 pub use grad_mode::{GradModeGuard, grad_enabled, no_grad, no_grad_guard};
 pub use layout::Layout;
 pub use node::{BackwardFn, Tensor};
-pub use ops::conv::{Conv2dParams, ConvKernel, ConvPlan, conv2d_plan};
+pub use ops::conv::{
+    Conv2dParams, ConvKernel, ConvPass, ConvPlan, ConvTiming, conv2d_plan, set_conv_trace,
+    take_conv_trace,
+};
 pub use ops::norm::BatchNormParams;
 pub use ops::pool::Pool2dParams;
 pub use ops::upsample::UpsampleMode;

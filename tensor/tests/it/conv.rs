@@ -229,3 +229,38 @@ fn bad_groups_are_rejected() {
         Conv2dParams::new(1, 1, 1, 3),
     );
 }
+
+/// `set_conv_trace` records each pass once, with the shape and the kernel
+/// `conv2d_plan` names for it; off, nothing.
+#[test]
+fn trace_records_each_pass_with_its_kernel() {
+    use tensor::{ConvPass, conv2d_plan, set_conv_trace, take_conv_trace};
+    // a shape no other test uses, so passes of tests running beside this
+    // one can be told apart
+    let (xs, ws) = ([1, 6, 11, 13], [10, 3, 3, 3]);
+    let p = Conv2dParams::new(2, 1, 1, 2);
+    let mine = |t: &&tensor::ConvTiming| t.x == xs && t.w == ws;
+    let x = random(&xs, 1).requires_grad_(true);
+    let w = random(&ws, 2).requires_grad_(true);
+    set_conv_trace(true);
+    let y = x.conv2d(&w, None, p);
+    y.sum_all().backward();
+    set_conv_trace(false);
+    let _ = x.conv2d(&w, None, p);
+    let plan = conv2d_plan(&xs, &ws, p);
+    let got: Vec<_> = take_conv_trace()
+        .iter()
+        .filter(mine)
+        .map(|t| (t.pass, t.kernel, t.stride, t.groups, t.macs))
+        .collect();
+    let macs = (10 * 3 * 9 * 6 * 7) as f64;
+    let mut want = vec![
+        (ConvPass::Forward, plan.forward, 2, 2, macs),
+        (ConvPass::InputGrad, plan.input_grad, 2, 2, macs),
+        (ConvPass::WeightGrad, plan.weight_grad, 2, 2, macs),
+    ];
+    let mut got = got;
+    got.sort_by_key(|t| t.0);
+    want.sort_by_key(|t| t.0);
+    assert_eq!(got, want);
+}

@@ -12,7 +12,10 @@ mod direct;
 mod im2col;
 mod phases;
 mod shifted;
+mod trace;
 mod winograd;
+
+pub use trace::{ConvPass, ConvTiming, set_conv_trace, take_conv_trace};
 
 use crate::dtype::{DType, Float};
 use crate::node::{Backward, Saved, saved};
@@ -373,14 +376,15 @@ impl Tensor {
             let mut out = self.with_contig(|xs: &[T]| {
                 w.with_contig(|ws: &[T]| {
                     let geo = geo.with_weight(kept.as_ref().and_then(|k| k.of(ws)));
-                    match geo.forward_kernel() {
+                    let kernel = geo.forward_kernel();
+                    trace::timed(ConvPass::Forward, &geo, kernel, || match kernel {
                         ConvKernel::Direct => direct::forward(xs, ws, &geo),
                         ConvKernel::Shifted => shifted::forward(xs, ws, &geo),
                         ConvKernel::Winograd => winograd::forward(xs, ws, &geo),
                         ConvKernel::Im2col | ConvKernel::Im2colBatched => {
                             im2col::forward(xs, ws, &geo)
                         }
-                    }
+                    })
                 })
             });
             if let Some(b) = b {
@@ -516,8 +520,8 @@ fn add_bias<T: Float>(out: &mut [T], b: &[T], plane: usize) {
     });
 }
 
-fn input_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
-    match geo.plan().input_grad {
+fn input_grad_kernel<T: Float>(kernel: ConvKernel) -> Bwd<T> {
+    match kernel {
         ConvKernel::Direct => direct::backward_input,
         ConvKernel::Shifted => shifted::backward_input,
         ConvKernel::Winograd => winograd::backward_input,
@@ -526,8 +530,8 @@ fn input_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
     }
 }
 
-fn weight_grad_kernel<T: Float>(geo: &Geom) -> Bwd<T> {
-    match geo.plan().weight_grad {
+fn weight_grad_kernel<T: Float>(kernel: ConvKernel) -> Bwd<T> {
+    match kernel {
         ConvKernel::Direct => direct::backward_weight,
         ConvKernel::Shifted => shifted::backward_weight,
         ConvKernel::Winograd => winograd::backward_weight,
@@ -556,9 +560,14 @@ pub(crate) fn backward_input(
     bf16: bool,
 ) -> Tensor {
     let geo = Geom::new(x_shape, w.shape(), *p).with_bf16(bf16);
+    let kernel = geo.plan().input_grad;
     let gx = with_dtype!(w.dtype(), T, {
         g.with_contig(|gs: &[T]| {
-            w.with_contig(|ws: &[T]| T::wrap(input_grad_kernel::<T>(&geo)(gs, ws, &geo)))
+            w.with_contig(|ws: &[T]| {
+                T::wrap(trace::timed(ConvPass::InputGrad, &geo, kernel, || {
+                    input_grad_kernel::<T>(kernel)(gs, ws, &geo)
+                }))
+            })
         })
     });
     Tensor::new_contig(gx, x_shape)
@@ -584,9 +593,14 @@ pub(crate) fn backward_weight(
     bf16: bool,
 ) -> Tensor {
     let geo = Geom::new(x.shape(), w_shape, *p).with_bf16(bf16);
+    let kernel = geo.plan().weight_grad;
     let gw = with_dtype!(x.dtype(), T, {
         g.with_contig(|gs: &[T]| {
-            x.with_contig(|xs: &[T]| T::wrap(weight_grad_kernel::<T>(&geo)(gs, xs, &geo)))
+            x.with_contig(|xs: &[T]| {
+                T::wrap(trace::timed(ConvPass::WeightGrad, &geo, kernel, || {
+                    weight_grad_kernel::<T>(kernel)(gs, xs, &geo)
+                }))
+            })
         })
     });
     Tensor::new_contig(gw, w_shape)
