@@ -6,7 +6,7 @@
 //! The same sums in the same order as the AVX-512 tile (`KC` is shared),
 //! so products are bit-identical on either path.
 
-use super::{InPlace, KC, Kernel, MAX_LANES};
+use super::{InPlace, KC, Kernel, MAX_LANES, PREFETCH_COLS};
 
 /// `$micro::<M, V>$args` for a tile of `$mr` rows (1..=6) and one vector
 /// of columns (`$one`) or two: the AVX-512 tiles' dispatch over AVX2's rows.
@@ -106,12 +106,21 @@ unsafe fn micro<const M: usize, const V: usize>(
     use std::arch::x86_64::*;
     const NR: usize = Avx2::NR;
     let mut acc = [[_mm256_setzero_ps(); V]; M];
+    // packed panels step MR per column; a column-major A read in place
+    // steps its column length
+    let in_place = cs > Avx2::MR;
     for p in 0..kc {
         // SAFETY: p < kc and V <= 2, so these reads stay inside the panels (caller).
         let bv: [__m256; V] =
             std::array::from_fn(|v| unsafe { _mm256_loadu_ps(b.add(p * NR + 8 * v)) });
         // SAFETY: column p < kc of A (caller).
         let col = unsafe { a.add(p * cs) };
+        if in_place {
+            // a hint, never a fault: may point past A
+            let ahead = col.wrapping_add(PREFETCH_COLS * cs);
+            _mm_prefetch::<_MM_HINT_T0>(ahead.cast());
+            _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(M - 1).cast());
+        }
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: row i < M of column p (caller).
             let av = _mm256_set1_ps(unsafe { *col.add(i) });

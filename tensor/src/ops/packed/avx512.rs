@@ -2,7 +2,7 @@
 //! zmm = 24 of the 32 vector registers as accumulators) and a 16 x 16
 //! register transpose for the packing.
 
-use super::{InPlace, KC, Kernel, MAX_LANES};
+use super::{InPlace, KC, Kernel, MAX_LANES, PREFETCH_COLS};
 
 /// AVX-512 F (`Isa::Avx512`).
 pub(crate) struct Avx512;
@@ -160,12 +160,21 @@ unsafe fn micro<const M: usize, const V: usize>(
     use std::arch::x86_64::*;
     const NR: usize = Avx512::NR;
     let mut acc = [[_mm512_setzero_ps(); V]; M];
+    // packed panels step MR per column; a column-major A read in place
+    // steps its column length
+    let in_place = cs > Avx512::MR;
     for p in 0..kc {
         // SAFETY: p < kc and V <= 2, so these reads stay inside the panel (caller).
         let bv: [__m512; V] =
             std::array::from_fn(|v| unsafe { _mm512_loadu_ps(b.add(p * NR + 16 * v)) });
         // SAFETY: column p < kc of A (caller).
         let col = unsafe { a.add(p * cs) };
+        if in_place {
+            // a hint, never a fault: may point past A
+            let ahead = col.wrapping_add(PREFETCH_COLS * cs);
+            _mm_prefetch::<_MM_HINT_T0>(ahead.cast());
+            _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(M - 1).cast());
+        }
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: row i < M of column p (caller).
             let av = _mm512_set1_ps(unsafe { *col.add(i) });

@@ -53,6 +53,14 @@ pub(crate) use kept::{WeightId, kept_floats, register, sweep};
 /// Inner-dimension block, the same on every instruction set (so the sums,
 /// and results, are too).
 pub(crate) const KC: usize = 256;
+/// Columns ahead of the one it multiplies that a tile reading a
+/// column-major A in place fetches: each step of the inner dimension is a
+/// new line a whole column away (8 KiB at 2048 rows), which no hardware
+/// prefetcher follows, so a product of few columns whose A came from memory
+/// waited on every line (2048 x 16 x 2048, A out of the caches, 2 threads on
+/// Zen 4: 2.45-2.80 ms without, 1.30-1.56 at 32 columns ahead, 1.41-1.43 at
+/// 64; row-major in place 1.07).
+pub(super) const PREFETCH_COLS: usize = 32;
 /// The widest register tile's rows (arrays sized for any kernel).
 const MAX_MR: usize = 12;
 /// The widest vector's f32 lanes (arrays sized for any transpose).
