@@ -45,7 +45,9 @@ impl Kernel for Avx2 {
     const A_IN_PLACE: bool = true;
     // 2048 x n x 2048 with A column-major on a Zen 3, 2 threads: in place
     // 1.9x faster at 16 columns, 1.25x at 32, 5 % at 64, even at 96, 5-10 %
-    // slower at 128 (row-major A: faster up to 256 columns)
+    // slower at 128 (row-major A: faster up to 256 columns); with the
+    // prefetch, Zen 4's AVX2 path: 1.6x slower in place at 256 columns
+    // (its 6-row tile shares each 16-float line of a column with two others)
     const IN_PLACE_COL_MAX: usize = 64;
 
     unsafe fn tile_in_place(

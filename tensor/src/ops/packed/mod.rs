@@ -293,11 +293,14 @@ pub(crate) struct InPlace {
 /// needs them). At least one vector's columns: below that the narrow route
 /// (`matmul::gemm`, computed transposed) fills the vectors better.
 pub(crate) const IN_PLACE_MAX_N_ROW_MAJOR: usize = 256;
-/// ... and a column-major A, whose columns (one line per step of the
-/// inner dimension) a packed panel reads better from 4 column panels on
-/// (measured 6 % slower in place at 196 columns, 10 % faster at 128, on
-/// AVX-512; `Kernel::IN_PLACE_COL_MAX` for a kernel's own limit).
-pub(crate) const IN_PLACE_MAX_N_COL_MAJOR: usize = 128;
+/// ... and a column-major A (one line per step of the inner dimension,
+/// fetched `PREFETCH_COLS` ahead) up to one `NC` block of AVX-512 columns,
+/// so that A is read once: with A out of the caches (as a layer's weight in
+/// its input gradient), 2 threads on Zen 4, in place took 2048 x 144 x 2048
+/// 6.2-6.4 ms against 8.4-8.8 packed, 1024 x 784 x 512 4.24-4.26 against
+/// 4.4-4.7, and level at 1024 columns (`Kernel::IN_PLACE_COL_MAX` for a
+/// kernel's own limit).
+pub(crate) const IN_PLACE_MAX_N_COL_MAJOR: usize = 1024;
 
 /// Whether `block::<K>` reads A in place for a product of `n` columns: a
 /// row- or column-major A that is not a registered weight (whose packing
