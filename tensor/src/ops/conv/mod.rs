@@ -146,8 +146,11 @@ pub mod tiles {
 }
 
 /// On maps of at most this many output pixels the direct weight gradient is
-/// mostly overhead; the batch-wide product (K = n*p) wins there.
-const DIRECT_SMALL_WGRAD: usize = 64;
+/// mostly overhead; the batch-wide product (K = n*p) wins there (3x3 g32,
+/// batch 4, 2 threads: at 4x4 0.30 against 0.52 ms direct; since the 4 x 4
+/// lane-sum tile, direct wins from 5x5: 0.18 against 0.19, 6x6 0.18 against
+/// 0.25, 8x8 0.20 against 0.36-0.45).
+const DIRECT_SMALL_WGRAD: usize = 16;
 
 /// On maps of more output pixels than this, the gradients of a grouped
 /// convolution off the direct kernel (more than `direct::MAX_OG` channels

@@ -208,7 +208,7 @@ pub fn cases() -> Vec<Case> {
             [2, 2 * 2, 8, 8],
             [2 * ob, 2, 3, 3],
             p(1, 1, 1, 2),
-            [Direct, Direct, Batched],
+            [Direct, Direct, if 64 <= DIRECT_SMALL_WGRAD { Batched } else { Direct }],
         )
         .direct(|l| !l.by_rows && l.len % DIRECT_PAIR == DIRECT_LANES),
         case(
