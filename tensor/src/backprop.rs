@@ -6,7 +6,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use crate::dtype::Float;
+use crate::dtype::{Float, Storage};
 use crate::grad_mode::no_grad_guard;
 use crate::layout::Layout;
 use crate::node::{GradNode, Recorded, Tensor};
@@ -56,24 +56,47 @@ fn add_in_place(dst: Tensor, src: &Tensor) -> Result<Tensor, Tensor> {
     if !fits {
         return Err(dst);
     }
-    let added = {
-        let mut guard = dst.0.storage.write().expect("storage lock poisoned");
-        // unique: no other tensor (or view) holds this buffer either
-        match Arc::get_mut(&mut guard) {
-            Some(st) => {
-                with_dtype!(src.dtype(), T, {
-                    if same_layout {
-                        add_assign(T::slice_mut(st), T::slice(&src.storage()))
-                    } else {
-                        src.with_contig(|ss: &[T]| add_assign(T::slice_mut(st), ss))
-                    }
-                });
-                true
+    let added = in_own_buffer(&dst, |st| {
+        with_dtype!(src.dtype(), T, {
+            if same_layout {
+                add_assign(T::slice_mut(st), T::slice(&src.storage()))
+            } else {
+                src.with_contig(|ss: &[T]| add_assign(T::slice_mut(st), ss))
             }
-            None => false,
-        }
-    };
-    if added { Ok(dst) } else { Err(dst) }
+        })
+    });
+    if added.is_some() { Ok(dst) } else { Err(dst) }
+}
+
+/// `f` on `t`'s buffer if no other tensor or view holds it (`None`
+/// otherwise, nothing run). The caller checks that the buffer is laid out
+/// as it needs.
+fn in_own_buffer<R>(t: &Tensor, f: impl FnOnce(&mut Storage) -> R) -> Option<R> {
+    if Arc::strong_count(&t.0) != 1 {
+        return None;
+    }
+    let mut guard = t.0.storage.write().expect("storage lock poisoned");
+    Arc::get_mut(&mut guard).map(f)
+}
+
+/// `f` on the elements of `sum`, a gradient of shape `shape` and type `T`
+/// received so far, where they can be added to in place: contiguous,
+/// exactly its elements, its buffer its own (`None` otherwise).
+pub(crate) fn add_onto<T: Float, R>(
+    sum: &Tensor,
+    shape: &[usize],
+    f: impl FnOnce(&mut [T]) -> R,
+) -> Option<R> {
+    let l = sum.layout();
+    let fits = sum.shape() == shape
+        && sum.dtype() == T::DTYPE
+        && l.offset == 0
+        && l.is_contiguous()
+        && sum.storage().len() == l.numel();
+    if !fits {
+        return None;
+    }
+    in_own_buffer(sum, |st| f(T::slice_mut(st)))
 }
 
 fn add_assign<T: Float>(d: &mut [T], s: &[T]) {
@@ -136,8 +159,18 @@ impl Tensor {
             };
             drop(node);
             let needs: Vec<bool> = inputs.iter().map(Option::is_some).collect();
-            let gin = rule.backward(&g, &needs);
+            // each input's gradient so far, for a rule that adds onto it
+            let mut sums: Vec<Option<Tensor>> = inputs
+                .iter()
+                .map(|e| e.as_ref().and_then(|e| grads.remove(&e.node.id())))
+                .collect();
+            let gin = rule.backward_onto(&g, &needs, &mut sums);
             drop((g, rule));
+            for (edge, sum) in inputs.iter().zip(sums) {
+                if let (Some(edge), Some(sum)) = (edge, sum) {
+                    accumulate(&mut grads, edge.node.id(), sum);
+                }
+            }
             assert_eq!(
                 gin.len(),
                 inputs.len(),

@@ -40,6 +40,21 @@ pub type BackwardFn = Box<dyn Fn(&Tensor, &Tensor) -> Vec<Option<Tensor>> + Send
 /// mode. What a rule saved must be [`saved`] handles: values, not graph.
 pub(crate) trait Backward: Send + Sync {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>>;
+    /// `backward`, given in `sums[i]` the gradient input `i` has received
+    /// so far (an input used twice: a weight in two passes). A rule whose
+    /// kernel can add its gradient into that buffer as it writes it takes
+    /// the sum out of `sums` and returns it with its own gradient added:
+    /// a buffer and a pass over memory fewer. What stays in `sums` the walk
+    /// adds as usual.
+    fn backward_onto(
+        &self,
+        g: &Tensor,
+        needs: &[bool],
+        sums: &mut [Option<Tensor>],
+    ) -> Vec<Option<Tensor>> {
+        let _ = sums;
+        self.backward(g, needs)
+    }
 }
 
 /// What a rule keeps of a tensor its formula reads: a handle on the values

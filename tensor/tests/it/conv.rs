@@ -264,3 +264,48 @@ fn trace_records_each_pass_with_its_kernel() {
     want.sort_by_key(|t| t.0);
     assert_eq!(got, want);
 }
+
+/// A weight used by two convolutions (a training step's two passes) gets
+/// both gradients: on small maps (batch-wide weight gradient) the second
+/// is added onto the first's buffer by the product itself, elsewhere by the
+/// walk; float64 and float32 (the packed kernel), against each gradient
+/// computed alone and summed.
+#[test]
+fn weight_used_twice_gets_both_gradients() {
+    use tensor::ops::conv::conv2d_backward_weight;
+    use tensor::{ConvKernel, conv2d_plan};
+    let cases = [
+        ([2, 8, 4, 4], [6, 8, 3, 3], Conv2dParams::new(1, 1, 1, 1)),
+        ([2, 40, 3, 3], [24, 40, 1, 1], Conv2dParams::new(1, 0, 1, 1)),
+        ([2, 8, 4, 4], [8, 2, 3, 3], Conv2dParams::new(1, 1, 1, 4)),
+        ([1, 8, 20, 20], [6, 8, 3, 3], Conv2dParams::new(1, 1, 1, 1)),
+    ];
+    let mut onto = 0;
+    for (xs, ws, p) in cases {
+        onto += usize::from(conv2d_plan(&xs, &ws, p).weight_grad == ConvKernel::Im2colBatched);
+        for dtype in [DType::F64, DType::F32] {
+            let w = random(&ws, 1).to_dtype(dtype).requires_grad_(true);
+            let (a, b) = (
+                random(&xs, 2).to_dtype(dtype),
+                random(&xs, 3).to_dtype(dtype),
+            );
+            let (ya, yb) = (a.conv2d(&w, None, p), b.conv2d(&w, None, p));
+            let (ga, gb) = (
+                random(ya.shape(), 4).to_dtype(dtype),
+                random(yb.shape(), 5).to_dtype(dtype),
+            );
+            ya.mul(&ga).sum_all().add(&yb.mul(&gb).sum_all()).backward();
+            let want = conv2d_backward_weight(&a, &ws, &p, &ga)
+                .add(&conv2d_backward_weight(&b, &ws, &p, &gb));
+            let tol = if dtype == DType::F64 { 1e-12 } else { 1e-5 };
+            assert_close(
+                &w.grad().unwrap().to_vec_f64(),
+                &want.to_vec_f64(),
+                tol,
+                tol,
+            )
+            .unwrap_or_else(|e| panic!("{xs:?} {ws:?} {dtype:?}: {e}"));
+        }
+    }
+    assert!(onto >= 3, "the cases must reach the batch-wide product");
+}

@@ -234,6 +234,26 @@ pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -
     }
 }
 
+/// `acc += ` the weight gradient of `backward_weight_batched`: the same
+/// products, each added onto its group's part of `acc` as it is stored.
+pub(crate) fn backward_weight_batched_onto<T: Float>(gy: &[T], x: &[T], geo: &Geom, acc: &mut [T]) {
+    let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
+    let np = geo.n * p;
+    assert_eq!(
+        acc.len(),
+        geo.o * k,
+        "internal: weight gradient of {} values",
+        acc.len()
+    );
+    acc.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
+        let cols = batch_cols(x, geo, g);
+        let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
+        let gm = geo.view(&gyc, 0, og, np, np, 1);
+        let ct = geo.view(&cols, 0, np, k, 1, np);
+        gemm(dst, og, k, gm, ct, true, par_among(geo.g, og * k * np));
+    });
+}
+
 pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (p, k, og, cg) = (geo.ho * geo.wo, geo.k(), geo.og, geo.cg);
     let (np, hw) = (geo.n * p, geo.h * geo.w);

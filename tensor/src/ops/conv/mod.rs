@@ -477,7 +477,34 @@ struct Conv2d {
 }
 impl Backward for Conv2d {
     fn backward(&self, g: &Tensor, needs: &[bool]) -> Vec<Option<Tensor>> {
+        self.gradients(g, needs, None).0
+    }
+
+    /// The weight gradient added onto the weight's gradient so far (the
+    /// step's other pass) where its kernel can.
+    fn backward_onto(
+        &self,
+        g: &Tensor,
+        needs: &[bool],
+        sums: &mut [Option<Tensor>],
+    ) -> Vec<Option<Tensor>> {
+        let (v, unused) = self.gradients(g, needs, sums[1].take());
+        sums[1] = unused;
+        v
+    }
+}
+
+impl Conv2d {
+    /// The gradients `needs` asks for; with `weight_sum`, the weight's
+    /// added onto it where the kernel can (else `weight_sum` is handed back).
+    fn gradients(
+        &self,
+        g: &Tensor,
+        needs: &[bool],
+        weight_sum: Option<Tensor>,
+    ) -> (Vec<Option<Tensor>>, Option<Tensor>) {
         let kept = "the rule saved what the gradient reads";
+        let mut sum = weight_sum;
         let mut v = vec![
             needs[0].then(|| {
                 let w = self.w.as_ref().expect(kept).get();
@@ -485,13 +512,20 @@ impl Backward for Conv2d {
             }),
             needs[1].then(|| {
                 let x = self.x.as_ref().expect(kept).get();
-                backward_weight(&x, &self.w_shape, &self.p, g, self.bf16)
+                let (w_shape, p, bf16) = (&self.w_shape, &self.p, self.bf16);
+                if let Some(s) = sum.take() {
+                    match backward_weight_onto(&x, w_shape, p, g, bf16, s) {
+                        Ok(total) => return total,
+                        Err(s) => sum = Some(s),
+                    }
+                }
+                backward_weight(&x, w_shape, p, g, bf16)
             }),
         ];
         if let Some(&nb) = needs.get(2) {
             v.push(nb.then(|| conv2d_backward_bias(g)));
         }
-        v
+        (v, sum)
     }
 }
 
@@ -607,6 +641,39 @@ pub(crate) fn backward_weight(
         })
     });
     Tensor::new_contig(gw, w_shape)
+}
+
+/// `sum + ` the weight gradient, written into `sum`'s buffer where the
+/// plan's kernel can add onto it (the batch-wide product) and the buffer
+/// allows (`backprop::add_onto`); `Err(sum)` untouched otherwise.
+fn backward_weight_onto(
+    x: &Tensor,
+    w_shape: &[usize],
+    p: &Conv2dParams,
+    g: &Tensor,
+    bf16: bool,
+    sum: Tensor,
+) -> Result<Tensor, Tensor> {
+    let geo = Geom::new(x.shape(), w_shape, *p).with_bf16(bf16);
+    let kernel = geo.plan().weight_grad;
+    if kernel != ConvKernel::Im2colBatched || g.dtype() != x.dtype() {
+        return Err(sum);
+    }
+    let added = with_dtype!(x.dtype(), T, {
+        g.with_contig(|gs: &[T]| {
+            x.with_contig(|xs: &[T]| {
+                crate::backprop::add_onto::<T, _>(&sum, w_shape, |acc| {
+                    trace::timed(ConvPass::WeightGrad, &geo, kernel, || {
+                        im2col::backward_weight_batched_onto(gs, xs, &geo, acc)
+                    })
+                })
+            })
+        })
+    });
+    match added {
+        Some(()) => Ok(sum),
+        None => Err(sum),
+    }
 }
 
 /// Gradient of `conv2d` with respect to its bias: the sum over N, H, W.
