@@ -4,7 +4,10 @@
 //! on one thread and on every thread of the pool (`RAYON_NUM_THREADS`),
 //! three runs each. Prints the median of the all-thread runs; then, where
 //! the CPU has AVX-512-BF16, the same for `vdpbf16ps` chains (the bf16
-//! products' peak).
+//! products' peak); then the rate at which the threads read memory and the
+//! time a cache line takes to go from one thread to another and back,
+//! which on a shared VM move in phases the FMA peak does not show (perhaps
+//! where its vCPUs sit: one core complex, or two).
 //! Usage: `cargo run --release -p tensor --example fma_peak`
 
 use std::time::Instant;
@@ -136,6 +139,61 @@ fn main() {
         let title = "bf16 peak, AVX-512-BF16 (24 zmm vdpbf16ps chains)";
         report(title, "median bf16", probes::avx512_bf16, threads);
     }
+    memory_read(threads);
+    handoff();
+}
+
+/// Nanoseconds per round trip of one cache line between two threads, each
+/// waiting for the other's write (what every fork and join of the pool
+/// costs at least), three runs.
+fn handoff() {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    const ROUNDS: u64 = 200_000;
+    let runs: Vec<f64> = (0..3)
+        .map(|_| {
+            let flag = AtomicU64::new(0);
+            let wait = |v: u64| {
+                while flag.load(Ordering::Acquire) != v {
+                    std::hint::spin_loop();
+                }
+            };
+            std::thread::scope(|s| {
+                s.spawn(|| {
+                    for i in 0..ROUNDS {
+                        wait(2 * i + 1);
+                        flag.store(2 * i + 2, Ordering::Release);
+                    }
+                });
+                let t = Instant::now();
+                for i in 0..ROUNDS {
+                    flag.store(2 * i + 1, Ordering::Release);
+                    wait(2 * i + 2);
+                }
+                t.elapsed().as_secs_f64() / ROUNDS as f64 * 1e9
+            })
+        })
+        .collect();
+    println!("thread handoff, round trip: {runs:.0?} ns");
+}
+
+/// GB/s of `threads` threads summing their shares of a 512 MiB buffer
+/// (far beyond any cache), three runs.
+fn memory_read(threads: usize) {
+    let words = (512usize << 20) / 8;
+    let buf: Vec<u64> = (0..words as u64).collect();
+    let chunk = words.div_ceil(threads.max(1));
+    let runs: Vec<f64> = (0..3)
+        .map(|_| {
+            let t = Instant::now();
+            let sum: u64 = buf
+                .par_chunks(chunk)
+                .map(|c| c.iter().fold(0u64, |a, &x| a.wrapping_add(x)))
+                .reduce(|| 0, u64::wrapping_add);
+            std::hint::black_box(sum);
+            (words * 8) as f64 / t.elapsed().as_secs_f64() / 1e9
+        })
+        .collect();
+    println!("memory read, {threads} threads: {runs:.1?} GB/s");
 }
 
 /// Three runs on one thread and three on `threads`, printed under `title`,

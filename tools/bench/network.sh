@@ -7,6 +7,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 VENV=${1:-$HOME/.venvs/viper-torch}
 export RAYON_NUM_THREADS=${THREADS:-2}
+# the host's phase: FMA peak, memory read rate, thread handoff
+cargo run -q --release -p tensor --example fma_peak
 cargo bench -p nn --bench network -- infer --reps 5
 cargo bench -p nn --bench network -- train --reps 2
 "$VENV/bin/python" ../shared/torch-reference/torch_bench.py --sections env,peak,infer,train --threads "$RAYON_NUM_THREADS"
