@@ -93,12 +93,13 @@ fn print_conv_trace(runs: usize) {
     let mut by: BTreeMap<String, (usize, f64, f64)> = BTreeMap::new();
     for t in tensor::take_conv_trace() {
         let key = format!(
-            "{:<10} x {:?} w {:?} s{} g{} {:?}{}",
+            "{:<10} x {:?} w {:?} s{:?} p{:?} g{} {:?}{}",
             format!("{:?}", t.pass),
             t.x,
             t.w,
-            t.stride,
-            t.groups,
+            t.params.stride,
+            t.params.padding,
+            t.params.groups,
             t.kernel,
             if t.bf16 { " bf16" } else { "" }
         );

@@ -48,23 +48,15 @@ fn main() {
         }
         drop(a.matmul(&b));
         let mut total = 0.0;
-        let t = std::time::Instant::now();
         for r in 0..reps {
-            if cold {
-                // writing 256 MiB pushes A and B out of L1, L2 and L3
-                evict
-                    .iter_mut()
-                    .step_by(64)
-                    .for_each(|x| *x = x.wrapping_add(r as u8));
-                let t = std::time::Instant::now();
-                drop(a.matmul(&b));
-                total += t.elapsed().as_secs_f64();
-            } else {
-                drop(a.matmul(&b));
-            }
-        }
-        if !cold {
-            total = t.elapsed().as_secs_f64();
+            // with `cold`, writing 256 MiB pushes A and B out of L1, L2 and L3
+            evict
+                .iter_mut()
+                .step_by(64)
+                .for_each(|x| *x = x.wrapping_add(r as u8));
+            let t = std::time::Instant::now();
+            drop(a.matmul(&b));
+            total += t.elapsed().as_secs_f64();
         }
         total / reps as f64
     };

@@ -248,20 +248,18 @@ fn trace_records_each_pass_with_its_kernel() {
     set_conv_trace(false);
     let _ = x.conv2d(&w, None, p);
     let plan = conv2d_plan(&xs, &ws, p);
-    let got: Vec<_> = take_conv_trace()
+    let mut got: Vec<_> = take_conv_trace()
         .iter()
         .filter(mine)
-        .map(|t| (t.pass, t.kernel, t.stride, t.groups, t.macs))
+        .map(|t| (t.pass, t.kernel, t.params, t.macs))
         .collect();
-    let macs = (10 * 3 * 9 * 6 * 7) as f64;
-    let mut want = vec![
-        (ConvPass::Forward, plan.forward, 2, 2, macs),
-        (ConvPass::InputGrad, plan.input_grad, 2, 2, macs),
-        (ConvPass::WeightGrad, plan.weight_grad, 2, 2, macs),
-    ];
-    let mut got = got;
     got.sort_by_key(|t| t.0);
-    want.sort_by_key(|t| t.0);
+    let macs = (10 * 3 * 9 * 6 * 7) as f64;
+    let want = vec![
+        (ConvPass::Forward, plan.forward, p, macs),
+        (ConvPass::InputGrad, plan.input_grad, p, macs),
+        (ConvPass::WeightGrad, plan.weight_grad, p, macs),
+    ];
     assert_eq!(got, want);
 }
 

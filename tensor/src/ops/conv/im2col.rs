@@ -18,7 +18,9 @@ use rayon::prelude::*;
 use super::Geom;
 use crate::dtype::Float;
 use crate::ops::elementwise::{copy_run, fill_run, par_fill, unwritten, write_copied};
-use crate::ops::matmul::{NARROW, gathered_available, gemm, gemm_overwrite, par_among, par_for};
+use crate::ops::matmul::{
+    MatView, NARROW, gathered_available, gemm, gemm_overwrite, par_among, par_for,
+};
 
 /// Output columns per tile (whole output rows).
 pub(crate) const TILE_COLS: usize = 1024;
@@ -217,19 +219,35 @@ fn unbatch_rows<T: Float>(src: &[T], np: usize, i: usize, p: usize, dst: &mut [M
     }
 }
 
-pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+/// `f` on group `g`'s operands of the batch-wide weight gradient: its
+/// output gradient (og x n*p) and its columns transposed (n*p x k), and
+/// the parallelism its product may take.
+fn with_weight_grad_operands<T: Float, R>(
+    gy: &[T],
+    x: &[T],
+    geo: &Geom,
+    g: usize,
+    f: impl FnOnce(MatView<'_, T>, MatView<'_, T>, faer::Par) -> R,
+) -> R {
     let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
     let np = geo.n * p;
+    let cols = batch_cols(x, geo, g);
+    let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
+    let gm = geo.view(&gyc, 0, og, np, np, 1);
+    let ct = geo.view(&cols, 0, np, k, 1, np);
+    f(gm, ct, par_among(geo.g, og * k * np))
+}
+
+pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
+    let (k, og) = (geo.k(), geo.og);
     // one product per group with K = n*p: no partial sums to add up
     // SAFETY: each chunk is one group's og x k gradient, which
     // `gemm_overwrite` writes whole.
     unsafe {
         par_fill(geo.o * k, og * k, |g, dst| {
-            let cols = batch_cols(x, geo, g);
-            let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
-            let gm = geo.view(&gyc, 0, og, np, np, 1);
-            let ct = geo.view(&cols, 0, np, k, 1, np);
-            gemm_overwrite(dst, og, k, gm, ct, par_among(geo.g, og * k * np));
+            with_weight_grad_operands(gy, x, geo, g, |gm, ct, par| {
+                gemm_overwrite(dst, og, k, gm, ct, par)
+            })
         })
     }
 }
@@ -237,8 +255,7 @@ pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -
 /// `acc += ` the weight gradient of `backward_weight_batched`: the same
 /// products, each added onto its group's part of `acc` as it is stored.
 pub(crate) fn backward_weight_batched_onto<T: Float>(gy: &[T], x: &[T], geo: &Geom, acc: &mut [T]) {
-    let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
-    let np = geo.n * p;
+    let (k, og) = (geo.k(), geo.og);
     assert_eq!(
         acc.len(),
         geo.o * k,
@@ -246,11 +263,9 @@ pub(crate) fn backward_weight_batched_onto<T: Float>(gy: &[T], x: &[T], geo: &Ge
         acc.len()
     );
     acc.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
-        let cols = batch_cols(x, geo, g);
-        let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
-        let gm = geo.view(&gyc, 0, og, np, np, 1);
-        let ct = geo.view(&cols, 0, np, k, 1, np);
-        gemm(dst, og, k, gm, ct, true, par_among(geo.g, og * k * np));
+        with_weight_grad_operands(gy, x, geo, g, |gm, ct, par| {
+            gemm(dst, og, k, gm, ct, true, par)
+        })
     });
 }
 

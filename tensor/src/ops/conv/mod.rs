@@ -656,7 +656,7 @@ fn backward_weight_onto(
 ) -> Result<Tensor, Tensor> {
     let geo = Geom::new(x.shape(), w_shape, *p).with_bf16(bf16);
     let kernel = geo.plan().weight_grad;
-    if kernel != ConvKernel::Im2colBatched || g.dtype() != x.dtype() {
+    if kernel != ConvKernel::Im2colBatched {
         return Err(sum);
     }
     let added = with_dtype!(x.dtype(), T, {

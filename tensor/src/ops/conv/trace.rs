@@ -6,7 +6,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use super::{ConvKernel, Geom};
+use super::{Conv2dParams, ConvKernel, Geom};
 
 /// Which pass of a convolution.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -16,15 +16,14 @@ pub enum ConvPass {
     WeightGrad,
 }
 
-/// One timed pass: input `x` (NCHW), weight `w` (OIHW), stride, groups,
-/// the kernel that ran it and its wall time.
+/// One timed pass: input `x` (NCHW), weight `w` (OIHW), the convolution's
+/// parameters, the kernel that ran it and its wall time.
 #[derive(Clone, Debug)]
 pub struct ConvTiming {
     pub pass: ConvPass,
     pub x: [usize; 4],
     pub w: [usize; 4],
-    pub stride: usize,
-    pub groups: usize,
+    pub params: Conv2dParams,
     pub kernel: ConvKernel,
     pub bf16: bool,
     /// multiply-adds of the direct sum (each pass has the forward's count)
@@ -57,8 +56,7 @@ pub(super) fn timed<R>(pass: ConvPass, geo: &Geom, kernel: ConvKernel, f: impl F
         pass,
         x: [geo.n, geo.c, geo.h, geo.w],
         w: [geo.o, geo.cg, geo.kh, geo.kw],
-        stride: geo.p.stride.0,
-        groups: geo.g,
+        params: geo.p,
         kernel,
         bf16: geo.bf16,
         macs: (geo.n * geo.o * geo.k() * geo.ho * geo.wo) as f64,
