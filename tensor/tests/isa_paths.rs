@@ -14,6 +14,8 @@ mod branches;
 mod conv_ref;
 #[path = "it/common/gemm_cases.rs"]
 mod gemm_cases;
+#[path = "it/common/winograd_magnitudes.rs"]
+mod winograd_magnitudes;
 
 use tensor::isa::{self, Bf16Unit, Isa};
 use tensor::ops::matmul::PackedTiles;

@@ -8,6 +8,8 @@ pub mod bf16_conv;
 mod branches;
 #[path = "common/conv_ref.rs"]
 mod conv_ref;
+#[path = "common/winograd_magnitudes.rs"]
+mod winograd_magnitudes;
 pub use conv_ref::Shapes;
 
 #[test]

@@ -4,7 +4,8 @@
 //! Kernels (`conv2d_plan` chooses): a direct kernel for grouped
 //! convolutions with few channels per group (ResNeXt's 3x3 g32), where a
 //! GEMM with M = 4 would waste the micro-kernel; Winograd's F(2x2, 3x3)
-//! for dense 3x3 convolutions at stride 1, padding 1; products over
+//! for dense 3x3 convolutions at stride 1, padding 1 (F(4x4, 3x3) for the
+//! float32 forward and input gradient); products over
 //! shifted views of the padded input for other stride-1 convolutions; and
 //! im2col over tiles of output rows for the rest.
 
@@ -14,6 +15,7 @@ mod phases;
 mod shifted;
 mod trace;
 mod winograd;
+mod winograd4;
 
 pub use trace::{ConvPass, ConvTiming, set_conv_trace, take_conv_trace};
 
@@ -63,7 +65,8 @@ pub enum ConvKernel {
     /// `shifted.rs`: stride 1, products over the input shifted by each tap.
     Shifted,
     /// `winograd.rs`: 3x3, stride 1, padding 1, one group, by F(2x2, 3x3)
-    /// (forward and both gradients).
+    /// (forward and both gradients); the float32 forward and input gradient
+    /// by F(4x4, 3x3) (`winograd4.rs`).
     Winograd,
     /// `im2col.rs`, per image and tile of output rows.
     Im2col,
@@ -135,6 +138,13 @@ pub mod tiles {
     pub const WINOGRAD_JOB: usize = super::winograd::JOB;
     /// winograd: 2x2 output tiles per chunk of the weight gradient
     pub const WINOGRAD_WGRAD_JOB: usize = super::winograd::WGRAD_JOB;
+    /// winograd F(4x4, 3x3) (the float32 forward and input gradient): most
+    /// 4x4 output tiles per job
+    pub const WINOGRAD4_JOB: usize = super::winograd4::JOB;
+    /// winograd F(4x4, 3x3): the tiles per job of a batch of `total` tiles
+    pub fn winograd4_job_tiles(total: usize) -> usize {
+        super::winograd4::job_tiles(total)
+    }
     /// winograd: fewest input and output channels it runs for
     pub const WINOGRAD_MIN_CHANNELS: usize = super::winograd::MIN_CHANNELS;
     /// winograd: fewest output pixels per image it runs for

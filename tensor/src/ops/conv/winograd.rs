@@ -1,5 +1,7 @@
 //! 3x3 convolutions at stride 1, padding 1, one group (the FPN decoder's)
-//! by Winograd's F(2x2, 3x3): every 2x2 block of outputs from its 4x4
+//! by Winograd's F(2x2, 3x3) (the weight gradient, and bf16 convolutions;
+//! the float32 forward and input gradient go to `winograd4.rs`'s F(4x4,
+//! 3x3)): every 2x2 block of outputs from its 4x4
 //! input patch with 16 multiplies per (input, output channel) pair instead
 //! of 36. The patches are transformed (`V = Bᵀ d B`), the weights once per
 //! call (`U = G g Gᵀ`), each of the 16 transform positions is one product
@@ -55,6 +57,9 @@ pub(crate) fn applies(geo: &Geom) -> bool {
 }
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if !geo.bf16 {
+        return super::winograd4::forward(x, w, geo);
+    }
     let u = transform_weights(w, geo.o, geo.c, false);
     run(x, &u, [geo.n, geo.c, geo.h, geo.w], geo.o, geo.bf16)
 }
@@ -62,6 +67,9 @@ pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
 /// The input gradient: the forward of `gy` with the kernel flipped and its
 /// channel axes swapped (stride 1, padding 1 = kernel - 1 - padding).
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if !geo.bf16 {
+        return super::winograd4::backward_input(gy, w, geo);
+    }
     let u = transform_weights(w, geo.o, geo.c, true);
     run(gy, &u, [geo.n, geo.o, geo.ho, geo.wo], geo.c, geo.bf16)
 }
@@ -225,26 +233,39 @@ fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize, bf16: boo
             job(x, u, [c, h, w], (o, bf16), tw, per_image, qs)
         })
         .collect();
+    scatter(&parts, [n, o, h, w], 2, JOB)
+}
+
+/// The output planes from the jobs' parts (`m x m` output tiles, jobs of
+/// `job` tiles over the batch, each part as planes `[m a + b][o][tile]`).
+pub(super) fn scatter<T: Float>(
+    parts: &[Vec<T>],
+    [n, o, h, w]: [usize; 4],
+    m: usize,
+    job: usize,
+) -> Vec<T> {
+    let tw = w.div_ceil(m);
+    let per_image = h.div_ceil(m) * tw;
     // SAFETY: every pixel of a plane lies in exactly one tile, every tile
-    // of the plane's image is in one of its runs, and a run writes both
-    // rows and columns of its tiles (skipping only those past the edge).
+    // of the plane's image is in one of its runs, and a run writes every
+    // row and column of its tiles (skipping only those past the edge).
     unsafe {
         par_fill(n * o * h * w, h * w, |plane, dst| {
             let (img, oc) = (plane / o, plane % o);
-            let runs = tile_runs(img * per_image..(img + 1) * per_image, per_image, tw, JOB);
+            let runs = tile_runs(img * per_image..(img + 1) * per_image, per_image, tw, job);
             for r in runs {
                 let part = &parts[r.job];
-                let tl = part.len() / (4 * o);
-                for a in 0..2 {
-                    let yy = 2 * r.ty + a;
+                let tl = part.len() / (m * m * o);
+                for a in 0..m {
+                    let yy = m * r.ty + a;
                     if yy >= h {
                         break;
                     }
                     let row = &mut dst[yy * w..(yy + 1) * w];
-                    for b in 0..2 {
-                        let src = &part[((2 * a + b) * o + oc) * tl + r.t0..][..r.len];
+                    for b in 0..m {
+                        let src = &part[((m * a + b) * o + oc) * tl + r.t0..][..r.len];
                         for (k, &v) in src.iter().enumerate() {
-                            if let Some(d) = row.get_mut(2 * (r.tx0 + k) + b) {
+                            if let Some(d) = row.get_mut(m * (r.tx0 + k) + b) {
                                 d.write(v);
                             }
                         }
@@ -257,18 +278,23 @@ fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize, bf16: boo
 
 /// A run of tiles along one tile row inside one job: image, tile row,
 /// first tile column, count, the first tile's index in its job, the job.
-struct Run {
-    img: usize,
-    ty: usize,
-    tx0: usize,
-    len: usize,
-    t0: usize,
-    job: usize,
+pub(super) struct Run {
+    pub img: usize,
+    pub ty: usize,
+    pub tx0: usize,
+    pub len: usize,
+    pub t0: usize,
+    pub job: usize,
 }
 
 /// The tiles `qs` (numbered over the batch) cut into runs along tile rows
 /// and at job boundaries (jobs of `job` tiles).
-fn tile_runs(qs: std::ops::Range<usize>, per_image: usize, tw: usize, job: usize) -> Vec<Run> {
+pub(super) fn tile_runs(
+    qs: std::ops::Range<usize>,
+    per_image: usize,
+    tw: usize,
+    job: usize,
+) -> Vec<Run> {
     let mut runs = Vec::new();
     let mut q = qs.start;
     while q < qs.end {

@@ -5,6 +5,7 @@
 //! `conv_branches.rs`.
 
 use super::conv_ref::Shapes;
+use super::winograd_magnitudes::{F2, flipped};
 use tensor::gradcheck::random;
 use tensor::{Bf16, DType};
 
@@ -65,7 +66,7 @@ pub fn check_bf16(
 /// `check_bf16`. Through the output transform (`Aᵀ M A`, or `Gᵀ dU G`) the
 /// added error is at most `(2u + u²) (1 + u)²` times `wmag`, the same
 /// transforms on magnitudes (`|Aᵀ| (Σ |G| |g| |Gᵀ| ⊙ |Bᵀ| |d| |B|) |A|`,
-/// `winograd_magnitudes`), the `(1 + u)²` for the rounded operands inside
+/// `winograd_magnitudes.rs`), the `(1 + u)²` for the rounded operands inside
 /// them; the float32 sums of the products and transforms add at most
 /// `8 K 2^-24` of it. So, with `mag` the direct sum of magnitudes:
 /// |y - y_exact| <= (2u + u² + 4 K 2^-24 (1 + u)²) mag
@@ -96,166 +97,6 @@ pub fn check_bf16_winograd(
         }
     }
     Ok(())
-}
-
-/// Winograd's transforms on magnitudes (see `check_bf16_winograd`), for a
-/// 3x3 convolution at stride 1, padding 1, one group: the forward's
-/// `|Aᵀ| (Σ_c |U| ⊙ |V|) |A|` per output of `x` (n x c x h x w) and `w`
-/// (o x c x 3 x 3), and the weight gradient's `|Gᵀ| (Σ_tiles |dM| ⊙ |V|)
-/// |G|` per weight, for output gradient `gy` (n x o x h x w). The input
-/// gradient's is the forward's on `gy` with the kernel flipped and its
-/// channel axes swapped.
-pub mod winograd_magnitudes {
-    const BT: [[f64; 4]; 4] = [
-        [1.0, 0.0, 1.0, 0.0],
-        [0.0, 1.0, 1.0, 0.0],
-        [0.0, 1.0, 1.0, 0.0],
-        [0.0, 1.0, 0.0, 1.0],
-    ];
-    const G: [[f64; 3]; 4] = [
-        [1.0, 0.0, 0.0],
-        [0.5, 0.5, 0.5],
-        [0.5, 0.5, 0.5],
-        [0.0, 0.0, 1.0],
-    ];
-    const AT: [[f64; 4]; 2] = [[1.0, 1.0, 1.0, 0.0], [0.0, 1.0, 1.0, 1.0]];
-
-    /// `|Bᵀ| |d| |B|` of the padded 4x4 patch of tile (ty, tx) of `plane` (h x w).
-    fn patch(plane: &[f64], (h, w): (usize, usize), (ty, tx): (usize, usize)) -> [[f64; 4]; 4] {
-        let d = |i: usize, j: usize| {
-            let (y, x) = ((2 * ty + i).wrapping_sub(1), (2 * tx + j).wrapping_sub(1));
-            if y < h && x < w {
-                plane[y * w + x].abs()
-            } else {
-                0.0
-            }
-        };
-        std::array::from_fn(|a| {
-            std::array::from_fn(|b| {
-                (0..4)
-                    .map(|i| (0..4).map(|j| BT[a][i] * d(i, j) * BT[b][j]).sum::<f64>())
-                    .sum()
-            })
-        })
-    }
-
-    /// `|G| |g| |Gᵀ|` of one 3x3 kernel.
-    fn kernel(g: &[f64]) -> [[f64; 4]; 4] {
-        std::array::from_fn(|a| {
-            std::array::from_fn(|b| {
-                (0..3)
-                    .map(|i| {
-                        (0..3)
-                            .map(|j| G[a][i] * g[3 * i + j].abs() * G[b][j])
-                            .sum::<f64>()
-                    })
-                    .sum()
-            })
-        })
-    }
-
-    /// `f(image, ty, tx, |V| of each channel)` for every 2x2 tile of `x`
-    /// (n x c x h x w).
-    fn each_tile(
-        x: &[f64],
-        [n, c, h, wd]: [usize; 4],
-        mut f: impl FnMut(usize, usize, usize, &[[[f64; 4]; 4]]),
-    ) {
-        for img in 0..n {
-            for ty in 0..h.div_ceil(2) {
-                for tx in 0..wd.div_ceil(2) {
-                    let vs: Vec<_> = (0..c)
-                        .map(|ci| patch(&x[(img * c + ci) * h * wd..][..h * wd], (h, wd), (ty, tx)))
-                        .collect();
-                    f(img, ty, tx, &vs);
-                }
-            }
-        }
-    }
-
-    pub fn forward(x: &[f64], w: &[f64], [n, c, h, wd]: [usize; 4], o: usize) -> Vec<f64> {
-        let mut y = vec![0.0; n * o * h * wd];
-        let us: Vec<[[f64; 4]; 4]> = (0..o * c).map(|k| kernel(&w[9 * k..9 * k + 9])).collect();
-        each_tile(x, [n, c, h, wd], |img, ty, tx, vs| {
-            for oc in 0..o {
-                let mut m = [[0.0; 4]; 4];
-                for (ci, v) in vs.iter().enumerate() {
-                    let u = &us[oc * c + ci];
-                    for a in 0..4 {
-                        for b in 0..4 {
-                            m[a][b] += u[a][b] * v[a][b];
-                        }
-                    }
-                }
-                for (a, row) in AT.iter().enumerate() {
-                    for (b, col) in AT.iter().enumerate() {
-                        let (yy, xx) = (2 * ty + a, 2 * tx + b);
-                        if yy < h && xx < wd {
-                            y[((img * o + oc) * h + yy) * wd + xx] = (0..4)
-                                .map(|i| (0..4).map(|j| row[i] * m[i][j] * col[j]).sum::<f64>())
-                                .sum();
-                        }
-                    }
-                }
-            }
-        });
-        y
-    }
-
-    /// `w` (o x c x 3 x 3) flipped, channel axes swapped: c x o x 3 x 3.
-    pub fn flipped(w: &[f64], o: usize, c: usize) -> Vec<f64> {
-        let mut f = vec![0.0; w.len()];
-        for oc in 0..o {
-            for ci in 0..c {
-                for t in 0..9 {
-                    f[(ci * o + oc) * 9 + 8 - t] = w[(oc * c + ci) * 9 + t];
-                }
-            }
-        }
-        f
-    }
-
-    pub fn weight(gy: &[f64], x: &[f64], [n, c, h, wd]: [usize; 4], o: usize) -> Vec<f64> {
-        let mut du = vec![[[0.0; 4]; 4]; o * c];
-        each_tile(x, [n, c, h, wd], |img, ty, tx, vs| {
-            for oc in 0..o {
-                // |dM| = |A| |dY| |Aᵀ| of the tile's 2x2 output gradient
-                let dy = |a: usize, b: usize| {
-                    let (yy, xx) = (2 * ty + a, 2 * tx + b);
-                    if yy < h && xx < wd {
-                        gy[((img * o + oc) * h + yy) * wd + xx].abs()
-                    } else {
-                        0.0
-                    }
-                };
-                let dm: [[f64; 4]; 4] = std::array::from_fn(|i| {
-                    std::array::from_fn(|j| {
-                        (0..2)
-                            .map(|a| (0..2).map(|b| AT[a][i] * dy(a, b) * AT[b][j]).sum::<f64>())
-                            .sum()
-                    })
-                });
-                for (ci, v) in vs.iter().enumerate() {
-                    let d = &mut du[oc * c + ci];
-                    for i in 0..4 {
-                        for j in 0..4 {
-                            d[i][j] += dm[i][j] * v[i][j];
-                        }
-                    }
-                }
-            }
-        });
-        du.iter()
-            .flat_map(|d| {
-                (0..9).map(move |t| {
-                    let (p, q) = (t / 3, t % 3);
-                    (0..4)
-                        .map(|i| (0..4).map(|j| G[i][p] * d[i][j] * G[j][q]).sum::<f64>())
-                        .sum()
-                })
-            })
-            .collect()
-    }
 }
 
 /// One convolution through the bf16 product, forward and both gradients.
@@ -312,7 +153,7 @@ pub fn conv_case(s: Shapes, seed: u64) -> Result<(), String> {
             &s.forward(&xr, &wr, Some(&bv)),
             &s.forward(&ax, &aw, Some(&abs(&bv))),
         ],
-        &|| winograd_magnitudes::forward(&ax, &aw, dims, o),
+        &|| F2.forward(&ax, &aw, dims, o),
         cg * kh * kw + 1,
     )?;
     let (gx, gw, gb) = s.backward(&xv, &wv, &gv);
@@ -328,13 +169,13 @@ pub fn conv_case(s: Shapes, seed: u64) -> Result<(), String> {
     let (gxr, gwr, _) = s.backward(&xr, &wr, &gr);
     let (mx, mw, _) = s.backward(&ax, &aw, &ag);
     let og = o / s.p.groups;
-    let flipped = || winograd_magnitudes::flipped(&aw, o, s.x[1]);
+    let flipped = || flipped(&aw, o, s.x[1]);
     check(
         "input gradient",
         wino(plan.input_grad),
         &xl.grad().expect("x grad").to_vec_f64(),
         [&gx, &gxr, &mx],
-        &|| winograd_magnitudes::forward(&ag, &flipped(), [n, o, ho, wo], s.x[1]),
+        &|| F2.forward(&ag, &flipped(), [n, o, ho, wo], s.x[1]),
         og * kh * kw,
     )?;
     check(
@@ -342,7 +183,7 @@ pub fn conv_case(s: Shapes, seed: u64) -> Result<(), String> {
         wino(plan.weight_grad),
         &wl.grad().expect("w grad").to_vec_f64(),
         [&gw, &gwr, &mw],
-        &|| winograd_magnitudes::weight(&ag, &ax, dims, o),
+        &|| F2.weight(&ag, &ax, dims, o),
         n * ho * wo,
     )
 }

@@ -57,7 +57,12 @@
 //!   for the weight gradient's chunks of `WINOGRAD_WGRAD_JOB`; input and
 //!   output channel counts at and just above `WINOGRAD_MIN_CHANNELS`, and
 //!   one below it and a map just under `WINOGRAD_MIN_MAP` (both routed to
-//!   shifted). Its maps are too large for element-by-element central
+//!   shifted). The float32 forward and input gradient run F(4x4, 3x3)
+//!   (`winograd4.rs`): the same cases give sides 1, 2, 3 and 0 past a
+//!   multiple of 4 (clipped tile rows and columns, the last input column
+//!   read), and one more case several jobs of `winograd4_job_tiles`, one
+//!   spanning two images and the last short; its float32 results are
+//!   checked against the bound derived at `winograd4_bound`. Its maps are too large for element-by-element central
 //!   differences in reasonable time: its gradients are checked against the
 //!   f64 loops of `conv_ref` (whose formulas the other cases check against
 //!   central differences).
@@ -83,6 +88,7 @@
 //!   output columns, at least twice as many rows, K >= `NARROW_MIN_K`.
 
 use super::conv_ref::Shapes;
+use super::winograd_magnitudes::{F4, flipped};
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
 use tensor::ops::conv::tiles::*;
 use tensor::{Conv2dParams, ConvKernel, ConvPlan, DType, conv2d_plan};
@@ -162,6 +168,15 @@ pub fn cases() -> Vec<Case> {
     let jobs = WINOGRAD_JOB.max(WINOGRAD_WGRAD_JOB);
     let wg_h = (big.max(side(WINOGRAD_MIN_MAP)).max(side(jobs) * 2) + 1) | 1;
     let wg_small = WINOGRAD_MIN_MAP.div_ceil(side(WINOGRAD_MIN_MAP) + 1) - 1;
+    // winograd F(4x4): two images of (s + 1)² tiles (sides 4s + 1, 4s + 3)
+    // in several jobs, one across the images' boundary, the last one short
+    let w4_s = (side(WINOGRAD_MIN_MAP.max(SMALL_MAP + 1)) / 4..)
+        .find(|s| {
+            let per = (s + 1) * (s + 1);
+            let job = winograd4_job_tiles(2 * per);
+            job < per && per % job != 0 && (2 * per) % job != 0
+        })
+        .expect("some side");
     // direct over the flat run (8-wide maps: 10 columns per output row): more
     // than one CHUNK, the last ending in a partial pair (len % PAIR > LANES)
     let flat_h = (DIRECT_CHUNK / 10 + 1..)
@@ -346,6 +361,14 @@ pub fn cases() -> Vec<Case> {
             "winograd: jobs spanning two images, the last partial; odd sides (clipped tiles)",
             [2, WINOGRAD_MIN_CHANNELS, wg_h, wg_h + 2],
             [WINOGRAD_MIN_CHANNELS + 3, WINOGRAD_MIN_CHANNELS, 3, 3],
+            p(1, 1, 1, 1),
+            [Winograd; 3],
+        )
+        .loops_only(),
+        case(
+            "winograd F(4x4): several jobs, one spanning two images, the last short",
+            [2, WINOGRAD_MIN_CHANNELS, 4 * w4_s + 1, 4 * w4_s + 3],
+            [WINOGRAD_MIN_CHANNELS + 1, WINOGRAD_MIN_CHANNELS, 3, 3],
             p(1, 1, 1, 1),
             [Winograd; 3],
         )
@@ -585,8 +608,22 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
         let wl = w.to_dtype(dt).requires_grad_(true);
         let bl = b.to_dtype(dt).requires_grad_(true);
         let y = xl.conv2d(&wl, Some(&bl), s.p);
-        assert_close(&y.to_vec_f64(), &want, tol, tol)
-            .map_err(err(c, &format!("{dt:?} forward")))?;
+        // float32 Winograd F(4x4, 3x3): against its derived bound
+        let wino4 = dt == DType::F32 && c.plan[0] == Winograd;
+        if wino4 {
+            let mag = F4.forward(&abs(&xv), &abs(&wv), s.x, s.w[0]);
+            winograd4_bound(
+                &y.to_vec_f64(),
+                &want,
+                &mag,
+                (&abs(&bv), out[2] * out[3]),
+                s.x[1],
+            )
+            .map_err(err(c, "F32 forward (F(4x4))"))?;
+        } else {
+            assert_close(&y.to_vec_f64(), &want, tol, tol)
+                .map_err(err(c, &format!("{dt:?} forward")))?;
+        }
         y.backward_with(&gy.to_dtype(dt));
         for (name, t, r) in [
             ("input", &xl, &gx),
@@ -596,6 +633,13 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
             let g = t
                 .grad()
                 .ok_or_else(|| format!("{}: no {name} gradient", c.name))?;
+            if wino4 && name == "input" {
+                let (o, ci) = (s.w[0], s.x[1]);
+                let mag = F4.forward(&abs(&gyv), &flipped(&abs(&wv), o, ci), out, ci);
+                winograd4_bound(&g.to_vec_f64(), r, &mag, (&[0.0], 1), o)
+                    .map_err(err(c, "F32 input gradient (F(4x4))"))?;
+                continue;
+            }
             // gradients sum over up to n*ho*wo terms in f32
             let gt = if dt == DType::F32 { 20.0 * tol } else { tol };
             assert_close(&g.to_vec_f64(), r, gt, gt)
@@ -610,6 +654,42 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
             Tolerance::default(),
         )
         .map_err(err(c, "finite differences"))?;
+    }
+    Ok(())
+}
+
+fn abs(v: &[f64]) -> Vec<f64> {
+    v.iter().map(|x| x.abs()).collect()
+}
+
+/// The float32 forward of Winograd's F(4x4, 3x3) (`winograd4.rs`) against
+/// the exact `want`: every intermediate is a transform or product of
+/// exact values with at most `L` roundings on each path from an input to
+/// an output, each a factor `(1 + e)`, `|e| <= u = 2^-24`, so to first
+/// order `|y - want| <= L u wmag` with `wmag` the transforms on magnitudes
+/// (`winograd_magnitudes.rs`). Per path: the kernel transform `G g Gᵀ`
+/// (a rounded constant, a product and up to three adds, twice: 10), the
+/// input transform `Bᵀ d B` (a product and two adds, twice: 6), the
+/// product over `c` channels (a fused multiply-add per channel, and one add
+/// per `KC` block: under 2c), the output transform `Aᵀ M A` (6), the bias
+/// add (1, with the bias's magnitude): `L = 2c + 24`.
+fn winograd4_bound(
+    got: &[f64],
+    want: &[f64],
+    wmag: &[f64],
+    (bias, hw): (&[f64], usize),
+    c: usize,
+) -> Result<(), String> {
+    let l = (2 * c + 24) as f64 * 2f64.powi(-24);
+    for i in 0..got.len() {
+        let bound = l * (wmag[i] + bias[(i / hw) % bias.len()]);
+        let e = (got[i] - want[i]).abs();
+        if e > bound {
+            return Err(format!(
+                "[{i}]: {} vs {} off by {e:e}, bound {bound:e}",
+                got[i], want[i]
+            ));
+        }
     }
     Ok(())
 }
