@@ -214,7 +214,7 @@ fn run() {
             let mut terms = None;
             products(&mut || {
                 let of = m.forward(&full, 0.5, &mut ctx);
-                let ow = m.forward(&weak, 0.5, &mut ctx);
+                let ow = m.forward_heads(&weak, 0.5, &mut ctx);
                 terms = Some(viper_objective(&of, Some(&ow), &bins, &ft, Some(&ftw), &w));
             });
             let terms = terms.expect("the forward ran");

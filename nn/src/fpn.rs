@@ -102,6 +102,25 @@ impl FpnDecoder {
         }
         dropout2d(&sum.expect("four levels"), self.dropout, ctx)
     }
+
+    /// What `forward` on a batch of `n` does to `ctx` without computing it:
+    /// the dropout's draws (the decoder has no other state), for a batch
+    /// whose decoder output nobody reads.
+    pub fn skip(&self, n: usize, ctx: &mut Ctx) {
+        let channels = self.seg_blocks[0]
+            .units
+            .last()
+            .expect("a unit")
+            .conv
+            .weight
+            .dim(0);
+        tensor::ops::dropout::skip_dropout_mask(
+            n * channels,
+            self.dropout,
+            ctx.dropout,
+            &mut ctx.rng,
+        );
+    }
 }
 
 impl Module for FpnDecoder {

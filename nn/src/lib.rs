@@ -23,4 +23,4 @@ pub mod weights;
 
 pub use error::{Error, Result};
 pub use module::{Ctx, Kind, Module, ModuleExt, StateDict};
-pub use viper::{Viper, ViperOutput};
+pub use viper::{HeadsOutput, Viper, ViperOutput};

@@ -153,7 +153,7 @@ pub struct LossTerms {
 /// drops its term from the graph (the ablations).
 pub fn viper_objective(
     full: &crate::ViperOutput,
-    weak: Option<&crate::ViperOutput>,
+    weak: Option<&crate::HeadsOutput>,
     bins_full: &[usize],
     ft_full: &Tensor,
     ft_weak: Option<&Tensor>,
@@ -162,7 +162,7 @@ pub fn viper_objective(
     let [pressure, ftf, domain_full] = full_terms(full, bins_full, ft_full, w);
     let [ft_weak_t, domain_weak] = match (weak, ft_weak) {
         (Some(o), Some(t)) => weak_terms(o, t, w),
-        _ => [0, 1].map(|_| zero(full)),
+        _ => [0, 1].map(|_| zero(&full.ft)),
     };
     let total = pressure
         .add(&ftf)
@@ -179,12 +179,12 @@ pub fn viper_objective(
     }
 }
 
-fn zero(like: &crate::ViperOutput) -> Tensor {
-    Tensor::scalar(0.0, like.seg.dtype())
+fn zero(like: &Tensor) -> Tensor {
+    Tensor::scalar(0.0, like.dtype())
 }
 
 /// `weight * f()`, or a constant zero (no graph) when the weight is zero.
-fn weighted_term(like: &crate::ViperOutput, weight: f64, f: impl FnOnce() -> Tensor) -> Tensor {
+fn weighted_term(like: &Tensor, weight: f64, f: impl FnOnce() -> Tensor) -> Tensor {
     if weight == 0.0 {
         zero(like)
     } else {
@@ -202,26 +202,26 @@ pub fn full_terms(
     w: &LossWeights,
 ) -> [Tensor; 3] {
     [
-        weighted_term(out, w.pressure, || {
+        weighted_term(&out.ft, w.pressure, || {
             if w.soft_targets {
                 soft_cross_entropy(&out.seg, bins, w.omega, w.class_weights.as_deref())
             } else {
                 pixel_cross_entropy(&out.seg, bins)
             }
         }),
-        weighted_term(out, w.weak_source, || {
+        weighted_term(&out.ft, w.weak_source, || {
             weighted_ft_mse(&out.ft, ft, w.torque_ratio)
         }),
-        weighted_term(out, w.domain, || domain_cross_entropy(&out.dom, 0)),
+        weighted_term(&out.ft, w.domain, || domain_cross_entropy(&out.dom, 0)),
     ]
 }
 
 /// The weakly labelled batch's terms, weighted: F/T, domain (label 1).
-pub fn weak_terms(out: &crate::ViperOutput, ft: &Tensor, w: &LossWeights) -> [Tensor; 2] {
+pub fn weak_terms(out: &crate::HeadsOutput, ft: &Tensor, w: &LossWeights) -> [Tensor; 2] {
     [
-        weighted_term(out, w.weak_target, || {
+        weighted_term(&out.ft, w.weak_target, || {
             weighted_ft_mse(&out.ft, ft, w.torque_ratio)
         }),
-        weighted_term(out, w.domain, || domain_cross_entropy(&out.dom, 1)),
+        weighted_term(&out.ft, w.domain, || domain_cross_entropy(&out.dom, 1)),
     ]
 }

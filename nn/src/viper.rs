@@ -24,6 +24,15 @@ pub struct Viper {
     pub domain_head: FeatureHead,
 }
 
+/// What the F/T and domain heads produce (a weakly labelled batch's
+/// terms need nothing else).
+pub struct HeadsOutput {
+    /// `N x 6`, as `ViperOutput::ft`
+    pub ft: Tensor,
+    /// `N x 2`, as `ViperOutput::dom`
+    pub dom: Tensor,
+}
+
 /// Everything one forward pass produces.
 pub struct ViperOutput {
     /// `N x 9 x H x W` logits over the pressure bins
@@ -88,6 +97,21 @@ impl Viper {
         }
     }
 
+    /// `forward`'s F/T and domain outputs without the decoder and the
+    /// segmentation head, for a batch whose pressure map nobody reads (a
+    /// weakly labelled one): the same values, and `ctx` left as `forward`
+    /// leaves it (the decoder's dropout draws are made and dropped; it has
+    /// no other state). The reference computes the decoder for these
+    /// batches and discards it.
+    pub fn forward_heads(&self, x: &Tensor, alpha: f64, ctx: &mut Ctx) -> HeadsOutput {
+        let feats = self.encoder.forward(x, ctx);
+        self.decoder.skip(x.dim(0), ctx);
+        let deep = &feats[4];
+        let ft = self.ft_head.forward(deep, ctx);
+        let dom = self.domain_head.forward(&deep.grad_reverse(alpha), ctx);
+        HeadsOutput { ft, dom }
+    }
+
     /// Folds every BatchNorm into the convolution or linear layer before it
     /// (exact in eval mode): fewer passes over memory at inference. The
     /// model is inference-only afterwards.
@@ -115,6 +139,16 @@ impl Viper {
     pub fn set_trailing_dropout(&mut self, on: bool) {
         self.ft_head.trailing_dropout = on;
         self.domain_head.trailing_dropout = on;
+    }
+}
+
+impl ViperOutput {
+    /// The heads' outputs (shared, not copied).
+    pub fn heads(&self) -> HeadsOutput {
+        HeadsOutput {
+            ft: self.ft.clone(),
+            dom: self.dom.clone(),
+        }
     }
 }
 

@@ -151,7 +151,7 @@ impl Network {
     /// A weakly labelled batch's weighted terms: F/T, domain.
     pub fn weak_terms(&self, b: &Batch, alpha: f64, w: &LossWeights, ctx: &mut Ctx) -> [Tensor; 2] {
         match self {
-            Network::Viper(m) => weak_terms(&m.forward(&b.images, alpha, ctx), &b.ft, w),
+            Network::Viper(m) => weak_terms(&m.forward_heads(&b.images, alpha, ctx), &b.ft, w),
             Network::Vfts(m) => {
                 let ft = ft_term(m, b, w.weak_target, w.torque_ratio, ctx);
                 let z = Tensor::scalar(0.0, ft.dtype());

@@ -221,6 +221,42 @@ fn bf16_inference_rounds_the_folded_weights_once() {
 
 /// One step of the full objective (full + weak batch, two forward passes)
 /// repeated on a fixed tiny batch: the loss falls.
+/// A weakly labelled batch's forward skips the decoder: the same F/T and
+/// domain outputs, bit for bit, and the dropout generator left where the
+/// whole forward leaves it (train mode: every later mask unchanged); and
+/// gradients only where the whole forward's reach.
+#[test]
+fn forward_heads_is_the_forward_without_the_decoder() {
+    let m = Viper::new(DType::F32, 3);
+    let x = Tensor::rand_uniform(&[2, 3, 64, 64], 0.0, 1.0, DType::F32, 9);
+    let mut whole = Ctx::train(5);
+    let mut heads = Ctx::train(5);
+    let a = m.forward(&x, 0.5, &mut whole);
+    let b = m.forward_heads(&x, 0.5, &mut heads);
+    assert_eq!(a.ft.to_vec_f64(), b.ft.to_vec_f64());
+    assert_eq!(a.dom.to_vec_f64(), b.dom.to_vec_f64());
+    let next = |c: &mut Ctx| (0..4).map(|_| c.rng.uniform()).collect::<Vec<_>>();
+    assert_eq!(next(&mut whole), next(&mut heads), "dropout draws diverge");
+    // the heads' losses reach the same parameters either way
+    let reached = |t: &Tensor| {
+        m.zero_grad();
+        t.backward();
+        m.named_parameters()
+            .into_iter()
+            .filter(|(_, p)| {
+                p.grad()
+                    .is_some_and(|g| g.to_vec_f64().iter().any(|v| *v != 0.0))
+            })
+            .map(|(n, _)| n)
+            .collect::<Vec<_>>()
+    };
+    let sum = |o: &nn::HeadsOutput| o.ft.sum_all().add(&o.dom.sum_all());
+    let via_whole = reached(&sum(&a.heads()));
+    let via_heads = reached(&sum(&b));
+    assert_eq!(via_whole, via_heads);
+    assert!(!via_heads.iter().any(|n| n.starts_with("decoder")));
+}
+
 #[test]
 fn training_steps_reduce_the_loss() {
     let m = Viper::new(DType::F32, 4);
@@ -244,7 +280,7 @@ fn training_steps_reduce_the_loss() {
         m.zero_grad();
         let mut ctx = Ctx::train(step);
         let of = m.forward(&full, 0.5, &mut ctx);
-        let ow = m.forward(&weak, 0.5, &mut ctx);
+        let ow = m.forward_heads(&weak, 0.5, &mut ctx);
         let terms = viper_objective(&of, Some(&ow), &bins, &ft_full, Some(&ft_weak), &w);
         losses.push(terms.total.item());
         terms.total.backward();

@@ -13,6 +13,19 @@ fn mask(n: usize, p: f64, rng: &mut Rng) -> Vec<f64> {
         .collect()
 }
 
+/// Advances `rng` exactly as a mask of `n` values would (one draw per
+/// value; nothing when `train` is off or `p == 0`, as the ops draw then): a
+/// caller that skips a dropout whose result nobody reads keeps every later
+/// mask what it would have been.
+pub fn skip_dropout_mask(n: usize, p: f64, train: bool, rng: &mut Rng) {
+    if train && p != 0.0 {
+        // `mask` draws one uniform per value
+        for _ in 0..n {
+            rng.uniform();
+        }
+    }
+}
+
 impl Tensor {
     /// Zeroes each element with probability `p` and scales the rest by
     /// 1/(1-p). `train = false` is the identity.

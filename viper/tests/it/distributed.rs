@@ -173,7 +173,7 @@ fn a_step_in_pieces_gives_the_whole_batchs_gradients() {
     m.zero_grad();
     let (of, ow) = (
         m.forward(&full.images, 0.3, &mut ctx),
-        m.forward(&weak.images, 0.3, &mut ctx),
+        m.forward_heads(&weak.images, 0.3, &mut ctx),
     );
     let w = LossWeights::default();
     let t = nn::loss::viper_objective(&of, Some(&ow), &full.bins, &full.ft, Some(&weak.ft), &w);
