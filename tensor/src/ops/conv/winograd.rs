@@ -190,12 +190,22 @@ fn transform_output_grad<'a, T: Float>(
 /// holds its 16 planes side by side, so each row is made in place in
 /// parallel and `U[ξ]` is a view of row stride `16 * cols`.
 fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T> {
-    let (rows, cols) = if flip { (c, o) } else { (o, c) };
     let half = T::from_f64(0.5);
     // G g or g Gᵀ on three values
     let g3 = |a: T, b: T, c: T| [a, (a + b + c) * half, (a - b + c) * half, c];
-    let mut u = vec![T::ZERO; 16 * rows * cols];
-    u.par_chunks_mut(16 * cols)
+    transform_weights_by(w, (o, c, flip), g3)
+}
+
+/// `transform_weights` for any tile: `g3` applies `G` to three values
+/// (`P` rows), giving `P²` planes per row of `U`.
+pub(super) fn transform_weights_by<T: Float, const P: usize>(
+    w: &[T],
+    (o, c, flip): (usize, usize, bool),
+    g3: impl Fn(T, T, T) -> [T; P] + Sync,
+) -> Vec<T> {
+    let (rows, cols) = if flip { (c, o) } else { (o, c) };
+    let mut u = vec![T::ZERO; P * P * rows * cols];
+    u.par_chunks_mut(P * P * cols)
         .enumerate()
         .for_each(|(r, out)| {
             for s in 0..cols {
@@ -205,12 +215,12 @@ fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T
                 if flip {
                     g.reverse();
                 }
-                // G g: columns x of g to 4 rows
-                let gg: [[T; 4]; 3] = std::array::from_fn(|x| g3(g[x], g[3 + x], g[6 + x]));
-                for i in 0..4 {
+                // G g: columns x of g to P rows, then each row by Gᵀ
+                let gg: [[T; P]; 3] = std::array::from_fn(|x| g3(g[x], g[3 + x], g[6 + x]));
+                for i in 0..P {
                     let t = g3(gg[0][i], gg[1][i], gg[2][i]);
                     for (j, v) in t.into_iter().enumerate() {
-                        out[(4 * i + j) * cols + s] = v;
+                        out[(P * i + j) * cols + s] = v;
                     }
                 }
             }

@@ -27,7 +27,7 @@ use faer::Par;
 use rayon::prelude::*;
 
 use super::Geom;
-use super::winograd::{Run, tile_runs};
+use super::winograd::{Run, tile_runs, transform_weights_by};
 use crate::dtype::Float;
 use crate::ops::elementwise::unwritten;
 use crate::ops::matmul::{gemm, mat_ref};
@@ -81,29 +81,7 @@ fn g3<T: Float>(a: T, b: T, c: T) -> [T; A] {
 /// `winograd.rs` lays it out (row `r` holds its 36 planes side by side);
 /// with `flip`, the kernel of (output s, input r) turned by 180°.
 fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T> {
-    let (rows, cols) = if flip { (c, o) } else { (o, c) };
-    let mut u = vec![T::ZERO; XI * rows * cols];
-    u.par_chunks_mut(XI * cols)
-        .enumerate()
-        .for_each(|(r, out)| {
-            for s in 0..cols {
-                let (oc, ic) = if flip { (s, r) } else { (r, s) };
-                let k: &[T; 9] = w[(oc * c + ic) * 9..][..9].try_into().expect("9 taps");
-                let mut g = *k;
-                if flip {
-                    g.reverse();
-                }
-                // G g: columns x of g to 6 rows, then each row by Gᵀ
-                let gg: [[T; A]; 3] = std::array::from_fn(|x| g3(g[x], g[3 + x], g[6 + x]));
-                for i in 0..A {
-                    let t = g3(gg[0][i], gg[1][i], gg[2][i]);
-                    for (j, v) in t.into_iter().enumerate() {
-                        out[(A * i + j) * cols + s] = v;
-                    }
-                }
-            }
-        });
-    u
+    transform_weights_by(w, (o, c, flip), g3::<T>)
 }
 
 /// `y (n x o x h x w) = conv3x3(x (n x c x h x w))` with transformed
