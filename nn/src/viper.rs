@@ -85,9 +85,7 @@ impl Viper {
         feats[4] = deep(feats[4].clone());
         let decoder_out = self.decoder.forward(&feats, ctx);
         let seg = self.segmentation_head.forward(&decoder_out);
-        let deep = &feats[4];
-        let ft = self.ft_head.forward(deep, ctx);
-        let dom = self.domain_head.forward(&deep.grad_reverse(alpha), ctx);
+        let HeadsOutput { ft, dom } = self.heads(&feats[4], alpha, ctx);
         ViperOutput {
             seg,
             ft,
@@ -106,7 +104,11 @@ impl Viper {
     pub fn forward_heads(&self, x: &Tensor, alpha: f64, ctx: &mut Ctx) -> HeadsOutput {
         let feats = self.encoder.forward(x, ctx);
         self.decoder.skip(x.dim(0), ctx);
-        let deep = &feats[4];
+        self.heads(&feats[4], alpha, ctx)
+    }
+
+    /// The F/T and domain heads on the deepest encoder map.
+    fn heads(&self, deep: &Tensor, alpha: f64, ctx: &mut Ctx) -> HeadsOutput {
         let ft = self.ft_head.forward(deep, ctx);
         let dom = self.domain_head.forward(&deep.grad_reverse(alpha), ctx);
         HeadsOutput { ft, dom }

@@ -243,17 +243,13 @@ fn run<T: Float>(x: &[T], u: &[T], [n, c, h, w]: [usize; 4], o: usize, bf16: boo
             job(x, u, [c, h, w], (o, bf16), tw, per_image, qs)
         })
         .collect();
-    scatter(&parts, [n, o, h, w], 2, JOB)
+    scatter(&parts, [n, o, h, w])
 }
 
-/// The output planes from the jobs' parts (`m x m` output tiles, jobs of
-/// `job` tiles over the batch, each part as planes `[m a + b][o][tile]`).
-pub(super) fn scatter<T: Float>(
-    parts: &[Vec<T>],
-    [n, o, h, w]: [usize; 4],
-    m: usize,
-    job: usize,
-) -> Vec<T> {
+/// The output planes from the jobs' parts (2x2 output tiles, jobs of `JOB`
+/// tiles over the batch, each part as planes `[2a + b][o][tile]`).
+fn scatter<T: Float>(parts: &[Vec<T>], [n, o, h, w]: [usize; 4]) -> Vec<T> {
+    let (m, job) = (2, JOB);
     let tw = w.div_ceil(m);
     let per_image = h.div_ceil(m) * tw;
     // SAFETY: every pixel of a plane lies in exactly one tile, every tile

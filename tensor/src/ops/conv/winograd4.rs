@@ -48,18 +48,20 @@ const A: usize = M + 2;
 const XI: usize = A * A;
 
 pub(crate) fn forward<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    let u = transform_weights(w, geo.o, geo.c, false);
+    let u = transform_weights_by(w, (geo.o, geo.c, false), g3);
     run(x, &u, [geo.n, geo.c, geo.h, geo.w], geo.o)
 }
 
 /// The input gradient: the forward of `gy` with the kernel flipped and its
 /// channel axes swapped (stride 1, padding 1 = kernel - 1 - padding).
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
-    let u = transform_weights(w, geo.o, geo.c, true);
+    let u = transform_weights_by(w, (geo.o, geo.c, true), g3);
     run(gy, &u, [geo.n, geo.o, geo.ho, geo.wo], geo.c)
 }
 
-/// `G g` (or `g Gᵀ`) on three values.
+/// `G g` (or `g Gᵀ`) on three values, from which `transform_weights_by`
+/// makes `U[r][ξ][s] = (G g Gᵀ)[ξ]`, `ξ = 6i + j`, laid out as
+/// `winograd.rs`'s (row `r` holds its 36 planes side by side).
 fn g3<T: Float>(a: T, b: T, c: T) -> [T; A] {
     let (q, s, t) = (
         T::from_f64(0.25),
@@ -75,13 +77,6 @@ fn g3<T: Float>(a: T, b: T, c: T) -> [T; A] {
         ac - b12,
         c,
     ]
-}
-
-/// `U[r][ξ][s] = (G g Gᵀ)[ξ]` for each 3x3 kernel `g`, `ξ = 6i + j`, as
-/// `winograd.rs` lays it out (row `r` holds its 36 planes side by side);
-/// with `flip`, the kernel of (output s, input r) turned by 180°.
-fn transform_weights<T: Float>(w: &[T], o: usize, c: usize, flip: bool) -> Vec<T> {
-    transform_weights_by(w, (o, c, flip), g3::<T>)
 }
 
 /// `y (n x o x h x w) = conv3x3(x (n x c x h x w))` with transformed

@@ -62,10 +62,10 @@
 //!   multiple of 4 (clipped tile rows and columns, the last input column
 //!   read), and one more case several jobs of `winograd4_job_tiles`, one
 //!   spanning two images and the last short; its float32 results are
-//!   checked against the bound derived at `winograd4_bound`. Its maps are too large for element-by-element central
-//!   differences in reasonable time: its gradients are checked against the
-//!   f64 loops of `conv_ref` (whose formulas the other cases check against
-//!   central differences).
+//!   checked against the bound derived at `winograd4_bound`. Its maps are
+//!   too large for element-by-element central differences in reasonable
+//!   time: its gradients are checked against the f64 loops of `conv_ref`
+//!   (whose formulas the other cases check against central differences).
 //! * im2col (`ops/conv/im2col.rs`): more than `IM2COL_TILE_COLS` output
 //!   columns (several row tiles, the last partial) for the column path and
 //!   the pointwise one (one product per image forward, tiles in its weight
@@ -87,6 +87,7 @@
 //! * the transposed narrow product (`ops/matmul.rs`): fewer than `NARROW`
 //!   output columns, at least twice as many rows, K >= `NARROW_MIN_K`.
 
+use super::bf16_conv::abs;
 use super::conv_ref::Shapes;
 use super::winograd_magnitudes::{F4, flipped};
 use tensor::gradcheck::{Tolerance, assert_close, check_gradients, random};
@@ -609,8 +610,8 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
         let bl = b.to_dtype(dt).requires_grad_(true);
         let y = xl.conv2d(&wl, Some(&bl), s.p);
         // float32 Winograd F(4x4, 3x3): against its derived bound
-        let wino4 = dt == DType::F32 && c.plan[0] == Winograd;
-        if wino4 {
+        let wino4 = |pass: usize| dt == DType::F32 && c.plan[pass] == Winograd;
+        if wino4(0) {
             let mag = F4.forward(&abs(&xv), &abs(&wv), s.x, s.w[0]);
             winograd4_bound(
                 &y.to_vec_f64(),
@@ -633,7 +634,7 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
             let g = t
                 .grad()
                 .ok_or_else(|| format!("{}: no {name} gradient", c.name))?;
-            if wino4 && name == "input" {
+            if wino4(1) && name == "input" {
                 let (o, ci) = (s.w[0], s.x[1]);
                 let mag = F4.forward(&abs(&gyv), &flipped(&abs(&wv), o, ci), out, ci);
                 winograd4_bound(&g.to_vec_f64(), r, &mag, (&[0.0], 1), o)
@@ -656,10 +657,6 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
         .map_err(err(c, "finite differences"))?;
     }
     Ok(())
-}
-
-fn abs(v: &[f64]) -> Vec<f64> {
-    v.iter().map(|x| x.abs()).collect()
 }
 
 /// The float32 forward of Winograd's F(4x4, 3x3) (`winograd4.rs`) against
