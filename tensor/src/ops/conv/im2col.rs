@@ -157,38 +157,111 @@ fn col2im<T: Float>(
     }
 }
 
+/// Where every (tap, output pixel) of a small map reads its input plane:
+/// `taps[t * p + j]` for tap `t = ky * kw + kx` and output pixel `j`, the
+/// plane's length where it falls in the padding. On the batch-wide maps
+/// (at most `SMALL_MAP` pixels) the run loops of `im2col` and `col2im`
+/// make a call per output row and tap for runs of 1-8 values; one gather
+/// (or scatter) per column row instead, in the same order.
+struct Taps {
+    at: Vec<u32>,
+    /// output pixels per image
+    p: usize,
+    /// one input plane (and the padding's index)
+    hw: usize,
+}
+
+impl Taps {
+    fn new(geo: &Geom) -> Taps {
+        let (h, w) = (geo.h, geo.w);
+        let (sh, sw) = geo.p.stride;
+        let (dh, dw) = geo.p.dilation;
+        let (ph, pw) = geo.p.padding;
+        let hw = h * w;
+        assert!(hw < u32::MAX as usize, "internal: plane of {hw} pixels");
+        let mut at = Vec::with_capacity(geo.kh * geo.kw * geo.ho * geo.wo);
+        for ky in 0..geo.kh {
+            for kx in 0..geo.kw {
+                for oy in 0..geo.ho {
+                    let iy = (oy * sh + ky * dh).checked_sub(ph).filter(|&y| y < h);
+                    for ox in 0..geo.wo {
+                        let ix = (ox * sw + kx * dw).checked_sub(pw).filter(|&x| x < w);
+                        let i = match (iy, ix) {
+                            (Some(y), Some(x)) => y * w + x,
+                            _ => hw,
+                        };
+                        at.push(i as u32);
+                    }
+                }
+            }
+        }
+        Taps {
+            at,
+            p: geo.ho * geo.wo,
+            hw,
+        }
+    }
+    /// `im2col` of channels `xs` (whole planes) into rows of `dst` (row
+    /// `r` at `r * rs + off`, `p` values), every element of those runs.
+    fn gather<T: Float>(&self, xs: &[T], dst: &mut [MaybeUninit<T>], (rs, off): (usize, usize)) {
+        let kk = self.at.len() / self.p.max(1);
+        for (ci, plane) in xs.chunks_exact(self.hw.max(1)).enumerate() {
+            for (t, at) in self.at.chunks_exact(self.p.max(1)).enumerate() {
+                let row = (ci * kk + t) * rs + off;
+                for (d, &i) in dst[row..row + self.p].iter_mut().zip(at) {
+                    d.write(plane.get(i as usize).copied().unwrap_or(T::ZERO));
+                }
+            }
+        }
+    }
+    /// The adjoint of `gather`: adds the rows of `col` into the planes of
+    /// `x`, in `col2im`'s order.
+    fn scatter<T: Float>(&self, col: &[T], x: &mut [T], (rs, off): (usize, usize)) {
+        let kk = self.at.len() / self.p.max(1);
+        for (ci, plane) in x.chunks_exact_mut(self.hw.max(1)).enumerate() {
+            for (t, at) in self.at.chunks_exact(self.p.max(1)).enumerate() {
+                let row = (ci * kk + t) * rs + off;
+                for (&v, &i) in col[row..row + self.p].iter().zip(at) {
+                    if let Some(d) = plane.get_mut(i as usize) {
+                        *d += v;
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// The column matrices of group `g` of every image, side by side:
 /// `k x (n*p)`, image `i` in columns `i*p..(i+1)*p`.
-fn batch_cols<T: Float>(x: &[T], geo: &Geom, g: usize) -> Vec<T> {
+fn batch_cols<T: Float>(x: &[T], geo: &Geom, g: usize, taps: &Taps) -> Vec<T> {
     let (p, cg, hw, kk) = (geo.ho * geo.wo, geo.cg, geo.h * geo.w, geo.kh * geo.kw);
     let np = geo.n * p;
     let mut cols = Vec::new();
-    column_room(&mut cols, geo.k() * np);
     // channel ranges in parallel: each owns a contiguous block of rows
     let per = cg.div_ceil(4 * rayon::current_num_threads()).max(1);
-    cols.par_chunks_mut(per * kk * np)
+    unwritten(&mut cols, geo.k() * np)
+        .par_chunks_mut(per * kk * np)
         .enumerate()
         .for_each(|(j, chunk)| {
             let (c0, c1) = (j * per, ((j + 1) * per).min(cg));
-            let sub = Geom {
-                cg: c1 - c0,
-                ..*geo
-            };
             for i in 0..geo.n {
                 let base = i * geo.c + g * cg;
                 let xs = &x[(base + c0) * hw..(base + c1) * hw];
                 if geo.is_pointwise() {
                     for r in 0..c1 - c0 {
-                        copy_run(
+                        write_copied(
                             &mut chunk[r * np + i * p..r * np + (i + 1) * p],
                             &xs[r * hw..(r + 1) * hw],
                         );
                     }
                 } else {
-                    im2col(xs, &sub, (0, geo.ho), chunk, (np, i * p));
+                    taps.gather(xs, chunk, (np, i * p));
                 }
             }
         });
+    // SAFETY: the chunks cover all k x np elements, and each image's p
+    // columns of every row of a chunk were written above.
+    unsafe { cols.set_len(geo.k() * np) };
     cols
 }
 
@@ -225,13 +298,13 @@ fn unbatch_rows<T: Float>(src: &[T], np: usize, i: usize, p: usize, dst: &mut [M
 fn with_weight_grad_operands<T: Float, R>(
     gy: &[T],
     x: &[T],
-    geo: &Geom,
+    (geo, taps): (&Geom, &Taps),
     g: usize,
     f: impl FnOnce(MatView<'_, T>, MatView<'_, T>, faer::Par) -> R,
 ) -> R {
     let (p, k, og) = (geo.ho * geo.wo, geo.k(), geo.og);
     let np = geo.n * p;
-    let cols = batch_cols(x, geo, g);
+    let cols = batch_cols(x, geo, g, taps);
     let gyc = batch_rows(gy, geo.n, geo.o, g * og, og, p);
     let gm = geo.view(&gyc, 0, og, np, np, 1);
     let ct = geo.view(&cols, 0, np, k, 1, np);
@@ -240,12 +313,13 @@ fn with_weight_grad_operands<T: Float, R>(
 
 pub(crate) fn backward_weight_batched<T: Float>(gy: &[T], x: &[T], geo: &Geom) -> Vec<T> {
     let (k, og) = (geo.k(), geo.og);
+    let taps = Taps::new(geo);
     // one product per group with K = n*p: no partial sums to add up
     // SAFETY: each chunk is one group's og x k gradient, which
     // `gemm_overwrite` writes whole.
     unsafe {
         par_fill(geo.o * k, og * k, |g, dst| {
-            with_weight_grad_operands(gy, x, geo, g, |gm, ct, par| {
+            with_weight_grad_operands(gy, x, (geo, &taps), g, |gm, ct, par| {
                 gemm_overwrite(dst, og, k, gm, ct, par)
             })
         })
@@ -262,8 +336,9 @@ pub(crate) fn backward_weight_batched_onto<T: Float>(gy: &[T], x: &[T], geo: &Ge
         "internal: weight gradient of {} values",
         acc.len()
     );
+    let taps = Taps::new(geo);
     acc.par_chunks_mut(og * k).enumerate().for_each(|(g, dst)| {
-        with_weight_grad_operands(gy, x, geo, g, |gm, ct, par| {
+        with_weight_grad_operands(gy, x, (geo, &taps), g, |gm, ct, par| {
             gemm(dst, og, k, gm, ct, true, par)
         })
     });
@@ -295,12 +370,13 @@ pub(crate) fn backward_input_batched<T: Float>(gy: &[T], w: &[T], geo: &Geom) ->
             })
         };
     }
+    let taps = Taps::new(geo);
     let mut gx = vec![T::ZERO; geo.n * geo.c * hw];
     gx.par_chunks_mut(cg * hw)
         .enumerate()
         .for_each(|(ig, dst)| {
             let (i, g) = (ig / geo.g, ig % geo.g);
-            col2im(&per_group[g], geo, (0, geo.ho), dst, (np, i * p));
+            taps.scatter(&per_group[g], dst, (np, i * p));
         });
     gx
 }
@@ -367,10 +443,11 @@ fn subsample<T: Float>(x: &[T], geo: &Geom) -> Vec<T> {
 fn forward_batched<T: Float>(x: &[T], w: &[T], geo: &Geom) -> Vec<T> {
     let (p, og, k) = (geo.ho * geo.wo, geo.og, geo.k());
     let np = geo.n * p;
+    let taps = Taps::new(geo);
     let per_group: Vec<Vec<T>> = (0..geo.g)
         .into_par_iter()
         .map(|g| {
-            let cols = batch_cols(x, geo, g);
+            let cols = batch_cols(x, geo, g, &taps);
             let wm = geo.view(w, g * og * k, og, k, k, 1).weight(geo.weight);
             let xm = geo.view(&cols, 0, k, np, np, 1);
             let mut c = Vec::new();

@@ -122,11 +122,8 @@ pub mod tiles {
     }
     /// direct: flat outputs per block of the forward
     pub const DIRECT_CHUNK: usize = super::direct::CHUNK;
-    /// direct: maps of at most this many output pixels take the batch-wide
-    /// weight gradient
-    pub const DIRECT_SMALL_WGRAD: usize = super::DIRECT_SMALL_WGRAD;
-    /// batch-wide gradients of grouped convolutions off the direct kernel:
-    /// output maps of at most this many pixels
+    /// grouped convolutions in a batch on output maps of at most this many
+    /// pixels run batch-wide, forward and gradients
     pub const GROUPED_SMALL_MAP: usize = super::GROUPED_SMALL_MAP;
     /// im2col: output columns per row tile
     pub const IM2COL_TILE_COLS: usize = super::im2col::TILE_COLS;
@@ -155,20 +152,17 @@ pub mod tiles {
     pub const NARROW_MIN_K: usize = crate::ops::matmul::NARROW_MIN_K;
 }
 
-/// On maps of at most this many output pixels the direct weight gradient is
-/// mostly overhead; the batch-wide product (K = n*p) wins there (3x3 g32,
-/// batch 4, 2 threads: at 4x4 0.30 against 0.52 ms direct; since the 4 x 4
-/// lane-sum tile, direct wins from 5x5: 0.18 against 0.19, 6x6 0.18 against
-/// 0.25, 8x8 0.20 against 0.36-0.45).
-const DIRECT_SMALL_WGRAD: usize = 16;
-
-/// On maps of more output pixels than this, the gradients of a grouped
-/// convolution off the direct kernel (more than `direct::MAX_OG` channels
-/// per group) run per image even in a batch: there the batch-wide products
-/// per group (the input gradient's of K = og, then its col2im) measured up
-/// to 4x slower (1024 channels in 32 groups at 14², batch 2: input gradient
-/// 7.8 against 1.8 ms, weight gradient 2.4 against 1.8), below it faster
-/// (the input gradient 2.4-3.8x at 2²) or level (4²).
+/// A grouped convolution in a batch on output maps of at most this many
+/// pixels runs batch-wide, forward and both gradients (per group one
+/// product of the whole batch's columns, gathered by a table of taps):
+/// there the direct kernel and shifted are mostly overhead. 3x3 g32 at
+/// batch 4, 2 threads, forward / input / weight gradient: 16 channels per
+/// group at 4x4 (direct) 0.27 / 0.35 / 0.30 ms against 0.25 / 0.27 /
+/// 0.23 batch-wide, at stride 2 from 8x8 0.33 / 0.64 / 0.39 against 0.23
+/// / 0.33 / 0.25; 32 per group at 2x2 (shifted forward) 0.42 against
+/// 0.25. Above it the per-image kernels win: 8 per group at 8x8 direct
+/// 0.17 / 0.20 / 0.31 against 0.42 / 0.97 / 0.44; 32 per group at 14²,
+/// batch 2, shifted 2.1 / 2.2 / 2.4 against 3.1 / 7.4 / 3.1.
 const GROUPED_SMALL_MAP: usize = 16;
 
 #[derive(Clone, Copy, Debug)]
@@ -278,8 +272,14 @@ impl Geom {
     fn few_channels(&self) -> bool {
         self.g == 1 && self.c <= direct::FEW_CHANNELS && self.kh * self.kw > 1
     }
+    /// A grouped convolution run batch-wide (`GROUPED_SMALL_MAP`).
+    fn grouped_small_map(&self) -> bool {
+        self.g > 1 && im2col::batched(self) && self.ho * self.wo <= GROUPED_SMALL_MAP
+    }
     fn forward_kernel(&self) -> ConvKernel {
-        if self.g > 1 && self.og <= direct::MAX_OG || self.few_channels() {
+        if self.grouped_small_map() {
+            ConvKernel::Im2col
+        } else if self.g > 1 && self.og <= direct::MAX_OG || self.few_channels() {
             // a GEMM with M = og would waste the micro-kernel, one with
             // K = c kh kw its im2col copy (kh kw values per input value)
             ConvKernel::Direct
@@ -300,11 +300,8 @@ impl Geom {
             // thread: input 21 against 18 ms, weight 27 against 18)
             Direct if self.few_channels() && small => (Im2colBatched, Im2colBatched),
             Direct if self.few_channels() => (Im2col, Im2col),
-            Direct if small && self.ho * self.wo <= DIRECT_SMALL_WGRAD => (Direct, Im2colBatched),
             Direct => (Direct, Direct),
-            Shifted | Im2col | Winograd
-                if small && (self.g == 1 || self.ho * self.wo <= GROUPED_SMALL_MAP) =>
-            {
+            Shifted | Im2col | Winograd if small && (self.g == 1 || self.grouped_small_map()) => {
                 (Im2colBatched, Im2colBatched)
             }
             other => (other, other),

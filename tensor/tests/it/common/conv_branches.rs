@@ -29,8 +29,7 @@
 //!   phase split: stride 1, column stride 2 with even and odd widths (in
 //!   pairs), a one-column input at stride 2 and stride 3 with dilation 2
 //!   (the general split), row stride 2 with column stride 1 and the
-//!   reverse; the batch loop of the weight gradient (n = 2); the batch-wide
-//!   weight gradient on maps of at most `DIRECT_SMALL_WGRAD` pixels; the
+//!   reverse; the batch loop of the weight gradient (n = 2); the
 //!   forward of one-group convolutions of at most `DIRECT_FEW_CHANNELS`
 //!   inputs (the stem's, along rows and over the flat run; their gradients
 //!   are im2col's). A forward job takes a part of a group's channel blocks
@@ -80,7 +79,9 @@
 //!   threads (`im2col_weight_gradient_on_one_to_three_threads`).
 //! * batch-wide gradients (maps of at most `SMALL_MAP` pixels, n > 1):
 //!   dense 3x3, pointwise, strided, grouped (on a map of
-//!   `GROUPED_SMALL_MAP` pixels, and per image on one just above), and
+//!   `GROUPED_SMALL_MAP` pixels, where the forward is batch-wide too: of
+//!   at most `MAX_OG` channels per group, more at stride 2, more at stride
+//!   1 with dilation 2; and per image on one just above), and
 //!   more channels than one parallel chunk of column rows; the im2col forward batch-wide on
 //!   maps of fewer than `NARROW` pixels (pointwise, 1x1 stride 2, grouped
 //!   3x3 stride 2) and per image on a map of `NARROW`.
@@ -224,7 +225,7 @@ pub fn cases() -> Vec<Case> {
             [2, 2 * 2, 8, 8],
             [2 * ob, 2, 3, 3],
             p(1, 1, 1, 2),
-            [Direct, Direct, if 64 <= DIRECT_SMALL_WGRAD { Batched } else { Direct }],
+            dd,
         )
         .direct(|l| !l.by_rows && l.len % DIRECT_PAIR == DIRECT_LANES),
         case(
@@ -352,11 +353,11 @@ pub fn cases() -> Vec<Case> {
         )
         .direct(|l| !l.by_rows),
         case(
-            "direct: batch-wide weight gradient on a map <= DIRECT_SMALL_WGRAD",
-            [2, 2 * 2, side(DIRECT_SMALL_WGRAD), side(DIRECT_SMALL_WGRAD)],
+            "batch-wide: grouped og = OB+1 (a direct one above GROUPED_SMALL_MAP), all three passes",
+            [2, 2 * 2, gsmall, gsmall],
             [2 * (ob + 1), 2, 3, 3],
             p(1, 1, 1, 2),
-            [Direct, Direct, Batched],
+            [Im2col, Batched, Batched],
         ),
         case(
             "winograd: jobs spanning two images, the last partial; odd sides (clipped tiles)",
@@ -534,6 +535,13 @@ pub fn cases() -> Vec<Case> {
             [2, 2 * 3, 2 * gsmall - 1, 2 * gsmall - 1],
             [2 * (mog + 1), 3, 3, 3],
             p(2, 1, 1, 2),
+            [Im2col, Batched, Batched],
+        ),
+        case(
+            "batch-wide: 3x3 stride 1 dilation 2, grouped og = MAX_OG+1 (shifted above GROUPED_SMALL_MAP)",
+            [2, 2 * 3, gsmall, gsmall],
+            [2 * (mog + 1), 3, 3, 3],
+            p(1, 2, 2, 2),
             [Im2col, Batched, Batched],
         ),
         case(
