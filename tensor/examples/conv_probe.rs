@@ -6,6 +6,7 @@
 //! e.g. the ResNeXt 3x3 g32 layer at 112²: `1 128 112 112 128 3 1 1 32`.
 //! With `BF16=1` in the environment: the forward under bf16 autocast, and
 //! forward + both gradients of the mixed-precision op through autograd.
+//! With `AVX2=1`: on the AVX2 kernels (`tensor::isa::set_max_isa`).
 
 use std::time::Instant;
 
@@ -21,6 +22,9 @@ fn main() {
         panic!("usage: conv_probe N C H W O K STRIDE PAD GROUPS [REPS]");
     };
     let reps = a.get(9).copied().unwrap_or(30);
+    if std::env::var_os("AVX2").is_some() {
+        tensor::isa::set_max_isa(tensor::isa::Isa::Avx2);
+    }
     let _g = no_grad_guard();
     let prm = Conv2dParams::new(s, p, 1, g);
     let x = Tensor::randn(&[n, c, h, w], DType::F32, 3);

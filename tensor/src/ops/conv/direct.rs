@@ -1256,11 +1256,15 @@ pub(crate) fn part_blocks(geo: &Geom) -> usize {
     blocks.div_ceil(parts)
 }
 
-/// The input gradient: at stride 1 the forward kernel on the output
+/// The input gradient: a float32 3x3 at stride 2, padding 1 in one pass
+/// (`stride2.rs`); at stride 1 the forward kernel on the output
 /// gradient with the kernel flipped; otherwise that for each stride phase
 /// of the input (`phases`), per (image, group) job, the phases' outputs
 /// interleaved into place while they are in cache.
 pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Vec<T> {
+    if let Some(gx) = super::stride2::backward_input(gy, w, geo) {
+        return gx;
+    }
     if let Some((wt, t)) = phases::flipped(w, geo) {
         return forward(gy, &wt, &t);
     }

@@ -13,6 +13,7 @@ mod direct;
 mod im2col;
 mod phases;
 mod shifted;
+mod stride2;
 mod trace;
 mod winograd;
 mod winograd4;
@@ -99,6 +100,14 @@ pub mod tiles {
     pub const DIRECT_PAIR: usize = super::direct::PAIR;
     /// direct: output channels per forward register tile
     pub const DIRECT_OB: usize = super::direct::OB;
+    /// direct's float32 3x3 stride-2 input gradient: output columns and
+    /// input channels per AVX-512 register tile (AVX2's: half of each)
+    pub const STRIDE2_LANES: usize = super::stride2::LANES;
+    pub const STRIDE2_OB: usize = super::stride2::OB;
+    /// whether that kernel runs for this convolution (float32)
+    pub fn stride2_applies(x: &[usize], w: &[usize], p: crate::Conv2dParams) -> bool {
+        super::stride2::applies(&super::Geom::new(x, w, p))
+    }
     /// direct: most output channels per group
     pub const DIRECT_MAX_OG: usize = super::direct::MAX_OG;
     /// direct: most input channels of a one-group forward

@@ -65,6 +65,18 @@
 //!   too large for element-by-element central differences in reasonable
 //!   time: its gradients are checked against the f64 loops of `conv_ref`
 //!   (whose formulas the other cases check against central differences).
+//! * direct's float32 3x3 input gradient at stride 2, padding 1
+//!   (`ops/conv/stride2.rs`), which takes the cases of that geometry above
+//!   in float32 (their phase route runs in f64 and bf16): its own cases
+//!   give output widths under one `STRIDE2_LANES` tile (a partial upper
+//!   half of the interleaved store), of exactly one (both halves whole)
+//!   and of three (the last under half a tile, no upper store), odd and
+//!   even input sides (the last odd row clipped), a partial and whole
+//!   `STRIDE2_OB` channel blocks; `check` asserts that they reach it.
+//!   AVX2's tile holds half the lanes and channels, so the same cases
+//!   give it a partial and whole lower and upper half and one, two and
+//!   five tiles per row; `isa_paths` runs them on every instruction set
+//!   and compares the bits.
 //! * im2col (`ops/conv/im2col.rs`): more than `IM2COL_TILE_COLS` output
 //!   columns (several row tiles, the last partial) for the column path and
 //!   the pointwise one (one product per image forward, tiles in its weight
@@ -148,6 +160,7 @@ fn width_for(wo: usize, k: usize, s: usize, pad: usize, d: usize) -> usize {
 
 pub fn cases() -> Vec<Case> {
     let (l, ob, mog) = (DIRECT_LANES, DIRECT_OB, DIRECT_MAX_OG);
+    let (s2l, s2b) = (STRIDE2_LANES, STRIDE2_OB);
     // the 27- and 9-tap cases below must leave a remainder over the
     // weight-gradient tile's taps
     const { assert!(!27usize.is_multiple_of(DIRECT_WT) && !9usize.is_multiple_of(DIRECT_WT)) };
@@ -359,6 +372,30 @@ pub fn cases() -> Vec<Case> {
             p(1, 1, 1, 2),
             [Im2col, Batched, Batched],
         ),
+        // the float32 3x3 stride-2 input gradient (`stride2.rs`): output
+        // widths below, at and past STRIDE2_LANES, odd and even input sides
+        case(
+            "stride-2 input gradient: one partial tile per row (a partial upper half), odd sides, a partial channel block, n = 2",
+            [2, 2 * (s2b + 1), 9, 2 * s2l - 3],
+            [2 * 3, s2b + 1, 3, 3],
+            p(2, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "stride-2 input gradient: whole tiles (both halves whole), even sides, two whole channel blocks",
+            [1, 2 * 2 * s2b, 4, 2 * s2l],
+            [2 * 5, 2 * s2b, 3, 3],
+            p(2, 1, 1, 2),
+            dd,
+        ),
+        case(
+            "stride-2 input gradient: three tiles per row, the last under half a tile, og = MAX_OG",
+            [1, 2 * s2b, 6, 4 * s2l + 6],
+            [2 * mog, s2b, 3, 3],
+            p(2, 1, 1, 2),
+            dd,
+        )
+        .loops_only(),
         case(
             "winograd: jobs spanning two images, the last partial; odd sides (clipped tiles)",
             [2, WINOGRAD_MIN_CHANNELS, wg_h, wg_h + 2],
@@ -593,6 +630,13 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
         }
     }
     let s = &c.s;
+    let stride2 = c.name.starts_with("stride-2 input gradient");
+    if stride2
+        && tensor::isa::active() == tensor::isa::Isa::Avx512
+        && !stride2_applies(&s.x, &s.w, s.p)
+    {
+        return Err(format!("{}: not on the stride-2 kernel", c.name));
+    }
     let out = s.out();
     if c.name.starts_with("narrow") && out[2] * out[3] >= NARROW {
         return Err(format!("{}: {out:?} is not narrow", c.name));
