@@ -30,6 +30,25 @@ pub(crate) const LANES: usize = 16;
 /// Input channels per register tile (4 phases each: 16 accumulators).
 pub(crate) const OB: usize = 4;
 
+/// The nine taps of the four phases into `acc[2r + s]`, in the order
+/// every version sums them (see the module comment): `fma(g, t, a)` adds
+/// output-gradient value `g` times tap `t = 3 ky + kx` onto `a`.
+macro_rules! phase_taps {
+    ($fma:expr, [$g00:expr, $g01:expr, $g10:expr, $g11:expr], $acc:expr) => {{
+        let fma = $fma;
+        let acc = $acc;
+        acc[0] = fma($g00, 4, acc[0]);
+        acc[1] = fma($g01, 3, acc[1]);
+        acc[1] = fma($g00, 5, acc[1]);
+        acc[2] = fma($g10, 1, acc[2]);
+        acc[2] = fma($g00, 7, acc[2]);
+        acc[3] = fma($g11, 0, acc[3]);
+        acc[3] = fma($g10, 2, acc[3]);
+        acc[3] = fma($g01, 6, acc[3]);
+        acc[3] = fma($g00, 8, acc[3]);
+    }};
+}
+
 /// Whether this kernel computes `geo`'s input gradient (of float32
 /// operands): a 3x3 convolution at stride 2, padding 1, dilation 1, not a
 /// bf16 one.
@@ -154,15 +173,11 @@ fn rows_plain(buf: &[f32], wg: &[f32], pad: &Padded, geo: &Geom, dst: &mut [Mayb
                     let [g00, g01, g10, g11] =
                         [0, 1, pad.pitch, pad.pitch + 1].map(|d| buf[at + d]);
                     let k = &wg[((blk * og + oc) * OB + t) * 9..][..9];
-                    acc[0] = g00.mul_add(k[4], acc[0]);
-                    acc[1] = g01.mul_add(k[3], acc[1]);
-                    acc[1] = g00.mul_add(k[5], acc[1]);
-                    acc[2] = g10.mul_add(k[1], acc[2]);
-                    acc[2] = g00.mul_add(k[7], acc[2]);
-                    acc[3] = g11.mul_add(k[0], acc[3]);
-                    acc[3] = g10.mul_add(k[2], acc[3]);
-                    acc[3] = g01.mul_add(k[6], acc[3]);
-                    acc[3] = g00.mul_add(k[8], acc[3]);
+                    phase_taps!(
+                        |g: f32, t: usize, a: f32| g.mul_add(k[t], a),
+                        [g00, g01, g10, g11],
+                        &mut acc
+                    );
                 }
                 for (r, s) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
                     let (y, x) = (2 * a + r, 2 * b + s);
@@ -211,15 +226,11 @@ unsafe fn rows_avx2(
                     let kb = &wg[((blk * og + oc) * OB + t0) * 9..][..B * 9];
                     for (t, acc) in acc.iter_mut().enumerate() {
                         let k = |i: usize| _mm256_set1_ps(kb[t * 9 + i]);
-                        acc[0] = _mm256_fmadd_ps(g00, k(4), acc[0]);
-                        acc[1] = _mm256_fmadd_ps(g01, k(3), acc[1]);
-                        acc[1] = _mm256_fmadd_ps(g00, k(5), acc[1]);
-                        acc[2] = _mm256_fmadd_ps(g10, k(1), acc[2]);
-                        acc[2] = _mm256_fmadd_ps(g00, k(7), acc[2]);
-                        acc[3] = _mm256_fmadd_ps(g11, k(0), acc[3]);
-                        acc[3] = _mm256_fmadd_ps(g10, k(2), acc[3]);
-                        acc[3] = _mm256_fmadd_ps(g01, k(6), acc[3]);
-                        acc[3] = _mm256_fmadd_ps(g00, k(8), acc[3]);
+                        phase_taps!(
+                            |g, t, a| _mm256_fmadd_ps(g, k(t), a),
+                            [g00, g01, g10, g11],
+                            acc
+                        );
                     }
                 }
                 for (t, acc) in acc.iter().enumerate().take(cg - half * B) {
@@ -286,15 +297,11 @@ unsafe fn rows_avx512(
                     let kb = &wg[(blk * og + oc) * OB * 9..][..OB * 9];
                     for (t, acc) in acc.iter_mut().enumerate() {
                         let k = |i: usize| _mm512_set1_ps(kb[t * 9 + i]);
-                        acc[0] = _mm512_fmadd_ps(g00, k(4), acc[0]);
-                        acc[1] = _mm512_fmadd_ps(g01, k(3), acc[1]);
-                        acc[1] = _mm512_fmadd_ps(g00, k(5), acc[1]);
-                        acc[2] = _mm512_fmadd_ps(g10, k(1), acc[2]);
-                        acc[2] = _mm512_fmadd_ps(g00, k(7), acc[2]);
-                        acc[3] = _mm512_fmadd_ps(g11, k(0), acc[3]);
-                        acc[3] = _mm512_fmadd_ps(g10, k(2), acc[3]);
-                        acc[3] = _mm512_fmadd_ps(g01, k(6), acc[3]);
-                        acc[3] = _mm512_fmadd_ps(g00, k(8), acc[3]);
+                        phase_taps!(
+                            |g, t, a| _mm512_fmadd_ps(g, k(t), a),
+                            [g00, g01, g10, g11],
+                            acc
+                        );
                     }
                 }
                 for (t, acc) in acc.iter().enumerate().take(cg - blk * OB) {
