@@ -1,10 +1,13 @@
 //! Nearest and bilinear resizing of NCHW planes to any output size, with
 //! PyTorch's source-index rules (`align_corners` true and false).
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use crate::dtype::Float;
 use crate::node::Backward;
+use crate::ops::elementwise::unwritten;
 use crate::{Tensor, with_dtype};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -59,12 +62,13 @@ impl Tensor {
         let (ty, tx) = (taps(h, ho, mode), taps(w, wo, mode));
         let storage = with_dtype!(self.dtype(), T, {
             let x = self.contig::<T>();
-            let mut out = vec![T::ZERO; planes * ho * wo];
+            let mut out = Vec::new();
             let txt: Vec<(usize, usize, T, T)> = tx
                 .iter()
                 .map(|&(x0, x1, a, b)| (x0, x1, T::from_f64(a), T::from_f64(b)))
                 .collect();
-            out.par_chunks_mut(ho * wo)
+            unwritten(&mut out, planes * ho * wo)
+                .par_chunks_mut(ho * wo)
                 .enumerate()
                 .for_each_init(Vec::new, |rows, (pl, o)| {
                     let xp = &x[pl * h * w..(pl + 1) * h * w];
@@ -74,6 +78,9 @@ impl Tensor {
                         bilinear_plane(xp, w, &ty, &txt, o, rows);
                     }
                 });
+            // SAFETY: the capacity is planes x ho x wo, and each plane's
+            // chunk was written whole (every output row of both loops).
+            unsafe { out.set_len(planes * ho * wo) };
             T::wrap(out)
         });
         Tensor::from_result(storage, &[s[0], s[1], ho, wo], &[self], |_| Upsample {
@@ -102,7 +109,7 @@ fn nearest_plane<T: Float>(
     w: usize,
     ty: &[(usize, usize, f64, f64)],
     tx: &[(usize, usize, f64, f64)],
-    o: &mut [T],
+    o: &mut [MaybeUninit<T>],
 ) {
     let wo = tx.len();
     for (oy, &(y0, ..)) in ty.iter().enumerate() {
@@ -114,7 +121,7 @@ fn nearest_plane<T: Float>(
         }
         let src = &xp[y0 * w..(y0 + 1) * w];
         for (d, &(x0, ..)) in orow.iter_mut().zip(tx) {
-            *d = src[x0];
+            d.write(src[x0]);
         }
     }
 }
@@ -130,7 +137,7 @@ fn bilinear_plane<T: Float>(
     w: usize,
     ty: &[(usize, usize, f64, f64)],
     tx: &[(usize, usize, T, T)],
-    o: &mut [T],
+    o: &mut [MaybeUninit<T>],
     rows: &mut Vec<T>,
 ) {
     let (h, wo) = (xp.len() / w, tx.len());
@@ -155,7 +162,7 @@ fn bilinear_plane<T: Float>(
         let (wy0, wy1) = (T::from_f64(wy0), T::from_f64(wy1));
         let (top, bot) = (&rows[y0 * wo..(y0 + 1) * wo], &rows[y1 * wo..(y1 + 1) * wo]);
         for ((d, &t), &b) in orow.iter_mut().zip(top).zip(bot) {
-            *d = t * wy0 + b * wy1;
+            d.write(t * wy0 + b * wy1);
         }
     }
 }
