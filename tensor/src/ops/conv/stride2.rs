@@ -107,6 +107,7 @@ pub(crate) fn backward_input<T: Float>(gy: &[T], w: &[T], geo: &Geom) -> Option<
     Some(bytemuck::allocation::cast_vec(gx))
 }
 
+/// `backward_input` on float32 slices: one job per (image, group).
 fn run(gy: &[f32], w: &[f32], geo: &Geom) -> Vec<f32> {
     let wp = tile_weights(w, geo);
     let pad = Padded::new(geo);
@@ -117,7 +118,8 @@ fn run(gy: &[f32], w: &[f32], geo: &Geom) -> Vec<f32> {
         .par_chunks_mut(geo.cg * hw)
         .enumerate()
         .for_each_init(
-            // the padding is never written: zero once per worker
+            // zeroed once where rayon makes a job's buffer: the jobs write
+            // only the map's rows, never the padding
             || vec![0.0f32; pad.len],
             |buf, (ng, dst)| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
