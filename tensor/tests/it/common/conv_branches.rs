@@ -631,10 +631,7 @@ pub fn check(c: &Case, finite_differences: bool) -> Result<(), String> {
     }
     let s = &c.s;
     let stride2 = c.name.starts_with("stride-2 input gradient");
-    if stride2
-        && tensor::isa::active() == tensor::isa::Isa::Avx512
-        && !stride2_applies(&s.x, &s.w, s.p)
-    {
+    if stride2 && !stride2_applies(&s.x, &s.w, s.p) {
         return Err(format!("{}: not on the stride-2 kernel", c.name));
     }
     let out = s.out();
