@@ -8,7 +8,12 @@
 //! time a cache line takes to go from one thread to another and back,
 //! which on a shared VM move in phases the FMA peak does not show (perhaps
 //! where its vCPUs sit: one core complex, or two).
-//! Usage: `cargo run --release -p tensor --example fma_peak`
+//! With `placement`, only those two (a few seconds: what network.sh prints
+//! before each timed section). On the 2-vCPU Zen 4 they came in two
+//! states: a round trip of ~60 ns with memory read at ~35 GB/s (both vCPUs
+//! on one core complex, sharing its L3) and ~350 ns with ~52 GB/s (one on
+//! each of two complexes, each link to memory its own).
+//! Usage: `cargo run --release -p tensor --example fma_peak [placement]`
 
 use std::time::Instant;
 
@@ -131,6 +136,10 @@ fn main() {
         }
     };
     let threads = rayon::current_num_threads();
+    if std::env::args().any(|a| a == "placement") {
+        memory_read(threads);
+        return handoff();
+    }
     let _warm_up = gflops(probe, 1); // the clock ramps up
     report(&format!("fp32 FMA peak, {name}"), "median", probe, threads);
     #[cfg(target_arch = "x86_64")]

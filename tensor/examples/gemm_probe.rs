@@ -7,6 +7,11 @@
 //! Usage: gemm_probe M N K [ta tb] [bf16] [cold] [avx2]  (ta/tb = 1: that operand transposed)
 use tensor::{DType, Tensor};
 fn main() {
+    // as a network run: the heap serves the products' outputs (see `on_pool`)
+    tensor::on_pool(probe)
+}
+
+fn probe() {
     let v: Vec<usize> = std::env::args()
         .skip(1)
         .filter_map(|a| a.parse().ok())
