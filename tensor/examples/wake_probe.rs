@@ -1,8 +1,8 @@
 //! What a parallel op pays for the serial gap before it: a 2-way op of
-//! 2 x `work` µs after `gap` µs of serial work, on a pool worker that lets
-//! the other workers sleep (plain `rayon::join`) and inside
-//! `tensor::on_pool` (which keeps them waiting for work); the overhead is
-//! the time per op beyond gap + work.
+//! 2 x `work` µs after `gap` µs of serial work, run from a pool worker
+//! (as `tensor::on_pool` runs a program); the overhead is the time per op
+//! beyond gap + work. A worker idle for ~20 µs goes to sleep, and the op
+//! after a longer gap pays for waking it.
 //! Usage: `RAYON_NUM_THREADS=2 cargo run --release -p tensor --example wake_probe`
 use std::time::Instant;
 
@@ -33,11 +33,6 @@ fn table() {
 }
 
 fn main() {
-    println!(
-        "threads {}; workers left to sleep (rayon::join):",
-        rayon::current_num_threads()
-    );
+    println!("threads {}", rayon::current_num_threads());
     rayon::join(table, || ());
-    println!("inside tensor::on_pool (the other workers kept waiting):");
-    tensor::on_pool(table);
 }

@@ -25,7 +25,6 @@ mod node;
 pub mod ops;
 pub mod rng;
 mod tensor;
-mod warm;
 
 pub use bf16::Bf16;
 pub use dtype::{DType, Element, Float, Storage};
@@ -87,9 +86,6 @@ impl std::error::Error for ThreadCountError {
 /// the thousands of small ops of a step at 64x64 cost more than the ops.
 /// Drivers of whole runs (training, evaluation, benchmarks) wrap their
 /// work in this. Grad mode is per thread: `f` sees the default (enabled).
-/// While `f` runs, the other workers wait for its work instead of going to
-/// sleep between ops (`warm.rs`: a wake-up cost each op after a gap
-/// 13–23 µs).
 ///
 /// On glibc it first limits malloc to one arena: a worker thread would
 /// otherwise allocate from its own arena of 64 MiB heaps, mapped and
@@ -104,7 +100,7 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     let _ = rayon::ThreadPoolBuilder::new()
         .stack_size(WORKER_STACK)
         .build_global();
-    rayon::join(|| warm::with_awake_workers(f), || ()).0
+    rayon::join(f, || ()).0
 }
 
 /// Stack of the pool's workers: 16 MiB (a main thread has 8, other threads 2).
