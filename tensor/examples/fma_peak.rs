@@ -9,7 +9,7 @@
 //! which on a shared VM move in phases the FMA peak does not show (perhaps
 //! where its vCPUs sit: one core complex, or two).
 //! With `placement`, only those two (a few seconds: what network.sh prints
-//! before each timed section). On the 2-vCPU Zen 4 they came in two
+//! between its timed sections). On the 2-vCPU Zen 4 they came in two
 //! states: a round trip of ~60 ns with memory read at ~35 GB/s (both vCPUs
 //! on one core complex, sharing its L3) and ~350 ns with ~52 GB/s (one on
 //! each of two complexes, each link to memory its own).

@@ -1079,7 +1079,7 @@ impl<T: Float> PutTile<T> for Staged<'_, T> {
 
 /// Image `n`'s planes of group `g` in `v` (`chans` planes of `plane`
 /// values per image, `per` of them per group).
-fn group_planes<T>(
+pub(super) fn group_planes<T>(
     v: &[T],
     (n, g): (usize, usize),
     (chans, per): (usize, usize),

@@ -22,6 +22,7 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use super::Geom;
+use super::direct::group_planes;
 use crate::dtype::{DType, Float};
 use crate::ops::elementwise::unwritten;
 
@@ -123,7 +124,7 @@ fn run(gy: &[f32], w: &[f32], geo: &Geom) -> Vec<f32> {
             || vec![0.0f32; pad.len],
             |buf, (ng, dst)| {
                 let (n, g) = (ng / geo.g, ng % geo.g);
-                let src = &gy[(n * geo.o + g * geo.og) * plane..][..geo.og * plane];
+                let src = group_planes(gy, (n, g), (geo.o, geo.og), plane);
                 for (oc, rows) in src.chunks_exact(plane.max(1)).enumerate() {
                     for (a, row) in rows.chunks_exact(geo.wo.max(1)).enumerate() {
                         let at = oc * pad.plane + a * pad.pitch;
