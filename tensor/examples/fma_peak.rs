@@ -4,7 +4,8 @@
 //! on one thread and on every thread of the pool (`RAYON_NUM_THREADS`),
 //! three runs each. Prints the median of the all-thread runs; then, where
 //! the CPU has AVX-512-BF16, the same for `vdpbf16ps` chains (the bf16
-//! products' peak); then the rate at which the threads read memory and the
+//! products' peak), and where it has AMX (and the OS allows it), for
+//! `tdpbf16ps` on four tile accumulators; then the rate at which the threads read memory and the
 //! time a cache line takes to go from one thread to another and back,
 //! which on a shared VM move in phases the FMA peak does not show (perhaps
 //! where its vCPUs sit: one core complex, or two).
@@ -116,6 +117,59 @@ mod probes {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod amx {
+    use std::time::Instant;
+
+    pub fn probe(iters: u64) -> (f64, f64) {
+        // about an FMA probe's time: 64 cycles an iteration against its 12
+        // SAFETY: chosen only where `tensor::isa::amx_permitted` (main).
+        unsafe { tiles(iters / 4) }
+    }
+
+    /// Four independent `tdpbf16ps` accumulators (tmm0-3) over two A and
+    /// two B tiles (tmm4-7), all 16 rows of 64 bytes: 16 x 16 x 32 x 2
+    /// flops per instruction.
+    ///
+    /// # Safety
+    /// The CPU's AMX, with the OS's permission for this process.
+    unsafe fn tiles(iters: u64) -> (f64, f64) {
+        #[repr(C, align(64))]
+        struct Config([u8; 64]);
+        let mut cfg = Config([0; 64]);
+        cfg.0[0] = 1; // palette 1
+        for t in 0..8 {
+            cfg.0[16 + 2 * t] = 64; // bytes per row
+            cfg.0[48 + t] = 16; // rows
+        }
+        let t = Instant::now();
+        // SAFETY: a valid palette-1 configuration; the tiles are zeroed
+        // before the products and released after; no memory is touched but
+        // the configuration's.
+        unsafe {
+            std::arch::asm!(
+                "ldtilecfg [{cfg}]",
+                "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3",
+                "tilezero tmm4", "tilezero tmm5", "tilezero tmm6", "tilezero tmm7",
+                cfg = in(reg) &cfg,
+                options(nostack, readonly)
+            );
+            for _ in 0..iters {
+                std::arch::asm!(
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    options(nostack, nomem)
+                );
+            }
+            std::arch::asm!("tilerelease", options(nostack, nomem));
+        }
+        let s = t.elapsed().as_secs_f64();
+        (s, iters as f64 * 4.0 * (16 * 16 * 32 * 2) as f64)
+    }
+}
+
 fn gflops(probe: Probe, threads: usize) -> f64 {
     let iters = 100_000_000 / threads.max(1) as u64 * threads as u64 / 4;
     let t = Instant::now();
@@ -143,10 +197,16 @@ fn main() {
     let _warm_up = gflops(probe, 1); // the clock ramps up
     report(&format!("fp32 FMA peak, {name}"), "median", probe, threads);
     #[cfg(target_arch = "x86_64")]
-    if tensor::isa::bf16_unit() == tensor::isa::Bf16Unit::Avx512Bf16 {
+    if tensor::isa::Bf16Unit::Avx512Bf16.supported() {
         // the bf16 products' peak, what `bf16.sh`'s shares divide by
         let title = "bf16 peak, AVX-512-BF16 (24 zmm vdpbf16ps chains)";
         report(title, "median bf16", probes::avx512_bf16, threads);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if tensor::isa::amx_permitted() {
+        // the AMX tiles' peak, what the AMX kernel's shares divide by
+        let title = "bf16 peak, AMX (4 tdpbf16ps tile accumulators)";
+        report(title, "median bf16 AMX", amx::probe, threads);
     }
     memory_read(threads);
     handoff();

@@ -1,6 +1,6 @@
 //! Times one f32 product shape with our packed kernel and with faer,
 //! alternating; with `bf16`, the product of bf16 operands on the bf16 unit
-//! and on the float32 fallback (`tensor::isa::set_bf16_units`) instead.
+//! and on the float32 fallback (`tensor::isa::set_max_bf16_unit`) instead.
 //! With `cold`, each call starts with the operands out of the caches (as a
 //! layer's weight in a network step), timed call by call.
 //! With `avx2`, on the AVX2 kernels (`tensor::isa::set_max_isa`).
@@ -47,7 +47,8 @@ fn probe() {
     // `other`: faer, or the float32 fallback of a bf16 product
     let mut time = |other: bool| {
         if bf16 {
-            tensor::isa::set_bf16_units(!other);
+            use tensor::isa::Bf16Unit;
+            tensor::isa::set_max_bf16_unit(if other { Bf16Unit::Fp32 } else { Bf16Unit::Amx });
         } else {
             tensor::ops::matmul::force_faer(other);
         }

@@ -66,7 +66,7 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     // the same sums in the same order on every packed kernel
     assert_same_bits(&packed_results, "products");
     isa::set_max_isa(Isa::Avx512);
-    bf16_products_on_the_unit_and_the_fallback(&a, &b);
+    bf16_products_on_each_unit_and_the_fallback(&a, &b);
     // and at the widest cap with every product through faer instead
     tensor::ops::matmul::force_faer(true);
     branches::check_all(false);
@@ -81,18 +81,36 @@ fn every_kernel_branch_on_every_instruction_set_and_through_faer() {
     }
 }
 
-/// The bf16 branch cases (the products' and the direct kernel's) on the
-/// bf16 unit (where this CPU has one) and on the float32 fallback; where
-/// both run, a product of `a` and `b` and a grouped convolution differ
-/// between them (the unit sums in pairs), which shows the unit ran.
-fn bf16_products_on_the_unit_and_the_fallback(a: &tensor::Tensor, b: &tensor::Tensor) {
+/// The bf16 branch cases (the products' and the direct kernel's) on each
+/// bf16 unit this CPU has (`isa::set_max_bf16_unit`), the float32
+/// fallback, and the AMX kernel on the tiles' model (`isa::emulate_amx`,
+/// where the CPU has AVX-512-BF16: with AMX too, beside the hardware's
+/// run). A product of `a` and `b` and a grouped convolution show which
+/// ran: the product's bits differ between the units (each sums in its own
+/// order), the convolution's (the direct kernel, on AVX-512-BF16 under
+/// either tile kernel) between the fallback and the units.
+fn bf16_products_on_each_unit_and_the_fallback(a: &tensor::Tensor, b: &tensor::Tensor) {
+    let mut runs: Vec<(Bf16Unit, bool)> = Bf16Unit::ALL
+        .into_iter()
+        .rev()
+        .filter(|u| u.supported())
+        .map(|u| (u, false))
+        .collect();
+    if Bf16Unit::Avx512Bf16.supported() {
+        runs.push((Bf16Unit::Amx, true));
+    }
     let mut bits = Vec::new();
-    for on in [true, false] {
-        isa::set_bf16_units(on);
-        let unit = isa::bf16_unit();
+    for &(unit, model) in &runs {
+        isa::set_max_bf16_unit(unit);
+        isa::emulate_amx(model);
+        assert_eq!(isa::bf16_unit(), unit, "the cap selects the unit");
         let mut fails = gemm_cases::check_all_bf16();
         fails.extend(branches::check_all_bf16());
-        assert!(fails.is_empty(), "{unit:?}: {}", fails.join("\n"));
+        assert!(
+            fails.is_empty(),
+            "{unit:?} (model: {model}): {}",
+            fails.join("\n")
+        );
         let bf = |t: &tensor::Tensor| t.to_dtype(tensor::DType::BF16);
         let p = bf(a).matmul(&bf(b));
         // and a grouped convolution, whose forward is the direct kernel's
@@ -101,26 +119,41 @@ fn bf16_products_on_the_unit_and_the_fallback(a: &tensor::Tensor, b: &tensor::Te
             tensor::Tensor::randn(&[8, 3, 3, 3], tensor::DType::F32, 10),
         );
         let y = bf(&x).conv2d(&bf(&w), None, tensor::Conv2dParams::new(1, 1, 1, 4));
-        bits.push((
-            unit,
-            [p, y]
-                .iter()
-                .map(|t| t.to_vec::<f32>().iter().map(|x| x.to_bits()).collect())
-                .collect::<Vec<Vec<_>>>(),
-        ));
+        let of = |t: &tensor::Tensor| -> Vec<u32> {
+            t.to_vec::<f32>().iter().map(|x| x.to_bits()).collect()
+        };
+        bits.push(((unit, model), of(&p), of(&y)));
     }
-    isa::set_bf16_units(true);
-    assert_eq!(bits[1].0, Bf16Unit::Fp32, "the switch turns the unit off");
-    if Bf16Unit::Avx512Bf16.supported() {
-        assert_eq!(bits[0].0, Bf16Unit::Avx512Bf16);
-        for (i, what) in ["product", "direct convolution"].iter().enumerate() {
-            assert!(
-                bits[0].1[i] != bits[1].1[i],
-                "bf16 unit and fallback gave the same bits for the {what}"
-            );
-        }
+    isa::set_max_bf16_unit(Bf16Unit::Amx);
+    isa::emulate_amx(false);
+    let find = |key: (Bf16Unit, bool)| bits.iter().find(|r| r.0 == key);
+    let fallback = find((Bf16Unit::Fp32, false)).expect("the fallback always runs");
+    for unit in bits.iter().filter(|r| r.0 != fallback.0) {
+        assert!(
+            unit.1 != fallback.1,
+            "{:?} gave the fallback's product bits",
+            unit.0
+        );
+        assert!(
+            unit.2 != fallback.2,
+            "{:?} gave the fallback's convolution bits",
+            unit.0
+        );
     }
-    eprintln!("bf16 units checked: {:?}", [bits[0].0, bits[1].0]);
+    if let (Some(dp), Some(tiles)) = (
+        find((Bf16Unit::Avx512Bf16, false)),
+        find((Bf16Unit::Amx, true)),
+    ) {
+        assert!(
+            dp.1 != tiles.1,
+            "the tiles' model gave AVX-512-BF16's product bits"
+        );
+        assert!(
+            dp.2 == tiles.2,
+            "the direct kernel differs under the AMX kernel"
+        );
+    }
+    eprintln!("bf16 units checked (unit, on the tiles' model): {runs:?}");
 }
 
 /// Every instruction set's result has the same bits as the one before it.

@@ -727,9 +727,14 @@ fn forward_cmd(a: ForwardArgs) -> Result<()> {
 /// Says, once per command, what `--precision bf16` buys on this build.
 fn note_precision(p: Precision, quiet: bool) {
     if p == Precision::Bf16 && !quiet {
-        eprintln!(
-            "note: bf16 products run on the float32 kernels (bf16's accuracy, not yet its speed: no AMX or AVX-512-BF16 kernels)"
-        );
+        let unit = match tensor::isa::bf16_unit() {
+            tensor::isa::Bf16Unit::Amx => "AMX tiles (and AVX-512-BF16 for the rest)",
+            tensor::isa::Bf16Unit::Avx512Bf16 => "AVX-512-BF16 (this CPU has no AMX)",
+            tensor::isa::Bf16Unit::Fp32 => {
+                "the float32 kernels (this CPU has no AVX-512-BF16 or AMX: bf16's accuracy, not its speed)"
+            }
+        };
+        eprintln!("note: bf16 products run on {unit}");
     }
 }
 

@@ -254,25 +254,33 @@ pub struct PackedTiles {
     pub a_in_place_max_n_row_major: usize,
     /// ... and a column-major A
     pub a_in_place_max_n_col_major: usize,
+    /// values of the inner dimension the tile takes at once: 1 on the
+    /// float32 kernels, 2 on AVX-512-BF16 (pairs), 32 on AMX (a tile row)
+    pub k_step: usize,
 }
 
 impl PackedTiles {
+    fn from_sizes(
+        [mr, nr, kc, mc, nc, lanes, a_once_max, rows, cols, k_step]: packed::TileSizes,
+    ) -> PackedTiles {
+        PackedTiles {
+            mr,
+            nr,
+            kc,
+            mc,
+            nc,
+            lanes,
+            a_once_max,
+            a_in_place_max_n_row_major: rows,
+            a_in_place_max_n_col_major: cols,
+            k_step,
+        }
+    }
+
     /// The kernel compiled for `isa`, whether or not this CPU has it;
     /// none for `Isa::Scalar` (faer's products).
     pub fn of(isa: crate::isa::Isa) -> Option<PackedTiles> {
-        packed::tiles_for(isa).map(|[mr, nr, kc, mc, nc, lanes, a_once_max, rows, cols]| {
-            PackedTiles {
-                mr,
-                nr,
-                kc,
-                mc,
-                nc,
-                lanes,
-                a_once_max,
-                a_in_place_max_n_row_major: rows,
-                a_in_place_max_n_col_major: cols,
-            }
-        })
+        packed::tiles_for(isa).map(Self::from_sizes)
     }
 
     /// The kernel f32 products run on now; none where they run on faer
@@ -282,6 +290,22 @@ impl PackedTiles {
             Self::of(crate::isa::active())
         } else {
             None
+        }
+    }
+
+    /// The kernel of a bf16 unit, whether or not this CPU has it; none for
+    /// `Bf16Unit::Fp32` (the float32 kernel's: `active`).
+    pub fn of_bf16(unit: crate::isa::Bf16Unit) -> Option<PackedTiles> {
+        packed::bf16_tiles_for(unit).map(Self::from_sizes)
+    }
+
+    /// The kernel bf16 products run on now: the unit's, else the float32
+    /// kernel's (or none, on faer).
+    pub fn active_bf16() -> Option<PackedTiles> {
+        match crate::isa::bf16_unit() {
+            crate::isa::Bf16Unit::Fp32 => Self::active(),
+            unit if gathered_available::<f32>() => Self::of_bf16(unit),
+            _ => None,
         }
     }
 }

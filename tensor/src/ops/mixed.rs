@@ -11,15 +11,15 @@
 //! widened to float32 (exact), told that it is a bf16 product
 //! (`Geom::bf16`, `MatView::bf16`), so that the products of im2col, of the
 //! shifted route and of `matmul` run on the CPU's bf16 unit where it has
-//! one (`isa::bf16_unit`: AVX-512-BF16 `vdpbf16ps`, `packed/avx512_bf16.rs`)
-//! and on the float32 packed kernel otherwise: the same results up to the
-//! order of the float32 sums. The direct kernel runs on the unit too
+//! one (`isa::bf16_unit`: AMX tiles, `packed/amx.rs`, else AVX-512-BF16
+//! `vdpbf16ps`, `packed/avx512_bf16.rs`) and on the float32 packed kernel
+//! otherwise: the same results up to the order of the float32 sums. The direct kernel runs on the unit too
 //! (`conv/direct.rs`, `direct::on_unit`): its forward and input gradient
 //! in pairs of input channels, its weight gradient in pairs of outputs.
 //! The Winograd route transforms the rounded operands in float32 and runs
 //! its 16 products as bf16 products: on the unit they round the transforms
-//! too, which the error bound below accounts for. AMX is not written yet:
-//! it needs a CPU that has it to be tested on.
+//! too, which the error bound below accounts for. On an AMX CPU the
+//! direct kernel runs on AVX-512-BF16 (which the AMX kernel needs too).
 //!
 //! The unit's kernel rounds what it packs to the nearest bf16, so a pass
 //! whose products all run on it (`unit_rounds`) reads float32 values as
@@ -92,7 +92,7 @@ fn unit_rounds(kernel: ConvKernel) -> bool {
 /// Whether products of marked views run on the bf16 unit (our packed
 /// kernel runs, and the unit is there).
 fn products_round() -> bool {
-    bf16_unit() == Bf16Unit::Avx512Bf16 && gathered_available::<f32>()
+    bf16_unit() != Bf16Unit::Fp32 && gathered_available::<f32>()
 }
 
 /// What a product on the unit reads of an operand: `src`, the float32 it

@@ -396,7 +396,7 @@ mod vector {
             #[cfg(not(target_arch = "x86_64"))]
             let wide = None;
             assert!(
-                !unit || (wide == Some(true) && crate::isa::bf16_unit() == Bf16Unit::Avx512Bf16),
+                !unit || (wide == Some(true) && crate::isa::bf16_unit() != Bf16Unit::Fp32),
                 "internal: bf16 pairs without the bf16 unit"
             );
             wide.map(|wide| Tile {
@@ -724,7 +724,7 @@ mod vector {
         let end = j0s.start + j0s.len().div_ceil(PAIR) * PAIR;
         assert!(
             T::DTYPE == DType::F32
-                && crate::isa::bf16_unit() == Bf16Unit::Avx512Bf16
+                && crate::isa::bf16_unit() != Bf16Unit::Fp32
                 && tile_fits((gys, gy.len()), (taps, src.len()), (rows, a.len()), end),
             "internal: direct bf16 weight tile out of bounds"
         );
@@ -896,7 +896,7 @@ pub(crate) fn on_unit<T: Float>(geo: &Geom) -> bool {
 /// Whether the CPU (and the switches of `isa`) let bf16 convolutions run
 /// here on the unit (`on_unit`).
 pub(crate) fn unit_present() -> bool {
-    bf16_unit() == Bf16Unit::Avx512Bf16
+    bf16_unit() != Bf16Unit::Fp32
 }
 
 /// `taps` padded with offset 0 to a multiple of `m` (the padding taps have

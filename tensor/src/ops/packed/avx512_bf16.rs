@@ -23,7 +23,8 @@ use super::{Kernel, MAX_LANES, View, pack_a, pack_b, row_panels};
 use crate::bf16::round_bits;
 use crate::isa::Bf16Unit;
 
-/// AVX-512-BF16 (`Bf16Unit::Avx512Bf16`).
+/// AVX-512-BF16 (`Bf16Unit::Avx512Bf16`); its B panels are the AMX
+/// kernel's too (`amx.rs`).
 pub(crate) struct Avx512Bf16;
 
 impl Kernel for Avx512Bf16 {
@@ -32,6 +33,7 @@ impl Kernel for Avx512Bf16 {
     const LANES: usize = Avx512::LANES;
     const MC: usize = Avx512::MC;
     const NC: usize = Avx512::NC;
+    const K_STEP: usize = 2;
 
     unsafe fn tile(
         mr: usize,
@@ -144,6 +146,12 @@ fn unit_round(b: u32) -> u32 {
     }
 }
 
+/// The bits of `x`'s bf16 as the unit rounds it (`unit_round`).
+#[inline(always)]
+pub(super) fn unit_bf16(x: f32) -> u16 {
+    unit_round(x.to_bits()) as u16
+}
+
 /// One pair of `lo` (low half) and `hi` (high; zero for none).
 #[inline(always)]
 pub(crate) fn pair(lo: f32, hi: Option<f32>) -> u32 {
@@ -209,7 +217,7 @@ unsafe fn round_row_simd(_: &[f32], _: &mut [u16]) {
 
 /// `dst[j] = pair(lo[j], hi[j])` for `j < lo.len()`, zero for the rest of
 /// `dst` (at most 32 lanes; `hi` as long as `lo`, `lo` no longer than `dst`).
-fn interleave(lo: &[f32], hi: Option<&[f32]>, dst: &mut [u32]) {
+pub(super) fn interleave(lo: &[f32], hi: Option<&[f32]>, dst: &mut [u32]) {
     assert!(lo.len() <= dst.len() && dst.len() <= 32 && hi.is_none_or(|h| h.len() == lo.len()));
     // SAFETY: `Avx512Bf16` runs only where `bf16_unit` found AVX-512F, BW
     // and BF16; the lengths are as `interleave_simd` needs (asserted).

@@ -31,6 +31,7 @@
 //! the work is split between threads, and on either instruction set, so
 //! results are bit-identical for any thread count and either path.
 
+mod amx;
 mod avx2;
 mod avx512;
 mod avx512_bf16;
@@ -38,6 +39,7 @@ mod avx512_bf16;
 pub(crate) use avx512_bf16::as_bh;
 pub(crate) use avx512_bf16::{pair, pair_row, round_row};
 mod kept;
+mod tiles;
 
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
@@ -45,6 +47,7 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use crate::isa::{self, Bf16Unit, Isa};
+use amx::Amx;
 use avx2::Avx2;
 use avx512::Avx512;
 use avx512_bf16::Avx512Bf16;
@@ -113,6 +116,24 @@ pub(crate) trait Kernel: 'static {
         add: bool,
     );
 
+    /// What the tile needs set up on this thread before a block's tiles
+    /// (AMX: the tiles' configuration); nothing on most kernels.
+    ///
+    /// # Safety
+    /// The instruction set available.
+    unsafe fn begin() {}
+
+    /// Undoes `begin` after the block's tiles.
+    ///
+    /// # Safety
+    /// As `begin`, after it on this thread.
+    unsafe fn end() {}
+
+    /// Values of the inner dimension the tile takes at once: 1 (an FMA),
+    /// 2 (a bf16 pair), 32 (an AMX tile row's 16 pairs); tests derive the
+    /// depths of their shapes from it.
+    const K_STEP: usize = 1;
+
     /// Whether the kernel has `tile_in_place`.
     const A_IN_PLACE: bool = false;
     /// Most columns of a product that reads a column-major A in place.
@@ -166,28 +187,45 @@ pub(crate) trait Kernel: 'static {
     }
 }
 
-/// The tile and block sizes of the kernel for `isa` (none for `Scalar`:
-/// products run on faer there).
-pub(crate) fn tiles_for(isa: Isa) -> Option<[usize; 9]> {
-    fn of<K: Kernel>() -> [usize; 9] {
-        let on = usize::from(K::A_IN_PLACE);
-        let (rows, cols) = (on * IN_PLACE_MAX_N_ROW_MAJOR, on * K::IN_PLACE_COL_MAX);
-        [
-            K::MR,
-            K::NR,
-            KC,
-            K::MC,
-            K::NC,
-            K::LANES,
-            A_ALL_MAX,
-            rows,
-            cols,
-        ]
-    }
+/// The tile and block sizes of a kernel: `MR`, `NR`, `KC`, `MC`, `NC`,
+/// `LANES`, `A_ALL_MAX`, the most columns of a product that reads a row-
+/// and a column-major A in place (0 where it never does), and `K_STEP`.
+pub(crate) type TileSizes = [usize; 10];
+
+fn sizes_of<K: Kernel>() -> TileSizes {
+    let on = usize::from(K::A_IN_PLACE);
+    let (rows, cols) = (on * IN_PLACE_MAX_N_ROW_MAJOR, on * K::IN_PLACE_COL_MAX);
+    [
+        K::MR,
+        K::NR,
+        KC,
+        K::MC,
+        K::NC,
+        K::LANES,
+        A_ALL_MAX,
+        rows,
+        cols,
+        K::K_STEP,
+    ]
+}
+
+/// The sizes of the float32 kernel for `isa` (none for `Scalar`: products
+/// run on faer there).
+pub(crate) fn tiles_for(isa: Isa) -> Option<TileSizes> {
     match isa {
         Isa::Scalar => None,
-        Isa::Avx2 => Some(of::<Avx2>()),
-        Isa::Avx512 => Some(of::<Avx512>()),
+        Isa::Avx2 => Some(sizes_of::<Avx2>()),
+        Isa::Avx512 => Some(sizes_of::<Avx512>()),
+    }
+}
+
+/// The sizes of the kernel of a bf16 unit (none for `Fp32`: bf16 products
+/// run on the float32 kernel there).
+pub(crate) fn bf16_tiles_for(unit: Bf16Unit) -> Option<TileSizes> {
+    match unit {
+        Bf16Unit::Fp32 => None,
+        Bf16Unit::Avx512Bf16 => Some(sizes_of::<Avx512Bf16>()),
+        Bf16Unit::Amx => Some(sizes_of::<Amx<tiles::Model>>()),
     }
 }
 
@@ -320,7 +358,7 @@ fn in_place<K: Kernel>(a: &View<'_>, n: usize) -> bool {
 /// run it (see `in_place`), so that `matmul::gemm` need not take the
 /// narrow route for it.
 pub(crate) fn reads_a_in_place(a: &View<'_>, b: &View<'_>) -> bool {
-    let bf16_unit = a.bf16 && b.bf16 && isa::bf16_unit() == Bf16Unit::Avx512Bf16;
+    let bf16_unit = a.bf16 && b.bf16 && isa::bf16_unit() != Bf16Unit::Fp32;
     match isa::active() {
         Isa::Avx512 if !bf16_unit => in_place::<Avx512>(a, b.cols),
         Isa::Avx2 if !bf16_unit => in_place::<Avx2>(a, b.cols),
@@ -419,9 +457,23 @@ unsafe fn gemm_raw(
         return;
     }
     let out = Out { ptr: c, ldc };
-    if a.bf16 && b.bf16 && isa::bf16_unit() == Bf16Unit::Avx512Bf16 {
-        // SAFETY: as below; `bf16_unit` found AVX-512F and AVX-512-BF16.
-        return unsafe { split::<Avx512Bf16>(out, a, b, accumulate, parallel) };
+    if a.bf16 && b.bf16 {
+        match isa::bf16_unit() {
+            Bf16Unit::Amx if !isa::amx_emulated() => {
+                // SAFETY: as below; `bf16_unit` found AVX-512F, AVX-512-BF16
+                // and AMX with the OS's permission.
+                return unsafe { split::<Amx<tiles::Hardware>>(out, a, b, accumulate, parallel) };
+            }
+            Bf16Unit::Amx => {
+                // SAFETY: as below; the tiles' model needs AVX-512-BF16 only.
+                return unsafe { split::<Amx<tiles::Model>>(out, a, b, accumulate, parallel) };
+            }
+            Bf16Unit::Avx512Bf16 => {
+                // SAFETY: as below; `bf16_unit` found AVX-512F and AVX-512-BF16.
+                return unsafe { split::<Avx512Bf16>(out, a, b, accumulate, parallel) };
+            }
+            Bf16Unit::Fp32 => {}
+        }
     }
     // C holds (m-1)*ldc + n elements (asserted above), readable where
     // `accumulate` (the caller's contract); each kernel runs only on the
@@ -583,6 +635,8 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
         pack_all(&mut bufs.a_all[..all]);
     }
     let a_all: &[f32] = kept.as_deref().map_or(&bufs.a_all, |v| v);
+    // SAFETY: `K`'s instruction set is available (the caller's contract).
+    unsafe { K::begin() };
     for jc in (0..n).step_by(K::NC) {
         let nc = K::NC.min(n - jc);
         for (p, pc) in (0..k).step_by(KC).enumerate() {
@@ -622,6 +676,8 @@ unsafe fn block<K: Kernel>(c: Out, a: View<'_>, b: View<'_>, accumulate: bool, b
             }
         }
     }
+    // SAFETY: after `begin` on this thread.
+    unsafe { K::end() };
 }
 
 /// Rows `[pc, pc+kc)`, columns `[jc, jc+nc)` of B as `NR`-column panels

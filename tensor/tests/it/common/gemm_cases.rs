@@ -262,12 +262,23 @@ pub fn check_bf16(m: usize, n: usize, k: usize) -> Result<(), String> {
     )
 }
 
-/// The bf16 products at the shapes of `check_all` (rows x columns at a
-/// depth of two blocks, then every depth: odd ones leave a last bf16 pair
-/// half empty), their failures collected.
+/// The tiles bf16 products run on now (`PackedTiles::active_bf16`), or
+/// the widest float32 kernel's.
+pub fn bf16_tiles() -> PackedTiles {
+    PackedTiles::active_bf16().unwrap_or_else(tiles)
+}
+
+/// The bf16 products at the shapes of `check_all` on the tiles of the
+/// kernel that runs them (rows x columns at a depth of two blocks, the
+/// second of fewer values than one tile step; then every depth of
+/// `depths`, odd ones leaving a last bf16 pair half empty, and around the
+/// tile's step: one pair short of it, its last pair half empty, exactly
+/// one step, one more value, two steps and a half; whole 2 MR x 2 NR
+/// tiles over a block and a step, the second added to C), their failures
+/// collected.
 pub fn check_all_bf16() -> Vec<String> {
-    let t = tiles();
-    let (mr, nr, kc) = (t.mr, t.nr, t.kc);
+    let t = bf16_tiles();
+    let (mr, nr, kc, ks) = (t.mr, t.nr, t.kc, t.k_step);
     let mut fails = Vec::new();
     let mut run = |r: Result<(), String>| fails.extend(r.err());
     for m in rows(t) {
@@ -280,9 +291,58 @@ pub fn check_all_bf16() -> Vec<String> {
             run(check_bf16(m, n, kc + t.lanes + 1));
         }
     }
-    for k in depths(t) {
+    let around_step = [
+        ks.saturating_sub(2).max(1),
+        ks - 1,
+        ks,
+        ks + 1,
+        2 * ks + ks / 2 + 1,
+    ];
+    for k in depths(t).into_iter().chain(around_step) {
         run(check_bf16(mr + mr / 2 + 1, nr + nr / 2, k));
     }
+    run(check_bf16(2 * mr, 2 * nr, kc + ks));
     run(check_bf16(2 * mr + 5, 5, NARROW_MIN_K + 3));
+    for la in LAYOUTS {
+        run(check_bf16_pads(mr / 2, nr / 2, 2 * ks + 3, la));
+    }
     fails
+}
+
+/// A bf16 product of odd depth `k` (A in layout `la`) right after one of
+/// depth `k + 1` whose A is all infinities, on one thread (a product of
+/// one tile): where the packing pads the last pair, it must write zeros,
+/// not leave what its buffers held (infinity times the zero of B's pad is
+/// NaN).
+pub fn check_bf16_pads(m: usize, n: usize, k: usize, la: Layout) -> Result<(), String> {
+    let bf = |t: &Tensor| t.to_dtype(DType::BF16);
+    let inf = match la {
+        Layout::Row => Tensor::full(&[m, k + 1], f64::INFINITY, DType::F32),
+        Layout::Col => Tensor::full(&[k + 1, m], f64::INFINITY, DType::F32).t(),
+        Layout::Strided => Tensor::full(&[m, k + 1, 2], f64::INFINITY, DType::F32)
+            .narrow(2, 1, 1)
+            .squeeze(2),
+    };
+    let (b1, _) = operand(k + 1, n, Layout::Row, 3);
+    drop(bf(&inf).matmul(&bf(&b1)));
+    let (a, _) = operand(m, k, la, 4);
+    let (b, _) = operand(k, n, Layout::Row, 5);
+    let (ar, br) = (bf(&a).to_vec_f64(), bf(&b).to_vec_f64());
+    let got = bf(&a).matmul(&bf(&b)).to_vec_f64();
+    for i in 0..m {
+        for j in 0..n {
+            let (want, mag) = (0..k).fold((0.0, 0.0), |(w, s), p| {
+                let t = ar[i * k + p] * br[p * n + j];
+                (w + t, s + t.abs())
+            });
+            let x = got[i * n + j];
+            let bound = k as f64 * 2f64.powi(-24) * (1.0 + 1e-3) * mag;
+            if x.is_nan() || (x - want).abs() > bound {
+                return Err(format!(
+                    "bf16 {m}x{n}x{k} ({la:?} A) after infinities [{i}][{j}]: {x} vs {want}"
+                ));
+            }
+        }
+    }
+    Ok(())
 }
