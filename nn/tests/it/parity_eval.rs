@@ -216,6 +216,13 @@ const TORCH_BF16_ERR: [(&str, (f64, f64)); 6] = [
 /// PyTorch rounds them to bf16, so it is expected to be nearer.
 #[test]
 fn eval_forward_bf16_autocast_within_twice_pytorch() {
+    check_eval_bf16();
+}
+
+/// The check of `eval_forward_bf16_autocast_within_twice_pytorch`, on
+/// whichever bf16 unit runs now (`amx_model.rs` runs it on the AMX
+/// kernel's tile model).
+pub fn check_eval_bf16() {
     let f = load("viper_eval.safetensors");
     let m = fixture_model(DType::F32);
     let x = f.tensors["input"].to_dtype(DType::F32);

@@ -595,6 +595,12 @@ const TORCH_BF16_GRAD_NORM_ERR: f64 = 7.349e-2;
 /// encoder from the decoder), median 0.76.
 #[test]
 fn train_frozen_batchnorm_bf16_autocast_within_pytorchs_error() {
+    check_train_bf16();
+}
+
+/// The check of `train_frozen_batchnorm_bf16_autocast_within_pytorchs_error`,
+/// on whichever bf16 unit runs now (`amx_model.rs`: the AMX tile model).
+pub fn check_train_bf16() {
     let fixture = "viper_train.safetensors";
     let r = tensor::autocast::with_bf16_autocast(|| run(DType::F32, false, fixture));
     let refs = load(fixture).tensors;
