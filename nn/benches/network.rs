@@ -10,7 +10,9 @@
 //! runs every product on faer instead of our packed kernel; `--bf16` runs
 //! the forwards under bf16 autocast (the step's: one scope per step);
 //! `--conv-trace` prints, after the timed runs, every convolution pass by
-//! shape and kernel: calls, time per run, share and GFLOP/s.
+//! shape and kernel: calls, time per run, share and GFLOP/s, and with
+//! `--peak G` (GFLOP/s: fma_peak's figure for the unit that runs them) the
+//! share of that peak each reached.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -88,7 +90,7 @@ fn main() {
 
 /// The convolution passes recorded over `runs` runs, one line per pass,
 /// shape and kernel, the costliest first.
-fn print_conv_trace(runs: usize) {
+fn print_conv_trace(runs: usize, peak: Option<f64>) {
     use std::collections::BTreeMap;
     let mut by: BTreeMap<String, (usize, f64, f64)> = BTreeMap::new();
     for t in tensor::take_conv_trace() {
@@ -110,15 +112,21 @@ fn print_conv_trace(runs: usize) {
     let mut rows: Vec<_> = by.into_iter().collect();
     rows.sort_by(|a, b| b.1.1.total_cmp(&a.1.1));
     println!(
-        "convolution passes, per run (of {runs}): {:.1} ms in all",
-        total / runs as f64
+        "convolution passes, per run (of {runs}): {:.1} ms in all{}",
+        total / runs as f64,
+        peak.map_or(String::new(), |p| format!(
+            "; shares of a {p:.1} GFLOP/s peak"
+        ))
     );
     for (key, (calls, ms, macs)) in rows {
+        let gflops = 2.0 * macs / (ms * 1e6);
+        let share = peak.map_or(String::new(), |p| {
+            format!(" {:>5.1} %pk", 100.0 * gflops / p)
+        });
         println!(
-            "  {:>8.2} ms {:>5.1} % {:>6.1} GFLOP/s {:>3}x  {key}",
+            "  {:>8.2} ms {:>5.1} % {gflops:>6.1} GFLOP/s{share} {:>3}x  {key}",
             ms / runs as f64,
             100.0 * ms / total,
-            2.0 * macs / (ms * 1e6),
             calls / runs
         );
     }
@@ -146,6 +154,15 @@ fn run() {
     tensor::ops::matmul::force_faer(faer);
     let bf16 = args.iter().any(|a| a == "--bf16");
     let trace = args.iter().any(|a| a == "--conv-trace");
+    let peak = args.iter().position(|a| a == "--peak").map(|i| {
+        match args.get(i + 1).and_then(|v| v.parse::<f64>().ok()) {
+            Some(p) if p > 0.0 => p,
+            _ => {
+                eprintln!("network: --peak takes a positive number of GFLOP/s");
+                std::process::exit(2)
+            }
+        }
+    });
     let products = |f: &mut dyn FnMut()| {
         if bf16 {
             tensor::autocast::with_bf16_autocast(f)
@@ -157,7 +174,11 @@ fn run() {
         "threads: {}, size {size}, mode {mode}{}{}",
         tensor::num_threads(),
         if faer { ", products on faer" } else { "" },
-        if bf16 { ", bf16 autocast" } else { "" }
+        if bf16 {
+            format!(", bf16 autocast on {:?}", tensor::isa::bf16_unit())
+        } else {
+            String::new()
+        }
     );
     let base = peak_rss_mb();
     if mode == "infer" {
@@ -194,7 +215,7 @@ fn run() {
             );
             tensor::set_conv_trace(false);
             if trace {
-                print_conv_trace(reps);
+                print_conv_trace(reps, peak);
             }
         }
     } else {
@@ -240,7 +261,7 @@ fn run() {
         }
         tensor::set_conv_trace(false);
         if trace {
-            print_conv_trace(reps);
+            print_conv_trace(reps, peak);
         }
         let (f, b, o) = (
             median(phases.0.clone()),

@@ -126,6 +126,11 @@ fn bf16_products_on_each_unit_and_the_fallback(a: &tensor::Tensor, b: &tensor::T
     }
     isa::set_max_bf16_unit(Bf16Unit::Amx);
     isa::emulate_amx(false);
+    assert_eq!(
+        isa::bf16_unit(),
+        runs[0].0,
+        "by default the widest unit the CPU has (AMX only where CPUID, XCR0 and the OS allow it)"
+    );
     let find = |key: (Bf16Unit, bool)| bits.iter().find(|r| r.0 == key);
     let fallback = find((Bf16Unit::Fp32, false)).expect("the fallback always runs");
     for unit in bits.iter().filter(|r| r.0 != fallback.0) {
