@@ -147,7 +147,7 @@ pub fn bf16_unit() -> Bf16Unit {
 static AMX_MODEL: AtomicU8 = AtomicU8::new(0);
 
 /// Runs the AMX kernel's tile program on a model of the tiles in plain
-/// Rust (`ops/packed/amx/tiles.rs`) instead of the CPU's, and lets it run
+/// Rust (`ops/packed/tiles.rs`) instead of the CPU's, and lets it run
 /// on a CPU without AMX (one with AVX-512-BF16, which the kernel also
 /// uses): how the AMX paths are tested where there is no AMX. Slow; for
 /// tests only.
@@ -176,8 +176,8 @@ pub fn amx_permitted() -> bool {
 #[cfg(target_arch = "x86_64")]
 fn amx_in_cpu_and_os() -> bool {
     use std::arch::x86_64::__cpuid_count;
-    // CPUID leaf 7 reads as zeros where the CPU has fewer leaves (checked
-    // against leaf 0 below)
+    // a leaf past the CPU's last reads as some other leaf: leaf 7's bits
+    // count only where leaf 0 says it exists
     let (max_leaf, leaf1, leaf7) = (
         __cpuid_count(0, 0).eax,
         __cpuid_count(1, 0),

@@ -1,6 +1,9 @@
 //! Our packed f32 GEMM: `C (m x n, row-major, row stride ldc) (+)= A (m x
 //! k) * B (k x n)`, A and B strided views, on AVX-512 (`avx512.rs`) or
-//! AVX2 + FMA (`avx2.rs`) by runtime dispatch (`crate::isa`).
+//! AVX2 + FMA (`avx2.rs`) by runtime dispatch (`crate::isa`); a product of
+//! two views marked bf16 on the bf16 unit `isa::bf16_unit` names:
+//! AVX-512-BF16 (`avx512_bf16.rs`) or AMX tiles (`amx.rs`, the tile
+//! instructions and their model in `tiles.rs`).
 //!
 //! The classic five loops (Goto / BLIS), shared by both: B is packed in
 //! blocks of `KC` x `NC` into `NR`-column panels, A in blocks of `MC` x
