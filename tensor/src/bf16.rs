@@ -4,6 +4,8 @@
 //! appending 16 zero bits (exactly). Tensors store it ([`crate::DType::BF16`])
 //! as the operands of the mixed-precision products (`ops/mixed.rs`).
 
+use std::mem::MaybeUninit;
+
 /// One bfloat16 value, as its 16 bits.
 #[derive(Clone, Copy, Default, PartialEq, Eq, Hash, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(transparent)]
@@ -55,22 +57,53 @@ pub fn widen_slice(src: &[Bf16]) -> Vec<f32> {
 }
 
 /// `f` of each element, in parallel parts of `CHUNK`, each a plain loop
-/// (which vectorises) straight into the new vector (no zero-fill first).
+/// (which vectorises, for the widest vectors `isa::active` allows)
+/// straight into the new vector (no zero-fill first).
 fn convert<S: Copy + Sync, D: Send>(src: &[S], f: impl Fn(S) -> D + Sync) -> Vec<D> {
     use rayon::prelude::*;
     let mut out = Vec::with_capacity(src.len());
     out.spare_capacity_mut()[..src.len()]
         .par_chunks_mut(CHUNK)
         .zip(src.par_chunks(CHUNK))
-        .for_each(|(d, s)| {
-            for (d, &s) in d.iter_mut().zip(s) {
-                d.write(f(s));
-            }
-        });
+        .for_each(|(d, s)| convert_part(d, s, &f));
     // SAFETY: the capacity is src.len(), and the chunks, which cover it,
     // wrote every element.
     unsafe { out.set_len(src.len()) };
     out
+}
+
+/// `d[i] = f(s[i])`, built for AVX-512 or AVX2 where `isa::active` says
+/// so (the baseline build's loop is SSE2: a conversion of 16M values ran at
+/// 3-4 GB/s there).
+fn convert_part<S: Copy, D>(d: &mut [MaybeUninit<D>], s: &[S], f: &impl Fn(S) -> D) {
+    #[inline(always)]
+    fn each<S: Copy, D>(d: &mut [MaybeUninit<D>], s: &[S], f: &impl Fn(S) -> D) {
+        for (d, &s) in d.iter_mut().zip(s) {
+            d.write(f(s));
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2")]
+        fn wide<S: Copy, D>(d: &mut [MaybeUninit<D>], s: &[S], f: &impl Fn(S) -> D) {
+            each(d, s, f)
+        }
+        #[target_feature(enable = "avx2")]
+        fn avx2<S: Copy, D>(d: &mut [MaybeUninit<D>], s: &[S], f: &impl Fn(S) -> D) {
+            each(d, s, f)
+        }
+        match crate::isa::active() {
+            crate::isa::Isa::Avx512 if std::arch::is_x86_feature_detected!("avx512bw") => {
+                // SAFETY: `active` returns Avx512 only where the CPU has
+                // AVX-512 F and VL (and AVX2); BW is checked here.
+                return unsafe { wide(d, s, f) };
+            }
+            // SAFETY: `active` returns Avx2 only where the CPU has AVX2.
+            crate::isa::Isa::Avx2 => return unsafe { avx2(d, s, f) },
+            _ => {}
+        }
+    }
+    each(d, s, f)
 }
 
 /// Elements per parallel part of a conversion.
