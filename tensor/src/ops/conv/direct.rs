@@ -365,7 +365,6 @@ pub(crate) const PAIR: usize = 2 * LANES;
 mod vector {
     use super::{LANES, OB, PAIR, WO, WT};
     use crate::dtype::{DType, Float};
-    use crate::isa::Bf16Unit;
 
     /// A job's tap offsets, with what the tiles' loads need checked once
     /// per job instead of once per tile: f32 operands on a CPU (and cap)
@@ -396,7 +395,7 @@ mod vector {
             #[cfg(not(target_arch = "x86_64"))]
             let wide = None;
             assert!(
-                !unit || (wide == Some(true) && crate::isa::bf16_unit() != Bf16Unit::Fp32),
+                !unit || (wide == Some(true) && super::unit_present()),
                 "internal: bf16 pairs without the bf16 unit"
             );
             wide.map(|wide| Tile {
@@ -724,7 +723,7 @@ mod vector {
         let end = j0s.start + j0s.len().div_ceil(PAIR) * PAIR;
         assert!(
             T::DTYPE == DType::F32
-                && crate::isa::bf16_unit() != Bf16Unit::Fp32
+                && super::unit_present()
                 && tile_fits((gys, gy.len()), (taps, src.len()), (rows, a.len()), end),
             "internal: direct bf16 weight tile out of bounds"
         );

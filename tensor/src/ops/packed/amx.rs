@@ -22,6 +22,8 @@
 
 use std::marker::PhantomData;
 
+#[cfg(target_arch = "x86_64")]
+use super::avx512::store_tile;
 use super::avx512::{Avx512, masks};
 use super::avx512_bf16::{Avx512Bf16, interleave, unit_bf16};
 use super::tiles::{Config, Tiles};
@@ -311,15 +313,9 @@ unsafe fn finish(
                     *x = _mm512_dpbf16_ps(*x, av, bv);
                 }
             }
-            for (j, &x) in acc.iter().enumerate().take(v) {
-                let r = c.add(i * ldc + T * j);
-                let x = if add {
-                    _mm512_add_ps(x, _mm512_maskz_loadu_ps(m[j], r))
-                } else {
-                    x
-                };
-                _mm512_mask_storeu_ps(r, m[j], x);
-            }
+            // the AVX-512 tile's store of one row (a second vector past
+            // `nr` has an empty mask: nothing read or written)
+            store_tile::<1, 2>(&[acc], c.add(i * ldc), ldc, add, m);
         }
     }
 }
